@@ -1,0 +1,7 @@
+"""``python -m stvision`` runs the command line."""
+
+import sys
+
+from stvision.cli import main
+
+sys.exit(main())

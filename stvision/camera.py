@@ -1,0 +1,423 @@
+"""Camera model: intrinsics, lens distortion, files in and out, point (un)distortion.
+
+Conventions
+-----------
+- Pixels follow OpenCV: pixel centres at integer coordinates, ``u`` = column to the
+  right, ``v`` = row downward; ``(0, 0)`` is the centre of the top-left pixel.
+- Normalised coordinates are ``(X/Z, Y/Z)`` in the camera frame (x right, y down,
+  z forward), before distortion.
+- Distortion models: ``pinhole`` uses OpenCV's coefficient vector
+  ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4]]])`` (4, 5, 8 or 12 values);
+  ``fisheye`` uses OpenCV's equidistant model ``(k1, k2, k3, k4)``.
+
+Files
+-----
+- OpenCV FileStorage YAML (``%YAML:1.0``) with ``image_width``, ``image_height``,
+  ``camera_matrix``, ``distortion_coefficients`` and optional ``distortion_model``,
+  ``rms_px``, ``std_intrinsics`` and any other scalar/string metadata. Readable by
+  ``cv2.FileStorage``.
+- ROS ``camera_info`` YAML (``camera_matrix: {rows, cols, data}``, ``distortion_model``:
+  ``plumb_bob``, ``rational_polynomial`` or ``equidistant``), read by :meth:`CameraModel.load`
+  and written by :meth:`CameraModel.save_ros`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stvision.errors import InputError
+
+__all__ = ["CameraModel"]
+
+log = logging.getLogger(__name__)
+
+# Tight criteria: OpenCV's default runs a fixed 5 iterations, which leaves ~0.1-0.2 px
+# of error toward the corners of a strongly distorted image.
+_UNDISTORT_CRITERIA = (3, 100, 1e-12)  # COUNT | EPS, max iterations, epsilon
+
+_ROS_MODELS = {"plumb_bob": "pinhole", "rational_polynomial": "pinhole", "equidistant": "fisheye"}
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A calibrated camera.
+
+    Parameters
+    ----------
+    width, height : int
+        Image size in pixels.
+    K : ndarray
+        ``(3, 3)`` camera matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
+    dist : ndarray
+        Distortion coefficients (see module docstring); may be empty.
+    model : {"pinhole", "fisheye"}
+        Distortion model.
+    rms_px : float or None
+        RMS reprojection error of the calibration, if known.
+    std_intrinsics : dict or None
+        Standard deviation of each intrinsic parameter (``fx, fy, cx, cy, k1, ...``).
+    meta : dict
+        Other metadata (strings and numbers) carried through files.
+    """
+
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    model: str = "pinhole"
+    rms_px: float | None = None
+    std_intrinsics: dict[str, float] | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        dist = np.asarray(self.dist, dtype=np.float64).ravel()
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", dist)
+        if self.model not in ("pinhole", "fisheye"):
+            raise InputError(f"unknown camera model {self.model!r} (pinhole or fisheye)")
+        ok = {"pinhole": (0, 4, 5, 8, 12, 14), "fisheye": (4,)}[self.model]
+        if dist.size not in ok:
+            raise InputError(
+                f"{self.model} camera needs {' or '.join(map(str, ok))} distortion "
+                f"coefficients, got {dist.size}"
+            )
+        if not (self.width > 0 and self.height > 0):
+            raise InputError(f"bad image size {self.width}x{self.height}")
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and np.all(np.isfinite(K))):
+            raise InputError("camera matrix must have positive focal lengths")
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(width, height)`` in pixels."""
+        return (self.width, self.height)
+
+    # ------------------------------------------------------------------ projection
+    def project(self, X_cam: np.ndarray) -> np.ndarray:
+        """Project camera-frame points to distorted pixel coordinates.
+
+        Parameters
+        ----------
+        X_cam : ndarray
+            ``(N, 3)`` points in the camera frame (any unit), ``Z > 0``.
+
+        Returns
+        -------
+        ndarray
+            ``(N, 2)`` pixel coordinates (OpenCV convention).
+        """
+        X = np.asarray(X_cam, dtype=np.float64).reshape(-1, 3)
+        return self.distort(X[:, :2] / X[:, 2:3])
+
+    def project_world(self, X_w: np.ndarray, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+        """Project world points given the world-to-camera pose ``X_cam = R(rvec) X_w + tvec``."""
+        import cv2
+
+        R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+        X = np.asarray(X_w, dtype=np.float64).reshape(-1, 3) @ R.T + np.asarray(tvec).reshape(1, 3)
+        return self.project(X)
+
+    def distort(self, xy_norm: np.ndarray) -> np.ndarray:
+        """Map normalised undistorted coordinates ``(X/Z, Y/Z)`` to distorted pixels.
+
+        Parameters
+        ----------
+        xy_norm : ndarray
+            ``(N, 2)`` normalised coordinates.
+
+        Returns
+        -------
+        ndarray
+            ``(N, 2)`` pixel coordinates (OpenCV convention).
+        """
+        xy = np.asarray(xy_norm, dtype=np.float64).reshape(-1, 2)
+        x, y = xy[:, 0], xy[:, 1]
+        d = self.dist
+        if self.model == "fisheye":
+            r = np.hypot(x, y)
+            th = np.arctan(r)
+            th2 = th * th
+            thd = th * (1 + th2 * (d[0] + th2 * (d[1] + th2 * (d[2] + th2 * d[3]))))
+            scale = np.where(r > 1e-12, thd / np.maximum(r, 1e-300), 1.0)
+            xd, yd = x * scale, y * scale
+        else:
+            c = np.zeros(12)
+            c[: min(d.size, 12)] = d[:12]
+            k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = c
+            r2 = x * x + y * y
+            r4 = r2 * r2
+            r6 = r4 * r2
+            radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+            if d.size == 14 and np.any(d[12:] != 0):
+                raise InputError("tilted-sensor distortion (tau_x, tau_y) is not supported")
+        K = self.K
+        u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+        v = K[1, 1] * yd + K[1, 2]
+        return np.stack([u, v], axis=1)
+
+    def undistort(self, uv_px: np.ndarray) -> np.ndarray:
+        """Map distorted pixel coordinates to normalised undistorted coordinates.
+
+        Iterates to convergence (OpenCV's default of 5 fixed iterations is not enough
+        for sub-0.01 px work on strongly distorted lenses).
+
+        Parameters
+        ----------
+        uv_px : ndarray
+            ``(N, 2)`` distorted pixel coordinates (OpenCV convention).
+
+        Returns
+        -------
+        ndarray
+            ``(N, 2)`` normalised coordinates ``(X/Z, Y/Z)``.
+        """
+        import cv2
+
+        uv = np.ascontiguousarray(np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2))
+        if uv.shape[0] == 0:
+            return np.zeros((0, 2))
+        if self.model == "fisheye":
+            out = cv2.fisheye.undistortPoints(
+                uv, self.K, self.dist, criteria=(3, 100, 1e-14)
+            )
+        elif self.dist.size == 0 or not np.any(self.dist):
+            xy = np.linalg.solve(self.K, np.vstack([uv.reshape(-1, 2).T, np.ones(len(uv))]))
+            return (xy[:2] / xy[2]).T
+        else:
+            out = cv2.undistortPoints(uv, self.K, self.dist, criteria=_UNDISTORT_CRITERIA)
+        return out.reshape(-1, 2)
+
+    def undistort_px(self, uv_px: np.ndarray) -> np.ndarray:
+        """Distorted pixels to undistorted pixels of the same camera matrix (ideal pinhole)."""
+        xy = self.undistort(uv_px)
+        K = self.K
+        return np.stack([K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2],
+                         K[1, 1] * xy[:, 1] + K[1, 2]], axis=1)
+
+    # ------------------------------------------------------------------ files
+    @classmethod
+    def load(cls, path: str | Path) -> CameraModel:
+        """Read a camera file: OpenCV FileStorage YAML/XML/JSON or ROS ``camera_info`` YAML.
+
+        Raises
+        ------
+        InputError
+            If the file is missing, unreadable or lacks a required key.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"camera file not found: {path}")
+        try:
+            head = path.read_text(errors="replace")[:64].lstrip()
+        except OSError as exc:
+            raise InputError(f"cannot read camera file {path}: {exc.strerror}") from None
+        if head.startswith(("%YAML", "<?xml", "{")):
+            return cls._load_filestorage(path)
+        return cls._load_ros(path)
+
+    @classmethod
+    def _load_filestorage(cls, path: Path) -> CameraModel:
+        import cv2
+
+        try:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        except cv2.error as exc:
+            raise InputError(f"cannot parse camera file {path}: {exc.err}") from None
+        try:
+            if not fs.isOpened():
+                raise InputError(f"cannot parse camera file {path}")
+
+            def need(key: str) -> Any:
+                node = fs.getNode(key)
+                if node.empty():
+                    raise InputError(f"camera file {path} lacks '{key}'")
+                return node
+
+            width = int(need("image_width").real())
+            height = int(need("image_height").real())
+            K = need("camera_matrix").mat()
+            if K is None or K.shape != (3, 3):
+                raise InputError(f"camera file {path}: 'camera_matrix' must be a 3x3 matrix")
+            dnode = fs.getNode("distortion_coefficients")
+            dist = np.zeros(0) if dnode.empty() else dnode.mat()
+            if dist is None:
+                raise InputError(f"camera file {path}: 'distortion_coefficients' is not a matrix")
+            mnode = fs.getNode("distortion_model")
+            model = "pinhole"
+            if not mnode.empty():
+                model = _ROS_MODELS.get(mnode.string(), mnode.string())
+            rnode = fs.getNode("rms_px")
+            rms = None if rnode.empty() else float(rnode.real())
+            snode = fs.getNode("std_intrinsics")
+            std = None
+            if not snode.empty() and snode.isMap():
+                std = {k: float(snode.getNode(k).real()) for k in snode.keys()}
+            meta: dict[str, Any] = {}
+            root = fs.root()
+            known = {
+                "image_width", "image_height", "camera_matrix", "distortion_coefficients",
+                "distortion_model", "rms_px", "std_intrinsics",
+            }
+            for key in root.keys():
+                if key in known:
+                    continue
+                node = root.getNode(key)
+                if node.isString():
+                    meta[key] = node.string()
+                elif node.isReal() or node.isInt():
+                    meta[key] = node.real()
+        finally:
+            fs.release()
+        return cls(width, height, K, dist.ravel(), model, rms, std, meta)
+
+    @classmethod
+    def _load_ros(cls, path: Path) -> CameraModel:
+        import yaml
+
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise InputError(f"cannot parse camera file {path}: {exc}") from None
+        if not isinstance(data, dict):
+            raise InputError(f"camera file {path} is not a YAML mapping")
+
+        def mat(key: str, shape: tuple[int, ...] | None) -> np.ndarray:
+            if key not in data:
+                raise InputError(f"camera file {path} lacks '{key}'")
+            node = data[key]
+            values = node.get("data") if isinstance(node, dict) else node
+            try:
+                arr = np.asarray(values, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError(f"camera file {path}: '{key}' is not numeric") from None
+            if shape is not None:
+                if arr.size != int(np.prod(shape)):
+                    raise InputError(f"camera file {path}: '{key}' must have {shape} values")
+                arr = arr.reshape(shape)
+            return arr
+
+        for key in ("image_width", "image_height"):
+            if key not in data:
+                raise InputError(f"camera file {path} lacks '{key}'")
+        K = mat("camera_matrix", (3, 3))
+        dist = mat("distortion_coefficients", None).ravel() if "distortion_coefficients" in data \
+            else np.zeros(0)
+        model = _ROS_MODELS.get(str(data.get("distortion_model", "plumb_bob")), "pinhole")
+        std = data.get("std_intrinsics")
+        rms = data.get("rms_px")
+        return cls(int(data["image_width"]), int(data["image_height"]), K, dist, model,
+                   None if rms is None else float(rms),
+                   {k: float(v) for k, v in std.items()} if isinstance(std, dict) else None,
+                   {"camera_name": data["camera_name"]} if "camera_name" in data else {})
+
+    def save(self, path: str | Path, **extra: Any) -> Path:
+        """Write an OpenCV FileStorage YAML file (readable by ``cv2.FileStorage``).
+
+        Parameters
+        ----------
+        path : str or Path
+            Output file (``.yaml``).
+        **extra
+            Additional scalar, string or flat-dict (written as a map) entries, e.g.
+            ``board={...}``; merged over :attr:`meta`.
+        """
+        import cv2
+
+        from stvision import __version__
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs.write("image_width", int(self.width))
+            fs.write("image_height", int(self.height))
+            fs.write("camera_matrix", self.K)
+            fs.write("distortion_coefficients", self.dist.reshape(1, -1))
+            fs.write("distortion_model", self.model)
+            if self.rms_px is not None:
+                fs.write("rms_px", float(self.rms_px))
+            if self.std_intrinsics:
+                _write_map(fs, "std_intrinsics", self.std_intrinsics)
+            meta = {"tool": f"stvision {__version__}",
+                    "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
+            meta.update(self.meta)
+            meta.update(extra)
+            for key, value in meta.items():
+                if isinstance(value, dict):
+                    _write_map(fs, key, value)
+                elif isinstance(value, (bool, int, np.integer)):
+                    fs.write(key, int(value))
+                elif isinstance(value, (float, np.floating)):
+                    fs.write(key, float(value))
+                elif value is not None:
+                    fs.write(key, str(value))
+        finally:
+            fs.release()
+        return path
+
+    def save_ros(self, path: str | Path, camera_name: str = "camera") -> Path:
+        """Write a ROS ``camera_info`` YAML file (``plumb_bob``/``rational_polynomial``/
+        ``equidistant``)."""
+        import yaml
+
+        if self.model == "fisheye":
+            dm = "equidistant"
+        else:
+            dm = "plumb_bob" if self.dist.size <= 5 else "rational_polynomial"
+        d = self.dist if self.model == "fisheye" else np.pad(self.dist, (0, max(0, 5 - self.dist.size)))
+        P = np.hstack([self.K, np.zeros((3, 1))])
+        data = {
+            "image_width": int(self.width),
+            "image_height": int(self.height),
+            "camera_name": camera_name,
+            "camera_matrix": {"rows": 3, "cols": 3, "data": self.K.ravel().tolist()},
+            "distortion_model": dm,
+            "distortion_coefficients": {"rows": 1, "cols": int(d.size), "data": d.tolist()},
+            "rectification_matrix": {"rows": 3, "cols": 3, "data": np.eye(3).ravel().tolist()},
+            "projection_matrix": {"rows": 3, "cols": 4, "data": P.ravel().tolist()},
+        }
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+        return path
+
+
+def _write_map(fs: Any, name: str, mapping: dict[str, Any]) -> None:
+    import cv2
+
+    fs.startWriteStruct(name, cv2.FILE_NODE_MAP)
+    for key, value in mapping.items():
+        if isinstance(value, (list, tuple)):
+            fs.write(str(key), np.asarray(value, dtype=np.float64).reshape(1, -1))
+        elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            fs.write(str(key), int(value))
+        elif isinstance(value, (float, np.floating)):
+            fs.write(str(key), float(value))
+        else:
+            fs.write(str(key), str(value))
+    fs.endWriteStruct()

@@ -1,0 +1,111 @@
+"""The ``stvision`` command line: a thin layer that parses arguments and wires stages.
+
+Each subcommand lives in its own module under :mod:`stvision.commands` and provides
+``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. Heavy modules
+(cv2, scipy) are imported inside ``run`` so that ``stvision --help`` stays fast.
+
+Exit status: 0 on success, 2 on bad usage or input (a one-line message on stderr, no
+traceback unless ``--debug``), 1 on an unexpected internal error, 130 on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from stvision import __version__
+
+# name -> module under stvision.commands (kept in the order shown by --help)
+COMMANDS: dict[str, str] = {
+    "demo": "demo",
+    "synth": "synth",
+    "calibrate": "calibrate",
+    "board": "board",
+    "tags": "tags",
+    "extract": "extract",
+    "live": "live",
+    "listen": "listen",
+    "control": "control",
+    "simulate": "simulate",
+    "recover": "recover",
+    "bench": "bench",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line on stderr and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _formatter(prog: str) -> argparse.HelpFormatter:
+    return argparse.ArgumentDefaultsHelpFormatter(prog, max_help_position=32, width=100)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the full argument parser (imports every command module's light part)."""
+    parser = _Parser(
+        prog="stvision",
+        description="Measure every floor of a shake-table specimen with one camera, "
+        "and feed the measurements to the table's controller.",
+        formatter_class=_formatter,
+    )
+    parser.add_argument("--version", action="version", version=f"stvision {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show tracebacks and debug logging on errors"
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress (INFO level)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, modname in COMMANDS.items():
+        mod = importlib.import_module(f"stvision.commands.{modname}")
+        p = sub.add_parser(
+            name,
+            help=mod.HELP,
+            description=getattr(mod, "DESCRIPTION", mod.HELP),
+            formatter_class=_formatter,
+        )
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``stvision`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.DEBUG if args.debug else (logging.INFO if args.verbose else logging.WARNING)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return 2
+    from stvision.errors import UserError
+
+    try:
+        return int(args._run(args) or 0)
+    except UserError as exc:
+        if args.debug:
+            raise
+        print(f"stvision {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"stvision {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 1
+    except Exception as exc:  # an internal error: one line, unless --debug
+        if args.debug:
+            raise
+        print(
+            f"stvision {args.command}: internal error: {type(exc).__name__}: {exc} "
+            "(rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

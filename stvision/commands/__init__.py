@@ -1,0 +1,1 @@
+"""One module per ``stvision`` subcommand: ``HELP``, ``add_arguments(p)``, ``run(args)``."""

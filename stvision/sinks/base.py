@@ -1,0 +1,31 @@
+"""The sink interface: where estimated states go (CSV, MCAP, plot, UDP).
+
+A sink receives one :class:`~stvision.records.Feedback` per frame, optionally with the
+raw pixel observations of that frame, and must make what it has received durable on
+``close()`` (also on Ctrl-C: the pipeline calls ``close`` in a ``finally``). Sinks never
+block the pipeline for long (a live UDP sink drops rather than waits).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Protocol, runtime_checkable
+
+from stvision.records import Feedback, Observation
+
+__all__ = ["Sink"]
+
+
+@runtime_checkable
+class Sink(Protocol):
+    """Protocol of a sink (see module docstring)."""
+
+    def write(
+        self, feedback: Feedback, observations: Mapping[str, Observation] | None = None
+    ) -> None:
+        """Record one frame's states (and, optionally, its raw observations by target name)."""
+        ...
+
+    def close(self) -> None:
+        """Flush and close; idempotent."""
+        ...
