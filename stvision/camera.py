@@ -202,9 +202,7 @@ class CameraModel:
         if uv.shape[0] == 0:
             return np.zeros((0, 2))
         if self.model == "fisheye":
-            out = cv2.fisheye.undistortPoints(
-                uv, self.K, self.dist, criteria=(3, 100, 1e-14)
-            )
+            out = cv2.fisheye.undistortPoints(uv, self.K, self.dist, criteria=(3, 100, 1e-14))
         elif self.dist.size == 0 or not np.any(self.dist):
             xy = np.linalg.solve(self.K, np.vstack([uv.reshape(-1, 2).T, np.ones(len(uv))]))
             return (xy[:2] / xy[2]).T
@@ -216,8 +214,10 @@ class CameraModel:
         """Distorted pixels to undistorted pixels of the same camera matrix (ideal pinhole)."""
         xy = self.undistort(uv_px)
         K = self.K
-        return np.stack([K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2],
-                         K[1, 1] * xy[:, 1] + K[1, 2]], axis=1)
+        return np.stack(
+            [K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2], K[1, 1] * xy[:, 1] + K[1, 2]],
+            axis=1,
+        )
 
     # ------------------------------------------------------------------ files
     @classmethod
@@ -280,8 +280,13 @@ class CameraModel:
             meta: dict[str, Any] = {}
             root = fs.root()
             known = {
-                "image_width", "image_height", "camera_matrix", "distortion_coefficients",
-                "distortion_model", "rms_px", "std_intrinsics",
+                "image_width",
+                "image_height",
+                "camera_matrix",
+                "distortion_coefficients",
+                "distortion_model",
+                "rms_px",
+                "std_intrinsics",
             }
             for key in root.keys():
                 if key in known:
@@ -325,15 +330,24 @@ class CameraModel:
             if key not in data:
                 raise InputError(f"camera file {path} lacks '{key}'")
         K = mat("camera_matrix", (3, 3))
-        dist = mat("distortion_coefficients", None).ravel() if "distortion_coefficients" in data \
+        dist = (
+            mat("distortion_coefficients", None).ravel()
+            if "distortion_coefficients" in data
             else np.zeros(0)
+        )
         model = _ROS_MODELS.get(str(data.get("distortion_model", "plumb_bob")), "pinhole")
         std = data.get("std_intrinsics")
         rms = data.get("rms_px")
-        return cls(int(data["image_width"]), int(data["image_height"]), K, dist, model,
-                   None if rms is None else float(rms),
-                   {k: float(v) for k, v in std.items()} if isinstance(std, dict) else None,
-                   {"camera_name": data["camera_name"]} if "camera_name" in data else {})
+        return cls(
+            int(data["image_width"]),
+            int(data["image_height"]),
+            K,
+            dist,
+            model,
+            None if rms is None else float(rms),
+            {k: float(v) for k, v in std.items()} if isinstance(std, dict) else None,
+            {"camera_name": data["camera_name"]} if "camera_name" in data else {},
+        )
 
     def save(self, path: str | Path, **extra: Any) -> Path:
         """Write an OpenCV FileStorage YAML file (readable by ``cv2.FileStorage``).
@@ -363,8 +377,10 @@ class CameraModel:
                 fs.write("rms_px", float(self.rms_px))
             if self.std_intrinsics:
                 _write_map(fs, "std_intrinsics", self.std_intrinsics)
-            meta = {"tool": f"stvision {__version__}",
-                    "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
+            meta = {
+                "tool": f"stvision {__version__}",
+                "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            }
             meta.update(self.meta)
             meta.update(extra)
             for key, value in meta.items():
@@ -389,7 +405,11 @@ class CameraModel:
             dm = "equidistant"
         else:
             dm = "plumb_bob" if self.dist.size <= 5 else "rational_polynomial"
-        d = self.dist if self.model == "fisheye" else np.pad(self.dist, (0, max(0, 5 - self.dist.size)))
+        d = (
+            self.dist
+            if self.model == "fisheye"
+            else np.pad(self.dist, (0, max(0, 5 - self.dist.size)))
+        )
         P = np.hstack([self.K, np.zeros((3, 1))])
         data = {
             "image_width": int(self.width),

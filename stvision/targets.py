@@ -130,7 +130,9 @@ class TargetsConfig:
         data = self.to_dict()
         lines = [f"family: {data['family']}", "targets:"]
         for t in data["targets"]:
-            lines.append("  - " + yaml.safe_dump(t, default_flow_style=True, sort_keys=False).strip())
+            lines.append(
+                "  - " + yaml.safe_dump(t, default_flow_style=True, sort_keys=False).strip()
+            )
         if "scale_mm_per_px" in data:
             lines.append(f"scale_mm_per_px: {data['scale_mm_per_px']!r}")
         path.write_text("\n".join(lines) + "\n")
@@ -177,7 +179,9 @@ def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
             raise ConfigError(f"{src}: {where} must be a mapping")
         bad = set(item) - _TARGET_KEYS
         if bad:
-            raise ConfigError(f"{src}: {where} has unknown key(s) {', '.join(sorted(map(str, bad)))}")
+            raise ConfigError(
+                f"{src}: {where} has unknown key(s) {', '.join(sorted(map(str, bad)))}"
+            )
         name = item.get("name")
         if not isinstance(name, str) or not name.strip():
             raise ConfigError(f"{src}: {where} needs a 'name' (a non-empty string)")

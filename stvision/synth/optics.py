@@ -171,7 +171,11 @@ def sample_texture(
     np.nan_to_num(map_x, copy=False, nan=-1e6)
     np.nan_to_num(map_y, copy=False, nan=-1e6)
     value = cv2.remap(
-        tex.value, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+        tex.value,
+        map_x,
+        map_y,
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
         borderValue=background,
     )
     if tex.alpha is None:

@@ -1,0 +1,192 @@
+"""Vectorised linear Kalman filter and Rauch-Tung-Striebel smoother (array in, array out).
+
+The filter runs ``B`` independent problems at once that share their time axis, their
+transition matrices and their measurement rows but have their own measurements,
+measurement variances and process-noise scale: the ``B`` axis holds axes, targets and
+candidate process-noise levels of a maximum-likelihood search, so that a search costs
+about one pass of Python-level loop. Measurements are scalar (one row ``h_k`` per step).
+
+Conventions: step ``k`` first predicts from step ``k-1`` with ``F[k]`` and
+``qscale * Qa[k] + Qc[k]`` (not at ``k = 0``, where the prior ``x0, P0`` applies), then
+updates with ``z[k]`` where ``valid[k]``. This is filterpy's convention for
+``KalmanFilter.rts_smoother`` (``Fs[k]`` moves step ``k-1`` to ``k``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ForwardPass", "kalman_forward", "rts_backward"]
+
+LOG2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass
+class ForwardPass:
+    """Output of :func:`kalman_forward`.
+
+    ``xp, Pp`` predicted and ``xf, Pf`` filtered means ``(N, B, n)`` and covariances
+    ``(N, B, n, n)`` (None when not stored). Likelihood sums run over the measurements
+    after the first ``n_diffuse`` of each problem: ``sum_logS``, ``sum_nis`` (sum of
+    nu^2 / S), ``m`` (their count).
+    """
+
+    xp: np.ndarray | None
+    Pp: np.ndarray | None
+    xf: np.ndarray | None
+    Pf: np.ndarray | None
+    sum_logS: np.ndarray
+    sum_nis: np.ndarray
+    m: np.ndarray
+    nu: np.ndarray | None = None
+    S: np.ndarray | None = None
+
+    def loglik(self) -> np.ndarray:
+        """Gaussian log-likelihood of the innovations, per problem ``(B,)``."""
+        return -0.5 * (self.sum_logS + self.sum_nis + self.m * LOG2PI)
+
+    def concentrated(self) -> tuple[np.ndarray, np.ndarray]:
+        """Profile log-likelihood and ML scale ``c`` when all of R, Q, P0 scale with ``c``.
+
+        Returns ``(loglik, c)``, each ``(B,)``.
+        """
+        m = np.maximum(self.m, 1)
+        c = self.sum_nis / m
+        c = np.maximum(c, 1e-300)
+        ll = -0.5 * (self.sum_logS + m * np.log(c) + m + m * LOG2PI)
+        return ll, c
+
+
+def kalman_forward(
+    F: np.ndarray,
+    Qa: np.ndarray,
+    qscale: np.ndarray,
+    H: np.ndarray,
+    z: np.ndarray,
+    R: np.ndarray,
+    valid: np.ndarray,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    *,
+    Qc: np.ndarray | None = None,
+    store: bool = True,
+    n_diffuse: int = 0,
+    store_innovations: bool = False,
+) -> ForwardPass:
+    """Run ``B`` scalar-measurement Kalman filters over ``N`` steps.
+
+    Parameters
+    ----------
+    F, Qa : ndarray, shape (N, n, n)
+        Transitions and unit process noise (``F[0]``, ``Qa[0]`` unused).
+    qscale : ndarray, shape (B,)
+        Process-noise scale per problem.
+    H : ndarray, shape (N, n) or (n,)
+        Measurement row per step.
+    z, R : ndarray, shape (N, B)
+        Measurements and their variances.
+    valid : ndarray of bool, shape (N, B)
+        Whether ``z[k, b]`` is used.
+    x0, P0 : ndarray, shapes (B, n), (B, n, n)
+        Prior at step 0.
+    Qc : ndarray, shape (N, n, n), optional
+        Additional process noise not scaled by ``qscale``.
+    store : bool
+        Keep predicted and filtered moments (needed by the smoother).
+    n_diffuse : int
+        Number of first measurements per problem excluded from the likelihood.
+    store_innovations : bool
+        Keep innovations ``nu`` and their variances ``S`` ``(N, B)`` (NaN when unused).
+    """
+    N = z.shape[0]
+    B = z.shape[1]
+    n = x0.shape[1]
+    H = np.broadcast_to(np.asarray(H, dtype=float), (N, n)) if np.ndim(H) == 1 else H
+    qs = np.asarray(qscale, dtype=float).reshape(B, 1, 1)
+    x = np.array(x0, dtype=float)
+    P = np.array(P0, dtype=float)
+    if store:
+        xp = np.empty((N, B, n))
+        Pp = np.empty((N, B, n, n))
+        xf = np.empty((N, B, n))
+        Pf = np.empty((N, B, n, n))
+    else:
+        xp = Pp = xf = Pf = None
+    if store_innovations:
+        nu_all = np.full((N, B), np.nan)
+        S_all = np.full((N, B), np.nan)
+    else:
+        nu_all = S_all = None
+    sum_logS = np.zeros(B)
+    sum_nis = np.zeros(B)
+    m = np.zeros(B)
+    count = np.zeros(B, dtype=np.int64)
+    zz = np.where(valid, z, 0.0)
+    for k in range(N):
+        if k > 0:
+            Fk = F[k]
+            x = x @ Fk.T
+            Qk = qs * Qa[k]
+            if Qc is not None:
+                Qk = Qk + Qc[k]
+            P = Fk @ P @ Fk.T + Qk
+        if store:
+            xp[k] = x
+            Pp[k] = P
+        vk = valid[k]
+        if vk.any():
+            h = H[k]
+            Ph = P @ h
+            S = Ph @ h + R[k]
+            nu = zz[k] - x @ h
+            w = np.where(vk, 1.0 / S, 0.0)
+            K = Ph * w[:, None]
+            x = x + K * nu[:, None]
+            P = P - K[:, :, None] * Ph[:, None, :]
+            P = 0.5 * (P + np.swapaxes(P, -1, -2))
+            use = vk & (count >= n_diffuse)
+            if use.any():
+                sum_logS += np.where(use, np.log(np.where(use, S, 1.0)), 0.0)
+                sum_nis += np.where(use, nu * nu * w, 0.0)
+                m += use
+            count += vk
+            if store_innovations:
+                nu_all[k] = np.where(vk, nu, np.nan)
+                S_all[k] = np.where(vk, S, np.nan)
+        if store:
+            xf[k] = x
+            Pf[k] = P
+    return ForwardPass(xp, Pp, xf, Pf, sum_logS, sum_nis, m, nu_all, S_all)
+
+
+def rts_backward(F: np.ndarray, fp: ForwardPass) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel smoother over a stored :class:`ForwardPass`.
+
+    Returns smoothed means ``(N, B, n)`` and covariances ``(N, B, n, n)``.
+    """
+    xp, Pp, xf, Pf = fp.xp, fp.Pp, fp.xf, fp.Pf
+    if xp is None:
+        raise ValueError("the forward pass was run with store=False")
+    N = xf.shape[0]
+    xs = xf.copy()
+    Ps = Pf.copy()
+    if N < 2:
+        return xs, Ps
+    # Smoother gains C_k = Pf_k F_{k+1}^T Pp_{k+1}^{-1}, all at once (they depend only on
+    # the forward pass): C_k^T = solve(Pp_{k+1}, F_{k+1} Pf_k).
+    A = F[1:, None] @ Pf[:-1]
+    try:
+        Ct = np.linalg.solve(Pp[1:], A)
+    except np.linalg.LinAlgError:
+        Ct = np.linalg.pinv(Pp[1:], hermitian=True) @ A
+    C = np.swapaxes(Ct, -1, -2)
+    for k in range(N - 2, -1, -1):
+        Ck = C[k]
+        dx = xs[k + 1] - xp[k + 1]
+        xs[k] = xf[k] + (Ck @ dx[..., None])[..., 0]
+        dP = Ps[k + 1] - Pp[k + 1]
+        Pk = Pf[k] + Ck @ dP @ Ct[k]
+        Ps[k] = 0.5 * (Pk + np.swapaxes(Pk, -1, -2))
+    return xs, Ps

@@ -1,0 +1,154 @@
+"""Kinematic state-space models: discrete transition and process-noise matrices.
+
+All builders are vectorised over an array of time steps ``dt_s`` (shape ``(N,)``) and
+return ``(N, n, n)`` arrays. Process noise is returned for unit intensity: the caller
+multiplies by the white-noise power spectral density ``q`` (mm^2/s^5 for jerk).
+
+Models
+------
+``ca``
+    Constant acceleration driven by white jerk of PSD ``q`` (the "white-noise jerk"
+    model, Bar-Shalom et al. 2001, sec. 6.2.3). State ``(p, v, a)``.
+``singer``
+    Singer (1970): acceleration is a first-order Gauss-Markov process
+    ``da/dt = -a/tau + w`` with ``w`` white of PSD ``q``; the acceleration's stationary
+    variance is ``q * tau / 2``. State ``(p, v, a)``. Discretised with Van Loan's method.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+
+__all__ = [
+    "MODELS",
+    "ca_matrices",
+    "singer_matrices",
+    "model_matrices",
+    "fusion_matrices",
+    "van_loan",
+]
+
+MODELS = ("ca", "singer")
+
+
+def ca_matrices(dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-acceleration (white jerk) model, closed form.
+
+    Parameters
+    ----------
+    dt_s : ndarray, shape (N,)
+        Time steps in seconds (may be zero).
+
+    Returns
+    -------
+    F : ndarray, shape (N, 3, 3)
+        Transition matrices.
+    Q1 : ndarray, shape (N, 3, 3)
+        Process noise for unit jerk PSD (multiply by ``q_mm2_s5``).
+    """
+    dt = np.asarray(dt_s, dtype=float).reshape(-1)
+    n = dt.size
+    one = np.ones(n)
+    zero = np.zeros(n)
+    F = np.stack(
+        [
+            np.stack([one, dt, 0.5 * dt**2], axis=-1),
+            np.stack([zero, one, dt], axis=-1),
+            np.stack([zero, zero, one], axis=-1),
+        ],
+        axis=-2,
+    )
+    d2, d3, d4, d5 = dt**2, dt**3, dt**4, dt**5
+    Q = np.stack(
+        [
+            np.stack([d5 / 20.0, d4 / 8.0, d3 / 6.0], axis=-1),
+            np.stack([d4 / 8.0, d3 / 3.0, d2 / 2.0], axis=-1),
+            np.stack([d3 / 6.0, d2 / 2.0, dt], axis=-1),
+        ],
+        axis=-2,
+    )
+    return F, Q
+
+
+def van_loan(A: np.ndarray, G: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Discretise ``dx/dt = A x + G w`` (``w`` white, unit PSD) by Van Loan's method.
+
+    Unique time steps are computed once (rounded to 1 ns), so regularly sampled data cost
+    a handful of matrix exponentials.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+    G : ndarray, shape (n, m)
+    dt_s : ndarray, shape (N,)
+
+    Returns
+    -------
+    F, Q1 : ndarray, shape (N, n, n)
+    """
+    dt = np.asarray(dt_s, dtype=float).reshape(-1)
+    n = A.shape[0]
+    key = np.round(dt * 1e9).astype(np.int64)
+    uniq, inv = np.unique(key, return_inverse=True)
+    du = np.zeros(uniq.size)  # a representative (exact) step for each unique key
+    du[inv] = dt
+    M = np.zeros((uniq.size, 2 * n, 2 * n))
+    M[:, :n, :n] = -A
+    M[:, :n, n:] = G @ G.T
+    M[:, n:, n:] = A.T
+    E = expm(M * du[:, None, None])
+    Fu = np.swapaxes(E[:, n:, n:], -1, -2)
+    Qu = Fu @ E[:, :n, n:]
+    Qu = 0.5 * (Qu + np.swapaxes(Qu, -1, -2))
+    return Fu[inv], Qu[inv]
+
+
+def singer_matrices(dt_s: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Singer model (acceleration as first-order Gauss-Markov with time constant ``tau_s``).
+
+    Returns ``F, Q1`` as :func:`ca_matrices`; ``Q1`` is for unit PSD of the driving noise.
+    """
+    if not tau_s > 0:
+        raise ValueError(f"singer tau_s must be > 0, got {tau_s}")
+    A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau_s]])
+    G = np.array([[0.0], [0.0], [1.0]])
+    return van_loan(A, G, dt_s)
+
+
+def model_matrices(
+    model: str, dt_s: np.ndarray, *, tau_s: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Dispatch on ``model`` (``"ca"`` or ``"singer"``)."""
+    if model == "ca":
+        return ca_matrices(dt_s)
+    if model == "singer":
+        return singer_matrices(dt_s, tau_s)
+    raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
+
+
+def fusion_matrices(
+    model: str, dt_s: np.ndarray, *, tau_s: float = 0.1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Four-state model ``(p, v, a, b)`` for accelerometer fusion.
+
+    ``(p, v, a)`` follows ``model``; ``b`` (the accelerometer's bias) is a random walk.
+
+    Returns
+    -------
+    F : (N, 4, 4)
+    Qa : (N, 4, 4)
+        Kinematic process noise for unit jerk PSD.
+    Qb : (N, 4, 4)
+        Bias process noise for unit bias random-walk PSD ((mm/s^2)^2/s).
+    """
+    F3, Q3 = model_matrices(model, dt_s, tau_s=tau_s)
+    n = F3.shape[0]
+    F = np.zeros((n, 4, 4))
+    F[:, :3, :3] = F3
+    F[:, 3, 3] = 1.0
+    Qa = np.zeros((n, 4, 4))
+    Qa[:, :3, :3] = Q3
+    Qb = np.zeros((n, 4, 4))
+    Qb[:, 3, 3] = np.asarray(dt_s, dtype=float).reshape(-1)
+    return F, Qa, Qb

@@ -1,0 +1,70 @@
+"""The command line's shape: help, usage errors, exit codes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from stvision.cli import COMMANDS, main
+
+
+def test_top_level_help(capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for name in COMMANDS:
+        assert name in out
+
+
+@pytest.mark.parametrize("name", list(COMMANDS))
+def test_every_subcommand_has_help(name: str, capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main([name, "--help"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.startswith(f"usage: stvision {name}")
+
+
+def test_unknown_command_is_one_line_exit_2(capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["frobnicate"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "invalid choice" in err
+
+
+def test_no_command_exits_2(capsys) -> None:
+    assert main([]) == 2
+
+
+def test_user_error_is_one_line_without_traceback() -> None:
+    """A UserError from a subcommand: one line on stderr, exit 2, no traceback."""
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "stvision",
+            "extract",
+            "/nonexistent/video.mkv",
+            "--targets",
+            "/nonexistent/targets.yaml",
+            "-o",
+            "/nonexistent/out.csv",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("stvision extract: error:"), r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_version() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "stvision", "--version"], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0 and r.stdout.startswith("stvision ")
