@@ -27,7 +27,6 @@ not held back. After a SIGKILL, mcap's ``NonSeekingReader`` (and
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 import math
@@ -136,14 +135,6 @@ def state_message(
         msg["quality"] = _f(observation.quality)
         msg["obs_valid"] = bool(observation.valid)
     return msg
-
-
-class _UnbufferedFile(io.RawIOBase):
-    """Write-through file wrapper: every ``write`` reaches the OS at once.
-
-    ``mcap.Writer`` wraps a ``RawIOBase`` in a ``BufferedWriter``; this class is *not*
-    seen as one because we hand the writer a plain object with ``write/tell/flush``.
-    """
 
 
 class _WriteThrough:
@@ -297,7 +288,11 @@ class McapSink:
         """Close the chunk in progress and hand it to the OS (does not fsync)."""
         if self._closed:
             return
-        self._writer.flush()
+        flush = getattr(self._writer, "flush", None)
+        if flush is not None:
+            flush()
+        else:  # pragma: no cover - mcap < 1.2 has no public flush
+            self._writer._Writer__finalize_chunk()
         self._pending = 0
         self._chunk_t0 = time.monotonic()
 

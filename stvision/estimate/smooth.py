@@ -1,0 +1,715 @@
+"""Offline estimation: forward Kalman filter + RTS smoother, with automatic process noise.
+
+See the package docstring (:mod:`stvision.estimate`) for the method.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from stvision.estimate._kalman import ForwardPass, kalman_forward, rts_backward
+from stvision.estimate._models import MODELS, model_matrices
+from stvision.records import PlanePoint, State, nan_state
+
+__all__ = [
+    "EstimateResult",
+    "NoiseChoice",
+    "smooth",
+    "kalman_filter",
+    "tune_noise",
+    "estimate_states",
+    "q_from_bandwidth",
+    "bandwidth_from_q",
+    "coast_mask",
+]
+
+log = logging.getLogger(__name__)
+
+H_POS = np.array([1.0, 0.0, 0.0])
+N_DIFFUSE = 3  # first measurements per axis left out of the likelihood (diffuse prior)
+COARSE_POINTS = 20
+FINE_POINTS = 9
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """Estimated kinematics of one target (one axis: arrays ``(N,)``; ``D`` axes: ``(N, D)``).
+
+    Attributes
+    ----------
+    t_s : ndarray, shape (N,)
+        Times of the estimates (s).
+    x_mm, v_mm_s, a_mm_s2 : ndarray
+        Position, velocity and acceleration.
+    x_std_mm, v_std_mm_s, a_std_mm_s2 : ndarray
+        Their standard deviations (posterior, from the filter's covariance).
+    valid : ndarray of bool
+        False where the estimate coasted longer than ``coast_s`` without measurement.
+    model : str
+        ``"ca"`` or ``"singer"`` (``"ca+bias"`` for fusion).
+    q_mm2_s5 : float or ndarray, shape (D,)
+        Process-noise PSD used (white jerk for ``ca``, driving noise for ``singer``).
+    sigma_mm : ndarray
+        Measurement standard deviation used per sample (NaN where no measurement).
+    bandwidth_hz : float or ndarray
+        Equivalent bandwidth ``(q / (r T))**(1/6) / (2 pi)``: the frequency at which the
+        model's position spectrum meets the measurement-noise floor (the smoother's gain
+        is 1/2 there), with ``r`` the median measurement variance and ``T`` the median step.
+    loglik : float or ndarray
+        Log-likelihood of the innovations at the chosen noise levels.
+    nis_mean : float or ndarray
+        Mean normalised innovation squared (about 1 when the noise model fits).
+    smoothed : bool
+        True for RTS-smoothed (offline) estimates, False for causal filter estimates.
+    bias_mm_s2, bias_std_mm_s2 : ndarray or None
+        Accelerometer bias estimate and std (fusion only).
+    clock_offset_s : float or None
+        Accelerometer clock minus camera clock used (fusion only).
+    """
+
+    t_s: np.ndarray
+    x_mm: np.ndarray
+    v_mm_s: np.ndarray
+    a_mm_s2: np.ndarray
+    x_std_mm: np.ndarray
+    v_std_mm_s: np.ndarray
+    a_std_mm_s2: np.ndarray
+    valid: np.ndarray
+    model: str
+    q_mm2_s5: float | np.ndarray
+    sigma_mm: np.ndarray
+    bandwidth_hz: float | np.ndarray
+    loglik: float | np.ndarray
+    nis_mean: float | np.ndarray
+    smoothed: bool = True
+    bias_mm_s2: np.ndarray | None = None
+    bias_std_mm_s2: np.ndarray | None = None
+    clock_offset_s: float | None = None
+
+
+@dataclass(frozen=True)
+class NoiseChoice:
+    """Noise levels chosen by :func:`tune_noise` (per axis, shape ``(D,)``).
+
+    ``q_mm2_s5`` process-noise PSD, ``r_scale`` factor applied to the measurement
+    variances (1 when they were given and trusted), ``r_mm2`` the median measurement
+    variance used, ``bandwidth_hz`` the equivalent bandwidth, ``loglik`` the likelihood,
+    ``method`` a short description.
+    """
+
+    q_mm2_s5: np.ndarray
+    r_scale: np.ndarray
+    r_mm2: np.ndarray
+    bandwidth_hz: np.ndarray
+    loglik: np.ndarray
+    method: str
+
+
+def q_from_bandwidth(bandwidth_hz: float, sigma_mm: float, dt_s: float) -> float:
+    """Process-noise PSD (mm^2/s^5) whose equivalent bandwidth is ``bandwidth_hz``.
+
+    For the white-jerk model the position spectrum is ``q / w**6`` and a white
+    measurement noise of variance ``sigma**2`` sampled every ``dt`` has spectrum
+    ``sigma**2 dt``; they meet at ``w_c = (q / (sigma**2 dt))**(1/6)``. The steady-state
+    smoother is then close to a low-pass ``1 / (1 + (w / w_c)**6)``.
+    """
+    return float((2.0 * np.pi * bandwidth_hz) ** 6 * sigma_mm**2 * dt_s)
+
+
+def bandwidth_from_q(q_mm2_s5: float, sigma_mm: float, dt_s: float) -> float:
+    """Inverse of :func:`q_from_bandwidth` (Hz)."""
+    r = max(sigma_mm**2 * dt_s, 1e-300)
+    return float((max(q_mm2_s5, 0.0) / r) ** (1.0 / 6.0) / (2.0 * np.pi))
+
+
+def coast_mask(
+    t_s: np.ndarray, measured: np.ndarray, coast_s: float, *, two_sided: bool
+) -> np.ndarray:
+    """Validity from the time to the last (and, when ``two_sided``, next) measurement.
+
+    ``measured`` is ``(N,)`` or ``(N, D)``; the result has its shape.
+    """
+    t = np.asarray(t_s, dtype=float)
+    meas = np.asarray(measured, dtype=bool)
+    if meas.ndim == 2:
+        return np.stack(
+            [coast_mask(t, meas[:, d], coast_s, two_sided=two_sided) for d in range(meas.shape[1])],
+            axis=1,
+        )
+    tm = t[meas]
+    if tm.size == 0:
+        return np.zeros(t.shape, dtype=bool)
+    tol = 1e-9 * max(1.0, float(np.max(np.abs(t))))
+    idx = np.searchsorted(tm, t, side="right")
+    last = np.where(idx > 0, tm[np.maximum(idx - 1, 0)], -np.inf)
+    ok = (t - last) <= coast_s + tol
+    if two_sided:
+        nxt = np.where(idx < tm.size, tm[np.minimum(idx, tm.size - 1)], np.inf)
+        ok |= (nxt - t) <= coast_s + tol
+    return ok
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass
+class _Prepared:
+    t: np.ndarray  # (N,)
+    dt: np.ndarray  # (N,), dt[0] = 0
+    z: np.ndarray  # (N, D)
+    meas: np.ndarray  # (N, D) bool
+    w: np.ndarray  # (N, D) measurement variance (absolute, or r0 guess when unknown)
+    known: np.ndarray  # (D,) bool: sigma given
+    T: float  # median step
+    squeeze: bool
+
+
+def _prepare(t_s, z_mm, sigma_mm, valid) -> _Prepared:
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    z = np.asarray(z_mm, dtype=float)
+    squeeze = z.ndim == 1
+    if squeeze:
+        z = z[:, None]
+    if z.ndim != 2 or z.shape[0] != t.size:
+        raise ValueError(f"z_mm must be (N,) or (N, D) with N = len(t_s) = {t.size}; got {z.shape}")
+    if t.size == 0:
+        raise ValueError("no samples")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("t_s must be finite")
+    dt = np.diff(t, prepend=t[0])
+    if np.any(dt < 0):
+        raise ValueError("t_s must be non-decreasing")
+    N, D = z.shape
+    meas = np.isfinite(z)
+    if valid is not None:
+        v = np.asarray(valid, dtype=bool)
+        if v.ndim == 1:
+            v = v[:, None]
+        meas &= np.broadcast_to(v, (N, D))
+    pos = dt[dt > 0]
+    T = float(np.median(pos)) if pos.size else 1.0
+    w = np.empty((N, D))
+    known = np.zeros(D, dtype=bool)
+    sig = None
+    if sigma_mm is not None:
+        s = np.asarray(sigma_mm, dtype=float)
+        if s.ndim == 1 and s.size == N and D > 1:
+            s = s[:, None]
+        sig = np.array(np.broadcast_to(s, (N, D)), dtype=float)
+    for d in range(D):
+        m = meas[:, d]
+        if sig is not None:
+            sd = sig[:, d]
+            ok = np.isfinite(sd) & (sd > 0)
+            if np.any(ok & m):
+                fill = float(np.median(sd[ok & m]))
+                sd = np.where(ok, sd, fill)
+                w[:, d] = np.maximum(sd, 1e-9) ** 2
+                known[d] = True
+                continue
+        w[:, d] = _rough_noise_var(t, z[:, d], m)
+    return _Prepared(t, dt, z, meas, w, known, T, squeeze)
+
+
+def _rough_noise_var(t: np.ndarray, z: np.ndarray, m: np.ndarray) -> float:
+    """Rough white-noise variance from third differences (an upper bound for smooth motion)."""
+    zz = z[m]
+    if zz.size < 8:
+        return 1e-4
+    d3 = np.diff(zz, 3)
+    mad = 1.4826 * np.median(np.abs(d3 - np.median(d3)))
+    var = mad**2 / 20.0
+    scale = float(np.ptp(zz)) if zz.size else 1.0
+    return float(max(var, (1e-9 * max(scale, 1e-3)) ** 2, 1e-12))
+
+
+def _prior(p: _Prepared, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Diffuse-ish prior at step 0 for each column of the (N, B) problem set."""
+    N, B = R.shape
+    x0 = np.zeros((B, 3))
+    P0 = np.zeros((B, 3, 3))
+    for b in range(B):
+        d = b % p.z.shape[1]
+        m = p.meas[:, d]
+        idx = np.flatnonzero(m)
+        if idx.size == 0:
+            P0[b] = np.diag([1e6, 1e6, 1e8])
+            continue
+        tm = p.t[idx]
+        zm = p.z[idx, d]
+        vs, as_ = 10.0, 1000.0
+        if idx.size >= 3:
+            dtm = np.diff(tm)
+            good = dtm > 0
+            if np.any(good):
+                vel = np.diff(zm)[good] / dtm[good]
+                vs = max(vs, 2.0 * float(np.max(np.abs(vel))))
+                if vel.size >= 2:
+                    tv = 0.5 * (tm[1:] + tm[:-1])[good]
+                    dtv = np.diff(tv)
+                    g2 = dtv > 0
+                    if np.any(g2):
+                        acc = np.diff(vel)[g2] / dtv[g2]
+                        as_ = max(as_, 2.0 * float(np.max(np.abs(acc))))
+        lead = p.t[idx[0]] - p.t[0]
+        x0[b, 0] = zm[0]
+        P0[b] = np.diag([R[idx[0], b] + (vs * lead) ** 2 + (0.5 * as_ * lead**2) ** 2, vs**2, as_**2])
+    return x0, P0
+
+
+# --------------------------------------------------------------------------- core
+
+
+def _run(
+    p: _Prepared,
+    F: np.ndarray,
+    Q1: np.ndarray,
+    qscale: np.ndarray,
+    rscale: np.ndarray,
+    cols: np.ndarray,
+    *,
+    store: bool,
+) -> ForwardPass:
+    """Filter the axes ``cols`` (B,) with process scale ``qscale`` and R = rscale * w."""
+    z = p.z[:, cols]
+    R = p.w[:, cols] * rscale[None, :]
+    meas = p.meas[:, cols]
+    x0, P0 = _prior_cols(p, R, cols)
+    return kalman_forward(
+        F, Q1, qscale, H_POS, z, R, meas, x0, P0, store=store, n_diffuse=N_DIFFUSE
+    )
+
+
+def _prior_cols(p: _Prepared, R: np.ndarray, cols: np.ndarray):
+    # compute one prior per distinct axis, then map
+    D = p.z.shape[1]
+    x0d, P0d = _prior(p, p.w)  # (D, 3), using absolute-ish w for the position prior
+    x0 = x0d[cols].copy()
+    P0 = P0d[cols].copy()
+    # position variance: use the actual first-measurement variance of each problem
+    for b, d in enumerate(cols):
+        idx = np.flatnonzero(p.meas[:, d])
+        if idx.size:
+            P0[b, 0, 0] += R[idx[0], b] - p.w[idx[0], d]
+    del D
+    return x0, P0
+
+
+def _matrices(p: _Prepared, model: str, tau_s: float):
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
+    return model_matrices(model, p.dt, tau_s=tau_s)
+
+
+def _median_r(p: _Prepared) -> np.ndarray:
+    D = p.z.shape[1]
+    out = np.empty(D)
+    for d in range(D):
+        m = p.meas[:, d]
+        out[d] = float(np.median(p.w[m, d])) if np.any(m) else float(np.median(p.w[:, d]))
+    return out
+
+
+def _tune(
+    p: _Prepared,
+    F: np.ndarray,
+    Q1: np.ndarray,
+    q: float | Sequence[float] | np.ndarray | str | None,
+    bandwidth_hz: float | None,
+) -> NoiseChoice:
+    D = p.z.shape[1]
+    T = p.T
+    r_nom = _median_r(p)
+    lam_of = lambda logf: T * (2.0 * np.pi * np.exp(logf)) ** 6  # noqa: E731
+    auto = q is None or (isinstance(q, str) and q == "auto")
+    if isinstance(q, str) and q != "auto":
+        raise ValueError(f"q must be 'auto', None or a number, got {q!r}")
+    known = p.known
+
+    if not auto:
+        q_arr = np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,)).astype(float)
+        if np.any(~(q_arr >= 0)):
+            raise ValueError("q must be >= 0")
+    # ----- parameter maps per axis: theta -> (qscale, rscale, concentrate)
+    # mode 0: known sigma, search q (theta = log f); mode 1: unknown sigma, search lambda
+    # (theta = log f) with r concentrated; mode 2: fixed q, unknown sigma: search r
+    # (theta = log r); mode 3: nothing to search.
+    modes = np.empty(D, dtype=int)
+    for d in range(D):
+        if auto and bandwidth_hz is None:
+            modes[d] = 0 if known[d] else 1
+        elif auto:  # bandwidth given
+            modes[d] = 3 if known[d] else 1
+        else:
+            modes[d] = 3 if known[d] else 2
+
+    def qr(d: int, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if modes[d] == 0:
+            return lam_of(theta) * r_nom[d], np.ones_like(theta)
+        if modes[d] == 1:
+            return lam_of(theta) * r_nom[d], np.ones_like(theta)
+        if modes[d] == 2:
+            return np.full_like(theta, q_arr[d]), np.exp(theta) / r_nom[d]
+        raise AssertionError
+
+    def evaluate(thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """thetas (D, K) -> loglik (D, K), scale c (D, K)."""
+        Dd, K = thetas.shape
+        qs = np.empty((Dd, K))
+        rs = np.empty((Dd, K))
+        for d in range(Dd):
+            qs[d], rs[d] = qr(d, thetas[d])
+        cols = np.repeat(np.arange(Dd), K)
+        fp = _run(p, F, Q1, qs.reshape(-1), rs.reshape(-1), cols, store=False)
+        ll_plain = fp.loglik()
+        ll_conc, c = fp.concentrated()
+        conc = np.repeat(modes == 1, K)
+        ll = np.where(conc, ll_conc, ll_plain).reshape(Dd, K)
+        cc = np.where(conc, c, 1.0).reshape(Dd, K)
+        return ll, cc
+
+    search = np.isin(modes, (0, 1)) & (bandwidth_hz is None) | (modes == 2)
+    theta_hat = np.zeros(D)
+    if bandwidth_hz is not None:
+        theta_hat[:] = np.log(bandwidth_hz)
+    if np.any(search):
+        lo_f, hi_f = np.log(0.05), np.log(0.5 / T)
+        coarse = np.empty((D, COARSE_POINTS))
+        for d in range(D):
+            if modes[d] == 2:
+                coarse[d] = np.log(r_nom[d]) + np.linspace(np.log(1e-6), np.log(1e2), COARSE_POINTS)
+            else:
+                coarse[d] = np.linspace(lo_f, hi_f, COARSE_POINTS)
+        ll, _ = evaluate(coarse)
+        fine = np.empty((D, FINE_POINTS))
+        edge = np.zeros(D, dtype=bool)
+        for d in range(D):
+            i = int(np.nanargmax(ll[d]))
+            edge[d] = i in (0, COARSE_POINTS - 1)
+            a = coarse[d, max(i - 1, 0)]
+            b = coarse[d, min(i + 1, COARSE_POINTS - 1)]
+            fine[d] = np.linspace(a, b, FINE_POINTS)
+        llf, _ = evaluate(fine)
+        for d in range(D):
+            if not search[d]:
+                continue
+            j = int(np.nanargmax(llf[d]))
+            th = fine[d, j]
+            if 0 < j < FINE_POINTS - 1:
+                y0, y1, y2 = llf[d, j - 1 : j + 2]
+                den = y0 - 2 * y1 + y2
+                if den < 0:
+                    h = fine[d, 1] - fine[d, 0]
+                    th = th + 0.5 * h * (y0 - y2) / den
+            theta_hat[d] = th
+            if edge[d]:
+                log.warning(
+                    "axis %d: maximum-likelihood noise level at the edge of the search range "
+                    "(%s = %.3g); the data may not constrain it",
+                    d,
+                    "r" if modes[d] == 2 else "bandwidth_hz",
+                    float(np.exp(th)),
+                )
+    # final values
+    q_out = np.empty(D)
+    rs_out = np.ones(D)
+    need_c = modes == 1
+    for d in range(D):
+        if modes[d] in (0, 1):
+            qs, _ = qr(d, np.array([theta_hat[d]]))
+            q_out[d] = qs[0]
+        elif modes[d] == 2:
+            q_out[d] = q_arr[d]
+            rs_out[d] = float(np.exp(theta_hat[d]) / r_nom[d])
+        else:  # mode 3
+            q_out[d] = (
+                q_arr[d] if not auto else float(lam_of(np.log(bandwidth_hz)) * r_nom[d])
+            )
+    ll_final, c = evaluate(theta_hat[:, None]) if np.any(need_c) else (None, None)
+    if np.any(need_c):
+        for d in range(D):
+            if need_c[d]:
+                q_out[d] *= c[d, 0]
+                rs_out[d] *= c[d, 0]
+    methods = {0: "ML q (sigma given)", 1: "ML q and r (concentrated)", 2: "ML r (q given)",
+               3: "fixed"}
+    method = ", ".join(sorted({methods[int(mo)] for mo in modes}))
+    r_used = r_nom * rs_out
+    bw = np.array([bandwidth_from_q(q_out[d], np.sqrt(r_used[d]), T) for d in range(D)])
+    return NoiseChoice(q_out, rs_out, r_used, bw, np.full(D, np.nan), method)
+
+
+def _finish(
+    p: _Prepared,
+    F: np.ndarray,
+    Q1: np.ndarray,
+    choice: NoiseChoice,
+    *,
+    smoothed: bool,
+    coast_s: float,
+    model: str,
+    backend: str,
+) -> EstimateResult:
+    D = p.z.shape[1]
+    cols = np.arange(D)
+    if backend == "numpy":
+        fp = _run(p, F, Q1, choice.q_mm2_s5, choice.r_scale, cols, store=True)
+        if smoothed:
+            xs, Ps = rts_backward(F, fp)
+        else:
+            xs, Ps = fp.xf, fp.Pf
+        ll = fp.loglik()
+        nis = fp.sum_nis / np.maximum(fp.m, 1)
+    elif backend == "filterpy":
+        xs, Ps, ll, nis = _filterpy_pass(p, F, Q1, choice, smoothed=smoothed)
+    else:
+        raise ValueError(f"backend must be 'numpy' or 'filterpy', got {backend!r}")
+    std = np.sqrt(np.maximum(np.diagonal(Ps, axis1=-2, axis2=-1), 0.0))  # (N, D, 3)
+    valid = coast_mask(p.t, p.meas, coast_s, two_sided=smoothed)
+    sigma = np.where(p.meas, np.sqrt(p.w * choice.r_scale[None, :]), np.nan)
+
+    def sq(a):
+        return a[:, 0] if p.squeeze else a
+
+    def sc(a):
+        return float(a[0]) if p.squeeze else np.asarray(a)
+
+    return EstimateResult(
+        t_s=p.t,
+        x_mm=sq(xs[..., 0]),
+        v_mm_s=sq(xs[..., 1]),
+        a_mm_s2=sq(xs[..., 2]),
+        x_std_mm=sq(std[..., 0]),
+        v_std_mm_s=sq(std[..., 1]),
+        a_std_mm_s2=sq(std[..., 2]),
+        valid=sq(valid),
+        model=model,
+        q_mm2_s5=sc(choice.q_mm2_s5),
+        sigma_mm=sq(sigma),
+        bandwidth_hz=sc(choice.bandwidth_hz),
+        loglik=sc(ll),
+        nis_mean=sc(nis),
+        smoothed=smoothed,
+    )
+
+
+def _filterpy_pass(p: _Prepared, F, Q1, choice: NoiseChoice, *, smoothed: bool):
+    """Reference implementation with filterpy's KalmanFilter and RTS smoother."""
+    from filterpy.kalman import KalmanFilter
+
+    N, D = p.z.shape
+    xs = np.empty((N, D, 3))
+    Ps = np.empty((N, D, 3, 3))
+    ll = np.zeros(D)
+    nis = np.zeros(D)
+    R_all = p.w * choice.r_scale[None, :]
+    x0, P0 = _prior_cols(p, R_all, np.arange(D))
+    H = H_POS[None, :]
+    for d in range(D):
+        kf = KalmanFilter(dim_x=3, dim_z=1)
+        kf.x = x0[d].reshape(3, 1)
+        kf.P = P0[d].copy()
+        kf.H = H
+        Qs = choice.q_mm2_s5[d] * Q1
+        Xf = np.empty((N, 3))
+        Pf = np.empty((N, 3, 3))
+        count = 0
+        nsum, m = 0.0, 0
+        for k in range(N):
+            if k > 0:
+                kf.predict(F=F[k], Q=Qs[k])
+            if p.meas[k, d]:
+                kf.update(np.array([[p.z[k, d]]]), R=np.array([[R_all[k, d]]]), H=H)
+                if count >= N_DIFFUSE:
+                    S = float(kf.S[0, 0])
+                    y = float(kf.y[0, 0])
+                    ll[d] += -0.5 * (np.log(2 * np.pi * S) + y * y / S)
+                    nsum += y * y / S
+                    m += 1
+                count += 1
+            Xf[k] = kf.x[:, 0]
+            Pf[k] = kf.P
+        nis[d] = nsum / max(m, 1)
+        if smoothed:
+            Xs, Pss, _, _ = kf.rts_smoother(Xf[:, :, None], Pf, Fs=list(F), Qs=list(Qs))
+            xs[:, d] = Xs[:, :, 0]
+            Ps[:, d] = Pss
+        else:
+            xs[:, d] = Xf
+            Ps[:, d] = Pf
+    return xs, Ps, ll, nis
+
+
+# --------------------------------------------------------------------------- public
+
+
+def tune_noise(
+    t_s: np.ndarray,
+    z_mm: np.ndarray,
+    sigma_mm: float | np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    *,
+    model: Literal["ca", "singer"] = "ca",
+    tau_s: float = 0.1,
+) -> NoiseChoice:
+    """Choose the process noise (and, if ``sigma_mm`` is None, the measurement noise) by ML.
+
+    Parameters as :func:`smooth`. Returns a :class:`NoiseChoice` (per axis).
+    """
+    p = _prepare(t_s, z_mm, sigma_mm, valid)
+    F, Q1 = _matrices(p, model, tau_s)
+    return _tune(p, F, Q1, "auto", None)
+
+
+def smooth(
+    t_s: np.ndarray,
+    z_mm: np.ndarray,
+    sigma_mm: float | np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    *,
+    model: Literal["ca", "singer"] = "ca",
+    q: float | np.ndarray | Literal["auto"] | None = "auto",
+    bandwidth_hz: float | None = None,
+    tau_s: float = 0.1,
+    coast_s: float = 0.1,
+    backend: Literal["numpy", "filterpy"] = "numpy",
+) -> EstimateResult:
+    """Zero-lag offline estimate: forward Kalman filter and Rauch-Tung-Striebel smoother.
+
+    Parameters
+    ----------
+    t_s : ndarray, shape (N,)
+        Sample times (s), non-decreasing; irregular steps and gaps are fine.
+    z_mm : ndarray, shape (N,) or (N, D)
+        Measured positions (mm); NaN marks a missing sample. Axes are independent.
+    sigma_mm : float or ndarray, optional
+        Measurement standard deviation per sample (scalar, ``(N,)`` or ``(N, D)``), e.g.
+        the tracker's uncertainty. None: estimated from the data (maximum likelihood).
+    valid : ndarray of bool, shape (N,) or (N, D), optional
+        Samples to use (default: all finite ones).
+    model : {"ca", "singer"}
+        Constant acceleration driven by white jerk, or Singer's model with correlation
+        time ``tau_s`` (s).
+    q : float, ndarray (D,), "auto" or None
+        Process-noise PSD in mm^2/s^5 (white jerk for ``ca``). ``"auto"``/None: maximum
+        likelihood over the innovations (see :mod:`stvision.estimate`).
+    bandwidth_hz : float, optional
+        Instead of ``q``: the equivalent bandwidth (:func:`q_from_bandwidth`).
+    coast_s : float
+        Samples farther than this from the nearest measurement are flagged invalid.
+    backend : {"numpy", "filterpy"}
+        Vectorised implementation, or the (slower) reference using filterpy's
+        ``KalmanFilter`` and ``rts_smoother``.
+
+    Returns
+    -------
+    EstimateResult
+    """
+    return _estimate(t_s, z_mm, sigma_mm, valid, model=model, q=q, bandwidth_hz=bandwidth_hz,
+                     tau_s=tau_s, coast_s=coast_s, backend=backend, smoothed=True)
+
+
+def kalman_filter(
+    t_s: np.ndarray,
+    z_mm: np.ndarray,
+    sigma_mm: float | np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    *,
+    model: Literal["ca", "singer"] = "ca",
+    q: float | np.ndarray | Literal["auto"] | None = "auto",
+    bandwidth_hz: float | None = None,
+    tau_s: float = 0.1,
+    coast_s: float = 0.1,
+    backend: Literal["numpy", "filterpy"] = "numpy",
+) -> EstimateResult:
+    """Causal (filtered, not smoothed) estimate over a whole record; parameters as :func:`smooth`.
+
+    Validity is one-sided here: invalid more than ``coast_s`` after the last measurement.
+    """
+    return _estimate(t_s, z_mm, sigma_mm, valid, model=model, q=q, bandwidth_hz=bandwidth_hz,
+                     tau_s=tau_s, coast_s=coast_s, backend=backend, smoothed=False)
+
+
+def _estimate(t_s, z_mm, sigma_mm, valid, *, model, q, bandwidth_hz, tau_s, coast_s, backend,
+              smoothed) -> EstimateResult:
+    p = _prepare(t_s, z_mm, sigma_mm, valid)
+    F, Q1 = _matrices(p, model, tau_s)
+    if not np.any(p.meas):
+        raise ValueError("no valid measurement")
+    choice = _tune(p, F, Q1, q, bandwidth_hz)
+    log.debug("noise choice: %s", choice)
+    return _finish(p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model,
+                   backend=backend)
+
+
+def estimate_states(
+    points: Iterable[PlanePoint],
+    *,
+    model: Literal["ca", "singer"] = "ca",
+    q: float | Literal["auto"] | None = "auto",
+    bandwidth_hz: float | None = None,
+    tau_s: float = 0.1,
+    coast_s: float = 0.1,
+    smoothed: bool = True,
+    min_points: int = 4,
+) -> list[State]:
+    """Turn plane points of many targets into states (one per input point, same order).
+
+    Each target's points are estimated together (both axes), with the measurement
+    standard deviations taken from the diagonal of ``cov_mm2`` (estimated from the data
+    when they are NaN; the x-y correlation is ignored). Points with ``valid=False`` or
+    NaN coordinates are predicted through. A target with fewer than ``min_points``
+    valid points gets invalid NaN states.
+    """
+    pts = list(points)
+    out: list[State | None] = [None] * len(pts)
+    groups: dict[str, list[int]] = {}
+    for i, pt in enumerate(pts):
+        groups.setdefault(pt.target, []).append(i)
+    for target, idx in groups.items():
+        idx = sorted(idx, key=lambda i: (pts[i].t_s, pts[i].frame))
+        t = np.array([pts[i].t_s for i in idx], dtype=float)
+        z = np.array([[pts[i].x_mm, pts[i].y_mm] for i in idx], dtype=float)
+        ok = np.array([bool(pts[i].valid) for i in idx])
+        cov = np.array([_diag2(pts[i].cov_mm2) for i in idx])
+        meas = ok[:, None] & np.isfinite(z)
+        if np.count_nonzero(meas.all(axis=1)) < min_points:
+            log.warning("target %r: %d valid points, too few to estimate", target,
+                        int(np.count_nonzero(meas.all(axis=1))))
+            for i in idx:
+                out[i] = nan_state(pts[i].frame, pts[i].t_s, target)
+            continue
+        sig = np.sqrt(cov)
+        sigma = sig if np.any(np.isfinite(sig) & meas) else None
+        res = _estimate(t, z, sigma, meas, model=model, q=q, bandwidth_hz=bandwidth_hz,
+                        tau_s=tau_s, coast_s=coast_s, backend="numpy", smoothed=smoothed)
+        vv = res.valid.all(axis=1)
+        for j, i in enumerate(idx):
+            std = np.array([res.x_std_mm[j, 0], res.x_std_mm[j, 1], res.v_std_mm_s[j, 0],
+                            res.v_std_mm_s[j, 1], res.a_std_mm_s2[j, 0], res.a_std_mm_s2[j, 1]])
+            out[i] = State(
+                frame=pts[i].frame,
+                t_s=pts[i].t_s,
+                target=target,
+                x_mm=float(res.x_mm[j, 0]),
+                y_mm=float(res.x_mm[j, 1]),
+                vx_mm_s=float(res.v_mm_s[j, 0]),
+                vy_mm_s=float(res.v_mm_s[j, 1]),
+                ax_mm_s2=float(res.a_mm_s2[j, 0]),
+                ay_mm_s2=float(res.a_mm_s2[j, 1]),
+                std=std,
+                valid=bool(vv[j]),
+            )
+    return out  # type: ignore[return-value]
+
+
+def _diag2(cov) -> tuple[float, float]:
+    c = np.asarray(cov, dtype=float)
+    if c.shape == (2, 2):
+        return float(c[0, 0]), float(c[1, 1])
+    return float("nan"), float("nan")
