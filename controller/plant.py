@@ -419,7 +419,9 @@ def make_plant(
     if specimen not in ("bare", "two-storey"):
         raise UserError(f"unknown specimen {specimen!r} (choose 'bare' or 'two-storey')")
     fr = (frame or FrameParams()) if specimen == "two-storey" else None
-    return ServoHydraulicTable(dt_s, fr, hydraulic, mass_factor=mass_factor, gain_factor=gain_factor)
+    return ServoHydraulicTable(
+        dt_s, fr, hydraulic, mass_factor=mass_factor, gain_factor=gain_factor
+    )
 
 
 def bode_overlay(path: str, f_hz: np.ndarray | None = None) -> dict[str, float]:
@@ -442,8 +444,11 @@ def bode_overlay(path: str, f_hz: np.ndarray | None = None) -> dict[str, float]:
     dmag = np.max(np.abs(20 * np.log10(np.abs(bare[band]) / np.abs(g15[band]))))
     dph = np.max(np.abs(np.degrees(np.angle(bare[band] / g15[band]))))
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
-    for g, lab, st in ((g15, "eq. (15)", "-"), (bare, "servo-hydraulic, bare", "--"),
-                       (withf, "servo-hydraulic + two-storey frame", ":")):
+    for g, lab, st in (
+        (g15, "eq. (15)", "-"),
+        (bare, "servo-hydraulic, bare", "--"),
+        (withf, "servo-hydraulic + two-storey frame", ":"),
+    ):
         ax1.semilogx(f, 20 * np.log10(np.abs(g)), st, label=lab)
         ax2.semilogx(f, np.degrees(np.unwrap(np.angle(g))), st, label=lab)
     ax1.set_ylabel("|G| [dB re 1 mm/V]")

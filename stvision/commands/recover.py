@@ -1,15 +1,36 @@
-"""`stvision recover`: rewrite an interrupted MCAP recording into a complete one (not available yet, issue 7)."""
+"""`stvision recover`: rewrite an interrupted MCAP recording into a complete one."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-from stvision.commands._unavailable import add_arguments, not_available
+HELP = "rewrite an interrupted MCAP recording into a complete one"
+DESCRIPTION = (
+    "Read an MCAP recording sequentially up to its last complete chunk (e.g. after the "
+    "recording process was killed) and write a complete, indexed copy that any MCAP tool "
+    "opens. The input is never modified."
+)
 
-HELP = "rewrite an interrupted MCAP recording into a complete one (not available yet)"
+__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
-__all__ = ["HELP", "add_arguments", "run"]
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", type=Path, help="recording to recover (.mcap)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="complete copy (.mcap)")
+    parser.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise not_available("recover", 7)
+    from stvision.errors import InputError
+    from stvision.recording import recover
+
+    if args.output.exists() and not args.force:
+        raise InputError(f"{args.output} exists (use --force to overwrite)")
+    rep = recover(args.input, args.output)
+    state = "was complete" if rep.was_complete else f"was cut short ({rep.stopped_because})"
+    print(
+        f"{args.input} {state}: wrote {rep.messages} messages on {rep.channels} channels, "
+        f"{rep.metadata} metadata records to {args.output}"
+    )
+    return 0

@@ -1,15 +1,202 @@
-"""`stvision simulate`: closed-loop shake-table simulation (not available yet, issue 6)."""
+"""`stvision simulate`: closed-loop shake-table simulation (controller plug-ins, issue 6)."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import logging
+from pathlib import Path
 
-from stvision.commands._unavailable import add_arguments, not_available
+from stvision.errors import UserError
 
-HELP = "closed-loop shake-table simulation (not available yet)"
+HELP = "closed-loop shake-table simulation with a controller plug-in"
+DESCRIPTION = (
+    "Simulate the table (eq. 15 servo-hydraulic model, optional two-storey frame) under a "
+    "controller following a ground motion; print NRMSE (eq. 17) and optionally write "
+    "metrics.json, timeseries.csv and plot.png."
+)
 
-__all__ = ["HELP", "add_arguments", "run"]
+__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--motion",
+        metavar="FILE",
+        help="PEER .AT2 or CSV (time_s,acc_g | time_s,disp_mm); default: a "
+        "seeded synthetic Kanai-Tajimi record",
+    )
+    parser.add_argument("--controller", default="mrac", help="registered controller name")
+    parser.add_argument(
+        "--compare",
+        action="store_true",
+        help="run every registered controller and print them side by side",
+    )
+    parser.add_argument("--specimen", choices=("bare", "two-storey"), default="two-storey")
+    parser.add_argument(
+        "--mass-factor",
+        type=float,
+        default=1.0,
+        help="specimen masses x this (unknown to the controllers)",
+    )
+    parser.add_argument(
+        "--gain-factor",
+        type=float,
+        default=1.0,
+        help="valve gain x this (unknown to the controllers)",
+    )
+    parser.add_argument("--feedback", choices=("ideal", "vision"), default="ideal")
+    parser.add_argument(
+        "--peak-disp-mm",
+        type=float,
+        default=40.0,
+        help="scale the reference to this peak displacement",
+    )
+    parser.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="time scaling for scaled models (t -> t * factor)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="use only the first S seconds of the record",
+    )
+    parser.add_argument("--rate-hz", type=float, default=1000.0, help="control rate")
+    parser.add_argument(
+        "--noise",
+        choices=("vision", "none"),
+        default="vision",
+        help="sensor noise/delay model of the ideal feedback",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic record")
+    parser.add_argument("--bode", metavar="PNG", help="also write the plant Bode overlay")
+    parser.add_argument("-o", "--output", metavar="DIR", help="write results to DIR")
+
+
+def _table(rows: list[dict]) -> str:
+    hdr = f"{'controller':<12} {'disp %':>8} {'vel %':>8} {'acc %':>8} {'wall s':>7}"
+    lines = [hdr, "-" * len(hdr)]
+    for r in rows:
+        n = r["nrmse_pct"]
+        lines.append(
+            f"{r['controller']:<12} {n['displacement']:8.3f} {n['velocity']:8.3f} "
+            f"{n['acceleration']:8.3f} {r['wall_s']:7.2f}"
+        )
+    return "\n".join(lines)
+
+
+def _write(res, out: Path) -> None:
+    import numpy as np
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(res.metrics(), indent=2, default=float) + "\n")
+    cols = {"time_s": res.t_s}
+    for k, v in res.ref.items():
+        cols[f"ref_{k}"] = v
+    for k, v in res.out.items():
+        cols[k] = v
+    cols["d_cmd_mm"] = res.d_cmd_mm
+    cols["u_V"] = res.u_V
+    cols.update(res.diagnostics)
+    names = list(cols)
+    data = np.column_stack([cols[k] for k in names])
+    np.savetxt(
+        out / "timeseries.csv", data, delimiter=",", header=",".join(names), comments="", fmt="%.6g"
+    )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))
+    for ax, (rk, ok, lab) in zip(
+        axes,
+        (
+            ("d_mm", "d_mm", "displacement [mm]"),
+            ("v_mm_s", "v_mm_s", "velocity [mm/s]"),
+            ("a_mm_s2", "a_mm_s2", "acceleration [mm/s²]"),
+        ),
+        strict=True,
+    ):
+        ax.plot(res.t_s, res.ref[rk], "k-", lw=1.0, label="reference")
+        ax.plot(res.t_s, res.out[ok], "r--", lw=0.8, label="achieved")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    n = res.nrmse_pct
+    axes[0].set_title(
+        f"{res.controller}, {res.specimen}, {res.motion}: NRMSE "
+        f"{n['displacement']:.2f} / {n['velocity']:.2f} / {n['acceleration']:.2f} %"
+    )
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(out / "plot.png", dpi=90)
+    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise not_available("simulate", 6)
+    if args.feedback == "vision":
+        raise UserError("--feedback vision is not available yet (issue 8); use --feedback ideal")
+    for name in ("mass_factor", "gain_factor"):
+        if getattr(args, name) <= 0:
+            raise UserError(f"--{name.replace('_', '-')} must be positive")
+    if args.rate_hz <= 100:
+        raise UserError("--rate-hz must be above 100 Hz")
+    from controller import api
+    from controller import simulate as sim
+    from controller.motions import load_record, prepare, synthetic_record
+    from controller.plant import HydraulicParams, bode_overlay
+
+    names = api.available() if args.compare else [args.controller]
+    if not args.compare and args.controller not in names and args.controller not in api.available():
+        api.create(args.controller)  # raises the UserError listing the registered ones
+    rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
+    stroke = HydraulicParams().stroke_mm
+    motion = prepare(
+        rec,
+        1.0 / args.rate_hz,
+        peak_disp_mm=args.peak_disp_mm,
+        time_scale=args.time_scale,
+        duration_s=args.duration,
+        stroke_mm=stroke,
+    )
+    sensor = sim.SensorModel() if args.noise == "vision" else sim.SensorModel.perfect()
+    rows, results = [], []
+    for name in names:
+        res = sim.run_case(
+            name,
+            motion,
+            specimen=args.specimen,
+            mass_factor=args.mass_factor,
+            gain_factor=args.gain_factor,
+            sensor=sensor,
+        )
+        results.append(res)
+        rows.append(res.metrics())
+    print(
+        f"motion {motion.name} ({motion.duration_s:.1f} s, peak {args.peak_disp_mm:g} mm), "
+        f"specimen {args.specimen}, mass x{args.mass_factor:g}, gain x{args.gain_factor:g}"
+    )
+    print(_table(rows))
+    if args.output:
+        out = Path(args.output)
+        if len(results) == 1:
+            _write(results[0], out)
+        else:
+            for res in results:
+                _write(res, out / res.controller)
+            (out / "compare.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
+        print(f"wrote {out}")
+    if args.bode:
+        d = bode_overlay(args.bode)
+        print(
+            f"wrote {args.bode} (bare model vs eq. 15, 0.5-20 Hz: "
+            f"{d['max_mag_diff_db']:.2g} dB, {d['max_phase_diff_deg']:.2g} deg)"
+        )
+    return 0

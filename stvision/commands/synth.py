@@ -1,15 +1,102 @@
-"""`stvision synth`: synth a camera from board images or videos (not available yet, issue 3)."""
+"""`stvision synth`: render a synthetic shake-table video with exact ground truth."""
 
 from __future__ import annotations
 
 import argparse
+import re
 
-from stvision.commands._unavailable import add_arguments, not_available
+from stvision.errors import UserError
 
-HELP = "synth a camera from board images or videos (not available yet)"
+HELP = "render a synthetic shake-table video with exact ground truth"
+DESCRIPTION = (
+    "Render a synthetic shake-table video (a fixed reference AprilTag on the ground, tags on "
+    "the table and on each floor of a two-storey shear frame) seen by a slightly oblique, "
+    "distorted camera, with motion blur, sensor noise and lighting drift. Writes DIR/video.mkv "
+    "(lossless FFV1; .mp4 with --codec mp4v), DIR/truth.csv (frame,time_s,target,x_mm,y_mm,"
+    "vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2; time at mid-exposure; x toward image-right, y up, "
+    "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json."
+)
 
-__all__ = ["HELP", "add_arguments", "run"]
+__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_occlusion", "parse_resolution"]
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    """``"1280x720"`` -> ``(1280, 720)``."""
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m:
+        raise UserError(f"--resolution must be WIDTHxHEIGHT (e.g. 1280x720), got {text!r}")
+    w, h = int(m.group(1)), int(m.group(2))
+    if w < 64 or h < 64 or w > 8192 or h > 8192:
+        raise UserError(f"--resolution {w}x{h} is out of range (64..8192 px per side)")
+    return w, h
+
+
+def parse_occlusion(text: str) -> tuple[str, float, float]:
+    """``"floor1:1.5:2.0"`` -> ``("floor1", 1.5, 2.0)``."""
+    parts = text.split(":")
+    if len(parts) != 3 or not parts[0]:
+        raise UserError(f"--occlude must be NAME:T0:T1 (seconds), got {text!r}")
+    try:
+        t0, t1 = float(parts[1]), float(parts[2])
+    except ValueError:
+        raise UserError(f"--occlude {text!r}: T0 and T1 must be numbers (seconds)") from None
+    if not t1 > t0:
+        raise UserError(f"--occlude {text!r}: T1 must be greater than T0")
+    return parts[0], t0, t1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", "-o", required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--duration", type=float, default=5.0, metavar="S",
+                        help="video length in seconds")
+    parser.add_argument("--fps", type=float, default=120.0, metavar="F",
+                        help="frame rate in frames per second")
+    parser.add_argument("--resolution", default="1280x720", metavar="WxH",
+                        help="image size in pixels")
+    parser.add_argument("--seed", type=int, default=0, metavar="N",
+                        help="random seed (motion, textures, noise); same seed, same files")
+    parser.add_argument("--noise", type=float, default=2.0, metavar="SIGMA",
+                        help="sensor noise standard deviation in grey levels (0..255 scale)")
+    parser.add_argument("--exposure", type=float, default=0.5, metavar="F",
+                        help="exposure time as a fraction of the frame interval (0 < F <= 1)")
+    parser.add_argument("--tag-mm", type=float, default=150.0, metavar="MM",
+                        help="edge of each tag's outer black border in mm (~75 px at 720p)")
+    parser.add_argument("--peak-mm", type=float, default=30.0, metavar="MM",
+                        help="peak table displacement of the synthetic record in mm")
+    parser.add_argument("--motion", metavar="FILE", default=None,
+                        help="table displacement CSV with columns time_s,disp_mm "
+                             "(default: a synthetic earthquake-like record from --seed)")
+    parser.add_argument("--f1-hz", type=float, default=3.0, metavar="HZ",
+                        help="first-mode frequency of the two-storey shear frame in Hz")
+    parser.add_argument("--zeta", type=float, default=0.03,
+                        help="modal damping ratio of the shear frame")
+    parser.add_argument("--vertical-mm", type=float, default=0.0, metavar="MM",
+                        help="peak of an optional small vertical table motion in mm")
+    parser.add_argument("--occlude", action="append", default=[], metavar="NAME:T0:T1",
+                        help="hide target NAME from T0 to T1 seconds (repeatable)")
+    parser.add_argument("--codec", choices=("ffv1", "mp4v"), default="ffv1",
+                        help="ffv1: lossless video.mkv; mp4v: lossy video.mp4")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise not_available("synth", 2)
+    from stvision.synth.render import render_scene
+    from stvision.synth.scene import MotionSpec, SceneSpec
+
+    w, h = parse_resolution(args.resolution)
+    occl = tuple(parse_occlusion(o) for o in args.occlude)
+    if args.peak_mm < 0:
+        raise UserError(f"--peak-mm must be >= 0, got {args.peak_mm}")
+    if args.duration > 3600:
+        raise UserError(f"--duration {args.duration} s is too long (max 3600 s)")
+    motion = MotionSpec(peak_mm=args.peak_mm, csv=args.motion, f1_hz=args.f1_hz,
+                        zeta=args.zeta, vertical_peak_mm=args.vertical_mm)
+    spec = SceneSpec(width=w, height=h, fps=args.fps, duration_s=args.duration, seed=args.seed,
+                     noise_sigma=args.noise, exposure=args.exposure, tag_mm=args.tag_mm,
+                     occlusions=occl, motion=motion)
+    paths = render_scene(spec, args.out, codec=args.codec,
+                         progress=None if not args.no_progress else False)
+    print(f"wrote {spec.frame_count} frames to {paths['video']}")
+    for key in ("truth", "camera", "targets", "scene"):
+        print(f"  {key}: {paths[key]}")
+    return 0

@@ -105,6 +105,7 @@ def kalman_forward(
     n = x0.shape[1]
     H = np.broadcast_to(np.asarray(H, dtype=float), (N, n)) if np.ndim(H) == 1 else H
     qs = np.asarray(qscale, dtype=float).reshape(B, 1, 1)
+    valid = np.asarray(valid, dtype=bool)
     x = np.array(x0, dtype=float)
     P = np.array(P0, dtype=float)
     if store:
@@ -114,50 +115,47 @@ def kalman_forward(
         Pf = np.empty((N, B, n, n))
     else:
         xp = Pp = xf = Pf = None
-    if store_innovations:
-        nu_all = np.full((N, B), np.nan)
-        S_all = np.full((N, B), np.nan)
-    else:
-        nu_all = S_all = None
-    sum_logS = np.zeros(B)
-    sum_nis = np.zeros(B)
-    m = np.zeros(B)
-    count = np.zeros(B, dtype=np.int64)
+    nu_all = np.zeros((N, B))
+    S_all = np.ones((N, B))
     zz = np.where(valid, z, 0.0)
+    Rv = np.where(valid, R, np.inf)  # infinite variance: no update where not valid
+    any_valid = valid.any(axis=1)
+    FT = np.swapaxes(F, -1, -2)
     for k in range(N):
         if k > 0:
-            Fk = F[k]
-            x = x @ Fk.T
+            x = x @ FT[k]
             Qk = qs * Qa[k]
             if Qc is not None:
-                Qk = Qk + Qc[k]
-            P = Fk @ P @ Fk.T + Qk
+                Qk += Qc[k]
+            P = F[k] @ P @ FT[k] + Qk
         if store:
             xp[k] = x
             Pp[k] = P
-        vk = valid[k]
-        if vk.any():
+        if any_valid[k]:
             h = H[k]
             Ph = P @ h
-            S = Ph @ h + R[k]
+            S = Ph @ h + Rv[k]
             nu = zz[k] - x @ h
-            w = np.where(vk, 1.0 / S, 0.0)
-            K = Ph * w[:, None]
+            K = Ph / S[:, None]
             x = x + K * nu[:, None]
             P = P - K[:, :, None] * Ph[:, None, :]
             P = 0.5 * (P + np.swapaxes(P, -1, -2))
-            use = vk & (count >= n_diffuse)
-            if use.any():
-                sum_logS += np.where(use, np.log(np.where(use, S, 1.0)), 0.0)
-                sum_nis += np.where(use, nu * nu * w, 0.0)
-                m += use
-            count += vk
-            if store_innovations:
-                nu_all[k] = np.where(vk, nu, np.nan)
-                S_all[k] = np.where(vk, S, np.nan)
+            nu_all[k] = nu
+            S_all[k] = S
         if store:
             xf[k] = x
             Pf[k] = P
+    count = np.cumsum(valid, axis=0) - 1
+    use = valid & (count >= n_diffuse)
+    S_use = np.where(use, S_all, 1.0)
+    sum_logS = np.sum(np.log(S_use), axis=0)
+    sum_nis = np.sum(np.where(use, nu_all * nu_all / S_use, 0.0), axis=0)
+    m = np.sum(use, axis=0).astype(float)
+    if store_innovations:
+        nu_all = np.where(valid, nu_all, np.nan)
+        S_all = np.where(valid, S_all, np.nan)
+    else:
+        nu_all = S_all = None
     return ForwardPass(xp, Pp, xf, Pf, sum_logS, sum_nis, m, nu_all, S_all)
 
 

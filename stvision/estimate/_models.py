@@ -22,6 +22,8 @@ from scipy.linalg import expm
 
 __all__ = [
     "MODELS",
+    "ORDER",
+    "poly_matrices",
     "ca_matrices",
     "singer_matrices",
     "model_matrices",
@@ -29,7 +31,29 @@ __all__ = [
     "van_loan",
 ]
 
-MODELS = ("ca", "singer")
+MODELS = ("ca", "cj", "singer")
+ORDER = {"ca": 3, "cj": 4, "singer": 3}
+"""Number of kinematic states (the driving noise enters the derivative of that order)."""
+
+
+def poly_matrices(dt_s: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integrated white noise of order ``m`` (``m`` states, noise on the ``m``-th derivative).
+
+    ``F[i, j] = T**(j-i) / (j-i)!`` and, for unit PSD,
+    ``Q[i, j] = T**(2m-1-i-j) / ((m-1-i)! (m-1-j)! (2m-1-i-j))``.
+    """
+    from math import factorial
+
+    dt = np.asarray(dt_s, dtype=float).reshape(-1)
+    F = np.zeros((dt.size, m, m))
+    Q = np.zeros((dt.size, m, m))
+    for i in range(m):
+        for j in range(m):
+            if j >= i:
+                F[:, i, j] = dt ** (j - i) / factorial(j - i)
+            e = 2 * m - 1 - i - j
+            Q[:, i, j] = dt**e / (factorial(m - 1 - i) * factorial(m - 1 - j) * e)
+    return F, Q
 
 
 def ca_matrices(dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -122,6 +146,8 @@ def model_matrices(
     """Dispatch on ``model`` (``"ca"`` or ``"singer"``)."""
     if model == "ca":
         return ca_matrices(dt_s)
+    if model == "cj":
+        return poly_matrices(dt_s, 4)
     if model == "singer":
         return singer_matrices(dt_s, tau_s)
     raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
@@ -143,12 +169,12 @@ def fusion_matrices(
         Bias process noise for unit bias random-walk PSD ((mm/s^2)^2/s).
     """
     F3, Q3 = model_matrices(model, dt_s, tau_s=tau_s)
-    n = F3.shape[0]
-    F = np.zeros((n, 4, 4))
-    F[:, :3, :3] = F3
-    F[:, 3, 3] = 1.0
-    Qa = np.zeros((n, 4, 4))
-    Qa[:, :3, :3] = Q3
-    Qb = np.zeros((n, 4, 4))
-    Qb[:, 3, 3] = np.asarray(dt_s, dtype=float).reshape(-1)
+    n, k = F3.shape[0], F3.shape[1]
+    F = np.zeros((n, k + 1, k + 1))
+    F[:, :k, :k] = F3
+    F[:, k, k] = 1.0
+    Qa = np.zeros((n, k + 1, k + 1))
+    Qa[:, :k, :k] = Q3
+    Qb = np.zeros((n, k + 1, k + 1))
+    Qb[:, k, k] = np.asarray(dt_s, dtype=float).reshape(-1)
     return F, Qa, Qb

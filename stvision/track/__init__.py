@@ -1,0 +1,81 @@
+"""Trackers: pixels of every target in every frame.
+
+Public API::
+
+    from stvision.track import make_tracker
+    tracker = make_tracker(targets, camera=camera)   # -> Tracker
+    observations = tracker.track(frame)             # one per target, targets-file order
+    tracker.reset()
+
+Tag targets: :mod:`stvision.track.apriltag_tracker` (full-frame acquisition, ROI tracking)
+with edge-fit refinement (:mod:`stvision.track.refine`). Template and dot targets:
+:mod:`stvision.track.template` (ZNCC + ECC, dark-dot fits, group consensus search).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from stvision.camera import CameraModel
+from stvision.errors import ConfigError
+from stvision.targets import TargetsConfig
+from stvision.track.base import Tracker
+
+__all__ = ["Tracker", "make_tracker"]
+
+_TAG_OPTIONS = {
+    "refine",
+    "decimate",
+    "blur",
+    "roi_margin",
+    "min_roi_margin_px",
+    "reacquire_every",
+    "threads",
+}
+_PATCH_OPTIONS = {
+    "search_px",
+    "min_corr",
+    "groups",
+    "group_search_px",
+    "subpixel",
+}
+
+
+def make_tracker(
+    targets: TargetsConfig, *, camera: CameraModel | None = None, **options: Any
+) -> Tracker:
+    """Build the tracker for a targets file.
+
+    Parameters
+    ----------
+    targets : TargetsConfig
+        Parsed targets file; observations come back in its order (reference included).
+    camera : CameraModel, optional
+        Camera model (tag refinement fits straight edges in undistorted pixels with it).
+    **options
+        Tag options: ``refine`` (bool, default True), ``decimate`` (full-frame detector,
+        2.0), ``blur`` (0.8), ``roi_margin`` (0.6 of the tag edge), ``min_roi_margin_px``
+        (12), ``reacquire_every`` (1), ``threads`` (1). Template/dot options:
+        ``search_px`` (search half-width, default 2x the patch), ``min_corr`` (0.6),
+        ``groups`` (``"prefix"``: targets whose names share the part before the last
+        ``_`` form a rigid group searched together; None to disable; or a list of lists of
+        names), ``group_search_px`` (wide search half-width for groups, 200),
+        ``subpixel`` (``"ecc"`` or ``"parabola"``).
+
+    Returns
+    -------
+    Tracker
+
+    Raises
+    ------
+    ConfigError
+        For an unknown option.
+    """
+    from stvision.track.composite import CompositeTracker
+
+    unknown = set(options) - _TAG_OPTIONS - _PATCH_OPTIONS
+    if unknown:
+        raise ConfigError(f"unknown tracker option(s): {', '.join(sorted(unknown))}")
+    tag_opts = {k: v for k, v in options.items() if k in _TAG_OPTIONS}
+    patch_opts = {k: v for k, v in options.items() if k in _PATCH_OPTIONS}
+    return CompositeTracker(targets, camera, tag_options=tag_opts, patch_options=patch_opts)

@@ -30,7 +30,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-H_POS = np.array([1.0, 0.0, 0.0])
 N_DIFFUSE = 3  # first measurements per axis left out of the likelihood (diffuse prior)
 COARSE_POINTS = 20
 FINE_POINTS = 9
@@ -52,8 +51,9 @@ class EstimateResult:
         False where the estimate coasted longer than ``coast_s`` without measurement.
     model : str
         ``"ca"`` or ``"singer"`` (``"ca+bias"`` for fusion).
-    q_mm2_s5 : float or ndarray, shape (D,)
-        Process-noise PSD used (white jerk for ``ca``, driving noise for ``singer``).
+    q_psd : float or ndarray, shape (D,)
+        Process-noise PSD used, in :attr:`q_units`: white jerk (mm^2/s^5) for ``ca``,
+        white snap (mm^2/s^7) for ``cj``, the driving noise (mm^2/s^5) for ``singer``.
     sigma_mm : ndarray
         Measurement standard deviation used per sample (NaN where no measurement).
     bandwidth_hz : float or ndarray
@@ -81,7 +81,7 @@ class EstimateResult:
     a_std_mm_s2: np.ndarray
     valid: np.ndarray
     model: str
-    q_mm2_s5: float | np.ndarray
+    q_psd: float | np.ndarray
     sigma_mm: np.ndarray
     bandwidth_hz: float | np.ndarray
     loglik: float | np.ndarray
@@ -91,18 +91,26 @@ class EstimateResult:
     bias_std_mm_s2: np.ndarray | None = None
     clock_offset_s: float | None = None
 
+    @property
+    def q_units(self) -> str:
+        """Units of :attr:`q_psd`."""
+        return Q_UNITS[self.model.split("+")[0]]
+
+
+Q_UNITS = {"ca": "mm^2/s^5", "singer": "mm^2/s^5", "cj": "mm^2/s^7"}
+
 
 @dataclass(frozen=True)
 class NoiseChoice:
     """Noise levels chosen by :func:`tune_noise` (per axis, shape ``(D,)``).
 
-    ``q_mm2_s5`` process-noise PSD, ``r_scale`` factor applied to the measurement
-    variances (1 when they were given and trusted), ``r_mm2`` the median measurement
-    variance used, ``bandwidth_hz`` the equivalent bandwidth, ``loglik`` the likelihood,
-    ``method`` a short description.
+    ``q_psd`` process-noise PSD (units as :attr:`EstimateResult.q_units`), ``r_scale``
+    factor applied to the measurement variances (1 when they were given and trusted),
+    ``r_mm2`` the median measurement variance used, ``bandwidth_hz`` the equivalent
+    bandwidth, ``loglik`` the likelihood, ``method`` a short description.
     """
 
-    q_mm2_s5: np.ndarray
+    q_psd: np.ndarray
     r_scale: np.ndarray
     r_mm2: np.ndarray
     bandwidth_hz: np.ndarray
@@ -110,7 +118,7 @@ class NoiseChoice:
     method: str
 
 
-def q_from_bandwidth(bandwidth_hz: float, sigma_mm: float, dt_s: float) -> float:
+def q_from_bandwidth(bandwidth_hz: float, sigma_mm: float, dt_s: float, order: int = 3) -> float:
     """Process-noise PSD (mm^2/s^5) whose equivalent bandwidth is ``bandwidth_hz``.
 
     For the white-jerk model the position spectrum is ``q / w**6`` and a white
@@ -118,13 +126,13 @@ def q_from_bandwidth(bandwidth_hz: float, sigma_mm: float, dt_s: float) -> float
     ``sigma**2 dt``; they meet at ``w_c = (q / (sigma**2 dt))**(1/6)``. The steady-state
     smoother is then close to a low-pass ``1 / (1 + (w / w_c)**6)``.
     """
-    return float((2.0 * np.pi * bandwidth_hz) ** 6 * sigma_mm**2 * dt_s)
+    return float((2.0 * np.pi * bandwidth_hz) ** (2 * order) * sigma_mm**2 * dt_s)
 
 
-def bandwidth_from_q(q_mm2_s5: float, sigma_mm: float, dt_s: float) -> float:
+def bandwidth_from_q(q: float, sigma_mm: float, dt_s: float, order: int = 3) -> float:
     """Inverse of :func:`q_from_bandwidth` (Hz)."""
     r = max(sigma_mm**2 * dt_s, 1e-300)
-    return float((max(q_mm2_s5, 0.0) / r) ** (1.0 / 6.0) / (2.0 * np.pi))
+    return float((max(q, 0.0) / r) ** (1.0 / (2 * order)) / (2.0 * np.pi))
 
 
 def coast_mask(
@@ -228,17 +236,17 @@ def _rough_noise_var(t: np.ndarray, z: np.ndarray, m: np.ndarray) -> float:
     return float(max(var, (1e-9 * max(scale, 1e-3)) ** 2, 1e-12))
 
 
-def _prior(p: _Prepared, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Diffuse-ish prior at step 0 for each column of the (N, B) problem set."""
+def _prior(p: _Prepared, R: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Diffuse-ish prior at step 0 for each column of the (N, B) problem set (n states)."""
     N, B = R.shape
-    x0 = np.zeros((B, 3))
-    P0 = np.zeros((B, 3, 3))
+    x0 = np.zeros((B, n))
+    P0 = np.zeros((B, n, n))
     for b in range(B):
         d = b % p.z.shape[1]
         m = p.meas[:, d]
         idx = np.flatnonzero(m)
         if idx.size == 0:
-            P0[b] = np.diag([1e6, 1e6, 1e8])
+            P0[b] = np.diag(10.0 ** (6 + 2 * np.arange(n)))
             continue
         tm = p.t[idx]
         zm = p.z[idx, d]
@@ -258,7 +266,11 @@ def _prior(p: _Prepared, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                         as_ = max(as_, 2.0 * float(np.max(np.abs(acc))))
         lead = p.t[idx[0]] - p.t[0]
         x0[b, 0] = zm[0]
-        P0[b] = np.diag([R[idx[0], b] + (vs * lead) ** 2 + (0.5 * as_ * lead**2) ** 2, vs**2, as_**2])
+        p00 = R[idx[0], b] + (vs * lead) ** 2 + (0.5 * as_ * lead**2) ** 2
+        stds = [np.sqrt(p00), vs, as_]
+        while len(stds) < n:  # higher derivatives: up to a quarter of the sampling rate
+            stds.append(stds[-1] * 2.0 * np.pi * 0.25 / p.T)
+        P0[b] = np.diag(np.square(stds[:n]))
     return x0, P0
 
 
@@ -279,16 +291,18 @@ def _run(
     z = p.z[:, cols]
     R = p.w[:, cols] * rscale[None, :]
     meas = p.meas[:, cols]
-    x0, P0 = _prior_cols(p, R, cols)
+    x0, P0 = _prior_cols(p, R, cols, F.shape[-1])
+    h = np.zeros(F.shape[-1])
+    h[0] = 1.0
     return kalman_forward(
-        F, Q1, qscale, H_POS, z, R, meas, x0, P0, store=store, n_diffuse=N_DIFFUSE
+        F, Q1, qscale, h, z, R, meas, x0, P0, store=store, n_diffuse=max(N_DIFFUSE, F.shape[-1])
     )
 
 
-def _prior_cols(p: _Prepared, R: np.ndarray, cols: np.ndarray):
+def _prior_cols(p: _Prepared, R: np.ndarray, cols: np.ndarray, n: int):
     # compute one prior per distinct axis, then map
     D = p.z.shape[1]
-    x0d, P0d = _prior(p, p.w)  # (D, 3), using absolute-ish w for the position prior
+    x0d, P0d = _prior(p, p.w, n)  # (D, 3), using absolute-ish w for the position prior
     x0 = x0d[cols].copy()
     P0 = P0d[cols].copy()
     # position variance: use the actual first-measurement variance of each problem
@@ -325,7 +339,8 @@ def _tune(
     D = p.z.shape[1]
     T = p.T
     r_nom = _median_r(p)
-    lam_of = lambda logf: T * (2.0 * np.pi * np.exp(logf)) ** 6  # noqa: E731
+    order = F.shape[-1]
+    lam_of = lambda logf: T * (2.0 * np.pi * np.exp(logf)) ** (2 * order)  # noqa: E731
     auto = q is None or (isinstance(q, str) and q == "auto")
     if isinstance(q, str) and q != "auto":
         raise ValueError(f"q must be 'auto', None or a number, got {q!r}")
@@ -340,6 +355,7 @@ def _tune(
     # (theta = log f) with r concentrated; mode 2: fixed q, unknown sigma: search r
     # (theta = log r); mode 3: nothing to search.
     modes = np.empty(D, dtype=int)
+    q_fixed = np.zeros(D)
     for d in range(D):
         if auto and bandwidth_hz is None:
             modes[d] = 0 if known[d] else 1
@@ -347,6 +363,8 @@ def _tune(
             modes[d] = 3 if known[d] else 1
         else:
             modes[d] = 3 if known[d] else 2
+        if modes[d] == 3:
+            q_fixed[d] = q_arr[d] if not auto else float(lam_of(np.log(bandwidth_hz)) * r_nom[d])
 
     def qr(d: int, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if modes[d] == 0:
@@ -355,7 +373,7 @@ def _tune(
             return lam_of(theta) * r_nom[d], np.ones_like(theta)
         if modes[d] == 2:
             return np.full_like(theta, q_arr[d]), np.exp(theta) / r_nom[d]
-        raise AssertionError
+        return np.full_like(theta, q_fixed[d]), np.ones_like(theta)
 
     def evaluate(thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """thetas (D, K) -> loglik (D, K), scale c (D, K)."""
@@ -427,21 +445,22 @@ def _tune(
             q_out[d] = q_arr[d]
             rs_out[d] = float(np.exp(theta_hat[d]) / r_nom[d])
         else:  # mode 3
-            q_out[d] = (
-                q_arr[d] if not auto else float(lam_of(np.log(bandwidth_hz)) * r_nom[d])
-            )
-    ll_final, c = evaluate(theta_hat[:, None]) if np.any(need_c) else (None, None)
-    if np.any(need_c):
-        for d in range(D):
-            if need_c[d]:
-                q_out[d] *= c[d, 0]
-                rs_out[d] *= c[d, 0]
-    methods = {0: "ML q (sigma given)", 1: "ML q and r (concentrated)", 2: "ML r (q given)",
-               3: "fixed"}
+            q_out[d] = q_fixed[d]
+    ll_final, c = evaluate(theta_hat[:, None])
+    for d in range(D):
+        if need_c[d]:
+            q_out[d] *= c[d, 0]
+            rs_out[d] *= c[d, 0]
+    methods = {
+        0: "ML q (sigma given)",
+        1: "ML q and r (concentrated)",
+        2: "ML r (q given)",
+        3: "fixed",
+    }
     method = ", ".join(sorted({methods[int(mo)] for mo in modes}))
     r_used = r_nom * rs_out
-    bw = np.array([bandwidth_from_q(q_out[d], np.sqrt(r_used[d]), T) for d in range(D)])
-    return NoiseChoice(q_out, rs_out, r_used, bw, np.full(D, np.nan), method)
+    bw = np.array([bandwidth_from_q(q_out[d], np.sqrt(r_used[d]), T, order) for d in range(D)])
+    return NoiseChoice(q_out, rs_out, r_used, bw, ll_final[:, 0], method)
 
 
 def _finish(
@@ -458,7 +477,7 @@ def _finish(
     D = p.z.shape[1]
     cols = np.arange(D)
     if backend == "numpy":
-        fp = _run(p, F, Q1, choice.q_mm2_s5, choice.r_scale, cols, store=True)
+        fp = _run(p, F, Q1, choice.q_psd, choice.r_scale, cols, store=True)
         if smoothed:
             xs, Ps = rts_backward(F, fp)
         else:
@@ -469,7 +488,7 @@ def _finish(
         xs, Ps, ll, nis = _filterpy_pass(p, F, Q1, choice, smoothed=smoothed)
     else:
         raise ValueError(f"backend must be 'numpy' or 'filterpy', got {backend!r}")
-    std = np.sqrt(np.maximum(np.diagonal(Ps, axis1=-2, axis2=-1), 0.0))  # (N, D, 3)
+    std = np.sqrt(np.maximum(np.diagonal(Ps, axis1=-2, axis2=-1), 0.0))  # (N, D, n)
     valid = coast_mask(p.t, p.meas, coast_s, two_sided=smoothed)
     sigma = np.where(p.meas, np.sqrt(p.w * choice.r_scale[None, :]), np.nan)
 
@@ -489,7 +508,7 @@ def _finish(
         a_std_mm_s2=sq(std[..., 2]),
         valid=sq(valid),
         model=model,
-        q_mm2_s5=sc(choice.q_mm2_s5),
+        q_psd=sc(choice.q_psd),
         sigma_mm=sq(sigma),
         bandwidth_hz=sc(choice.bandwidth_hz),
         loglik=sc(ll),
@@ -503,21 +522,24 @@ def _filterpy_pass(p: _Prepared, F, Q1, choice: NoiseChoice, *, smoothed: bool):
     from filterpy.kalman import KalmanFilter
 
     N, D = p.z.shape
-    xs = np.empty((N, D, 3))
-    Ps = np.empty((N, D, 3, 3))
+    n = F.shape[-1]
+    xs = np.empty((N, D, n))
+    Ps = np.empty((N, D, n, n))
     ll = np.zeros(D)
     nis = np.zeros(D)
     R_all = p.w * choice.r_scale[None, :]
-    x0, P0 = _prior_cols(p, R_all, np.arange(D))
-    H = H_POS[None, :]
+    x0, P0 = _prior_cols(p, R_all, np.arange(D), n)
+    H = np.zeros((1, n))
+    H[0, 0] = 1.0
+    n_diffuse = max(N_DIFFUSE, n)
     for d in range(D):
-        kf = KalmanFilter(dim_x=3, dim_z=1)
-        kf.x = x0[d].reshape(3, 1)
+        kf = KalmanFilter(dim_x=n, dim_z=1)
+        kf.x = x0[d].reshape(n, 1)
         kf.P = P0[d].copy()
         kf.H = H
-        Qs = choice.q_mm2_s5[d] * Q1
-        Xf = np.empty((N, 3))
-        Pf = np.empty((N, 3, 3))
+        Qs = choice.q_psd[d] * Q1
+        Xf = np.empty((N, n))
+        Pf = np.empty((N, n, n))
         count = 0
         nsum, m = 0.0, 0
         for k in range(N):
@@ -525,7 +547,7 @@ def _filterpy_pass(p: _Prepared, F, Q1, choice: NoiseChoice, *, smoothed: bool):
                 kf.predict(F=F[k], Q=Qs[k])
             if p.meas[k, d]:
                 kf.update(np.array([[p.z[k, d]]]), R=np.array([[R_all[k, d]]]), H=H)
-                if count >= N_DIFFUSE:
+                if count >= n_diffuse:
                     S = float(kf.S[0, 0])
                     y = float(kf.y[0, 0])
                     ll[d] += -0.5 * (np.log(2 * np.pi * S) + y * y / S)
@@ -554,7 +576,7 @@ def tune_noise(
     sigma_mm: float | np.ndarray | None = None,
     valid: np.ndarray | None = None,
     *,
-    model: Literal["ca", "singer"] = "ca",
+    model: Literal["ca", "cj", "singer"] = "cj",
     tau_s: float = 0.1,
 ) -> NoiseChoice:
     """Choose the process noise (and, if ``sigma_mm`` is None, the measurement noise) by ML.
@@ -572,7 +594,7 @@ def smooth(
     sigma_mm: float | np.ndarray | None = None,
     valid: np.ndarray | None = None,
     *,
-    model: Literal["ca", "singer"] = "ca",
+    model: Literal["ca", "cj", "singer"] = "cj",
     q: float | np.ndarray | Literal["auto"] | None = "auto",
     bandwidth_hz: float | None = None,
     tau_s: float = 0.1,
@@ -610,8 +632,19 @@ def smooth(
     -------
     EstimateResult
     """
-    return _estimate(t_s, z_mm, sigma_mm, valid, model=model, q=q, bandwidth_hz=bandwidth_hz,
-                     tau_s=tau_s, coast_s=coast_s, backend=backend, smoothed=True)
+    return _estimate(
+        t_s,
+        z_mm,
+        sigma_mm,
+        valid,
+        model=model,
+        q=q,
+        bandwidth_hz=bandwidth_hz,
+        tau_s=tau_s,
+        coast_s=coast_s,
+        backend=backend,
+        smoothed=True,
+    )
 
 
 def kalman_filter(
@@ -620,7 +653,7 @@ def kalman_filter(
     sigma_mm: float | np.ndarray | None = None,
     valid: np.ndarray | None = None,
     *,
-    model: Literal["ca", "singer"] = "ca",
+    model: Literal["ca", "cj", "singer"] = "cj",
     q: float | np.ndarray | Literal["auto"] | None = "auto",
     bandwidth_hz: float | None = None,
     tau_s: float = 0.1,
@@ -631,26 +664,39 @@ def kalman_filter(
 
     Validity is one-sided here: invalid more than ``coast_s`` after the last measurement.
     """
-    return _estimate(t_s, z_mm, sigma_mm, valid, model=model, q=q, bandwidth_hz=bandwidth_hz,
-                     tau_s=tau_s, coast_s=coast_s, backend=backend, smoothed=False)
+    return _estimate(
+        t_s,
+        z_mm,
+        sigma_mm,
+        valid,
+        model=model,
+        q=q,
+        bandwidth_hz=bandwidth_hz,
+        tau_s=tau_s,
+        coast_s=coast_s,
+        backend=backend,
+        smoothed=False,
+    )
 
 
-def _estimate(t_s, z_mm, sigma_mm, valid, *, model, q, bandwidth_hz, tau_s, coast_s, backend,
-              smoothed) -> EstimateResult:
+def _estimate(
+    t_s, z_mm, sigma_mm, valid, *, model, q, bandwidth_hz, tau_s, coast_s, backend, smoothed
+) -> EstimateResult:
     p = _prepare(t_s, z_mm, sigma_mm, valid)
     F, Q1 = _matrices(p, model, tau_s)
     if not np.any(p.meas):
         raise ValueError("no valid measurement")
     choice = _tune(p, F, Q1, q, bandwidth_hz)
     log.debug("noise choice: %s", choice)
-    return _finish(p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model,
-                   backend=backend)
+    return _finish(
+        p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model, backend=backend
+    )
 
 
 def estimate_states(
     points: Iterable[PlanePoint],
     *,
-    model: Literal["ca", "singer"] = "ca",
+    model: Literal["ca", "cj", "singer"] = "cj",
     q: float | Literal["auto"] | None = "auto",
     bandwidth_hz: float | None = None,
     tau_s: float = 0.1,
@@ -679,19 +725,41 @@ def estimate_states(
         cov = np.array([_diag2(pts[i].cov_mm2) for i in idx])
         meas = ok[:, None] & np.isfinite(z)
         if np.count_nonzero(meas.all(axis=1)) < min_points:
-            log.warning("target %r: %d valid points, too few to estimate", target,
-                        int(np.count_nonzero(meas.all(axis=1))))
+            log.warning(
+                "target %r: %d valid points, too few to estimate",
+                target,
+                int(np.count_nonzero(meas.all(axis=1))),
+            )
             for i in idx:
                 out[i] = nan_state(pts[i].frame, pts[i].t_s, target)
             continue
         sig = np.sqrt(cov)
         sigma = sig if np.any(np.isfinite(sig) & meas) else None
-        res = _estimate(t, z, sigma, meas, model=model, q=q, bandwidth_hz=bandwidth_hz,
-                        tau_s=tau_s, coast_s=coast_s, backend="numpy", smoothed=smoothed)
+        res = _estimate(
+            t,
+            z,
+            sigma,
+            meas,
+            model=model,
+            q=q,
+            bandwidth_hz=bandwidth_hz,
+            tau_s=tau_s,
+            coast_s=coast_s,
+            backend="numpy",
+            smoothed=smoothed,
+        )
         vv = res.valid.all(axis=1)
         for j, i in enumerate(idx):
-            std = np.array([res.x_std_mm[j, 0], res.x_std_mm[j, 1], res.v_std_mm_s[j, 0],
-                            res.v_std_mm_s[j, 1], res.a_std_mm_s2[j, 0], res.a_std_mm_s2[j, 1]])
+            std = np.array(
+                [
+                    res.x_std_mm[j, 0],
+                    res.x_std_mm[j, 1],
+                    res.v_std_mm_s[j, 0],
+                    res.v_std_mm_s[j, 1],
+                    res.a_std_mm_s2[j, 0],
+                    res.a_std_mm_s2[j, 1],
+                ]
+            )
             out[i] = State(
                 frame=pts[i].frame,
                 t_s=pts[i].t_s,

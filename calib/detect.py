@@ -1,0 +1,344 @@
+"""Board corner detection with sub-pixel refinement, and view quality checks.
+
+- checkerboard: ``cv2.findChessboardCorners`` (fallback ``findChessboardCornersSB``), then
+  ``cv2.cornerSubPix`` with a window scaled to the corner spacing in the image (a fixed small
+  window leaves ~0.08 px of error on blurred renders; the scaled one ~0.03 px);
+- charuco: ``cv2.aruco.CharucoDetector`` (partial views), corners re-refined like the
+  checkerboard's;
+- aprilgrid: the ``apriltag`` binding (partial views; corners shifted by -0.5 px to OpenCV's
+  pixel convention at this boundary, order bottom-left, bottom-right, top-right, top-left as
+  printed).
+
+Every view gets a verdict: used, or skipped with the reason (no board, blurred, too few
+corners). Blur is measured as the Gaussian sigma of the board's edges (px), from the ratio of
+the grey-level contrast to the steepest gradient, in x and y separately (motion blur).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from calib.boards import APRILTAG_FAMILIES, AprilGrid, Board, CharucoBoard, Checkerboard
+
+__all__ = ["Detection", "Detector", "estimate_blur_px"]
+
+log = logging.getLogger(__name__)
+
+# blur of a perfectly sharp, pixel-integrated edge as seen by the estimator (Sobel + sampling)
+_BLUR_FLOOR_PX = 0.77
+
+
+@dataclass
+class Detection:
+    """Corners found in one view.
+
+    Attributes
+    ----------
+    name : str
+        Image file name (or ``video.mp4#frame``).
+    ids : ndarray
+        ``(N,)`` board point ids.
+    image_px : ndarray
+        ``(N, 2)`` float64 pixel coordinates (OpenCV convention).
+    object_mm : ndarray
+        ``(N, 3)`` float64 board-frame points.
+    size : (width, height)
+    blur_px : float or None
+        Estimated edge blur sigma.
+    reason : str or None
+        Why the view is not usable (None = usable).
+    """
+
+    name: str
+    ids: np.ndarray
+    image_px: np.ndarray
+    object_mm: np.ndarray
+    size: tuple[int, int]
+    blur_px: float | None = None
+    reason: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+    @property
+    def n(self) -> int:
+        return int(self.ids.size)
+
+
+def estimate_blur_px(gray: np.ndarray, roi: tuple[int, int, int, int] | None = None) -> float:
+    """Estimate the Gaussian blur sigma (px) of the strongest edges in an image region.
+
+    For an edge of contrast ``C`` blurred by a Gaussian of sigma ``s`` the steepest gradient is
+    ``C / (s sqrt(2 pi))``. The estimate is computed for x and y gradients separately and the
+    larger (blurrier) is returned, so motion blur along one axis is caught; a constant for the
+    estimator's own spread (``~0.77`` px on a perfectly sharp pixel-integrated edge) is removed in
+    quadrature.
+
+    Parameters
+    ----------
+    gray : ndarray
+        uint8 or float image.
+    roi : (x, y, w, h), optional
+
+    Returns
+    -------
+    float
+        Blur sigma in px (inf if the region has no contrast).
+    """
+    import cv2
+
+    if roi is not None:
+        x, y, w, h = roi
+        gray = gray[max(y, 0) : y + h, max(x, 0) : x + w]
+    r = np.asarray(gray, dtype=np.float32)
+    if r.size < 64 or min(r.shape) < 8:
+        return float("inf")
+    lo, hi = np.percentile(r, [5, 95])
+    contrast = float(hi - lo)
+    if contrast < 10:
+        return float("inf")
+    sig = []
+    for dx, dy in ((1, 0), (0, 1)):
+        g = np.abs(cv2.Sobel(r, cv2.CV_32F, dx, dy, ksize=3)) / 8.0
+        gmax = float(np.percentile(g, 99.5))
+        if gmax <= 0:
+            return float("inf")
+        sig.append(contrast / (np.sqrt(2 * np.pi) * gmax))
+    s = max(sig)
+    return float(np.sqrt(max(s * s - _BLUR_FLOOR_PX**2, 0.0)))
+
+
+def _subpix_window(pts: np.ndarray, fraction: float = 0.4) -> int:
+    """Half-window for cornerSubPix: ``fraction`` of the smallest corner spacing, 2..20 px."""
+    if pts.shape[0] < 2:
+        return 3
+    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    dmin = float(np.min(d))
+    return int(np.clip(round(fraction * dmin), 2, 20))
+
+
+def _windows_px(
+    obj_xy: np.ndarray, pts: np.ndarray, keepouts: list[tuple[float, float, float]]
+) -> np.ndarray:
+    """Largest cornerSubPix half-window per point that keeps other features out.
+
+    ``keepouts`` are board-frame offsets ``(dx_mm, dy_mm, factor)`` of features near each corner
+    (neighbour corners, marker corners); each is mapped to the image through the local Jacobian
+    of the board-to-image homography and the (square) window must stay within ``factor`` of its
+    Chebyshev distance. Falls back to 0.4 of the nearest-neighbour distance.
+    """
+    import cv2
+
+    n = pts.shape[0]
+    if n >= 2:
+        d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+        np.fill_diagonal(d, np.inf)
+        fallback = np.full(n, 0.4 * float(np.min(d)))
+    else:
+        fallback = np.full(n, 3.0)
+    if n < 4:
+        return fallback
+    H, _ = cv2.findHomography(obj_xy.astype(np.float64), pts.astype(np.float64), 0)
+    if H is None:
+        return fallback
+    q = np.column_stack([obj_xy, np.ones(n)]) @ H.T
+    w = q[:, 2:3]
+    uv = q[:, :2] / w
+    # Jacobian of the homography at each point: (H[:2, :2] - uv H[2, :2]) / w
+    J = (H[None, :2, :2] - uv[:, :, None] * H[None, 2:3, :2]) / w[:, :, None]
+    win = np.full(n, np.inf)
+    for dx, dy, factor in keepouts:
+        off = J @ np.array([dx, dy])
+        win = np.minimum(win, factor * np.max(np.abs(off), axis=1))
+    return np.where(np.isfinite(win) & (win > 0), np.minimum(win, 4 * fallback), fallback)
+
+
+def _grid_keepouts(step_mm: float, factor: float = 0.45) -> list[tuple[float, float, float]]:
+    return [(step_mm * i, step_mm * j, factor) for i in (-1, 0, 1) for j in (-1, 0, 1)
+            if (i, j) != (0, 0)]
+
+
+def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cornerSubPix with a per-point half-window (clipped to 2..20 px).
+
+    Returns the refined points and a mask of the points that stayed within half a window of
+    their start (the others converged to another feature).
+    """
+    import cv2
+
+    win = np.clip(np.floor(win_px), 2, 20).astype(int)
+    out = np.empty_like(pts, dtype=np.float64)
+    for w in np.unique(win):
+        sel = win == w
+        c = np.ascontiguousarray(pts[sel].reshape(-1, 1, 2), dtype=np.float32)
+        c = cv2.cornerSubPix(gray, c, (int(w), int(w)), (-1, -1), (3, 100, 1e-4))
+        out[sel] = c.reshape(-1, 2)
+    moved = np.linalg.norm(out - pts, axis=1)
+    return out, moved <= np.maximum(2.0, 0.5 * win)
+
+
+class Detector:
+    """Detects one board's corners in images.
+
+    Parameters
+    ----------
+    board : Board
+    max_blur_px : float
+        Views whose edge blur sigma exceeds this are skipped as blurred.
+    min_corners : int, optional
+        Fewest corners for a usable view (default: the board's own minimum).
+    """
+
+    def __init__(
+        self, board: Board, max_blur_px: float = 2.5, min_corners: int | None = None
+    ) -> None:
+        self.board = board
+        self.max_blur_px = float(max_blur_px)
+        self.min_corners = int(min_corners if min_corners is not None else board.min_corners)
+        self._ids_all, self._obj_all = board.object_points()
+        self._charuco: Any = None
+        self._april: Any = None
+        self._april_decimate: float | None = None
+
+    # ------------------------------------------------------------------ public
+    def detect(self, image: np.ndarray, name: str = "image") -> Detection:
+        """Detect the board in one image (grey or BGR) and judge the view."""
+        import cv2
+
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        gray = np.ascontiguousarray(gray, dtype=np.uint8)
+        size = (int(gray.shape[1]), int(gray.shape[0]))
+        if isinstance(self.board, Checkerboard):
+            ids, pts = self._checkerboard(gray)
+        elif isinstance(self.board, CharucoBoard):
+            ids, pts = self._charuco_detect(gray)
+        elif isinstance(self.board, AprilGrid):
+            ids, pts = self._aprilgrid(gray)
+        else:  # pragma: no cover - all kinds handled
+            raise TypeError(f"unsupported board {type(self.board).__name__}")
+        det = Detection(name, ids, pts, self._obj_all[ids] if ids.size else np.zeros((0, 3)),
+                        size)
+        if ids.size == 0:
+            blur = estimate_blur_px(gray)
+            det.blur_px = blur
+            det.reason = (f"no board found (image blurred, sigma {blur:.1f} px)"
+                          if np.isfinite(blur) and blur > self.max_blur_px else "no board found")
+            return det
+        x0, y0 = np.floor(pts.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(pts.max(axis=0)).astype(int)
+        det.blur_px = estimate_blur_px(gray, (x0, y0, x1 - x0 + 1, y1 - y0 + 1))
+        if det.blur_px > self.max_blur_px:
+            det.reason = f"blurred (edge sigma {det.blur_px:.1f} px > {self.max_blur_px:g})"
+        elif ids.size < self.min_corners:
+            det.reason = f"too few corners ({ids.size} < {self.min_corners})"
+        elif isinstance(self.board, CharucoBoard) and self.board.cv_board() \
+                .checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
+            det.reason = f"corners collinear ({ids.size} in a line)"
+        return det
+
+    # ------------------------------------------------------------------ kinds
+    def _checkerboard(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        board = self.board
+        assert isinstance(board, Checkerboard)
+        pattern = tuple(board.inner_corners)
+        # detection on a reduced copy of large images (it is slow), refinement at full size
+        scale = 1.0
+        small = gray
+        if max(gray.shape) > 1600:
+            scale = 1600.0 / max(gray.shape)
+            small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        ok, corners = cv2.findChessboardCorners(small, pattern, flags=flags)
+        if not ok:
+            ok, corners = cv2.findChessboardCornersSB(small, pattern,
+                                                      flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if not ok or corners is None:
+            return np.zeros(0, dtype=int), np.zeros((0, 2))
+        pts = corners.reshape(-1, 2).astype(np.float64)
+        if scale != 1.0:
+            pts = (pts + 0.5) / scale - 0.5
+        win = _windows_px(self._obj_all[:, :2], pts, _grid_keepouts(board.square_mm))
+        pts, good = _refine(gray, pts, win)
+        if not np.all(good):
+            # a full grid is needed: a corner that ran away means a bad detection
+            return np.zeros(0, dtype=int), np.zeros((0, 2))
+        return self._ids_all.copy(), pts
+
+    def _charuco_detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        board = self.board
+        assert isinstance(board, CharucoBoard)
+        if self._charuco is None:
+            params = cv2.aruco.CharucoParameters()
+            params.tryRefineMarkers = True
+            self._charuco = cv2.aruco.CharucoDetector(board.cv_board(), params)
+        cc, ci, _, _ = self._charuco.detectBoard(gray)
+        if ci is None or len(ci) == 0:
+            return np.zeros(0, dtype=int), np.zeros((0, 2))
+        ids = ci.ravel().astype(int)
+        pts = cc.reshape(-1, 2).astype(np.float64)
+        order = np.argsort(ids)
+        ids, pts = ids[order], pts[order]
+        # the window must stay clear of the markers' corners, (square - marker) / 2 diagonally
+        # from each chessboard corner, and of the neighbouring corners
+        g = 0.5 * (board.square_mm - board.marker_mm)
+        keep = _grid_keepouts(board.square_mm) + [
+            (sx * g, sy * g, 0.85) for sx in (-1, 1) for sy in (-1, 1)
+        ]
+        win = _windows_px(self._obj_all[ids, :2], pts, keep)
+        pts, good = _refine(gray, pts, win)
+        return ids[good], pts[good]
+
+    def _aprilgrid(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import apriltag
+        import cv2
+
+        board = self.board
+        assert isinstance(board, AprilGrid)
+        decimate = 2.0 if max(gray.shape) > 1000 else 1.0
+        if self._april is None or self._april_decimate != decimate:
+            self._april = apriltag.apriltag(board.family, threads=1, maxhamming=1,
+                                            decimate=decimate, blur=0.0, refine_edges=True)
+            self._april_decimate = decimate
+            assert board.family in APRILTAG_FAMILIES
+        # Kalibr's corner squares touch every tag corner, which merges the tag's black border
+        # with them and makes the quad fit fail on many views: also detect on a copy whose
+        # black regions are eroded by one pixel (3x3 max filter), then refine each corner -
+        # an X-junction between tag, gaps and corner square - with cornerSubPix at full size.
+        ntags = board.tags[0] * board.tags[1]
+        found: dict[int, np.ndarray] = {}
+        for img in (gray, cv2.dilate(gray, np.ones((3, 3), np.uint8))):
+            for d in self._april.detect(img):
+                tid = int(d["id"])
+                if tid < ntags and tid not in found and int(d["hamming"]) == 0:
+                    found[tid] = np.asarray(d["lb-rb-rt-lt"], dtype=np.float64).reshape(4, 2)
+        ids: list[int] = []
+        pts: list[np.ndarray] = []
+        for tid, raw in sorted(found.items()):
+            c0 = raw - 0.5  # apriltag's pixel-corner origin -> OpenCV's pixel centres
+            side = float(np.mean(np.linalg.norm(c0 - np.roll(c0, 1, axis=0), axis=1)))
+            # clear of the tag's first data bits (side / 8) and of the gap
+            w = int(np.clip(round(0.1 * min(side, side * board.spacing * 8 / 2.5)), 2, 20))
+            c = cv2.cornerSubPix(gray, np.ascontiguousarray(c0.reshape(-1, 1, 2), np.float32),
+                                 (w, w), (-1, -1), (3, 100, 1e-4)).reshape(4, 2)
+            if np.max(np.linalg.norm(c - c0, axis=1)) > max(2.0, 0.5 * w):
+                log.debug("tag %d: corner refinement moved too far, dropped", tid)
+                continue
+            ids += [4 * tid + k for k in range(4)]
+            pts.append(c.astype(np.float64))
+        if not ids:
+            return np.zeros(0, dtype=int), np.zeros((0, 2))
+        ida = np.asarray(ids)
+        pta = np.vstack(pts)
+        order = np.argsort(ida)
+        return ida[order], pta[order]

@@ -1,0 +1,395 @@
+"""Intrinsic calibration with iterative rejection of outlier views and points.
+
+Procedure (:func:`calibrate`)
+-----------------------------
+1. Solve with every detected point (``cv2.calibrateCamera``, or ``cv2.fisheye.calibrate``).
+2. Reprojection residuals of every point; a robust noise scale ``sigma`` (1.4826 x median
+   absolute residual component, at least 0.01 px).
+3. Reject, in this order, the single worst *view* if its RMS exceeds ``view_factor`` x the median
+   view RMS (and 0.1 px) or if more than 30 % of its points are outliers; else every *point* whose
+   residual exceeds ``point_k`` x sigma (a Gaussian point goes past 5 sigma with probability
+   ~4e-6). Views left with too few points are dropped.
+4. Re-solve from the previous solution and repeat until nothing is rejected.
+5. Final solve with ``cv2.calibrateCameraExtended``: standard deviations of the intrinsics from the
+   Gauss-Newton covariance scaled by the residual variance (for fisheye, the same computation
+   done here with a numerical Jacobian).
+
+Models: ``pinhole`` (OpenCV's 5 coefficients ``k1 k2 p1 p2 k3``), ``pinhole4`` (k3 fixed at 0),
+``rational`` (8: ``k1 k2 p1 p2 k3 k4 k5 k6``), ``fisheye`` (equidistant ``k1..k4``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib.detect import Detection
+from stvision.camera import CameraModel
+from stvision.errors import InputError, UserError
+
+__all__ = ["MODELS", "Calibration", "ViewFit", "calibrate", "min_views_for"]
+
+log = logging.getLogger(__name__)
+
+#: model -> (camera model, distortion parameter names)
+MODELS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "pinhole": ("pinhole", ("k1", "k2", "p1", "p2", "k3")),
+    "pinhole4": ("pinhole", ("k1", "k2", "p1", "p2")),
+    "rational": ("pinhole", ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")),
+    "fisheye": ("fisheye", ("k1", "k2", "k3", "k4")),
+}
+
+_CRITERIA = (3, 200, 1e-12)  # COUNT | EPS
+
+
+def min_views_for(model: str) -> int:
+    """Fewest views a model can be solved from (planar boards)."""
+    return {"pinhole": 3, "pinhole4": 3, "rational": 4, "fisheye": 3}[model]
+
+
+@dataclass
+class ViewFit:
+    """One view in the final solution.
+
+    Attributes
+    ----------
+    name : str
+    ids, image_px, object_mm : ndarray
+        Points kept in the solution.
+    residual_px : ndarray
+        ``(N, 2)`` reprojection residuals (detected minus projected).
+    rvec, tvec : ndarray
+        Board-to-camera pose (tvec in mm).
+    rejected_ids : list of int
+        Points of this view rejected as outliers.
+    """
+
+    name: str
+    ids: np.ndarray
+    image_px: np.ndarray
+    object_mm: np.ndarray
+    residual_px: np.ndarray
+    rvec: np.ndarray
+    tvec: np.ndarray
+    rejected_ids: list[int] = field(default_factory=list)
+
+    @property
+    def rms_px(self) -> float:
+        return float(np.sqrt(np.mean(np.sum(self.residual_px**2, axis=1))))
+
+
+@dataclass
+class Calibration:
+    """Result of :func:`calibrate`.
+
+    Attributes
+    ----------
+    camera : CameraModel
+        The calibrated camera (``rms_px`` and ``std_intrinsics`` filled in).
+    model : str
+        Model name (key of :data:`MODELS`).
+    views : list of ViewFit
+        Views used in the final solution.
+    rejected_views : list of (name, reason)
+        Views removed as outliers.
+    std : dict
+        Standard deviation of each intrinsic parameter.
+    iterations : int
+        Solves performed during outlier rejection.
+    sigma_px : float
+        Robust per-coordinate noise scale of the final residuals.
+    """
+
+    camera: CameraModel
+    model: str
+    views: list[ViewFit]
+    rejected_views: list[tuple[str, str]]
+    std: dict[str, float]
+    iterations: int
+    sigma_px: float
+
+    @property
+    def rms_px(self) -> float:
+        r = np.vstack([v.residual_px for v in self.views])
+        return float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
+
+    @property
+    def n_points(self) -> int:
+        return int(sum(v.ids.size for v in self.views))
+
+    @property
+    def n_rejected_points(self) -> int:
+        return int(sum(len(v.rejected_ids) for v in self.views))
+
+    @property
+    def params(self) -> dict[str, float]:
+        """Values of the intrinsic parameters, same keys as :attr:`std`."""
+        cam = self.camera
+        out = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+        for name, value in zip(MODELS[self.model][1], cam.dist, strict=False):
+            out[name] = float(value)
+        return out
+
+
+# ---------------------------------------------------------------------- solvers
+def _flags(model: str) -> int:
+    import cv2
+
+    if model == "rational":
+        return cv2.CALIB_RATIONAL_MODEL
+    if model == "pinhole4":
+        return cv2.CALIB_FIX_K3
+    return 0
+
+
+def _solve(
+    model: str,
+    obj: list[np.ndarray],
+    img: list[np.ndarray],
+    size: tuple[int, int],
+    guess: tuple[np.ndarray, np.ndarray] | None,
+    extended: bool = False,
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray], np.ndarray | None]:
+    """One solve; returns ``K, dist, rvecs, tvecs, std_intrinsics (extended only)``."""
+    import cv2
+
+    try:
+        if model == "fisheye":
+            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+            K = np.eye(3)
+            D = np.zeros((4, 1))
+            if guess is not None:
+                K, D = guess[0].copy(), guess[1].reshape(4, 1).copy()
+                flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+            else:
+                K = _init_K(obj, img, size)
+                flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+            _, K, D, rv, tv = cv2.fisheye.calibrate(
+                [o.reshape(-1, 1, 3) for o in obj], [i.reshape(-1, 1, 2) for i in img],
+                size, K, D, flags=flags, criteria=_CRITERIA)
+            return K, D.ravel(), list(rv), list(tv), None
+        flags = _flags(model)
+        ndist = 8 if model == "rational" else 5
+        K = np.eye(3)
+        D = np.zeros(ndist)
+        if guess is not None:
+            K, D = guess[0].copy(), np.resize(guess[1], ndist).astype(np.float64)
+            flags |= cv2.CALIB_USE_INTRINSIC_GUESS
+        o32 = [o.astype(np.float32).reshape(-1, 1, 3) for o in obj]
+        i32 = [i.astype(np.float32).reshape(-1, 1, 2) for i in img]
+        if extended:
+            out = cv2.calibrateCameraExtended(o32, i32, size, K, D, flags=flags,
+                                              criteria=_CRITERIA)
+            _, K, D, rv, tv, std_i, _, _ = out
+            return K, D.ravel()[:ndist], list(rv), list(tv), np.asarray(std_i).ravel()
+        _, K, D, rv, tv = cv2.calibrateCamera(o32, i32, size, K, D, flags=flags,
+                                              criteria=_CRITERIA)
+        return K, D.ravel()[:ndist], list(rv), list(tv), None
+    except cv2.error as exc:
+        raise UserError(f"the {model} calibration did not converge ({exc.err}); "
+                        "try more varied views or a simpler --model") from None
+
+
+def _init_K(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    """Pinhole initial guess (for the fisheye solver, which has no initialisation of its own)."""
+    import cv2
+
+    o32 = [o.astype(np.float32).reshape(-1, 1, 3) for o in obj]
+    i32 = [i.astype(np.float32).reshape(-1, 1, 2) for i in img]
+    try:
+        K = cv2.initCameraMatrix2D(o32, i32, size)
+    except cv2.error:
+        K = np.array([[size[0], 0, size[0] / 2], [0, size[0], size[1] / 2], [0, 0, 1.0]])
+    return np.asarray(K, dtype=np.float64)
+
+
+def _project(model: str, K: np.ndarray, D: np.ndarray, obj: np.ndarray, rvec: np.ndarray,
+             tvec: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if model == "fisheye":
+        p, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3).astype(np.float64),
+                                         np.asarray(rvec, np.float64).reshape(3, 1),
+                                         np.asarray(tvec, np.float64).reshape(3, 1), K,
+                                         np.asarray(D, np.float64).reshape(4, 1))
+    else:
+        p, _ = cv2.projectPoints(obj.astype(np.float64), np.asarray(rvec, np.float64),
+                                 np.asarray(tvec, np.float64), K, D)
+    return p.reshape(-1, 2)
+
+
+def _fisheye_std(
+    K: np.ndarray, D: np.ndarray, obj: list[np.ndarray], img: list[np.ndarray],
+    rvecs: list[np.ndarray], tvecs: list[np.ndarray],
+) -> np.ndarray:
+    """Std of ``fx fy cx cy k1..k4`` from a numerical Jacobian (Schur complement of the poses)."""
+
+    def proj(p: np.ndarray, i: int, pose: np.ndarray) -> np.ndarray:
+        Kp = np.array([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1.0]])
+        return _project("fisheye", Kp, p[4:8], obj[i], pose[:3], pose[3:]).ravel()
+
+    p0 = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *np.ravel(D)[:4]])
+    A = np.zeros((8, 8))
+    ssr, nres = 0.0, 0
+    for i in range(len(obj)):
+        pose = np.concatenate([np.ravel(rvecs[i]), np.ravel(tvecs[i])])
+        r0 = proj(p0, i, pose)
+        ssr += float(np.sum((img[i].ravel() - r0) ** 2))
+        nres += r0.size
+        Ji = np.zeros((r0.size, 8))
+        for k in range(8):
+            h = 1e-6 * max(abs(p0[k]), 1.0)
+            dp = p0.copy()
+            dp[k] += h
+            Ji[:, k] = (proj(dp, i, pose) - r0) / h
+        Je = np.zeros((r0.size, 6))
+        for k in range(6):
+            h = 1e-6 * max(abs(pose[k]), 1e-3)
+            dq = pose.copy()
+            dq[k] += h
+            Je[:, k] = (proj(p0, i, dq) - r0) / h
+        Uii = Ji.T @ Ji
+        W = Ji.T @ Je
+        V = Je.T @ Je
+        A += Uii - W @ np.linalg.solve(V, W.T)
+    dof = max(nres - 8 - 6 * len(obj), 1)
+    cov = np.linalg.pinv(A) * (ssr / dof)
+    return np.sqrt(np.clip(np.diag(cov), 0, None))
+
+
+# ---------------------------------------------------------------------- main
+def calibrate(
+    detections: list[Detection],
+    image_size: tuple[int, int],
+    model: str = "pinhole",
+    min_views: int | None = None,
+    point_k: float = 5.0,
+    view_factor: float = 3.0,
+    max_iterations: int = 20,
+    min_points: int = 6,
+) -> Calibration:
+    """Calibrate intrinsics from usable detections, rejecting outlier views and points.
+
+    Parameters
+    ----------
+    detections : list of Detection
+        Usable views (``det.ok``); others are ignored.
+    image_size : (width, height)
+    model : str
+        Key of :data:`MODELS`.
+    min_views : int, optional
+        Fewest views accepted (default :func:`min_views_for`).
+    point_k : float
+        Point rejection threshold in robust sigmas.
+    view_factor : float
+        View rejection threshold as a multiple of the median view RMS.
+    max_iterations : int
+        Most rejection rounds.
+    min_points : int
+        Views left with fewer points are dropped.
+
+    Returns
+    -------
+    Calibration
+
+    Raises
+    ------
+    InputError
+        Too few views for the model (before or after rejection).
+    UserError
+        The solver did not converge.
+    """
+    if model not in MODELS:
+        raise InputError(f"unknown model {model!r} ({', '.join(MODELS)})")
+    need = int(min_views if min_views is not None else min_views_for(model))
+    dets = [d for d in detections if d.ok and d.n >= 4]
+    if len(dets) < need:
+        raise InputError(
+            f"only {len(dets)} usable view(s); the {model} model needs at least {need}"
+        )
+    names = [d.name for d in dets]
+    obj = [d.object_mm.astype(np.float64) for d in dets]
+    img = [d.image_px.astype(np.float64) for d in dets]
+    ids = [d.ids.copy() for d in dets]
+    rejected_ids: dict[str, list[int]] = {n: [] for n in names}
+    rejected_views: list[tuple[str, str]] = []
+
+    guess = None
+    iterations = 0
+    sigma = float("nan")
+    while True:
+        K, D, rv, tv, _ = _solve(model, obj, img, image_size, guess)
+        iterations += 1
+        guess = (K, D)
+        res = [img[i] - _project(model, K, D, obj[i], rv[i], tv[i]) for i in range(len(obj))]
+        comp = np.concatenate([r.ravel() for r in res])
+        sigma = max(1.4826 * float(np.median(np.abs(comp))), 0.01)
+        thr = point_k * sigma
+        norms = [np.linalg.norm(r, axis=1) for r in res]
+        view_rms = np.array([np.sqrt(np.mean(n**2)) for n in norms])
+        out_frac = np.array([np.mean(n > thr) for n in norms])
+        med = float(np.median(view_rms))
+        if iterations > max_iterations:
+            log.warning("outlier rejection stopped after %d rounds", max_iterations)
+            break
+        bad_view = None
+        score = np.maximum(view_rms / max(view_factor * med, 0.1), out_frac / 0.3)
+        worst = int(np.argmax(score))
+        if score[worst] > 1.0 and len(obj) > need:
+            bad_view = worst
+            why = (f"view RMS {view_rms[worst]:.3f} px vs median {med:.3f} px"
+                   if view_rms[worst] > max(view_factor * med, 0.1)
+                   else f"{out_frac[worst]:.0%} of its points are outliers")
+        if bad_view is not None:
+            rejected_views.append((names[bad_view], why))
+            log.info("rejected view %s: %s", names[bad_view], why)
+            for lst in (names, obj, img, ids):
+                del lst[bad_view]
+            continue
+        changed = False
+        for i in range(len(obj) - 1, -1, -1):
+            keep = norms[i] <= thr
+            if np.all(keep):
+                continue
+            changed = True
+            rejected_ids[names[i]] += ids[i][~keep].tolist()
+            obj[i], img[i], ids[i] = obj[i][keep], img[i][keep], ids[i][keep]
+            if keep.sum() < min_points:
+                rejected_views.append((names[i], f"only {int(keep.sum())} points left"))
+                for lst in (names, obj, img, ids):
+                    del lst[i]
+        if len(obj) < need:
+            raise InputError(
+                f"only {len(obj)} view(s) left after outlier rejection; the {model} model "
+                f"needs at least {need}"
+            )
+        if not changed:
+            break
+
+    # final solve with standard deviations
+    if model == "fisheye":
+        K, D, rv, tv, _ = _solve(model, obj, img, image_size, guess)
+        std_v = _fisheye_std(K, D, obj, img, rv, tv)
+    else:
+        K, D, rv, tv, std_v = _solve(model, obj, img, image_size, guess, extended=True)
+        assert std_v is not None
+    cam_model, dnames = MODELS[model]
+    dist = np.asarray(D, dtype=np.float64).ravel()[: len(dnames)]
+    if model == "pinhole4":
+        dist = dist[:4]
+    keys = ("fx", "fy", "cx", "cy") + dnames
+    if model == "fisheye":
+        std = {k: float(s) for k, s in zip(keys, std_v, strict=True)}
+    else:
+        std = {k: float(std_v[i]) for i, k in enumerate(keys)}
+    views: list[ViewFit] = []
+    for i in range(len(obj)):
+        r = img[i] - _project(model, K, dist, obj[i], rv[i], tv[i])
+        views.append(ViewFit(names[i], ids[i], img[i], obj[i], r, np.ravel(rv[i]),
+                             np.ravel(tv[i]), rejected_ids[names[i]]))
+    all_r = np.vstack([v.residual_px for v in views])
+    rms = float(np.sqrt(np.mean(np.sum(all_r**2, axis=1))))
+    camera = CameraModel(int(image_size[0]), int(image_size[1]), K, dist, cam_model, rms, std)
+    return Calibration(camera, model, views, rejected_views, std, iterations, sigma)

@@ -1,0 +1,292 @@
+"""Online (causal) state estimation for live feedback: constant cost per step.
+
+One :class:`OnlineEstimator` per target runs the kinematic Kalman filter of
+:mod:`stvision.estimate` on both axes at once (small numpy arrays ``(2, n)``), predicts
+to an arbitrary later time without changing its state (latency compensation), flags its
+output invalid after ``coast_s`` without measurement and re-initialises when a target
+comes back after ``reinit_s``. :class:`OnlineBank` holds one estimator per target.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable
+from math import factorial
+
+import numpy as np
+
+from stvision.estimate._models import ORDER, van_loan
+from stvision.estimate.offline import EstimateResult, q_from_bandwidth
+from stvision.records import PlanePoint, State, nan_state
+
+__all__ = ["OnlineEstimator", "OnlineBank"]
+
+log = logging.getLogger(__name__)
+
+
+class _Discretiser:
+    """``F(dt)``, ``Q1(dt)`` for one model, with a small cache of recent steps."""
+
+    def __init__(self, model: str, tau_s: float):
+        if model not in ORDER:
+            raise ValueError(f"unknown model {model!r}; expected one of {tuple(ORDER)}")
+        self.model = model
+        self.tau_s = tau_s
+        n = ORDER[model]
+        self.n = n
+        i, j = np.indices((n, n))
+        self._ef = np.maximum(j - i, 0).astype(float)
+        self._cf = np.where(j >= i, 1.0 / np.vectorize(factorial)(np.maximum(j - i, 0)), 0.0)
+        e = 2 * n - 1 - i - j
+        self._eq = e.astype(float)
+        self._cq = 1.0 / (
+            np.vectorize(factorial)(n - 1 - i) * np.vectorize(factorial)(n - 1 - j) * e
+        )
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        key = round(dt * 1e9)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        if self.model == "singer":
+            A = np.zeros((3, 3))
+            A[0, 1] = A[1, 2] = 1.0
+            A[2, 2] = -1.0 / self.tau_s
+            F, Q = van_loan(A, np.array([[0.0], [0.0], [1.0]]), np.array([dt]))
+            F, Q = F[0], Q[0]
+        else:
+            F = dt**self._ef * self._cf
+            Q = dt**self._eq * self._cq
+        if len(self._cache) > 256:
+            self._cache.clear()
+        self._cache[key] = (F, Q)
+        return F, Q
+
+
+class OnlineEstimator:
+    """Causal Kalman filter for one target, both axes.
+
+    Parameters
+    ----------
+    target : str
+        Target name put in the output states.
+    model : {"cj", "ca", "singer"}
+        Kinematic model (see :mod:`stvision.estimate`).
+    q : float or (float, float), optional
+        Process-noise PSD per axis (units of :attr:`EstimateResult.q_units`). Default:
+        from ``bandwidth_hz`` via :func:`~stvision.estimate.q_from_bandwidth`.
+    bandwidth_hz, sigma_mm, rate_hz : float
+        Equivalent bandwidth, nominal measurement std and frame rate that set the default
+        ``q``. ``sigma_mm`` is also the measurement std when a point's ``cov_mm2`` is NaN.
+    coast_s : float
+        Output invalid once the last measurement is older than this.
+    reinit_s : float
+        A measurement after a loss longer than this re-initialises the filter.
+    gate_nis : float, optional
+        Reject a measurement whose normalised innovation squared (either axis) exceeds it.
+    init_std : (float, float, float)
+        Prior std of velocity (mm/s), acceleration (mm/s^2) and jerk (mm/s^3) at
+        (re-)initialisation.
+    tau_s : float
+        Singer correlation time.
+    """
+
+    def __init__(
+        self,
+        target: str = "",
+        *,
+        model: str = "cj",
+        q: float | tuple[float, float] | None = None,
+        bandwidth_hz: float = 12.0,
+        sigma_mm: float = 0.02,
+        rate_hz: float = 120.0,
+        coast_s: float = 0.1,
+        reinit_s: float = 0.5,
+        gate_nis: float | None = None,
+        init_std: tuple[float, float, float] = (500.0, 2.0e4, 2.0e6),
+        tau_s: float = 0.1,
+    ) -> None:
+        self.target = target
+        self.model = model
+        self._disc = _Discretiser(model, tau_s)
+        n = self._disc.n
+        if q is None:
+            qq = q_from_bandwidth(bandwidth_hz, sigma_mm, 1.0 / rate_hz, n)
+            q = (qq, qq)
+        qa = np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (2,))
+        self.q = qa.copy()
+        self._qcol = self.q.reshape(2, 1, 1)
+        self.sigma_mm = float(sigma_mm)
+        self.coast_s = float(coast_s)
+        self.reinit_s = float(reinit_s)
+        self.gate_nis = gate_nis
+        self._p0 = np.square(np.array([0.0, *init_std], dtype=float)[:n])
+        self._x = np.zeros((2, n))
+        self._P = np.zeros((2, n, n))
+        self._t = math.nan
+        self._t_meas = math.nan
+        self._frame = -1
+        self.initialised = False
+        self.n_rejected = 0
+
+    @classmethod
+    def from_result(cls, result: EstimateResult, target: str = "", **kwargs) -> OnlineEstimator:
+        """An estimator tuned on an offline result (its model, ``q`` and median sigma)."""
+        q = np.broadcast_to(np.asarray(result.q_psd, dtype=float).reshape(-1), (2,))
+        sig = float(np.nanmedian(result.sigma_mm))
+        model = result.model.split("+")[0]
+        return cls(target, model=model, q=(float(q[0]), float(q[1])), sigma_mm=sig, **kwargs)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def t_s(self) -> float:
+        """Time of the current estimate (NaN before initialisation)."""
+        return self._t
+
+    @property
+    def t_last_measurement_s(self) -> float:
+        """Time of the last accepted measurement."""
+        return self._t_meas
+
+    def reset(self) -> None:
+        """Forget everything; the next valid point initialises."""
+        self.initialised = False
+        self._t = self._t_meas = math.nan
+
+    # ------------------------------------------------------------------ steps
+    def _init(self, t: float, z: np.ndarray, r: np.ndarray, frame: int) -> None:
+        n = self._disc.n
+        self._x = np.zeros((2, n))
+        self._x[:, 0] = z
+        p0 = self._p0.copy()
+        self._P = np.zeros((2, n, n))
+        for a in range(2):
+            p0[0] = r[a]
+            self._P[a] = np.diag(p0)
+        self._t = self._t_meas = t
+        self._frame = frame
+        self.initialised = True
+
+    def _measurement(self, point: PlanePoint) -> tuple[np.ndarray, np.ndarray] | None:
+        if not point.valid:
+            return None
+        x, y = point.x_mm, point.y_mm
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return None
+        c = point.cov_mm2
+        s2 = self.sigma_mm * self.sigma_mm
+        try:
+            rx, ry = float(c[0, 0]), float(c[1, 1])
+        except (TypeError, IndexError):
+            rx = ry = s2
+        if not (rx > 0):  # NaN or non-positive
+            rx = s2
+        if not (ry > 0):
+            ry = s2
+        return np.array([x, y]), np.array([rx, ry])
+
+    def update(self, point: PlanePoint) -> State:
+        """Advance to ``point.t_s``, use the point if valid, and return the filtered state."""
+        t = float(point.t_s)
+        meas = self._measurement(point)
+        if self.initialised and t < self._t - 1e-9:
+            log.debug(
+                "%s: point at %.6f s older than the state (%.6f s), dropped",
+                self.target,
+                t,
+                self._t,
+            )
+            return self.predict(self._t, point.frame)
+        if meas is not None and (not self.initialised or t - self._t_meas > self.reinit_s):
+            if self.initialised:
+                log.info(
+                    "%s: re-initialised after %.3f s without measurement",
+                    self.target,
+                    t - self._t_meas,
+                )
+            self._init(t, meas[0], meas[1], point.frame)
+            return self._state(point.frame, t, self._x, self._P)
+        if not self.initialised:
+            return nan_state(point.frame, t, self.target)
+        dt = t - self._t
+        if dt > 0:
+            F, Q = self._disc(dt)
+            self._x = self._x @ F.T
+            self._P = F @ self._P @ F.T + self._qcol * Q
+            self._t = t
+        self._frame = point.frame
+        if meas is not None:
+            z, r = meas
+            P = self._P
+            Ph = P[:, :, 0].copy()
+            S = Ph[:, 0] + r
+            nu = z - self._x[:, 0]
+            if self.gate_nis is not None and np.any(nu * nu / S > self.gate_nis):
+                self.n_rejected += 1
+            else:
+                K = Ph / S[:, None]
+                self._x = self._x + K * nu[:, None]
+                P = P - K[:, :, None] * Ph[:, None, :]
+                self._P = 0.5 * (P + P.transpose(0, 2, 1))
+                self._t_meas = t
+        return self._state(point.frame, t, self._x, self._P)
+
+    def predict(self, t_s: float, frame: int | None = None) -> State:
+        """State predicted to ``t_s`` (>= the current time), without changing the filter."""
+        fr = self._frame if frame is None else frame
+        if not self.initialised:
+            return nan_state(fr, t_s, self.target)
+        dt = t_s - self._t
+        if dt <= 0:
+            return self._state(fr, t_s, self._x, self._P)
+        F, Q = self._disc(dt)
+        x = self._x @ F.T
+        P = F @ self._P @ F.T + self._qcol * Q
+        return self._state(fr, t_s, x, P)
+
+    def _state(self, frame: int, t: float, x: np.ndarray, P: np.ndarray) -> State:
+        d = np.diagonal(P, axis1=1, axis2=2)[:, :3]
+        std = np.sqrt(np.maximum(d.T.reshape(-1), 0.0))
+        xs = x[:, :3].T.reshape(-1).tolist()
+        return State(
+            frame,
+            t,
+            self.target,
+            xs[0],
+            xs[1],
+            xs[2],
+            xs[3],
+            xs[4],
+            xs[5],
+            std,
+            (t - self._t_meas) <= self.coast_s + 1e-12,
+        )
+
+
+class OnlineBank:
+    """One :class:`OnlineEstimator` per target, created on first sight.
+
+    ``kwargs`` are passed to each estimator; ``per_target`` overrides them by name.
+    """
+
+    def __init__(self, per_target: dict[str, dict] | None = None, **kwargs) -> None:
+        self._kwargs = kwargs
+        self._per = per_target or {}
+        self.estimators: dict[str, OnlineEstimator] = {}
+
+    def _get(self, target: str) -> OnlineEstimator:
+        est = self.estimators.get(target)
+        if est is None:
+            kw = {**self._kwargs, **self._per.get(target, {})}
+            est = self.estimators[target] = OnlineEstimator(target, **kw)
+        return est
+
+    def update(self, points: Iterable[PlanePoint]) -> dict[str, State]:
+        """Update with one frame's points; returns the filtered state per target."""
+        return {p.target: self._get(p.target).update(p) for p in points}
+
+    def predict(self, t_s: float, frame: int | None = None) -> dict[str, State]:
+        """Every target's state predicted to ``t_s``."""
+        return {name: est.predict(t_s, frame) for name, est in self.estimators.items()}

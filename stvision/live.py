@@ -1,0 +1,521 @@
+"""Live mode glue: source -> tracker -> geometry -> online estimator -> UDP (+ MCAP).
+
+The per-frame stages are :class:`stvision.pipeline.LivePipeline` (tracking, plane
+mapping, displacement); this module adds what a live sensor needs around it:
+
+- :class:`PredictingStage`: the online estimator as a ``LivePipeline`` stage that
+  *predicts every state to the moment its datagram is sent* (``t_s`` of the frame plus
+  the time already spent since capture plus a small, measured send allowance), and
+  bounds coasting: a target not measured for more than ``coast_s`` is published invalid.
+  Uses :class:`stvision.estimate.OnlineEstimator` when present; without it positions
+  are the measured displacement (velocity and acceleration NaN).
+- Sources for live use: :func:`paced` (release frames at their time stamps, as a camera
+  would: ``--realtime`` for files, always for the synthetic camera), :func:`stamped`
+  (stamp ``t_capture_ns`` when the source has none), :func:`synthetic_camera` (the
+  renderer as a 240 frames/s live camera: a seamless periodic clip rendered once and
+  replayed).
+- :func:`run_live`: wires it all, handles faults (the source ends or fails: final
+  datagrams flagged end-of-stream, sinks closed, data kept) and returns a
+  :class:`LiveReport` with frame counts, drops and latency.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from stvision.records import Frame, PlanePoint, State, nan_state
+
+__all__ = [
+    "PredictingStage",
+    "LiveReport",
+    "paced",
+    "stamped",
+    "periodic_synthetic_clip",
+    "synthetic_camera",
+    "run_live",
+]
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------- estimator
+def _online_estimator_class() -> Any:
+    try:
+        from stvision.estimate import OnlineEstimator  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return OnlineEstimator
+
+
+class PredictingStage:
+    """Online estimation stage with prediction to the publish time and bounded coasting.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Targets published (LivePipeline's ``names``).
+    coast_s : float
+        Longest time a target is published valid without a measurement (predicted on the
+        model); beyond it the state is invalid (NaN).
+    predict : bool
+        Predict to the publish time (else states refer to the frame's mid-exposure).
+    capture_offset_s : float
+        Known delay from mid-exposure to the frame's ``t_capture_ns`` (camera latency).
+    estimator_factory : callable, optional
+        ``name -> estimator`` with the online estimator's interface; default
+        :class:`stvision.estimate.OnlineEstimator` when available.
+    clock_ns : callable
+        Monotonic clock.
+    """
+
+    def __init__(
+        self,
+        names: Sequence[str],
+        *,
+        coast_s: float = 0.05,
+        predict: bool = True,
+        capture_offset_s: float = 0.0,
+        estimator_factory: Callable[[str], Any] | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        **estimator_kwargs: Any,
+    ) -> None:
+        self.names = list(names)
+        self.coast_s = float(coast_s)
+        self.predict = bool(predict)
+        self.capture_offset_s = float(capture_offset_s)
+        self._clock = clock_ns
+        if estimator_factory is None:
+            cls = _online_estimator_class()
+            if cls is not None:
+
+                def estimator_factory(name: str) -> Any:
+                    return cls(**estimator_kwargs)
+
+        self._factory = estimator_factory
+        self._est: dict[str, Any] = {}
+        self._last_meas: dict[str, float] = {}
+        self.capture_ns = 0  # set by run_live before each frame (the frame's t_capture_ns)
+        self.send_allowance_s = 50e-6  # step -> sendto, updated from measurements
+        self.horizon_s = 0.0  # last prediction horizon used
+        self.age_ms: dict[str, float] = {}
+        self.measured: set[str] = set()
+
+    @property
+    def estimating(self) -> bool:
+        """True when velocity/acceleration come from an online estimator."""
+        return self._factory is not None
+
+    def _target_time(self, t_s: float) -> float:
+        if not self.predict or not self.capture_ns:
+            self.horizon_s = 0.0
+            return t_s
+        spent = max(0.0, (self._clock() - self.capture_ns) * 1e-9)
+        self.horizon_s = self.capture_offset_s + spent + self.send_allowance_s
+        return t_s + self.horizon_s
+
+    def step(self, t_s: float, points: Sequence[PlanePoint]) -> Mapping[str, State]:
+        """Update with this frame's plane points; states predicted to the publish time."""
+        by = {p.target: p for p in points}
+        frame = points[0].frame if points else -1
+        out: dict[str, State] = {}
+        self.measured = set()
+        t_pub = None
+        for name in self.names:
+            p = by.get(name)
+            ok = p is not None and p.valid and math.isfinite(p.x_mm) and math.isfinite(p.y_mm)
+            if ok:
+                self._last_meas[name] = t_s
+                self.measured.add(name)
+            last = self._last_meas.get(name)
+            age = math.inf if last is None else t_s - last
+            self.age_ms[name] = age * 1e3 if math.isfinite(age) else math.nan
+            if self._factory is None:
+                if ok:
+                    std = np.full(6, np.nan)
+                    std[0:2] = np.sqrt(np.clip(np.diag(p.cov_mm2), 0, None))
+                    out[name] = State(frame, t_s, name, p.x_mm, p.y_mm, std=std)
+                else:
+                    out[name] = nan_state(frame, t_s, name)
+                continue
+            est = self._est.get(name)
+            if est is None:
+                if not ok:
+                    out[name] = nan_state(frame, t_s, name)
+                    continue
+                est = self._est[name] = self._factory(name)
+            if ok:
+                est.update(t_s, np.array([p.x_mm, p.y_mm]), np.asarray(p.cov_mm2, float))
+            if age > self.coast_s:
+                out[name] = nan_state(frame, t_s, name)
+                continue
+            if t_pub is None:
+                t_pub = self._target_time(t_s)
+            st = est.predict(t_pub)
+            out[name] = _as_state(st, frame, t_pub, name)
+        return out
+
+
+def _as_state(st: Any, frame: int, t_s: float, name: str) -> State:
+    """Accept a State or an estimator's own record/array as a State at ``t_s``."""
+    if isinstance(st, State):
+        return State(
+            frame,
+            t_s,
+            name,
+            st.x_mm,
+            st.y_mm,
+            st.vx_mm_s,
+            st.vy_mm_s,
+            st.ax_mm_s2,
+            st.ay_mm_s2,
+            st.std,
+            st.valid,
+        )
+    if isinstance(st, tuple) and len(st) == 2:  # (x (6,), std (6,))
+        x, s = (np.asarray(a, float).ravel() for a in st)
+        return State(frame, t_s, name, *x[:6], std=s[:6], valid=bool(np.all(np.isfinite(x))))
+    x = np.asarray(st, float).ravel()
+    return State(frame, t_s, name, *x[:6], valid=bool(np.all(np.isfinite(x[:2]))))
+
+
+# ---------------------------------------------------------------------------- sources
+def stamped(frames: Iterable[Frame], clock_ns: Callable[[], int] = time.monotonic_ns):
+    """Frames with ``t_capture_ns`` set to the time they became available if unset."""
+    for fr in frames:
+        if fr.t_capture_ns:
+            yield fr
+        else:
+            yield Frame(fr.index, fr.t_s, fr.image, clock_ns())
+
+
+def paced(
+    frames: Iterable[Frame],
+    clock_ns: Callable[[], int] = time.monotonic_ns,
+    *,
+    spin_s: float = 0.0008,
+) -> Iterator[Frame]:
+    """Release frames at their time stamps (sleep, then a short spin for precision).
+
+    ``t_capture_ns`` of each frame is the moment it is released. A consumer slower than
+    the frame rate does not make the source wait: late frames are released at once
+    (and the lag is visible as latency); :attr:`paced.late` is not kept, drops are
+    counted by :func:`run_live` from frame indices.
+    """
+    t0_ns: int | None = None
+    t0_s = 0.0
+    for fr in frames:
+        if t0_ns is None:
+            t0_ns, t0_s = clock_ns(), fr.t_s
+        due = t0_ns + int(round((fr.t_s - t0_s) * 1e9))
+        now = clock_ns()
+        if due - now > spin_s * 1e9:
+            time.sleep((due - now) / 1e9 - spin_s)
+        while clock_ns() < due:
+            pass
+        yield Frame(fr.index, fr.t_s, fr.image, clock_ns())
+
+
+def periodic_synthetic_clip(
+    *,
+    fps: float = 240.0,
+    cycle_frames: int = 120,
+    width: int = 1280,
+    height: int = 720,
+    amplitude_mm: float = 20.0,
+    seed: int = 0,
+    tmp_dir: str | None = None,
+    **spec_changes: Any,
+) -> tuple[list[np.ndarray], Any, Any, Any]:
+    """Render a seamless periodic clip of the default four-tag scene.
+
+    The table and floors move rigidly along x by one sine period over ``cycle_frames``
+    frames, so replaying the clip in a loop is a continuous motion.
+
+    Returns
+    -------
+    images, camera, targets, truth : list of ndarray, CameraModel, TargetsConfig, callable
+        ``truth(t_s) -> x_mm`` of the moving targets.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from stvision.synth.render import SynthSource
+    from stvision.synth.scene import MotionSpec, SceneSpec
+
+    period = cycle_frames / fps
+    with tempfile.TemporaryDirectory(dir=tmp_dir) as d:
+        csv = Path(d) / "motion.csv"
+        t = np.arange(0, 3 * period + 1.0 / fps, 1.0 / (4 * fps))
+        x = amplitude_mm * np.sin(2 * np.pi * t / period)
+        csv.write_text(
+            "time_s,disp_mm\n" + "\n".join(f"{a:.9f},{b:.9f}" for a, b in zip(t, x, strict=True))
+        )
+        spec = SceneSpec(
+            width=width,
+            height=height,
+            fps=fps,
+            duration_s=(cycle_frames + 1) / fps,
+            seed=seed,
+            motion=MotionSpec(csv=str(csv), rigid=True),
+            **spec_changes,
+        )
+        src = SynthSource(spec)
+        images = [src.frame(i)[0].image for i in range(cycle_frames)]
+        targets = src.scene.targets_config()
+    camera = spec.camera()
+    t0 = float(spec.frame_time_s(0))
+
+    def truth(t_s: float) -> float:
+        return amplitude_mm * (math.sin(2 * math.pi * (t_s + t0) / period))
+
+    return images, camera, targets, truth
+
+
+def synthetic_camera(
+    images: Sequence[np.ndarray],
+    fps: float,
+    *,
+    n_frames: int | None = None,
+    realtime: bool = True,
+    clock_ns: Callable[[], int] = time.monotonic_ns,
+) -> Iterator[Frame]:
+    """Replay ``images`` in a loop as a live camera at ``fps`` (``n_frames`` or forever)."""
+
+    def gen() -> Iterator[Frame]:
+        i = 0
+        n = len(images)
+        while n_frames is None or i < n_frames:
+            yield Frame(i, i / fps, images[i % n], 0)
+            i += 1
+
+    return paced(gen(), clock_ns) if realtime else stamped(gen(), clock_ns)
+
+
+# ---------------------------------------------------------------------------- runner
+@dataclass
+class LiveReport:
+    """What a live run did."""
+
+    frames: int = 0
+    dropped_frames: int = 0  # gaps in the source's frame indices (camera-side drops)
+    datagrams_sent: int = 0
+    datagrams_dropped: int = 0
+    mcap_messages: int = 0
+    duration_s: float = 0.0
+    ended_by: str = ""  # "source end", "duration", "interrupt", "source error: ..."
+    latency_ms: dict[str, float] = field(default_factory=dict)  # capture -> sent
+    process_ms: dict[str, float] = field(default_factory=dict)  # per-frame processing
+
+    def text(self) -> str:
+        lat = self.latency_ms
+        rate = self.frames / self.duration_s if self.duration_s > 0 else float("nan")
+        return (
+            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s), "
+            f"{self.dropped_frames} dropped by the source; "
+            f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped; "
+            f"capture->sent latency median {lat.get('median', float('nan')):.3f} ms, "
+            f"p99 {lat.get('p99', float('nan')):.3f} ms, max {lat.get('max', float('nan')):.3f}"
+            f" ms; ended by {self.ended_by}"
+            + (f"; {self.mcap_messages} MCAP messages" if self.mcap_messages else "")
+        )
+
+
+def _summary(a: list[float]) -> dict[str, float]:
+    if not a:
+        return {"median": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
+    x = np.asarray(a)
+    return {
+        "median": float(np.median(x)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(x.max()),
+        "n": int(x.size),
+    }
+
+
+class _LatencyProbe:
+    """A sink placed after the UDP sink: records capture -> sent from its stamp."""
+
+    def __init__(self, udp: Any, stage: PredictingStage | None) -> None:
+        self.udp = udp
+        self.stage = stage
+        self.lat_ms: list[float] = []
+        self.proc_ms: list[float] = []
+
+    def write(self, feedback: Any, observations: Any = None) -> None:
+        t_sent = self.udp.last_send_ns
+        if feedback.t_capture_ns and t_sent:
+            self.lat_ms.append((t_sent - feedback.t_capture_ns) * 1e-6)
+        if self.stage is not None and feedback.t_publish_ns and t_sent:
+            # learn how long pipeline-publish -> sendto takes, to predict to the send time
+            d = max(0.0, (t_sent - feedback.t_publish_ns) * 1e-9)
+            self.stage.send_allowance_s = 0.9 * self.stage.send_allowance_s + 0.1 * d
+
+    def close(self) -> None:
+        return None
+
+
+def run_live(
+    source: Iterable[Frame],
+    tracker: Any,
+    config: Any,
+    camera: Any,
+    *,
+    publish: str,
+    record: str | None = None,
+    duration_s: float | None = None,
+    max_frames: int | None = None,
+    predict: bool = True,
+    coast_s: float = 0.05,
+    capture_offset_s: float = 0.0,
+    pose_frames: int = 15,
+    include_reference: bool = True,
+    bind: str | None = None,
+    extra_sinks: Sequence[Any] = (),
+    estimator_factory: Callable[[str], Any] | None = None,
+    on_frame: Callable[[Any], None] | None = None,
+) -> LiveReport:
+    """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
+
+    Faults: if the source raises, the end-of-stream datagrams carry
+    ``FLAG_SOURCE_ERROR``, every sink is closed (the MCAP file is complete), and the
+    exception propagates after that (``ended_by`` in the report says which).
+    """
+    from stvision.pipeline import LivePipeline
+    from stvision.sinks.udp import UdpSink
+
+    ref = config.reference
+    names = [
+        t.name for t in config.targets if include_reference or ref is None or t.name != ref.name
+    ]
+    stage = PredictingStage(
+        names,
+        coast_s=coast_s,
+        predict=predict,
+        capture_offset_s=capture_offset_s,
+        estimator_factory=estimator_factory,
+    )
+    udp = UdpSink(
+        publish,
+        names,
+        reference=ref.name if ref is not None else None,
+        bind=bind,
+        predicted=predict and stage.estimating,
+    )
+    sinks: list[Any] = [_AgeAwareUdp(udp, stage)]
+    probe = _LatencyProbe(udp, stage)
+    sinks.append(probe)
+    mcap = None
+    try:
+        if record:
+            from stvision.recording import camera_metadata, targets_metadata
+            from stvision.sinks.mcap import McapSink
+
+            meta = {"targets": targets_metadata(config)}
+            if camera is not None:
+                meta["camera"] = camera_metadata(camera)
+            mcap = McapSink(record, names, metadata=meta)
+            sinks.append(mcap)
+        sinks.extend(extra_sinks)
+    except BaseException:
+        udp.close()
+        raise
+    pipe = LivePipeline(
+        tracker,
+        config,
+        camera,
+        sinks,
+        estimator=stage,
+        pose_frames=pose_frames,
+        include_reference=include_reference,
+    )
+    rep = LiveReport()
+    t0 = time.monotonic()
+    last_index: int | None = None
+    error: BaseException | None = None
+    it = iter(source)
+    try:
+        while True:
+            if max_frames is not None and rep.frames >= max_frames:
+                rep.ended_by = "max frames"
+                break
+            if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                rep.ended_by = "duration"
+                break
+            try:
+                frame = next(it)
+            except StopIteration:
+                rep.ended_by = "source end"
+                break
+            if last_index is not None and frame.index > last_index + 1:
+                rep.dropped_frames += frame.index - last_index - 1
+            last_index = frame.index
+            stage.capture_ns = frame.t_capture_ns
+            a = time.perf_counter_ns()
+            fb = pipe.process(frame)
+            probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
+            rep.frames += 1
+            if on_frame is not None:
+                on_frame(fb)
+    except KeyboardInterrupt:
+        rep.ended_by = "interrupt"
+    except Exception as exc:
+        error = exc
+        rep.ended_by = f"source error: {type(exc).__name__}: {exc}"
+        log.error("live run stopped: %s", rep.ended_by)
+    finally:
+        rep.duration_s = time.monotonic() - t0
+        if error is not None or not rep.ended_by:
+            udp.end(error=True)
+        pipe.close()  # closes every sink; the UDP sink sends end-of-stream datagrams
+        close = getattr(source, "close", None)
+        if callable(close):
+            try:
+                close()
+            except Exception:  # pragma: no cover
+                pass
+    rep.datagrams_sent = udp.stats.sent
+    rep.datagrams_dropped = udp.stats.dropped
+    rep.mcap_messages = mcap.message_count if mcap is not None else 0
+    rep.latency_ms = _summary(probe.lat_ms)
+    rep.process_ms = _summary(probe.proc_ms)
+    if error is not None:
+        raise error
+    return rep
+
+
+class _AgeAwareUdp:
+    """UDP sink adapter: passes the stage's measured set and coasting ages, predicted t_s."""
+
+    def __init__(self, udp: Any, stage: PredictingStage) -> None:
+        self.udp = udp
+        self.stage = stage
+
+    def write(self, feedback: Any, observations: Any = None) -> None:
+        from stvision.records import Feedback
+
+        ts = [s.t_s for s in feedback.states.values() if s.valid and math.isfinite(s.t_s)]
+        if ts and max(ts) != feedback.t_s:
+            feedback = Feedback(
+                feedback.seq,
+                feedback.frame,
+                max(ts),
+                feedback.states,
+                feedback.t_capture_ns,
+                feedback.t_publish_ns,
+            )
+        self.udp.write(
+            feedback,
+            observations,
+            age_ms=self.stage.age_ms,
+            measured=sorted(self.stage.measured),
+        )
+
+    def close(self) -> None:
+        self.udp.close()

@@ -1,0 +1,149 @@
+"""Result CSV sink (``stvision extract -o``): one row per frame and target.
+
+Columns (CONTRACTS.md)::
+
+    frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid
+
+- ``x_mm, y_mm``: displacement in the reference plane relative to the target's rest
+  position (frame 0 or the rest window), x toward image-right, y toward image-up.
+- ``vx..ay``: velocity and acceleration from the state estimator; an empty cell where they
+  are not estimated (never a made-up number). Every non-finite number is an empty cell.
+- ``valid``: 1 when the state is valid (measured, or bridged by the estimator within its
+  coast time), else 0.
+- Rows follow the targets file's order within a frame. The reference target is included
+  by default (like ``truth.csv``): its displacement should stay near 0 and so checks the
+  camera's stability; the pipeline can leave it out.
+
+Rows are written as they arrive and flushed every ``flush_every`` frames and on close.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from stvision.records import Feedback, Observation
+
+__all__ = ["CsvSink", "COLUMNS", "read_result_csv"]
+
+COLUMNS = (
+    "frame",
+    "time_s",
+    "target",
+    "x_mm",
+    "y_mm",
+    "vx_mm_s",
+    "vy_mm_s",
+    "ax_mm_s2",
+    "ay_mm_s2",
+    "valid",
+)
+
+
+def _num(x: float, fmt: str) -> str:
+    x = float(x)
+    return format(x, fmt) if math.isfinite(x) else ""
+
+
+class CsvSink:
+    """Write result rows (see module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+        Output CSV (created or truncated; parent folders are created).
+    target_names : sequence of str, optional
+        Targets to write, in this order; None: every state of each feedback, in its order.
+    flush_every : int
+        Flush to the OS every this many frames.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        target_names: Sequence[str] | None = None,
+        *,
+        flush_every: int = 100,
+    ) -> None:
+        self.path = Path(path)
+        if self.path.parent and not self.path.parent.exists():
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f: io.TextIOWrapper | None = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115
+        self._f.write(",".join(COLUMNS) + "\n")
+        self.names = list(target_names) if target_names is not None else None
+        self.flush_every = max(1, int(flush_every))
+        self.rows = 0
+        self._frames = 0
+
+    def write(
+        self, feedback: Feedback, observations: Mapping[str, Observation] | None = None
+    ) -> None:
+        """Write one frame's rows (``observations`` is not used)."""
+        if self._f is None:
+            raise ValueError("CsvSink is closed")
+        names = self.names if self.names is not None else list(feedback.states)
+        lines = []
+        for name in names:
+            s = feedback.states.get(name)
+            if s is None:
+                continue
+            t = s.t_s if math.isfinite(s.t_s) else feedback.t_s
+            lines.append(
+                f"{int(s.frame)},{_num(t, '.6f')},{name},{_num(s.x_mm, '.6f')},"
+                f"{_num(s.y_mm, '.6f')},{_num(s.vx_mm_s, '.5f')},{_num(s.vy_mm_s, '.5f')},"
+                f"{_num(s.ax_mm_s2, '.4f')},{_num(s.ay_mm_s2, '.4f')},{1 if s.valid else 0}\n"
+            )
+        self._f.write("".join(lines))
+        self.rows += len(lines)
+        self._frames += 1
+        if self._frames % self.flush_every == 0:
+            self._f.flush()
+
+    def flush(self) -> None:
+        if self._f is not None:
+            self._f.flush()
+
+    def close(self) -> None:
+        """Flush and close; idempotent."""
+        if self._f is not None:
+            self._f.flush()
+            self._f.close()
+            self._f = None
+
+    def __enter__(self) -> CsvSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_result_csv(path: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:
+    """Read a result (or truth) CSV into ``{target: {column: array}}``, rows in file order.
+
+    Empty cells become NaN; ``frame`` and ``valid`` are integer arrays.
+    """
+    import csv
+
+    data: dict[str, dict[str, list]] = {}
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        cols = [c for c in (reader.fieldnames or []) if c != "target"]
+        for row in reader:
+            d = data.setdefault(row["target"], {c: [] for c in cols})
+            for c in cols:
+                v = row.get(c, "")
+                d[c].append(float(v) if v not in ("", None) else math.nan)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for name, d in data.items():
+        out[name] = {}
+        for c, v in d.items():
+            a = np.asarray(v, dtype=np.float64)
+            if c in ("frame", "valid", "seq") and np.all(np.isfinite(a)):
+                a = a.astype(np.int64)
+            out[name][c] = a
+    return out

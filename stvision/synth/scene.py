@@ -1,0 +1,954 @@
+"""Synthetic shake-table scene: camera, plane, tags and patches, and a frame renderer.
+
+The scene is a plane (the specimen's facade and the ground reference around it) seen by
+a distorted pinhole camera. Plane coordinates ``(X, Y)`` in mm coincide with the world
+frame of ``ARCHITECTURE.md``: X along the reference tag's edge nearest the image
+horizontal, positive toward image-right; Y toward image-up (checked when a scene is built).
+
+Image formation (see :mod:`stvision.synth.optics`): every pixel integrates ``S x S`` rays
+traced through the exact distorted camera model to the plane. Textures are pre-filtered
+by the lens point-spread function (a Gaussian of ``psf_px`` pixels, expressed in mm on the
+plane), which also band-limits them so that the ``S x S`` box integration has no
+staircase: a sub-pixel shift of a target changes the image continuously. Motion blur
+averages several sub-exposure samples of each moving target within the exposure.
+
+Cost control: the static background (and the fixed reference tag) is rendered once; each
+moving target gets a region of interest covering its motion range, whose rays are traced
+once, so a frame costs a few texture look-ups (``cv2.remap``) per target and sub-exposure
+sample, plus gain, noise and quantisation of the full frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from stvision.camera import CameraModel
+from stvision.errors import ConfigError, UserError
+from stvision.synth.optics import plane_rays
+from stvision.targets import Target, TargetsConfig
+
+__all__ = [
+    "SceneSpec",
+    "MotionSpec",
+    "Patch",
+    "Scene",
+    "tag_cells",
+    "DEFAULT_TARGETS",
+]
+
+log = logging.getLogger(__name__)
+
+#: (name, tag id) of the default tags; the first is the fixed reference on the ground.
+DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (("ground", 0), ("table", 1), ("floor1", 2),
+                                                 ("floor2", 3))
+
+
+@dataclass(frozen=True)
+class Patch:
+    """A template patch or dark dot fixed to a moving target (for template trackers).
+
+    Attributes
+    ----------
+    name : str
+        Target name in the targets file.
+    host : str
+        Name of the tag target it moves with (``table``, ``floor1``...).
+    offset_mm : (float, float)
+        Centre of the patch relative to the host tag's centre, in plane mm.
+    size_mm : float
+        Edge of the square patch (the dot's diameter is half of it).
+    kind : {"template", "dot"}
+        Random speckle texture, or a dark disc on white.
+    """
+
+    name: str
+    host: str
+    offset_mm: tuple[float, float]
+    size_mm: float = 50.0
+    kind: str = "template"
+
+
+@dataclass(frozen=True)
+class MotionSpec:
+    """How the scene moves (used by :func:`stvision.synth.render.render_scene`).
+
+    Attributes
+    ----------
+    peak_mm : float
+        Peak table displacement of the synthetic record, mm.
+    band_hz : (float, float)
+        Band of the synthetic record, Hz.
+    csv : str or None
+        ``time_s,disp_mm`` file to use instead of the synthetic record.
+    f1_hz, zeta : float
+        First-mode frequency (Hz) and modal damping ratio of the two-storey shear frame
+        (used when ``stiffness_n_mm`` is None).
+    mass_kg : (float, float)
+        Floor masses.
+    stiffness_n_mm, damping_n_s_mm : (float, float) or None
+        Storey stiffnesses and damping coefficients (override ``f1_hz``/``zeta``).
+    vertical_peak_mm : float
+        Peak of an optional small vertical table motion (0: none).
+    rigid : bool
+        Floors move rigidly with the table (no shear frame).
+    """
+
+    peak_mm: float = 30.0
+    band_hz: tuple[float, float] = (0.3, 8.0)
+    csv: str | None = None
+    f1_hz: float = 3.0
+    zeta: float = 0.03
+    mass_kg: tuple[float, float] = (20.0, 20.0)
+    stiffness_n_mm: tuple[float, float] | None = None
+    damping_n_s_mm: tuple[float, float] | None = None
+    vertical_peak_mm: float = 0.0
+    rigid: bool = False
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Everything that defines a synthetic scene (a plain, JSON-able description).
+
+    Attributes
+    ----------
+    width, height : int
+        Image size in px.
+    fps : float
+        Frame rate (frames/s).
+    duration_s : float
+        Length of a rendered video in s.
+    seed : int
+        Seed of the motion record, background texture, patches and noise.
+    focal_px : float or None
+        Focal length in px (None: ``0.8 * width``, a ~77 deg horizontal field of view).
+    principal_offset_px : (float, float)
+        Principal point relative to the image centre, px.
+    dist : (k1, k2, p1, p2, k3)
+        OpenCV distortion coefficients (mild barrel by default).
+    distance_mm : float
+        Distance from the camera centre to the plane along the line of sight to ``look_at_mm``.
+    look_at_mm : (float, float)
+        Plane point on the optical axis.
+    tilt_deg, pan_deg, roll_deg : float
+        Camera rotation relative to a fronto-parallel view: tilt about the image x axis
+        (camera looking up at the facade), pan about the image y axis, roll about the axis.
+    tag_mm : float
+        Edge of each tag's outer black border, mm (AprilTag convention).
+    targets : tuple of (name, tag_id)
+        Tags; the first is the fixed reference (``ground``) and the next ones are the table
+        and the floors, stacked vertically above each other in the plane.
+    storey_mm : float or None
+        Vertical spacing of the stacked tags (None: ``2.8 * tag_mm``, at least 1.6 plates).
+    ground_offset_mm : (float, float) or None
+        Position of the reference tag relative to the table tag (None: to its left).
+    quiet_cells : int
+        White margin around each tag's black border, in tag cells (>= 1).
+    patches : tuple of Patch
+        Optional template/dot targets.
+    black, white : float
+        Grey levels of the tags' ink and paper (before gain).
+    background_mean, background_contrast : float
+        Grey level and standard deviation of the random background texture.
+    noise_sigma : float
+        Standard deviation of additive Gaussian sensor noise, grey levels.
+    exposure : float
+        Exposure as a fraction of the frame interval (0 < exposure <= 1).
+    psf_px : float
+        Lens blur (Gaussian sigma) in px.
+    gain_drift : float
+        Relative amplitude of a slow sinusoidal lighting/gain drift.
+    gain_period_s : float
+        Period of the drift, s.
+    vignetting : float
+        Relative darkening at the image corners (cos^4-like falloff).
+    occlusions : tuple of (name, t0_s, t1_s)
+        The named target is hidden by an occluder during each window.
+    samples_per_px : int
+        ``S``: rays per pixel along each axis in target regions.
+    texels_per_px : float
+        Texture resolution relative to the pixel footprint (>= 4).
+    blur_step_px : float
+        Largest motion between motion-blur sub-exposure samples, px.
+    max_blur_samples : int
+        Cap on sub-exposure samples per frame.
+    travel_margin_mm : float
+        Extra margin of target regions beyond the motion range.
+    motion : MotionSpec
+        How the table and floors move.
+    """
+
+    width: int = 1280
+    height: int = 720
+    fps: float = 120.0
+    duration_s: float = 5.0
+    seed: int = 0
+    focal_px: float | None = None
+    principal_offset_px: tuple[float, float] = (3.7, -2.4)
+    dist: tuple[float, float, float, float, float] = (-0.10, 0.04, 0.0006, -0.0004, 0.0)
+    distance_mm: float = 2100.0
+    look_at_mm: tuple[float, float] = (-150.0, 0.0)
+    tilt_deg: float = 10.0
+    pan_deg: float = -6.0
+    roll_deg: float = 1.0
+    tag_mm: float = 150.0
+    targets: tuple[tuple[str, int], ...] = DEFAULT_TARGETS
+    storey_mm: float | None = None
+    ground_offset_mm: tuple[float, float] | None = None
+    quiet_cells: int = 2
+    patches: tuple[Patch, ...] = ()
+    black: float = 30.0
+    white: float = 215.0
+    background_mean: float = 115.0
+    background_contrast: float = 35.0
+    noise_sigma: float = 2.0
+    exposure: float = 0.5
+    psf_px: float = 0.6
+    gain_drift: float = 0.03
+    gain_period_s: float = 7.0
+    vignetting: float = 0.08
+    occlusions: tuple[tuple[str, float, float], ...] = ()
+    samples_per_px: int = 3
+    texels_per_px: float = 4.0
+    blur_step_px: float = 0.25
+    max_blur_samples: int = 12
+    travel_margin_mm: float = 3.0
+    motion: MotionSpec = field(default_factory=MotionSpec)
+
+    def __post_init__(self) -> None:
+        if self.width < 64 or self.height < 64:
+            raise UserError(f"resolution {self.width}x{self.height} is too small (min 64x64)")
+        if not self.fps > 0:
+            raise UserError(f"fps must be > 0, got {self.fps}")
+        if not self.duration_s > 0:
+            raise UserError(f"duration must be > 0 s, got {self.duration_s}")
+        if not 0 < self.exposure <= 1:
+            raise UserError(f"exposure must be in (0, 1] (fraction of the frame interval), "
+                            f"got {self.exposure}")
+        if self.noise_sigma < 0:
+            raise UserError(f"noise sigma must be >= 0 grey levels, got {self.noise_sigma}")
+        if not self.tag_mm > 0:
+            raise UserError(f"tag size must be > 0 mm, got {self.tag_mm}")
+        if self.samples_per_px < 1 or self.texels_per_px < 1:
+            raise UserError("samples_per_px and texels_per_px must be >= 1")
+        if self.quiet_cells < 1:
+            raise UserError("quiet_cells must be >= 1")
+        if len(self.targets) < 2:
+            raise UserError("a scene needs a reference tag and at least one moving tag")
+        names = [n for n, _ in self.targets] + [p.name for p in self.patches]
+        if len(set(names)) != len(names):
+            raise UserError(f"duplicate target names in {names}")
+        for name, t0, t1 in self.occlusions:
+            if name not in names:
+                raise UserError(f"occlusion of unknown target {name!r} (targets: "
+                                f"{', '.join(names)})")
+            if not t1 > t0:
+                raise UserError(f"occlusion window of {name!r} must have T1 > T0, got {t0}:{t1}")
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def frame_count(self) -> int:
+        """Number of frames of a video of ``duration_s``."""
+        return max(1, int(math.floor(self.duration_s * self.fps + 1e-9)))
+
+    @property
+    def exposure_s(self) -> float:
+        return self.exposure / self.fps
+
+    def frame_start_s(self, index: int) -> float:
+        """Start of frame ``index``'s exposure, s."""
+        return index / self.fps
+
+    def frame_time_s(self, index: int | np.ndarray) -> float | np.ndarray:
+        """Mid-exposure time of frame ``index``: ``i / fps + exposure / (2 fps)``."""
+        return np.asarray(index) / self.fps + 0.5 * self.exposure / self.fps
+
+    def camera(self) -> CameraModel:
+        """The true camera model."""
+        f = self.focal_px if self.focal_px is not None else 0.8 * self.width
+        cx = (self.width - 1) / 2 + self.principal_offset_px[0]
+        cy = (self.height - 1) / 2 + self.principal_offset_px[1]
+        K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+        return CameraModel(self.width, self.height, K, np.asarray(self.dist, dtype=np.float64))
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World(plane)-to-camera pose ``(rvec, tvec)``, tvec in mm."""
+        import cv2
+
+        # fronto-parallel: plane X -> camera x (right), plane Y -> camera -y (up), plane
+        # normal Z (toward the camera) -> camera -z
+        R0 = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+        def rot(axis: int, deg: float) -> np.ndarray:
+            v = np.zeros(3)
+            v[axis] = np.deg2rad(deg)
+            return cv2.Rodrigues(v)[0]
+
+        # camera rotation in its own frame: tilt up (about x, negative = look up), pan, roll
+        Rc = rot(2, self.roll_deg) @ rot(0, -self.tilt_deg) @ rot(1, self.pan_deg)
+        R = Rc @ R0
+        # camera centre: on the optical axis through look_at, at distance_mm
+        p = np.array([self.look_at_mm[0], self.look_at_mm[1], 0.0])
+        axis_world = R.T @ np.array([0.0, 0.0, 1.0])  # optical axis in world
+        C = p - self.distance_mm * axis_world
+        if C[2] <= 0:
+            raise ConfigError("camera pose puts the camera behind the plane")
+        tvec = -R @ C
+        rvec = cv2.Rodrigues(R)[0].ravel()
+        return rvec, tvec
+
+    def layout_mm(self) -> dict[str, tuple[float, float]]:
+        """Rest position (plane mm) of every target's centre (tags and patches)."""
+        storey = self.storey_mm
+        plate = self.tag_mm * (8 + 2 * self.quiet_cells) / 8
+        if storey is None:
+            storey = max(2.8 * self.tag_mm, 1.6 * plate)
+        moving = self.targets[1:]
+        n = len(moving)
+        y0 = -(n - 1) * storey / 2
+        pos: dict[str, tuple[float, float]] = {}
+        for i, (name, _) in enumerate(moving):
+            pos[name] = (0.0, y0 + i * storey)
+        first = pos[moving[0][0]]
+        g = self.ground_offset_mm or (-3.8 * self.tag_mm, 0.0)
+        pos[self.targets[0][0]] = (first[0] + g[0], first[1] + g[1])
+        for p in self.patches:
+            if p.host not in pos:
+                raise UserError(f"patch {p.name!r}: unknown host target {p.host!r}")
+            h = pos[p.host]
+            pos[p.name] = (h[0] + p.offset_mm[0], h[1] + p.offset_mm[1])
+        return pos
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able description of the spec."""
+        import dataclasses
+
+        return dataclasses.asdict(self)
+
+    def with_(self, **changes: Any) -> SceneSpec:
+        """A copy with some fields changed (``motion`` fields via ``motion=MotionSpec(...)``)."""
+        return replace(self, **changes)
+
+
+def tag_cells(tag_id: int) -> np.ndarray:
+    """The 8x8 cells (1 = white) of a tag36h11 tag incl. its black border, as OpenCV draws it."""
+    import cv2
+
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    if not 0 <= tag_id < d.bytesList.shape[0]:
+        raise UserError(f"tag36h11 has ids 0..{d.bytesList.shape[0] - 1}, got {tag_id}")
+    img = cv2.aruco.generateImageMarker(d, int(tag_id), 8, borderBits=1)
+    return (img > 127).astype(np.float32)
+
+
+# ---------------------------------------------------------------------- textures
+@dataclass
+class _Tex:
+    """A pre-filtered, premultiplied 2-channel texture (value*alpha, alpha) in the plane.
+
+    Texel (i, j) centre at ``X = x0 + j p``, ``Y = y0 - i p`` for the target at rest.
+    """
+
+    data: np.ndarray  # (h, w, 2) float32
+    x0_mm: float
+    y0_mm: float
+    pitch_mm: float
+    half_mm: tuple[float, float]  # half extent of the opaque footprint (+ blur) about centre
+
+
+def _gauss_blur(img: np.ndarray, sigma_tex: float) -> np.ndarray:
+    import cv2
+
+    if sigma_tex <= 0.05:
+        return img
+    k = int(2 * math.ceil(4 * sigma_tex) + 1)
+    return cv2.GaussianBlur(img, (k, k), sigma_tex, sigmaY=sigma_tex, borderType=cv2.BORDER_CONSTANT)
+
+
+def _make_tex(
+    value: np.ndarray, alpha: np.ndarray, center_mm: tuple[float, float], pitch_mm: float,
+    psf_mm: float,
+) -> _Tex:
+    """Pad, blur by the PSF and premultiply a texture whose centre sits at ``center_mm``."""
+    sig = psf_mm / pitch_mm
+    pad = int(math.ceil(4 * sig)) + 2
+    v = np.pad(value * alpha, pad).astype(np.float32)
+    a = np.pad(alpha, pad).astype(np.float32)
+    data = np.dstack([_gauss_blur(v, sig), _gauss_blur(a, sig)])
+    h, w = a.shape
+    x0 = center_mm[0] - (w - 1) / 2 * pitch_mm
+    y0 = center_mm[1] + (h - 1) / 2 * pitch_mm
+    half = ((w / 2) * pitch_mm, (h / 2) * pitch_mm)
+    return _Tex(np.ascontiguousarray(data), x0, y0, pitch_mm, half)
+
+
+@dataclass
+class _Object:
+    """A rendered target: a texture moving with a displacement (plus its occluder)."""
+
+    name: str
+    kind: str  # tag, template, dot
+    center_mm: tuple[float, float]
+    tex: _Tex
+    occluder: _Tex
+    static: bool
+    tag_id: int | None = None
+    size_mm: float | None = None
+    mm_per_px: float = 1.0
+
+
+@dataclass
+class _Region:
+    """A region of interest (pixels) with its sample rays and static background samples."""
+
+    x: int
+    y: int
+    w: int
+    h: int
+    bg: np.ndarray  # (h S, w S) float32 background (with static objects) samples
+    maps: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]  # (obj, tex) -> texel maps
+    objects: list[str]
+
+
+class Scene:
+    """A prepared scene: camera, textures, static background and target regions.
+
+    Parameters
+    ----------
+    spec : SceneSpec
+    travel_mm : mapping name -> (x_min, x_max, y_min, y_max), optional
+        Range of each moving target's displacement (mm, relative to its rest position)
+        that renders must support; regions of interest are sized to it (plus
+        ``spec.travel_margin_mm``). Default: +-60 mm in x and +-10 mm in y. Patches use
+        their host's range.
+
+    Notes
+    -----
+    ``render`` takes displacements relative to the targets' rest layout
+    (:meth:`SceneSpec.layout_mm`), in plane mm, x toward image-right and y toward image-up.
+    """
+
+    def __init__(
+        self,
+        spec: SceneSpec,
+        travel_mm: Mapping[str, tuple[float, float, float, float]] | None = None,
+    ):
+        self.spec = spec
+        self.camera = spec.camera()
+        self.rvec, self.tvec = spec.pose()
+        self.layout = spec.layout_mm()
+        self.S = int(spec.samples_per_px)
+        self.reference = spec.targets[0][0]
+        self._objects: dict[str, _Object] = {}
+        self._build_objects()
+        self._check_axes()
+        travel = dict(travel_mm or {})
+        self.travel_mm: dict[str, tuple[float, float, float, float]] = {}
+        for name, obj in self._objects.items():
+            if obj.static:
+                continue
+            host = next((p.host for p in spec.patches if p.name == name), name)
+            tr = travel.get(name, travel.get(host, (-60.0, 60.0, -10.0, 10.0)))
+            m = spec.travel_margin_mm
+            self.travel_mm[name] = (tr[0] - m, tr[1] + m, tr[2] - m, tr[3] + m)
+        self._vig = self._vignetting()
+        self._build_background()
+        self._build_regions()
+        gain_rng = np.random.default_rng([spec.seed, 0xA11])
+        self._gain_phase = float(gain_rng.uniform(0, 2 * np.pi))
+
+    # ------------------------------------------------------------------ geometry
+    def footprint_mm_per_px(self, point_mm: tuple[float, float]) -> float:
+        """Plane mm covered by one pixel around a plane point (geometric mean of both axes)."""
+        p = np.array(point_mm, dtype=np.float64)
+        d = 1.0
+        pts = np.array([[p[0], p[1], 0], [p[0] + d, p[1], 0], [p[0], p[1] + d, 0]])
+        uv = self.camera.project_world(pts, self.rvec, self.tvec)
+        jx = np.linalg.norm(uv[1] - uv[0])
+        jy = np.linalg.norm(uv[2] - uv[0])
+        return float(1.0 / math.sqrt(jx * jy))
+
+    def project_plane(self, pts_mm: np.ndarray) -> np.ndarray:
+        """Project plane points ``(N, 2)`` (mm) to distorted pixels (OpenCV convention)."""
+        pts = np.asarray(pts_mm, dtype=np.float64).reshape(-1, 2)
+        P = np.column_stack([pts, np.zeros(len(pts))])
+        return self.camera.project_world(P, self.rvec, self.tvec)
+
+    def target_center_mm(self, name: str, disp_mm: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
+        """Plane position of a target's centre at a displacement from rest."""
+        c = self.layout[name]
+        return np.array([c[0] + disp_mm[0], c[1] + disp_mm[1]])
+
+    def target_center_px(self, name: str, disp_mm: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
+        """Pixel position of a target's centre at a displacement from rest."""
+        return self.project_plane(self.target_center_mm(name, disp_mm)[None])[0]
+
+    def tag_corners_mm(self, name: str, disp_mm: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
+        """Plane corners ``(4, 2)`` of a tag's outer black border: TL, TR, BR, BL (image view).
+
+        With the plane axes of the world frame (x right, y up), top-left is ``(-s/2, +s/2)``.
+        """
+        obj = self._objects[name]
+        if obj.kind != "tag":
+            raise KeyError(f"{name!r} is not a tag")
+        h = obj.size_mm / 2  # type: ignore[operator]
+        c = self.target_center_mm(name, disp_mm)
+        return c + np.array([[-h, h], [h, h], [h, -h], [-h, -h]])
+
+    def tag_corners_px(self, name: str, disp_mm: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
+        """Pixel corners ``(4, 2)`` (OpenCV convention) TL, TR, BR, BL as seen in the image."""
+        return self.project_plane(self.tag_corners_mm(name, disp_mm))
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        """All target names (tags, then patches)."""
+        return tuple(self._objects)
+
+    @property
+    def moving_names(self) -> tuple[str, ...]:
+        return tuple(n for n, o in self._objects.items() if not o.static)
+
+    def targets_config(self) -> TargetsConfig:
+        """The targets file describing this scene (template centres from the rest layout)."""
+        out: list[Target] = []
+        for name, obj in self._objects.items():
+            role = "reference" if name == self.reference else "target"
+            if obj.kind == "tag":
+                out.append(Target(name, "tag", obj.tag_id, float(obj.size_mm or 0), role))
+            else:
+                c = self.target_center_px(name)
+                size_px = int(max(8, round(obj.size_mm / obj.mm_per_px)))  # type: ignore[operator]
+                out.append(Target(name, obj.kind, None, None, role,
+                                  (round(float(c[0]), 2), round(float(c[1]), 2)), size_px))
+        return TargetsConfig(tuple(out), "tag36h11")
+
+    def _check_axes(self) -> None:
+        """Assert that the plane axes are the world frame of ARCHITECTURE.md."""
+        uv = self.tag_corners_px(self.reference)
+        ex = uv[1] - uv[0]  # along +X (top edge, left to right)
+        ey = uv[0] - uv[3]  # along +Y (left edge, bottom to top)
+        if not (abs(ex[0]) >= abs(ex[1]) and ex[0] > 0 and abs(ey[1]) > abs(ey[0]) and ey[1] < 0):
+            raise ConfigError(
+                "camera pose breaks the world-frame convention (plane x must be the reference "
+                "tag edge nearest the image horizontal, toward image-right; y toward image-up)"
+            )
+
+    # ------------------------------------------------------------------ build
+    def _build_objects(self) -> None:
+        spec = self.spec
+        psf = spec.psf_px
+        for i, (name, tag_id) in enumerate(spec.targets):
+            c = self.layout[name]
+            mmpp = self.footprint_mm_per_px(c)
+            cell = spec.tag_mm / 8
+            per_cell = max(1, math.ceil(cell / (mmpp / spec.texels_per_px)))
+            pitch = cell / per_cell
+            q = spec.quiet_cells
+            cells = np.pad(tag_cells(tag_id), q, constant_values=1.0)
+            white, black = spec.white, spec.black
+            value = black + (white - black) * np.kron(cells, np.ones((per_cell, per_cell),
+                                                                    np.float32))
+            alpha = np.ones_like(value)
+            tex = _make_tex(value, alpha, c, pitch, psf * mmpp)
+            occ = self._occluder_tex(name, c, (8 + 2 * q) * cell * 1.15, mmpp)
+            self._objects[name] = _Object(name, "tag", c, tex, occ, static=(i == 0),
+                                          tag_id=int(tag_id), size_mm=spec.tag_mm, mm_per_px=mmpp)
+        for k, p in enumerate(spec.patches):
+            c = self.layout[p.name]
+            mmpp = self.footprint_mm_per_px(c)
+            n = max(8, math.ceil(p.size_mm / (mmpp / spec.texels_per_px)))
+            pitch = p.size_mm / n
+            rng = np.random.default_rng([spec.seed, 0xBA7C, k])
+            if p.kind == "dot":
+                yy, xx = (np.mgrid[0:n, 0:n] + 0.5 - n / 2) * pitch
+                # anti-aliased disc of diameter size/2 (coverage by 4x4 supersampling)
+                sub = (np.arange(4) + 0.5) / 4 - 0.5
+                cov = np.zeros((n, n), np.float32)
+                for a in sub:
+                    for b in sub:
+                        r = np.hypot(xx + a * pitch, yy + b * pitch)
+                        cov += (r <= p.size_mm / 4).astype(np.float32)
+                cov /= 16
+                value = spec.white + (spec.black - spec.white) * cov
+            elif p.kind == "template":
+                import cv2
+
+                coarse = rng.uniform(0, 1, (12, 12)).astype(np.float32)
+                sm = cv2.resize(coarse, (n, n), interpolation=cv2.INTER_CUBIC)
+                sm = (sm - sm.min()) / max(float(np.ptp(sm)), 1e-6)
+                value = spec.black + (spec.white - spec.black) * sm
+            else:
+                raise UserError(f"patch {p.name!r}: kind must be 'template' or 'dot'")
+            value = value.astype(np.float32)
+            tex = _make_tex(value, np.ones_like(value), c, pitch, psf * mmpp)
+            occ = self._occluder_tex(p.name, c, p.size_mm * 1.3, mmpp)
+            self._objects[p.name] = _Object(p.name, p.kind, c, tex, occ, static=False,
+                                            size_mm=p.size_mm, mm_per_px=mmpp)
+
+    def _occluder_tex(self, name: str, c: tuple[float, float], size_mm: float, mmpp: float) -> _Tex:
+        import cv2
+
+        pitch = mmpp / 2
+        n = max(8, math.ceil(size_mm / pitch))
+        rng = np.random.default_rng([self.spec.seed, 0x0CC, sum(map(ord, name))])
+        coarse = rng.uniform(50, 110, (6, 6)).astype(np.float32)
+        value = cv2.resize(coarse, (n, n), interpolation=cv2.INTER_CUBIC)
+        return _make_tex(value, np.ones_like(value), c, pitch, self.spec.psf_px * mmpp)
+
+    def _build_background(self) -> None:
+        """Static frame: random background texture (S=1) plus static objects (full S)."""
+        import cv2
+
+        spec = self.spec
+        rays = plane_rays(self.camera, self.rvec, self.tvec, S=1)
+        X, Y = rays.X_mm, rays.Y_mm
+        ok = np.isfinite(X)
+        if not ok.all():
+            raise ConfigError("camera sees beyond the plane's horizon; reduce the tilt")
+        mmpp = self.footprint_mm_per_px(self.layout[self.reference])
+        pitch = mmpp
+        xmin, xmax = float(X.min()) - 20 * pitch, float(X.max()) + 20 * pitch
+        ymin, ymax = float(Y.min()) - 20 * pitch, float(Y.max()) + 20 * pitch
+        w = int(math.ceil((xmax - xmin) / pitch)) + 1
+        h = int(math.ceil((ymax - ymin) / pitch)) + 1
+        rng = np.random.default_rng([spec.seed, 0xB6])
+        tex = np.zeros((h, w), np.float32)
+        for scale, weight in ((64, 1.0), (16, 0.6), (5, 0.35)):
+            ch, cw = max(2, h // scale + 2), max(2, w // scale + 2)
+            coarse = rng.standard_normal((ch, cw)).astype(np.float32)
+            tex += weight * cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+        tex = _gauss_blur(tex, max(0.6, spec.psf_px))  # smooth at the pixel scale: S=1 suffices
+        tex = (tex - tex.mean()) / max(float(tex.std()), 1e-6)
+        tex = spec.background_mean + spec.background_contrast * tex
+        self._bg_tex = (np.ascontiguousarray(tex.astype(np.float32)), xmin, ymax, pitch)
+        self._static = self._sample_bg(X, Y)
+        self._static_objects = [n for n, o in self._objects.items() if o.static]
+        for name, obj in self._objects.items():
+            uv = self.project_plane(
+                np.array(obj.center_mm) + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])
+                * np.array(obj.tex.half_mm)
+            )
+            if (uv.min(axis=0) < 0).any() or uv[:, 0].max() > spec.width - 1 or \
+                    uv[:, 1].max() > spec.height - 1:
+                raise ConfigError(
+                    f"target {name!r} does not fit in the {spec.width}x{spec.height} view at "
+                    f"rest (tag {spec.tag_mm} mm): use a smaller tag size or a larger distance"
+                )
+        for name in self._static_objects:
+            roi = self._object_roi(name, (0.0, 0.0, 0.0, 0.0))
+            if roi is None:
+                raise ConfigError(f"reference target {name!r} does not fit in the image")
+            x, y, rw, rh = roi
+            bg = self._region_bg(roi)
+            self._static[y : y + rh, x : x + rw] = cv2.resize(
+                bg, (rw, rh), interpolation=cv2.INTER_AREA
+            )
+        if self._vig is not None:
+            self._static *= self._vig
+
+    def _sample_bg(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        import cv2
+
+        tex, x0, y0, p = self._bg_tex
+        mx = ((X - x0) / p).astype(np.float32)
+        my = ((y0 - Y) / p).astype(np.float32)
+        return cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def _object_roi(
+        self, name: str, travel: tuple[float, float, float, float], pad_px: int = 2
+    ) -> tuple[int, int, int, int] | None:
+        """Pixel box (x, y, w, h) covering a target's texture over its travel (clipped)."""
+        obj = self._objects[name]
+        occluded = any(n == name for n, _, _ in self.spec.occlusions)
+        hx, hy = obj.tex.half_mm
+        if occluded:
+            hx, hy = max(hx, obj.occluder.half_mm[0]), max(hy, obj.occluder.half_mm[1])
+        c = np.array(obj.center_mm)
+        pts = []
+        for dx in (travel[0], travel[1]):
+            for dy in (travel[2], travel[3]):
+                for fx in np.linspace(-1, 1, 5):
+                    for fy in np.linspace(-1, 1, 5):
+                        pts.append(c + [dx + fx * hx, dy + fy * hy])
+        uv = self.project_plane(np.array(pts))
+        x0 = max(0, int(math.floor(uv[:, 0].min())) - pad_px)
+        y0 = max(0, int(math.floor(uv[:, 1].min())) - pad_px)
+        x1 = min(self.spec.width - 1, int(math.ceil(uv[:, 0].max())) + pad_px)
+        y1 = min(self.spec.height - 1, int(math.ceil(uv[:, 1].max())) + pad_px)
+        if x1 < x0 or y1 < y0:
+            return None
+        return (x0, y0, x1 - x0 + 1, y1 - y0 + 1)
+
+    def _region_bg(self, roi: tuple[int, int, int, int], rays: Any = None) -> np.ndarray:
+        """Background samples of a region with the static objects composited."""
+        if rays is None:
+            rays = plane_rays(self.camera, self.rvec, self.tvec, S=self.S, roi=roi)
+        bg = self._sample_bg(rays.X_mm, rays.Y_mm)
+        for name in [n for n, o in self._objects.items() if o.static]:
+            tex = self._objects[name].tex
+            mx, my = self._tex_maps(tex, rays.X_mm, rays.Y_mm)
+            v = _remap2(tex.data, mx, my)
+            bg = bg * (1.0 - v[..., 1]) + v[..., 0]
+        return bg.astype(np.float32)
+
+    @staticmethod
+    def _tex_maps(tex: _Tex, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mx = ((X - tex.x0_mm) / tex.pitch_mm).astype(np.float32)
+        my = ((tex.y0_mm - Y) / tex.pitch_mm).astype(np.float32)
+        return mx, my
+
+    def _build_regions(self) -> None:
+        boxes: list[tuple[list[str], tuple[int, int, int, int]]] = []
+        for name in self.moving_names:
+            roi = self._object_roi(name, self.travel_mm[name], pad_px=3)
+            if roi is None:
+                log.warning("target %s is never in view", name)
+                continue
+            boxes.append(([name], roi))
+        # merge overlapping boxes
+        merged = True
+        while merged:
+            merged = False
+            for i in range(len(boxes)):
+                for j in range(i + 1, len(boxes)):
+                    a, b = boxes[i][1], boxes[j][1]
+                    if a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and \
+                            b[1] < a[1] + a[3]:
+                        x0, y0 = min(a[0], b[0]), min(a[1], b[1])
+                        x1 = max(a[0] + a[2], b[0] + b[2])
+                        y1 = max(a[1] + a[3], b[1] + b[3])
+                        boxes[i] = (boxes[i][0] + boxes[j][0], (x0, y0, x1 - x0, y1 - y0))
+                        del boxes[j]
+                        merged = True
+                        break
+                if merged:
+                    break
+        self._regions: list[_Region] = []
+        for names, roi in boxes:
+            rays = plane_rays(self.camera, self.rvec, self.tvec, S=self.S, roi=roi)
+            bg = self._region_bg(roi, rays)
+            maps = {}
+            for n in names:
+                obj = self._objects[n]
+                maps[(n, "tex")] = self._tex_maps(obj.tex, rays.X_mm, rays.Y_mm)
+                maps[(n, "occ")] = self._tex_maps(obj.occluder, rays.X_mm, rays.Y_mm)
+            self._regions.append(_Region(*roi, bg, maps, names))
+
+    def _vignetting(self) -> np.ndarray | None:
+        v = self.spec.vignetting
+        if v == 0:
+            return None
+        cam = self.camera
+        u = (np.arange(cam.width, dtype=np.float32) - cam.cx) / cam.fx
+        w = (np.arange(cam.height, dtype=np.float32) - cam.cy) / cam.fy
+        r2 = u[None, :] ** 2 + w[:, None] ** 2
+        r2max = float(r2.max())
+        return (1.0 - v * r2 / r2max).astype(np.float32)
+
+    # ------------------------------------------------------------------ time
+    def sub_exposure_times(self, t_start_s: float, n: int) -> np.ndarray:
+        """Times of ``n`` motion-blur samples (midpoints of equal slices of the exposure)."""
+        return t_start_s + self.spec.exposure_s * (np.arange(n) + 0.5) / n
+
+    def blur_samples(self, disp_start_mm: Mapping[str, Sequence[float]],
+                     disp_end_mm: Mapping[str, Sequence[float]]) -> int:
+        """Sub-exposure samples needed for the motion between exposure start and end."""
+        worst = 0.0
+        for name, a in disp_start_mm.items():
+            obj = self._objects.get(name)
+            if obj is None or obj.static:
+                continue
+            b = disp_end_mm[name]
+            worst = max(worst, math.hypot(b[0] - a[0], b[1] - a[1]) / obj.mm_per_px)
+        n = int(math.ceil(worst / self.spec.blur_step_px)) if worst > 0 else 1
+        return int(min(max(n, 1), self.spec.max_blur_samples))
+
+    def gain(self, t_s: float) -> float:
+        """Lighting/gain factor at time ``t_s``."""
+        s = self.spec
+        if s.gain_drift == 0:
+            return 1.0
+        return 1.0 + s.gain_drift * math.sin(2 * math.pi * t_s / s.gain_period_s + self._gain_phase)
+
+    def occluded(self, name: str, t_s: np.ndarray) -> np.ndarray:
+        """Whether target ``name`` is hidden at times ``t_s``."""
+        t = np.asarray(t_s, dtype=np.float64)
+        out = np.zeros(t.shape, bool)
+        for n, t0, t1 in self.spec.occlusions:
+            if n == name:
+                out |= (t >= t0) & (t <= t1)
+        return out
+
+    # ------------------------------------------------------------------ render
+    def render_float(
+        self, t_start_s: float, positions: Mapping[str, Any], apply_gain: bool = True
+    ) -> np.ndarray:
+        """Noise-free, unquantised radiance image (float32 grey levels).
+
+        Parameters
+        ----------
+        t_start_s : float
+            Start of the exposure, s (the mid-exposure time is ``t_start_s +
+            spec.exposure_s / 2``).
+        positions : mapping name -> array_like
+            Displacement of each moving target from its rest position, plane mm: ``(2,)``
+            for one position (no motion blur) or ``(n, 2)`` at the ``n`` sub-exposure times
+            :meth:`sub_exposure_times` (averaged: motion blur). Targets that are absent stay
+            at rest; a patch absent from the mapping follows its host.
+        apply_gain : bool
+            Multiply by the lighting/gain drift at mid-exposure (vignetting is always in).
+        """
+        frame = self._static.copy()
+        self._render_regions(frame, t_start_s, positions)
+        if apply_gain:
+            g = self.gain(t_start_s + 0.5 * self.spec.exposure_s)
+            if g != 1.0:
+                frame *= np.float32(g)
+        return frame
+
+    def _render_regions(self, frame: np.ndarray, t_start_s: float,
+                        positions: Mapping[str, Any]) -> None:
+        import cv2
+
+        S = self.S
+        host = {p.name: p.host for p in self.spec.patches}
+        for reg in self._regions:
+            buf = reg.bg.copy()
+            for name in reg.objects:
+                obj = self._objects[name]
+                d = positions.get(name)
+                if d is None and name in host:
+                    d = positions.get(host[name])
+                d = np.zeros((1, 2)) if d is None else np.asarray(d, dtype=np.float64)
+                d = d.reshape(-1, 2)
+                n = d.shape[0]
+                occ = self.occluded(name, self.sub_exposure_times(t_start_s, n))
+                wins = []
+                for k in range(n):
+                    tex = obj.occluder if occ[k] else obj.tex
+                    wins.append(self._window(reg, obj, tex, d[k]))
+                valid = [w for w in wins if w is not None]
+                if not valid:
+                    continue
+                R0 = min(w[0] for w in valid)
+                R1 = max(w[1] for w in valid)
+                C0 = min(w[2] for w in valid)
+                C1 = max(w[3] for w in valid)
+                acc = np.zeros((R1 - R0, C1 - C0, 2), np.float32)
+                for k in range(n):
+                    if wins[k] is None:
+                        continue
+                    r0, r1, c0, c1 = wins[k]
+                    key, tex = ((name, "occ"), obj.occluder) if occ[k] else ((name, "tex"), obj.tex)
+                    mx0, my0 = reg.maps[key]
+                    mx = mx0[r0:r1, c0:c1] - np.float32(d[k, 0] / tex.pitch_mm)
+                    my = my0[r0:r1, c0:c1] + np.float32(d[k, 1] / tex.pitch_mm)
+                    sub = acc[r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
+                    cv2.add(sub, _remap2(tex.data, mx, my), dst=sub)
+                if n > 1:
+                    acc *= np.float32(1.0 / n)
+                view = buf[R0:R1, C0:C1]
+                # view = view * (1 - alpha) + premultiplied value
+                view -= view * acc[..., 1]
+                view += acc[..., 0]
+            out = cv2.resize(buf, (reg.w, reg.h), interpolation=cv2.INTER_AREA) if S > 1 else buf
+            if self._vig is not None:
+                out *= self._vig[reg.y : reg.y + reg.h, reg.x : reg.x + reg.w]
+            frame[reg.y : reg.y + reg.h, reg.x : reg.x + reg.w] = out
+
+    def _window(self, reg: _Region, obj: _Object, tex: _Tex, d: np.ndarray
+                ) -> tuple[int, int, int, int] | None:
+        """Sample window (rows r0:r1, cols c0:c1) of a region covered by a texture at ``d``."""
+        hx, hy = tex.half_mm
+        c = np.array(obj.center_mm) + d
+        f = np.linspace(-1, 1, 4)
+        pts = np.array([[c[0] + a * hx, c[1] + b * hy] for a in f for b in f])
+        uv = self.project_plane(pts)
+        S = self.S
+        u0 = (uv[:, 0].min() - 1.5 - reg.x) * S
+        u1 = (uv[:, 0].max() + 1.5 - reg.x + 1) * S
+        v0 = (uv[:, 1].min() - 1.5 - reg.y) * S
+        v1 = (uv[:, 1].max() + 1.5 - reg.y + 1) * S
+        H, W = reg.h * S, reg.w * S
+        inside = u0 >= 0 or reg.x == 0
+        inside &= (u1 <= W or reg.x + reg.w == self.spec.width)
+        inside &= (v0 >= 0 or reg.y == 0)
+        inside &= (v1 <= H or reg.y + reg.h == self.spec.height)
+        if not inside:
+            raise ValueError(
+                f"target {obj.name!r} at displacement {tuple(np.round(d, 2))} mm is outside "
+                f"the motion range the scene was prepared for ({self.travel_mm[obj.name]})"
+            )
+        c0, c1 = max(0, int(u0)), min(W, int(math.ceil(u1)))
+        r0, r1 = max(0, int(v0)), min(H, int(math.ceil(v1)))
+        if c1 <= c0 or r1 <= r0:
+            return None
+        return r0, r1, c0, c1
+
+    def render(
+        self,
+        t_start_s: float,
+        positions: Mapping[str, Any],
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """Render one frame as a ``uint8`` grey image (noise added, quantised).
+
+        Parameters
+        ----------
+        t_start_s : float
+            Start of the exposure, s.
+        positions : mapping name -> array_like
+            See :meth:`render_float`.
+        rng : numpy Generator, optional
+            Noise source (default: seeded from ``spec.seed`` and ``t_start_s``, so a render
+            is reproducible).
+        """
+        import cv2
+
+        img = self.render_float(t_start_s, positions, apply_gain=False)
+        g = self.gain(t_start_s + 0.5 * self.spec.exposure_s)
+        sigma = self.spec.noise_sigma
+        if sigma <= 0:
+            return cv2.convertScaleAbs(img, alpha=g)  # rounds and saturates (radiance >= 0)
+        if rng is None:
+            rng = np.random.default_rng([self.spec.seed, 0x401E, int(round(t_start_s * 1e7))])
+        noise = rng.standard_normal(img.shape, dtype=np.float32)
+        if g != 1.0:
+            img *= np.float32(g)
+        cv2.scaleAdd(noise, float(sigma), img, dst=img)
+        return _to_u8(img)
+
+    def pixel_footprint(self) -> dict[str, dict[str, float]]:
+        """Per target: mm per px and the tag's edge in px at rest (for ``scene.json``)."""
+        out: dict[str, dict[str, float]] = {}
+        for name, obj in self._objects.items():
+            d: dict[str, float] = {"mm_per_px": round(obj.mm_per_px, 5)}
+            if obj.kind == "tag":
+                uv = self.tag_corners_px(name)
+                edges = np.linalg.norm(np.roll(uv, -1, axis=0) - uv, axis=1)
+                d["tag_edge_px"] = round(float(edges.mean()), 2)
+            c = self.target_center_px(name)
+            d["center_u_px"], d["center_v_px"] = round(float(c[0]), 3), round(float(c[1]), 3)
+            out[name] = d
+        return out
+
+
+def _to_u8(img: np.ndarray) -> np.ndarray:
+    """Round and saturate float grey levels to uint8."""
+    import cv2
+
+    np.clip(img, 0.0, 255.0, out=img)
+    return cv2.convertScaleAbs(img)  # rounds; values are >= 0 after the clip
+
+
+def _remap2(data: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """Bilinear look-up of a 2-channel texture (zero outside)."""
+    import cv2
+
+    return cv2.remap(data, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=(0.0, 0.0, 0.0, 0.0))

@@ -1,0 +1,69 @@
+"""One tracker for a whole targets file: tags, templates and dots, in targets-file order."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from stvision.camera import CameraModel
+from stvision.records import Frame, Observation
+from stvision.targets import TargetsConfig
+from stvision.track._common import to_gray
+
+__all__ = ["CompositeTracker"]
+
+
+class CompositeTracker:
+    """Dispatch each target to its kind's tracker and return observations in file order.
+
+    Parameters
+    ----------
+    targets : TargetsConfig
+    camera : CameraModel, optional
+    tag_options, patch_options : dict
+        Keyword options for :class:`~stvision.track.apriltag_tracker.AprilTagTracker` and
+        :class:`~stvision.track.template.PatchTracker`.
+    """
+
+    def __init__(
+        self,
+        targets: TargetsConfig,
+        camera: CameraModel | None = None,
+        *,
+        tag_options: dict[str, Any] | None = None,
+        patch_options: dict[str, Any] | None = None,
+    ) -> None:
+        self.targets = targets
+        tags = [t for t in targets.targets if t.kind == "tag"]
+        patches = [t for t in targets.targets if t.kind in ("template", "dot")]
+        self.tag_tracker = None
+        self.patch_tracker = None
+        if tags:
+            from stvision.track.apriltag_tracker import AprilTagTracker
+
+            self.tag_tracker = AprilTagTracker(
+                tags, targets.family, camera, **(tag_options or {})
+            )
+        if patches:
+            from stvision.track.template import PatchTracker
+
+            self.patch_tracker = PatchTracker(patches, camera, **(patch_options or {}))
+        self._order = targets.names
+
+    def track(self, frame: Frame) -> list[Observation]:
+        """One observation per target (reference included), in targets-file order."""
+        gray = to_gray(frame.image)
+        obs: dict[str, Observation] = {}
+        if self.tag_tracker is not None:
+            for o in self.tag_tracker.track_gray(gray, frame):
+                obs[o.target] = o
+        if self.patch_tracker is not None:
+            for o in self.patch_tracker.track_gray(gray, frame):
+                obs[o.target] = o
+        return [obs[n] for n in self._order]
+
+    def reset(self) -> None:
+        """Forget all state (the next frame is treated as the first)."""
+        if self.tag_tracker is not None:
+            self.tag_tracker.reset()
+        if self.patch_tracker is not None:
+            self.patch_tracker.reset()

@@ -1,0 +1,308 @@
+"""Offline estimation: models, smoother, filter, noise choice, batch helper."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from stvision.estimate import (
+    bandwidth_from_q,
+    estimate_states,
+    kalman_filter,
+    q_from_bandwidth,
+    smooth,
+    tune_noise,
+)
+from stvision.estimate._models import ca_matrices, model_matrices, poly_matrices, van_loan
+from stvision.records import PlanePoint
+
+
+def simulate_model(model: str, t: np.ndarray, q: float, sigma: float, runs: int, seed: int):
+    """Exact samples of the model's state and noisy positions, ``runs`` independent paths."""
+    rng = np.random.default_rng(seed)
+    dt = np.diff(t, prepend=t[0])
+    F, Q1 = model_matrices(model, dt)
+    n = F.shape[-1]
+    x = np.zeros((t.size, runs, n))
+    x[0, :, 1] = 20.0 * rng.standard_normal(runs)
+    x[0, :, 2] = 200.0 * rng.standard_normal(runs)
+    for k in range(1, t.size):
+        L = np.linalg.cholesky(q * Q1[k] + 1e-18 * np.eye(n))
+        x[k] = x[k - 1] @ F[k].T + rng.standard_normal((runs, n)) @ L.T
+    z = x[..., 0] + sigma * rng.standard_normal((t.size, runs))
+    return x, z
+
+
+# ----------------------------------------------------------------------------- models
+
+
+def test_poly_order3_is_ca_and_van_loan_agrees():
+    dt = np.array([0.0, 1 / 120, 0.013, 0.5])
+    F3, Q3 = ca_matrices(dt)
+    Fp, Qp = poly_matrices(dt, 3)
+    np.testing.assert_allclose(Fp, F3)
+    np.testing.assert_allclose(Qp, Q3)
+    A = np.diag(np.ones(3), 1)
+    G = np.array([[0.0], [0.0], [0.0], [1.0]])
+    Fv, Qv = van_loan(A, G, dt)
+    F4, Q4 = poly_matrices(dt, 4)
+    np.testing.assert_allclose(Fv, F4, atol=1e-12)
+    np.testing.assert_allclose(Qv, Q4, rtol=1e-7, atol=1e-16)
+
+
+def test_ca_q_matches_filterpy():
+    from filterpy.common import Q_continuous_white_noise
+
+    for dt in (1 / 60, 0.02):
+        _, Q = ca_matrices(np.array([dt]))
+        np.testing.assert_allclose(Q[0], Q_continuous_white_noise(3, dt, 1.0), rtol=1e-12)
+        _, Q4 = poly_matrices(np.array([dt]), 4)
+        np.testing.assert_allclose(Q4[0], Q_continuous_white_noise(4, dt, 1.0), rtol=1e-12)
+
+
+def test_singer_tends_to_ca_for_long_tau():
+    dt = np.array([0.0, 0.01])
+    Fs, Qs = model_matrices("singer", dt, tau_s=1e6)
+    Fc, Qc = ca_matrices(dt)
+    np.testing.assert_allclose(Fs, Fc, atol=1e-8)
+    np.testing.assert_allclose(Qs, Qc, rtol=1e-5, atol=1e-16)
+
+
+def test_bandwidth_roundtrip():
+    q = q_from_bandwidth(10.0, 0.02, 1 / 120, 4)
+    assert bandwidth_from_q(q, 0.02, 1 / 120, 4) == pytest.approx(10.0)
+
+
+# ----------------------------------------------------------------------------- analytic
+
+
+@pytest.mark.parametrize("model", ["ca", "cj"])
+def test_constant_velocity_irregular(model):
+    rng = np.random.default_rng(1)
+    t = np.sort(rng.uniform(0, 4, 400))
+    z = 2.0 + 30.0 * t + 0.01 * rng.standard_normal(t.size)
+    r = smooth(t, z, 0.01, model=model)
+    mid = slice(20, -20)
+    assert np.sqrt(np.mean((r.v_mm_s[mid] - 30.0) ** 2)) < 0.5
+    assert np.sqrt(np.mean(r.a_mm_s2[mid] ** 2)) < 20.0
+    assert np.all(r.valid)
+
+
+@pytest.mark.parametrize("model", ["ca", "cj", "singer"])
+def test_constant_acceleration(model):
+    rng = np.random.default_rng(2)
+    t = np.arange(600) / 120.0
+    z = 1.0 + 2.0 * t + 0.5 * 500.0 * t**2 + 0.02 * rng.standard_normal(t.size)
+    r = smooth(t, z, 0.02, model=model)
+    mid = slice(30, -30)
+    if model == "singer":  # mean-reverting acceleration: a constant one is a poor fit
+        assert np.median(r.a_mm_s2[mid]) == pytest.approx(500.0, rel=0.1)
+    else:
+        np.testing.assert_allclose(r.a_mm_s2[mid], 500.0, atol=25.0)
+        np.testing.assert_allclose(r.v_mm_s[mid], 2.0 + 500.0 * t[mid], atol=0.5)
+
+
+def test_sinusoid_derivatives_within_std():
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 5, 1 / 120)
+    w = 2 * np.pi * 3.0
+    x, v, a = 5 * np.sin(w * t), 5 * w * np.cos(w * t), -5 * w**2 * np.sin(w * t)
+    z = x + 0.02 * rng.standard_normal(t.size)
+    r = smooth(t, z, 0.02)
+    mid = slice(30, -30)
+    nrmse_a = np.sqrt(np.mean((r.a_mm_s2 - a)[mid] ** 2)) / np.max(np.abs(a))
+    nrmse_v = np.sqrt(np.mean((r.v_mm_s - v)[mid] ** 2)) / np.max(np.abs(v))
+    assert nrmse_a < 0.02 and nrmse_v < 0.006
+    # errors are covered by the posterior std (deterministic motion: the model is
+    # conservative, the normalised error's RMS is at most ~1)
+    assert np.sqrt(np.mean(((r.a_mm_s2 - a) / r.a_std_mm_s2)[mid] ** 2)) < 1.5
+    assert np.sqrt(np.mean(((r.x_mm - x) / r.x_std_mm)[mid] ** 2)) < 1.5
+
+
+def test_two_axes_and_filterpy_reference_agree():
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.5, 1.5, 300) / 120.0)
+    z = np.c_[3 * np.sin(2 * np.pi * 2 * t), 2 * np.cos(2 * np.pi * 4 * t)]
+    z = z + 0.02 * rng.standard_normal(z.shape)
+    z[100:110, 1] = np.nan
+    sig = np.full(z.shape, 0.02)
+    sig[::7, 0] = 0.05
+    r1 = smooth(t, z, sig)
+    r2 = smooth(t, z, sig, q=r1.q_psd, backend="filterpy")
+    np.testing.assert_allclose(r2.x_mm, r1.x_mm, atol=1e-7)
+    np.testing.assert_allclose(r2.a_mm_s2, r1.a_mm_s2, rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(r2.a_std_mm_s2, r1.a_std_mm_s2, rtol=1e-6)
+    np.testing.assert_allclose(r2.loglik, r1.loglik, rtol=1e-9)
+    f1 = kalman_filter(t, z, sig, q=r1.q_psd)
+    f2 = kalman_filter(t, z, sig, q=r1.q_psd, backend="filterpy")
+    np.testing.assert_allclose(f2.v_mm_s, f1.v_mm_s, rtol=1e-6, atol=1e-5)
+    assert r1.x_mm.shape == (300, 2) and np.shape(r1.q_psd) == (2,)
+
+
+# ----------------------------------------------------------------------------- gaps
+
+
+def test_gap_predicts_through_and_flags():
+    rng = np.random.default_rng(5)
+    t = np.arange(0, 4, 1 / 120)
+    w = 2 * np.pi * 1.5
+    x = 4 * np.sin(w * t)
+    z = x + 0.02 * rng.standard_normal(t.size)
+    gap = (t > 2.0) & (t < 2.3)
+    z[gap] = np.nan
+    r = smooth(t, z, 0.02, coast_s=0.1)
+    f = kalman_filter(t, z, 0.02, q=r.q_psd, coast_s=0.1)
+    inner = (t > 2.11) & (t < 2.19)
+    assert not r.valid[inner].any()
+    assert r.valid[(t > 2.0) & (t < 2.09)].all()  # within coast of the gap's start
+    assert r.valid[(t > 2.21) & (t < 2.3)].all()  # ... and (smoother) of its end
+    assert not f.valid[(t > 2.11) & (t < 2.3)].any()  # filter: one-sided
+    # covariance grows into the gap, peaks inside it for the smoother
+    assert r.x_std_mm[gap].max() > 5 * r.x_std_mm[~gap].max()
+    assert np.all(np.diff(f.x_std_mm[gap]) > 0)
+    # the bridge is within its uncertainty
+    e = (r.x_mm - x)[gap] / r.x_std_mm[gap]
+    assert np.max(np.abs(e)) < 4
+    assert np.isfinite(r.a_mm_s2).all()
+
+
+def test_leading_and_trailing_missing_and_duplicate_times():
+    t = np.r_[0.0, 0.01, 0.02, 0.02, np.arange(0.03, 1.0, 0.01), 1.5]
+    z = 10 * t
+    z[:2] = np.nan
+    z[-1] = np.nan
+    r = smooth(t, z, 0.01, coast_s=0.05)
+    assert not r.valid[-1]
+    assert r.valid[0]  # 0.02 s before the first measurement, smoother: two-sided
+    assert np.isfinite(r.x_mm).all()
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError):
+        smooth([0.0, 0.2, 0.1], [0.0, 1.0, 2.0])
+    with pytest.raises(ValueError):
+        smooth([0.0, 0.1], [0.0, 1.0], model="nope")
+    with pytest.raises(ValueError):
+        smooth([0.0, 0.1], [np.nan, np.nan])
+    with pytest.raises(ValueError):
+        smooth([0.0, 0.1], [0.0, 1.0], q="magic")
+
+
+# ----------------------------------------------------------------------------- consistency
+
+
+@pytest.fixture(scope="module")
+def ca_runs():
+    t = np.arange(0, 3, 1 / 120)
+    q, sigma = 2.0e5, 0.03
+    x, z = simulate_model("ca", t, q, sigma, runs=40, seed=11)
+    return t, x, z, q, sigma
+
+
+def test_nis_nees_chi_square(ca_runs):
+    t, x, z, q, sigma = ca_runs
+    M = z.shape[1]
+    for smoothed in (False, True):
+        est = smooth if smoothed else kalman_filter
+        r = est(t, z, sigma, model="ca", q=q)
+        # NIS: mean normalised innovation squared over all runs, vs chi^2 with that many dof
+        dof = M * (t.size - 3)
+        lo, hi = stats.chi2.ppf([0.0005, 0.9995], dof) / dof
+        assert lo < float(np.mean(r.nis_mean)) < hi
+        # NEES per state component, across the independent runs at a few times
+        for k in (60, 180, 300):
+            for est_, true_, std_ in (
+                (r.x_mm, x[..., 0], r.x_std_mm),
+                (r.v_mm_s, x[..., 1], r.v_std_mm_s),
+                (r.a_mm_s2, x[..., 2], r.a_std_mm_s2),
+            ):
+                nees = np.sum(((est_[k] - true_[k]) / std_[k]) ** 2)
+                lo, hi = stats.chi2.ppf([0.0005, 0.9995], M)
+                assert lo < nees < hi, (smoothed, k, nees)
+
+
+def test_smoother_vs_filter(ca_runs):
+    t, x, z, q, sigma = ca_runs
+    s = smooth(t, z, sigma, model="ca", q=q)
+    f = kalman_filter(t, z, sigma, model="ca", q=q)
+    assert np.all(s.a_std_mm_s2 <= f.a_std_mm_s2 * (1 + 1e-9))
+    np.testing.assert_allclose(s.x_mm[-1], f.x_mm[-1])
+    np.testing.assert_allclose(s.a_std_mm_s2[-1], f.a_std_mm_s2[-1])
+    err_s = np.sqrt(np.mean((s.a_mm_s2 - x[..., 2]) ** 2))
+    err_f = np.sqrt(np.mean((f.a_mm_s2 - x[..., 2]) ** 2))
+    assert err_s < 0.8 * err_f
+
+
+def test_auto_q_recovers_true_level(ca_runs):
+    t, x, z, q, sigma = ca_runs
+    zz = z[:, :6]
+    known = tune_noise(t, zz, sigma, model="ca")
+    assert np.all((known.q_psd > q / 2) & (known.q_psd < q * 2))
+    assert np.all(known.r_scale == 1.0)
+    r = smooth(t, zz, None, model="ca")  # unknown sigma: concentrated likelihood
+    assert np.all((r.q_psd > q / 3) & (r.q_psd < q * 3))
+    np.testing.assert_allclose(np.nanmedian(r.sigma_mm, axis=0), sigma, rtol=0.2)
+    assert np.all(np.abs(r.nis_mean - 1) < 0.1)
+
+
+def test_bandwidth_and_fixed_q_options(caplog):
+    rng = np.random.default_rng(7)
+    t = np.arange(0, 3, 1 / 120)
+    z = np.sin(2 * np.pi * t) + 0.02 * rng.standard_normal(t.size)
+    r = smooth(t, z, 0.02, bandwidth_hz=8.0)
+    assert r.bandwidth_hz == pytest.approx(8.0)
+    r = smooth(t, z, None, bandwidth_hz=8.0)  # r by ML, ratio fixed
+    assert r.bandwidth_hz == pytest.approx(8.0, rel=1e-6)
+    r = smooth(t, z, None)  # joint ML of q and r ...
+    r2 = smooth(t, z, None, q=r.q_psd)  # ... is also the ML r for that q
+    assert np.nanmedian(r2.sigma_mm) == pytest.approx(np.nanmedian(r.sigma_mm), rel=0.03)
+    with caplog.at_level(logging.WARNING):
+        smooth(t, 2.0 * t, 0.02)  # noise-free line: ML q at the grid edge
+    assert "edge" in caplog.text
+
+
+# ----------------------------------------------------------------------------- batch helper
+
+
+def test_estimate_states_many_targets():
+    rng = np.random.default_rng(8)
+    t = np.arange(0, 3, 1 / 120)
+    w = 2 * np.pi * 2
+    pts = []
+    for k, tk in enumerate(t):
+        for name, amp in (("table", 3.0), ("floor1", 6.0)):
+            x = amp * np.sin(w * tk)
+            y = 0.5 * amp * np.cos(w * tk)
+            valid = not (name == "floor1" and 100 <= k < 140)
+            cov = np.diag([0.02**2, 0.03**2]) if name == "table" else np.full((2, 2), np.nan)
+            pts.append(
+                PlanePoint(
+                    k,
+                    float(tk),
+                    name,
+                    float(x + 0.02 * rng.standard_normal()) if valid else float("nan"),
+                    float(y + 0.02 * rng.standard_normal()) if valid else float("nan"),
+                    cov,
+                    valid,
+                )
+            )
+    pts.append(PlanePoint(0, 0.0, "ghost", 1.0, 1.0))
+    states = estimate_states(pts)
+    assert len(states) == len(pts)
+    assert [s.target for s in states] == [p.target for p in pts]
+    assert [s.frame for s in states] == [p.frame for p in pts]
+    assert not states[-1].valid
+    fl = [s for s in states if s.target == "floor1"]
+    assert not fl[120].valid and fl[100].valid and fl[139].valid
+    tb = [s for s in states if s.target == "table"]
+    ax = np.array([s.ax_mm_s2 for s in tb])
+    ay = np.array([s.ay_mm_s2 for s in tb])
+    ax_true = -3.0 * w**2 * np.sin(w * t)
+    ay_true = -1.5 * w**2 * np.cos(w * t)
+    mid = slice(30, -30)
+    assert np.sqrt(np.mean((ax - ax_true)[mid] ** 2)) < 0.03 * np.max(np.abs(ax_true))
+    assert np.sqrt(np.mean((ay - ay_true)[mid] ** 2)) < 0.05 * np.max(np.abs(ay_true))
+    assert tb[50].std.shape == (6,) and np.all(np.isfinite(tb[50].std))
