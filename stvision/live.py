@@ -73,6 +73,9 @@ class PredictingStage:
         :class:`stvision.estimate.OnlineEstimator` when available.
     clock_ns : callable
         Monotonic clock.
+    **estimator_kwargs
+        Passed to :class:`~stvision.estimate.OnlineEstimator` (``model``, ``rate_hz``,
+        ``bandwidth_hz``...).
     """
 
     def __init__(
@@ -94,9 +97,10 @@ class PredictingStage:
         if estimator_factory is None:
             cls = _online_estimator_class()
             if cls is not None:
+                kw = {"coast_s": self.coast_s, **estimator_kwargs}
 
                 def estimator_factory(name: str) -> Any:
-                    return cls(**estimator_kwargs)
+                    return cls(name, **kw)
 
         self._factory = estimator_factory
         self._est: dict[str, Any] = {}
@@ -150,14 +154,14 @@ class PredictingStage:
                     out[name] = nan_state(frame, t_s, name)
                     continue
                 est = self._est[name] = self._factory(name)
-            if ok:
-                est.update(t_s, np.array([p.x_mm, p.y_mm]), np.asarray(p.cov_mm2, float))
+            if p is not None:
+                est.update(p)  # advances the filter; uses the point only if valid
             if age > self.coast_s:
                 out[name] = nan_state(frame, t_s, name)
                 continue
             if t_pub is None:
                 t_pub = self._target_time(t_s)
-            st = est.predict(t_pub)
+            st = est.predict(t_pub, frame)
             out[name] = _as_state(st, frame, t_pub, name)
         return out
 
@@ -240,8 +244,9 @@ def periodic_synthetic_clip(
 
     Returns
     -------
-    images, camera, targets, truth : list of ndarray, CameraModel, TargetsConfig, callable
-        ``truth(t_s) -> x_mm`` of the moving targets.
+    images, camera, targets, truth : list of ndarray, CameraModel, TargetsConfig, list
+        ``truth[i][name]``: the renderer's truth row (``x_mm, vx_mm_s, ax_mm_s2``...) of
+        clip frame ``i`` (frame ``k`` of a replay shows clip frame ``k % cycle_frames``).
     """
     import tempfile
     from pathlib import Path
@@ -267,15 +272,13 @@ def periodic_synthetic_clip(
             **spec_changes,
         )
         src = SynthSource(spec)
-        images = [src.frame(i)[0].image for i in range(cycle_frames)]
+        images, truth = [], []
+        for i in range(cycle_frames):
+            fr, rows = src.frame(i)
+            images.append(fr.image)
+            truth.append({r.target: r for r in rows})
         targets = src.scene.targets_config()
-    camera = spec.camera()
-    t0 = float(spec.frame_time_s(0))
-
-    def truth(t_s: float) -> float:
-        return amplitude_mm * (math.sin(2 * math.pi * (t_s + t0) / period))
-
-    return images, camera, targets, truth
+    return images, spec.camera(), targets, truth
 
 
 def synthetic_camera(
@@ -379,6 +382,7 @@ def run_live(
     bind: str | None = None,
     extra_sinks: Sequence[Any] = (),
     estimator_factory: Callable[[str], Any] | None = None,
+    estimator_kwargs: Mapping[str, Any] | None = None,
     on_frame: Callable[[Any], None] | None = None,
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
@@ -400,6 +404,7 @@ def run_live(
         predict=predict,
         capture_offset_s=capture_offset_s,
         estimator_factory=estimator_factory,
+        **dict(estimator_kwargs or {}),
     )
     udp = UdpSink(
         publish,

@@ -70,6 +70,25 @@ def natural_key(s: str) -> list[Any]:
     return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", s)]
 
 
+def _quiet_open(path: str) -> Any:
+    """``cv2.VideoCapture(path)`` without OpenCV's own warnings (we report problems)."""
+    import cv2
+
+    lg = getattr(getattr(cv2, "utils", None), "logging", None)
+    old = None
+    if lg is not None:
+        try:
+            old = lg.getLogLevel()
+            lg.setLogLevel(lg.LOG_LEVEL_ERROR)
+        except Exception:  # pragma: no cover - logging API absent
+            old = None
+    try:
+        return cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+    finally:
+        if old is not None:
+            lg.setLogLevel(old)
+
+
 def _to_grey(image: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -158,7 +177,7 @@ class VideoSource(Source):
             raise InputError(f"cannot read video {self.path}: permission denied")
         if fps is not None and not fps > 0:
             raise InputError(f"--fps must be > 0, got {fps}")
-        self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        self._cap = _quiet_open(str(self.path))
         if not self._cap.isOpened():
             self._cap.release()
             raise InputError(

@@ -1,15 +1,153 @@
-"""`stvision calibrate`: calibrate a camera from board images or videos (not available yet, issue 3)."""
+"""`stvision calibrate`: calibrate a camera from board images or videos."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import sys
+from collections.abc import Iterator
+from pathlib import Path
 
-from stvision.commands._unavailable import add_arguments, not_available
+HELP = "calibrate a camera from board images or videos"
+DESCRIPTION = (
+    "Detect the board's corners (sub-pixel) in every image or video frame, reject outlier "
+    "views and points, solve the intrinsics and distortion and write an OpenCV FileStorage "
+    "camera file (or ROS camera_info with --ros). Prints a report: RMS, per-view RMS, "
+    "image coverage, standard deviation of every parameter and warnings."
+)
 
-HELP = "calibrate a camera from board images or videos (not available yet)"
+__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "iter_frames"]
 
-__all__ = ["HELP", "add_arguments", "run"]
+log = logging.getLogger(__name__)
+
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
+VIDEO_EXTS = {".mp4", ".mkv", ".avi", ".mov", ".m4v", ".webm", ".mpg", ".mpeg"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="image files, folders of images, or videos")
+    parser.add_argument("--board", required=True, metavar="BOARD.yaml",
+                        help="board definition (checkerboard, charuco or aprilgrid)")
+    parser.add_argument("-o", "--output", required=True, metavar="camera.yaml",
+                        help="camera file to write")
+    parser.add_argument("--model", default="pinhole",
+                        choices=["pinhole", "pinhole4", "rational", "fisheye"],
+                        help="distortion model: 5 coefficients, 4 (k3 = 0), rational 8, "
+                             "or fisheye (equidistant)")
+    parser.add_argument("--every", type=int, default=10, metavar="N",
+                        help="use every N-th frame of videos")
+    parser.add_argument("--ros", action="store_true",
+                        help="write a ROS camera_info YAML instead of OpenCV FileStorage")
+    parser.add_argument("--max-blur-px", type=float, default=2.5,
+                        help="skip views whose edge blur sigma exceeds this (px)")
+    parser.add_argument("--min-views", type=int, default=None,
+                        help="fewest usable views accepted (default: what the model needs)")
+    parser.add_argument("--point-sigma", type=float, default=5.0,
+                        help="reject points beyond this many robust sigmas")
+
+
+def iter_frames(
+    inputs: list[str], every: int = 1
+) -> Iterator[tuple[str, object]]:
+    """Yield ``(name, image or None)`` for every image file, folder image and video frame.
+
+    ``None`` means the file could not be read (the caller names it and skips it).
+    """
+    import cv2
+
+    from stvision.errors import InputError
+
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            files = sorted(p for p in path.iterdir()
+                           if p.suffix.lower() in IMAGE_EXTS | VIDEO_EXTS)
+            if not files:
+                log.warning("no images or videos in folder %s", path)
+        elif path.exists():
+            files = [path]
+        else:
+            raise InputError(f"input not found: {path}")
+        for f in files:
+            if f.suffix.lower() in VIDEO_EXTS:
+                cap = cv2.VideoCapture(str(f))
+                if not cap.isOpened():
+                    yield str(f), None
+                    continue
+                k = 0
+                try:
+                    while True:
+                        ok = cap.grab()
+                        if not ok:
+                            break
+                        if k % max(every, 1) == 0:
+                            ok, frame = cap.retrieve()
+                            if ok:
+                                yield f"{f}#{k}", frame
+                        k += 1
+                finally:
+                    cap.release()
+                if k == 0:
+                    yield str(f), None
+            else:
+                img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+                yield str(f), img
 
 
 def run(args: argparse.Namespace) -> int:
-    raise not_available("calibrate", 3)
+    from calib.boards import load_board
+    from calib.detect import Detector
+    from calib.report import format_report
+    from calib.solve import calibrate
+    from stvision.errors import InputError
+
+    board = load_board(args.board)
+    detector = Detector(board, max_blur_px=args.max_blur_px)
+    out = Path(args.output)
+    detections = []
+    skipped: list[tuple[str, str]] = []
+    size: tuple[int, int] | None = None
+    first_name = ""
+    n_frames = 0
+    for name, img in iter_frames(args.inputs, args.every):
+        if img is None:
+            print(f"skipped {name}: unreadable (not an image or video OpenCV can decode)",
+                  file=sys.stderr)
+            skipped.append((name, "unreadable"))
+            continue
+        n_frames += 1
+        s = (int(img.shape[1]), int(img.shape[0]))
+        if size is None:
+            size, first_name = s, name
+        elif s != size:
+            raise InputError(
+                f"images of different sizes: {name} is {s[0]}x{s[1]} but {first_name} is "
+                f"{size[0]}x{size[1]}; calibrate one camera setting at a time"
+            )
+        det = detector.detect(img, name)
+        if det.ok:
+            detections.append(det)
+            log.info("%s: %d corners", name, det.n)
+        else:
+            print(f"skipped {name}: {det.reason}", file=sys.stderr)
+            skipped.append((name, det.reason or ""))
+    if n_frames == 0:
+        raise InputError("no readable image or video frame in the inputs")
+    if not detections:
+        raise InputError(
+            f"no usable board view in {n_frames} image(s): check --board "
+            f"({board.describe()}) matches the printed board"
+        )
+    assert size is not None
+    cal = calibrate(detections, size, model=args.model, min_views=args.min_views,
+                    point_k=args.point_sigma)
+    print(format_report(cal, skipped=skipped))
+    if args.ros:
+        cal.camera.save_ros(out, camera_name=out.stem)
+    else:
+        cal.camera.save(out, board=board.to_dict(), model_name=args.model,
+                        views_used=len(cal.views), views_rejected=len(cal.rejected_views),
+                        points_rejected=cal.n_rejected_points)
+    print(f"wrote {out}")
+    return 0

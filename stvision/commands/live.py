@@ -112,8 +112,14 @@ def _open(args: argparse.Namespace):
         fps = args.fps or 240.0
         if args.synthetic_frames < 8:
             raise InputError("--synthetic-frames must be at least 8")
+        try:
+            w, h = (int(v) for v in args.synthetic_size.lower().split("x"))
+        except ValueError:
+            raise InputError(f"--synthetic-size {args.synthetic_size!r}: expected WxH") from None
+        if w < 320 or h < 240:
+            raise InputError("--synthetic-size must be at least 320x240")
         images, camera, targets, _ = periodic_synthetic_clip(
-            fps=fps, cycle_frames=args.synthetic_frames
+            fps=fps, cycle_frames=args.synthetic_frames, width=w, height=h, amplitude_mm=5.0
         )
         if args.camera is not None or args.targets is not None:
             from stvision.camera import CameraModel
@@ -121,7 +127,7 @@ def _open(args: argparse.Namespace):
 
             camera = CameraModel.load(args.camera) if args.camera else camera
             targets = load_targets(args.targets) if args.targets else targets
-        return synthetic_camera(images, fps), camera, targets, "synthetic camera"
+        return synthetic_camera(images, fps), camera, targets, "synthetic camera", fps
     if args.targets is None:
         raise InputError("--targets is required (except with --source synthetic)")
     from stvision.camera import CameraModel
@@ -135,7 +141,8 @@ def _open(args: argparse.Namespace):
         raise InputError("--camera is required with a reference tag in the targets file")
     src = open_source(args.source, fps=args.fps, grey=True)
     frames = paced(src) if args.realtime else stamped(src)
-    return _Closing(frames, src), camera, targets, str(args.source)
+    fps = getattr(src, "fps", None) or args.fps
+    return _Closing(frames, src), camera, targets, str(args.source), fps
 
 
 class _Closing:
@@ -160,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     parse_udp_url(args.publish)  # fail early on a bad address
     if args.duration is not None and args.duration <= 0:
         raise InputError("--duration must be positive")
-    source, camera, targets, name = _open(args)
+    source, camera, targets, name, fps = _open(args)
     tracker = make_tracker(targets, camera=camera, refine=bool(args.refine))
     print(
         f"{name} -> {args.publish}" + (f", recording {args.record}" if args.record else ""),

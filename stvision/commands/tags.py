@@ -1,15 +1,142 @@
-"""`stvision tags`: write printable AprilTag targets with IDs and a scale bar (not available yet, issue 3)."""
+"""`stvision tags`: write printable AprilTag targets with their IDs and a scale bar."""
 
 from __future__ import annotations
 
 import argparse
 
-from stvision.commands._unavailable import add_arguments, not_available
+HELP = "write printable AprilTag targets with IDs and a scale bar"
+DESCRIPTION = (
+    "Lay out AprilTags (black square of exactly --size-mm, white quiet zone around) with their "
+    "family and ID printed under each and a 100 mm scale bar (or shorter, to fit), at the "
+    "exact physical size for --dpi. Print at 100 percent scale and check the bar."
+)
 
-HELP = "write printable AprilTag targets with IDs and a scale bar (not available yet)"
+__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_ids", "render_tags"]
 
-__all__ = ["HELP", "add_arguments", "run"]
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ids", required=True, metavar="LIST",
+                        help="tag IDs, e.g. '0-3' or '0,2,5-7'")
+    parser.add_argument("--size-mm", type=float, required=True,
+                        help="side of each tag's black square, mm")
+    parser.add_argument("-o", "--output", required=True, metavar="tags.png", help="image to write")
+    parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
+    parser.add_argument("--family", default="tag36h11",
+                        help="tag family (tag36h11, tag25h9, tag16h5, tag36h10)")
+    parser.add_argument("--columns", type=int, default=None, help="tags per row (default: auto)")
+
+
+def parse_ids(text: str) -> list[int]:
+    """Parse ``'0-3'``, ``'0,2,5-7'`` into a sorted list of unique IDs."""
+    from stvision.errors import InputError
+
+    ids: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                ids.update(range(lo, hi + 1))
+            else:
+                ids.add(int(part))
+        except ValueError:
+            raise InputError(f"bad --ids {text!r}: use e.g. '0-3' or '0,2,5-7'") from None
+    if not ids or min(ids) < 0:
+        raise InputError(f"bad --ids {text!r}: non-negative IDs needed")
+    return sorted(ids)
+
+
+def render_tags(
+    ids: list[int], size_mm: float, dpi: float, family: str = "tag36h11",
+    columns: int | None = None,
+) -> tuple[object, dict[int, tuple[float, float]]]:
+    """Render the sheet; returns ``(uint8 image, {id: top-left of its black square in mm})``.
+
+    Tags are OpenCV's ``generateImageMarker`` images of the family's dictionary (the
+    orientation does not matter to the tracker, which defines axes from the image).
+    """
+    import math
+
+    import cv2
+    import numpy as np
+
+    from calib.boards import _bits_rects, apriltag_bits, rasterize
+
+    n = len(ids)
+    cols = columns or max(1, min(n, math.ceil(math.sqrt(n))))
+    rows = math.ceil(n / cols)
+    bit = size_mm / 8.0 if family != "tag16h5" else size_mm / 6.0
+    quiet = max(2 * bit, 5.0)  # white border around each tag
+    label_h = max(0.12 * size_mm, 6.0)  # room for the text under each tag
+    cell_w = size_mm + 2 * quiet
+    cell_h = size_mm + 2 * quiet + label_h
+    bar_mm = 100.0 if cols * cell_w >= 110 else 10.0 * math.floor(cols * cell_w / 12.0) or 10.0
+    bar_h = 4.0
+    bar_area = bar_h + 14.0
+    width = cols * cell_w
+    height = rows * cell_h + bar_area
+    rects = []
+    pos: dict[int, tuple[float, float]] = {}
+    for k, tid in enumerate(ids):
+        r, c = divmod(k, cols)
+        x0 = c * cell_w + quiet
+        y0 = r * cell_h + quiet
+        pos[tid] = (x0, y0)
+        rects += _bits_rects(apriltag_bits(family, tid, canonical=False), x0, y0, size_mm)
+    # scale bar: alternating 10 mm black/white blocks, outlined
+    bx, by = (width - bar_mm) / 2.0, rows * cell_h + 4.0
+    line = 0.3
+    rects.append((bx - line, by - line, bx + bar_mm + line, by + bar_h + line, 0.0))
+    rects.append((bx, by, bx + bar_mm, by + bar_h, 255.0))
+    for i in range(int(round(bar_mm / 10.0))):
+        if i % 2 == 0:
+            rects.append((bx + 10.0 * i, by, bx + 10.0 * (i + 1), by + bar_h, 0.0))
+    s = dpi / 25.4
+    img = np.clip(np.rint(rasterize(rects, width, height, s)), 0, 255).astype(np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    text_h_px = 0.55 * label_h * s
+    scale = text_h_px / 22.0
+    thick = max(1, int(round(scale * 2)))
+    for tid, (x0, y0) in pos.items():
+        txt = f"{family} id {tid}   {size_mm:g} mm"
+        (tw, th), _ = cv2.getTextSize(txt, font, scale, thick)
+        org = (int(round((x0 + size_mm / 2) * s - tw / 2)),
+               int(round((y0 + size_mm + quiet * 0.5) * s + th)))
+        cv2.putText(img, txt, org, font, scale, 0, thick, cv2.LINE_AA)
+    txt = f"{bar_mm:g} mm (10 mm blocks) - print at 100 percent, {dpi:g} dpi"
+    bscale = min(scale, 2.5 * s / 22.0 * 2.0)
+    (tw, th), _ = cv2.getTextSize(txt, font, bscale, thick)
+    org = (int(round(width * s / 2 - tw / 2)), int(round((by + bar_h + 3.0) * s + th)))
+    cv2.putText(img, txt, org, font, bscale, 0, thick, cv2.LINE_AA)
+    return img, pos
 
 
 def run(args: argparse.Namespace) -> int:
-    raise not_available("tags", 3)
+    from stvision.commands.board import write_png_dpi
+    from stvision.errors import InputError
+
+    if not args.size_mm > 0 or not args.dpi > 0:
+        raise InputError("--size-mm and --dpi must be positive")
+    from calib.boards import APRILTAG_FAMILIES
+
+    if args.family not in APRILTAG_FAMILIES:
+        raise InputError(f"unknown --family {args.family!r} ({', '.join(APRILTAG_FAMILIES)})")
+    ids = parse_ids(args.ids)
+    try:
+        img, _ = render_tags(ids, args.size_mm, args.dpi, args.family, args.columns)
+    except Exception as exc:
+        from stvision.errors import ConfigError
+
+        if isinstance(exc, ConfigError):
+            raise InputError(str(exc)) from None
+        raise
+    write_png_dpi(args.output, img, args.dpi)
+    print(f"wrote {args.output}: {len(ids)} {args.family} tag(s) of {args.size_mm:g} mm, "
+          f"{img.shape[1]}x{img.shape[0]} px at {args.dpi:g} dpi "
+          f"({img.shape[1] * 25.4 / args.dpi:.1f} x {img.shape[0] * 25.4 / args.dpi:.1f} mm)")
+    return 0

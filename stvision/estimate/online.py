@@ -25,6 +25,10 @@ __all__ = ["OnlineEstimator", "OnlineBank"]
 log = logging.getLogger(__name__)
 
 
+_AX = np.array([0, 1, 0, 1, 0, 1])
+_ST = np.array([0, 0, 1, 1, 2, 2])
+
+
 class _Discretiser:
     """``F(dt)``, ``Q1(dt)`` for one model, with a small cache of recent steps."""
 
@@ -43,9 +47,10 @@ class _Discretiser:
         self._cq = 1.0 / (
             np.vectorize(factorial)(n - 1 - i) * np.vectorize(factorial)(n - 1 - j) * e
         )
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def __call__(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``F``, ``Q1`` and ``F.T`` (contiguous) for the step ``dt``."""
         key = round(dt * 1e9)
         hit = self._cache.get(key)
         if hit is not None:
@@ -61,8 +66,9 @@ class _Discretiser:
             Q = dt**self._eq * self._cq
         if len(self._cache) > 256:
             self._cache.clear()
-        self._cache[key] = (F, Q)
-        return F, Q
+        out = (F, Q, np.ascontiguousarray(F.T))
+        self._cache[key] = out
+        return out
 
 
 class OnlineEstimator:
@@ -135,9 +141,9 @@ class OnlineEstimator:
     def from_result(cls, result: EstimateResult, target: str = "", **kwargs) -> OnlineEstimator:
         """An estimator tuned on an offline result (its model, ``q`` and median sigma)."""
         q = np.broadcast_to(np.asarray(result.q_psd, dtype=float).reshape(-1), (2,))
-        sig = float(np.nanmedian(result.sigma_mm))
-        model = result.model.split("+")[0]
-        return cls(target, model=model, q=(float(q[0]), float(q[1])), sigma_mm=sig, **kwargs)
+        kwargs.setdefault("sigma_mm", float(np.nanmedian(result.sigma_mm)))
+        kwargs.setdefault("model", result.model.split("+")[0])
+        return cls(target, q=(float(q[0]), float(q[1])), **kwargs)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -178,14 +184,14 @@ class OnlineEstimator:
         c = point.cov_mm2
         s2 = self.sigma_mm * self.sigma_mm
         try:
-            rx, ry = float(c[0, 0]), float(c[1, 1])
+            rx, ry = c[0, 0], c[1, 1]
         except (TypeError, IndexError):
             rx = ry = s2
         if not (rx > 0):  # NaN or non-positive
             rx = s2
         if not (ry > 0):
             ry = s2
-        return np.array([x, y]), np.array([rx, ry])
+        return np.array((x, y)), np.array((rx, ry), dtype=float)
 
     def update(self, point: PlanePoint) -> State:
         """Advance to ``point.t_s``, use the point if valid, and return the filtered state."""
@@ -212,9 +218,9 @@ class OnlineEstimator:
             return nan_state(point.frame, t, self.target)
         dt = t - self._t
         if dt > 0:
-            F, Q = self._disc(dt)
-            self._x = self._x @ F.T
-            self._P = F @ self._P @ F.T + self._qcol * Q
+            F, Q, FT = self._disc(dt)
+            self._x = self._x @ FT
+            self._P = F @ self._P @ FT + self._qcol * Q
             self._t = t
         self._frame = point.frame
         if meas is not None:
@@ -241,15 +247,15 @@ class OnlineEstimator:
         dt = t_s - self._t
         if dt <= 0:
             return self._state(fr, t_s, self._x, self._P)
-        F, Q = self._disc(dt)
-        x = self._x @ F.T
-        P = F @ self._P @ F.T + self._qcol * Q
+        F, Q, FT = self._disc(dt)
+        x = self._x @ FT
+        P = F @ self._P @ FT + self._qcol * Q
         return self._state(fr, t_s, x, P)
 
     def _state(self, frame: int, t: float, x: np.ndarray, P: np.ndarray) -> State:
-        d = np.diagonal(P, axis1=1, axis2=2)[:, :3]
-        std = np.sqrt(np.maximum(d.T.reshape(-1), 0.0))
-        xs = x[:, :3].T.reshape(-1).tolist()
+        # (x, y, vx, vy, ax, ay) order: axis index _AX, state index _ST
+        std = np.sqrt(np.abs(P[_AX, _ST, _ST]))
+        xs = x[_AX, _ST].tolist()
         return State(
             frame,
             t,

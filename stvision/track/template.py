@@ -102,7 +102,12 @@ def zncc_subpixel(
 
 
 def _peaks(
-    gray: np.ndarray, template_half: np.ndarray, centre_xy: np.ndarray, half_w: int, thr: float
+    gray: np.ndarray,
+    template_half: np.ndarray,
+    centre_xy: np.ndarray,
+    half_w: int,
+    thr: float,
+    max_peaks: int = 40,
 ) -> list[tuple[float, float, float]]:
     """ZNCC peaks (x, y, score) of a half-resolution template in a wide window (full-res px)."""
     import cv2
@@ -118,12 +123,14 @@ def _peaks(
     m = cv2.matchTemplate(win, template_half, cv2.TM_CCOEFF_NORMED)
     mx = cv2.dilate(m, np.ones((5, 5), np.uint8))
     ys, xs = np.nonzero((m >= mx) & (m >= thr))
-    out = []
-    for y, x in zip(ys, xs, strict=True):
-        out.append(
-            (x0 + 2 * (x + (tw - 1) / 2) + 0.5, y0 + 2 * (y + (th - 1) / 2) + 0.5, float(m[y, x]))
-        )
-    return out
+    sc = m[ys, xs]
+    if sc.size > max_peaks:
+        keep = np.argsort(-sc)[:max_peaks]
+        ys, xs, sc = ys[keep], xs[keep], sc[keep]
+    return [
+        (x0 + 2 * (x + (tw - 1) / 2) + 0.5, y0 + 2 * (y + (th - 1) / 2) + 0.5, float(v))
+        for y, x, v in zip(ys, xs, sc, strict=True)
+    ]
 
 
 @dataclass
@@ -312,26 +319,27 @@ class PatchTracker:
                 continue
             cand.append(_peaks(gray, st.template_half, p, self.group_search_px, thr))
         tol = self.rigid_tol_px
+        # hypotheses: every peak of every member, as a displacement of the whole group
+        arrs = [np.array(cs, dtype=np.float64).reshape(-1, 3) for cs in cand]
+        hyp = [a[:, :2] - p for a, p in zip(arrs, preds, strict=True) if p is not None and len(a)]
         best = None
-        for k, (cs, p) in enumerate(zip(cand, preds, strict=True)):
-            if p is None:
-                continue
-            for c in cs:
-                T = np.array(c[:2]) - p
-                n, score = 0, 0.0
-                for cs2, p2 in zip(cand, preds, strict=True):
-                    if p2 is None or not cs2:
-                        continue
-                    q = p2 + T
-                    dd = [np.hypot(x - q[0], y - q[1]) for x, y, _ in cs2]
-                    j = int(np.argmin(dd))
-                    if dd[j] <= tol:
-                        n += 1
-                        score += cs2[j][2]
-                key = (n, score, -float(np.hypot(*T)))
-                if best is None or key > best[0]:
-                    best = (key, T)
-            del k
+        if hyp:
+            T = np.concatenate(hyp, axis=0)  # (H, 2)
+            n = np.zeros(len(T), dtype=np.int64)
+            score = np.zeros(len(T))
+            for a, p in zip(arrs, preds, strict=True):
+                if p is None or not len(a):
+                    continue
+                q = p + T  # (H, 2) where this member should be under each hypothesis
+                dd = np.hypot(q[:, None, 0] - a[None, :, 0], q[:, None, 1] - a[None, :, 1])
+                j = np.argmin(dd, axis=1)
+                hit = dd[np.arange(len(T)), j] <= tol
+                n += hit
+                score += np.where(hit, a[j, 2], 0.0)
+            # most members matched, then highest total correlation, then smallest motion
+            order = np.lexsort((np.hypot(T[:, 0], T[:, 1]), -score, -n))
+            h0 = int(order[0])
+            best = ((int(n[h0]), float(score[h0])), T[h0])
         res: dict[int, tuple | None] = {}
         if best is None or best[0][0] < max(1, min(2, len(members))):
             return {i: None for i in members}

@@ -1,0 +1,248 @@
+"""Offline extraction benchmark (issue 4): ``stvision extract`` against the anchor script.
+
+Scenes (rendered by :mod:`stvision.synth` into a cache folder, ``$STVISION_BENCH_DIR`` or
+a temporary one): 1280x720, 120 fps, the default oblique distorted camera, a reference tag
+and three moving tags (table, floor1, floor2) with an earthquake-like motion.
+
+- ``clean``: ~75 px tags (150 mm), noise sigma 1.5, exposure 0.5 frame.
+- ``hard``: ~38 px tags (75 mm), noise sigma 3, exposure 1.0 frame (long blur), lighting
+  drift 10 %, floor1 occluded for 0.4 s; ``hard-mp4v``: the same frames mp4v-compressed.
+
+Anchor (implemented here, run on the same video file): full-frame apriltag detection on
+every frame (the binding's defaults: decimate 2, no blur, refine_edges), tag centre = mean of
+its four corners, reference-tag pose by ``solvePnP`` (IPPE_SQUARE with the distortion) in
+every frame, ray-plane intersection of the centre ray; displacement relative to frame 0.
+
+Ours: ``stvision extract`` in a subprocess (wall time includes Python start-up) with the
+default settings (smoothed positions).
+
+Metrics, over the moving targets and the frames both the method and the truth call valid:
+displacement RMS error per axis ``sqrt(mean((ex^2 + ey^2) / 2))`` in mm and in
+px-equivalent (divided by the scene's mm per px at each target); wall time; tracking rate
+(ours, excluding decode) and the decode rate of the video alone; frames wrongly reported
+valid inside the occlusion window.
+
+``python -m benchmarks.bench_extract [--quick]`` prints the table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SCENES = ("clean", "hard", "hard-mp4v")
+
+
+def _spec(name: str, duration_s: float):
+    from stvision.synth.scene import SceneSpec
+
+    if name == "clean":
+        return SceneSpec(duration_s=duration_s, noise_sigma=1.5, seed=11)
+    return SceneSpec(
+        duration_s=duration_s,
+        noise_sigma=3.0,
+        tag_mm=75.0,
+        exposure=1.0,
+        gain_drift=0.10,
+        occlusions=(("floor1", 0.3 * duration_s, 0.3 * duration_s + 0.4),),
+        seed=12,
+    )
+
+
+def render(name: str, root: Path, duration_s: float) -> Path:
+    """Render scene ``name`` into ``root/<name>-<duration>`` once (cached)."""
+    from stvision.synth.render import render_scene
+
+    base = "clean" if name == "clean" else "hard"
+    codec = "mp4v" if name.endswith("mp4v") else "ffv1"
+    d = root / f"{name}-{duration_s:g}s"
+    video = d / ("video.mp4" if codec == "mp4v" else "video.mkv")
+    if not video.exists():
+        render_scene(_spec(base, duration_s), d, codec=codec, progress=False)
+    return d
+
+
+# ------------------------------------------------------------------------------ anchor
+def anchor(scene: Path) -> dict[str, Any]:
+    """The anchor script: full-frame detection, corner means, per-frame solvePnP."""
+    import apriltag
+    import cv2
+
+    from stvision.camera import CameraModel
+    from stvision.geometry import PlanePose, _choose_axes, order_corners, tag_object_points
+    from stvision.geometry import PlaneMapper
+    from stvision.targets import load_targets
+
+    t0 = time.perf_counter()
+    cam = CameraModel.load(scene / "camera.yaml")
+    cfg = load_targets(scene / "targets.yaml")
+    ref = cfg.reference
+    det = apriltag.apriltag(cfg.family)
+    video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
+    cap = cv2.VideoCapture(str(video))
+    names = [t.name for t in cfg.moving]
+    ids = {t.tag_id: t.name for t in cfg.targets}
+    obj = tag_object_points(ref.size_mm)
+    rows: list[np.ndarray] = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        found = {}
+        for d in det.detect(grey):
+            if d["id"] in ids:
+                found[ids[d["id"]]] = np.asarray(d["lb-rb-rt-lt"], float) - 0.5
+        out = np.full((len(names), 2), np.nan)
+        if ref.name in found:
+            c = order_corners(found[ref.name])
+            okp, rv, tv = cv2.solvePnP(obj, c, cam.K, cam.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            if okp:
+                R_tag = cv2.Rodrigues(rv)[0]
+                tv = tv.ravel()
+                pose = PlanePose(R_tag @ _choose_axes(R_tag, tv), tv)
+                m = PlaneMapper(cam, pose)
+                for j, n in enumerate(names):
+                    if n in found:
+                        out[j] = m.map_px(found[n].mean(axis=0, keepdims=True))[0]
+        rows.append(out)
+    cap.release()
+    xy = np.array(rows)
+    valid = np.all(np.isfinite(xy), axis=2)
+    first = np.array([xy[np.flatnonzero(valid[:, j])[0], j] if valid[:, j].any() else [0, 0]
+                      for j in range(len(names))])
+    return {"names": names, "xy": xy - first[None], "valid": valid,
+            "wall_s": time.perf_counter() - t0, "frames": len(rows)}
+
+
+# ------------------------------------------------------------------------------ ours
+def ours(scene: Path, out: Path) -> dict[str, Any]:
+    from stvision.sinks.csv import read_result_csv
+
+    video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
+    cmd = [sys.executable, "-m", "stvision", "extract", str(video), "--camera",
+           str(scene / "camera.yaml"), "--targets", str(scene / "targets.yaml"), "-o", str(out),
+           "--no-reference"]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"stvision extract failed: {p.stderr.strip()[-500:]}")
+    m = re.search(r"tracking ([\d.]+) frames/s, decode ([\d.]+) frames/s", p.stdout)
+    res = read_result_csv(out)
+    names = list(res)
+    xy = np.stack([np.column_stack([res[n]["x_mm"], res[n]["y_mm"]]) for n in names], axis=1)
+    valid = np.stack([res[n]["valid"] == 1 for n in names], axis=1)
+    return {"names": names, "xy": xy, "valid": valid, "wall_s": wall,
+            "track_fps": float(m.group(1)) if m else float("nan"),
+            "frames": xy.shape[0]}
+
+
+def decode_rate(scene: Path) -> float:
+    import cv2
+
+    video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
+    cap = cv2.VideoCapture(str(video))
+    n = 0
+    t0 = time.perf_counter()
+    while cap.grab():
+        cap.retrieve()
+        n += 1
+    cap.release()
+    return n / (time.perf_counter() - t0)
+
+
+def errors(scene: Path, r: dict[str, Any]) -> dict[str, float]:
+    """RMS per-axis error (mm, px-equivalent) vs truth, and false-valid frames."""
+    from stvision.sinks.csv import read_result_csv
+
+    tru = read_result_csv(scene / "truth.csv")
+    info = json.loads((scene / "scene.json").read_text())
+    occl = info["spec"].get("occlusions", [])
+    e2_mm, e2_px, false_valid, share = [], [], 0, []
+    for j, n in enumerate(r["names"]):
+        t = tru[n]
+        N = min(len(t["frame"]), r["xy"].shape[0])
+        txy = np.column_stack([t["x_mm"], t["y_mm"]])[:N]
+        ok = r["valid"][:N, j]
+        share.append(float(np.mean(ok)))
+        for name, a, b in occl:
+            if name == n:
+                inside = (t["time_s"][:N] >= a) & (t["time_s"][:N] <= b)
+                false_valid += int(np.count_nonzero(ok & inside))
+                ok = ok & ~inside
+        e = r["xy"][:N, j][ok] - txy[ok]
+        mmpp = float(info["pixel_footprint"][n]["mm_per_px"])
+        e2 = np.sum(e**2, axis=1) / 2
+        e2_mm.append(e2)
+        e2_px.append(e2 / mmpp**2)
+    return {"rms_mm": float(np.sqrt(np.mean(np.concatenate(e2_mm)))),
+            "rms_px": float(np.sqrt(np.mean(np.concatenate(e2_px)))),
+            "false_valid": false_valid, "valid_share": float(np.min(share))}
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Run the benchmark; one row per scene and metric."""
+    root = Path(os.environ.get("STVISION_BENCH_DIR") or Path(tempfile.gettempdir()) /
+                "stvision-bench-extract")
+    root.mkdir(parents=True, exist_ok=True)
+    duration = 1.0 if quick else 3.0
+    rows: list[dict] = []
+    for name in SCENES:
+        scene = render(name, root, duration)
+        a = anchor(scene)
+        o = ours(scene, scene / "ours.csv")
+        ea, eo = errors(scene, a), errors(scene, o)
+        dec = decode_rate(scene)
+        anchor_fps = a["frames"] / a["wall_s"]
+        clean = name == "clean"
+        b = f"extract/{name}"
+        rows += [
+            {"benchmark": b, "metric": "displacement RMS error (mm)", "ours": eo["rms_mm"],
+             "anchor": ea["rms_mm"], "target": "<= anchor",
+             "pass": eo["rms_mm"] <= ea["rms_mm"]},
+            {"benchmark": b, "metric": "displacement RMS error (px-equivalent)",
+             "ours": eo["rms_px"], "anchor": ea["rms_px"],
+             "target": "<= 0.01 and <= anchor" if clean else "<= anchor",
+             "pass": eo["rms_px"] <= ea["rms_px"] and (not clean or eo["rms_px"] <= 0.01)},
+            {"benchmark": b, "metric": "min share of frames valid", "ours": eo["valid_share"],
+             "anchor": ea["valid_share"], "target": "", "pass": None},
+            {"benchmark": b, "metric": "frames valid inside occlusion", "ours": eo["false_valid"],
+             "anchor": ea["false_valid"], "target": "0", "pass": eo["false_valid"] == 0},
+            {"benchmark": b, "metric": "wall time (s)", "ours": o["wall_s"],
+             "anchor": a["wall_s"], "target": "<= anchor / 3",
+             "pass": o["wall_s"] <= a["wall_s"] / 3},
+            {"benchmark": b, "metric": "tracking rate excl. decode (frames/s)",
+             "ours": o["track_fps"], "anchor": anchor_fps,
+             "target": ">= 10x anchor and >= 300",
+             "pass": o["track_fps"] >= 10 * anchor_fps and o["track_fps"] >= 300},
+            {"benchmark": b, "metric": "decode rate alone (frames/s)", "ours": dec,
+             "anchor": None, "target": "", "pass": None},
+        ]
+    return rows
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+if __name__ == "__main__":
+    rows = run(quick="--quick" in sys.argv)
+    cols = ("benchmark", "metric", "ours", "anchor", "target", "pass")
+    w = [max(len(c), *(len(_fmt(r.get(c))) for r in rows)) for c in cols]
+    print("  ".join(c.ljust(n) for c, n in zip(cols, w, strict=True)))
+    for r in rows:
+        print("  ".join(_fmt(r.get(c)).ljust(n) for c, n in zip(cols, w, strict=True)))

@@ -1,0 +1,279 @@
+"""Live mode end to end on loopback: accuracy vs the renderer's truth, faults, the CLIs."""
+
+from __future__ import annotations
+
+import csv
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stvision import protocol as P
+from stvision.cli import main
+from stvision.feedback_client import FeedbackReceiver
+from stvision.live import paced, periodic_synthetic_clip, run_live, synthetic_camera
+from stvision.recording import read_messages, read_metadata, read_recording
+from stvision.records import Frame
+
+FPS = 240.0
+CYCLE = 24
+
+
+@pytest.fixture(scope="module")
+def clip():
+    return periodic_synthetic_clip(
+        fps=FPS, cycle_frames=CYCLE, width=640, height=360, amplitude_mm=1.0
+    )
+
+
+def _tracker(clip):
+    from stvision.track import make_tracker
+
+    _, cam, cfg, _ = clip
+    return make_tracker(cfg, camera=cam, refine=False)
+
+
+def _drain(rx: FeedbackReceiver, timeout_s: float = 1.0) -> list[P.Datagram]:
+    out = []
+    while True:
+        got = rx.recv(timeout_s=timeout_s)
+        if got is None:
+            return out
+        out.append(got[0])
+        timeout_s = 0.2
+
+
+def test_end_to_end_accuracy_eos_and_recording(clip, tmp_path: Path) -> None:
+    images, cam, cfg, truth = clip
+    n = 150
+    rec = tmp_path / "run.mcap"
+    with FeedbackReceiver() as rx:
+        rep = run_live(
+            synthetic_camera(images, FPS, n_frames=n, realtime=False),
+            _tracker(clip),
+            cfg,
+            cam,
+            publish=f"udp://127.0.0.1:{rx.address[1]}",
+            record=str(rec),
+            estimator_kwargs={"rate_hz": FPS},
+        )
+        got = _drain(rx)
+    assert rep.frames == n and rep.ended_by == "source end" and rep.dropped_frames == 0
+    assert [d.seq for d in got] == list(range(n + 3))
+    data, eos = got[:n], got[n:]
+    assert all(d.end_of_stream and not (d.flags & P.FLAG_SOURCE_ERROR) for d in eos)
+    assert all(not t.valid for d in eos for t in d.targets)
+    assert all(d.flags & P.FLAG_PREDICTED for d in data)
+    for d in data:
+        assert 0 < d.t_capture_ns <= d.t_publish_ns
+        assert d.t_s >= (d.frame / FPS) - 1e-9  # predicted forward, never back
+    names = [t.name for t in cfg.targets]
+    # displacement vs truth: equal up to the rest offset, for every target, once valid
+    for j, name in enumerate(names):
+        rows = [(d.frame, d.t_s, d.targets[j]) for d in data if d.targets[j].valid]
+        assert len(rows) > n - 30, name  # valid after the pose warm-up
+        meas = np.array([r.x_mm for _, _, r in rows])
+        # truth at the (predicted) publish time: the clip's sine, interpolated
+        tx = np.array([truth[f % CYCLE][name].x_mm for f, _, _ in rows])
+        vx = np.array([truth[f % CYCLE][name].vx_mm_s for f, _, _ in rows])
+        dt = np.array([t - f / FPS for f, t, _ in rows])
+        err = meas - (tx + vx * dt)
+        err = err[20:] - np.median(err[20:])  # after the filter settles
+        assert np.sqrt(np.mean(err**2)) < 0.08, (name, np.sqrt(np.mean(err**2)))
+        if name != "ground":
+            assert np.ptp(tx) > 1.5  # the motion is really there
+    assert rep.latency_ms["n"] == n and rep.latency_ms["median"] > 0
+    # the recording: complete, one message per frame and target, metadata
+    r = read_recording(rec)
+    assert r.complete and len(r.messages) == n * len(names) == rep.mcap_messages
+    md = read_metadata(rec)
+    assert md["targets"]["names"] == ",".join(names) and "camera_matrix" in md["camera"]
+    frames = sorted({m["frame"] for _, _, m in read_messages(rec)})
+    assert frames == list(range(n))
+
+
+def _occluded(images, cam, cfg, name: str, k0: int, k1: int, n: int):
+    """Replay frames, with target ``name`` painted over (grey) for frames k0..k1-1."""
+    from stvision.track import make_tracker
+
+    tr = make_tracker(cfg, camera=cam, refine=False)
+    boxes = []
+    for i, im in enumerate(images):
+        o = {o.target: o for o in tr.track(Frame(i, i / FPS, im))}[name]
+        boxes.append(o.corners_px)
+    c = np.concatenate([b for b in boxes if b is not None])
+    x0, y0 = np.floor(c.min(axis=0)).astype(int) - 6
+    x1, y1 = np.ceil(c.max(axis=0)).astype(int) + 6
+    for i in range(n):
+        im = images[i % len(images)]
+        if k0 <= i < k1:
+            im = im.copy()
+            im[y0:y1, x0:x1] = 128
+        yield Frame(i, i / FPS, im, time.monotonic_ns())
+
+
+def test_target_lost_coasts_a_bounded_time_then_invalid(clip) -> None:
+    images, cam, cfg, _ = clip
+    names = [t.name for t in cfg.targets]
+    j = names.index("floor2")
+    coast_s = 0.02
+    with FeedbackReceiver() as rx:
+        run_live(
+            _occluded(images, cam, cfg, "floor2", 60, 100, 140),
+            _tracker(clip),
+            cfg,
+            cam,
+            publish=f"udp://127.0.0.1:{rx.address[1]}",
+            coast_s=coast_s,
+            estimator_kwargs={"rate_hz": FPS},
+        )
+        got = {d.frame: d for d in _drain(rx) if not d.end_of_stream}
+    assert sorted(got) == list(range(140))
+    status = {k: got[k].targets[j].status for k in got}
+    assert all(status[k] & P.TS_VALID and status[k] & P.TS_MEASURED for k in range(40, 60))
+    coasting = [k for k in range(60, 100) if status[k] & P.TS_VALID]
+    assert coasting and not any(status[k] & P.TS_MEASURED for k in coasting)
+    # bounded: valid for at most coast_s after the last measurement, then invalid
+    assert max(coasting) <= 59 + coast_s * FPS + 1e-9
+    assert all(not status[k] & P.TS_VALID for k in range(max(coasting) + 1, 100))
+    ages = [got[k].targets[j].age_ms for k in coasting]
+    assert ages == sorted(ages) and ages[0] > 0 and ages[-1] <= coast_s * 1e3 + 1e-6
+    assert all(np.isnan(got[k].targets[j].x_mm) for k in range(max(coasting) + 1, 100))
+    # re-acquired, and the other targets never lost
+    assert all(status[k] & P.TS_MEASURED for k in range(110, 140))
+    others = [i for i in range(len(names)) if i != j]
+    assert all(got[k].targets[i].valid for k in range(30, 140) for i in others)
+
+
+def test_source_failure_flags_error_and_keeps_recording(clip, tmp_path: Path) -> None:
+    images, cam, cfg, _ = clip
+
+    def failing():
+        for i in range(40):
+            yield Frame(i, i / FPS, images[i % CYCLE], time.monotonic_ns())
+        raise OSError("camera unplugged")
+
+    rec = tmp_path / "fail.mcap"
+    with FeedbackReceiver() as rx:
+        with pytest.raises(OSError, match="unplugged"):
+            run_live(
+                failing(),
+                _tracker(clip),
+                cfg,
+                cam,
+                publish=f"udp://127.0.0.1:{rx.address[1]}",
+                record=str(rec),
+            )
+        got = _drain(rx)
+    assert len(got) == 43
+    assert all(d.flags & P.FLAG_END_OF_STREAM and d.flags & P.FLAG_SOURCE_ERROR for d in got[40:])
+    r = read_recording(rec)
+    assert r.complete and len(r.messages) == 40 * len(cfg.targets)
+
+
+def test_paced_releases_frames_on_time() -> None:
+    img = np.zeros((4, 4), np.uint8)
+    frames = (Frame(i, 0.5 + i / FPS, img) for i in range(48))
+    t_cap = [f.t_capture_ns for f in paced(frames)]
+    d = np.diff(t_cap) * 1e-9
+    assert abs(np.median(d) - 1 / FPS) < 2e-4
+    assert abs((t_cap[-1] - t_cap[0]) * 1e-9 - 47 / FPS) < 0.01
+
+
+def _free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_live_and_listen_cli(tmp_path: Path, capsys) -> None:
+    port = _free_port()
+    out = tmp_path / "received.csv"
+    listener = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "stvision",
+            "listen",
+            f"udp://127.0.0.1:{port}",
+            "-o",
+            str(out),
+            "--duration",
+            "60",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        # wait until it listens
+        deadline = time.monotonic() + 20
+        line = listener.stderr.readline()
+        assert "listening" in line or time.monotonic() > deadline
+        # foreign datagrams on the way are ignored and counted
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.sendto(b"hello", ("127.0.0.1", port))
+        s.close()
+        code = main(
+            [
+                "live",
+                "--source",
+                "synthetic",
+                "--synthetic-size",
+                "640x360",
+                "--synthetic-frames",
+                "24",
+                "--max-frames",
+                "60",
+                "--publish",
+                f"udp://127.0.0.1:{port}",
+            ]
+        )
+        assert code == 0
+        assert "60 frames" in capsys.readouterr().out
+        stdout, _ = listener.communicate(timeout=30)
+    finally:
+        listener.kill()
+        listener.wait(timeout=10)
+    assert listener.returncode == 0
+    assert "60 datagrams" in stdout and "lost 0" in stdout and "1 foreign" in stdout
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == [
+        "frame",
+        "time_s",
+        "target",
+        "x_mm",
+        "y_mm",
+        "vx_mm_s",
+        "vy_mm_s",
+        "ax_mm_s2",
+        "ay_mm_s2",
+        "valid",
+        "seq",
+        "latency_ms",
+    ]
+    assert len(rows) == 60 * 4
+    assert {r["seq"] for r in rows} == {str(i) for i in range(60)}
+    lat = [float(r["latency_ms"]) for r in rows]
+    assert all(0 < x < 1000 for x in lat)
+    assert sum(r["valid"] == "1" for r in rows) > 100
+
+
+def test_cli_bad_input(tmp_path: Path, capsys) -> None:
+    assert main(["live", "--source", "synthetic", "--publish", "tcp://127.0.0.1:1"]) == 2
+    assert (
+        main(
+            ["live", "--source", str(tmp_path / "none.mp4"), "--targets", str(tmp_path / "t.yaml")]
+        )
+        == 2
+    )
+    assert main(["listen", "udp://127.0.0.1:notaport", "-o", str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all("error" in e for e in err)
