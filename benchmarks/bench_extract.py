@@ -78,8 +78,13 @@ def anchor(scene: Path) -> dict[str, Any]:
     import cv2
 
     from stvision.camera import CameraModel
-    from stvision.geometry import PlanePose, _choose_axes, order_corners, tag_object_points
-    from stvision.geometry import PlaneMapper
+    from stvision.geometry import (
+        PlaneMapper,
+        PlanePose,
+        _choose_axes,
+        order_corners,
+        tag_object_points,
+    )
     from stvision.targets import load_targets
 
     t0 = time.perf_counter()
@@ -118,10 +123,19 @@ def anchor(scene: Path) -> dict[str, Any]:
     cap.release()
     xy = np.array(rows)
     valid = np.all(np.isfinite(xy), axis=2)
-    first = np.array([xy[np.flatnonzero(valid[:, j])[0], j] if valid[:, j].any() else [0, 0]
-                      for j in range(len(names))])
-    return {"names": names, "xy": xy - first[None], "valid": valid,
-            "wall_s": time.perf_counter() - t0, "frames": len(rows)}
+    first = np.array(
+        [
+            xy[np.flatnonzero(valid[:, j])[0], j] if valid[:, j].any() else [0, 0]
+            for j in range(len(names))
+        ]
+    )
+    return {
+        "names": names,
+        "xy": xy - first[None],
+        "valid": valid,
+        "wall_s": time.perf_counter() - t0,
+        "frames": len(rows),
+    }
 
 
 # ------------------------------------------------------------------------------ ours
@@ -129,9 +143,20 @@ def ours(scene: Path, out: Path) -> dict[str, Any]:
     from stvision.sinks.csv import read_result_csv
 
     video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
-    cmd = [sys.executable, "-m", "stvision", "extract", str(video), "--camera",
-           str(scene / "camera.yaml"), "--targets", str(scene / "targets.yaml"), "-o", str(out),
-           "--no-reference"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "stvision",
+        "extract",
+        str(video),
+        "--camera",
+        str(scene / "camera.yaml"),
+        "--targets",
+        str(scene / "targets.yaml"),
+        "-o",
+        str(out),
+        "--no-reference",
+    ]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0
@@ -142,9 +167,14 @@ def ours(scene: Path, out: Path) -> dict[str, Any]:
     names = list(res)
     xy = np.stack([np.column_stack([res[n]["x_mm"], res[n]["y_mm"]]) for n in names], axis=1)
     valid = np.stack([res[n]["valid"] == 1 for n in names], axis=1)
-    return {"names": names, "xy": xy, "valid": valid, "wall_s": wall,
-            "track_fps": float(m.group(1)) if m else float("nan"),
-            "frames": xy.shape[0]}
+    return {
+        "names": names,
+        "xy": xy,
+        "valid": valid,
+        "wall_s": wall,
+        "track_fps": float(m.group(1)) if m else float("nan"),
+        "frames": xy.shape[0],
+    }
 
 
 def decode_rate(scene: Path) -> float:
@@ -185,15 +215,20 @@ def errors(scene: Path, r: dict[str, Any]) -> dict[str, float]:
         e2 = np.sum(e**2, axis=1) / 2
         e2_mm.append(e2)
         e2_px.append(e2 / mmpp**2)
-    return {"rms_mm": float(np.sqrt(np.mean(np.concatenate(e2_mm)))),
-            "rms_px": float(np.sqrt(np.mean(np.concatenate(e2_px)))),
-            "false_valid": false_valid, "valid_share": float(np.min(share))}
+    return {
+        "rms_mm": float(np.sqrt(np.mean(np.concatenate(e2_mm)))),
+        "rms_px": float(np.sqrt(np.mean(np.concatenate(e2_px)))),
+        "false_valid": false_valid,
+        "valid_share": float(np.min(share)),
+    }
 
 
 def run(quick: bool = False) -> list[dict]:
     """Run the benchmark; one row per scene and metric."""
-    root = Path(os.environ.get("STVISION_BENCH_DIR") or Path(tempfile.gettempdir()) /
-                "stvision-bench-extract")
+    root = Path(
+        os.environ.get("STVISION_BENCH_DIR")
+        or Path(tempfile.gettempdir()) / "stvision-bench-extract"
+    )
     root.mkdir(parents=True, exist_ok=True)
     duration = 1.0 if quick else 3.0
     rows: list[dict] = []
@@ -207,26 +242,62 @@ def run(quick: bool = False) -> list[dict]:
         clean = name == "clean"
         b = f"extract/{name}"
         rows += [
-            {"benchmark": b, "metric": "displacement RMS error (mm)", "ours": eo["rms_mm"],
-             "anchor": ea["rms_mm"], "target": "<= anchor",
-             "pass": eo["rms_mm"] <= ea["rms_mm"]},
-            {"benchmark": b, "metric": "displacement RMS error (px-equivalent)",
-             "ours": eo["rms_px"], "anchor": ea["rms_px"],
-             "target": "<= 0.01 and <= anchor" if clean else "<= anchor",
-             "pass": eo["rms_px"] <= ea["rms_px"] and (not clean or eo["rms_px"] <= 0.01)},
-            {"benchmark": b, "metric": "min share of frames valid", "ours": eo["valid_share"],
-             "anchor": ea["valid_share"], "target": "", "pass": None},
-            {"benchmark": b, "metric": "frames valid inside occlusion", "ours": eo["false_valid"],
-             "anchor": ea["false_valid"], "target": "0", "pass": eo["false_valid"] == 0},
-            {"benchmark": b, "metric": "wall time (s)", "ours": o["wall_s"],
-             "anchor": a["wall_s"], "target": "<= anchor / 3",
-             "pass": o["wall_s"] <= a["wall_s"] / 3},
-            {"benchmark": b, "metric": "tracking rate excl. decode (frames/s)",
-             "ours": o["track_fps"], "anchor": anchor_fps,
-             "target": ">= 10x anchor and >= 300",
-             "pass": o["track_fps"] >= 10 * anchor_fps and o["track_fps"] >= 300},
-            {"benchmark": b, "metric": "decode rate alone (frames/s)", "ours": dec,
-             "anchor": None, "target": "", "pass": None},
+            {
+                "benchmark": b,
+                "metric": "displacement RMS error (mm)",
+                "ours": eo["rms_mm"],
+                "anchor": ea["rms_mm"],
+                "target": "<= anchor",
+                "pass": eo["rms_mm"] <= ea["rms_mm"],
+            },
+            {
+                "benchmark": b,
+                "metric": "displacement RMS error (px-equivalent)",
+                "ours": eo["rms_px"],
+                "anchor": ea["rms_px"],
+                "target": "<= 0.01 and <= anchor" if clean else "<= anchor",
+                "pass": eo["rms_px"] <= ea["rms_px"] and (not clean or eo["rms_px"] <= 0.01),
+            },
+            {
+                "benchmark": b,
+                "metric": "min share of frames valid",
+                "ours": eo["valid_share"],
+                "anchor": ea["valid_share"],
+                "target": "",
+                "pass": None,
+            },
+            {
+                "benchmark": b,
+                "metric": "frames valid inside occlusion",
+                "ours": eo["false_valid"],
+                "anchor": ea["false_valid"],
+                "target": "0",
+                "pass": eo["false_valid"] == 0,
+            },
+            {
+                "benchmark": b,
+                "metric": "wall time (s)",
+                "ours": o["wall_s"],
+                "anchor": a["wall_s"],
+                "target": "<= anchor / 3",
+                "pass": o["wall_s"] <= a["wall_s"] / 3,
+            },
+            {
+                "benchmark": b,
+                "metric": "tracking rate excl. decode (frames/s)",
+                "ours": o["track_fps"],
+                "anchor": anchor_fps,
+                "target": ">= 10x anchor and >= 300",
+                "pass": o["track_fps"] >= 10 * anchor_fps and o["track_fps"] >= 300,
+            },
+            {
+                "benchmark": b,
+                "metric": "decode rate alone (frames/s)",
+                "ours": dec,
+                "anchor": None,
+                "target": "",
+                "pass": None,
+            },
         ]
     return rows
 

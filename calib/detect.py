@@ -174,6 +174,12 @@ def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.n
     import cv2
 
     win = np.clip(np.floor(win_px), 2, 20).astype(int)
+    # the window must fit inside the image (a clipped window biases the corner)
+    h, w_img = gray.shape[:2]
+    border = np.floor(np.min(np.column_stack([pts[:, 0], pts[:, 1], w_img - 1 - pts[:, 0],
+                                              h - 1 - pts[:, 1]]), axis=1)) - 1
+    inside = border >= 2
+    win = np.where(inside, np.minimum(win, np.maximum(border, 2)), 2).astype(int)
     out = np.empty_like(pts, dtype=np.float64)
     for w in np.unique(win):
         sel = win == w
@@ -181,7 +187,7 @@ def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.n
         c = cv2.cornerSubPix(gray, c, (int(w), int(w)), (-1, -1), (3, 100, 1e-4))
         out[sel] = c.reshape(-1, 2)
     moved = np.linalg.norm(out - pts, axis=1)
-    return out, moved <= np.maximum(2.0, 0.5 * win)
+    return out, (moved <= np.maximum(2.0, 0.5 * win)) & inside
 
 
 class Detector:
@@ -331,6 +337,9 @@ class Detector:
             w = int(np.clip(round(0.1 * min(side, side * board.spacing * 8 / 2.5)), 2, 20))
             c = cv2.cornerSubPix(gray, np.ascontiguousarray(c0.reshape(-1, 1, 2), np.float32),
                                  (w, w), (-1, -1), (3, 100, 1e-4)).reshape(4, 2)
+            h_img, w_img = gray.shape
+            if np.min([c0[:, 0], c0[:, 1], w_img - 1 - c0[:, 0], h_img - 1 - c0[:, 1]]) < w + 1:
+                continue  # the refinement window would be clipped by the image border
             if np.max(np.linalg.norm(c - c0, axis=1)) > max(2.0, 0.5 * w):
                 log.debug("tag %d: corner refinement moved too far, dropped", tid)
                 continue

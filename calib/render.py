@@ -104,7 +104,8 @@ def render_view(
         Grey level around the board.
     rng : numpy Generator, optional
     texture : Texture, optional
-        Pre-built :func:`board_texture` (saves time over many views).
+        A :func:`board_texture`; default: one whose texels are about one sub-pixel sample wide
+        at the board's nearest point (cached), see :func:`_auto_pitch`.
     roi : "auto", None or (x, y, w, h)
         Pixels to trace; "auto" traces only the board's bounding box (plus a border), the
         rest is background.
@@ -117,8 +118,7 @@ def render_view(
 
     rng = np.random.default_rng() if rng is None else rng
     if texture is None:
-        # ~6 texels per sample footprint at the board's nearest point is plenty
-        texture = board_texture(board, _auto_pitch(board, camera, tvec, S))
+        texture = _cached_texture(board, _auto_pitch(board, camera, rvec, tvec, S))
     R = _rot(rvec)
     R_plane = R @ _FLIP
     rvec_plane = cv2.Rodrigues(R_plane)[0]
@@ -142,11 +142,35 @@ def render_view(
                         ids, uv)
 
 
-def _auto_pitch(board: Board, camera: CameraModel, tvec: np.ndarray, S: int) -> float:
-    z = max(float(np.asarray(tvec).ravel()[2]) * 0.5, 1.0)
-    mm_per_sample = z / camera.fx / S
+def _auto_pitch(
+    board: Board, camera: CameraModel, rvec: np.ndarray, tvec: np.ndarray, S: int
+) -> float:
+    """Texel pitch = the footprint of one sub-pixel sample at the board's nearest point.
+
+    A texture much finer than the samples is point-sampled: edge positions would be quantised
+    to the sample spacing (1/S px). With texels about one sample wide, bilinear interpolation
+    ramps each edge over ~one sample, so the rendered edge moves continuously.
+    """
+    ids, pts = board.object_points()
+    z = (pts @ _rot(rvec).T + np.asarray(tvec).reshape(1, 3))[:, 2]
+    z_near = float(np.min(z[z > 0])) if np.any(z > 0) else float(np.ravel(tvec)[2])
+    pitch = z_near / camera.fx / S
+    # round to 2 significant digits so nearby views share a cached texture
+    pitch = float(f"{pitch:.2g}")
     w, h = board.size_mm
-    return max(mm_per_sample / 3.0, max(w, h) / 6000.0)
+    return max(pitch, max(w, h) / 8000.0)
+
+
+_TEXTURES: dict[tuple[Board, float], Texture] = {}
+
+
+def _cached_texture(board: Board, pitch: float) -> Texture:
+    key = (board, pitch)
+    if key not in _TEXTURES:
+        if len(_TEXTURES) > 16:
+            _TEXTURES.clear()
+        _TEXTURES[key] = board_texture(board, pitch)
+    return _TEXTURES[key]
 
 
 def _board_roi(

@@ -5,9 +5,9 @@ Procedure (:func:`calibrate`)
 1. Solve with every detected point (``cv2.calibrateCamera``, or ``cv2.fisheye.calibrate``).
 2. Reprojection residuals of every point; a robust noise scale ``sigma`` (1.4826 x median
    absolute residual component, at least 0.01 px).
-3. Reject, in this order, the single worst *view* if its RMS exceeds ``view_factor`` x the median
-   view RMS (and 0.1 px) or if more than 30 % of its points are outliers; else every *point* whose
-   residual exceeds ``point_k`` x sigma (a Gaussian point goes past 5 sigma with probability
+3. Reject, in this order, the single worst *view* if its RMS over its inlier points exceeds
+   ``view_factor`` x the median view RMS (and 0.1 px) or if more than 30 % of its points are
+   outliers; else every *point* whose residual exceeds ``point_k`` x sigma (a Gaussian point goes past 5 sigma with probability
    ~4e-6). Views left with too few points are dropped.
 4. Re-solve from the previous solution and repeat until nothing is rejected.
 5. Final solve with ``cv2.calibrateCameraExtended``: standard deviations of the intrinsics from the
@@ -220,6 +220,49 @@ def _project(model: str, K: np.ndarray, D: np.ndarray, obj: np.ndarray, rvec: np
     return p.reshape(-1, 2)
 
 
+def _robust_residuals(
+    model: str, K: np.ndarray, D: np.ndarray, obj: np.ndarray, img: np.ndarray,
+    rvec: np.ndarray, tvec: np.ndarray, thr: float,
+) -> np.ndarray:
+    """Residuals of a view; if some exceed ``thr``, from a pose refitted without its worst
+    points (so that one gross outlier, which drags the least-squares pose, does not make its
+    neighbours look bad)."""
+    import cv2
+
+    r = img - _project(model, K, D, obj, rvec, tvec)
+    if np.max(np.linalg.norm(r, axis=1)) <= thr or obj.shape[0] < 6:
+        return r
+    if model == "fisheye":
+        und = cv2.fisheye.undistortPoints(img.reshape(-1, 1, 2).astype(np.float64), K,
+                                          np.asarray(D, np.float64).reshape(4, 1), P=K)
+        pts, dist = und.reshape(-1, 2), np.zeros(5)
+    else:
+        pts, dist = img, np.asarray(D, np.float64)
+    # drop the worst point and refit the pose, until the rest fit (at most 30 % dropped)
+    keep = np.ones(obj.shape[0], dtype=bool)
+    rv = np.asarray(rvec, np.float64).reshape(3, 1).copy()
+    tv = np.asarray(tvec, np.float64).reshape(3, 1).copy()
+    o64, p64 = obj.astype(np.float64), pts.astype(np.float64)
+    rk = np.linalg.norm(r, axis=1)
+    try:
+        while keep.sum() > max(6, int(0.7 * obj.shape[0])):
+            cand = np.where(keep, rk, -1.0)
+            worst = int(np.argmax(cand))
+            if cand[worst] <= thr:
+                break
+            keep[worst] = False
+            rv, tv = cv2.solvePnPRefineLM(o64[keep], p64[keep], K, dist, rv, tv)
+            pr = _project(model, K, D, obj, rv, tv)
+            rk = np.linalg.norm(img - pr, axis=1)
+    except cv2.error:
+        return r
+    r2 = img - _project(model, K, D, obj, rv, tv)
+    # keep the robust pose only if it explains the majority better
+    if np.median(np.linalg.norm(r2, axis=1)) <= np.median(np.linalg.norm(r, axis=1)):
+        return r2
+    return r
+
+
 def _fisheye_std(
     K: np.ndarray, D: np.ndarray, obj: list[np.ndarray], img: list[np.ndarray],
     rvecs: list[np.ndarray], tvecs: list[np.ndarray],
@@ -327,8 +370,13 @@ def calibrate(
         comp = np.concatenate([r.ravel() for r in res])
         sigma = max(1.4826 * float(np.median(np.abs(comp))), 0.01)
         thr = point_k * sigma
+        res = [_robust_residuals(model, K, D, obj[i], img[i], rv[i], tv[i], thr)
+               for i in range(len(obj))]
         norms = [np.linalg.norm(r, axis=1) for r in res]
-        view_rms = np.array([np.sqrt(np.mean(n**2)) for n in norms])
+        # a view's RMS over its inlier points: gross single-point outliers are handled below,
+        # point by point, without discarding the whole view
+        view_rms = np.array([np.sqrt(np.mean(n[n <= thr] ** 2)) if np.any(n <= thr) else np.inf
+                             for n in norms])
         out_frac = np.array([np.mean(n > thr) for n in norms])
         med = float(np.median(view_rms))
         if iterations > max_iterations:

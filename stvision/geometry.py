@@ -410,8 +410,11 @@ class PlaneMapper:
         out = []
         for i, o in enumerate(obs):
             valid = bool(o.valid) and bool(np.all(np.isfinite(xy[i])))
-            out.append(PlanePoint(o.frame, o.t_s, o.target, float(xy[i, 0]), float(xy[i, 1]),
-                                  cmm[i], valid))
+            out.append(
+                PlanePoint(
+                    o.frame, o.t_s, o.target, float(xy[i, 0]), float(xy[i, 1]), cmm[i], valid
+                )
+            )
         return out
 
     def metadata(self) -> Mapping[str, str]:

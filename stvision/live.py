@@ -204,26 +204,37 @@ def paced(
     clock_ns: Callable[[], int] = time.monotonic_ns,
     *,
     spin_s: float = 0.0008,
+    drop_late: bool = False,
 ) -> Iterator[Frame]:
     """Release frames at their time stamps (sleep, then a short spin for precision).
 
-    ``t_capture_ns`` of each frame is the moment it is released. A consumer slower than
+    ``t_capture_ns`` of each frame is its due time (when a camera would have delivered
+    it), so time a slow consumer keeps a frame waiting counts as latency. A consumer slower than
     the frame rate does not make the source wait: late frames are released at once
-    (and the lag is visible as latency); :attr:`paced.late` is not kept, drops are
-    counted by :func:`run_live` from frame indices.
+    (the lag shows as latency) or, with ``drop_late``, skipped when the next frame is
+    already due (as a camera overwriting its buffer does); :func:`run_live` counts the
+    skipped frames from the gaps in frame indices.
     """
     t0_ns: int | None = None
     t0_s = 0.0
-    for fr in frames:
+    it = iter(frames)
+    nxt = next(it, None)
+    while nxt is not None:
+        fr, nxt = nxt, next(it, None)
         if t0_ns is None:
             t0_ns, t0_s = clock_ns(), fr.t_s
+        if drop_late:
+            # a camera hands over its newest frame: skip those whose successor is due
+            while nxt is not None and t0_ns + (nxt.t_s - t0_s) * 1e9 <= clock_ns():
+                fr, nxt = nxt, next(it, None)
         due = t0_ns + int(round((fr.t_s - t0_s) * 1e9))
         now = clock_ns()
         if due - now > spin_s * 1e9:
             time.sleep((due - now) / 1e9 - spin_s)
         while clock_ns() < due:
             pass
-        yield Frame(fr.index, fr.t_s, fr.image, clock_ns())
+        # available at its due time (a late consumer's wait counts as latency)
+        yield Frame(fr.index, fr.t_s, fr.image, due)
 
 
 def periodic_synthetic_clip(
@@ -287,9 +298,13 @@ def synthetic_camera(
     *,
     n_frames: int | None = None,
     realtime: bool = True,
+    drop_late: bool = True,
     clock_ns: Callable[[], int] = time.monotonic_ns,
 ) -> Iterator[Frame]:
-    """Replay ``images`` in a loop as a live camera at ``fps`` (``n_frames`` or forever)."""
+    """Replay ``images`` in a loop as a live camera at ``fps`` (``n_frames`` or forever).
+
+    Like a camera, it drops frames a slow consumer did not take in time (``drop_late``).
+    """
 
     def gen() -> Iterator[Frame]:
         i = 0
@@ -298,7 +313,7 @@ def synthetic_camera(
             yield Frame(i, i / fps, images[i % n], 0)
             i += 1
 
-    return paced(gen(), clock_ns) if realtime else stamped(gen(), clock_ns)
+    return paced(gen(), clock_ns, drop_late=drop_late) if realtime else stamped(gen(), clock_ns)
 
 
 # ---------------------------------------------------------------------------- runner

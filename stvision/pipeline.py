@@ -86,6 +86,8 @@ class ExtractOptions:
         Passed to :func:`stvision.estimate.smooth` (e.g. ``model``, ``coast_s``).
     max_frames : int, optional
         Stop after this many frames.
+    prefetch : int
+        Frames decoded ahead in a background thread (0: decode in the calling thread).
     """
 
     rest: tuple[float, float] | None = None
@@ -96,6 +98,71 @@ class ExtractOptions:
     positions: str = "smoothed"
     estimator_kwargs: dict[str, Any] = field(default_factory=dict)
     max_frames: int | None = None
+    prefetch: int = 4
+
+
+# ---------------------------------------------------------------------------- prefetch
+class _Prefetch:
+    """Decode ahead in a thread (bounded queue: constant memory).
+
+    OpenCV's decoder and the trackers release the GIL, so on two cores decoding overlaps
+    tracking. ``decode_s`` accumulates the time spent producing frames.
+    """
+
+    _END = object()
+
+    def __init__(self, source: Iterable[Frame], depth: int = 4) -> None:
+        import queue
+        import threading
+
+        self._q: Any = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self.decode_s = 0.0
+        self._err: BaseException | None = None
+        self._it = iter(source)
+        self._t = threading.Thread(target=self._run, name="stvision-decode", daemon=True)
+        self._t.start()
+
+    def _put(self, item: Any) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                t = time.perf_counter()
+                try:
+                    fr = next(self._it)
+                except StopIteration:
+                    break
+                self.decode_s += time.perf_counter() - t
+                if not self._put(fr):
+                    return
+        except BaseException as exc:  # handed to the consumer
+            self._err = exc
+        self._put(self._END)
+
+    def __iter__(self) -> _Prefetch:
+        return self
+
+    def __next__(self) -> Frame:
+        item = self._q.get()
+        if item is self._END:
+            if self._err is not None:
+                raise self._err
+            raise StopIteration
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(timeout=5.0)
 
 
 # ---------------------------------------------------------------------------- storage
@@ -172,8 +239,17 @@ class _Store:
         if self._has_corners and np.all(np.isfinite(self.corners[i, j])):
             corners = self.corners[i, j].copy()
         u, v = self.uv[i, j]
-        return Observation(int(self.frame[i]), float(self.t_s[i]), name, float(u), float(v),
-                           cov, corners, float(self.quality[i, j]), ok)
+        return Observation(
+            int(self.frame[i]),
+            float(self.t_s[i]),
+            name,
+            float(u),
+            float(v),
+            cov,
+            corners,
+            float(self.quality[i, j]),
+            ok,
+        )
 
 
 # ---------------------------------------------------------------------------- result
@@ -225,14 +301,26 @@ class ExtractResult:
         states = {}
         for j, name in enumerate(self.names):
             states[name] = State(
-                int(self.frame[i]), float(self.t_s[i]), name,
-                float(s["x_mm"][i, j]), float(s["y_mm"][i, j]),
-                float(s["vx_mm_s"][i, j]), float(s["vy_mm_s"][i, j]),
-                float(s["ax_mm_s2"][i, j]), float(s["ay_mm_s2"][i, j]),
-                s["std"][i, j].copy(), bool(s["valid"][i, j]),
+                int(self.frame[i]),
+                float(self.t_s[i]),
+                name,
+                float(s["x_mm"][i, j]),
+                float(s["y_mm"][i, j]),
+                float(s["vx_mm_s"][i, j]),
+                float(s["vy_mm_s"][i, j]),
+                float(s["ax_mm_s2"][i, j]),
+                float(s["ay_mm_s2"][i, j]),
+                s["std"][i, j].copy(),
+                bool(s["valid"][i, j]),
             )
-        return Feedback(i if seq is None else seq, int(self.frame[i]), float(self.t_s[i]),
-                        states, int(self.t_capture_ns[i]), 0)
+        return Feedback(
+            i if seq is None else seq,
+            int(self.frame[i]),
+            float(self.t_s[i]),
+            states,
+            int(self.t_capture_ns[i]),
+            0,
+        )
 
     def observations(self, i: int) -> dict[str, Observation]:
         """The raw pixel observations of frame ``i`` by target name."""
@@ -255,10 +343,16 @@ class ExtractResult:
         tm = self.timing_s
         n = self.n_frames
         rate = {k: (n / tm[k] if tm.get(k) else float("nan")) for k in ("wall", "track", "decode")}
-        return {"frames": n, "duration_s": float(t[-1] - t[0]) if n else 0.0,
-                "targets": per, "rate_fps": rate, "interrupted": self.interrupted,
-                "geometry": self.metadata.get("geometry_mode", ""), "estimated": self.estimated,
-                "problems": list(self.problems)}
+        return {
+            "frames": n,
+            "duration_s": float(t[-1] - t[0]) if n else 0.0,
+            "targets": per,
+            "rate_fps": rate,
+            "interrupted": self.interrupted,
+            "geometry": self.metadata.get("geometry_mode", ""),
+            "estimated": self.estimated,
+            "problems": list(self.problems),
+        }
 
     def summary_text(self) -> str:
         """A few human-readable lines (printed by the CLI at the end)."""
@@ -387,21 +481,25 @@ def estimate_arrays(
             continue
         any_done = True
         ev = np.all(np.asarray(res.valid, bool).reshape(N, -1), axis=1)
-        xs, vs, as_ = (np.asarray(a, float).reshape(N, 2) for a in (res.x_mm, res.v_mm_s,
-                                                                   res.a_mm_s2))
+        xs, vs, as_ = (
+            np.asarray(a, float).reshape(N, 2) for a in (res.x_mm, res.v_mm_s, res.a_mm_s2)
+        )
         if positions == "smoothed":
             st["x_mm"][:, j] = np.where(ev, xs[:, 0], np.nan)
             st["y_mm"][:, j] = np.where(ev, xs[:, 1], np.nan)
-            st["std"][:, j, 0:2] = np.where(ev[:, None], np.asarray(res.x_std_mm).reshape(N, 2),
-                                            np.nan)
+            st["std"][:, j, 0:2] = np.where(
+                ev[:, None], np.asarray(res.x_std_mm).reshape(N, 2), np.nan
+            )
         st["vx_mm_s"][:, j] = np.where(ev, vs[:, 0], np.nan)
         st["vy_mm_s"][:, j] = np.where(ev, vs[:, 1], np.nan)
         st["ax_mm_s2"][:, j] = np.where(ev, as_[:, 0], np.nan)
         st["ay_mm_s2"][:, j] = np.where(ev, as_[:, 1], np.nan)
-        st["std"][:, j, 2:4] = np.where(ev[:, None], np.asarray(res.v_std_mm_s).reshape(N, 2),
-                                        np.nan)
-        st["std"][:, j, 4:6] = np.where(ev[:, None], np.asarray(res.a_std_mm_s2).reshape(N, 2),
-                                        np.nan)
+        st["std"][:, j, 2:4] = np.where(
+            ev[:, None], np.asarray(res.v_std_mm_s).reshape(N, 2), np.nan
+        )
+        st["std"][:, j, 4:6] = np.where(
+            ev[:, None], np.asarray(res.a_std_mm_s2).reshape(N, 2), np.nan
+        )
         st["valid"][:, j] = ok & ev
     return st, any_done
 
@@ -423,8 +521,9 @@ def _seen_ids(tracker: Any, image: np.ndarray | None, family: str) -> list[int] 
         return None
 
 
-def _check_seen(store: _Store, config: TargetsConfig, tracker: Any, image: Any, within_s: float
-                ) -> None:
+def _check_seen(
+    store: _Store, config: TargetsConfig, tracker: Any, image: Any, within_s: float
+) -> None:
     seen = store.view("valid").any(axis=0)
     missing = [config.by_name(n) for n, s in zip(store.names, seen, strict=True) if not s]
     if not missing:
@@ -438,9 +537,7 @@ def _check_seen(store: _Store, config: TargetsConfig, tracker: Any, image: Any, 
     seen_txt = ""
     if ids is not None:
         seen_txt = "; tag IDs seen: " + (", ".join(map(str, ids)) if ids else "none")
-    raise InputError(
-        f"target {', '.join(parts)} never seen in the first {within_s:g} s{seen_txt}"
-    )
+    raise InputError(f"target {', '.join(parts)} never seen in the first {within_s:g} s{seen_txt}")
 
 
 SinkFactory = Callable[["ExtractResult"], Sequence[Any]]
@@ -495,7 +592,8 @@ def run_offline(
     checked = False
     last_image = None
     t0: float | None = None
-    it = iter(source)
+    pre = _Prefetch(source, opt.prefetch) if opt.prefetch > 0 else None
+    it = pre if pre is not None else iter(source)
     try:
         while opt.max_frames is None or store.n < opt.max_frames:
             ta = time.perf_counter()
@@ -521,19 +619,43 @@ def run_offline(
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted after %d frames: writing what was measured", store.n)
+    finally:
+        if pre is not None:
+            pre.close()
+            t_decode = pre.decode_s
     if store.n == 0:
         raise InputError(f"no frame could be read from {source_name or 'the source'}")
     if not checked and not interrupted:
         _check_seen(store, config, tracker, last_image, opt.check_seen_s)
     problems = list(getattr(source, "problems", []) or [])
-    return _finish(store, config, camera, opt, sinks, t_wall0, t_decode, t_track,
-                   interrupted, problems, source_name)
+    return _finish(
+        store,
+        config,
+        camera,
+        opt,
+        sinks,
+        t_wall0,
+        t_decode,
+        t_track,
+        interrupted,
+        problems,
+        source_name,
+    )
 
 
-def _finish(store: _Store, config: TargetsConfig, camera: CameraModel | None,
-            opt: ExtractOptions, sinks: SinkFactory | Sequence[Any], t_wall0: float,
-            t_decode: float, t_track: float, interrupted: bool, problems: list[str],
-            source_name: str) -> ExtractResult:
+def _finish(
+    store: _Store,
+    config: TargetsConfig,
+    camera: CameraModel | None,
+    opt: ExtractOptions,
+    sinks: SinkFactory | Sequence[Any],
+    t_wall0: float,
+    t_decode: float,
+    t_track: float,
+    interrupted: bool,
+    problems: list[str],
+    source_name: str,
+) -> ExtractResult:
     tg = time.perf_counter()
     t = store.view("t_s").copy()
     valid = store.view("valid").copy()
@@ -567,8 +689,9 @@ def _finish(store: _Store, config: TargetsConfig, camera: CameraModel | None,
     rest, n_rest = rest_positions(t, xy, valid, opt.rest)
     for j, name in enumerate(names):
         if n_rest[j] == 0 and np.any(valid[:, j]):
-            msg = (f"target {name!r} not seen in the rest window; displacement from its "
-                   "first sighting")
+            msg = (
+                f"target {name!r} not seen in the rest window; displacement from its first sighting"
+            )
             problems.append(msg)
             log.warning("%s", msg)
             rest[j] = xy[np.flatnonzero(valid[:, j])[0], j]
@@ -576,22 +699,27 @@ def _finish(store: _Store, config: TargetsConfig, camera: CameraModel | None,
     t_geom = time.perf_counter() - tg
 
     te = time.perf_counter()
-    state, estimated = estimate_arrays(t, disp, cov, valid, positions=opt.positions,
-                                       estimate=opt.estimate, **opt.estimator_kwargs)
+    state, estimated = estimate_arrays(
+        t, disp, cov, valid, positions=opt.positions, estimate=opt.estimate, **opt.estimator_kwargs
+    )
     t_est = time.perf_counter() - te
 
     meta = dict(mapper.metadata())
-    meta.update({
-        "displacement": "relative to the mean over the rest window "
-        f"{opt.rest[0]:g}-{opt.rest[1]:g} s" if opt.rest else "relative to the first valid frame",
-        "positions": opt.positions if estimated else "measured",
-        "velocity_acceleration": "RTS smoother (stvision.estimate)" if estimated
-        else "not estimated",
-        "frames": str(N),
-        "interrupted": str(interrupted).lower(),
-    })
-    keep = [j for j, n in enumerate(names)
-            if opt.include_reference or ref is None or n != ref.name]
+    meta.update(
+        {
+            "displacement": "relative to the mean over the rest window "
+            f"{opt.rest[0]:g}-{opt.rest[1]:g} s"
+            if opt.rest
+            else "relative to the first valid frame",
+            "positions": opt.positions if estimated else "measured",
+            "velocity_acceleration": "RTS smoother (stvision.estimate)"
+            if estimated
+            else "not estimated",
+            "frames": str(N),
+            "interrupted": str(interrupted).lower(),
+        }
+    )
+    keep = [j for j, n in enumerate(names) if opt.include_reference or ref is None or n != ref.name]
     if len(keep) != len(names):
         names = [names[j] for j in keep]
         disp, cov, valid, rest = disp[:, keep], cov[:, keep], valid[:, keep], rest[keep]
@@ -605,17 +733,29 @@ def _finish(store: _Store, config: TargetsConfig, camera: CameraModel | None,
         sub.n = store.n
         store = sub
     result = ExtractResult(
-        names=list(names), frame=store.view("frame").copy(), t_s=t,
-        t_capture_ns=store.view("t_capture_ns").copy(), measured_mm=disp,
-        measured_cov_mm2=cov, measured_valid=valid, rest_mm=rest, state=state, metadata=meta,
-        timing_s={}, interrupted=interrupted, problems=problems, estimated=estimated,
-        source_name=source_name, _store=store,
+        names=list(names),
+        frame=store.view("frame").copy(),
+        t_s=t,
+        t_capture_ns=store.view("t_capture_ns").copy(),
+        measured_mm=disp,
+        measured_cov_mm2=cov,
+        measured_valid=valid,
+        rest_mm=rest,
+        state=state,
+        metadata=meta,
+        timing_s={},
+        interrupted=interrupted,
+        problems=problems,
+        estimated=estimated,
+        source_name=source_name,
+        _store=store,
     )
     tw = time.perf_counter()
     sink_list = list(sinks(result) if callable(sinks) else sinks)
     try:
-        want_obs = any(getattr(s, "wants_observations", type(s).__name__ == "McapSink")
-                       for s in sink_list)
+        want_obs = any(
+            getattr(s, "wants_observations", type(s).__name__ == "McapSink") for s in sink_list
+        )
         if sink_list:
             for i in range(N):
                 fb = result.feedback(i)
@@ -629,9 +769,14 @@ def _finish(store: _Store, config: TargetsConfig, camera: CameraModel | None,
             except Exception as exc:  # pragma: no cover - keep closing the others
                 log.error("closing %s failed: %s", type(s).__name__, exc)
     t_write = time.perf_counter() - tw
-    result.timing_s = {"wall": time.perf_counter() - t_wall0, "decode": t_decode,
-                       "track": t_track, "geometry": t_geom, "estimate": t_est,
-                       "write": t_write}
+    result.timing_s = {
+        "wall": time.perf_counter() - t_wall0,
+        "decode": t_decode,
+        "track": t_track,
+        "geometry": t_geom,
+        "estimate": t_est,
+        "write": t_write,
+    }
     return result
 
 
@@ -639,7 +784,8 @@ def _finish(store: _Store, config: TargetsConfig, camera: CameraModel | None,
 class OnlineStage(Protocol):
     """A causal estimator stage for :class:`LivePipeline`.
 
-    ``step(t_s, points)`` takes the frame's plane points (displacements, one per target)
+    :class:`stvision.estimate.OnlineBank` (``update(points) -> {name: State}``) is accepted
+    as well. ``step(t_s, points)`` takes the frame's plane points (displacements, one per target)
     and returns one :class:`State` per target name, possibly predicted ahead.
     """
 
@@ -691,8 +837,9 @@ class LivePipeline:
         self.pose_frames = int(pose_frames)
         self.rest_s = float(rest_s)
         ref = config.reference
-        self.names = [t.name for t in config.targets
-                      if include_reference or ref is None or t.name != ref.name]
+        self.names = [
+            t.name for t in config.targets if include_reference or ref is None or t.name != ref.name
+        ]
         self.mapper: PlaneMapper | None = None
         if ref is None:
             self.mapper = build_mapper(config, camera, None)
@@ -734,21 +881,23 @@ class LivePipeline:
             if o is not None and o.valid and o.corners_px is not None:
                 self._ref_corners.append(np.asarray(o.corners_px, float).reshape(4, 2))
             if len(self._ref_corners) >= self.pose_frames:
-                self.mapper = build_mapper(self.config, self.camera,
-                                           np.stack(self._ref_corners))
+                self.mapper = build_mapper(self.config, self.camera, np.stack(self._ref_corners))
         points: list[PlanePoint] = []
         if self.mapper is not None:
-            mapped = self.mapper.map_observations([by_name[n] for n in self.names
-                                                   if n in by_name])
+            mapped = self.mapper.map_observations([by_name[n] for n in self.names if n in by_name])
             for p in mapped:
                 if p.valid:
                     r = self._rest(p.target, p.t_s, np.array([p.x_mm, p.y_mm]))
-                    p = PlanePoint(p.frame, p.t_s, p.target, p.x_mm - r[0], p.y_mm - r[1],
-                                   p.cov_mm2, True)
+                    p = PlanePoint(
+                        p.frame, p.t_s, p.target, p.x_mm - r[0], p.y_mm - r[1], p.cov_mm2, True
+                    )
                 points.append(p)
         by_pt = {p.target: p for p in points}
         if self.estimator is not None and points:
-            states = dict(self.estimator.step(frame.t_s, points))
+            if hasattr(self.estimator, "step"):
+                states = dict(self.estimator.step(frame.t_s, points))
+            else:  # stvision.estimate.OnlineBank: update(points) -> {name: State}
+                states = dict(self.estimator.update(points))
         else:
             states = {}
             for n in self.names:
@@ -767,8 +916,14 @@ class LivePipeline:
 
                 states[n] = nan_state(frame.index, frame.t_s, n)
         t_pub = self._clock()
-        fb = Feedback(self.seq, frame.index, frame.t_s, {n: states[n] for n in self.names},
-                      frame.t_capture_ns, t_pub)
+        fb = Feedback(
+            self.seq,
+            frame.index,
+            frame.t_s,
+            {n: states[n] for n in self.names},
+            frame.t_capture_ns,
+            t_pub,
+        )
         self.seq += 1
         if frame.t_capture_ns:
             self._lat_ms.append((t_pub - frame.t_capture_ns) / 1e6)
@@ -799,8 +954,12 @@ class LivePipeline:
         if not self._lat_ms:
             return {"median": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
         a = np.asarray(self._lat_ms)
-        return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
-                "max": float(a.max()), "n": int(a.size)}
+        return {
+            "median": float(np.median(a)),
+            "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()),
+            "n": int(a.size),
+        }
 
     def close(self) -> None:
         for s in self.sinks:

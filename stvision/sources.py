@@ -192,8 +192,9 @@ class VideoSource(Source):
         nominal = self._cap.get(cv2.CAP_PROP_FPS)
         self.container_fps = float(nominal) if nominal and nominal > 0 else None
         self.fps = fps if fps is not None else self.container_fps
-        w, h = int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(
-            self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)
+        w, h = (
+            int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+            int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
         )
         self.size = (w, h) if w > 0 and h > 0 else None
         self.decoded = 0
@@ -460,7 +461,10 @@ class SyntheticSource(Source):
         super().__init__()
         if frames is None:
             try:
-                from stvision.synth import iter_frames  # type: ignore[attr-defined]
+                try:
+                    from stvision.synth import iter_frames  # type: ignore[attr-defined]
+                except ImportError:
+                    from stvision.synth.render import iter_frames
             except ImportError:
                 msg = "the synthetic renderer (stvision.synth) is not available"
                 raise InputError(msg) from None

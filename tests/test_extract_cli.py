@@ -20,14 +20,26 @@ def scene(tmp_path_factory):
     from stvision.synth.scene import SceneSpec
 
     d = tmp_path_factory.mktemp("scene")
-    render_scene(SceneSpec(width=480, height=320, fps=30, duration_s=1.0, samples_per_px=2), d,
-                 progress=False)
+    render_scene(
+        SceneSpec(width=480, height=320, fps=30, duration_s=1.0, samples_per_px=2),
+        d,
+        progress=False,
+    )
     return d
 
 
 def args(scene, out, *extra):
-    return ["extract", str(scene / "video.mkv"), "--camera", str(scene / "camera.yaml"),
-            "--targets", str(scene / "targets.yaml"), "-o", str(out), *extra]
+    return [
+        "extract",
+        str(scene / "video.mkv"),
+        "--camera",
+        str(scene / "camera.yaml"),
+        "--targets",
+        str(scene / "targets.yaml"),
+        "-o",
+        str(out),
+        *extra,
+    ]
 
 
 def one_line_error(capsys, code, match):
@@ -69,9 +81,22 @@ def test_out_dir_parallel_jobs(scene, tmp_path, capsys):
         p = tmp_path / f"{n}.mkv"
         shutil.copy(scene / "video.mkv", p)
         vids.append(str(p))
-    code = main(["extract", *vids, "--camera", str(scene / "camera.yaml"), "--targets",
-                 str(scene / "targets.yaml"), "--out-dir", str(tmp_path / "out"), "--jobs", "2",
-                 "--no-estimate", "--no-reference"])
+    code = main(
+        [
+            "extract",
+            *vids,
+            "--camera",
+            str(scene / "camera.yaml"),
+            "--targets",
+            str(scene / "targets.yaml"),
+            "--out-dir",
+            str(tmp_path / "out"),
+            "--jobs",
+            "2",
+            "--no-estimate",
+            "--no-reference",
+        ]
+    )
     assert code == 0, capsys.readouterr()
     a = read_result_csv(tmp_path / "out" / "a.csv")
     b = read_result_csv(tmp_path / "out" / "b.csv")
@@ -84,8 +109,18 @@ def test_truncated_video_keeps_frames(scene, tmp_path, capsys, caplog):
     data = (scene / "video.mkv").read_bytes()
     v = tmp_path / "t.mkv"
     v.write_bytes(data[: int(len(data) * 0.6)])
-    code = main(["extract", str(v), "--camera", str(scene / "camera.yaml"), "--targets",
-                 str(scene / "targets.yaml"), "-o", str(tmp_path / "r.csv")])
+    code = main(
+        [
+            "extract",
+            str(v),
+            "--camera",
+            str(scene / "camera.yaml"),
+            "--targets",
+            str(scene / "targets.yaml"),
+            "-o",
+            str(tmp_path / "r.csv"),
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0
     n = len(read_result_csv(tmp_path / "r.csv")["table"]["frame"])
@@ -96,20 +131,50 @@ def test_truncated_video_keeps_frames(scene, tmp_path, capsys, caplog):
 def test_bad_inputs(scene, tmp_path, capsys):
     out = tmp_path / "r.csv"
     # missing and unreadable video
-    code = main(["extract", str(tmp_path / "none.mkv"), "--camera", str(scene / "camera.yaml"),
-                 "--targets", str(scene / "targets.yaml"), "-o", str(out)])
+    code = main(
+        [
+            "extract",
+            str(tmp_path / "none.mkv"),
+            "--camera",
+            str(scene / "camera.yaml"),
+            "--targets",
+            str(scene / "targets.yaml"),
+            "-o",
+            str(out),
+        ]
+    )
     one_line_error(capsys, code, "not found")
     junk = tmp_path / "junk.mkv"
     junk.write_bytes(b"\x00junk" * 200)
-    code = main(["extract", str(junk), "--camera", str(scene / "camera.yaml"),
-                 "--targets", str(scene / "targets.yaml"), "-o", str(out)])
+    code = main(
+        [
+            "extract",
+            str(junk),
+            "--camera",
+            str(scene / "camera.yaml"),
+            "--targets",
+            str(scene / "targets.yaml"),
+            "-o",
+            str(out),
+        ]
+    )
     one_line_error(capsys, code, "cannot open video")
     # camera resolution differs from the video
     cam = CameraModel.load(scene / "camera.yaml")
     K = cam.K.copy()
     CameraModel(640, 480, K, cam.dist).save(tmp_path / "cam640.yaml")
-    code = main(["extract", str(scene / "video.mkv"), "--camera", str(tmp_path / "cam640.yaml"),
-                 "--targets", str(scene / "targets.yaml"), "-o", str(out)])
+    code = main(
+        [
+            "extract",
+            str(scene / "video.mkv"),
+            "--camera",
+            str(tmp_path / "cam640.yaml"),
+            "--targets",
+            str(scene / "targets.yaml"),
+            "-o",
+            str(out),
+        ]
+    )
     one_line_error(capsys, code, "camera file is for 640x480 images")
     # duplicate tag IDs / names
     t = yaml.safe_load((scene / "targets.yaml").read_text())
@@ -125,10 +190,18 @@ def test_bad_inputs(scene, tmp_path, capsys):
     assert "IDs seen: 0, 1, 2, 3" in err
     # usage errors
     one_line_error(capsys, main(args(scene, out, "--rest", "2:1")), "--rest")
-    one_line_error(capsys, main(args(scene, out)[:2] + ["--targets", str(scene / "targets.yaml"),
-                                                     "-o", str(out)]), "--camera")
-    one_line_error(capsys, main(["extract", "a.mkv", "b.mkv", "--targets",
-                                 str(scene / "targets.yaml"), "-o", str(out)]), "--out-dir")
+    one_line_error(
+        capsys,
+        main(args(scene, out)[:2] + ["--targets", str(scene / "targets.yaml"), "-o", str(out)]),
+        "--camera",
+    )
+    one_line_error(
+        capsys,
+        main(
+            ["extract", "a.mkv", "b.mkv", "--targets", str(scene / "targets.yaml"), "-o", str(out)]
+        ),
+        "--out-dir",
+    )
 
 
 def test_ctrl_c_writes_partial_csv_and_valid_mcap(scene, tmp_path, capsys, monkeypatch):
@@ -164,11 +237,22 @@ def test_scale_targets_without_camera(scene, tmp_path, capsys, caplog):
     items = [dict(x) for x in t["targets"]]
     for x in items:
         x.pop("role", None)
-    (tmp_path / "s.yaml").write_text(yaml.safe_dump({"family": t["family"], "targets": items,
-                                                     "scale_mm_per_px": 2.0}))
+    (tmp_path / "s.yaml").write_text(
+        yaml.safe_dump({"family": t["family"], "targets": items, "scale_mm_per_px": 2.0})
+    )
     out = tmp_path / "r.csv"
-    code = main(["extract", str(scene / "video.mkv"), "--targets", str(tmp_path / "s.yaml"),
-                 "-o", str(out), "--positions", "measured"])
+    code = main(
+        [
+            "extract",
+            str(scene / "video.mkv"),
+            "--targets",
+            str(tmp_path / "s.yaml"),
+            "-o",
+            str(out),
+            "--positions",
+            "measured",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     assert "distortion is ignored" in caplog.text
     res, tru = read_result_csv(out), read_result_csv(scene / "truth.csv")

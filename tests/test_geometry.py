@@ -151,8 +151,9 @@ def test_covariance_matches_monte_carlo():
     c0 = cam0.project_world(obj, cv2.Rodrigues(R0)[0], np.array([0, 0, 1600.0]))
     m0 = PlaneMapper.from_reference(cam0, c0[None], 100)
     _, cov0 = m0.map_arrays(np.array([[100.0, 50.0]]), None, C[None])
-    np.testing.assert_allclose(cov0[0], (1600 / 800) ** 2 * np.array([[0.04, -0.01], [-0.01, 0.02]]),
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        cov0[0], (1600 / 800) ** 2 * np.array([[0.04, -0.01], [-0.01, 0.02]]), rtol=1e-6
+    )
 
 
 def test_scale_mode():
@@ -163,7 +164,9 @@ def test_scale_mode():
     md = PlaneMapper.from_scale(CAM, 0.25)
     uv = np.array([[100.0, 80.0], [1200.0, 650.0]])
     und = CAM.undistort_px(uv)
-    np.testing.assert_allclose(md.map_px(uv), np.column_stack([0.25 * und[:, 0], -0.25 * und[:, 1]]))
+    np.testing.assert_allclose(
+        md.map_px(uv), np.column_stack([0.25 * und[:, 0], -0.25 * und[:, 1]])
+    )
     _, cov = md.map_arrays(np.array([[640.0, 360.0]]), None, np.diag([0.01, 0.01])[None])
     assert cov[0, 0, 0] == pytest.approx(0.25**2 * 0.01, rel=0.05)
 

@@ -23,7 +23,9 @@ from stvision.sinks.plot import PlotSink, invalid_spans
 from stvision.targets import parse_targets
 
 CAM = CameraModel(
-    640, 480, np.array([[700.0, 0, 322.0], [0, 705.0, 238.0], [0, 0, 1]]),
+    640,
+    480,
+    np.array([[700.0, 0, 322.0], [0, 705.0, 238.0], [0, 0, 1]]),
     np.array([-0.22, 0.06, 0.001, -0.0008, 0.0]),
 )
 FLIP = np.diag([1.0, -1.0, -1.0])
@@ -37,8 +39,12 @@ def _rot(rx, ry, rz):
 R = FLIP @ _rot(12, -15, 2)
 T = np.array([40.0, -30.0, 1500.0])
 RVEC = cv2.Rodrigues(R)[0]
-HOME = {"ground": (0.0, 0.0), "table": (-250.0, -120.0), "floor1": (200.0, 100.0),
-        "dot": (0.0, -180.0)}
+HOME = {
+    "ground": (0.0, 0.0),
+    "table": (-250.0, -120.0),
+    "floor1": (200.0, 100.0),
+    "dot": (0.0, -180.0),
+}
 SIZE = {"ground": 100.0, "table": 100.0, "floor1": 80.0}
 FPS = 50.0
 
@@ -98,8 +104,9 @@ class FakeTracker:
         for tg in self.cfg.targets:
             a, b = self.lost.get(tg.name, (-1, -1))
             if a <= frame.index <= b or tg.name not in HOME:
-                out.append(Observation(frame.index, frame.t_s, tg.name, math.nan, math.nan,
-                                       valid=False))
+                out.append(
+                    Observation(frame.index, frame.t_s, tg.name, math.nan, math.nan, valid=False)
+                )
                 continue
             p = np.asarray(HOME[tg.name]) + motion(tg.name, frame.t_s)
             uv = project([p])[0]
@@ -109,8 +116,19 @@ class FakeTracker:
                 corners = order_corners(corners + self.rng.normal(0, self.noise, (4, 2)))
             uv = uv + self.rng.normal(0, self.noise, 2)
             cov = np.eye(2) * max(self.noise, 0.01) ** 2
-            out.append(Observation(frame.index, frame.t_s, tg.name, float(uv[0]), float(uv[1]),
-                                   cov, corners, 1.0, True))
+            out.append(
+                Observation(
+                    frame.index,
+                    frame.t_s,
+                    tg.name,
+                    float(uv[0]),
+                    float(uv[1]),
+                    cov,
+                    corners,
+                    1.0,
+                    True,
+                )
+            )
         return out
 
     def reset(self) -> None:
@@ -130,14 +148,14 @@ def truth(name, t_s):
 
 def test_offline_measured_displacement_is_exact(tmp_path):
     cfg = config()
-    res = run_offline(frames(), FakeTracker(cfg), cfg, CAM,
-                      options=ExtractOptions(positions="measured"))
+    res = run_offline(
+        frames(), FakeTracker(cfg), cfg, CAM, options=ExtractOptions(positions="measured")
+    )
     assert res.names == ["ground", "table", "floor1", "dot"]
     assert res.n_frames == 100 and res.measured_valid.all()
     for j, name in enumerate(res.names):
         np.testing.assert_allclose(res.measured_mm[:, j], truth(name, res.t_s), atol=1e-6)
-        np.testing.assert_allclose(res.state["x_mm"][:, j], truth(name, res.t_s)[:, 0],
-                                   atol=1e-6)
+        np.testing.assert_allclose(res.state["x_mm"][:, j], truth(name, res.t_s)[:, 0], atol=1e-6)
     assert res.metadata["geometry_mode"] == "reference"
     assert res.estimated  # velocity from the estimator
     v = np.array([velocity("table", t) for t in res.t_s])
@@ -167,9 +185,15 @@ def test_smoothed_positions_close_and_lost_spans(tmp_path):
 
 def test_rest_window_and_reference_excluded():
     cfg = config()
-    res = run_offline(frames(), FakeTracker(cfg), cfg, CAM,
-                      options=ExtractOptions(rest=(0.2, 0.5), positions="measured",
-                                             include_reference=False, estimate=False))
+    res = run_offline(
+        frames(),
+        FakeTracker(cfg),
+        cfg,
+        CAM,
+        options=ExtractOptions(
+            rest=(0.2, 0.5), positions="measured", include_reference=False, estimate=False
+        ),
+    )
     assert res.names == ["table", "floor1", "dot"]
     t = res.t_s
     w = (t >= 0.2) & (t <= 0.5)
@@ -183,10 +207,14 @@ def test_rest_window_and_reference_excluded():
 
 def test_scale_mode_without_reference():
     cfg = config(scale=0.5, ref=False)
-    res = run_offline(frames(20), FakeTracker(cfg), cfg, None,
-                      options=ExtractOptions(positions="measured", estimate=False))
-    uv = np.array([project([np.asarray(HOME["table"]) + motion("table", t)])[0]
-                   for t in res.t_s])
+    res = run_offline(
+        frames(20),
+        FakeTracker(cfg),
+        cfg,
+        None,
+        options=ExtractOptions(positions="measured", estimate=False),
+    )
+    uv = np.array([project([np.asarray(HOME["table"]) + motion("table", t)])[0] for t in res.t_s])
     exp = np.column_stack([0.5 * (uv[:, 0] - uv[0, 0]), -0.5 * (uv[:, 1] - uv[0, 1])])
     np.testing.assert_allclose(res.measured_mm[:, 0], exp, atol=1e-9)
     assert res.metadata["geometry_mode"] == "scale"
@@ -207,8 +235,13 @@ def test_resolution_mismatch():
 def test_ctrl_c_writes_what_was_measured(tmp_path):
     cfg = config()
     out = tmp_path / "r.csv"
-    res = run_offline(frames(), FakeTracker(cfg, interrupt_at=30), cfg, CAM,
-                      sinks=lambda r: [CsvSink(out, r.names)])
+    res = run_offline(
+        frames(),
+        FakeTracker(cfg, interrupt_at=30),
+        cfg,
+        CAM,
+        sinks=lambda r: [CsvSink(out, r.names)],
+    )
     assert res.interrupted and res.n_frames == 30
     rows = read_result_csv(out)
     assert set(rows) == set(cfg.names) and len(rows["table"]["frame"]) == 30
@@ -218,9 +251,14 @@ def test_ctrl_c_writes_what_was_measured(tmp_path):
 def test_csv_and_plot_sinks(tmp_path):
     cfg = config()
     out, png = tmp_path / "r.csv", tmp_path / "r.png"
-    res = run_offline(frames(60), FakeTracker(cfg, lost={"dot": (10, 20)}), cfg, CAM,
-                      options=ExtractOptions(estimate=False, positions="measured"),
-                      sinks=lambda r: [CsvSink(out, r.names), PlotSink(png, r.names)])
+    res = run_offline(
+        frames(60),
+        FakeTracker(cfg, lost={"dot": (10, 20)}),
+        cfg,
+        CAM,
+        options=ExtractOptions(estimate=False, positions="measured"),
+        sinks=lambda r: [CsvSink(out, r.names), PlotSink(png, r.names)],
+    )
     text = out.read_text().splitlines()
     assert text[0] == "frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid"
     assert len(text) == 1 + 60 * 4
@@ -232,7 +270,9 @@ def test_csv_and_plot_sinks(tmp_path):
     np.testing.assert_allclose(d["table"]["x_mm"], res.measured_mm[:, 1, 0], atol=1e-6)
     assert png.stat().st_size > 10000 and png.read_bytes()[:4] == b"\x89PNG"
     assert invalid_spans(np.arange(6) * 1.0, np.array([1, 0, 0, 1, 1, 0], bool)) == [
-        (0.5, 2.5), (4.5, 5.5)]
+        (0.5, 2.5),
+        (4.5, 5.5),
+    ]
     assert lost_spans(np.array([1, 0, 0, 1, 0], bool)) == [(1, 2), (4, 4)]
 
 
@@ -251,8 +291,9 @@ def test_live_pipeline_latency_and_warmup():
             self.closed = True
 
     sink = Collect()
-    live = LivePipeline(FakeTracker(cfg), cfg, CAM, [sink], pose_frames=5,
-                        clock_ns=lambda: next(clock))
+    live = LivePipeline(
+        FakeTracker(cfg), cfg, CAM, [sink], pose_frames=5, clock_ns=lambda: next(clock)
+    )
     img = np.zeros((480, 640), np.uint8)
     src = (Frame(i, i / FPS, img, 10**9 + i * 10**6 - 2 * 10**6) for i in range(20))
     n = live.run(src)
@@ -268,3 +309,29 @@ def test_live_pipeline_latency_and_warmup():
     assert all(f.t_publish_ns > f.t_capture_ns > 0 for f in fbs)
     lat = live.latency_ms()
     assert lat["n"] == 20 and lat["median"] > 0
+
+
+def test_live_pipeline_with_online_estimator():
+    from stvision.estimate.online import OnlineBank
+
+    cfg = config()
+    live = LivePipeline(
+        FakeTracker(cfg), cfg, CAM, [], pose_frames=3, estimator=OnlineBank(rate_hz=FPS)
+    )
+    img = np.zeros((480, 640), np.uint8)
+    fbs = [live.process(Frame(i, i / FPS, img)) for i in range(40)]
+    st = fbs[-1].states["table"]
+    v = velocity("table", fbs[-1].t_s)[0]
+    assert st.valid and np.isfinite(st.vx_mm_s)
+    assert abs(st.vx_mm_s - v) < 0.1 * 15 * 2 * np.pi * 1.5  # within 10 % of peak speed
+
+
+def test_synthetic_source_over_renderer():
+    from stvision.sources import SyntheticSource
+    from stvision.synth.scene import SceneSpec
+
+    spec = SceneSpec(width=320, height=240, fps=30, duration_s=0.1, samples_per_px=1)
+    with SyntheticSource(spec, grey=True) as src:
+        out = list(src)
+    assert [f.index for f in out] == [0, 1, 2] and out[0].image.shape == (240, 320)
+    assert out[1].t_s > out[0].t_s

@@ -67,8 +67,11 @@ def test_shear_frame_first_mode_and_steady_state_matches_transfer_function():
         expect = 10.0 * np.imag(H[i] * np.exp(1j * w * tt))
         assert np.max(np.abs(k.pos_mm[:, 0] - expect)) < 2e-3 * 10 * abs(H[i])
         # velocity/acceleration are the exact derivatives of the position
-        assert np.allclose(k.vel_mm_s[:, 0], 10.0 * np.imag(1j * w * H[i] * np.exp(1j * w * tt)),
-                           atol=2e-3 * 10 * w * abs(H[i]))
+        assert np.allclose(
+            k.vel_mm_s[:, 0],
+            10.0 * np.imag(1j * w * H[i] * np.exp(1j * w * tt)),
+            atol=2e-3 * 10 * w * abs(H[i]),
+        )
         assert np.allclose(k.acc_mm_s2[:, 0], -(w**2) * expect, atol=3e-3 * 10 * w**2 * abs(H[i]))
 
 

@@ -37,8 +37,9 @@ def match_corners(found: np.ndarray, truth: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
-    spec = SceneSpec(duration_s=0.5, fps=60.0, seed=11, noise_sigma=1.0,
-                     occlusions=(("floor1", 0.2, 0.3),))
+    spec = SceneSpec(
+        duration_s=0.5, fps=60.0, seed=11, noise_sigma=1.0, occlusions=(("floor1", 0.2, 0.3),)
+    )
     src = SynthSource(spec)
     paths = render_scene(spec, out, source=src, progress=False)
     return spec, src, paths
@@ -103,16 +104,20 @@ def test_video_is_lossless_and_detector_agrees_with_truth_through_files(rendered
         found = detect(np.ascontiguousarray(grey))
         for t in cfg.targets:
             r = next(r for r in rows if int(r["frame"]) == i and r["target"] == t.name)
-            c = np.array(info["layout_mm"][t.name]) + np.array(info["frame0_displacement_mm"][
-                t.name]) + [float(r["x_mm"]), float(r["y_mm"])]
+            c = (
+                np.array(info["layout_mm"][t.name])
+                + np.array(info["frame0_displacement_mm"][t.name])
+                + [float(r["x_mm"]), float(r["y_mm"])]
+            )
             h = t.size_mm / 2
             P = np.column_stack([c + np.array([[-h, h], [h, h], [h, -h], [-h, -h]]), np.zeros(4)])
             truth = cam.project_world(P, rvec, tvec)
-            t_s = float(r["time_s"])
-            hidden = t.name == "floor1" and 0.2 - spec.exposure_s <= t_s <= 0.3 + spec.exposure_s
+            t_start = float(r["time_s"]) - spec.exposure_s / 2
+            t_end = t_start + spec.exposure_s
             seen[(i, t.name)] = t.tag_id in found
-            if hidden:
-                assert t.tag_id not in found, f"occluded {t.name} found in frame {i}"
+            if t.name == "floor1" and t_end >= 0.2 and t_start <= 0.3:  # exposure overlaps
+                if t_start >= 0.2 and t_end <= 0.3:  # wholly inside the occlusion
+                    assert t.tag_id not in found, f"occluded {t.name} found in frame {i}"
                 continue
             assert t.tag_id in found, f"{t.name} not found in frame {i}"
             res.append(match_corners(found[t.tag_id], truth))
@@ -160,9 +165,28 @@ def test_cli_synth(tmp_path, capsys):
     t = np.arange(0, 1.0, 0.005)
     motion.write_text("time_s,disp_mm\n" + "".join(f"{a:.3f},{5 * np.sin(6 * a):.6f}\n" for a in t))
     out = tmp_path / "out"
-    rc = main(["synth", "--out", str(out), "--duration", "0.1", "--fps", "30", "--resolution",
-               "640x360", "--motion", str(motion), "--codec", "mp4v", "--no-progress",
-               "--occlude", "table:0:0.05", "--tag-mm", "120"])
+    rc = main(
+        [
+            "synth",
+            "--out",
+            str(out),
+            "--duration",
+            "0.1",
+            "--fps",
+            "30",
+            "--resolution",
+            "640x360",
+            "--motion",
+            str(motion),
+            "--codec",
+            "mp4v",
+            "--no-progress",
+            "--occlude",
+            "table:0:0.05",
+            "--tag-mm",
+            "120",
+        ]
+    )
     assert rc == 0
     assert (out / "video.mp4").is_file() and (out / "truth.csv").is_file()
     with (out / "truth.csv").open() as fh:
@@ -174,9 +198,15 @@ def test_cli_synth(tmp_path, capsys):
     assert np.allclose(x, 5 * np.sin(6 * ts) - 5 * np.sin(6 * ts[0]), atol=1e-4)
     assert np.allclose(v, 30 * np.cos(6 * ts), atol=1e-2)
     assert load_targets(out / "targets.yaml").by_name("table").size_mm == 120.0
-    for bad in (["--resolution", "12x"], ["--occlude", "table:1"], ["--occlude", "x:0:1"],
-                ["--exposure", "2"], ["--motion", str(tmp_path / "none.csv")],
-                ["--fps", "-1"], ["--tag-mm", "900"]):
+    for bad in (
+        ["--resolution", "12x"],
+        ["--occlude", "table:1"],
+        ["--occlude", "x:0:1"],
+        ["--exposure", "2"],
+        ["--motion", str(tmp_path / "none.csv")],
+        ["--fps", "-1"],
+        ["--tag-mm", "900"],
+    ):
         capsys.readouterr()
         assert main(["synth", "--out", str(tmp_path / "bad"), *bad]) == 2
         err = capsys.readouterr().err

@@ -13,8 +13,11 @@ import pytest
 from stvision.errors import ConfigError, UserError
 from stvision.synth.scene import Scene, SceneSpec, tag_cells
 
-SMALL = {"table": (-3.0, 3.0, -3.0, 3.0), "floor1": (-3.0, 3.0, -3.0, 3.0),
-         "floor2": (-3.0, 3.0, -3.0, 3.0)}
+SMALL = {
+    "table": (-3.0, 3.0, -3.0, 3.0),
+    "floor1": (-3.0, 3.0, -3.0, 3.0),
+    "floor2": (-3.0, 3.0, -3.0, 3.0),
+}
 
 
 @pytest.fixture(scope="module")
@@ -160,8 +163,9 @@ def test_uint8_render_noise_gain_and_determinism():
 
 
 def test_occluded_target_is_hidden_only_in_its_window():
-    spec = SceneSpec(width=640, height=360, noise_sigma=0.0, gain_drift=0.0,
-                     occlusions=(("floor1", 1.0, 2.0),))
+    spec = SceneSpec(
+        width=640, height=360, noise_sigma=0.0, gain_drift=0.0, occlusions=(("floor1", 1.0, 2.0),)
+    )
     sc = Scene(spec, travel_mm=SMALL)
     assert list(sc.occluded("floor1", [0.5, 1.5, 2.5])) == [False, True, False]
     corners = sc.tag_corners_px("floor1")
@@ -176,16 +180,24 @@ def test_occluded_target_is_hidden_only_in_its_window():
     tc = sc.tag_corners_px("table")
     a0, b0 = np.floor(tc.min(0)).astype(int)
     a1, b1 = np.ceil(tc.max(0)).astype(int)
-    assert np.array_equal(sc.render_float(0.5, {})[b0:b1, a0:a1],
-                          sc.render_float(1.5, {})[b0:b1, a0:a1])
+    assert np.array_equal(
+        sc.render_float(0.5, {})[b0:b1, a0:a1], sc.render_float(1.5, {})[b0:b1, a0:a1]
+    )
 
 
 def test_patches_and_targets_config():
     from stvision.synth.scene import Patch
 
-    spec = SceneSpec(width=640, height=360, noise_sigma=0.0, gain_drift=0.0,
-                     patches=(Patch("f1_dot", "floor1", (130.0, 0.0), 40.0, "dot"),
-                              Patch("f1_tpl", "floor1", (-130.0, 0.0), 40.0, "template")))
+    spec = SceneSpec(
+        width=640,
+        height=360,
+        noise_sigma=0.0,
+        gain_drift=0.0,
+        patches=(
+            Patch("f1_dot", "floor1", (130.0, 0.0), 40.0, "dot"),
+            Patch("f1_tpl", "floor1", (-130.0, 0.0), 40.0, "template"),
+        ),
+    )
     sc = Scene(spec, travel_mm=SMALL)
     cfg = sc.targets_config()
     assert cfg.reference.name == "ground"
@@ -196,14 +208,23 @@ def test_patches_and_targets_config():
     assert img[int(round(v)), int(round(u))] < 60  # the dot is dark at its centre
     # a patch follows its host
     moved = sc.render_float(0.0, {"floor1": (2.0, 0.0)})
-    assert not np.array_equal(img[int(v) - 8 : int(v) + 8, int(u) - 8 : int(u) + 8],
-                              moved[int(v) - 8 : int(v) + 8, int(u) - 8 : int(u) + 8])
+    assert not np.array_equal(
+        img[int(v) - 8 : int(v) + 8, int(u) - 8 : int(u) + 8],
+        moved[int(v) - 8 : int(v) + 8, int(u) - 8 : int(u) + 8],
+    )
 
 
 def test_spec_validation():
-    for kw in ({"exposure": 0.0}, {"exposure": 1.5}, {"fps": 0}, {"noise_sigma": -1},
-               {"tag_mm": 0}, {"occlusions": (("nope", 0.0, 1.0),)},
-               {"occlusions": (("table", 1.0, 0.5),)}, {"width": 10}):
+    for kw in (
+        {"exposure": 0.0},
+        {"exposure": 1.5},
+        {"fps": 0},
+        {"noise_sigma": -1},
+        {"tag_mm": 0},
+        {"occlusions": (("nope", 0.0, 1.0),)},
+        {"occlusions": (("table", 1.0, 0.5),)},
+        {"width": 10},
+    ):
         with pytest.raises(UserError):
             SceneSpec(**kw)
     with pytest.raises(ConfigError, match="does not fit"):

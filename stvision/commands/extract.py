@@ -218,12 +218,24 @@ def extract_one(
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=src.frame_count, unit="fr", desc=src.name, dynamic_ncols=True,
-                       leave=False, file=sys.stderr)
+            bar = tqdm(
+                total=src.frame_count,
+                unit="fr",
+                desc=src.name,
+                dynamic_ncols=True,
+                leave=False,
+                file=sys.stderr,
+            )
         try:
             result = run_offline(
-                src, tracker, config, cam, options=opts, sinks=make_sinks,
-                progress=bar.update if bar is not None else None, source_name=src.name,
+                src,
+                tracker,
+                config,
+                cam,
+                options=opts,
+                sinks=make_sinks,
+                progress=bar.update if bar is not None else None,
+                source_name=src.name,
             )
         finally:
             if bar is not None:

@@ -120,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         st = rx.stats
     lat = st.latency_summary()
     print(
-        f"{st.received} datagrams ({rows} rows) -> {args.output}; lost {st.lost} "
+        f"{st.received - st.end_of_stream} datagrams ({rows} rows) -> {args.output}"
+        f"{' + end of stream' if st.end_of_stream else ''}; lost {st.lost} "
         f"({st.loss_pct:.2f} %), late/duplicate {st.duplicate_or_late}, ignored "
         f"{st.foreign} foreign and {st.malformed} malformed; latency (receive - capture) "
         f"median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms"

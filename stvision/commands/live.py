@@ -101,6 +101,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="length of the rendered loop of the synthetic camera",
     )
+    parser.add_argument(
+        "--synthetic-size", default="1280x720", metavar="WxH", help="synthetic camera image size"
+    )
+    parser.add_argument(
+        "--bandwidth",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="online estimator bandwidth (default: frame rate / 6)",
+    )
 
 
 def _open(args: argparse.Namespace):
@@ -174,6 +184,11 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
+    est: dict[str, float] = {}
+    if fps:
+        est["rate_hz"] = float(fps)
+    if args.bandwidth or fps:
+        est["bandwidth_hz"] = float(args.bandwidth or fps / 6.0)
     try:
         rep = run_live(
             source,
@@ -188,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
             coast_s=args.coast,
             capture_offset_s=args.latency_offset,
             bind=args.bind,
+            estimator_kwargs=est,
         )
     except (OSError, RuntimeError) as exc:
         raise InputError(f"the source failed: {exc} (what was measured is kept)") from None

@@ -47,35 +47,87 @@ def parse_occlusion(text: str) -> tuple[str, float, float]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", "-o", required=True, metavar="DIR", help="output folder")
-    parser.add_argument("--duration", type=float, default=5.0, metavar="S",
-                        help="video length in seconds")
-    parser.add_argument("--fps", type=float, default=120.0, metavar="F",
-                        help="frame rate in frames per second")
-    parser.add_argument("--resolution", default="1280x720", metavar="WxH",
-                        help="image size in pixels")
-    parser.add_argument("--seed", type=int, default=0, metavar="N",
-                        help="random seed (motion, textures, noise); same seed, same files")
-    parser.add_argument("--noise", type=float, default=2.0, metavar="SIGMA",
-                        help="sensor noise standard deviation in grey levels (0..255 scale)")
-    parser.add_argument("--exposure", type=float, default=0.5, metavar="F",
-                        help="exposure time as a fraction of the frame interval (0 < F <= 1)")
-    parser.add_argument("--tag-mm", type=float, default=150.0, metavar="MM",
-                        help="edge of each tag's outer black border in mm (~75 px at 720p)")
-    parser.add_argument("--peak-mm", type=float, default=30.0, metavar="MM",
-                        help="peak table displacement of the synthetic record in mm")
-    parser.add_argument("--motion", metavar="FILE", default=None,
-                        help="table displacement CSV with columns time_s,disp_mm "
-                             "(default: a synthetic earthquake-like record from --seed)")
-    parser.add_argument("--f1-hz", type=float, default=3.0, metavar="HZ",
-                        help="first-mode frequency of the two-storey shear frame in Hz")
-    parser.add_argument("--zeta", type=float, default=0.03,
-                        help="modal damping ratio of the shear frame")
-    parser.add_argument("--vertical-mm", type=float, default=0.0, metavar="MM",
-                        help="peak of an optional small vertical table motion in mm")
-    parser.add_argument("--occlude", action="append", default=[], metavar="NAME:T0:T1",
-                        help="hide target NAME from T0 to T1 seconds (repeatable)")
-    parser.add_argument("--codec", choices=("ffv1", "mp4v"), default="ffv1",
-                        help="ffv1: lossless video.mkv; mp4v: lossy video.mp4")
+    parser.add_argument(
+        "--duration", type=float, default=5.0, metavar="S", help="video length in seconds"
+    )
+    parser.add_argument(
+        "--fps", type=float, default=120.0, metavar="F", help="frame rate in frames per second"
+    )
+    parser.add_argument(
+        "--resolution", default="1280x720", metavar="WxH", help="image size in pixels"
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="random seed (motion, textures, noise); same seed, same files",
+    )
+    parser.add_argument(
+        "--noise",
+        type=float,
+        default=2.0,
+        metavar="SIGMA",
+        help="sensor noise standard deviation in grey levels (0..255 scale)",
+    )
+    parser.add_argument(
+        "--exposure",
+        type=float,
+        default=0.5,
+        metavar="F",
+        help="exposure time as a fraction of the frame interval (0 < F <= 1)",
+    )
+    parser.add_argument(
+        "--tag-mm",
+        type=float,
+        default=150.0,
+        metavar="MM",
+        help="edge of each tag's outer black border in mm (~75 px at 720p; <= ~200 fit)",
+    )
+    parser.add_argument(
+        "--peak-mm",
+        type=float,
+        default=30.0,
+        metavar="MM",
+        help="peak table displacement of the synthetic record in mm",
+    )
+    parser.add_argument(
+        "--motion",
+        metavar="FILE",
+        default=None,
+        help="table displacement CSV with columns time_s,disp_mm; without it, a synthetic "
+        "earthquake-like record made from --seed and --peak-mm",
+    )
+    parser.add_argument(
+        "--f1-hz",
+        type=float,
+        default=3.0,
+        metavar="HZ",
+        help="first-mode frequency of the two-storey shear frame in Hz",
+    )
+    parser.add_argument(
+        "--zeta", type=float, default=0.03, help="modal damping ratio of the shear frame"
+    )
+    parser.add_argument(
+        "--vertical-mm",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="peak of an optional small vertical table motion in mm",
+    )
+    parser.add_argument(
+        "--occlude",
+        action="append",
+        default=[],
+        metavar="NAME:T0:T1",
+        help="hide target NAME from T0 to T1 seconds (repeatable)",
+    )
+    parser.add_argument(
+        "--codec",
+        choices=("ffv1", "mp4v"),
+        default="ffv1",
+        help="ffv1: lossless video.mkv; mp4v: lossy video.mp4",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -89,13 +141,28 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--peak-mm must be >= 0, got {args.peak_mm}")
     if args.duration > 3600:
         raise UserError(f"--duration {args.duration} s is too long (max 3600 s)")
-    motion = MotionSpec(peak_mm=args.peak_mm, csv=args.motion, f1_hz=args.f1_hz,
-                        zeta=args.zeta, vertical_peak_mm=args.vertical_mm)
-    spec = SceneSpec(width=w, height=h, fps=args.fps, duration_s=args.duration, seed=args.seed,
-                     noise_sigma=args.noise, exposure=args.exposure, tag_mm=args.tag_mm,
-                     occlusions=occl, motion=motion)
-    paths = render_scene(spec, args.out, codec=args.codec,
-                         progress=None if not args.no_progress else False)
+    motion = MotionSpec(
+        peak_mm=args.peak_mm,
+        csv=args.motion,
+        f1_hz=args.f1_hz,
+        zeta=args.zeta,
+        vertical_peak_mm=args.vertical_mm,
+    )
+    spec = SceneSpec(
+        width=w,
+        height=h,
+        fps=args.fps,
+        duration_s=args.duration,
+        seed=args.seed,
+        noise_sigma=args.noise,
+        exposure=args.exposure,
+        tag_mm=args.tag_mm,
+        occlusions=occl,
+        motion=motion,
+    )
+    paths = render_scene(
+        spec, args.out, codec=args.codec, progress=None if not args.no_progress else False
+    )
     print(f"wrote {spec.frame_count} frames to {paths['video']}")
     for key in ("truth", "camera", "targets", "scene"):
         print(f"  {key}: {paths[key]}")

@@ -9,6 +9,14 @@ Models
 ``ca``
     Constant acceleration driven by white jerk of PSD ``q`` (the "white-noise jerk"
     model, Bar-Shalom et al. 2001, sec. 6.2.3). State ``(p, v, a)``.
+``car``
+    A continuous-time autoregressive model of order 6 whose acceleration is a stationary
+    process with two damped second-order (resonant) factors: the position obeys
+    ``s^2 (s^2 + 2 z1 w1 s + w1^2)(s^2 + 2 z2 w2 s + w2^2) p = w``, ``w`` white of PSD ``q``
+    (mm^2/s^11). State: ``p`` and its first five derivatives (companion form), so position,
+    velocity and acceleration stay the first three states. One pair can sit on a structural
+    mode and the other shape the roll-off (a 4th-order Butterworth acceleration spectrum is
+    the case ``w1 = w2``, ``z = 0.38, 0.92``).
 ``singer``
     Singer (1970): acceleration is a first-order Gauss-Markov process
     ``da/dt = -a/tau + w`` with ``w`` white of PSD ``q``; the acceleration's stationary
@@ -29,10 +37,13 @@ __all__ = [
     "model_matrices",
     "fusion_matrices",
     "van_loan",
+    "car_polynomial",
+    "car_system",
+    "car_matrices",
 ]
 
-MODELS = ("ca", "cj", "singer")
-ORDER = {"ca": 3, "cj": 4, "singer": 3}
+MODELS = ("ca", "cj", "singer", "car")
+ORDER = {"ca": 3, "cj": 4, "singer": 3, "car": 6}
 """Number of kinematic states (the driving noise enters the derivative of that order)."""
 
 
@@ -140,10 +151,43 @@ def singer_matrices(dt_s: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndar
     return van_loan(A, G, dt_s)
 
 
+def car_polynomial(params: np.ndarray) -> np.ndarray:
+    """Coefficients (highest power first, monic, degree 6) of the ``car`` model's polynomial.
+
+    ``params = (f1_hz, zeta1, f2_hz, zeta2)``.
+    """
+    f1, z1, f2, z2 = (float(v) for v in np.asarray(params, dtype=float).reshape(4))
+    w1, w2 = 2.0 * np.pi * f1, 2.0 * np.pi * f2
+    pairs = np.polymul([1.0, 2.0 * z1 * w1, w1 * w1], [1.0, 2.0 * z2 * w2, w2 * w2])
+    return np.polymul([1.0, 0.0, 0.0], pairs)
+
+
+def car_system(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous ``(A, G)`` of the ``car`` model in companion form (state = derivatives of p)."""
+    c = car_polynomial(params)
+    n = c.size - 1
+    A = np.zeros((n, n))
+    A[np.arange(n - 1), np.arange(1, n)] = 1.0
+    A[-1, :] = -c[1:][::-1]
+    G = np.zeros((n, 1))
+    G[-1, 0] = 1.0
+    return A, G
+
+
+def car_matrices(dt_s: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``F, Q1`` of the ``car`` model (``Q1`` for unit PSD of the driving noise)."""
+    A, G = car_system(params)
+    return van_loan(A, G, dt_s)
+
+
 def model_matrices(
-    model: str, dt_s: np.ndarray, *, tau_s: float = 0.1
+    model: str, dt_s: np.ndarray, *, tau_s: float = 0.1, params: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Dispatch on ``model`` (``"ca"`` or ``"singer"``)."""
+    """Dispatch on ``model`` (``"ca"``, ``"cj"``, ``"singer"``, ``"car"`` with ``params``)."""
+    if model == "car":
+        if params is None:
+            raise ValueError("the car model needs params (f1_hz, zeta1, f2_hz, zeta2)")
+        return car_matrices(dt_s, params)
     if model == "ca":
         return ca_matrices(dt_s)
     if model == "cj":

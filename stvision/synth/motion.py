@@ -108,7 +108,9 @@ class BaseMotion:
         return self._eval(self._d2, np.asarray(t_s), "zero")
 
 
-def _smooth_envelope(t: np.ndarray, t0: float, rise: float, hold: float, decay: float) -> np.ndarray:
+def _smooth_envelope(
+    t: np.ndarray, t0: float, rise: float, hold: float, decay: float
+) -> np.ndarray:
     """C2-smooth envelope: sin^3 rise over ``rise`` s, 1 for ``hold`` s, sin^3 decay."""
     env = np.zeros_like(t)
     a = (t - t0) / rise
@@ -202,7 +204,9 @@ def load_motion_csv(path: str | Path) -> BaseMotion:
         lines = path.read_text().splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read motion file {path}: {exc}") from None
-    rows = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+    rows = [
+        (i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")
+    ]
     if not rows:
         raise InputError(f"motion file {path} is empty")
     header = [h.strip() for h in rows[0][1].split(",")]
@@ -219,7 +223,9 @@ def load_motion_csv(path: str | Path) -> BaseMotion:
             t.append(float(cells[it]))
             d.append(float(cells[idd]))
         except (IndexError, ValueError):
-            raise InputError(f"motion file {path}, line {lineno}: not two numbers: {ln!r}") from None
+            raise InputError(
+                f"motion file {path}, line {lineno}: not two numbers: {ln!r}"
+            ) from None
     t_arr, d_arr = np.asarray(t), np.asarray(d)
     if t_arr.size < 6:
         raise InputError(f"motion file {path}: needs at least 6 samples, has {t_arr.size}")
@@ -272,7 +278,9 @@ class ShearFrame:
         if c_n_s_mm is None:
             if zeta < 0:
                 raise UserError("damping ratio must be >= 0")
-            w2, phi = np.linalg.eigh(np.linalg.solve(np.sqrt(M), np.linalg.solve(np.sqrt(M), Kmm).T))
+            w2, phi = np.linalg.eigh(
+                np.linalg.solve(np.sqrt(M), np.linalg.solve(np.sqrt(M), Kmm).T)
+            )
             w = np.sqrt(w2)
             # classical damping C = M^1/2 Phi diag(2 zeta w) Phi^T M^1/2
             Cmm = np.sqrt(M) @ phi @ np.diag(2 * zeta * w) @ phi.T @ np.sqrt(M)
@@ -296,7 +304,9 @@ class ShearFrame:
         self.A, self.B = A, B
 
     @staticmethod
-    def _stiffness_for(m_kg: tuple[float, float], f1_hz: float, ratio: float = 1.0) -> tuple[float, float]:
+    def _stiffness_for(
+        m_kg: tuple[float, float], f1_hz: float, ratio: float = 1.0
+    ) -> tuple[float, float]:
         """Storey stiffnesses (k1 = k2 * ratio) giving first-mode frequency ``f1_hz``."""
         m1, m2 = m_kg
         # eigenvalues of M^-1 K for k2 = 1 N/mm, then scale
@@ -307,7 +317,10 @@ class ShearFrame:
 
     @classmethod
     def from_frequencies(
-        cls, f1_hz: float = 3.0, zeta: float = 0.02, m_kg: tuple[float, float] = (20.0, 20.0),
+        cls,
+        f1_hz: float = 3.0,
+        zeta: float = 0.02,
+        m_kg: tuple[float, float] = (20.0, 20.0),
         stiffness_ratio: float = 1.0,
     ) -> ShearFrame:
         """Frame with first-mode frequency ``f1_hz`` (equal-ish storeys, ``k1 = ratio k2``)."""
@@ -337,7 +350,13 @@ class ShearFrame:
 
         f_max = float(self.frequencies_hz.max())
         sol = solve_ivp(
-            rhs, (t0, t1), s0, method="DOP853", dense_output=True, rtol=1e-10, atol=1e-10,
+            rhs,
+            (t0, t1),
+            s0,
+            method="DOP853",
+            dense_output=True,
+            rtol=1e-10,
+            atol=1e-10,
             max_step=0.05 / f_max,
         )
         if not sol.success:  # pragma: no cover - defensive

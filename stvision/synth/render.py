@@ -53,8 +53,17 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TRUTH_COLUMNS = ("frame", "time_s", "target", "x_mm", "y_mm", "vx_mm_s", "vy_mm_s",
-                 "ax_mm_s2", "ay_mm_s2")
+TRUTH_COLUMNS = (
+    "frame",
+    "time_s",
+    "target",
+    "x_mm",
+    "y_mm",
+    "vx_mm_s",
+    "vy_mm_s",
+    "ax_mm_s2",
+    "ay_mm_s2",
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,9 +81,17 @@ class TruthRow:
     ay_mm_s2: float
 
     def as_list(self) -> list[Any]:
-        return [self.frame, f"{self.time_s:.9f}", self.target, f"{self.x_mm:.6f}",
-                f"{self.y_mm:.6f}", f"{self.vx_mm_s:.6f}", f"{self.vy_mm_s:.6f}",
-                f"{self.ax_mm_s2:.5f}", f"{self.ay_mm_s2:.5f}"]
+        return [
+            self.frame,
+            f"{self.time_s:.9f}",
+            self.target,
+            f"{self.x_mm:.6f}",
+            f"{self.y_mm:.6f}",
+            f"{self.vx_mm_s:.6f}",
+            f"{self.vy_mm_s:.6f}",
+            f"{self.ax_mm_s2:.5f}",
+            f"{self.ay_mm_s2:.5f}",
+        ]
 
 
 def build_motion(spec: SceneSpec) -> StructureMotion:
@@ -84,12 +101,14 @@ def build_motion(spec: SceneSpec) -> StructureMotion:
     if m.csv:
         base: BaseMotion = load_motion_csv(m.csv)
     else:
-        base = synthetic_ground_motion(spec.duration_s, seed=spec.seed, peak_mm=m.peak_mm,
-                                       band_hz=m.band_hz)
+        base = synthetic_ground_motion(
+            spec.duration_s, seed=spec.seed, peak_mm=m.peak_mm, band_hz=m.band_hz
+        )
     vertical = None
     if m.vertical_peak_mm > 0:
-        vertical = synthetic_ground_motion(spec.duration_s, seed=spec.seed + 7919,
-                                           peak_mm=m.vertical_peak_mm, band_hz=(1.0, 10.0))
+        vertical = synthetic_ground_motion(
+            spec.duration_s, seed=spec.seed + 7919, peak_mm=m.vertical_peak_mm, band_hz=(1.0, 10.0)
+        )
     if m.rigid:
         frame = None
     elif m.stiffness_n_mm is not None:
@@ -111,8 +130,9 @@ class SynthSource:
         A prepared scene (its travel must cover the motion).
     """
 
-    def __init__(self, spec: SceneSpec, motion: StructureMotion | None = None,
-                 scene: Scene | None = None):
+    def __init__(
+        self, spec: SceneSpec, motion: StructureMotion | None = None, scene: Scene | None = None
+    ):
         self.spec = spec
         self.motion = motion if motion is not None else build_motion(spec)
         self._host = {p.name: p.host for p in spec.patches}
@@ -140,8 +160,12 @@ class SynthSource:
         out = {}
         for name in self.names:
             p = self._kin(name, t).pos_mm
-            out[name] = (float(p[:, 0].min()), float(p[:, 0].max()),
-                         float(p[:, 1].min()), float(p[:, 1].max()))
+            out[name] = (
+                float(p[:, 0].min()),
+                float(p[:, 0].max()),
+                float(p[:, 1].min()),
+                float(p[:, 1].max()),
+            )
         return out
 
     def displacement_mm(self, name: str, t_s: Any) -> np.ndarray:
@@ -165,8 +189,9 @@ class SynthSource:
         t0 = spec.frame_start_s(index)
         t1 = t0 + spec.exposure_s
         ends = {n: self._kin(n, np.array([t0, t1])).pos_mm for n in sc.moving_names}
-        nsub = sc.blur_samples({n: e[0] for n, e in ends.items()},
-                               {n: e[1] for n, e in ends.items()})
+        nsub = sc.blur_samples(
+            {n: e[0] for n, e in ends.items()}, {n: e[1] for n, e in ends.items()}
+        )
         ts = sc.sub_exposure_times(t0, nsub)
         return {n: self._kin(n, ts).pos_mm for n in sc.moving_names}
 
@@ -179,9 +204,19 @@ class SynthSource:
             p = k.pos_mm[0] - self._rest[name].pos_mm[0]
             v, a = k.vel_mm_s[0], k.acc_mm_s2[0]
             # "+ 0.0" turns -0.0 into 0.0 for tidy files
-            rows.append(TruthRow(index, t, name, float(p[0]) + 0.0, float(p[1]) + 0.0,
-                                 float(v[0]) + 0.0, float(v[1]) + 0.0, float(a[0]) + 0.0,
-                                 float(a[1]) + 0.0))
+            rows.append(
+                TruthRow(
+                    index,
+                    t,
+                    name,
+                    float(p[0]) + 0.0,
+                    float(p[1]) + 0.0,
+                    float(v[0]) + 0.0,
+                    float(v[1]) + 0.0,
+                    float(a[0]) + 0.0,
+                    float(a[1]) + 0.0,
+                )
+            )
         return rows
 
     def frame(self, index: int) -> tuple[Frame, list[TruthRow]]:
@@ -197,7 +232,10 @@ class SynthSource:
 
 
 def iter_frames(
-    spec: SceneSpec, start: int = 0, stop: int | None = None, source: SynthSource | None = None,
+    spec: SceneSpec,
+    start: int = 0,
+    stop: int | None = None,
+    source: SynthSource | None = None,
 ) -> Iterator[tuple[Frame, list[TruthRow]]]:
     """Render frames ``start .. stop-1`` of a scene one by one with their truth rows.
 
@@ -277,8 +315,13 @@ def render_scene(
         "scene": out / "scene.json",
     }
     rvec, tvec = sc.rvec, sc.tvec
-    sc.camera.save(paths["camera"], synthetic=1, seed=int(spec.seed),
-                   pose_rvec=[float(v) for v in rvec], pose_tvec_mm=[float(v) for v in tvec])
+    sc.camera.save(
+        paths["camera"],
+        synthetic=1,
+        seed=int(spec.seed),
+        pose_rvec=[float(v) for v in rvec],
+        pose_tvec_mm=[float(v) for v in tvec],
+    )
     sc.targets_config().save(paths["targets"])
     writer, color = _video_writer(paths["video"], codec, spec.fps, (spec.width, spec.height))
     n = len(src)
@@ -314,22 +357,27 @@ def render_scene(
         "exposure": spec.exposure,
         "time_convention": "time_s = frame / fps + exposure / (2 fps) (mid-exposure)",
         "codec": codec,
-        "camera_pose": {"rvec": [float(v) for v in rvec], "tvec_mm": [float(v) for v in tvec],
-                        "convention": "X_cam = R(rvec) X_world + tvec; world = plane, "
-                                      "x image-right, y image-up, z toward the camera"},
+        "camera_pose": {
+            "rvec": [float(v) for v in rvec],
+            "tvec_mm": [float(v) for v in tvec],
+            "convention": "X_cam = R(rvec) X_world + tvec; world = plane, "
+            "x image-right, y image-up, z toward the camera",
+        },
         "layout_mm": {k: list(v) for k, v in sc.layout.items()},
         "frame0_displacement_mm": {k: list(v) for k, v in src.frame0_displacement_mm.items()},
         "truth_origin": "truth x_mm,y_mm = displacement - frame0_displacement_mm; a tag's "
-                        "centre in the plane is layout_mm + displacement",
+        "centre in the plane is layout_mm + displacement",
         "pixel_footprint": sc.pixel_footprint(),
-        "shear_frame_hz": (None if src.motion.frame is None
-                           else [float(f) for f in src.motion.frame.frequencies_hz]),
+        "shear_frame_hz": (
+            None
+            if src.motion.frame is None
+            else [float(f) for f in src.motion.frame.frequencies_hz]
+        ),
         "timing_s": {"prepare": round(t_prep, 3), "render": round(t_render, 3)},
         "spec": spec.to_dict(),
     }
     paths["scene"].write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
-    log.info("rendered %d frames in %.1f s (%.1f frames/s)", n, t_render,
-             n / max(t_render, 1e-9))
+    log.info("rendered %d frames in %.1f s (%.1f frames/s)", n, t_render, n / max(t_render, 1e-9))
     return paths
 
 

@@ -45,8 +45,12 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: (name, tag id) of the default tags; the first is the fixed reference on the ground.
-DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (("ground", 0), ("table", 1), ("floor1", 2),
-                                                 ("floor2", 3))
+DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (
+    ("ground", 0),
+    ("table", 1),
+    ("floor1", 2),
+    ("floor2", 3),
+)
 
 
 @dataclass(frozen=True)
@@ -215,7 +219,7 @@ class SceneSpec:
     occlusions: tuple[tuple[str, float, float], ...] = ()
     samples_per_px: int = 3
     texels_per_px: float = 4.0
-    blur_step_px: float = 0.25
+    blur_step_px: float = 0.5
     max_blur_samples: int = 12
     travel_margin_mm: float = 3.0
     motion: MotionSpec = field(default_factory=MotionSpec)
@@ -228,8 +232,9 @@ class SceneSpec:
         if not self.duration_s > 0:
             raise UserError(f"duration must be > 0 s, got {self.duration_s}")
         if not 0 < self.exposure <= 1:
-            raise UserError(f"exposure must be in (0, 1] (fraction of the frame interval), "
-                            f"got {self.exposure}")
+            raise UserError(
+                f"exposure must be in (0, 1] (fraction of the frame interval), got {self.exposure}"
+            )
         if self.noise_sigma < 0:
             raise UserError(f"noise sigma must be >= 0 grey levels, got {self.noise_sigma}")
         if not self.tag_mm > 0:
@@ -245,8 +250,9 @@ class SceneSpec:
             raise UserError(f"duplicate target names in {names}")
         for name, t0, t1 in self.occlusions:
             if name not in names:
-                raise UserError(f"occlusion of unknown target {name!r} (targets: "
-                                f"{', '.join(names)})")
+                raise UserError(
+                    f"occlusion of unknown target {name!r} (targets: {', '.join(names)})"
+                )
             if not t1 > t0:
                 raise UserError(f"occlusion window of {name!r} must have T1 > T0, got {t0}:{t1}")
 
@@ -367,11 +373,16 @@ def _gauss_blur(img: np.ndarray, sigma_tex: float) -> np.ndarray:
     if sigma_tex <= 0.05:
         return img
     k = int(2 * math.ceil(4 * sigma_tex) + 1)
-    return cv2.GaussianBlur(img, (k, k), sigma_tex, sigmaY=sigma_tex, borderType=cv2.BORDER_CONSTANT)
+    return cv2.GaussianBlur(
+        img, (k, k), sigma_tex, sigmaY=sigma_tex, borderType=cv2.BORDER_CONSTANT
+    )
 
 
 def _make_tex(
-    value: np.ndarray, alpha: np.ndarray, center_mm: tuple[float, float], pitch_mm: float,
+    value: np.ndarray,
+    alpha: np.ndarray,
+    center_mm: tuple[float, float],
+    pitch_mm: float,
     psf_mm: float,
 ) -> _Tex:
     """Pad, blur by the PSF and premultiply a texture whose centre sits at ``center_mm``."""
@@ -523,8 +534,17 @@ class Scene:
             else:
                 c = self.target_center_px(name)
                 size_px = int(max(8, round(obj.size_mm / obj.mm_per_px)))  # type: ignore[operator]
-                out.append(Target(name, obj.kind, None, None, role,
-                                  (round(float(c[0]), 2), round(float(c[1]), 2)), size_px))
+                out.append(
+                    Target(
+                        name,
+                        obj.kind,
+                        None,
+                        None,
+                        role,
+                        (round(float(c[0]), 2), round(float(c[1]), 2)),
+                        size_px,
+                    )
+                )
         return TargetsConfig(tuple(out), "tag36h11")
 
     def _check_axes(self) -> None:
@@ -539,25 +559,63 @@ class Scene:
             )
 
     # ------------------------------------------------------------------ build
+    def _check_fit(self) -> None:
+        """Every target (tag plate or patch) must be in front of the camera and in view."""
+        import cv2
+
+        spec = self.spec
+        R = cv2.Rodrigues(np.asarray(self.rvec, dtype=np.float64))[0]
+        plate = spec.tag_mm * (8 + 2 * spec.quiet_cells) / 8
+        sizes = {n: plate for n, _ in spec.targets}
+        sizes.update({p.name: p.size_mm for p in spec.patches})
+        for name, size in sizes.items():
+            c = np.array(self.layout[name])
+            P = c + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * size / 2
+            Xc = np.column_stack([P, np.zeros(4)]) @ R.T + self.tvec
+            uv = self.project_plane(P) if np.all(Xc[:, 2] > 1.0) else None
+            if (
+                uv is None
+                or uv.min() < 0
+                or uv[:, 0].max() > spec.width - 1
+                or uv[:, 1].max() > spec.height - 1
+            ):
+                raise ConfigError(
+                    f"target {name!r} does not fit in the {spec.width}x{spec.height} view "
+                    f"(tag {spec.tag_mm} mm): use a smaller tag size"
+                )
+
     def _build_objects(self) -> None:
         spec = self.spec
         psf = spec.psf_px
+        self._check_fit()
         for i, (name, tag_id) in enumerate(spec.targets):
             c = self.layout[name]
             mmpp = self.footprint_mm_per_px(c)
             cell = spec.tag_mm / 8
             per_cell = max(1, math.ceil(cell / (mmpp / spec.texels_per_px)))
+            if per_cell * (8 + 2 * spec.quiet_cells) > 8192:
+                raise ConfigError(f"tag {name!r} would need a texture over 8192 texels wide")
             pitch = cell / per_cell
             q = spec.quiet_cells
             cells = np.pad(tag_cells(tag_id), q, constant_values=1.0)
             white, black = spec.white, spec.black
-            value = black + (white - black) * np.kron(cells, np.ones((per_cell, per_cell),
-                                                                    np.float32))
+            value = black + (white - black) * np.kron(
+                cells, np.ones((per_cell, per_cell), np.float32)
+            )
             alpha = np.ones_like(value)
             tex = _make_tex(value, alpha, c, pitch, psf * mmpp)
             occ = self._occluder_tex(name, c, (8 + 2 * q) * cell * 1.15, mmpp)
-            self._objects[name] = _Object(name, "tag", c, tex, occ, static=(i == 0),
-                                          tag_id=int(tag_id), size_mm=spec.tag_mm, mm_per_px=mmpp)
+            self._objects[name] = _Object(
+                name,
+                "tag",
+                c,
+                tex,
+                occ,
+                static=(i == 0),
+                tag_id=int(tag_id),
+                size_mm=spec.tag_mm,
+                mm_per_px=mmpp,
+            )
         for k, p in enumerate(spec.patches):
             c = self.layout[p.name]
             mmpp = self.footprint_mm_per_px(c)
@@ -587,8 +645,9 @@ class Scene:
             value = value.astype(np.float32)
             tex = _make_tex(value, np.ones_like(value), c, pitch, psf * mmpp)
             occ = self._occluder_tex(p.name, c, p.size_mm * 1.3, mmpp)
-            self._objects[p.name] = _Object(p.name, p.kind, c, tex, occ, static=False,
-                                            size_mm=p.size_mm, mm_per_px=mmpp)
+            self._objects[p.name] = _Object(
+                p.name, p.kind, c, tex, occ, static=False, size_mm=p.size_mm, mm_per_px=mmpp
+            )
 
     def _occluder_tex(self, name: str, c: tuple[float, float], size_mm: float, mmpp: float) -> _Tex:
         import cv2
@@ -630,11 +689,14 @@ class Scene:
         self._static_objects = [n for n, o in self._objects.items() if o.static]
         for name, obj in self._objects.items():
             uv = self.project_plane(
-                np.array(obj.center_mm) + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])
-                * np.array(obj.tex.half_mm)
+                np.array(obj.center_mm)
+                + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * np.array(obj.tex.half_mm)
             )
-            if (uv.min(axis=0) < 0).any() or uv[:, 0].max() > spec.width - 1 or \
-                    uv[:, 1].max() > spec.height - 1:
+            if (
+                (uv.min(axis=0) < 0).any()
+                or uv[:, 0].max() > spec.width - 1
+                or uv[:, 1].max() > spec.height - 1
+            ):
                 raise ConfigError(
                     f"target {name!r} does not fit in the {spec.width}x{spec.height} view at "
                     f"rest (tag {spec.tag_mm} mm): use a smaller tag size or a larger distance"
@@ -717,8 +779,12 @@ class Scene:
             for i in range(len(boxes)):
                 for j in range(i + 1, len(boxes)):
                     a, b = boxes[i][1], boxes[j][1]
-                    if a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and \
-                            b[1] < a[1] + a[3]:
+                    if (
+                        a[0] < b[0] + b[2]
+                        and b[0] < a[0] + a[2]
+                        and a[1] < b[1] + b[3]
+                        and b[1] < a[1] + a[3]
+                    ):
                         x0, y0 = min(a[0], b[0]), min(a[1], b[1])
                         x1 = max(a[0] + a[2], b[0] + b[2])
                         y1 = max(a[1] + a[3], b[1] + b[3])
@@ -755,8 +821,11 @@ class Scene:
         """Times of ``n`` motion-blur samples (midpoints of equal slices of the exposure)."""
         return t_start_s + self.spec.exposure_s * (np.arange(n) + 0.5) / n
 
-    def blur_samples(self, disp_start_mm: Mapping[str, Sequence[float]],
-                     disp_end_mm: Mapping[str, Sequence[float]]) -> int:
+    def blur_samples(
+        self,
+        disp_start_mm: Mapping[str, Sequence[float]],
+        disp_end_mm: Mapping[str, Sequence[float]],
+    ) -> int:
         """Sub-exposure samples needed for the motion between exposure start and end."""
         worst = 0.0
         for name, a in disp_start_mm.items():
@@ -811,8 +880,9 @@ class Scene:
                 frame *= np.float32(g)
         return frame
 
-    def _render_regions(self, frame: np.ndarray, t_start_s: float,
-                        positions: Mapping[str, Any]) -> None:
+    def _render_regions(
+        self, frame: np.ndarray, t_start_s: float, positions: Mapping[str, Any]
+    ) -> None:
         import cv2
 
         S = self.S
@@ -861,8 +931,9 @@ class Scene:
                 out *= self._vig[reg.y : reg.y + reg.h, reg.x : reg.x + reg.w]
             frame[reg.y : reg.y + reg.h, reg.x : reg.x + reg.w] = out
 
-    def _window(self, reg: _Region, obj: _Object, tex: _Tex, d: np.ndarray
-                ) -> tuple[int, int, int, int] | None:
+    def _window(
+        self, reg: _Region, obj: _Object, tex: _Tex, d: np.ndarray
+    ) -> tuple[int, int, int, int] | None:
         """Sample window (rows r0:r1, cols c0:c1) of a region covered by a texture at ``d``."""
         hx, hy = tex.half_mm
         c = np.array(obj.center_mm) + d
@@ -876,9 +947,9 @@ class Scene:
         v1 = (uv[:, 1].max() + 1.5 - reg.y + 1) * S
         H, W = reg.h * S, reg.w * S
         inside = u0 >= 0 or reg.x == 0
-        inside &= (u1 <= W or reg.x + reg.w == self.spec.width)
-        inside &= (v0 >= 0 or reg.y == 0)
-        inside &= (v1 <= H or reg.y + reg.h == self.spec.height)
+        inside &= u1 <= W or reg.x + reg.w == self.spec.width
+        inside &= v0 >= 0 or reg.y == 0
+        inside &= v1 <= H or reg.y + reg.h == self.spec.height
         if not inside:
             raise ValueError(
                 f"target {obj.name!r} at displacement {tuple(np.round(d, 2))} mm is outside "
@@ -917,11 +988,26 @@ class Scene:
             return cv2.convertScaleAbs(img, alpha=g)  # rounds and saturates (radiance >= 0)
         if rng is None:
             rng = np.random.default_rng([self.spec.seed, 0x401E, int(round(t_start_s * 1e7))])
-        noise = rng.standard_normal(img.shape, dtype=np.float32)
+        noise = np.take(self._noise_table(sigma), rng.integers(0, 65536, img.shape, np.uint16))
         if g != 1.0:
             img *= np.float32(g)
-        cv2.scaleAdd(noise, float(sigma), img, dst=img)
-        return _to_u8(img)
+        return cv2.add(img, noise, dtype=cv2.CV_8U)  # rounds and saturates
+
+    def _noise_table(self, sigma: float) -> np.ndarray:
+        """65536 equiprobable Gaussian quantiles scaled to ``sigma`` (fast exact-rate noise).
+
+        Indexing it with uniform 16-bit integers draws Gaussian noise (truncated at 4.3
+        sigma) about four times faster than ``Generator.standard_normal``.
+        """
+        cached = getattr(self, "_ntab", None)
+        if cached is None or cached[0] != sigma:
+            from scipy.special import ndtri
+
+            q = ndtri((np.arange(65536) + 0.5) / 65536)
+            q /= q.std()
+            cached = (sigma, (sigma * q).astype(np.float32))
+            self._ntab = cached
+        return cached[1]
 
     def pixel_footprint(self) -> dict[str, dict[str, float]]:
         """Per target: mm per px and the tag's edge in px at rest (for ``scene.json``)."""
@@ -950,5 +1036,11 @@ def _remap2(data: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
     """Bilinear look-up of a 2-channel texture (zero outside)."""
     import cv2
 
-    return cv2.remap(data, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=(0.0, 0.0, 0.0, 0.0))
+    return cv2.remap(
+        data,
+        mx,
+        my,
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(0.0, 0.0, 0.0, 0.0),
+    )

@@ -40,9 +40,7 @@ class CompositeTracker:
         if tags:
             from stvision.track.apriltag_tracker import AprilTagTracker
 
-            self.tag_tracker = AprilTagTracker(
-                tags, targets.family, camera, **(tag_options or {})
-            )
+            self.tag_tracker = AprilTagTracker(tags, targets.family, camera, **(tag_options or {}))
         if patches:
             from stvision.track.template import PatchTracker
 

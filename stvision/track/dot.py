@@ -45,7 +45,9 @@ class DotFit:
     background: float
 
 
-def fit_dot(gray: np.ndarray, guess_xy: np.ndarray, half: int, *, dilate_px: int = 3) -> DotFit | None:
+def fit_dot(
+    gray: np.ndarray, guess_xy: np.ndarray, half: int, *, dilate_px: int = 3
+) -> DotFit | None:
     """Fit a dark dot near ``guess_xy`` in a ``(2 half + 1)`` square window.
 
     Returns None when no dark component is found, it touches the window's border, or the

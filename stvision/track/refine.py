@@ -96,6 +96,8 @@ def refine_tag(
     *,
     iterations: int = 2,
     min_contrast: float = 20.0,
+    row_density: float = 1.0,
+    rows_max: int = 64,
 ) -> RefineResult | None:
     """Refine a tag's four outer corners by edge fits (see module docstring).
 
@@ -134,7 +136,7 @@ def refine_tag(
     r = np.arange(-W, W + 1e-9, _STEP_PX)
     nr = r.size
     margin = W + 2.0
-    n_rows = int(max(6, min(64, L - 2 * margin)))
+    n_rows = int(max(6, min(rows_max, row_density * (L - 2 * margin))))
     t = np.linspace(margin / L, 1 - margin / L, n_rows)
     h, w = gray.shape
     nxt = [1, 2, 3, 0]

@@ -73,27 +73,24 @@ def zncc_subpixel(
     dx, dy = _parabola(m, by, bx)
     pos = np.array([x0c + bx + dx + hx, y0c + by + dy + hy])
     if ecc and 0 < bx < m.shape[1] - 1 and 0 < by < m.shape[0] - 1:
-        # ECC on a patch 2 px larger than the template: warp maps template -> image
+        # ECC (translation): the template against a patch 2 px larger on each side; the warp
+        # maps template pixel (x, y) to patch pixel (x + ex, y + ey)
         pad = 2
         px0, py0 = x0c + bx - pad, y0c + by - pad
         if px0 >= 0 and py0 >= 0 and px0 + tw + 2 * pad <= w and py0 + th + 2 * pad <= h:
             img = gray[py0 : py0 + th + 2 * pad, px0 : px0 + tw + 2 * pad].astype(np.float32)
-            tpl = np.zeros_like(img)
-            tpl_mask = np.zeros(img.shape, np.uint8)
-            tpl[pad : pad + th, pad : pad + tw] = template
-            tpl_mask[pad : pad + th, pad : pad + tw] = 1
-            warp = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
+            warp = np.array([[1, 0, pad + dx], [0, 1, pad + dy]], np.float32)
             try:
                 _, warp = cv2.findTransformECC(
-                    tpl,
+                    template.astype(np.float32),
                     img,
                     warp,
                     cv2.MOTION_TRANSLATION,
-                    (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-4),
-                    tpl_mask,
+                    (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-5),
+                    None,
                     1,
                 )
-                ex, ey = float(warp[0, 2]), float(warp[1, 2])
+                ex, ey = float(warp[0, 2]) - pad, float(warp[1, 2]) - pad
                 if abs(ex - dx) < 1.0 and abs(ey - dy) < 1.0:
                     pos = np.array([px0 + pad + ex + hx, py0 + pad + ey + hy])
             except cv2.error:
@@ -242,7 +239,9 @@ class PatchTracker:
     def _measure(self, gray, st: _PatchState, guess: np.ndarray, radius: int):
         """Refine one target near ``guess``: (pos, cov, quality) or None when invalid."""
         assert st.template is not None
-        r = zncc_subpixel(gray, st.template, guess, radius, ecc=self.ecc and st.target.kind != "dot")
+        r = zncc_subpixel(
+            gray, st.template, guess, radius, ecc=self.ecc and st.target.kind != "dot"
+        )
         if r is None:
             return None
         pos, corr = r
@@ -317,7 +316,11 @@ class PatchTracker:
             if p is None:
                 cand.append([])
                 continue
-            cand.append(_peaks(gray, st.template_half, p, self.group_search_px, thr))
+            # the window covers both the last position and the prediction
+            last = st.last if st.last is not None else p
+            centre = 0.5 * (p + last)
+            half_w = self.group_search_px + int(0.5 * float(np.abs(p - last).max()))
+            cand.append(_peaks(gray, st.template_half, centre, half_w, thr))
         tol = self.rigid_tol_px
         # hypotheses: every peak of every member, as a displacement of the whole group
         arrs = [np.array(cs, dtype=np.float64).reshape(-1, 3) for cs in cand]

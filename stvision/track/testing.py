@@ -205,9 +205,7 @@ class TagScene:
             acc = None
             for k in range(nsub):
                 f = 0.0 if nsub == 1 else (k / (nsub - 1) - 0.5)
-                v, a = sample_texture(
-                    t.texture, t.rays.X_mm, t.rays.Y_mm, dx + f * mx, dy + f * my
-                )
+                v, a = sample_texture(t.texture, t.rays.X_mm, t.rays.Y_mm, dx + f * mx, dy + f * my)
                 a_px = box_reduce(a, self.S)
                 v_px = box_reduce(v * a, self.S)
                 comp = v_px + (1 - a_px) * img[y : y + h, x : x + w]
@@ -227,9 +225,7 @@ class TagScene:
 
 def _roi_for(camera, rvec, tvec, c, size_mm, travel_mm) -> tuple[int, int, int, int]:
     half = 0.5 * size_mm * 1.5 + travel_mm
-    P = np.array(
-        [[c[0] + sx * half, c[1] + sy * half, 0.0] for sx in (-1, 1) for sy in (-1, 1)]
-    )
+    P = np.array([[c[0] + sx * half, c[1] + sy * half, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
     uv = camera.project_world(P, rvec, tvec)
     x0 = int(max(0, np.floor(uv[:, 0].min()) - 2))
     y0 = int(max(0, np.floor(uv[:, 1].min()) - 2))

@@ -1,0 +1,217 @@
+"""Live feedback latency and throughput (issue 7).
+
+Scene: the default synthetic shake-table scene (four AprilTags: the ground reference,
+table, floor1, floor2) at 1280x720, rendered once as a seamless periodic clip and replayed
+as a 240 frames/s live camera (frames released at their due time; a frame not taken
+before the next one is due is dropped, as a camera buffer would). Pipeline: ROI tag
+tracking (no edge refinement), plane geometry, online Kalman filter predicted to the send
+time, UDP to loopback, MCAP recording.
+
+Rows: frame-available -> datagram-sent latency (median, p99), sustained rate and drops,
+end-to-end latency to a separate ``stvision listen`` process, and the cost of the sinks.
+"""
+
+from __future__ import annotations
+
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+FPS = 240.0
+
+
+def _free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _sink_costs(names: list[str]) -> tuple[float, float]:
+    """Median µs per frame of UDP encode+send and MCAP write (4 targets)."""
+    from stvision.records import Feedback, State
+    from stvision.sinks.mcap import McapSink
+    from stvision.sinks.udp import UdpSink
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    st = {n: State(0, 0.0, n, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, np.ones(6)) for n in names}
+    udp_t, mcap_t = [], []
+    with tempfile.TemporaryDirectory() as d:
+        with UdpSink(f"udp://127.0.0.1:{rx.getsockname()[1]}", names) as u:
+            with McapSink(Path(d) / "b.mcap", names) as m:
+                for i in range(2000):
+                    fb = Feedback(i, i, i / FPS, st, time.monotonic_ns())
+                    a = time.perf_counter_ns()
+                    u.write(fb)
+                    b = time.perf_counter_ns()
+                    m.write(fb)
+                    c = time.perf_counter_ns()
+                    udp_t.append(b - a)
+                    mcap_t.append(c - b)
+                    if i % 64 == 0:
+                        rx.setblocking(False)
+                        try:
+                            while True:
+                                rx.recv(65536)
+                        except BlockingIOError:
+                            pass
+    rx.close()
+    return float(np.median(udp_t)) / 1e3, float(np.median(mcap_t)) / 1e3
+
+
+def run(quick: bool = False) -> list[dict]:
+    from stvision.live import periodic_synthetic_clip, run_live, synthetic_camera
+    from stvision.track import make_tracker
+
+    cycle = 48 if quick else 120
+    duration = 3.0 if quick else 10.0
+    t0 = time.perf_counter()
+    images, cam, cfg, _ = periodic_synthetic_clip(fps=FPS, cycle_frames=cycle, amplitude_mm=5.0)
+    t_render = time.perf_counter() - t0
+    names = [t.name for t in cfg.targets]
+    port = _free_port()
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "received.csv"
+        listener = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "stvision",
+                "listen",
+                f"udp://127.0.0.1:{port}",
+                "-o",
+                str(out),
+                "--duration",
+                str(duration + 30),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            listener.stderr.readline()  # "listening on ..."
+            n_frames = int(duration * FPS)
+            rep = run_live(
+                synthetic_camera(images, FPS, n_frames=n_frames),
+                make_tracker(cfg, camera=cam, refine=False),
+                cfg,
+                cam,
+                publish=f"udp://127.0.0.1:{port}",
+                record=str(Path(d) / "run.mcap"),
+                estimator_kwargs={"rate_hz": FPS, "bandwidth_hz": FPS / 6},
+            )
+            text, _ = listener.communicate(timeout=60)
+        finally:
+            listener.kill()
+            listener.wait(timeout=10)
+    m = re.search(r"median ([\d.]+) ms, p99 ([\d.]+) ms", text)
+    e2e_med, e2e_p99 = (float(m.group(1)), float(m.group(2))) if m else (np.nan, np.nan)
+    m2 = re.search(r"lost (\d+)", text)
+    lost = int(m2.group(1)) if m2 else -1
+    udp_us, mcap_us = _sink_costs(names)
+    lat = rep.latency_ms
+    rate = rep.frames / rep.duration_s
+    expected = int(duration * FPS)
+    rows = [
+        {
+            "benchmark": "live 720p 4 tags",
+            "metric": "frame available -> datagram sent, median ms",
+            "ours": round(lat["median"], 3),
+            "anchor": "mocap camera latency 1-5.6 ms",
+            "target": "<= 2",
+            "pass": lat["median"] <= 2.0,
+        },
+        {
+            "benchmark": "live 720p 4 tags",
+            "metric": "frame available -> datagram sent, p99 ms",
+            "ours": round(lat["p99"], 3),
+            "anchor": "",
+            "target": "<= 5",
+            "pass": lat["p99"] <= 5.0,
+        },
+        {
+            "benchmark": "live 720p 4 tags",
+            "metric": "processing per frame, median ms",
+            "ours": round(rep.process_ms["median"], 3),
+            "anchor": "1000/240 = 4.17 ms budget",
+            "target": "< 4.17",
+            "pass": rep.process_ms["median"] < 1000 / FPS,
+        },
+        {
+            "benchmark": "live 240 fps synthetic camera",
+            "metric": "sustained frames/s",
+            "ours": round(rate, 1),
+            "anchor": f"{expected} frames offered",
+            "target": ">= 240",
+            "pass": rate >= 0.99 * FPS and rep.dropped_frames == 0,
+        },
+        {
+            "benchmark": "live 240 fps synthetic camera",
+            "metric": "frames dropped",
+            "ours": rep.dropped_frames,
+            "anchor": f"of {expected}",
+            "target": "0",
+            "pass": rep.dropped_frames == 0,
+        },
+        {
+            "benchmark": "end to end to `stvision listen`",
+            "metric": "capture -> received, median ms",
+            "ours": e2e_med,
+            "anchor": "UDP loopback RTT ~0.02 ms",
+            "target": "report",
+            "pass": bool(np.isfinite(e2e_med)),
+        },
+        {
+            "benchmark": "end to end to `stvision listen`",
+            "metric": "capture -> received, p99 ms",
+            "ours": e2e_p99,
+            "anchor": "",
+            "target": "report",
+            "pass": bool(np.isfinite(e2e_p99)),
+        },
+        {
+            "benchmark": "end to end to `stvision listen`",
+            "metric": "datagrams lost",
+            "ours": lost,
+            "anchor": f"{rep.datagrams_sent} sent",
+            "target": "0",
+            "pass": lost == 0,
+        },
+        {
+            "benchmark": "sinks, 4 targets",
+            "metric": "UDP encode+send per frame, µs",
+            "ours": round(udp_us, 1),
+            "anchor": "",
+            "target": "report",
+            "pass": True,
+        },
+        {
+            "benchmark": "sinks, 4 targets",
+            "metric": "MCAP write per frame, µs",
+            "ours": round(mcap_us, 1),
+            "anchor": "",
+            "target": "report",
+            "pass": True,
+        },
+    ]
+    for r in rows:
+        r["note"] = f"clip {cycle} frames rendered in {t_render:.1f} s; {duration:g} s run"
+    return rows
+
+
+if __name__ == "__main__":
+    quick = "--quick" in sys.argv
+    rows = run(quick=quick)
+    cols = ["benchmark", "metric", "ours", "anchor", "target", "pass"]
+    w = [max(len(str(r[c])) for r in rows + [dict(zip(cols, cols, strict=True))]) for c in cols]
+    print("  ".join(c.ljust(k) for c, k in zip(cols, w, strict=True)))
+    for r in rows:
+        print("  ".join(str(r[c]).ljust(k) for c, k in zip(cols, w, strict=True)))
