@@ -98,13 +98,17 @@ def anchor(scene: Path) -> dict[str, Any]:
     ids = {t.tag_id: t.name for t in cfg.targets}
     obj = tag_object_points(ref.size_mm)
     rows: list[np.ndarray] = []
+    t_det = 0.0
     while True:
         ok, img = cap.read()
         if not ok:
             break
         grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         found = {}
-        for d in det.detect(grey):
+        td = time.perf_counter()
+        dets = det.detect(grey)
+        t_det += time.perf_counter() - td
+        for d in dets:
             if d["id"] in ids:
                 found[ids[d["id"]]] = np.asarray(d["lb-rb-rt-lt"], float) - 0.5
         out = np.full((len(names), 2), np.nan)
@@ -135,6 +139,7 @@ def anchor(scene: Path) -> dict[str, Any]:
         "valid": valid,
         "wall_s": time.perf_counter() - t0,
         "frames": len(rows),
+        "detect_fps": len(rows) / t_det if t_det else float("nan"),
     }
 
 
@@ -238,7 +243,7 @@ def run(quick: bool = False) -> list[dict]:
         o = ours(scene, scene / "ours.csv")
         ea, eo = errors(scene, a), errors(scene, o)
         dec = decode_rate(scene)
-        anchor_fps = a["frames"] / a["wall_s"]
+        anchor_fps = a["detect_fps"]  # full-frame detection only, excluding decode
         clean = name == "clean"
         b = f"extract/{name}"
         rows += [
@@ -284,7 +289,7 @@ def run(quick: bool = False) -> list[dict]:
             },
             {
                 "benchmark": b,
-                "metric": "tracking rate excl. decode (frames/s)",
+                "metric": "tracking rate excl. decode (frames/s; anchor: detection)",
                 "ours": o["track_fps"],
                 "anchor": anchor_fps,
                 "target": ">= 10x anchor and >= 300",

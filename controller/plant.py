@@ -364,6 +364,7 @@ class ServoHydraulicTable:
         a[ivt] = acc_t
         cy[0, idt], cy[1, ivt], cy[2] = 1e3, 1e3, 1e3 * acc_t
         cy[9, ip] = area
+        self._ivt, self._idt = ivt, idt
         self.a, self.b, self.cy = a, b, cy
         self._sys = _LinearZOH(a, b, cy, dt_s)
 
@@ -393,6 +394,32 @@ class ServoHydraulicTable:
         for i, si in enumerate(s):
             out[i] = (self.cy[0] @ np.linalg.solve(si * np.eye(n) - self.a, self.b[:, 0])).item()
         return out
+
+    def external_force_input(self) -> np.ndarray:
+        """Continuous input column of an external force on the table [state rate per N].
+
+        ``x' = a x + b u + external_force_input() F_ext`` with ``F_ext`` in newtons, positive
+        along ``+d``; the specimen's base shear is ``F_ext = -F_b``.
+        """
+        col = np.zeros(self.a.shape[0])
+        col[self._ivt] = 1.0 / self.hydraulic.m_t_kg
+        return col
+
+    def velocity_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Bare-table model without the displacement integrator: ``(a, b_u, b_F, c_v)``.
+
+        Inputs valve voltage [V] and external table force [N]; output table velocity [mm/s].
+        Only for the bare table (raises ``ValueError`` with a frame attached).
+        """
+        if self.frame is not None:
+            raise ValueError("velocity_model() is defined for the bare table")
+        keep = [i for i in range(self.a.shape[0]) if i != self._idt]
+        a = self.a[np.ix_(keep, keep)]
+        return a, self.b[keep, 0], self.external_force_input()[keep], self.cy[1, keep]
+
+    def volts_per_newton(self) -> float:
+        """Low-frequency valve voltage that balances a steady force on the table [V/N]."""
+        return self.k_ce / (self.hydraulic.area_m2 * self.k_q)
 
     def ideal_floor_weights(self) -> tuple[float, float]:
         """Voltage that cancels the specimen's base shear, per unit floor acceleration.
