@@ -33,8 +33,10 @@ def _views(quick: bool):
     n = 10 if quick else 18
     poses = random_poses(board, cam, n, rng, fill=(0.35, 0.7), max_tilt_deg=40)
     S = 2 if quick else 4
-    imgs = [render_view(board, cam, r, t, S=S, blur_px=0.7, noise_sigma=2.0, rng=rng).image
-            for r, t in poses]
+    imgs = [
+        render_view(board, cam, r, t, S=S, blur_px=0.7, noise_sigma=2.0, rng=rng).image
+        for r, t in poses
+    ]
     return cam, board, imgs
 
 
@@ -50,8 +52,12 @@ def _plain(board, imgs, size):
             img.append(c)
     rms, K, D, _, _, std, _, _ = cv2.calibrateCameraExtended(obj, img, size, None, None)
     vals = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D.ravel()[:5]]
-    return dict(zip(KEYS, map(float, vals), strict=True)), \
-        dict(zip(KEYS, map(float, np.ravel(std)[:9]), strict=True)), float(rms), len(obj)
+    return (
+        dict(zip(KEYS, map(float, vals), strict=True)),
+        dict(zip(KEYS, map(float, np.ravel(std)[:9]), strict=True)),
+        float(rms),
+        len(obj),
+    )
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -81,8 +87,16 @@ def run(quick: bool = False) -> list[dict]:
     rows = []
 
     def row(metric, o, a, target, ok):
-        rows.append({"benchmark": "calib", "metric": metric, "ours": o, "anchor": a,
-                     "target": target, "pass": bool(ok)})
+        rows.append(
+            {
+                "benchmark": "calib",
+                "metric": metric,
+                "ours": o,
+                "anchor": a,
+                "target": target,
+                "pass": bool(ok),
+            }
+        )
 
     for k in ("fx", "fy"):
         eo = 100 * abs(ours[k] / truth[k] - 1)
@@ -93,19 +107,34 @@ def run(quick: bool = False) -> list[dict]:
         row(f"{k} error px", round(eo, 3), round(ea, 3), "<= 2", eo <= 2)
     eo, ea = abs(ours["k1"] - truth["k1"]), abs(plain["k1"] - truth["k1"])
     row("k1 error", round(eo, 5), round(ea, 5), "<= 0.01", eo <= 0.01)
-    row("RMS reprojection px", round(cal.rms_px, 4), round(plain_rms, 4), "<= 0.1",
-        cal.rms_px <= 0.1)
+    row(
+        "RMS reprojection px",
+        round(cal.rms_px, 4),
+        round(plain_rms, 4),
+        "<= 0.1",
+        cal.rms_px <= 0.1,
+    )
     io, ia = inside(ours, ours_std), inside(plain, plain_std)
-    row("params with truth in 3-sigma", f"{io}/{len(KEYS)}", f"{ia}/{len(KEYS)}",
-        f"{len(KEYS)}/{len(KEYS)}", io == len(KEYS))
+    row(
+        "params with truth in 3-sigma",
+        f"{io}/{len(KEYS)}",
+        f"{ia}/{len(KEYS)}",
+        f"{len(KEYS)}/{len(KEYS)}",
+        io == len(KEYS),
+    )
     for k in ("fx", "cx", "k1"):
         zo = abs(ours[k] - truth[k]) / ours_std[k]
         za = abs(plain[k] - truth[k]) / plain_std[k]
         row(f"{k} |error| / std", round(zo, 2), round(za, 2), "<= 3", zo <= 3)
     row("views used", len(cal.views), plain_n, f"{len(imgs)} rendered", True)
     row("points rejected", cal.n_rejected_points, 0, "-", True)
-    row("time s (detect + solve)", round(t_ours, 2), round(t_plain, 2), f"render {t_render:.0f}",
-        True)
+    row(
+        "time s (detect + solve)",
+        round(t_ours, 2),
+        round(t_plain, 2),
+        f"render {t_render:.0f}",
+        True,
+    )
     return rows
 
 

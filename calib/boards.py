@@ -294,8 +294,9 @@ class Checkerboard(Board):
     def object_points(self) -> tuple[np.ndarray, np.ndarray]:
         c, r = self.inner_corners
         jj, ii = np.mgrid[0:r, 0:c]
-        pts = np.stack([ii.ravel() * self.square_mm, jj.ravel() * self.square_mm,
-                        np.zeros(c * r)], axis=1)
+        pts = np.stack(
+            [ii.ravel() * self.square_mm, jj.ravel() * self.square_mm, np.zeros(c * r)], axis=1
+        )
         return np.arange(c * r), pts.astype(np.float64)
 
     @property
@@ -304,8 +305,11 @@ class Checkerboard(Board):
         return c * r
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "inner_corners": list(self.inner_corners),
-                "square_mm": float(self.square_mm)}
+        return {
+            "kind": self.kind,
+            "inner_corners": list(self.inner_corners),
+            "square_mm": float(self.square_mm),
+        }
 
     def _layout_text(self) -> str:
         c, r = self.inner_corners
@@ -346,8 +350,9 @@ class CharucoBoard(Board):
         import cv2
 
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        return cv2.aruco.CharucoBoard(tuple(self.squares), float(self.square_mm),
-                                      float(self.marker_mm), d)
+        return cv2.aruco.CharucoBoard(
+            tuple(self.squares), float(self.square_mm), float(self.marker_mm), d
+        )
 
     def _default_margin(self) -> float:
         return self.square_mm / 2
@@ -392,14 +397,20 @@ class CharucoBoard(Board):
         return 6
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "squares": list(self.squares),
-                "square_mm": float(self.square_mm), "marker_mm": float(self.marker_mm),
-                "dictionary": self.dictionary}
+        return {
+            "kind": self.kind,
+            "squares": list(self.squares),
+            "square_mm": float(self.square_mm),
+            "marker_mm": float(self.marker_mm),
+            "dictionary": self.dictionary,
+        }
 
     def _layout_text(self) -> str:
         c, r = self.squares
-        return (f"{c}x{r} squares of {self.square_mm:g} mm, {self.marker_mm:g} mm markers "
-                f"({self.dictionary})")
+        return (
+            f"{c}x{r} squares of {self.square_mm:g} mm, {self.marker_mm:g} mm markers "
+            f"({self.dictionary})"
+        )
 
 
 @dataclass(frozen=True)
@@ -476,8 +487,13 @@ class AprilGrid(Board):
         return np.arange(4 * c * r), np.asarray(out, dtype=np.float64)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "tags": list(self.tags), "tag_mm": float(self.tag_mm),
-                "spacing": float(self.spacing), "family": self.family}
+        return {
+            "kind": self.kind,
+            "tags": list(self.tags),
+            "tag_mm": float(self.tag_mm),
+            "spacing": float(self.spacing),
+            "family": self.family,
+        }
 
     def _layout_text(self) -> str:
         c, r = self.tags
@@ -486,10 +502,14 @@ class AprilGrid(Board):
 
 _KINDS: dict[str, tuple[type[Board], dict[str, str]]] = {
     "checkerboard": (Checkerboard, {"inner_corners": "pair", "square_mm": "float"}),
-    "charuco": (CharucoBoard, {"squares": "pair", "square_mm": "float", "marker_mm": "float",
-                               "dictionary": "str"}),
-    "aprilgrid": (AprilGrid, {"tags": "pair", "tag_mm": "float", "spacing": "float",
-                              "family": "str"}),
+    "charuco": (
+        CharucoBoard,
+        {"squares": "pair", "square_mm": "float", "marker_mm": "float", "dictionary": "str"},
+    ),
+    "aprilgrid": (
+        AprilGrid,
+        {"tags": "pair", "tag_mm": "float", "spacing": "float", "family": "str"},
+    ),
 }
 
 

@@ -161,8 +161,12 @@ def _windows_px(
 
 
 def _grid_keepouts(step_mm: float, factor: float = 0.45) -> list[tuple[float, float, float]]:
-    return [(step_mm * i, step_mm * j, factor) for i in (-1, 0, 1) for j in (-1, 0, 1)
-            if (i, j) != (0, 0)]
+    return [
+        (step_mm * i, step_mm * j, factor)
+        for i in (-1, 0, 1)
+        for j in (-1, 0, 1)
+        if (i, j) != (0, 0)
+    ]
 
 
 def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -176,8 +180,15 @@ def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.n
     win = np.clip(np.floor(win_px), 2, 20).astype(int)
     # the window must fit inside the image (a clipped window biases the corner)
     h, w_img = gray.shape[:2]
-    border = np.floor(np.min(np.column_stack([pts[:, 0], pts[:, 1], w_img - 1 - pts[:, 0],
-                                              h - 1 - pts[:, 1]]), axis=1)) - 1
+    border = (
+        np.floor(
+            np.min(
+                np.column_stack([pts[:, 0], pts[:, 1], w_img - 1 - pts[:, 0], h - 1 - pts[:, 1]]),
+                axis=1,
+            )
+        )
+        - 1
+    )
     inside = border >= 2
     win = np.where(inside, np.minimum(win, np.maximum(border, 2)), 2).astype(int)
     out = np.empty_like(pts, dtype=np.float64)
@@ -229,13 +240,15 @@ class Detector:
             ids, pts = self._aprilgrid(gray)
         else:  # pragma: no cover - all kinds handled
             raise TypeError(f"unsupported board {type(self.board).__name__}")
-        det = Detection(name, ids, pts, self._obj_all[ids] if ids.size else np.zeros((0, 3)),
-                        size)
+        det = Detection(name, ids, pts, self._obj_all[ids] if ids.size else np.zeros((0, 3)), size)
         if ids.size == 0:
             blur = estimate_blur_px(gray)
             det.blur_px = blur
-            det.reason = (f"no board found (image blurred, sigma {blur:.1f} px)"
-                          if np.isfinite(blur) and blur > self.max_blur_px else "no board found")
+            det.reason = (
+                f"no board found (image blurred, sigma {blur:.1f} px)"
+                if np.isfinite(blur) and blur > self.max_blur_px
+                else "no board found"
+            )
             return det
         x0, y0 = np.floor(pts.min(axis=0)).astype(int)
         x1, y1 = np.ceil(pts.max(axis=0)).astype(int)
@@ -244,8 +257,11 @@ class Detector:
             det.reason = f"blurred (edge sigma {det.blur_px:.1f} px > {self.max_blur_px:g})"
         elif ids.size < self.min_corners:
             det.reason = f"too few corners ({ids.size} < {self.min_corners})"
-        elif isinstance(self.board, CharucoBoard) and self.board.cv_board() \
-                .checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
+        elif isinstance(
+            self.board, CharucoBoard
+        ) and self.board.cv_board().checkCharucoCornersCollinear(
+            ids.reshape(-1, 1).astype(np.int32)
+        ):
             det.reason = f"corners collinear ({ids.size} in a line)"
         return det
 
@@ -265,8 +281,9 @@ class Detector:
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
         ok, corners = cv2.findChessboardCorners(small, pattern, flags=flags)
         if not ok:
-            ok, corners = cv2.findChessboardCornersSB(small, pattern,
-                                                      flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+            ok, corners = cv2.findChessboardCornersSB(
+                small, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE
+            )
         if not ok or corners is None:
             return np.zeros(0, dtype=int), np.zeros((0, 2))
         pts = corners.reshape(-1, 2).astype(np.float64)
@@ -313,8 +330,14 @@ class Detector:
         assert isinstance(board, AprilGrid)
         decimate = 2.0 if max(gray.shape) > 1000 else 1.0
         if self._april is None or self._april_decimate != decimate:
-            self._april = apriltag.apriltag(board.family, threads=1, maxhamming=1,
-                                            decimate=decimate, blur=0.0, refine_edges=True)
+            self._april = apriltag.apriltag(
+                board.family,
+                threads=1,
+                maxhamming=1,
+                decimate=decimate,
+                blur=0.0,
+                refine_edges=True,
+            )
             self._april_decimate = decimate
             assert board.family in APRILTAG_FAMILIES
         # Kalibr's corner squares touch every tag corner, which merges the tag's black border
@@ -335,8 +358,13 @@ class Detector:
             side = float(np.mean(np.linalg.norm(c0 - np.roll(c0, 1, axis=0), axis=1)))
             # clear of the tag's first data bits (side / 8) and of the gap
             w = int(np.clip(round(0.1 * min(side, side * board.spacing * 8 / 2.5)), 2, 20))
-            c = cv2.cornerSubPix(gray, np.ascontiguousarray(c0.reshape(-1, 1, 2), np.float32),
-                                 (w, w), (-1, -1), (3, 100, 1e-4)).reshape(4, 2)
+            c = cv2.cornerSubPix(
+                gray,
+                np.ascontiguousarray(c0.reshape(-1, 1, 2), np.float32),
+                (w, w),
+                (-1, -1),
+                (3, 100, 1e-4),
+            ).reshape(4, 2)
             h_img, w_img = gray.shape
             if np.min([c0[:, 0], c0[:, 1], w_img - 1 - c0[:, 0], h_img - 1 - c0[:, 1]]) < w + 1:
                 continue  # the refinement window would be clipped by the image border

@@ -45,8 +45,13 @@ def board_texture(board: Board, mm_per_texel: float) -> Texture:
     w, h = board.size_mm
     value = rasterize(board.rects(), w, h, 1.0 / mm_per_texel)
     ox, oy = board.origin_mm
-    return Texture(value, None, x0_mm=0.5 * mm_per_texel - ox, y0_mm=-(0.5 * mm_per_texel - oy),
-                   mm_per_texel=mm_per_texel)
+    return Texture(
+        value,
+        None,
+        x0_mm=0.5 * mm_per_texel - ox,
+        y0_mm=-(0.5 * mm_per_texel - oy),
+        mm_per_texel=mm_per_texel,
+    )
 
 
 def truth_points(
@@ -138,8 +143,9 @@ def render_view(
         img = img + rng.normal(0.0, noise_sigma, img.shape).astype(np.float32)
     out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     ids, uv = truth_points(board, camera, rvec, tvec)
-    return RenderedView(out, np.asarray(rvec, float).ravel(), np.asarray(tvec, float).ravel(),
-                        ids, uv)
+    return RenderedView(
+        out, np.asarray(rvec, float).ravel(), np.asarray(tvec, float).ravel(), ids, uv
+    )
 
 
 def _auto_pitch(
@@ -251,8 +257,11 @@ def random_poses(
         z = camera.fx * span / (f * W)
         ax, ay = np.deg2rad(rng.uniform(-max_tilt_deg, max_tilt_deg, 2))
         az = np.deg2rad(rng.uniform(-20, 20))
-        R = (cv2.Rodrigues(np.array([ax, 0.0, 0.0]))[0] @ cv2.Rodrigues(np.array([0.0, ay, 0.0]))[0]
-             @ cv2.Rodrigues(np.array([0.0, 0.0, az]))[0])
+        R = (
+            cv2.Rodrigues(np.array([ax, 0.0, 0.0]))[0]
+            @ cv2.Rodrigues(np.array([0.0, ay, 0.0]))[0]
+            @ cv2.Rodrigues(np.array([0.0, 0.0, az]))[0]
+        )
         # aim the board centre at a point of the cell (jittered)
         u = ((1 - pull) * (fx_ + rng.uniform(-0.3, 0.3) / gx) + pull * 0.5) * W
         v = ((1 - pull) * (fy_ + rng.uniform(-0.3, 0.3) / gy) + pull * 0.5) * H

@@ -62,8 +62,9 @@ def _corner_radius(cal: Calibration) -> float:
     except Exception:  # noqa: BLE001 - a wild model: fall back to the pinhole radius
         r = float("nan")
     if not np.isfinite(r) or r <= 0:
-        r = float(np.max(np.hypot((corners[:, 0] - cam.cx) / cam.fx,
-                                  (corners[:, 1] - cam.cy) / cam.fy)))
+        r = float(
+            np.max(np.hypot((corners[:, 0] - cam.cx) / cam.fx, (corners[:, 1] - cam.cy) / cam.fy))
+        )
     return r
 
 
@@ -97,40 +98,60 @@ def warnings(cal: Calibration, thresholds: Thresholds | None = None) -> list[str
     out: list[str] = []
     n = len(cal.views)
     if n < t.min_views:
-        out.append(f"too few views: {n} used (use at least {t.min_views}, tilted and covering "
-                   "the image)")
+        out.append(
+            f"too few views: {n} used (use at least {t.min_views}, tilted and covering the image)"
+        )
     if cal.rejected_views:
         total = n + len(cal.rejected_views)
         if len(cal.rejected_views) > 0.2 * total:
-            out.append(f"{len(cal.rejected_views)} of {total} views rejected as outliers: check "
-                       "the board is flat and the images sharp")
+            out.append(
+                f"{len(cal.rejected_views)} of {total} views rejected as outliers: check "
+                "the board is flat and the images sharp"
+            )
     grid = coverage_grid(cal)
     frac = float(np.mean(grid > 0))
     if frac < t.min_coverage:
-        out.append(f"poor coverage: corners in only {frac:.0%} of the image cells "
-                   f"(want >= {t.min_coverage:.0%}); show the board near the edges and corners")
-    empty = [name for name, c in (("top-left", grid[0, 0]), ("top-right", grid[0, -1]),
-                                  ("bottom-left", grid[-1, 0]), ("bottom-right", grid[-1, -1]))
-             if c == 0]
+        out.append(
+            f"poor coverage: corners in only {frac:.0%} of the image cells "
+            f"(want >= {t.min_coverage:.0%}); show the board near the edges and corners"
+        )
+    empty = [
+        name
+        for name, c in (
+            ("top-left", grid[0, 0]),
+            ("top-right", grid[0, -1]),
+            ("bottom-left", grid[-1, 0]),
+            ("bottom-right", grid[-1, -1]),
+        )
+        if c == 0
+    ]
     if empty:
-        out.append(f"no corners in the {', '.join(empty)} image corner(s): distortion is "
-                   "extrapolated there")
+        out.append(
+            f"no corners in the {', '.join(empty)} image corner(s): distortion is "
+            "extrapolated there"
+        )
     if cal.rms_px > t.max_rms_px:
-        out.append(f"high RMS reprojection error {cal.rms_px:.3f} px (> {t.max_rms_px:g}): "
-                   "blur, a bent board, a wrong board definition or a too simple --model")
+        out.append(
+            f"high RMS reprojection error {cal.rms_px:.3f} px (> {t.max_rms_px:g}): "
+            "blur, a bent board, a wrong board definition or a too simple --model"
+        )
     s, p = cal.std, cal.params
     for k in ("fx", "fy"):
         if s[k] > t.max_f_rel_std * p[k]:
-            out.append(f"{k} poorly determined: std {s[k]:.2f} px ({s[k] / p[k]:.2%}); tilt "
-                       "the board more (30-45 degrees)")
+            out.append(
+                f"{k} poorly determined: std {s[k]:.2f} px ({s[k] / p[k]:.2%}); tilt "
+                "the board more (30-45 degrees)"
+            )
     for k in ("cx", "cy"):
         if s[k] > t.max_c_std_px:
             out.append(f"{k} poorly determined: std {s[k]:.2f} px")
     for k, e in distortion_effect_std_px(cal).items():
         if e > t.max_dist_effect_px:
-            out.append(f"{k} poorly determined: std {s[k]:.3g} moves the image corner by "
-                       f"{e:.2f} px (1 sigma, ignoring correlations); add views near the "
-                       "edges or use a simpler --model")
+            out.append(
+                f"{k} poorly determined: std {s[k]:.3g} moves the image corner by "
+                f"{e:.2f} px (1 sigma, ignoring correlations); add views near the "
+                "edges or use a simpler --model"
+            )
     return out
 
 
@@ -144,8 +165,11 @@ def _grid_text(grid: np.ndarray) -> list[str]:
     return lines
 
 
-def format_report(cal: Calibration, thresholds: Thresholds | None = None,
-                  skipped: list[tuple[str, str]] | None = None) -> str:
+def format_report(
+    cal: Calibration,
+    thresholds: Thresholds | None = None,
+    skipped: list[tuple[str, str]] | None = None,
+) -> str:
     """Human-readable report (several lines)."""
     cam = cal.camera
     lines = [
@@ -159,8 +183,15 @@ def format_report(cal: Calibration, thresholds: Thresholds | None = None,
     for k, v in cal.params.items():
         s = cal.std.get(k, float("nan"))
         fmt = "{:12.4f}" if k in ("fx", "fy", "cx", "cy") else "{:12.6f}"
-        lines.append(f"  {k:<6}" + fmt.format(v) + f"  {s:10.3g}   [" + fmt.format(v - 3 * s)
-                     .strip() + ", " + fmt.format(v + 3 * s).strip() + "]")
+        lines.append(
+            f"  {k:<6}"
+            + fmt.format(v)
+            + f"  {s:10.3g}   ["
+            + fmt.format(v - 3 * s).strip()
+            + ", "
+            + fmt.format(v + 3 * s).strip()
+            + "]"
+        )
     lines += ["", "per-view RMS (px):"]
     for v in cal.views:
         flag = f"  ({len(v.rejected_ids)} outlier points rejected)" if v.rejected_ids else ""
@@ -171,8 +202,10 @@ def format_report(cal: Calibration, thresholds: Thresholds | None = None,
     if skipped:
         lines += ["", f"skipped views ({len(skipped)}):"]
         lines += [f"  {name}: {why}" for name, why in skipped]
-    lines.append(f"outlier rejection: {cal.n_rejected_points} points and "
-                 f"{len(cal.rejected_views)} views rejected in {cal.iterations} solves")
+    lines.append(
+        f"outlier rejection: {cal.n_rejected_points} points and "
+        f"{len(cal.rejected_views)} views rejected in {cal.iterations} solves"
+    )
     grid = coverage_grid(cal)
     lines += ["", f"coverage (corners per image cell, {np.mean(grid > 0):.0%} of cells used):"]
     lines += _grid_text(grid)

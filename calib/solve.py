@@ -7,8 +7,9 @@ Procedure (:func:`calibrate`)
    absolute residual component, at least 0.01 px).
 3. Reject, in this order, the single worst *view* if its RMS over its inlier points exceeds
    ``view_factor`` x the median view RMS (and 0.1 px) or if more than 30 % of its points are
-   outliers; else every *point* whose residual exceeds ``point_k`` x sigma (a Gaussian point goes past 5 sigma with probability
-   ~4e-6). Views left with too few points are dropped.
+   outliers; else every *point* whose residual exceeds ``point_k`` x sigma (a Gaussian point
+   goes past 5 sigma with probability ~4e-6). Residuals of a view with outliers come from a
+   pose refitted without them. Views left with too few points are dropped.
 4. Re-solve from the previous solution and repeat until nothing is rejected.
 5. Final solve with ``cv2.calibrateCameraExtended``: standard deviations of the intrinsics from the
    Gauss-Newton covariance scaled by the residual variance (for fisheye, the same computation
@@ -167,8 +168,14 @@ def _solve(
                 K = _init_K(obj, img, size)
                 flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
             _, K, D, rv, tv = cv2.fisheye.calibrate(
-                [o.reshape(-1, 1, 3) for o in obj], [i.reshape(-1, 1, 2) for i in img],
-                size, K, D, flags=flags, criteria=_CRITERIA)
+                [o.reshape(-1, 1, 3) for o in obj],
+                [i.reshape(-1, 1, 2) for i in img],
+                size,
+                K,
+                D,
+                flags=flags,
+                criteria=_CRITERIA,
+            )
             return K, D.ravel(), list(rv), list(tv), None
         flags = _flags(model)
         ndist = 8 if model == "rational" else 5
@@ -180,16 +187,16 @@ def _solve(
         o32 = [o.astype(np.float32).reshape(-1, 1, 3) for o in obj]
         i32 = [i.astype(np.float32).reshape(-1, 1, 2) for i in img]
         if extended:
-            out = cv2.calibrateCameraExtended(o32, i32, size, K, D, flags=flags,
-                                              criteria=_CRITERIA)
+            out = cv2.calibrateCameraExtended(o32, i32, size, K, D, flags=flags, criteria=_CRITERIA)
             _, K, D, rv, tv, std_i, _, _ = out
             return K, D.ravel()[:ndist], list(rv), list(tv), np.asarray(std_i).ravel()
-        _, K, D, rv, tv = cv2.calibrateCamera(o32, i32, size, K, D, flags=flags,
-                                              criteria=_CRITERIA)
+        _, K, D, rv, tv = cv2.calibrateCamera(o32, i32, size, K, D, flags=flags, criteria=_CRITERIA)
         return K, D.ravel()[:ndist], list(rv), list(tv), None
     except cv2.error as exc:
-        raise UserError(f"the {model} calibration did not converge ({exc.err}); "
-                        "try more varied views or a simpler --model") from None
+        raise UserError(
+            f"the {model} calibration did not converge ({exc.err}); "
+            "try more varied views or a simpler --model"
+        ) from None
 
 
 def _init_K(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
@@ -205,24 +212,35 @@ def _init_K(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int])
     return np.asarray(K, dtype=np.float64)
 
 
-def _project(model: str, K: np.ndarray, D: np.ndarray, obj: np.ndarray, rvec: np.ndarray,
-             tvec: np.ndarray) -> np.ndarray:
+def _project(
+    model: str, K: np.ndarray, D: np.ndarray, obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray
+) -> np.ndarray:
     import cv2
 
     if model == "fisheye":
-        p, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3).astype(np.float64),
-                                         np.asarray(rvec, np.float64).reshape(3, 1),
-                                         np.asarray(tvec, np.float64).reshape(3, 1), K,
-                                         np.asarray(D, np.float64).reshape(4, 1))
+        p, _ = cv2.fisheye.projectPoints(
+            obj.reshape(-1, 1, 3).astype(np.float64),
+            np.asarray(rvec, np.float64).reshape(3, 1),
+            np.asarray(tvec, np.float64).reshape(3, 1),
+            K,
+            np.asarray(D, np.float64).reshape(4, 1),
+        )
     else:
-        p, _ = cv2.projectPoints(obj.astype(np.float64), np.asarray(rvec, np.float64),
-                                 np.asarray(tvec, np.float64), K, D)
+        p, _ = cv2.projectPoints(
+            obj.astype(np.float64), np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), K, D
+        )
     return p.reshape(-1, 2)
 
 
 def _robust_residuals(
-    model: str, K: np.ndarray, D: np.ndarray, obj: np.ndarray, img: np.ndarray,
-    rvec: np.ndarray, tvec: np.ndarray, thr: float,
+    model: str,
+    K: np.ndarray,
+    D: np.ndarray,
+    obj: np.ndarray,
+    img: np.ndarray,
+    rvec: np.ndarray,
+    tvec: np.ndarray,
+    thr: float,
 ) -> np.ndarray:
     """Residuals of a view; if some exceed ``thr``, from a pose refitted without its worst
     points (so that one gross outlier, which drags the least-squares pose, does not make its
@@ -233,8 +251,12 @@ def _robust_residuals(
     if np.max(np.linalg.norm(r, axis=1)) <= thr or obj.shape[0] < 6:
         return r
     if model == "fisheye":
-        und = cv2.fisheye.undistortPoints(img.reshape(-1, 1, 2).astype(np.float64), K,
-                                          np.asarray(D, np.float64).reshape(4, 1), P=K)
+        und = cv2.fisheye.undistortPoints(
+            img.reshape(-1, 1, 2).astype(np.float64),
+            K,
+            np.asarray(D, np.float64).reshape(4, 1),
+            P=K,
+        )
         pts, dist = und.reshape(-1, 2), np.zeros(5)
     else:
         pts, dist = img, np.asarray(D, np.float64)
@@ -264,8 +286,12 @@ def _robust_residuals(
 
 
 def _fisheye_std(
-    K: np.ndarray, D: np.ndarray, obj: list[np.ndarray], img: list[np.ndarray],
-    rvecs: list[np.ndarray], tvecs: list[np.ndarray],
+    K: np.ndarray,
+    D: np.ndarray,
+    obj: list[np.ndarray],
+    img: list[np.ndarray],
+    rvecs: list[np.ndarray],
+    tvecs: list[np.ndarray],
 ) -> np.ndarray:
     """Std of ``fx fy cx cy k1..k4`` from a numerical Jacobian (Schur complement of the poses)."""
 
@@ -370,13 +396,16 @@ def calibrate(
         comp = np.concatenate([r.ravel() for r in res])
         sigma = max(1.4826 * float(np.median(np.abs(comp))), 0.01)
         thr = point_k * sigma
-        res = [_robust_residuals(model, K, D, obj[i], img[i], rv[i], tv[i], thr)
-               for i in range(len(obj))]
+        res = [
+            _robust_residuals(model, K, D, obj[i], img[i], rv[i], tv[i], thr)
+            for i in range(len(obj))
+        ]
         norms = [np.linalg.norm(r, axis=1) for r in res]
         # a view's RMS over its inlier points: gross single-point outliers are handled below,
         # point by point, without discarding the whole view
-        view_rms = np.array([np.sqrt(np.mean(n[n <= thr] ** 2)) if np.any(n <= thr) else np.inf
-                             for n in norms])
+        view_rms = np.array(
+            [np.sqrt(np.mean(n[n <= thr] ** 2)) if np.any(n <= thr) else np.inf for n in norms]
+        )
         out_frac = np.array([np.mean(n > thr) for n in norms])
         med = float(np.median(view_rms))
         if iterations > max_iterations:
@@ -387,9 +416,11 @@ def calibrate(
         worst = int(np.argmax(score))
         if score[worst] > 1.0 and len(obj) > need:
             bad_view = worst
-            why = (f"view RMS {view_rms[worst]:.3f} px vs median {med:.3f} px"
-                   if view_rms[worst] > max(view_factor * med, 0.1)
-                   else f"{out_frac[worst]:.0%} of its points are outliers")
+            why = (
+                f"view RMS {view_rms[worst]:.3f} px vs median {med:.3f} px"
+                if view_rms[worst] > max(view_factor * med, 0.1)
+                else f"{out_frac[worst]:.0%} of its points are outliers"
+            )
         if bad_view is not None:
             rejected_views.append((names[bad_view], why))
             log.info("rejected view %s: %s", names[bad_view], why)
@@ -435,8 +466,18 @@ def calibrate(
     views: list[ViewFit] = []
     for i in range(len(obj)):
         r = img[i] - _project(model, K, dist, obj[i], rv[i], tv[i])
-        views.append(ViewFit(names[i], ids[i], img[i], obj[i], r, np.ravel(rv[i]),
-                             np.ravel(tv[i]), rejected_ids[names[i]]))
+        views.append(
+            ViewFit(
+                names[i],
+                ids[i],
+                img[i],
+                obj[i],
+                r,
+                np.ravel(rv[i]),
+                np.ravel(tv[i]),
+                rejected_ids[names[i]],
+            )
+        )
     all_r = np.vstack([v.residual_px for v in views])
     rms = float(np.sqrt(np.mean(np.sum(all_r**2, axis=1))))
     camera = CameraModel(int(image_size[0]), int(image_size[1]), K, dist, cam_model, rms, std)

@@ -155,13 +155,20 @@ class LoopShaping:
         self._i = 0.0
         self._last_sat = False
 
-    def inner(self, d_cmd_mm: float, d_meas_mm: float) -> tuple[float, bool]:
-        """One step of the inner loop: valve voltage and saturation flag."""
+    def inner(
+        self, d_cmd_mm: float, d_meas_mm: float, gain: float = 1.0, extra_V: float = 0.0
+    ) -> tuple[float, bool]:
+        """One step of the inner loop: valve voltage and saturation flag.
+
+        ``u = gain * K(z) (d_cmd - d_meas) + extra_V``, limited to ``u_max_V``; ``gain`` and
+        ``extra_V`` let an outer adaptive loop rescale the loop (estimated valve gain) and add
+        a valve-level compensation (the MRAC's specimen-force term).
+        """
         e = d_cmd_mm - d_meas_mm
         for s in self._sections:
             e = s.step(e)
         pe = self.kp_V_mm * e
-        u = pe + self._i
+        u = gain * (pe + self._i) + extra_V
         umax = self.design.u_max_V
         sat = abs(u) > umax
         if sat:

@@ -1,61 +1,13 @@
-"""Model-reference adaptive control of the table, the paper's section 2.2 made correct.
+"""Model-reference adaptive control of the table (the paper's section 2.2, made correct).
 
-Formulation (Lavretsky & Wise, *Robust and Adaptive Control*, 2013, ch. 9-11)
-----------------------------------------------------------------------------
-The MRAC is an *outer* loop: its control ``u`` [mm] is a displacement command which passes
-the paper's 50 Hz 2nd-order Butterworth filter (section 2.3) and goes to the inner
-loop-shaping controller (:mod:`controller.loopshaping`), which drives the servo valve.
-
-Plant seen by the MRAC (``x_p = [d_t, v_t]``, the paper's ``X_p`` of eq. 2)::
-
-    d_t'' = w_m^2 Lambda (u + Theta^T phi_s) - w_m^2 d_t - 2 z_m w_m d_t'
-
-``w_m, z_m`` come from a least-squares fit of ``1/T(s) ~ 1 + a_1 s + a_2 s^2`` (0-8 Hz) to
-the nominal inner closed loop ``T`` (Butterworth x loop-shaping on eq. 15, with the design
-feedback delay), so the "plant" of eq. (2) is the inner loop, not the bare actuator.
-``Lambda`` (unknown, > 0) is the paper's ``wedge`` (``1/m_t`` of eq. 3): a control-
-effectiveness uncertainty (valve gain, oil column). ``Theta^T phi_s`` is the paper's
-``W_p^T sigma_p`` (eq. 3): the specimen's inertial forces ``m_1 d_1'' + m_2 d_2''`` (eq. 1)
-with unknown weights, ``phi_s = [d_1'', d_2'']`` from the feedback (vision).
-
-Integral augmentation (replaces the paper's ``X_c`` of eq. 4, whose ``E_r = I`` makes the
-augmented ``A`` of eq. 3 impossible to stabilise): ``x_I' = d_t - r``, state
-``x = [x_I, d_t, v_t]`` (the paper's ``X`` of eq. 3), ``A``, ``B = [0, 0, w_m^2]^T``.
-
-Baseline and reference model: ``K_x`` by LQR on ``(A, B)``; ``A_ref = A - B K_x`` is
-Hurwitz (the paper's ``A_r = A - B K``, eq. 6). Reference feedforward
-``u_ff = r + (2 z_m / w_m) r' + r'' / w_m^2`` makes ``x* = [0, r, r']`` an exact trajectory of
-the nominal model, so the reference model ``x_ref' = A_ref (x_ref - x*) + x*'``, started at
-``x*(0)``, follows the record with zero lag (the paper's eq. 8 with ``c(t)`` of eq. 5 carrying
-``r`` and ``r'``). Baseline ``u_bl = u_ff - K_x (x - x_ref)``.
-
-Adaptive law (the paper's eqs. 9-14 with the ``W``, ``phi`` of eq. 7)::
-
-    u     = u_bl - W^T phi,      phi = [d_1''/a_s, d_2''/a_s, u_bl/d_s]    (normalised)
-    W'    = Gamma Proj(W, phi e^T P B),     e = x - x_ref
-    A_ref^T P + P A_ref = -Q                                  (eq. 13 with Q in place of I)
-
-The third regressor, the baseline command itself, is the paper's ``-K X`` entry of
-``phi`` (eq. 7): its weight absorbs ``Lambda^{-1} - 1``. ``Proj`` is the smooth convex
-projection operator (L&W eq. 11.25) on a per-weight bound, which keeps ``W`` bounded under
-noise and delay (the paper's eq. 14 is a pure integrator, which drifts). A dead zone on
-``|e^T P B|`` stops adaptation on sensor noise alone.
-
-Anti-windup: while the valve is saturated the integrator ``x_I`` and the adaptation are
-frozen. The adapted weights are exposed by :meth:`MRAC.diagnostics` (``w_floor1``,
-``w_floor2`` in mm of command per mm/s^2 of floor acceleration, ``w_u``), so one can watch
-them converge toward values proportional to the specimen's masses.
-
-Departures from the paper: integral state instead of ``E_r = I``; an outer displacement
-loop on the inner loop's dynamics instead of force on a double integrator (the table is
-driven through a servo valve, eq. 15); reference feedforward; projection, dead zone and
-anti-windup; general ``Q`` in the Lyapunov equation.
+(Full formulation and symbol mapping: see the section "Formulation" below and docs/controller.md.)
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,48 +15,68 @@ import scipy.linalg
 import scipy.signal
 
 from controller.api import Command, Reference
-from controller.filters import butter50, tustin_biquad
+from controller.filters import butter50
 from controller.loopshaping import LoopShaping, LoopShapingDesign, _freq_response
-from controller.plant import eq15_tf
+from controller.plant import ServoHydraulicTable, eq15_tf, zoh
 from stvision.records import Feedback
 
-__all__ = ["MRACDesign", "MRAC", "proj", "inner_loop_model"]
+__all__ = [
+    "MRACDesign",
+    "MRAC",
+    "SpecimenModel",
+    "proj",
+    "inner_loop_model",
+    "nominal_inner_loop_response",
+    "preview_feedforward",
+]
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
 class MRACDesign:
-    """Tuning of the outer MRAC loop."""
+    """Tuning of the MRAC (outer loop, reference model, adaptation, compensation)."""
 
+    # --- baseline outer loop and reference model (LQR on the inner-loop model)
     q_int: float = 1.0  # LQR weight on the integral of the displacement error
     q_d: float = 0.01  # on displacement error
     q_v: float = 1e-6  # on velocity error
     r_u: float = 1.0  # on the command
     q_lyap: tuple[float, float, float] = (1.0, 1.0, 1e-4)
-    # adaptation rates (normalised). Default 0: with this regressor the floor-weight
-    # adaptation was found to diverge on RSN1006 (see docs/controller.md); opt in explicitly.
-    gamma: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    w_bound: tuple[float, float, float] = (0.03, 0.03, 0.3)  # projection bounds
-    proj_eps: float = 0.1
-    dead_zone: float = 0.0  # on |e^T P B|
-    a_scale_mm_s2: float = 1000.0
-    d_scale_mm: float = 10.0
     design_delay_s: float = 2e-3  # feedback delay assumed by the design
     fit_band_hz: float = 8.0
     filter_hz: float = 50.0
-    preview_cut_hz: float = 30.0  # roll-off of the preview inverse (None: no preview)
+    preview_cut_hz: float | None = 30.0  # roll-off of the preview inverse (None: no preview)
+    # --- adaptation (weights theta = [gamma, m1, m2]: valve-gain factor, floor masses)
+    adapt: bool = True
+    gamma: tuple[float, float, float] = (20.0, 20.0, 20.0)  # adaptation rates (normalised)
+    mass_scale_kg: float = 100.0  # normalisation of the mass weights (a unit, not a prior)
+    psi_scale_mm: float = 0.05  # regressor normalisation m^2 = 1 + |psi|^2 / psi_scale^2
+    gain_bounds: tuple[float, float] = (0.5, 2.0)  # projection set of the valve-gain factor
+    mass_bound_kg: float = 2000.0  # projection set of each floor mass: [0, bound]
+    proj_eps: float = 0.1
+    sigma: float = 0.0  # sigma-modification toward the initial weights (1/s)
+    dead_zone_mm: float = 0.0  # no adaptation while |epsilon| * m is below this
+    id_highpass_hz: float = 0.3  # identifier filter F(s): high-pass ...
+    id_lowpass_hz: float = 20.0  # ... and 2nd-order low-pass
+    initial_masses_kg: tuple[float, float] = (0.0, 0.0)
+    # --- use of the adapted weights
+    gain_compensation: bool = True  # scale the inner loop by 1/gamma_hat
+    force_compensation: bool = True  # add the specimen-force voltage w_hat^T phi
+    comp_fit_hz: tuple[float, float] = (0.2, 15.0)  # band of the causal inverse fit
+    comp_rolloff_hz: float = 60.0
 
 
-def proj(theta: float, y: float, bound: float, eps: float = 0.1) -> float:
+def proj(theta: float, y: float, bound: float, eps: float = 0.1, centre: float = 0.0) -> float:
     """Scalar smooth projection operator ``Proj(theta, y)`` (L&W, eq. 11.25).
 
-    With ``f(theta) = ((1 + eps) theta^2 - bound^2) / (eps bound^2)``, returns ``y`` inside
+    With ``f = ((1 + eps) (theta - c)^2 - bound^2) / (eps bound^2)``, returns ``y`` inside
     the set ``f <= 0``; in the boundary layer ``0 < f <= 1`` the outward component is scaled
-    by ``1 - f``; ``|theta|`` never exceeds ``bound`` under ``theta' = Proj(theta, y)``.
+    by ``1 - f``; ``|theta - c|`` never exceeds ``bound`` under ``theta' = Proj(theta, y)``.
     """
-    f = ((1 + eps) * theta * theta - bound * bound) / (eps * bound * bound)
-    if f > 0 and y * theta > 0:
+    t = theta - centre
+    f = ((1 + eps) * t * t - bound * bound) / (eps * bound * bound)
+    if f > 0 and y * t > 0:
         return y * (1 - min(f, 1.0))
     return y
 
@@ -173,8 +145,108 @@ def preview_feedforward(
     return u
 
 
+# ---------------------------------------------------------------------------------------------
+# Linear-system helpers (continuous state space as (a, b, c, d) with 2-D arrays)
+
+
+def _ss(a, b, c, d=0.0):
+    a = np.atleast_2d(np.asarray(a, float))
+    b = np.asarray(b, float).reshape(a.shape[0], -1)
+    c = np.asarray(c, float).reshape(-1, a.shape[0])
+    d = np.asarray(d, float).reshape(c.shape[0], b.shape[1])
+    return a, b, c, d
+
+
+def _tf(num, den):
+    return _ss(*scipy.signal.tf2ss(num, den))
+
+
+def _series(s1, s2):
+    """``y = s2(s1(u))`` for single-input single-output blocks."""
+    a1, b1, c1, d1 = s1
+    a2, b2, c2, d2 = s2
+    n1, n2 = a1.shape[0], a2.shape[0]
+    a = np.zeros((n1 + n2, n1 + n2))
+    a[:n1, :n1] = a1
+    a[n1:, :n1] = b2 @ c1
+    a[n1:, n1:] = a2
+    b = np.vstack([b1, b2 @ d1])
+    c = np.hstack([d2 @ c1, c2])
+    return a, b, c, d2 @ d1
+
+
+def _blockdiag(systems):
+    a = scipy.linalg.block_diag(*[s[0] for s in systems])
+    b = scipy.linalg.block_diag(*[s[1] for s in systems])
+    c = scipy.linalg.block_diag(*[s[2] for s in systems])
+    d = scipy.linalg.block_diag(*[s[3] for s in systems])
+    return a, b, c, d
+
+
+def _freq(sys, f_hz):
+    a, b, c, d = sys
+    out = np.empty(np.size(f_hz), complex)
+    eye = np.eye(a.shape[0])
+    for i, f in enumerate(np.atleast_1d(f_hz)):
+        out[i] = (c @ np.linalg.solve(2j * np.pi * f * eye - a, b) + d)[0, 0]
+    return out
+
+
+class SpecimenModel:
+    """What the MRAC knows of the table: the nominal bare servo-hydraulic model.
+
+    Eq. (15) with the oil column taken as its 21 Hz pair (see :mod:`controller.plant`)
+    gives, besides the voltage path ``G_n(s)`` (= eq. 15), the path of a force acting on the
+    table, ``P_n(s)``: ``d = gamma G_n u - P_n F_b`` with ``F_b = m_1 d1'' + m_2 d2''`` (eq. 1).
+    Only the nominal table (eq. 15 and the nominal moving mass) is used; the specimen's masses,
+    stiffnesses and damping and the valve-gain factor ``gamma`` are unknown.
+    """
+
+    def __init__(self) -> None:
+        tab = ServoHydraulicTable(1e-3)
+        a, bu, bf, cv = tab.velocity_model()
+        self.vel_u = _ss(a, bu, cv)  # V -> mm/s
+        self.vel_f = _ss(a, bf, cv)  # N (external, +d) -> mm/s
+        f0 = np.array([1e-4])
+        # volts per newton that cancel a force at DC (ratio of the two paths)
+        self.v_per_n = float(np.real(_freq(self.vel_f, f0)[0] / _freq(self.vel_u, f0)[0]))
+
+    def force_inverse_response(self, f_hz: np.ndarray) -> np.ndarray:
+        """``L(jw) = P_n / (G_n v_per_n)``: voltage per newton that cancels a force, DC = 1."""
+        return _freq(self.vel_f, f_hz) / _freq(self.vel_u, f_hz) / self.v_per_n
+
+
+def _fit_force_inverse(
+    model: SpecimenModel, lead_s: float, band_hz: tuple[float, float], rolloff_hz: float
+):
+    """Causal, stable approximation ``L~(s)`` of ``L(s) e^{s lead}`` over ``band_hz``.
+
+    ``L~(s) = (1 + b1 s + b2 s^2) / ((1 + s/w_a) (1 + s/w_r)^2)`` with ``w_a`` the 8.06 Hz
+    zero of eq. (15) (a pole of ``L``), ``w_r`` a roll-off; ``b1, b2`` by linear least squares.
+    """
+    num, _ = eq15_tf()
+    z = np.roots(np.trim_zeros(num, "b"))
+    wa = float(np.min(np.abs(z[z.real < 0])))
+    wr = 2 * math.pi * rolloff_hz
+    f = np.linspace(band_hz[0], band_hz[1], 300)
+    s = 2j * np.pi * f
+    target = model.force_inverse_response(f) * np.exp(s * lead_s)
+    den = (1 + s / wa) * (1 + s / wr) ** 2
+    rhs = target * den - 1.0
+    wgt = 1.0 / np.abs(den)
+    m = np.stack([s, s**2], 1) * wgt[:, None]
+    mm = np.concatenate([m.real, m.imag])
+    rr = np.concatenate([(rhs * wgt).real, (rhs * wgt).imag])
+    (b1, b2), *_ = np.linalg.lstsq(mm, rr, rcond=None)
+    dpoly = np.polymul([1 / wa, 1.0], np.polymul([1 / wr, 1.0], [1 / wr, 1.0]))
+    sys = _tf([b2, b1, 1.0], dpoly)
+    fit = _freq(sys, f)
+    err = float(np.max(np.abs(fit / target - 1)))
+    return sys, err
+
+
 class MRAC:
-    """Adaptive outer loop + 50 Hz Butterworth + loop-shaping inner loop (see module doc)."""
+    """Adaptive controller: outer MRAC loop + 50 Hz Butterworth + loop-shaping inner loop."""
 
     name = "mrac"
 
@@ -183,12 +255,20 @@ class MRAC:
     ) -> None:
         self.design = design or MRACDesign()
         self.inner_design = inner or LoopShapingDesign()
-        self.W = np.zeros(3)
-        self._diag = {"w_floor1": 0.0, "w_floor2": 0.0, "w_u": 0.0, "u_ad_mm": 0.0}
+        self._diag = {
+            "w_floor1": 0.0,
+            "w_floor2": 0.0,
+            "gain_hat": 1.0,
+            "m1_hat_kg": 0.0,
+            "m2_hat_kg": 0.0,
+            "u_ad_V": 0.0,
+        }
+        self._model: SpecimenModel | None = None
 
+    # -- design ------------------------------------------------------------------------------
     def reset(self, dt_s: float) -> None:
         d = self.design
-        self.dt = float(dt_s)
+        self.dt = dt = float(dt_s)
         self.inner = LoopShaping(self.inner_design)
         self.inner.reset(dt_s)
         self.filt = butter50(dt_s, d.filter_hz)
@@ -203,32 +283,64 @@ class MRAC:
         self.kx = (b.T @ p_are / d.r_u).ravel()
         self.a_ref = a - b @ self.kx[None, :]
         self.P = scipy.linalg.solve_continuous_lyapunov(self.a_ref.T, -np.diag(d.q_lyap))
-        self.pb = (self.P @ b).ravel()
-        self.b = b.ravel()
-        self.W = np.zeros(3)
-        self.x_i = 0.0
-        self.xr = None
         self._c1 = 2 * zm / wm
         self._c2 = 1 / wm**2
-        self._sat = False
         self._uff = None
-        wi = 2 * math.pi * self.inner_design.integral_hz
-        kp = self.inner.kp_V_mm
-        self._hp1 = tustin_biquad([1.0 / kp, 0.0], [1.0, wi], dt_s)
-        self._hp2 = tustin_biquad([1.0 / kp, 0.0], [1.0, wi], dt_s)
+        self.x_i = 0.0
+        self.xr = None
+        # adaptive part
+        if self._model is None:
+            self._model = SpecimenModel()
+        mdl = self._model
+        self.v_per_n = mdl.v_per_n
+        wh = 2 * math.pi * d.id_highpass_hz
+        wl = 2 * math.pi * d.id_lowpass_hz
+        lp = _tf([wl**2], [1.0, math.sqrt(2) * wl, wl**2])
+        f2 = _series(_tf([1.0], [1.0, wh]), lp)  # F(s) = s F2(s) applied to velocities
+        fz = _series(_tf([1.0, 0.0], [1.0, wh]), lp)  # F(s) on the measured displacement
+        # force channel per kg of floor mass: F_ext = -F_b = -m a * 1e-3 (a in mm/s^2)
+        af, bf, cf, df = mdl.vel_f
+        ch_f = _series((af, -1e-3 * bf, cf, df), f2)
+        ch_u = _series(mdl.vel_u, f2)
+        lead = d.design_delay_s + 1.5 * dt
+        self.comp_sys, self.comp_fit_err = _fit_force_inverse(
+            mdl, lead, d.comp_fit_hz, d.comp_rolloff_hz
+        )
+        # bank inputs  [u(t - delay), a1, a2, d]; outputs [psi_u, psi_1, psi_2, z, phi1, phi2]
+        blocks = [ch_u, ch_f, ch_f, fz, self.comp_sys, self.comp_sys]
+        a_b, b_b, c_b, _ = _blockdiag(blocks)
+        route = np.zeros((b_b.shape[1], 4))  # block inputs from the 4 bank inputs
+        for j, src in enumerate((0, 1, 2, 3, 1, 2)):
+            route[j, src] = 1.0
+        ad, bd = zoh(a_b, b_b @ route, dt)
+        self._bank_ab = np.ascontiguousarray(np.hstack([ad, bd]))
+        self._bank_c = np.ascontiguousarray(c_b)
+        self._bank_x = np.zeros(ad.shape[0])
+        self._bank_in = np.zeros(ad.shape[0] + 4)
+        self._nx = ad.shape[0]
+        self._y = np.zeros(6)
+        self._u_hist: deque = deque([0.0] * 64, maxlen=64)
+        ms = d.mass_scale_kg
+        self.theta = np.array([1.0, d.initial_masses_kg[0] / ms, d.initial_masses_kg[1] / ms])
+        self._theta0 = self.theta.copy()
+        self._sat = False
         log.info(
             "MRAC: inner-loop model w_m = %.1f rad/s (%.2f Hz), z_m = %.2f; K_x = %s; "
-            "A_ref poles %s",
+            "A_ref poles %s; force-inverse fit error %.1f %% over %s Hz",
             wm,
             wm / 2 / math.pi,
             zm,
             np.round(self.kx, 4),
             np.round(np.linalg.eigvals(self.a_ref), 1),
+            100 * self.comp_fit_err,
+            d.comp_fit_hz,
         )
 
     def prepare(self, d_mm: np.ndarray) -> None:
         """Precompute the preview feedforward for the whole reference (call after reset)."""
         d = self.design
+        if d.preview_cut_hz is None:
+            return
         n = d_mm.size
         f = np.fft.rfftfreq(2 * n, self.dt)
         t = nominal_inner_loop_response(
@@ -236,6 +348,7 @@ class MRAC:
         )
         self._uff = preview_feedforward(np.asarray(d_mm, float), t, f, d.preview_cut_hz)
 
+    # -- one control period ------------------------------------------------------------------
     def step(self, t_s: float, ref: Reference, feedback: Feedback) -> Command:
         d = self.design
         dt = self.dt
@@ -247,15 +360,12 @@ class MRAC:
         a2 = f2.ax_mm_s2 if f2 is not None and f2.valid else 0.0
         r, rv, ra = ref.d_mm, ref.v_mm_s, ref.a_mm_s2
         # reference model, started on the record: x_ref' = A_ref (x_ref - x*) + x*'
-        xs = (0.0, r, rv)
         if self.xr is None:
-            self.xr = np.array(xs)
-        er = self.xr - xs
-        dxr = self.a_ref @ er
-        # tracking error of the augmented state
-        e0 = self.x_i - self.xr[0]
-        e1 = dm - self.xr[1]
-        e2 = vm - self.xr[2]
+            self.xr = np.array((0.0, r, rv))
+        xr = self.xr
+        e0 = self.x_i - xr[0]
+        e1 = dm - xr[1]
+        e2 = vm - xr[2]
         kx = self.kx
         if self._uff is not None:
             k = min(int(round(t_s / dt)), self._uff.size - 1)
@@ -263,33 +373,73 @@ class MRAC:
         else:
             u_ff = r + self._c1 * rv + self._c2 * ra
         u_bl = u_ff - (kx[0] * e0 + kx[1] * e1 + kx[2] * e2)
-        # floor accelerations through 1/K(s) of the inner loop at low frequency (the
-        # specimen's force enters at the valve, see plant.ideal_floor_weights)
-        phi0 = self._hp1.step(a1) / d.a_scale_mm_s2
-        phi1 = self._hp2.step(a2) / d.a_scale_mm_s2
-        phi2 = u_bl / d.d_scale_mm
-        W = self.W
-        u_ad = -(W[0] * phi0 + W[1] * phi1 + W[2] * phi2) * d.d_scale_mm
-        u = u_bl + u_ad
-        d_cmd = self.filt.step(u)
-        u_v, sat = self.inner.inner(d_cmd, dm)
-        # updates (frozen while saturated: anti-windup)
+        d_cmd = self.filt.step(u_bl)
+        # adaptive part: identifier outputs (filtered regressors) at this sample
+        y = self._y
+        th = self.theta
+        ms = d.mass_scale_kg
+        gain_hat = th[0]
+        w1 = th[1] * ms * 1e-3 * self.v_per_n / gain_hat  # V per mm/s^2
+        w2 = th[2] * ms * 1e-3 * self.v_per_n / gain_hat
+        u_ad = (w1 * y[4] + w2 * y[5]) if d.force_compensation else 0.0
+        g_in = 1.0 / gain_hat if d.gain_compensation else 1.0
+        u_v, sat = self.inner.inner(d_cmd, dm, g_in, u_ad)
+        # adaptation: epsilon = z - theta^T psi  (normalised gradient with projection)
+        if d.adapt and not sat:
+            p0, p1, p2, z = y[0], y[1] * ms, y[2] * ms, y[3]
+            eps = z - (th[0] * p0 + th[1] * p1 + th[2] * p2)
+            m2 = 1.0 + (p0 * p0 + p1 * p1 + p2 * p2) / (d.psi_scale_mm * d.psi_scale_mm)
+            if abs(eps) * math.sqrt(m2) > d.dead_zone_mm:
+                g = d.gamma
+                s_ = eps / m2
+                lo, hi = d.gain_bounds
+                sg = d.sigma
+                t0 = self._theta0
+                th[0] += (
+                    dt
+                    * g[0]
+                    * proj(
+                        th[0],
+                        p0 * s_ - sg * (th[0] - t0[0]),
+                        0.5 * (hi - lo),
+                        d.proj_eps,
+                        0.5 * (hi + lo),
+                    )
+                )
+                hb = 0.5 * d.mass_bound_kg / ms
+                th[1] += dt * g[1] * proj(th[1], p1 * s_ - sg * (th[1] - t0[1]), hb, d.proj_eps, hb)
+                th[2] += dt * g[2] * proj(th[2], p2 * s_ - sg * (th[2] - t0[2]), hb, d.proj_eps, hb)
+        # filter bank update with u delayed like the feedback
+        delay = max(t_s - feedback.t_s, 0.0)
+        hist = self._u_hist
+        hist.append(u_v)
+        nd = min(int(round(delay / dt)), hist.maxlen - 1)
+        u_del = hist[-1 - nd]
+        bi = self._bank_in
+        nx = self._nx
+        bi[:nx] = self._bank_x
+        bi[nx] = u_del
+        bi[nx + 1] = a1
+        bi[nx + 2] = a2
+        bi[nx + 3] = dm
+        self._bank_x = self._bank_ab @ bi
+        self._y = self._bank_c @ self._bank_x
+        # integral state and reference model
         if not sat:
             self.x_i += (dm - r) * dt
-            pb = self.pb
-            s = e0 * pb[0] + e1 * pb[1] + e2 * pb[2]
-            if abs(s) > d.dead_zone:
-                g, bd, eps = d.gamma, d.w_bound, d.proj_eps
-                W[0] += dt * g[0] * proj(W[0], phi0 * s, bd[0], eps)
-                W[1] += dt * g[1] * proj(W[1], phi1 * s, bd[1], eps)
-                W[2] += dt * g[2] * proj(W[2], phi2 * s, bd[2], eps)
-        self.xr = self.xr + dt * (dxr + np.array((0.0, rv, ra)))
+        er0, er1, er2 = xr[0], xr[1] - r, xr[2] - rv
+        ar = self.a_ref
+        xr[0] += dt * (ar[0, 0] * er0 + ar[0, 1] * er1 + ar[0, 2] * er2)
+        xr[1] += dt * (ar[1, 0] * er0 + ar[1, 1] * er1 + ar[1, 2] * er2 + rv)
+        xr[2] += dt * (ar[2, 0] * er0 + ar[2, 1] * er1 + ar[2, 2] * er2 + ra)
         self._sat = sat
         dg = self._diag
-        dg["w_floor1"] = W[0] * d.d_scale_mm / d.a_scale_mm_s2
-        dg["w_floor2"] = W[1] * d.d_scale_mm / d.a_scale_mm_s2
-        dg["w_u"] = W[2]
-        dg["u_ad_mm"] = u_ad
+        dg["w_floor1"] = w1
+        dg["w_floor2"] = w2
+        dg["gain_hat"] = gain_hat
+        dg["m1_hat_kg"] = th[1] * ms
+        dg["m2_hat_kg"] = th[2] * ms
+        dg["u_ad_V"] = u_ad
         return Command(d_cmd, u_v, sat)
 
     def diagnostics(self) -> dict[str, float]:

@@ -17,8 +17,9 @@ from stvision.camera import CameraModel
 from stvision.cli import main
 from stvision.errors import ConfigError, InputError
 
-CAM = CameraModel(480, 360, [[420.0, 0, 243.0], [0, 421.0, 178.0], [0, 0, 1]],
-                  [-0.22, 0.06, 0.0008, -0.0005, 0.0])
+CAM = CameraModel(
+    480, 360, [[420.0, 0, 243.0], [0, 421.0, 178.0], [0, 0, 1]], [-0.22, 0.06, 0.0008, -0.0005, 0.0]
+)
 BOARD = Checkerboard((7, 5), 20.0)
 BOARD_YAML = "kind: checkerboard\ninner_corners: [7, 5]\nsquare_mm: 20\n"
 
@@ -42,8 +43,15 @@ def image_dir(views, tmp_path_factory):
 
 # ------------------------------------------------------------------ boards
 def test_parse_board_kinds_and_errors(tmp_path):
-    b = parse_board({"kind": "charuco", "squares": [5, 4], "square_mm": 40, "marker_mm": 30,
-                     "dictionary": "DICT_5X5_100"})
+    b = parse_board(
+        {
+            "kind": "charuco",
+            "squares": [5, 4],
+            "square_mm": 40,
+            "marker_mm": 30,
+            "dictionary": "DICT_5X5_100",
+        }
+    )
     assert isinstance(b, CharucoBoard) and b.object_points()[1].shape == (12, 3)
     a = parse_board({"kind": "aprilgrid", "tags": [3, 2], "tag_mm": 60, "spacing": 0.3})
     assert isinstance(a, AprilGrid) and a.object_points()[1].shape == (24, 3)
@@ -70,11 +78,14 @@ def test_aprilgrid_layout_is_kalibr():
     assert a.pattern_size_mm == pytest.approx((3 * 60 + 4 * 15, 2 * 60 + 3 * 15))
 
 
-@pytest.mark.parametrize("board", [
-    Checkerboard((9, 6), 25.0),
-    CharucoBoard((6, 5), 40.0, 30.0, "DICT_5X5_100"),
-    AprilGrid((4, 3), 50.0, 0.3),
-])
+@pytest.mark.parametrize(
+    "board",
+    [
+        Checkerboard((9, 6), 25.0),
+        CharucoBoard((6, 5), 40.0, 30.0, "DICT_5X5_100"),
+        AprilGrid((4, 3), 50.0, 0.3),
+    ],
+)
 def test_object_points_match_printed_image(board):
     """Corners detected in the printout land where object points x dpi say (< 0.12 px)."""
     import apriltag
@@ -122,12 +133,14 @@ def test_checkerboard_detection_accuracy(views):
     assert rms < 0.1, rms  # plain findChessboardCorners: ~0.1-0.2 px
 
 
-@pytest.mark.parametrize("board", [CharucoBoard((8, 6), 30.0, 22.0, "DICT_5X5_100"),
-                                   AprilGrid((6, 4), 30.0, 0.3)])
+@pytest.mark.parametrize(
+    "board", [CharucoBoard((8, 6), 30.0, 22.0, "DICT_5X5_100"), AprilGrid((6, 4), 30.0, 0.3)]
+)
 def test_partial_view_detection(board):
     """A view with part of the board outside the image: found corners match the truth."""
-    cam = CameraModel(640, 480, [[520.0, 0, 322], [0, 520.0, 238], [0, 0, 1]],
-                      [-0.15, 0.03, 0, 0, 0])
+    cam = CameraModel(
+        640, 480, [[520.0, 0, 322], [0, 520.0, 238], [0, 0, 1]], [-0.15, 0.03, 0, 0, 0]
+    )
     rng = np.random.default_rng(3)
     rvec = np.array([0.35, -0.3, 0.1])
     ids_all, pts = board.object_points()
@@ -174,14 +187,23 @@ def test_recovers_known_camera(detections):
     assert abs(cam.fx / CAM.fx - 1) < 0.003 and abs(cam.fy / CAM.fy - 1) < 0.003
     assert abs(cam.cx - CAM.cx) < 1.5 and abs(cam.cy - CAM.cy) < 1.5
     assert abs(cam.dist[0] - CAM.dist[0]) < 0.01
-    truth = {"fx": CAM.fx, "fy": CAM.fy, "cx": CAM.cx, "cy": CAM.cy, "k1": CAM.dist[0],
-             "k2": CAM.dist[1], "p1": CAM.dist[2], "p2": CAM.dist[3]}
+    truth = {
+        "fx": CAM.fx,
+        "fy": CAM.fy,
+        "cx": CAM.cx,
+        "cy": CAM.cy,
+        "k1": CAM.dist[0],
+        "k2": CAM.dist[1],
+        "p1": CAM.dist[2],
+        "p2": CAM.dist[3],
+    }
     for k, t in truth.items():  # the reported uncertainty is honest (4 sigma: a few params)
         assert abs(cal.params[k] - t) < 4 * s[k], (k, cal.params[k], t, s[k])
     # the image corners of the undistortion agree with the truth to a fraction of a pixel
     edge = np.array([[5.0, 5.0], [474.0, 5.0], [5.0, 354.0], [474.0, 354.0], [240, 180]])
-    np.testing.assert_allclose(cam.undistort_px(edge) - cam.K[:2, 2],
-                               CAM.undistort_px(edge) - CAM.K[:2, 2], atol=1.0)
+    np.testing.assert_allclose(
+        cam.undistort_px(edge) - cam.K[:2, 2], CAM.undistort_px(edge) - CAM.K[:2, 2], atol=1.0
+    )
     rep = format_report(cal)
     for word in ("RMS", "per-view", "coverage", "std", "fx", "k1"):
         assert word in rep
@@ -243,8 +265,17 @@ def test_cli_calibrate_writes_filestorage_and_ros(image_dir, tmp_path, capsys):
     bad = tmp_path / "broken.png"
     bad.write_bytes(b"not an image")
     out = tmp_path / "camera.yaml"
-    rc = main(["calibrate", "--board", str(image_dir / "board.yaml"), "-o", str(out),
-               str(image_dir), str(bad)])
+    rc = main(
+        [
+            "calibrate",
+            "--board",
+            str(image_dir / "board.yaml"),
+            "-o",
+            str(out),
+            str(image_dir),
+            str(bad),
+        ]
+    )
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     assert "broken.png" in cap.err and "unreadable" in cap.err
@@ -259,8 +290,20 @@ def test_cli_calibrate_writes_filestorage_and_ros(image_dir, tmp_path, capsys):
     np.testing.assert_allclose(cam.K, fs["K"])
     assert cam.std_intrinsics["fx"] == pytest.approx(fs["std_fx"])
     ros = tmp_path / "camera_ros.yaml"
-    assert main(["calibrate", "--board", str(image_dir / "board.yaml"), "-o", str(ros), "--ros",
-                 str(image_dir)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--board",
+                str(image_dir / "board.yaml"),
+                "-o",
+                str(ros),
+                "--ros",
+                str(image_dir),
+            ]
+        )
+        == 0
+    )
     cam_ros = CameraModel.load(ros)
     np.testing.assert_allclose(cam_ros.K, cam.K, rtol=1e-9)
     np.testing.assert_allclose(cam_ros.dist, cam.dist, rtol=1e-9)
@@ -271,8 +314,16 @@ def test_cli_no_board_anywhere(tmp_path, capsys):
         cv2.imwrite(str(tmp_path / f"blank{k}.png"), np.full((120, 160), 128, np.uint8))
     (tmp_path / "board.yaml").write_text(BOARD_YAML)
     out = tmp_path / "camera.yaml"
-    rc = main(["calibrate", "--board", str(tmp_path / "board.yaml"), "-o", str(out),
-               *[str(tmp_path / f"blank{k}.png") for k in range(3)]])
+    rc = main(
+        [
+            "calibrate",
+            "--board",
+            str(tmp_path / "board.yaml"),
+            "-o",
+            str(out),
+            *[str(tmp_path / f"blank{k}.png") for k in range(3)],
+        ]
+    )
     cap = capsys.readouterr()
     assert rc == 2 and "no usable board view" in cap.err and "Traceback" not in cap.err
     assert "blank1.png: no board found" in cap.err
@@ -283,8 +334,17 @@ def test_cli_different_sizes(image_dir, tmp_path, capsys):
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.full((100, 100), 128, np.uint8))
     out = tmp_path / "camera.yaml"
-    rc = main(["calibrate", "--board", str(image_dir / "board.yaml"), "-o", str(out),
-               str(image_dir / "view00.png"), str(small)])
+    rc = main(
+        [
+            "calibrate",
+            "--board",
+            str(image_dir / "board.yaml"),
+            "-o",
+            str(out),
+            str(image_dir / "view00.png"),
+            str(small),
+        ]
+    )
     cap = capsys.readouterr()
     assert rc == 2 and "small.png" in cap.err and "view00.png" in cap.err
     assert "100x100" in cap.err and "480x360" in cap.err
@@ -293,16 +353,26 @@ def test_cli_different_sizes(image_dir, tmp_path, capsys):
 
 def test_cli_too_few_views(image_dir, tmp_path, capsys):
     out = tmp_path / "camera.yaml"
-    rc = main(["calibrate", "--board", str(image_dir / "board.yaml"), "-o", str(out),
-               str(image_dir / "view00.png"), str(image_dir / "view01.png")])
+    rc = main(
+        [
+            "calibrate",
+            "--board",
+            str(image_dir / "board.yaml"),
+            "-o",
+            str(out),
+            str(image_dir / "view00.png"),
+            str(image_dir / "view01.png"),
+        ]
+    )
     cap = capsys.readouterr()
     assert rc == 2 and "needs at least 3" in cap.err
     assert not out.exists()
 
 
 def test_cli_board_exact_size(tmp_path, capsys):
-    (tmp_path / "b.yaml").write_text("kind: aprilgrid\ntags: [3, 2]\ntag_mm: 40\n"
-                                     "spacing: 0.3\nfamily: tag36h11\n")
+    (tmp_path / "b.yaml").write_text(
+        "kind: aprilgrid\ntags: [3, 2]\ntag_mm: 40\nspacing: 0.3\nfamily: tag36h11\n"
+    )
     out = tmp_path / "board.png"
     assert main(["board", str(tmp_path / "b.yaml"), "-o", str(out), "--dpi", "200"]) == 0
     img = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
@@ -336,5 +406,32 @@ def test_cli_tags(tmp_path):
         np.testing.assert_allclose(sides, side_px, atol=1.0)
     _, pos = render_tags([0, 1], 50, 150)
     assert set(pos) == {0, 1}
-    assert main(["tags", "--ids", "0", "--size-mm", "50", "-o", str(out), "--family",
-                 "nope"]) == 2
+    assert main(["tags", "--ids", "0", "--size-mm", "50", "-o", str(out), "--family", "nope"]) == 2
+
+
+def test_cli_calibrate_from_video(views, image_dir, tmp_path, capsys):
+    video = tmp_path / "board.mkv"
+    wr = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, CAM.size, False)
+    if not wr.isOpened():
+        pytest.skip("no FFV1 writer in this OpenCV")
+    for v in views:
+        for _ in range(2):  # each view twice: --every 2 keeps one of each
+            wr.write(v.image)
+    wr.release()
+    out = tmp_path / "cam.yaml"
+    rc = main(
+        [
+            "calibrate",
+            "--board",
+            str(image_dir / "board.yaml"),
+            "-o",
+            str(out),
+            "--every",
+            "2",
+            str(video),
+        ]
+    )
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert f"{video}#22" in cap.out and f"{video}#23" not in cap.out
+    assert abs(CameraModel.load(out).fx / CAM.fx - 1) < 0.003

@@ -16,8 +16,13 @@ __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "write_png_dpi"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("board", metavar="BOARD.yaml", help="board definition")
-    parser.add_argument("-o", "--output", required=True, metavar="board.png",
-                        help="image to write (PNG recommended)")
+    parser.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="board.png",
+        help="image to write (PNG recommended)",
+    )
     parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
 
 
@@ -61,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
     write_png_dpi(args.output, img, args.dpi)
     w, h = board.size_mm
     print(f"wrote {args.output}: {board.describe()}")
-    print(f"image {img.shape[1]}x{img.shape[0]} px at {args.dpi:g} dpi = "
-          f"{img.shape[1] * 25.4 / args.dpi:.1f} x {img.shape[0] * 25.4 / args.dpi:.1f} mm; "
-          "print at 100 % (no 'fit to page') and measure a square")
+    print(
+        f"image {img.shape[1]}x{img.shape[0]} px at {args.dpi:g} dpi = "
+        f"{img.shape[1] * 25.4 / args.dpi:.1f} x {img.shape[0] * 25.4 / args.dpi:.1f} mm; "
+        "print at 100 % (no 'fit to page') and measure a square"
+    )
     return 0

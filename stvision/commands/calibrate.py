@@ -25,31 +25,53 @@ VIDEO_EXTS = {".mp4", ".mkv", ".avi", ".mov", ".m4v", ".webm", ".mpg", ".mpeg"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("inputs", nargs="+", metavar="INPUT",
-                        help="image files, folders of images, or videos")
-    parser.add_argument("--board", required=True, metavar="BOARD.yaml",
-                        help="board definition (checkerboard, charuco or aprilgrid)")
-    parser.add_argument("-o", "--output", required=True, metavar="camera.yaml",
-                        help="camera file to write")
-    parser.add_argument("--model", default="pinhole",
-                        choices=["pinhole", "pinhole4", "rational", "fisheye"],
-                        help="distortion model: 5 coefficients, 4 (k3 = 0), rational 8, "
-                             "or fisheye (equidistant)")
-    parser.add_argument("--every", type=int, default=10, metavar="N",
-                        help="use every N-th frame of videos")
-    parser.add_argument("--ros", action="store_true",
-                        help="write a ROS camera_info YAML instead of OpenCV FileStorage")
-    parser.add_argument("--max-blur-px", type=float, default=2.5,
-                        help="skip views whose edge blur sigma exceeds this (px)")
-    parser.add_argument("--min-views", type=int, default=None,
-                        help="fewest usable views accepted (default: what the model needs)")
-    parser.add_argument("--point-sigma", type=float, default=5.0,
-                        help="reject points beyond this many robust sigmas")
+    parser.add_argument(
+        "inputs", nargs="+", metavar="INPUT", help="image files, folders of images, or videos"
+    )
+    parser.add_argument(
+        "--board",
+        required=True,
+        metavar="BOARD.yaml",
+        help="board definition (checkerboard, charuco or aprilgrid)",
+    )
+    parser.add_argument(
+        "-o", "--output", required=True, metavar="camera.yaml", help="camera file to write"
+    )
+    parser.add_argument(
+        "--model",
+        default="pinhole",
+        choices=["pinhole", "pinhole4", "rational", "fisheye"],
+        help="distortion model: 5 coefficients, 4 (k3 = 0), rational 8, or fisheye (equidistant)",
+    )
+    parser.add_argument(
+        "--every", type=int, default=10, metavar="N", help="use every N-th frame of videos"
+    )
+    parser.add_argument(
+        "--ros",
+        action="store_true",
+        help="write a ROS camera_info YAML instead of OpenCV FileStorage",
+    )
+    parser.add_argument(
+        "--max-blur-px",
+        type=float,
+        default=2.5,
+        help="skip views whose edge blur sigma exceeds this (px)",
+    )
+    parser.add_argument(
+        "--min-views",
+        type=int,
+        default=None,
+        help="fewest usable views accepted (None: what the model needs)",
+    )
+    parser.add_argument(
+        "--point-sigma",
+        type=float,
+        default=5.0,
+        help="reject points beyond this many robust sigmas",
+    )
 
 
-def iter_frames(
-    inputs: list[str], every: int = 1
-) -> Iterator[tuple[str, object]]:
+def iter_frames(inputs: list[str], every: int = 1) -> Iterator[tuple[str, object]]:
     """Yield ``(name, image or None)`` for every image file, folder image and video frame.
 
     ``None`` means the file could not be read (the caller names it and skips it).
@@ -61,8 +83,7 @@ def iter_frames(
     for item in inputs:
         path = Path(item)
         if path.is_dir():
-            files = sorted(p for p in path.iterdir()
-                           if p.suffix.lower() in IMAGE_EXTS | VIDEO_EXTS)
+            files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTS | VIDEO_EXTS)
             if not files:
                 log.warning("no images or videos in folder %s", path)
         elif path.exists():
@@ -112,8 +133,10 @@ def run(args: argparse.Namespace) -> int:
     n_frames = 0
     for name, img in iter_frames(args.inputs, args.every):
         if img is None:
-            print(f"skipped {name}: unreadable (not an image or video OpenCV can decode)",
-                  file=sys.stderr)
+            print(
+                f"skipped {name}: unreadable (not an image or video OpenCV can decode)",
+                file=sys.stderr,
+            )
             skipped.append((name, "unreadable"))
             continue
         n_frames += 1
@@ -140,14 +163,20 @@ def run(args: argparse.Namespace) -> int:
             f"({board.describe()}) matches the printed board"
         )
     assert size is not None
-    cal = calibrate(detections, size, model=args.model, min_views=args.min_views,
-                    point_k=args.point_sigma)
+    cal = calibrate(
+        detections, size, model=args.model, min_views=args.min_views, point_k=args.point_sigma
+    )
     print(format_report(cal, skipped=skipped))
     if args.ros:
         cal.camera.save_ros(out, camera_name=out.stem)
     else:
-        cal.camera.save(out, board=board.to_dict(), model_name=args.model,
-                        views_used=len(cal.views), views_rejected=len(cal.rejected_views),
-                        points_rejected=cal.n_rejected_points)
+        cal.camera.save(
+            out,
+            board=board.to_dict(),
+            model_name=args.model,
+            views_used=len(cal.views),
+            views_rejected=len(cal.rejected_views),
+            points_rejected=cal.n_rejected_points,
+        )
     print(f"wrote {out}")
     return 0

@@ -15,14 +15,17 @@ __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_ids", "render_t
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--ids", required=True, metavar="LIST",
-                        help="tag IDs, e.g. '0-3' or '0,2,5-7'")
-    parser.add_argument("--size-mm", type=float, required=True,
-                        help="side of each tag's black square, mm")
+    parser.add_argument(
+        "--ids", required=True, metavar="LIST", help="tag IDs, e.g. '0-3' or '0,2,5-7'"
+    )
+    parser.add_argument(
+        "--size-mm", type=float, required=True, help="side of each tag's black square, mm"
+    )
     parser.add_argument("-o", "--output", required=True, metavar="tags.png", help="image to write")
     parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
-    parser.add_argument("--family", default="tag36h11",
-                        help="tag family (tag36h11, tag25h9, tag16h5, tag36h10)")
+    parser.add_argument(
+        "--family", default="tag36h11", help="tag family (tag36h11, tag25h9, tag16h5, tag36h10)"
+    )
     parser.add_argument("--columns", type=int, default=None, help="tags per row (default: auto)")
 
 
@@ -52,7 +55,10 @@ def parse_ids(text: str) -> list[int]:
 
 
 def render_tags(
-    ids: list[int], size_mm: float, dpi: float, family: str = "tag36h11",
+    ids: list[int],
+    size_mm: float,
+    dpi: float,
+    family: str = "tag36h11",
     columns: int | None = None,
 ) -> tuple[object, dict[int, tuple[float, float]]]:
     """Render the sheet; returns ``(uint8 image, {id: top-left of its black square in mm})``.
@@ -105,8 +111,10 @@ def render_tags(
     for tid, (x0, y0) in pos.items():
         txt = f"{family} id {tid}   {size_mm:g} mm"
         (tw, th), _ = cv2.getTextSize(txt, font, scale, thick)
-        org = (int(round((x0 + size_mm / 2) * s - tw / 2)),
-               int(round((y0 + size_mm + quiet * 0.5) * s + th)))
+        org = (
+            int(round((x0 + size_mm / 2) * s - tw / 2)),
+            int(round((y0 + size_mm + quiet * 0.5) * s + th)),
+        )
         cv2.putText(img, txt, org, font, scale, 0, thick, cv2.LINE_AA)
     txt = f"{bar_mm:g} mm (10 mm blocks) - print at 100 percent, {dpi:g} dpi"
     bscale = min(scale, 2.5 * s / 22.0 * 2.0)
@@ -136,7 +144,9 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(str(exc)) from None
         raise
     write_png_dpi(args.output, img, args.dpi)
-    print(f"wrote {args.output}: {len(ids)} {args.family} tag(s) of {args.size_mm:g} mm, "
-          f"{img.shape[1]}x{img.shape[0]} px at {args.dpi:g} dpi "
-          f"({img.shape[1] * 25.4 / args.dpi:.1f} x {img.shape[0] * 25.4 / args.dpi:.1f} mm)")
+    print(
+        f"wrote {args.output}: {len(ids)} {args.family} tag(s) of {args.size_mm:g} mm, "
+        f"{img.shape[1]}x{img.shape[0]} px at {args.dpi:g} dpi "
+        f"({img.shape[1] * 25.4 / args.dpi:.1f} x {img.shape[0] * 25.4 / args.dpi:.1f} mm)"
+    )
     return 0

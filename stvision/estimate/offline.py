@@ -30,6 +30,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+N_DIFFUSE_CAR = 6  # car model: measurements left out of its likelihood (and of cj's, to compare)
 N_DIFFUSE = 3  # first measurements per axis left out of the likelihood (diffuse prior)
 COARSE_POINTS = 20
 FINE_POINTS = 9
@@ -70,6 +71,8 @@ class EstimateResult:
         Accelerometer bias estimate and std (fusion only).
     clock_offset_s : float or None
         Accelerometer clock minus camera clock used (fusion only).
+    model_params : ndarray or None
+        ``car`` model only: ``(f1_hz, zeta1, f2_hz, zeta2)`` per axis (``(4,)`` or ``(D, 4)``).
     """
 
     t_s: np.ndarray
@@ -90,6 +93,7 @@ class EstimateResult:
     bias_mm_s2: np.ndarray | None = None
     bias_std_mm_s2: np.ndarray | None = None
     clock_offset_s: float | None = None
+    model_params: np.ndarray | None = None
 
     @property
     def q_units(self) -> str:
@@ -97,7 +101,7 @@ class EstimateResult:
         return Q_UNITS[self.model.split("+")[0]]
 
 
-Q_UNITS = {"ca": "mm^2/s^5", "singer": "mm^2/s^5", "cj": "mm^2/s^7"}
+Q_UNITS = {"ca": "mm^2/s^5", "singer": "mm^2/s^5", "cj": "mm^2/s^7", "car": "mm^2/s^11"}
 
 
 @dataclass(frozen=True)
@@ -286,6 +290,7 @@ def _run(
     cols: np.ndarray,
     *,
     store: bool,
+    n_diffuse: int | None = None,
 ) -> ForwardPass:
     """Filter the axes ``cols`` (B,) with process scale ``qscale`` and R = rscale * w."""
     z = p.z[:, cols]
@@ -294,9 +299,8 @@ def _run(
     x0, P0 = _prior_cols(p, R, cols, F.shape[-1])
     h = np.zeros(F.shape[-1])
     h[0] = 1.0
-    return kalman_forward(
-        F, Q1, qscale, h, z, R, meas, x0, P0, store=store, n_diffuse=max(N_DIFFUSE, F.shape[-1])
-    )
+    nd = max(N_DIFFUSE, F.shape[-1]) if n_diffuse is None else n_diffuse
+    return kalman_forward(F, Q1, qscale, h, z, R, meas, x0, P0, store=store, n_diffuse=nd)
 
 
 def _prior_cols(p: _Prepared, R: np.ndarray, cols: np.ndarray, n: int):
@@ -488,6 +492,12 @@ def _finish(
         xs, Ps, ll, nis = _filterpy_pass(p, F, Q1, choice, smoothed=smoothed)
     else:
         raise ValueError(f"backend must be 'numpy' or 'filterpy', got {backend!r}")
+    return _result(p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model=model)
+
+
+def _result(
+    p: _Prepared, xs, Ps, choice: NoiseChoice, ll, nis, *, smoothed, coast_s, model, params=None
+) -> EstimateResult:
     std = np.sqrt(np.maximum(np.diagonal(Ps, axis1=-2, axis2=-1), 0.0))  # (N, D, n)
     valid = coast_mask(p.t, p.meas, coast_s, two_sided=smoothed)
     sigma = np.where(p.meas, np.sqrt(p.w * choice.r_scale[None, :]), np.nan)
@@ -514,6 +524,7 @@ def _finish(
         loglik=sc(ll),
         nis_mean=sc(nis),
         smoothed=smoothed,
+        model_params=None if params is None else (params[0] if p.squeeze else params),
     )
 
 
@@ -594,12 +605,13 @@ def smooth(
     sigma_mm: float | np.ndarray | None = None,
     valid: np.ndarray | None = None,
     *,
-    model: Literal["ca", "cj", "singer"] = "cj",
+    model: Literal["auto", "car", "ca", "cj", "singer"] = "auto",
     q: float | np.ndarray | Literal["auto"] | None = "auto",
     bandwidth_hz: float | None = None,
     tau_s: float = 0.1,
     coast_s: float = 0.1,
     backend: Literal["numpy", "filterpy"] = "numpy",
+    model_params: np.ndarray | None = None,
 ) -> EstimateResult:
     """Zero-lag offline estimate: forward Kalman filter and Rauch-Tung-Striebel smoother.
 
@@ -614,19 +626,23 @@ def smooth(
         the tracker's uncertainty. None: estimated from the data (maximum likelihood).
     valid : ndarray of bool, shape (N,) or (N, D), optional
         Samples to use (default: all finite ones).
-    model : {"ca", "singer"}
-        Constant acceleration driven by white jerk, or Singer's model with correlation
-        time ``tau_s`` (s).
+    model : {"auto", "car", "cj", "ca", "singer"}
+        ``"auto"`` (default): the ``car`` model (two damped second-order factors, fitted
+        by Whittle maximum likelihood) or ``cj``, whichever has the higher likelihood of
+        the innovations. ``cj``/``ca``: constant jerk / acceleration driven by white noise;
+        ``singer``: Singer's model with correlation time ``tau_s`` (s).
     q : float, ndarray (D,), "auto" or None
-        Process-noise PSD in mm^2/s^5 (white jerk for ``ca``). ``"auto"``/None: maximum
-        likelihood over the innovations (see :mod:`stvision.estimate`).
+        Process-noise PSD (units :data:`Q_UNITS`). ``"auto"``/None: maximum likelihood
+        (see :mod:`stvision.estimate`). A fixed ``q`` with ``"auto"`` means ``cj``.
     bandwidth_hz : float, optional
         Instead of ``q``: the equivalent bandwidth (:func:`q_from_bandwidth`).
     coast_s : float
         Samples farther than this from the nearest measurement are flagged invalid.
     backend : {"numpy", "filterpy"}
         Vectorised implementation, or the (slower) reference using filterpy's
-        ``KalmanFilter`` and ``rts_smoother``.
+        ``KalmanFilter`` and ``rts_smoother`` (not for ``car``; ``auto`` then means ``cj``).
+    model_params : ndarray, optional
+        ``car`` with a fixed ``q``: ``(f1_hz, zeta1, f2_hz, zeta2)``, ``(4,)`` or ``(D, 4)``.
 
     Returns
     -------
@@ -644,6 +660,7 @@ def smooth(
         coast_s=coast_s,
         backend=backend,
         smoothed=True,
+        model_params=model_params,
     )
 
 
@@ -653,12 +670,13 @@ def kalman_filter(
     sigma_mm: float | np.ndarray | None = None,
     valid: np.ndarray | None = None,
     *,
-    model: Literal["ca", "cj", "singer"] = "cj",
+    model: Literal["auto", "car", "ca", "cj", "singer"] = "auto",
     q: float | np.ndarray | Literal["auto"] | None = "auto",
     bandwidth_hz: float | None = None,
     tau_s: float = 0.1,
     coast_s: float = 0.1,
     backend: Literal["numpy", "filterpy"] = "numpy",
+    model_params: np.ndarray | None = None,
 ) -> EstimateResult:
     """Causal (filtered, not smoothed) estimate over a whole record; parameters as :func:`smooth`.
 
@@ -676,17 +694,63 @@ def kalman_filter(
         coast_s=coast_s,
         backend=backend,
         smoothed=False,
+        model_params=model_params,
     )
 
 
 def _estimate(
-    t_s, z_mm, sigma_mm, valid, *, model, q, bandwidth_hz, tau_s, coast_s, backend, smoothed
+    t_s,
+    z_mm,
+    sigma_mm,
+    valid,
+    *,
+    model,
+    q,
+    bandwidth_hz,
+    tau_s,
+    coast_s,
+    backend,
+    smoothed,
+    model_params=None,
 ) -> EstimateResult:
+    if model not in (*MODELS, "auto"):
+        raise ValueError(f"unknown model {model!r}; expected one of {(*MODELS, 'auto')}")
     p = _prepare(t_s, z_mm, sigma_mm, valid)
-    F, Q1 = _matrices(p, model, tau_s)
     if not np.any(p.meas):
         raise ValueError("no valid measurement")
+    auto_q = (q is None or (isinstance(q, str) and q == "auto")) and bandwidth_hz is None
+    if model == "car" or (model == "auto" and auto_q and backend == "numpy"):
+        if model == "car" and backend != "numpy":
+            raise ValueError("the car model has the numpy backend only")
+        if model == "car" and not auto_q and model_params is None:
+            raise ValueError("a fixed q for the car model needs model_params")
+        car = _estimate_car(
+            p,
+            params=None if auto_q else model_params,
+            q=None if auto_q else q,
+            coast_s=coast_s,
+            smoothed=smoothed,
+        )
+        if car is None and model == "car":
+            raise ValueError("too few regularly spaced samples to fit the car model (need 32)")
+        if model == "car":
+            return car
+    if model == "auto":
+        model = "cj"
+    else:
+        car = None
+    F, Q1 = _matrices(p, model, tau_s)
     choice = _tune(p, F, Q1, q, bandwidth_hz)
+    if car is not None:  # model == "auto": rank both by the likelihood of the same samples
+        fp = _run(
+            p, F, Q1, choice.q_psd, choice.r_scale, np.arange(p.z.shape[1]), store=False,
+            n_diffuse=N_DIFFUSE_CAR,
+        )
+        ll_cj = float(np.sum(fp.loglik()))
+        ll_car = float(np.sum(car.loglik))
+        log.debug("auto model: loglik car %.2f, cj %.2f", ll_car, ll_cj)
+        if ll_car > ll_cj:
+            return car
     log.debug("noise choice: %s", choice)
     return _finish(
         p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model, backend=backend
@@ -696,7 +760,7 @@ def _estimate(
 def estimate_states(
     points: Iterable[PlanePoint],
     *,
-    model: Literal["ca", "cj", "singer"] = "cj",
+    model: Literal["auto", "car", "ca", "cj", "singer"] = "auto",
     q: float | Literal["auto"] | None = "auto",
     bandwidth_hz: float | None = None,
     tau_s: float = 0.1,
@@ -781,3 +845,190 @@ def _diag2(cov) -> tuple[float, float]:
     if c.shape == (2, 2):
         return float(c[0, 0]), float(c[1, 1])
     return float("nan"), float("nan")
+
+
+# --------------------------------------------------------------------------- car model
+
+CAR_F_MIN_HZ = 0.05
+CAR_ZETA = (0.005, 3.0)
+
+
+def car_psd(
+    params: np.ndarray, q: float, f_hz: np.ndarray, dt_s: float | None = None, aliases: int = 3
+) -> np.ndarray:
+    """Position PSD of the ``car`` model, ``q / |a(i w)|^2`` (two-sided, mm^2 s).
+
+    With ``dt_s`` the spectrum of the sampled sequence (aliases folded in, times ``dt_s``:
+    the same units) is returned instead, for ``|f| <= 1 / (2 dt_s)``.
+    """
+    from stvision.estimate._models import car_polynomial
+
+    c = car_polynomial(params)
+    w = 2.0 * np.pi * np.asarray(f_hz, dtype=float)
+    if dt_s is None:
+        return q / np.abs(np.polyval(c, 1j * w)) ** 2
+    tot = np.zeros_like(w)
+    for k in range(-aliases, aliases + 1):
+        tot += 1.0 / np.abs(np.polyval(c, 1j * (w + 2.0 * np.pi * k / dt_s))) ** 2
+    return q * tot
+
+
+def _regular(p: _Prepared, d: int) -> np.ndarray | None:
+    """The axis' measurements on a regular grid of the median step (linear across gaps)."""
+    m = p.meas[:, d]
+    tm, zm = p.t[m], p.z[m, d]
+    if tm.size < 32:
+        return None
+    keep = np.r_[True, np.diff(tm) > 0]
+    tm, zm = tm[keep], zm[keep]
+    tg = np.arange(tm[0], tm[-1] + 0.5 * p.T, p.T)
+    return np.interp(tg, tm, zm)
+
+
+def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool):
+    """Whittle (frequency-domain) ML fit of the ``car`` model to regularly sampled data.
+
+    The fit uses the periodogram of the Hann-tapered second difference of the data, which
+    removes the model's double integrator (trends, drift, leakage from the record's ends);
+    its expectation is ``(2 - 2 cos wT)^2 (S_p,sampled(w) / T + r)``. Returns
+    ``(params, q, r)``.
+    """
+    from scipy.optimize import minimize
+
+    d2 = np.diff(zg, 2)
+    n = d2.size
+    win = np.hanning(n)
+    win /= np.sqrt(np.mean(win**2))
+    per = np.abs(np.fft.rfft((d2 - d2.mean()) * win)) ** 2 / n
+    f = np.fft.rfftfreq(n, T)
+    sel = (f > 0) & (f < 0.5 / T)
+    f, per = f[sel], per[sel]
+    w = 2.0 * np.pi * f
+    Dw = (2.0 - 2.0 * np.cos(w * T)) ** 2
+    f_hi = 0.5 / T
+    lo = np.log([CAR_F_MIN_HZ, CAR_ZETA[0], CAR_F_MIN_HZ, CAR_ZETA[0]])
+    hi = np.log([f_hi, CAR_ZETA[1], f_hi, CAR_ZETA[1]])
+
+    def shape(u):
+        return car_psd(np.exp(u[:4]), 1.0, f, T) / T
+
+    def nll(u, free_r):
+        g = shape(u)
+        rr = np.exp(u[5]) if free_r else r
+        S = Dw * (np.exp(u[4]) * g + rr)
+        if not np.all(np.isfinite(S)) or np.any(S <= 0):
+            return 1e300
+        return float(np.sum(np.log(S) + per / S))
+
+    def best_q(u4, rr):
+        g = shape(u4)
+        # the level whose model meets the data where the signal dominates the noise
+        ratio = (per / Dw - rr) / g
+        ok = ratio > 0
+        return np.log(np.median(ratio[ok])) if np.any(ok) else np.log(rr) - 20
+
+    free_r = not r_known
+    grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 6))
+    cands = []
+    for i, f1 in enumerate(grid):
+        for f2 in grid[i:]:
+            for z1, z2 in ((0.05, 0.4), (0.4, 0.4), (0.05, 0.05), (0.4, 0.9)):
+                u4 = np.log([f1, z1, f2, z2])
+                lq = best_q(u4, r)
+                u = np.r_[u4, lq, np.log(r)] if free_r else np.r_[u4, lq]
+                cands.append((nll(u, free_r), u))
+    cands.sort(key=lambda c: c[0])
+    bounds = list(zip(lo, hi, strict=True)) + [(None, None)] * (2 if free_r else 1)
+    best = None
+    for _, u0 in cands[:3]:
+        res = minimize(
+            nll,
+            u0,
+            args=(free_r,),
+            method="Nelder-Mead",
+            bounds=bounds,
+            options={"maxfev": 1500, "xatol": 1e-3, "fatol": 1e-4},
+        )
+        if best is None or res.fun < best.fun:
+            best = res
+    u = best.x
+    params = np.exp(u[:4])
+    if params[0] > params[2]:  # order the pairs by frequency
+        params = params[[2, 3, 0, 1]]
+    rr = float(np.exp(u[5])) if free_r else r
+    return params, float(np.exp(u[4])), rr
+
+
+def car_bandwidth_hz(params: np.ndarray, q: float, r_mm2: float, dt_s: float) -> float:
+    """Frequency at which the ``car`` model's position PSD meets the noise floor ``r dt``."""
+    f = np.exp(np.linspace(np.log(0.01), np.log(0.5 / dt_s), 2000))
+    above = car_psd(params, q, f) >= r_mm2 * dt_s
+    if not np.any(above):
+        return float(f[0])
+    return float(f[np.flatnonzero(above)[-1]])
+
+
+def _car_pass(p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed: bool):
+    """Filter (and smooth) axis ``d`` with the ``car`` model, in scaled coordinates."""
+    from stvision.estimate._models import car_matrices
+
+    F, Q1 = car_matrices(p.dt, params)
+    n = F.shape[-1]
+    g = p.T ** np.arange(n)  # state i in units of mm / T^i: well-conditioned covariances
+    F = F * (g[:, None] / g[None, :])
+    Q1 = Q1 * np.outer(g, g)
+    cols = np.array([d])
+    z = p.z[:, cols]
+    R = p.w[:, cols] * rscale
+    x0, P0 = _prior_cols(p, R, cols, n)
+    x0 = x0 * g
+    P0 = P0 * np.outer(g, g)
+    h = np.zeros(n)
+    h[0] = 1.0
+    fp = kalman_forward(
+        F, Q1, np.array([q]), h, z, R, p.meas[:, cols], x0, P0, store=store, n_diffuse=N_DIFFUSE_CAR
+    )
+    if not store:
+        return fp, None, None
+    xs, Ps = rts_backward(F, fp) if smoothed else (fp.xf, fp.Pf)
+    return fp, xs[:, 0] / g, Ps[:, 0] / np.outer(g, g)
+
+
+def _estimate_car(
+    p: _Prepared,
+    *,
+    params: np.ndarray | None,
+    q: float | np.ndarray | None,
+    coast_s: float,
+    smoothed: bool,
+) -> EstimateResult | None:
+    """``car`` estimate of every axis (None when an axis has too few samples to fit)."""
+    N, D = p.z.shape
+    r_nom = _median_r(p)
+    n = 6
+    xs = np.empty((N, D, n))
+    Ps = np.empty((N, D, n, n))
+    pars = np.empty((D, 4))
+    qs, rs, ll, nis, bw = (np.empty(D) for _ in range(5))
+    for d in range(D):
+        if params is None:
+            zg = _regular(p, d)
+            if zg is None:
+                return None
+            pd, qd, rd = _car_whittle(zg, p.T, float(r_nom[d]), bool(p.known[d]))
+        else:
+            pp = np.asarray(params, dtype=float)
+            pd = pp.reshape(-1, 4)[d if pp.size > 4 else 0]
+            qd = float(np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,))[d])
+            rd = float(r_nom[d])
+        rscale = rd / r_nom[d]
+        fp, x, P = _car_pass(p, d, pd, qd, rscale, store=True, smoothed=smoothed)
+        xs[:, d], Ps[:, d] = x, P
+        pars[d], qs[d], rs[d] = pd, qd, rscale
+        ll[d] = float(fp.loglik()[0])
+        nis[d] = float(fp.sum_nis[0] / max(fp.m[0], 1))
+        bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
+        log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
+    choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)")
+    return _result(p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model="car",
+                   params=pars)
