@@ -178,6 +178,7 @@ def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.n
     import cv2
 
     win = np.clip(np.floor(win_px), 2, 20).astype(int)
+    allowed = np.maximum(2.0, 0.5 * win)  # (the detectors' guesses near borders can be ~8 px off)
     # the window must fit inside the image (a clipped window biases the corner)
     h, w_img = gray.shape[:2]
     border = (
@@ -198,7 +199,7 @@ def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.n
         c = cv2.cornerSubPix(gray, c, (int(w), int(w)), (-1, -1), (3, 100, 1e-4))
         out[sel] = c.reshape(-1, 2)
     moved = np.linalg.norm(out - pts, axis=1)
-    return out, (moved <= np.maximum(2.0, 0.5 * win)) & inside
+    return out, (moved <= allowed) & inside
 
 
 class Detector:

@@ -63,8 +63,8 @@ class MRACDesign:
     # --- use of the adapted weights
     gain_compensation: bool = True  # scale the inner loop by 1/gamma_hat
     force_compensation: bool = True  # add the specimen-force voltage w_hat^T phi
-    comp_fit_hz: tuple[float, float] = (0.2, 15.0)  # band of the causal inverse fit
-    comp_rolloff_hz: float = 60.0
+    comp_fit_hz: tuple[float, float] = (0.2, 12.0)  # band of the causal inverse fit
+    comp_rolloff_hz: float = 100.0
 
 
 def proj(theta: float, y: float, bound: float, eps: float = 0.1, centre: float = 0.0) -> float:
@@ -217,31 +217,48 @@ class SpecimenModel:
 
 
 def _fit_force_inverse(
-    model: SpecimenModel, lead_s: float, band_hz: tuple[float, float], rolloff_hz: float
+    model: SpecimenModel,
+    lead_s: float,
+    band_hz: tuple[float, float],
+    rolloff_hz: float,
+    notch_zeta: float = 0.5,
 ):
     """Causal, stable approximation ``L~(s)`` of ``L(s) e^{s lead}`` over ``band_hz``.
 
-    ``L~(s) = (1 + b1 s + b2 s^2) / ((1 + s/w_a) (1 + s/w_r)^2)`` with ``w_a`` the 8.06 Hz
-    zero of eq. (15) (a pole of ``L``), ``w_r`` a roll-off; ``b1, b2`` by linear least squares.
+    ``L~(s) = N32(s)/D32(s) (1 + b1 s + b2 s^2) / ((1 + s/w_a)(1 + s/w_r)^2)``: ``N32`` is
+    eq. (15)'s lightly damped 32 Hz pair (a zero pair of ``L``: a notch, which also keeps
+    noise away from that mode), ``D32`` the same frequency with damping ``notch_zeta``,
+    ``w_a`` the 8.06 Hz zero of eq. (15) (a pole of ``L``), ``w_r`` a roll-off; ``b1, b2``
+    by weighted linear least squares. Returns the state-space block and the largest relative
+    error over the band.
     """
+    from controller.plant import _split_eq15
+
     num, _ = eq15_tf()
     z = np.roots(np.trim_zeros(num, "b"))
     wa = float(np.min(np.abs(z[z.real < 0])))
+    _, d_rest, _, _ = _split_eq15()
+    p = np.roots(d_rest)
+    p32 = p[np.argmin(np.abs(p))]
+    w32 = abs(p32)
+    z32 = -p32.real / w32
+    nn = np.array([1 / w32**2, 2 * z32 / w32, 1.0])
+    dn = np.array([1 / w32**2, 2 * notch_zeta / w32, 1.0])
     wr = 2 * math.pi * rolloff_hz
     f = np.linspace(band_hz[0], band_hz[1], 300)
     s = 2j * np.pi * f
     target = model.force_inverse_response(f) * np.exp(s * lead_s)
-    den = (1 + s / wa) * (1 + s / wr) ** 2
-    rhs = target * den - 1.0
-    wgt = 1.0 / np.abs(den)
+    den = (1 + s / wa) * (1 + s / wr) ** 2 * np.polyval(dn, s)
+    nnv = np.polyval(nn, s)
+    rhs = target * den / nnv - 1.0
+    wgt = np.abs(nnv / den)
     m = np.stack([s, s**2], 1) * wgt[:, None]
     mm = np.concatenate([m.real, m.imag])
     rr = np.concatenate([(rhs * wgt).real, (rhs * wgt).imag])
     (b1, b2), *_ = np.linalg.lstsq(mm, rr, rcond=None)
-    dpoly = np.polymul([1 / wa, 1.0], np.polymul([1 / wr, 1.0], [1 / wr, 1.0]))
-    sys = _tf([b2, b1, 1.0], dpoly)
-    fit = _freq(sys, f)
-    err = float(np.max(np.abs(fit / target - 1)))
+    dpoly = np.polymul(np.polymul([1 / wa, 1.0], dn), np.polymul([1 / wr, 1.0], [1 / wr, 1.0]))
+    sys = _tf(np.polymul(nn, [b2, b1, 1.0]), dpoly)
+    err = float(np.max(np.abs(_freq(sys, f) / target - 1)))
     return sys, err
 
 
@@ -306,18 +323,31 @@ class MRAC:
         self.comp_sys, self.comp_fit_err = _fit_force_inverse(
             mdl, lead, d.comp_fit_hz, d.comp_rolloff_hz
         )
-        # bank inputs  [u(t - delay), a1, a2, d]; outputs [psi_u, psi_1, psi_2, z, phi1, phi2]
-        blocks = [ch_u, ch_f, ch_f, fz, self.comp_sys, self.comp_sys]
-        a_b, b_b, c_b, _ = _blockdiag(blocks)
-        route = np.zeros((b_b.shape[1], 4))  # block inputs from the 4 bank inputs
-        for j, src in enumerate((0, 1, 2, 3, 1, 2)):
-            route[j, src] = 1.0
-        ad, bd = zoh(a_b, b_b @ route, dt)
+        # bank inputs  [u(t - delay), a1, a2, d]; outputs [psi_u, psi_1, psi_2, z, phi1, phi2].
+        # The valve voltage is piecewise constant (zero-order hold, exact); the measured
+        # signals are samples of continuous ones (first-order hold).
+        blocks = [
+            (ch_u, 0, "zoh"),
+            (ch_f, 1, "foh"),
+            (ch_f, 2, "foh"),
+            (fz, 3, "foh"),
+            (self.comp_sys, 1, "zoh"),
+            (self.comp_sys, 2, "zoh"),
+        ]
+        dsys = []
+        for (a_, b_, c_, d_), src, method in blocks:
+            ad_, bd_, cd_, dd_, _ = scipy.signal.cont2discrete((a_, b_, c_, d_), dt, method)
+            route = np.zeros((1, 4))
+            route[0, src] = 1.0
+            dsys.append((ad_, bd_ @ route, cd_, dd_ @ route))
+        ad = scipy.linalg.block_diag(*[q[0] for q in dsys])
+        bd = np.vstack([q[1] for q in dsys])
+        cd = scipy.linalg.block_diag(*[q[2] for q in dsys])
+        dd = np.vstack([q[3] for q in dsys])
         self._bank_ab = np.ascontiguousarray(np.hstack([ad, bd]))
-        self._bank_c = np.ascontiguousarray(c_b)
-        self._bank_x = np.zeros(ad.shape[0])
-        self._bank_in = np.zeros(ad.shape[0] + 4)
-        self._nx = ad.shape[0]
+        self._bank_cd = np.ascontiguousarray(np.hstack([cd, dd]))
+        self._nx = nx = ad.shape[0]
+        self._bank_in = np.zeros(nx + 4)
         self._y = np.zeros(6)
         self._u_hist: deque = deque([0.0] * 64, maxlen=64)
         ms = d.mass_scale_kg
@@ -374,8 +404,17 @@ class MRAC:
             u_ff = r + self._c1 * rv + self._c2 * ra
         u_bl = u_ff - (kx[0] * e0 + kx[1] * e1 + kx[2] * e2)
         d_cmd = self.filt.step(u_bl)
-        # adaptive part: identifier outputs (filtered regressors) at this sample
-        y = self._y
+        # adaptive part: filter bank outputs at this sample (regressors, identifier signals)
+        delay = max(t_s - feedback.t_s, 0.0)
+        hist = self._u_hist
+        nd = min(int(round(delay / dt)), hist.maxlen - 1)
+        bi = self._bank_in
+        nx = self._nx
+        bi[nx] = hist[-nd] if nd > 0 else hist[-1]  # replaced below when nd == 0
+        bi[nx + 1] = a1
+        bi[nx + 2] = a2
+        bi[nx + 3] = dm
+        y = self._bank_cd @ bi
         th = self.theta
         ms = d.mass_scale_kg
         gain_hat = th[0]
@@ -384,6 +423,9 @@ class MRAC:
         u_ad = (w1 * y[4] + w2 * y[5]) if d.force_compensation else 0.0
         g_in = 1.0 / gain_hat if d.gain_compensation else 1.0
         u_v, sat = self.inner.inner(d_cmd, dm, g_in, u_ad)
+        hist.append(u_v)
+        if nd == 0:
+            bi[nx] = u_v
         # adaptation: epsilon = z - theta^T psi  (normalised gradient with projection)
         if d.adapt and not sat:
             p0, p1, p2, z = y[0], y[1] * ms, y[2] * ms, y[3]
@@ -409,21 +451,7 @@ class MRAC:
                 hb = 0.5 * d.mass_bound_kg / ms
                 th[1] += dt * g[1] * proj(th[1], p1 * s_ - sg * (th[1] - t0[1]), hb, d.proj_eps, hb)
                 th[2] += dt * g[2] * proj(th[2], p2 * s_ - sg * (th[2] - t0[2]), hb, d.proj_eps, hb)
-        # filter bank update with u delayed like the feedback
-        delay = max(t_s - feedback.t_s, 0.0)
-        hist = self._u_hist
-        hist.append(u_v)
-        nd = min(int(round(delay / dt)), hist.maxlen - 1)
-        u_del = hist[-1 - nd]
-        bi = self._bank_in
-        nx = self._nx
-        bi[:nx] = self._bank_x
-        bi[nx] = u_del
-        bi[nx + 1] = a1
-        bi[nx + 2] = a2
-        bi[nx + 3] = dm
-        self._bank_x = self._bank_ab @ bi
-        self._y = self._bank_c @ self._bank_x
+        bi[:nx] = self._bank_ab @ bi
         # integral state and reference model
         if not sat:
             self.x_i += (dm - r) * dt

@@ -861,16 +861,24 @@ def car_psd(
     With ``dt_s`` the spectrum of the sampled sequence (aliases folded in, times ``dt_s``:
     the same units) is returned instead, for ``|f| <= 1 / (2 dt_s)``.
     """
-    from stvision.estimate._models import car_polynomial
-
-    c = car_polynomial(params)
     w = 2.0 * np.pi * np.asarray(f_hz, dtype=float)
-    if dt_s is None:
-        return q / np.abs(np.polyval(c, 1j * w)) ** 2
-    tot = np.zeros_like(w)
-    for k in range(-aliases, aliases + 1):
-        tot += 1.0 / np.abs(np.polyval(c, 1j * (w + 2.0 * np.pi * k / dt_s))) ** 2
-    return q * tot
+    if dt_s is not None:
+        k = np.arange(-aliases, aliases + 1) * (2.0 * np.pi / dt_s)
+        w = w[None, :] + k[:, None]
+    return q * np.sum(_car_gain2(params, w), axis=0) if dt_s is not None else q * _car_gain2(
+        params, w
+    )
+
+
+def _car_gain2(params: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``1 / |a(i w)|^2`` for ``a(s) = s^2 (s^2 + 2 z1 w1 s + w1^2)(s^2 + 2 z2 w2 s + w2^2)``."""
+    f1, z1, f2, z2 = np.asarray(params, dtype=float).reshape(4)
+    w1, w2 = 2.0 * np.pi * f1, 2.0 * np.pi * f2
+    ww = w * w
+    d1 = (w1 * w1 - ww) ** 2 + (2.0 * z1 * w1) ** 2 * ww
+    d2 = (w2 * w2 - ww) ** 2 + (2.0 * z2 * w2) ** 2 * ww
+    with np.errstate(divide="ignore"):
+        return 1.0 / (ww * ww * d1 * d2)
 
 
 def _regular(p: _Prepared, d: int) -> np.ndarray | None:
@@ -909,8 +917,10 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool):
     lo = np.log([CAR_F_MIN_HZ, CAR_ZETA[0], CAR_F_MIN_HZ, CAR_ZETA[0]])
     hi = np.log([f_hi, CAR_ZETA[1], f_hi, CAR_ZETA[1]])
 
+    walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
+
     def shape(u):
-        return car_psd(np.exp(u[:4]), 1.0, f, T) / T
+        return np.sum(_car_gain2(np.exp(u[:4]), walias), axis=0) / T
 
     def nll(u, free_r):
         g = shape(u)
@@ -928,7 +938,7 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool):
         return np.log(np.median(ratio[ok])) if np.any(ok) else np.log(rr) - 20
 
     free_r = not r_known
-    grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 6))
+    grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 9))
     cands = []
     for i, f1 in enumerate(grid):
         for f2 in grid[i:]:
@@ -940,17 +950,15 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool):
     cands.sort(key=lambda c: c[0])
     bounds = list(zip(lo, hi, strict=True)) + [(None, None)] * (2 if free_r else 1)
     best = None
-    for _, u0 in cands[:3]:
-        res = minimize(
-            nll,
-            u0,
-            args=(free_r,),
-            method="Nelder-Mead",
-            bounds=bounds,
-            options={"maxfev": 1500, "xatol": 1e-3, "fatol": 1e-4},
-        )
+    opts = {"maxfev": 1200, "xatol": 1e-3, "fatol": 1e-4}
+    for _, u0 in cands[:4]:
+        res = minimize(nll, u0, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts)
         if best is None or res.fun < best.fun:
             best = res
+    # restart from the best point (Nelder-Mead stalls in curved valleys)
+    res = minimize(nll, best.x, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts)
+    if res.fun < best.fun:
+        best = res
     u = best.x
     params = np.exp(u[:4])
     if params[0] > params[2]:  # order the pairs by frequency

@@ -16,7 +16,7 @@ from math import factorial
 
 import numpy as np
 
-from stvision.estimate._models import ORDER, van_loan
+from stvision.estimate._models import ORDER, car_system, van_loan
 from stvision.estimate.offline import EstimateResult, q_from_bandwidth
 from stvision.records import PlanePoint, State, nan_state
 
@@ -32,11 +32,17 @@ _ST = np.array([0, 0, 1, 1, 2, 2])
 class _Discretiser:
     """``F(dt)``, ``Q1(dt)`` for one model, with a small cache of recent steps."""
 
-    def __init__(self, model: str, tau_s: float):
+    def __init__(self, model: str, tau_s: float, params: np.ndarray | None = None):
         if model not in ORDER:
             raise ValueError(f"unknown model {model!r}; expected one of {tuple(ORDER)}")
         self.model = model
         self.tau_s = tau_s
+        self.systems = None
+        if model == "car":
+            if params is None:
+                raise ValueError("the car model needs model_params (f1_hz, zeta1, f2_hz, zeta2)")
+            pp = np.broadcast_to(np.asarray(params, dtype=float).reshape(-1, 4), (2, 4))
+            self.systems = [car_system(pp[a]) for a in range(2)]
         n = ORDER[model]
         self.n = n
         i, j = np.indices((n, n))
@@ -55,6 +61,15 @@ class _Discretiser:
         hit = self._cache.get(key)
         if hit is not None:
             return hit
+        if self.systems is not None:  # one system per axis: (2, n, n)
+            FQ = [van_loan(A, G, np.array([dt])) for A, G in self.systems]
+            F = np.stack([f[0][0] for f in FQ])
+            Q = np.stack([f[1][0] for f in FQ])
+            if len(self._cache) > 256:
+                self._cache.clear()
+            out = (F, Q, np.ascontiguousarray(np.swapaxes(F, -1, -2)))
+            self._cache[key] = out
+            return out
         if self.model == "singer":
             A = np.zeros((3, 3))
             A[0, 1] = A[1, 2] = 1.0
@@ -71,6 +86,13 @@ class _Discretiser:
         return out
 
 
+def _apply(x: np.ndarray, FT: np.ndarray) -> np.ndarray:
+    """``x_a <- F_a x_a`` for both axes (``FT`` one ``(n, n)`` or per axis ``(2, n, n)``)."""
+    if FT.ndim == 2:
+        return x @ FT
+    return (x[:, None, :] @ FT)[:, 0, :]
+
+
 class OnlineEstimator:
     """Causal Kalman filter for one target, both axes.
 
@@ -78,7 +100,7 @@ class OnlineEstimator:
     ----------
     target : str
         Target name put in the output states.
-    model : {"cj", "ca", "singer"}
+    model : {"cj", "ca", "singer", "car"}
         Kinematic model (see :mod:`stvision.estimate`).
     q : float or (float, float), optional
         Process-noise PSD per axis (units of :attr:`EstimateResult.q_units`). Default:
@@ -92,11 +114,14 @@ class OnlineEstimator:
         A measurement after a loss longer than this re-initialises the filter.
     gate_nis : float, optional
         Reject a measurement whose normalised innovation squared (either axis) exceeds it.
-    init_std : (float, float, float)
+    init_std : tuple of float
         Prior std of velocity (mm/s), acceleration (mm/s^2) and jerk (mm/s^3) at
-        (re-)initialisation.
+        (re-)initialisation (higher derivatives of ``car``: 2 pi 60 Hz times the previous).
     tau_s : float
         Singer correlation time.
+    model_params : array_like, optional
+        ``car`` model: ``(f1_hz, zeta1, f2_hz, zeta2)``, one row or one per axis ``(2, 4)``
+        (:attr:`EstimateResult.model_params`; :meth:`from_result` passes them).
     """
 
     def __init__(
@@ -111,13 +136,16 @@ class OnlineEstimator:
         coast_s: float = 0.1,
         reinit_s: float = 0.5,
         gate_nis: float | None = None,
-        init_std: tuple[float, float, float] = (500.0, 2.0e4, 2.0e6),
+        init_std: tuple[float, ...] = (500.0, 2.0e4, 2.0e6),
         tau_s: float = 0.1,
+        model_params: np.ndarray | None = None,
     ) -> None:
         self.target = target
         self.model = model
-        self._disc = _Discretiser(model, tau_s)
+        self._disc = _Discretiser(model, tau_s, model_params)
         n = self._disc.n
+        if q is None and model == "car":
+            raise ValueError("the car model needs q (e.g. OnlineEstimator.from_result)")
         if q is None:
             qq = q_from_bandwidth(bandwidth_hz, sigma_mm, 1.0 / rate_hz, n)
             q = (qq, qq)
@@ -128,7 +156,10 @@ class OnlineEstimator:
         self.coast_s = float(coast_s)
         self.reinit_s = float(reinit_s)
         self.gate_nis = gate_nis
-        self._p0 = np.square(np.array([0.0, *init_std], dtype=float)[:n])
+        stds = [0.0, *init_std]
+        while len(stds) < n:  # higher derivatives: up to ~60 Hz content
+            stds.append(stds[-1] * 2.0 * np.pi * 60.0)
+        self._p0 = np.square(np.array(stds, dtype=float)[:n])
         self._x = np.zeros((2, n))
         self._P = np.zeros((2, n, n))
         self._t = math.nan
@@ -143,6 +174,8 @@ class OnlineEstimator:
         q = np.broadcast_to(np.asarray(result.q_psd, dtype=float).reshape(-1), (2,))
         kwargs.setdefault("sigma_mm", float(np.nanmedian(result.sigma_mm)))
         kwargs.setdefault("model", result.model.split("+")[0])
+        if kwargs["model"] == "car" and result.model_params is not None:
+            kwargs.setdefault("model_params", np.asarray(result.model_params, dtype=float))
         return cls(target, q=(float(q[0]), float(q[1])), **kwargs)
 
     # ------------------------------------------------------------------ properties
@@ -219,7 +252,7 @@ class OnlineEstimator:
         dt = t - self._t
         if dt > 0:
             F, Q, FT = self._disc(dt)
-            self._x = self._x @ FT
+            self._x = _apply(self._x, FT)
             self._P = F @ self._P @ FT + self._qcol * Q
             self._t = t
         self._frame = point.frame
@@ -248,7 +281,7 @@ class OnlineEstimator:
         if dt <= 0:
             return self._state(fr, t_s, self._x, self._P)
         F, Q, FT = self._disc(dt)
-        x = self._x @ FT
+        x = _apply(self._x, FT)
         P = F @ self._P @ FT + self._qcol * Q
         return self._state(fr, t_s, x, P)
 
