@@ -1,19 +1,23 @@
-"""State-estimation benchmark (issue 5): velocity and acceleration from measured displacement.
+"""State-estimation benchmark (issue 5) on the renderer's motion model.
 
-Truth: a band-limited, earthquake-like table motion (white noise through a Kanai-Tajimi
-filter, 2.5 Hz / 0.6, a 0.3 Hz high-pass and a 15 Hz 4th-order low-pass for the table's
-band, a build-up / strong / decay envelope, PGA 3500 mm/s^2, drift-free double
-integration in the frequency domain) and the absolute response of a two-storey shear
-frame on it (equal masses and storey stiffnesses, first mode 3.0 Hz, second 7.85 Hz, 2 %
-modal damping), computed at 4800 Hz. Measured: the displacement sampled at 60 / 120 /
-240 fps with white noise of 0.02 mm (a typical vision tracker) or 0.1 mm (hard scene).
+Truth: the default synthetic scene (:class:`stvision.synth.scene.SceneSpec`, its motion
+built by :func:`stvision.synth.render.build_motion`: the seeded table record and the
+two-storey shear-frame floors, exact derivatives) sampled at the mid-exposure times of
+60 / 120 / 240 fps renders of it. Measured: the x displacement plus white tracker-like
+noise (0.02 mm typical, 0.1 mm hard; 0.01 and 0.03 mm at 120 fps in the full run).
 
 Compared, by NRMSE of eq. (17) (RMS(ref - meas) / max|ref|, %):
 
 - anchor: zero-phase 4th-order Butterworth low-pass at 20 Hz (``filtfilt``), then central
   differences (``(z[k+1] - z[k-1]) / 2T`` and ``(z[k+1] - 2 z[k] + z[k-1]) / T^2``);
-- ours: :func:`stvision.estimate.smooth` (constant-jerk model, ML noise, RTS smoother);
-- online: :class:`stvision.estimate.OnlineEstimator` (causal, q from the smoother's ML);
+- ours: :func:`stvision.estimate.smooth` with its defaults (model ``auto``: ``car`` or
+  ``cj`` by likelihood, everything fitted from the data, sigma given);
+- online: :class:`stvision.estimate.OnlineEstimator` (causal, model from the smoother);
+- wiener: the zero-lag Wiener bound from the *true* spectrum (the truth made C2-periodic by
+  removing a cubic, its periodogram smoothed over 3 bins; error spectrum
+  ``w^2k (|1-H|^2 S + H^2 N)`` with ``H = S / (S + N)``): what the best linear
+  time-invariant smoother knowing the truth's spectrum achieves. A target below it is out
+  of reach of any such estimator;
 - fusion: :func:`stvision.estimate.fuse` with a simulated 1 kHz accelerometer
   (100 ug/sqrt(Hz), 0.02 g bias, 0.5 mm/s^2/sqrt(s) drift, 7.3 ms clock offset estimated).
 
@@ -27,67 +31,64 @@ import time
 
 import numpy as np
 
-FS_FINE = 4800.0
 SIGNALS = ("table", "floor1", "floor2")
 
 
-def table_motion(duration_s: float, seed: int, pga_mm_s2: float = 3500.0):
-    """Band-limited earthquake-like table motion on a 4800 Hz grid: t, d, v, a."""
-    from scipy import signal
+def scene_truth(fps_list=(60, 120, 240), fine_hz: float = 4000.0):
+    """Truth of the default scene: per fps ``(t, {name: (x, v, a)})`` and a dense grid."""
+    from stvision.synth.render import build_motion
+    from stvision.synth.scene import SceneSpec
 
-    fs = FS_FINE
-    rng = np.random.default_rng(seed)
-    n = int(round(duration_s * fs))
-    t = np.arange(n) / fs
-    wg, zg = 2 * np.pi * 2.5, 0.6
-    kt = signal.lti([2 * zg * wg, wg**2], [1, 2 * zg * wg, wg**2])
-    _, a, _ = signal.lsim(kt, rng.standard_normal(n), t)
-    a = signal.sosfilt(signal.butter(2, 0.3, "highpass", fs=fs, output="sos"), a)
-    a = signal.sosfilt(signal.butter(4, 15.0, "lowpass", fs=fs, output="sos"), a)
-    tt = t - 1.0
-    dur = duration_s - 2.0
-    env = np.clip(tt / 2.0, 0, 1) ** 2 * np.where(
-        tt < 0.4 * dur, 1.0, np.exp(-(tt - 0.4 * dur) / (0.15 * dur))
-    )
-    env[(tt < 0) | (tt > dur)] = 0.0
-    a = a * env
-    N = 2 * n
-    f = np.fft.rfftfreq(N, 1 / fs)
-    w = 2 * np.pi * f
-    A = np.fft.rfft(a, N)
-    hp = 1.0 / (1.0 + (0.1 / np.maximum(f, 1e-12)) ** 8)
-    D = np.zeros_like(A)
-    D[1:] = -A[1:] * hp[1:] / w[1:] ** 2
-    d = np.fft.irfft(D, N)[:n]
-    v = np.fft.irfft(1j * w * D, N)[:n]
-    acc = np.fft.irfft(-(w**2) * D, N)[:n]
-    s = pga_mm_s2 / np.max(np.abs(acc))
-    return t, d * s, v * s, acc * s
+    base = SceneSpec()
+    motion = build_motion(base)
+    out = {}
+    for fps in fps_list:
+        spec = base.with_(fps=float(fps))
+        t = np.asarray(spec.frame_time_s(np.arange(spec.frame_count)), dtype=float)
+        out[fps] = (t, _kin(motion, t))
+    tf = np.arange(0.0, base.duration_s, 1.0 / fine_hz)
+    return out, (tf, _kin(motion, tf))
 
 
-def shear_frame(t, d_t, v_t, a_t, f1_hz: float = 3.0, zeta: float = 0.02):
-    """Absolute (d, v, a) of both floors of a two-storey shear frame on the table."""
-    from scipy import signal
-
-    k = (2 * np.pi * f1_hz / 0.6180339887) ** 2  # m = 1
-    M = np.eye(2)
-    K = np.array([[2 * k, -k], [-k, k]])
-    w2, phi = np.linalg.eigh(K)
-    phi = phi / np.sqrt(np.diag(phi.T @ M @ phi))
-    C = M @ phi @ np.diag(2 * zeta * np.sqrt(w2)) @ phi.T @ M
-    A = np.block([[np.zeros((2, 2)), np.eye(2)], [-K, -C]])
-    B = np.r_[0.0, 0.0, -1.0, -1.0][:, None]
-    sys_ = signal.StateSpace(A, B, np.eye(4), np.zeros((4, 1)))
-    _, y, _ = signal.lsim(sys_, a_t, t, interp=True)
-    u, ud = y[:, :2], y[:, 2:]
-    udd = (-K @ u.T - C @ ud.T).T - a_t[:, None]
-    return [(d_t + u[:, i], v_t + ud[:, i], a_t + udd[:, i]) for i in range(2)]
+def _kin(motion, t):
+    res = {}
+    for name in SIGNALS:
+        k = motion.kinematics(name, t)
+        res[name] = (k.pos_mm[:, 0] - k.pos_mm[0, 0], k.vel_mm_s[:, 0], k.acc_mm_s2[:, 0])
+    return res
 
 
 def nrmse(ref, meas) -> float:
     """Eq. (17) in percent."""
     ref = np.asarray(ref)
     return float(100 * np.sqrt(np.mean((ref - meas) ** 2)) / np.max(np.abs(ref)))
+
+
+def wiener_bound(t, x, v, a, sigma_mm: float, order: int, smooth_bins: int = 3) -> float:
+    """RMS error of the zero-lag Wiener estimate of the ``order``-th derivative (see above)."""
+    n = x.size
+    T = float(t[1] - t[0])
+    L = n * T
+    # remove the cubic that makes the record C2-periodic (its jumps across the wrap)
+    j0 = x[-1] + v[-1] * T + 0.5 * a[-1] * T * T - x[0]
+    j1 = v[-1] + a[-1] * T - v[0]
+    j2 = a[-1] - a[0]
+    g = j2 * L * L / 6
+    b = (j1 * L - 3 * g) / 2
+    u = (t - t[0]) / L
+    p = x - ((j0 - b - g) * u + b * u * u + g * u**3)
+    X = np.fft.rfft(p)
+    f = np.fft.rfftfreq(n, T)
+    N = sigma_mm**2 * n
+    S = np.abs(X) ** 2
+    Ss = np.convolve(S, np.ones(smooth_bins) / smooth_bins, mode="same")
+    H = Ss / (Ss + N)
+    err = (2 * np.pi * f) ** (2 * order) * ((1 - H) ** 2 * S + H**2 * N)
+    w = np.full(f.size, 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    return float(np.sqrt(np.sum(w * err)) / n)
 
 
 def anchor(z: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -107,6 +108,7 @@ def anchor(z: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def online(t, z, res) -> tuple[np.ndarray, np.ndarray, float]:
+    """Causal estimates with the smoother's model; also times update + predict per frame."""
     from stvision.estimate import OnlineEstimator
     from stvision.records import PlanePoint
 
@@ -130,40 +132,38 @@ def run(quick: bool = False) -> list[dict]:
     from stvision.estimate import fuse, smooth
     from stvision.synth.accelerometer import simulate_accelerometer
 
-    duration = 12.0 if quick else 24.0
-    t, d, v, a = table_motion(duration, seed=0)
-    truth = {"table": (d, v, a)}
-    for i, fl in enumerate(shear_frame(t, d, v, a)):
-        truth[f"floor{i + 1}"] = fl
+    fps_list = (120,) if quick else (60, 120, 240)
+    truth, (tf, fine) = scene_truth(fps_list)
     rng = np.random.default_rng(1)
     rows: list[dict] = []
     speeds = []
-    cases = (
-        [(120, 0.02), (120, 0.1)]
-        if quick
-        else [(120, 0.02), (120, 0.1), (60, 0.02), (60, 0.1), (240, 0.02), (240, 0.1)]
-    )
+    cases = [(fps, s) for fps in fps_list for s in (0.02, 0.1)]
+    if not quick:
+        cases += [(120, 0.01), (120, 0.03)]
     vision_cache = {}
     for fps, sig in cases:
-        step = int(round(FS_FINE / fps))
-        tc = t[::step]
+        t, tr = truth[fps]
         for name in SIGNALS:
-            x, vx, ax = (q[::step] for q in truth[name])
-            z = x + sig * rng.standard_normal(tc.size)
+            x, vx, ax = tr[name]
+            z = x + sig * rng.standard_normal(t.size)
             va, aa = anchor(z, fps)
             t0 = time.perf_counter()
-            res = smooth(tc, z, sig)
+            res = smooth(t, z, sig)
             dt_s = time.perf_counter() - t0
-            vo, ao, per_us = online(tc, z, res)
+            vo, ao, per_us = online(t, z, res)
             speeds.append(per_us)
             if fps == 120 and sig == 0.02:
-                vision_cache[name] = (tc, z, res)
+                vision_cache[name] = (t, z, res)
             case = f"{name} {fps} fps, noise {sig} mm"
-            for qty, ref, ours, anc, onl in (
-                ("velocity", vx, res.v_mm_s, va, vo),
-                ("acceleration", ax, res.a_mm_s2, aa, ao),
+            for k, (qty, ref, ours, anc, onl) in enumerate(
+                (
+                    ("velocity", vx, res.v_mm_s, va, vo),
+                    ("acceleration", ax, res.a_mm_s2, aa, ao),
+                ),
+                start=1,
             ):
                 o, an, on = nrmse(ref, ours), nrmse(ref, anc), nrmse(ref, onl)
+                wb = 100 * wiener_bound(t, x, vx, ax, sig, k) / np.max(np.abs(ref))
                 target = "<= anchor/2"
                 ok = o <= an / 2
                 if qty == "acceleration" and fps == 120:
@@ -176,21 +176,25 @@ def run(quick: bool = False) -> list[dict]:
                         "ours": round(o, 3),
                         "anchor": round(an, 3),
                         "online": round(on, 3),
+                        "wiener": round(wb, 3),
                         "ratio": round(an / o, 2),
+                        "model": res.model,
                         "bandwidth_hz": round(float(res.bandwidth_hz), 1),
                         "smooth_s": round(dt_s, 2),
                         "target": target,
+                        "reachable": bool(wb <= an / 2),
                         "pass": bool(ok),
                     }
                 )
     # fusion with a simulated accelerometer (120 fps, 0.02 mm)
     offset = 0.0073
     for k, name in enumerate(SIGNALS):
-        tc, z, vis = vision_cache[name]
-        x, vx, ax = truth[name]
+        t, z, vis = vision_cache[name]
+        x, vx, ax = truth[120][1][name]
+        xf, _, af = fine[name]
         ta, am = simulate_accelerometer(
-            t,
-            ax,
+            tf,
+            af,
             rate_hz=1000.0,
             noise_density_mm_s2_rt_hz=1.0,
             bias_mm_s2=0.02 * 9806.65,
@@ -199,18 +203,16 @@ def run(quick: bool = False) -> list[dict]:
             seed=10 + k,
         )
         t0 = time.perf_counter()
-        fu = fuse((tc, z, 0.02), (ta, am), clock_offset_s="auto")
+        fu = fuse((t, z, 0.02), (ta, am), clock_offset_s="auto")
         dt_s = time.perf_counter() - t0
         tt = fu.t_s  # the times the estimates claim (camera clock, estimated offset)
-        a_ref = np.interp(tt, t, ax)
-        x_ref = np.interp(tt, t, x)
+        a_ref = np.interp(tt, tf, af)
+        x_ref = np.interp(tt, tf, xf + (x[0] - np.interp(t[0], tf, xf)))
         ok = (tt > t[0]) & (tt < t[-1])
-        a_raw = nrmse(a_ref[ok], (am - 0.02 * 9806.65)[ok])
         fa = nrmse(a_ref[ok], fu.a_mm_s2[ok])
-        step = int(round(FS_FINE / 120))
-        vis_a = nrmse(ax[::step], vis.a_mm_s2)
-        fx = nrmse(x_ref[ok], fu.x_mm[ok])
-        vx_ = nrmse(x[::step], vis.x_mm)
+        fx = nrmse(x_ref[ok], fu.x_mm[ok] - fu.x_mm[ok][0] + x_ref[ok][0])
+        vis_a = nrmse(ax, vis.a_mm_s2)
+        vx_ = nrmse(x, vis.x_mm - vis.x_mm[0] + x[0])
         common = {
             "benchmark": "estimate",
             "clock_offset_err_ms": round(1e3 * (fu.clock_offset_s - offset), 3),
@@ -223,7 +225,6 @@ def run(quick: bool = False) -> list[dict]:
                 "metric": f"fusion acceleration NRMSE % ({name}, 120 fps + 1 kHz accel)",
                 "ours": round(fa, 3),
                 "anchor": round(vis_a, 3),
-                "accel_raw_minus_true_bias": round(a_raw, 3),
                 "target": "<= 2",
                 "pass": bool(fa <= 2.0),
             }
@@ -253,7 +254,7 @@ def run(quick: bool = False) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     rows = run(quick="--quick" in argv)
-    cols = ["metric", "ours", "anchor", "online", "ratio", "target", "pass"]
+    cols = ["metric", "ours", "online", "anchor", "wiener", "ratio", "model", "target", "pass"]
     w = [max(len(c), *(len(str(r.get(c, "-"))) for r in rows)) for c in cols]
     print("  ".join(c.ljust(n) for c, n in zip(cols, w, strict=True)))
     print("  ".join("-" * n for n in w))

@@ -178,7 +178,9 @@ def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.n
     import cv2
 
     win = np.clip(np.floor(win_px), 2, 20).astype(int)
-    allowed = np.maximum(2.0, 0.5 * win)  # (the detectors' guesses near borders can be ~8 px off)
+    # a corner may be anywhere in its window (the detectors' guesses near the image border
+    # were seen ~11 px off); beyond it, it converged to another feature
+    allowed = np.maximum(2.0, win.astype(np.float64))
     # the window must fit inside the image (a clipped window biases the corner)
     h, w_img = gray.shape[:2]
     border = (

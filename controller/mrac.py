@@ -17,7 +17,7 @@ import scipy.signal
 from controller.api import Command, Reference
 from controller.filters import butter50
 from controller.loopshaping import LoopShaping, LoopShapingDesign, _freq_response
-from controller.plant import ServoHydraulicTable, eq15_tf, zoh
+from controller.plant import ServoHydraulicTable, eq15_tf
 from stvision.records import Feedback
 
 __all__ = [
@@ -49,7 +49,11 @@ class MRACDesign:
     preview_cut_hz: float | None = 30.0  # roll-off of the preview inverse (None: no preview)
     # --- adaptation (weights theta = [gamma, m1, m2]: valve-gain factor, floor masses)
     adapt: bool = True
-    gamma: tuple[float, float, float] = (20.0, 20.0, 20.0)  # adaptation rates (normalised)
+    law: str = "ls"  # "ls": Gamma(t) = least-squares covariance; "gradient": constant Gamma
+    gamma: tuple[float, float, float] = (20.0, 20.0, 20.0)  # gradient rates (normalised)
+    ls_initial: tuple[float, float, float] = (1.0, 100.0, 100.0)  # P(0) (normalised units)
+    ls_forget_s: float | None = 10.0  # forgetting time constant of the least squares
+    adapt_every: int = 4  # adaptation period in control periods
     mass_scale_kg: float = 100.0  # normalisation of the mass weights (a unit, not a prior)
     psi_scale_mm: float = 0.05  # regressor normalisation m^2 = 1 + |psi|^2 / psi_scale^2
     gain_bounds: tuple[float, float] = (0.5, 2.0)  # projection set of the valve-gain factor
@@ -65,6 +69,7 @@ class MRACDesign:
     force_compensation: bool = True  # add the specimen-force voltage w_hat^T phi
     comp_fit_hz: tuple[float, float] = (0.2, 12.0)  # band of the causal inverse fit
     comp_rolloff_hz: float = 100.0
+    observer_hz: float | None = 5.0  # complementary-filter corner of the model-based feedback
 
 
 def proj(theta: float, y: float, bound: float, eps: float = 0.1, centre: float = 0.0) -> float:
@@ -334,6 +339,19 @@ class MRAC:
             (self.comp_sys, 1, "zoh"),
             (self.comp_sys, 2, "zoh"),
         ]
+        # model-based displacement feedback (complementary filter, see the module doc):
+        # d_fb = F_o[d_meas] + (1 - F_o)[d_model], d_model = g G_n u - sum m_i P_n a_i
+        self._obs = d.observer_hz is not None
+        if self._obs:
+            wo = 2 * math.pi * d.observer_hz
+            lo_ = _tf([wo**2], [1.0, math.sqrt(2) * wo, wo**2])
+            hi_ = _tf([1.0, math.sqrt(2) * wo], [1.0, math.sqrt(2) * wo, wo**2])  # (1-F_o)/s
+            blocks += [
+                (lo_, 3, "foh"),
+                (_series(mdl.vel_u, hi_), 0, "zoh"),
+                (_series((af, -1e-3 * bf, cf, df), hi_), 1, "foh"),
+                (_series((af, -1e-3 * bf, cf, df), hi_), 2, "foh"),
+            ]
         dsys = []
         for (a_, b_, c_, d_), src, method in blocks:
             ad_, bd_, cd_, dd_, _ = scipy.signal.cont2discrete((a_, b_, c_, d_), dt, method)
@@ -348,12 +366,16 @@ class MRAC:
         self._bank_cd = np.ascontiguousarray(np.hstack([cd, dd]))
         self._nx = nx = ad.shape[0]
         self._bank_in = np.zeros(nx + 4)
-        self._y = np.zeros(6)
         self._u_hist: deque = deque([0.0] * 64, maxlen=64)
         ms = d.mass_scale_kg
         self.theta = np.array([1.0, d.initial_masses_kg[0] / ms, d.initial_masses_kg[1] / ms])
         self._theta0 = self.theta.copy()
         self._sat = False
+        self._k = 0
+        p0 = d.ls_initial
+        self._pls = [p0[0], 0.0, 0.0, 0.0, p0[1], 0.0, 0.0, 0.0, p0[2]]
+        self._p_max = 2.0 * sum(p0)
+        self._lam = math.exp(-d.adapt_every * dt / d.ls_forget_s) if d.ls_forget_s else 1.0
         log.info(
             "MRAC: inner-loop model w_m = %.1f rad/s (%.2f Hz), z_m = %.2f; K_x = %s; "
             "A_ref poles %s; force-inverse fit error %.1f %% over %s Hz",
@@ -377,6 +399,53 @@ class MRAC:
             self.inner_design, self.dt, d.design_delay_s, d.filter_hz, f
         )
         self._uff = preview_feedforward(np.asarray(d_mm, float), t, f, d.preview_cut_hz)
+
+    def _adapt(self, p0: float, p1: float, p2: float, z: float) -> None:
+        """One update of the weights from the filtered regressors (see the module doc)."""
+        d = self.design
+        th = self.theta
+        eps = z - (th[0] * p0 + th[1] * p1 + th[2] * p2)
+        m2 = 1.0 + (p0 * p0 + p1 * p1 + p2 * p2) / (d.psi_scale_mm * d.psi_scale_mm)
+        if abs(eps) < d.dead_zone_mm * math.sqrt(m2):
+            return
+        m = math.sqrt(m2)
+        q0, q1, q2, en = p0 / m, p1 / m, p2 / m, eps / m
+        h = d.adapt_every * self.dt
+        if d.law == "ls":
+            # Gamma(t) = P(t): least squares with forgetting, V = theta~^T P^-1 theta~
+            pm = self._pls
+            g0 = pm[0] * q0 + pm[1] * q1 + pm[2] * q2
+            g1 = pm[3] * q0 + pm[4] * q1 + pm[5] * q2
+            g2 = pm[6] * q0 + pm[7] * q1 + pm[8] * q2
+            lam = self._lam
+            den = lam + q0 * g0 + q1 * g1 + q2 * g2
+            k0, k1, k2 = g0 / den, g1 / den, g2 / den
+            dth = (k0 * en, k1 * en, k2 * en)
+            g = (g0, g1, g2)
+            kk = (k0, k1, k2)
+            tr = 0.0
+            for i in range(3):
+                for j in range(3):
+                    pm[3 * i + j] = (pm[3 * i + j] - kk[i] * g[j]) / lam
+                tr += pm[4 * i]
+            if tr > self._p_max:  # covariance bound: stop forgetting
+                sc = self._p_max / tr
+                for i in range(9):
+                    pm[i] *= sc
+        else:
+            # constant Gamma: normalised gradient (the paper's eq. 14 form)
+            g = d.gamma
+            dth = (h * g[0] * q0 * en, h * g[1] * q1 * en, h * g[2] * q2 * en)
+        sg = d.sigma * h
+        t0 = self._theta0
+        lo, hi = d.gain_bounds
+        hb = 0.5 * d.mass_bound_kg / d.mass_scale_kg
+        c = (0.5 * (hi + lo), hb, hb)
+        b = (0.5 * (hi - lo), hb, hb)
+        for i in range(3):
+            step = dth[i] - sg * (th[i] - t0[i])
+            th[i] += proj(th[i], step, b[i], d.proj_eps, c[i])
+            th[i] = min(max(th[i], c[i] - b[i]), c[i] + b[i])
 
     # -- one control period ------------------------------------------------------------------
     def step(self, t_s: float, ref: Reference, feedback: Feedback) -> Command:
@@ -414,43 +483,26 @@ class MRAC:
         bi[nx + 1] = a1
         bi[nx + 2] = a2
         bi[nx + 3] = dm
-        y = self._bank_cd @ bi
         th = self.theta
+        y = self._bank_cd @ bi
+        if self._obs:
+            d_fb = y[6] + th[0] * y[7] + (th[1] * y[8] + th[2] * y[9]) * d.mass_scale_kg
+        else:
+            d_fb = dm
         ms = d.mass_scale_kg
         gain_hat = th[0]
         w1 = th[1] * ms * 1e-3 * self.v_per_n / gain_hat  # V per mm/s^2
         w2 = th[2] * ms * 1e-3 * self.v_per_n / gain_hat
         u_ad = (w1 * y[4] + w2 * y[5]) if d.force_compensation else 0.0
         g_in = 1.0 / gain_hat if d.gain_compensation else 1.0
-        u_v, sat = self.inner.inner(d_cmd, dm, g_in, u_ad)
+        u_v, sat = self.inner.inner(d_cmd, d_fb, g_in, u_ad)
         hist.append(u_v)
         if nd == 0:
             bi[nx] = u_v
-        # adaptation: epsilon = z - theta^T psi  (normalised gradient with projection)
-        if d.adapt and not sat:
-            p0, p1, p2, z = y[0], y[1] * ms, y[2] * ms, y[3]
-            eps = z - (th[0] * p0 + th[1] * p1 + th[2] * p2)
-            m2 = 1.0 + (p0 * p0 + p1 * p1 + p2 * p2) / (d.psi_scale_mm * d.psi_scale_mm)
-            if abs(eps) * math.sqrt(m2) > d.dead_zone_mm:
-                g = d.gamma
-                s_ = eps / m2
-                lo, hi = d.gain_bounds
-                sg = d.sigma
-                t0 = self._theta0
-                th[0] += (
-                    dt
-                    * g[0]
-                    * proj(
-                        th[0],
-                        p0 * s_ - sg * (th[0] - t0[0]),
-                        0.5 * (hi - lo),
-                        d.proj_eps,
-                        0.5 * (hi + lo),
-                    )
-                )
-                hb = 0.5 * d.mass_bound_kg / ms
-                th[1] += dt * g[1] * proj(th[1], p1 * s_ - sg * (th[1] - t0[1]), hb, d.proj_eps, hb)
-                th[2] += dt * g[2] * proj(th[2], p2 * s_ - sg * (th[2] - t0[2]), hb, d.proj_eps, hb)
+        # adaptation: epsilon = z - theta^T psi, normalised, with projection
+        self._k += 1
+        if d.adapt and not sat and self._k % d.adapt_every == 0:
+            self._adapt(y[0], y[1] * ms, y[2] * ms, y[3])
         bi[:nx] = self._bank_ab @ bi
         # integral state and reference model
         if not sat:

@@ -23,8 +23,6 @@ from stvision.errors import InputError
 
 __all__ = ["TargetAccuracy", "read_table", "nrmse_pct", "compare_to_truth"]
 
-_FIELDS = ("x_mm", "y_mm", "vx_mm_s", "vy_mm_s", "ax_mm_s2", "ay_mm_s2")
-
 
 def nrmse_pct(reference: np.ndarray, measured: np.ndarray) -> float:
     """Eq. (17) of the paper: ``RMS(reference - measured) / max|reference|`` in percent.

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from stvision.errors import InputError
+from stvision.records import RESULT_COLUMNS as _RESULT_COLUMNS
 
 __all__ = [
     "JsonDecoderFactory",
@@ -44,18 +45,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: Result CSV columns (CONTRACTS.md), in order.
-RESULT_COLUMNS = (
-    "frame",
-    "time_s",
-    "target",
-    "x_mm",
-    "y_mm",
-    "vx_mm_s",
-    "vy_mm_s",
-    "ax_mm_s2",
-    "ay_mm_s2",
-    "valid",
-)
+RESULT_COLUMNS = _RESULT_COLUMNS
 
 
 def _decoder_factory_base() -> type:

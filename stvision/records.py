@@ -21,7 +21,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Frame", "Observation", "PlanePoint", "State", "Feedback", "nan_state"]
+__all__ = [
+    "Frame",
+    "Observation",
+    "PlanePoint",
+    "State",
+    "Feedback",
+    "nan_state",
+    "TRUTH_COLUMNS",
+    "RESULT_COLUMNS",
+    "RECEIVED_COLUMNS",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,3 +174,22 @@ class Feedback:
     states: dict[str, State]
     t_capture_ns: int = 0
     t_publish_ns: int = 0
+
+
+# Column contracts of the long-format CSV files (CONTRACTS.md); one row per frame and target.
+#: ``truth.csv`` of a synthetic scene.
+TRUTH_COLUMNS: tuple[str, ...] = (
+    "frame",
+    "time_s",
+    "target",
+    "x_mm",
+    "y_mm",
+    "vx_mm_s",
+    "vy_mm_s",
+    "ax_mm_s2",
+    "ay_mm_s2",
+)
+#: ``stvision extract -o`` result CSV.
+RESULT_COLUMNS: tuple[str, ...] = (*TRUTH_COLUMNS, "valid")
+#: ``stvision listen -o`` received CSV.
+RECEIVED_COLUMNS: tuple[str, ...] = (*RESULT_COLUMNS, "seq", "latency_ms")

@@ -7,6 +7,7 @@ import pytest
 
 from stvision.cli import main
 from stvision.evaluate import compare_to_truth, nrmse_pct, read_table
+from stvision.records import RESULT_COLUMNS, TRUTH_COLUMNS
 
 
 def test_nrmse_is_eq17() -> None:
@@ -21,18 +22,7 @@ def _write(path, rows, cols) -> None:
 
 
 def test_compare_to_truth_against_known_errors(tmp_path) -> None:
-    cols_t = [
-        "frame",
-        "time_s",
-        "target",
-        "x_mm",
-        "y_mm",
-        "vx_mm_s",
-        "vy_mm_s",
-        "ax_mm_s2",
-        "ay_mm_s2",
-    ]
-    cols_r = [*cols_t, "valid"]
+    cols_t, cols_r = list(TRUTH_COLUMNS), list(RESULT_COLUMNS)
     t = np.arange(100) / 100
     x = 10 * np.sin(2 * np.pi * t)
     truth, res = [], []

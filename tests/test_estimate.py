@@ -130,14 +130,14 @@ def test_two_axes_and_filterpy_reference_agree():
     z[100:110, 1] = np.nan
     sig = np.full(z.shape, 0.02)
     sig[::7, 0] = 0.05
-    r1 = smooth(t, z, sig)
-    r2 = smooth(t, z, sig, q=r1.q_psd, backend="filterpy")
+    r1 = smooth(t, z, sig, model="cj")
+    r2 = smooth(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj")
     np.testing.assert_allclose(r2.x_mm, r1.x_mm, atol=1e-7)
     np.testing.assert_allclose(r2.a_mm_s2, r1.a_mm_s2, rtol=1e-6, atol=1e-3)
     np.testing.assert_allclose(r2.a_std_mm_s2, r1.a_std_mm_s2, rtol=1e-6)
     np.testing.assert_allclose(r2.loglik, r1.loglik, rtol=1e-9)
-    f1 = kalman_filter(t, z, sig, q=r1.q_psd)
-    f2 = kalman_filter(t, z, sig, q=r1.q_psd, backend="filterpy")
+    f1 = kalman_filter(t, z, sig, q=r1.q_psd, model="cj")
+    f2 = kalman_filter(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj")
     np.testing.assert_allclose(f2.v_mm_s, f1.v_mm_s, rtol=1e-6, atol=1e-5)
     assert r1.x_mm.shape == (300, 2) and np.shape(r1.q_psd) == (2,)
 
@@ -256,8 +256,8 @@ def test_bandwidth_and_fixed_q_options(caplog):
     assert r.bandwidth_hz == pytest.approx(8.0)
     r = smooth(t, z, None, bandwidth_hz=8.0)  # r by ML, ratio fixed
     assert r.bandwidth_hz == pytest.approx(8.0, rel=1e-6)
-    r = smooth(t, z, None)  # joint ML of q and r ...
-    r2 = smooth(t, z, None, q=r.q_psd)  # ... is also the ML r for that q
+    r = smooth(t, z, None, model="cj")  # joint ML of q and r ...
+    r2 = smooth(t, z, None, q=r.q_psd, model="cj")  # ... is also the ML r for that q
     assert np.nanmedian(r2.sigma_mm) == pytest.approx(np.nanmedian(r.sigma_mm), rel=0.03)
     with caplog.at_level(logging.WARNING):
         smooth(t, 2.0 * t, 0.02)  # noise-free line: ML q at the grid edge
@@ -306,3 +306,85 @@ def test_estimate_states_many_targets():
     assert np.sqrt(np.mean((ax - ax_true)[mid] ** 2)) < 0.03 * np.max(np.abs(ax_true))
     assert np.sqrt(np.mean((ay - ay_true)[mid] ** 2)) < 0.05 * np.max(np.abs(ay_true))
     assert tb[50].std.shape == (6,) and np.all(np.isfinite(tb[50].std))
+
+
+# ----------------------------------------------------------------------------- car model
+
+CAR_PARAMS = np.array([3.0, 0.05, 8.0, 0.3])
+
+
+@pytest.fixture(scope="module")
+def car_runs():
+    """Exact paths of the car model (two resonant factors), scaled to ~2000 mm/s^2 rms."""
+    rng = np.random.default_rng(21)
+    t = np.arange(0, 4, 1 / 120)
+    dt = np.diff(t, prepend=t[0])
+    F, Q1 = model_matrices("car", dt, params=CAR_PARAMS)
+    runs, n = 30, 6
+    x = np.zeros((t.size, runs, n))
+    L = np.linalg.cholesky(Q1[1] + 1e-30 * np.eye(n))
+    for k in range(1, t.size):
+        x[k] = x[k - 1] @ F[k].T + rng.standard_normal((runs, n)) @ L.T
+    s = 2000.0 / np.std(x[t.size // 2 :, :, 2])
+    x *= s
+    sigma = 0.02
+    z = x[..., 0] + sigma * rng.standard_normal((t.size, runs))
+    return t, x, z, s * s, sigma
+
+
+def test_car_psd_matches_polynomial():
+    from stvision.estimate._models import car_polynomial
+    from stvision.estimate.offline import car_psd
+
+    f = np.array([0.5, 3.0, 7.0, 20.0])
+    ref = 2.0 / np.abs(np.polyval(car_polynomial(CAR_PARAMS), 2j * np.pi * f)) ** 2
+    np.testing.assert_allclose(car_psd(CAR_PARAMS, 2.0, f), ref, rtol=1e-10)
+
+
+def test_car_whittle_recovers_model(car_runs):
+    t, x, z, q, sigma = car_runs
+    r = smooth(t, z[:, :4], sigma, model="car")
+    p = np.asarray(r.model_params)
+    np.testing.assert_allclose(p[:, 0], 3.0, rtol=0.1)
+    np.testing.assert_allclose(p[:, 2], 8.0, rtol=0.15)
+    assert np.all((r.q_psd > q / 3) & (r.q_psd < 3 * q))
+    auto = smooth(t, z[:, :4], sigma)  # ranks car above cj by likelihood on car data
+    assert auto.model == "car"
+    cj = smooth(t, z[:, :4], sigma, model="cj")
+    err = lambda e: np.sqrt(np.mean((e.a_mm_s2 - x[:, :4, 2])[30:-30] ** 2))  # noqa: E731
+    assert err(auto) < 0.8 * err(cj)
+
+
+def test_car_nis_nees_chi_square(car_runs):
+    t, x, z, q, sigma = car_runs
+    M = z.shape[1]
+    for est in (kalman_filter, smooth):
+        r = est(t, z, sigma, model="car", q=q, model_params=CAR_PARAMS)
+        dof = M * (t.size - 6)
+        lo, hi = stats.chi2.ppf([0.0005, 0.9995], dof) / dof
+        assert lo < float(np.mean(r.nis_mean)) < hi
+        for k in (120, 300, 450):
+            for i, (e, s) in enumerate(((r.x_mm, r.x_std_mm), (r.v_mm_s, r.v_std_mm_s),
+                                        (r.a_mm_s2, r.a_std_mm_s2))):
+                nees = np.sum(((e[k] - x[k, :, i]) / s[k]) ** 2)
+                lo, hi = stats.chi2.ppf([0.0005, 0.9995], M)
+                assert lo < nees < hi, (est.__name__, k, i, nees)
+
+
+def test_car_online_matches_batch_filter(car_runs):
+    from stvision.estimate import OnlineEstimator
+
+    t, x, z, q, sigma = car_runs
+    res = smooth(t, z[:, :2], sigma, model="car")
+    est = OnlineEstimator.from_result(res, "f")
+    cov = np.eye(2) * sigma**2
+    out = [
+        est.update(PlanePoint(i, float(t[i]), "f", float(z[i, 0]), float(z[i, 1]), cov))
+        for i in range(t.size)
+    ]
+    kf = kalman_filter(t, z[:, :2], sigma, model="car", q=res.q_psd, model_params=res.model_params)
+    a = np.array([[s.ax_mm_s2, s.ay_mm_s2] for s in out])
+    scale = np.max(np.abs(kf.a_mm_s2))
+    np.testing.assert_allclose(a[240:], kf.a_mm_s2[240:], atol=1e-3 * scale)  # prior forgotten
+    with pytest.raises(ValueError):
+        OnlineEstimator("g", model="car")

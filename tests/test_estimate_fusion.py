@@ -52,9 +52,11 @@ def test_fusion_recovers_bias_offset_and_beats_vision(scene):
     assert np.all(np.abs(r.bias_mm_s2[mid] - 150.0) < 4 * r.bias_std_mm_s2[mid] + 3.0)
     a_true = acc(r.t_s)
     assert nrmse(a_true, r.a_mm_s2) < 0.01
-    vis = smooth(tv, zv, 0.02)
+    vis = smooth(tv, zv, 0.02, model="cj")  # the same kinematic model without the accelerometer
     assert nrmse(disp(r.t_s), r.x_mm) <= nrmse(disp(tv), vis.x_mm)
     assert nrmse(a_true, r.a_mm_s2) < 0.5 * nrmse(acc(tv), vis.a_mm_s2)
+    best = smooth(tv, zv, 0.02)  # vision's default (here the car model, nearly exact for sines)
+    assert nrmse(a_true, r.a_mm_s2) < nrmse(acc(tv), best.a_mm_s2)
     assert r.valid[mid].all() and r.model == "cj+bias"
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from stvision.records import RECEIVED_COLUMNS
+
 HELP = "receive the UDP feedback stream into CSV"
 DESCRIPTION = (
     "Bind udp://HOST:PORT (loopback by default), decode stvision feedback datagrams and "
@@ -17,20 +19,7 @@ DESCRIPTION = (
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
-COLUMNS = (
-    "frame",
-    "time_s",
-    "target",
-    "x_mm",
-    "y_mm",
-    "vx_mm_s",
-    "vy_mm_s",
-    "ax_mm_s2",
-    "ay_mm_s2",
-    "valid",
-    "seq",
-    "latency_ms",
-)
+COLUMNS = RECEIVED_COLUMNS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

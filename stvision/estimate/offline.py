@@ -719,6 +719,7 @@ def _estimate(
     if not np.any(p.meas):
         raise ValueError("no valid measurement")
     auto_q = (q is None or (isinstance(q, str) and q == "auto")) and bandwidth_hz is None
+    car = None
     if model == "car" or (model == "auto" and auto_q and backend == "numpy"):
         if model == "car" and backend != "numpy":
             raise ValueError("the car model has the numpy backend only")
@@ -737,8 +738,6 @@ def _estimate(
             return car
     if model == "auto":
         model = "cj"
-    else:
-        car = None
     F, Q1 = _matrices(p, model, tau_s)
     choice = _tune(p, F, Q1, q, bandwidth_hz)
     if car is not None:  # model == "auto": rank both by the likelihood of the same samples

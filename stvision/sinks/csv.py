@@ -27,22 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from stvision.records import Feedback, Observation
+from stvision.records import RESULT_COLUMNS, Feedback, Observation
 
 __all__ = ["CsvSink", "COLUMNS", "read_result_csv"]
 
-COLUMNS = (
-    "frame",
-    "time_s",
-    "target",
-    "x_mm",
-    "y_mm",
-    "vx_mm_s",
-    "vy_mm_s",
-    "ax_mm_s2",
-    "ay_mm_s2",
-    "valid",
-)
+COLUMNS = RESULT_COLUMNS
 
 
 def _num(x: float, fmt: str) -> str:

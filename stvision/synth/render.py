@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from stvision.errors import InputError, UserError
+from stvision.records import TRUTH_COLUMNS as _TRUTH_COLUMNS
 from stvision.records import Frame
 from stvision.synth.motion import (
     BaseMotion,
@@ -53,17 +54,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TRUTH_COLUMNS = (
-    "frame",
-    "time_s",
-    "target",
-    "x_mm",
-    "y_mm",
-    "vx_mm_s",
-    "vy_mm_s",
-    "ax_mm_s2",
-    "ay_mm_s2",
-)
+TRUTH_COLUMNS = _TRUTH_COLUMNS
 
 
 @dataclass(frozen=True, slots=True)
