@@ -68,7 +68,8 @@ class MRACDesign:
     gain_compensation: bool = True  # scale the inner loop by 1/gamma_hat
     force_compensation: bool = True  # add the specimen-force voltage w_hat^T phi
     comp_fit_hz: tuple[float, float] = (0.2, 12.0)  # band of the causal inverse fit
-    comp_rolloff_hz: float = 100.0
+    comp_rolloff_hz: float = 30.0
+    comp_noise_weight: float = 1.0  # noise penalty of the causal inverse fit (0: pure fit)
     observer_hz: float | None = 5.0  # complementary-filter corner of the model-based feedback
 
 
@@ -226,18 +227,22 @@ def _fit_force_inverse(
     lead_s: float,
     band_hz: tuple[float, float],
     rolloff_hz: float,
+    noise_weight: float,
+    noise_V: float = 7e-3,
     notch_zeta: float = 0.5,
 ):
-    """Causal, stable approximation ``L~(s)`` of ``L(s) e^{s lead}`` over ``band_hz``.
+    """Causal, stable approximation ``L~(s)`` of ``L(s) e^{s lead}``, traded against noise.
 
-    ``L~(s) = N32(s)/D32(s) (1 + b1 s + b2 s^2) / ((1 + s/w_a)(1 + s/w_r)^2)``: ``N32`` is
-    eq. (15)'s lightly damped 32 Hz pair (a zero pair of ``L``: a notch, which also keeps
-    noise away from that mode), ``D32`` the same frequency with damping ``notch_zeta``,
-    ``w_a`` the 8.06 Hz zero of eq. (15) (a pole of ``L``), ``w_r`` a roll-off; ``b1, b2``
-    by weighted linear least squares. Returns the state-space block and the largest relative
-    error over the band.
+    ``L~(s) = N32(s)/D32(s) (1 + b1 s + b2 s^2) / ((1 + s/w_a) B2(s))``: ``N32`` is eq. (15)'s
+    lightly damped 32 Hz pair (a zero pair of ``L``: a notch, which also keeps noise away from
+    that mode), ``D32`` the same frequency with damping ``notch_zeta``, ``w_a`` the 8.06 Hz
+    zero of eq. (15) (a pole of ``L``), ``B2`` a 2nd-order Butterworth at ``rolloff_hz``.
+    ``b1, b2`` by linear least squares minimising the relative error over ``band_hz`` plus
+    ``noise_weight`` times the table-acceleration noise (through eq. 16) that white floor-
+    acceleration noise (``noise_V`` volts RMS after the weights) would cause over 15-500 Hz.
+    Returns the state-space block and the largest relative error over the band.
     """
-    from controller.plant import _split_eq15
+    from controller.plant import EQ16_DEN, EQ16_NUM, _split_eq15
 
     num, _ = eq15_tf()
     z = np.roots(np.trim_zeros(num, "b"))
@@ -249,19 +254,26 @@ def _fit_force_inverse(
     z32 = -p32.real / w32
     nn = np.array([1 / w32**2, 2 * z32 / w32, 1.0])
     dn = np.array([1 / w32**2, 2 * notch_zeta / w32, 1.0])
-    wr = 2 * math.pi * rolloff_hz
+    _, az = scipy.signal.butter(2, 2 * np.pi * rolloff_hz, analog=True)
+    dpoly = np.polymul(np.polymul([1 / wa, 1.0], dn), az / az[-1])
     f = np.linspace(band_hz[0], band_hz[1], 300)
     s = 2j * np.pi * f
     target = model.force_inverse_response(f) * np.exp(s * lead_s)
-    den = (1 + s / wa) * (1 + s / wr) ** 2 * np.polyval(dn, s)
-    nnv = np.polyval(nn, s)
-    rhs = target * den / nnv - 1.0
-    wgt = np.abs(nnv / den)
-    m = np.stack([s, s**2], 1) * wgt[:, None]
-    mm = np.concatenate([m.real, m.imag])
-    rr = np.concatenate([(rhs * wgt).real, (rhs * wgt).imag])
-    (b1, b2), *_ = np.linalg.lstsq(mm, rr, rcond=None)
-    dpoly = np.polymul(np.polymul([1 / wa, 1.0], dn), np.polymul([1 / wr, 1.0], [1 / wr, 1.0]))
+    den, nnv = np.polyval(dpoly, s), np.polyval(nn, s)
+    a1 = np.stack([nnv * s / den, nnv * s**2 / den], 1) / target[:, None] / math.sqrt(f.size)
+    r1 = (1.0 - nnv / den / target) / math.sqrt(f.size)
+    fh = np.linspace(15.0, 499.0, 400)
+    sh = 2j * np.pi * fh
+    _, gh = scipy.signal.freqs(EQ16_NUM, EQ16_DEN, worN=2 * np.pi * fh)
+    dh, nh = np.polyval(dpoly, sh), np.polyval(nn, sh)
+    sc = noise_V * math.sqrt((fh[1] - fh[0]) / 500.0 * noise_weight) / 1000.0  # per m/s^2
+    a2 = np.stack([gh * nh * sh / dh, gh * nh * sh**2 / dh], 1) * sc
+    r2 = -gh * nh / dh * sc
+    aa = np.concatenate([a1, a2])
+    rr = np.concatenate([r1, r2])
+    (b1, b2), *_ = np.linalg.lstsq(
+        np.concatenate([aa.real, aa.imag]), np.concatenate([rr.real, rr.imag]), rcond=None
+    )
     sys = _tf(np.polymul(nn, [b2, b1, 1.0]), dpoly)
     err = float(np.max(np.abs(_freq(sys, f) / target - 1)))
     return sys, err
@@ -326,7 +338,7 @@ class MRAC:
         ch_u = _series(mdl.vel_u, f2)
         lead = d.design_delay_s + 1.5 * dt
         self.comp_sys, self.comp_fit_err = _fit_force_inverse(
-            mdl, lead, d.comp_fit_hz, d.comp_rolloff_hz
+            mdl, lead, d.comp_fit_hz, d.comp_rolloff_hz, d.comp_noise_weight
         )
         # bank inputs  [u(t - delay), a1, a2, d]; outputs [psi_u, psi_1, psi_2, z, phi1, phi2].
         # The valve voltage is piecewise constant (zero-order hold, exact); the measured

@@ -421,6 +421,11 @@ class CameraModel:
             "rectification_matrix": {"rows": 3, "cols": 3, "data": np.eye(3).ravel().tolist()},
             "projection_matrix": {"rows": 3, "cols": 4, "data": P.ravel().tolist()},
         }
+        # not part of ROS's camera_info, but read back by load(): calibration quality
+        if self.rms_px is not None:
+            data["rms_px"] = float(self.rms_px)
+        if self.std_intrinsics:
+            data["std_intrinsics"] = {k: float(v) for k, v in self.std_intrinsics.items()}
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(yaml.safe_dump(data, sort_keys=False))

@@ -88,8 +88,9 @@ def test_filestorage_round_trip(tmp_path, name: str) -> None:
     ],
 )
 def test_ros_round_trip(tmp_path, model: str, dist: np.ndarray) -> None:
-    cam = CameraModel(640, 480, K, dist, model)
+    cam = CameraModel(640, 480, K, dist, model, rms_px=0.04, std_intrinsics={"fx": 0.3})
     back = CameraModel.load(cam.save_ros(tmp_path / "ros.yaml"))
+    assert back.rms_px == 0.04 and back.std_intrinsics == {"fx": 0.3}
     assert back.model == model and back.size == (640, 480)
     np.testing.assert_array_equal(back.K, cam.K)
     np.testing.assert_array_equal(back.dist, cam.dist)

@@ -742,7 +742,13 @@ def _estimate(
     choice = _tune(p, F, Q1, q, bandwidth_hz)
     if car is not None:  # model == "auto": rank both by the likelihood of the same samples
         fp = _run(
-            p, F, Q1, choice.q_psd, choice.r_scale, np.arange(p.z.shape[1]), store=False,
+            p,
+            F,
+            Q1,
+            choice.q_psd,
+            choice.r_scale,
+            np.arange(p.z.shape[1]),
+            store=False,
             n_diffuse=N_DIFFUSE_CAR,
         )
         ll_cj = float(np.sum(fp.loglik()))
@@ -864,8 +870,8 @@ def car_psd(
     if dt_s is not None:
         k = np.arange(-aliases, aliases + 1) * (2.0 * np.pi / dt_s)
         w = w[None, :] + k[:, None]
-    return q * np.sum(_car_gain2(params, w), axis=0) if dt_s is not None else q * _car_gain2(
-        params, w
+    return (
+        q * np.sum(_car_gain2(params, w), axis=0) if dt_s is not None else q * _car_gain2(params, w)
     )
 
 
@@ -1037,5 +1043,6 @@ def _estimate_car(
         bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
         log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
     choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)")
-    return _result(p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model="car",
-                   params=pars)
+    return _result(
+        p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model="car", params=pars
+    )
