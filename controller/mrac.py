@@ -69,7 +69,7 @@ class MRACDesign:
     force_compensation: bool = True  # add the specimen-force voltage w_hat^T phi
     comp_fit_hz: tuple[float, float] = (0.2, 12.0)  # band of the causal inverse fit
     comp_rolloff_hz: float = 30.0
-    comp_noise_weight: float = 1.0  # noise penalty of the causal inverse fit (0: pure fit)
+    comp_noise_weight: float = 1000.0  # noise penalty of the causal inverse fit (0: pure fit)
     observer_hz: float | None = 5.0  # complementary-filter corner of the model-based feedback
 
 

@@ -6,7 +6,19 @@ Each axis of each target is an independent linear Gaussian state-space model sam
 at the measurement times (irregular steps and gaps are fine: the matrices are built for
 each step, so the covariance grows through a gap):
 
-``cj`` (default)
+``auto`` (default)
+    ``car`` or ``cj``, whichever gives the innovations the higher likelihood (same samples);
+``car``
+    continuous-time autoregressive model of order 6: a double integrator times two damped
+    second-order (resonant) factors, ``s^2 (s^2 + 2 z1 w1 s + w1^2)(s^2 + 2 z2 w2 s + w2^2)
+    p = w``. One factor sits on a structural mode, the other shapes the roll-off. Its five
+    parameters (``f1, z1, f2, z2, q``; and ``r`` when sigma is unknown) are fitted by Whittle
+    maximum likelihood on the periodogram of the Hann-tapered second difference of the data
+    (interpolated to the median step for the fit only), then the exact Kalman smoother runs
+    on the real time stamps (gaps, irregular steps). This is a Kalman smoother with a
+    spectral prior learned from the data's own PSD; ``EstimateResult.model_params`` holds
+    ``(f1_hz, zeta1, f2_hz, zeta2)`` per axis and :meth:`OnlineEstimator.from_result` uses it.
+``cj``
     constant jerk driven by white snap: state ``(p, v, a, j)``, process-noise PSD ``q``
     in mm^2/s^7 (an integrated random walk of order 4);
 ``ca``
