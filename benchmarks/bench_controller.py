@@ -1,9 +1,14 @@
 """Controller benchmark (issue 6): MRAC vs loop-shaping vs PID under model mismatch.
 
-Cases: RSN1006 UCL090 and RSN4013 (36258021) from ``../shared/motions/`` (skipped when
-absent; a seeded synthetic record is used instead), two-storey specimen, reference scaled
-to 40 mm peak, specimen mass x0.5 / x1.0 / x1.5 and valve gain x0.9 / x1.1 unknown to the
-controllers, vision-like sensor noise and 2 ms delay, 1 kHz control. Also times a 60 s run.
+Cases: RSN1006 UCL090 and RSN4013 (36258021) from ``../shared/motions/`` (a seeded synthetic
+record is used instead when they are absent), two-storey specimen, reference scaled to 40 mm
+peak, specimen mass x0.5 / x1.0 / x1.5 with valve gain x1.1 / x1.0 / x0.9, all unknown to the
+controllers (designed on the nominal eq. 15), vision-like feedback (white noise 0.02 mm,
+1 mm/s, 100 mm/s^2 RMS, 2 ms delay), 1 kHz control. Also times a 60 s run on one core.
+
+Targets (issue 6): MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration),
+acceleration NRMSE at least 3x lower than ``pid`` and clearly (we use 2x) lower than
+``loopshaping`` on the same run; a 60 s record in < 2 s.
 
 ``python -m benchmarks.bench_controller [--quick]`` prints the table.
 """
@@ -11,65 +16,164 @@ controllers, vision-like sensor noise and 2 ms delay, 1 kHz control. Also times 
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 MOTIONS = Path(__file__).resolve().parents[2] / "shared" / "motions"
 RECORDS = ("RSN1006_NORTHR_UCL090.AT2", "RSN4013_SANSIMEO_36258021.AT2")
 CASES = ((0.5, 1.1), (1.0, 1.0), (1.5, 0.9))
+CONTROLLERS = ("mrac", "loopshaping", "pid")
+TARGET = (0.5, 2.0, 5.0)
 
 
-def run(quick: bool = False) -> list[dict]:
-    """Run the benchmark; one row per (motion, mass, gain, controller)."""
+def _fmt3(n: dict) -> str:
+    return f"{n['displacement']:.3g}/{n['velocity']:.3g}/{n['acceleration']:.3g}"
+
+
+def run_cases(quick: bool = False) -> list[dict]:
+    """Raw results: one dict per (motion, mass, gain, controller)."""
     from controller import simulate as sim
     from controller.motions import prepare, read_peer, synthetic_record
 
     recs = [read_peer(MOTIONS / r) for r in RECORDS if (MOTIONS / r).exists()]
     if not recs:
         recs = [synthetic_record(duration_s=60.0, seed=0)]
-    cases = CASES[1:2] if quick else CASES
-    rows = []
+    cases = CASES[2:] if quick else CASES
+    out = []
     for rec in recs:
-        motion = prepare(rec, 1e-3, peak_disp_mm=40.0, duration_s=15.0 if quick else None)
+        motion = prepare(rec, 1e-3, peak_disp_mm=40.0, duration_s=20.0 if quick else None)
         for mf, gf in cases:
-            for name in ("mrac", "loopshaping", "pid"):
-                row = {
-                    "bench": "controller",
-                    "motion": rec.name,
-                    "mass_factor": mf,
-                    "gain_factor": gf,
-                    "controller": name,
-                }
+            for name in CONTROLLERS:
+                row = {"motion": rec.name, "mass_factor": mf, "gain_factor": gf, "controller": name}
                 try:
                     res = sim.run_case(name, motion, "two-storey", mf, gf, sim.SensorModel())
-                    row.update({f"nrmse_{k}_pct": v for k, v in res.nrmse_pct.items()})
+                    row["nrmse_pct"] = res.nrmse_pct
                     row["wall_s"] = res.wall_s
-                    row["sim_s"] = motion.duration_s
+                    if name == "mrac":
+                        ideal = res.info["ideal_floor_weights_V_per_mm_s2"]
+                        w = [float(res.diagnostics[k][-1]) for k in ("w_floor1", "w_floor2")]
+                        row["weight_ratio"] = [w[0] / ideal[0], w[1] / ideal[1]]
+                        row["gain_hat"] = float(res.diagnostics["gain_hat"][-1])
                 except sim.LoopDiverged as exc:
                     row["error"] = str(exc)
-                rows.append(row)
+                out.append(row)
+    return out
+
+
+def _timing() -> dict:
+    from controller import simulate as sim
+    from controller.motions import prepare, synthetic_record
+
+    motion = prepare(synthetic_record(duration_s=60.0, seed=1), 1e-3, peak_disp_mm=40.0)
+    t0, c0 = time.perf_counter(), time.process_time()
+    sim.run_case("mrac", motion, "two-storey", 1.0, 1.0, sim.SensorModel())
+    return {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Benchmark rows (``benchmark, metric, ours, anchor, target, pass`` + details)."""
+    raw = run_cases(quick)
+    rows: list[dict] = []
+    by = {}
+    for r in raw:
+        by.setdefault((r["motion"], r["mass_factor"], r["gain_factor"]), {})[r["controller"]] = r
+    for (mo, mf, gf), res in by.items():
+        tag = f"{mo.split('_')[0]} m x{mf:g} g x{gf:g}"
+        m, ls, pid = res["mrac"], res["loopshaping"], res["pid"]
+        if "error" in m:
+            rows.append(
+                {"metric": f"mrac NRMSE d/v/a % ({tag})", "ours": m["error"], "pass": False}
+            )
+            continue
+        n = m["nrmse_pct"]
+        keys = ("displacement", "velocity", "acceleration")
+        ok = all(n[k] <= t for k, t in zip(keys, TARGET, strict=True))
+        rows.append(
+            {
+                "metric": f"mrac NRMSE d/v/a % ({tag}); anchor loopshaping",
+                "ours": _fmt3(n),
+                "anchor": _fmt3(ls["nrmse_pct"]) if "nrmse_pct" in ls else "diverged",
+                "target": "<= 0.5/2/5",
+                "pass": ok,
+                "pid": _fmt3(pid["nrmse_pct"]) if "nrmse_pct" in pid else "diverged",
+                "weight_ratio": m.get("weight_ratio"),
+                "gain_hat": m.get("gain_hat"),
+            }
+        )
+        a = n["acceleration"]
+        if "nrmse_pct" in pid:
+            ratio = pid["nrmse_pct"]["acceleration"] / a
+            rows.append(
+                {
+                    "metric": f"pid / mrac acceleration NRMSE ({tag})",
+                    "ours": ratio,
+                    "anchor": pid["nrmse_pct"]["acceleration"],
+                    "target": ">= 3",
+                    "pass": ratio >= 3.0,
+                }
+            )
+        if "nrmse_pct" in ls:
+            ratio = ls["nrmse_pct"]["acceleration"] / a
+            rows.append(
+                {
+                    "metric": f"loopshaping / mrac acceleration NRMSE ({tag})",
+                    "ours": ratio,
+                    "anchor": ls["nrmse_pct"]["acceleration"],
+                    "target": ">= 2",
+                    "pass": ratio >= 2.0,
+                }
+            )
+        wr = m.get("weight_ratio")
+        if wr:
+            worst = max(abs(w - 1) for w in wr)
+            rows.append(
+                {
+                    "metric": f"adapted floor weights / ideal at end ({tag})",
+                    "ours": f"{wr[0]:.3f}/{wr[1]:.3f}",
+                    "target": "within 20 %",
+                    "pass": worst <= 0.2,
+                }
+            )
+    tm = _timing()
+    rows.append(
+        {
+            "metric": "60 s record at 1 kHz, mrac, two-storey: wall s (cpu s in anchor)",
+            "ours": tm["wall_s"],
+            "anchor": tm["cpu_s"],
+            "target": "< 2",
+            "pass": tm["wall_s"] < 2.0,
+        }
+    )
+    for r in rows:
+        r.setdefault("benchmark", "controller")
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    rows = run(quick="--quick" in argv)
+    quick = "--quick" in argv
+    raw = run_cases(quick)
     print(
         f"{'motion':<28} {'mass':>5} {'gain':>5} {'ctrl':<12} {'d %':>7} {'v %':>7} "
-        f"{'a %':>7} {'wall s':>7} {'sim s':>6}"
+        f"{'a %':>7} {'wall s':>7}  w1/w1*  w2/w2*  gain^"
     )
-    for r in rows:
+    for r in raw:
+        head = f"{r['motion']:<28} {r['mass_factor']:5.2f} {r['gain_factor']:5.2f} "
         if "error" in r:
-            print(
-                f"{r['motion']:<28} {r['mass_factor']:5.2f} {r['gain_factor']:5.2f} "
-                f"{r['controller']:<12} DIVERGED: {r['error']}"
-            )
+            print(head + f"{r['controller']:<12} DIVERGED: {r['error']}")
             continue
+        n = r["nrmse_pct"]
+        extra = ""
+        if "weight_ratio" in r:
+            extra = (
+                f"  {r['weight_ratio'][0]:6.3f}  {r['weight_ratio'][1]:6.3f}  {r['gain_hat']:.3f}"
+            )
         print(
-            f"{r['motion']:<28} {r['mass_factor']:5.2f} {r['gain_factor']:5.2f} "
-            f"{r['controller']:<12} {r['nrmse_displacement_pct']:7.3f} "
-            f"{r['nrmse_velocity_pct']:7.3f} {r['nrmse_acceleration_pct']:7.3f} "
-            f"{r['wall_s']:7.2f} {r['sim_s']:6.1f}"
+            head + f"{r['controller']:<12} {n['displacement']:7.3f} {n['velocity']:7.3f} "
+            f"{n['acceleration']:7.3f} {r['wall_s']:7.2f}" + extra
         )
+    tm = _timing()
+    print(f"60 s record, mrac: {tm['wall_s']:.2f} s wall, {tm['cpu_s']:.2f} s cpu")
     return 0
 
 

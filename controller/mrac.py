@@ -181,6 +181,39 @@ def _series(s1, s2):
     return a, b, c, d2 @ d1
 
 
+def _fanout(base, filters):
+    """Single input through ``base``, then each of ``filters`` in parallel (SIMO)."""
+    parts = [_series(base, f) for f in filters]
+    nb = base[0].shape[0]  # the states of ``base`` come first in each series system: shared
+    n = nb + sum(p[0].shape[0] - nb for p in parts)
+    a = np.zeros((n, n))
+    a[:nb, :nb] = parts[0][0][:nb, :nb]
+    b = np.zeros((n, 1))
+    b[:nb] = parts[0][1][:nb]
+    c = np.zeros((len(parts), n))
+    d = np.zeros((len(parts), 1))
+    i = nb
+    for k, p in enumerate(parts):
+        m = p[0].shape[0] - nb
+        a[i : i + m, :nb] = p[0][nb:, :nb]
+        a[i : i + m, i : i + m] = p[0][nb:, nb:]
+        b[i : i + m] = p[1][nb:]
+        c[k, :nb] = p[2][0, :nb]
+        c[k, i : i + m] = p[2][0, nb:]
+        d[k] = p[3][0]
+        i += m
+    return a, b, c, d
+
+
+def _parallel(s1, s2):
+    """Same input into ``s1`` and ``s2``; outputs stacked."""
+    a = scipy.linalg.block_diag(s1[0], s2[0])
+    b = np.vstack([s1[1], s2[1]])
+    c = scipy.linalg.block_diag(s1[2], s2[2])
+    d = np.vstack([s1[3], s2[3]])
+    return a, b, c, d
+
+
 def _blockdiag(systems):
     a = scipy.linalg.block_diag(*[s[0] for s in systems])
     b = scipy.linalg.block_diag(*[s[1] for s in systems])
@@ -213,6 +246,10 @@ class SpecimenModel:
         a, bu, bf, cv = tab.velocity_model()
         self.vel_u = _ss(a, bu, cv)  # V -> mm/s
         self.vel_f = _ss(a, bf, cv)  # N (external, +d) -> mm/s
+        # a force does not reach the valve states (they do not depend on P, v_t): the force
+        # path is exactly the last two states [P, v_t]
+        keep = np.arange(a.shape[0] - 2, a.shape[0])
+        self.vel_f_min = _ss(a[np.ix_(keep, keep)], bf[keep], cv[keep])
         f0 = np.array([1e-4])
         # volts per newton that cancel a force at DC (ratio of the two paths)
         self.v_per_n = float(np.real(_freq(self.vel_f, f0)[0] / _freq(self.vel_u, f0)[0]))
@@ -317,6 +354,8 @@ class MRAC:
         self.kx = (b.T @ p_are / d.r_u).ravel()
         self.a_ref = a - b @ self.kx[None, :]
         self.P = scipy.linalg.solve_continuous_lyapunov(self.a_ref.T, -np.diag(d.q_lyap))
+        self._kx = self.kx.tolist()
+        self._aref = self.a_ref.ravel().tolist()
         self._c1 = 2 * zm / wm
         self._c2 = 1 / wm**2
         self._uff = None
@@ -332,40 +371,29 @@ class MRAC:
         lp = _tf([wl**2], [1.0, math.sqrt(2) * wl, wl**2])
         f2 = _series(_tf([1.0], [1.0, wh]), lp)  # F(s) = s F2(s) applied to velocities
         fz = _series(_tf([1.0, 0.0], [1.0, wh]), lp)  # F(s) on the measured displacement
-        # force channel per kg of floor mass: F_ext = -F_b = -m a * 1e-3 (a in mm/s^2)
-        af, bf, cf, df = mdl.vel_f
-        ch_f = _series((af, -1e-3 * bf, cf, df), f2)
-        ch_u = _series(mdl.vel_u, f2)
         lead = d.design_delay_s + 1.5 * dt
         self.comp_sys, self.comp_fit_err = _fit_force_inverse(
             mdl, lead, d.comp_fit_hz, d.comp_rolloff_hz, d.comp_noise_weight
         )
-        # bank inputs  [u(t - delay), a1, a2, d]; outputs [psi_u, psi_1, psi_2, z, phi1, phi2].
-        # The valve voltage is piecewise constant (zero-order hold, exact); the measured
-        # signals are samples of continuous ones (first-order hold).
-        blocks = [
-            (ch_u, 0, "zoh"),
-            (ch_f, 1, "foh"),
-            (ch_f, 2, "foh"),
-            (fz, 3, "foh"),
-            (self.comp_sys, 1, "zoh"),
-            (self.comp_sys, 2, "zoh"),
-        ]
-        # model-based displacement feedback (complementary filter, see the module doc):
-        # d_fb = F_o[d_meas] + (1 - F_o)[d_model], d_model = g G_n u - sum m_i P_n a_i
+        # Filter bank, one single-input multi-output block per input:
+        #   u(t - delay) -> [psi_u, obs_u];  a_i -> [psi_i, obs_i, phi_i];  d -> [z, obs_d]
+        # (obs_*: the model-based displacement feedback, see the module doc). The valve voltage
+        # is piecewise constant (zero-order hold, exact); the measured signals are samples of
+        # continuous ones (first-order hold).
         self._obs = d.observer_hz is not None
-        if self._obs:
-            wo = 2 * math.pi * d.observer_hz
-            lo_ = _tf([wo**2], [1.0, math.sqrt(2) * wo, wo**2])
-            hi_ = _tf([1.0, math.sqrt(2) * wo], [1.0, math.sqrt(2) * wo, wo**2])  # (1-F_o)/s
-            blocks += [
-                (lo_, 3, "foh"),
-                (_series(mdl.vel_u, hi_), 0, "zoh"),
-                (_series((af, -1e-3 * bf, cf, df), hi_), 1, "foh"),
-                (_series((af, -1e-3 * bf, cf, df), hi_), 2, "foh"),
-            ]
+        wo = 2 * math.pi * (d.observer_hz or 1.0)
+        obs_lo = _tf([wo**2], [1.0, math.sqrt(2) * wo, wo**2])  # F_o
+        obs_hi = _tf([1.0, math.sqrt(2) * wo], [1.0, math.sqrt(2) * wo, wo**2])  # (1 - F_o)/s
+        af, bf, cf, df = mdl.vel_f_min
+        vel_floor = (af, -1e-3 * bf, cf, df)  # per kg: F_ext = -F_b = -m a 1e-3 (a in mm/s^2)
+        chans = [
+            (_fanout(mdl.vel_u, [f2, obs_hi]), "zoh"),
+            (_parallel(_fanout(vel_floor, [f2, obs_hi]), self.comp_sys), "foh"),
+            (_parallel(_fanout(vel_floor, [f2, obs_hi]), self.comp_sys), "foh"),
+            (_parallel(fz, obs_lo), "foh"),
+        ]
         dsys = []
-        for (a_, b_, c_, d_), src, method in blocks:
+        for src, ((a_, b_, c_, d_), method) in enumerate(chans):
             ad_, bd_, cd_, dd_, _ = scipy.signal.cont2discrete((a_, b_, c_, d_), dt, method)
             route = np.zeros((1, 4))
             route[0, src] = 1.0
@@ -374,14 +402,18 @@ class MRAC:
         bd = np.vstack([q[1] for q in dsys])
         cd = scipy.linalg.block_diag(*[q[2] for q in dsys])
         dd = np.vstack([q[3] for q in dsys])
-        self._bank_ab = np.ascontiguousarray(np.hstack([ad, bd]))
-        self._bank_cd = np.ascontiguousarray(np.hstack([cd, dd]))
-        self._nx = nx = ad.shape[0]
+        # output order: 0 psi_u, 1 obs_u, 2 psi_1, 3 obs_1, 4 phi_1, 5 psi_2, 6 obs_2, 7 phi_2,
+        # 8 z, 9 obs_d
+        nx = ad.shape[0]
+        self._bank = np.ascontiguousarray(np.vstack([np.hstack([cd, dd]), np.hstack([ad, bd])]))
+        self._bank_ucol = np.ascontiguousarray(bd[:, 0])
+        self._nx = nx
+        self._ny = cd.shape[0]
         self._bank_in = np.zeros(nx + 4)
         self._u_hist: deque = deque([0.0] * 64, maxlen=64)
         ms = d.mass_scale_kg
-        self.theta = np.array([1.0, d.initial_masses_kg[0] / ms, d.initial_masses_kg[1] / ms])
-        self._theta0 = self.theta.copy()
+        self.theta = [1.0, d.initial_masses_kg[0] / ms, d.initial_masses_kg[1] / ms]
+        self._theta0 = list(self.theta)
         self._sat = False
         self._k = 0
         p0 = d.ls_initial
@@ -410,7 +442,9 @@ class MRAC:
         t = nominal_inner_loop_response(
             self.inner_design, self.dt, d.design_delay_s, d.filter_hz, f
         )
-        self._uff = preview_feedforward(np.asarray(d_mm, float), t, f, d.preview_cut_hz)
+        uff = preview_feedforward(np.asarray(d_mm, float), t, f, d.preview_cut_hz)
+        self._uff = uff.tolist()
+        self._nff = len(self._uff)
 
     def _adapt(self, p0: float, p1: float, p2: float, z: float) -> None:
         """One update of the weights from the filtered regressors (see the module doc)."""
@@ -471,15 +505,15 @@ class MRAC:
         a2 = f2.ax_mm_s2 if f2 is not None and f2.valid else 0.0
         r, rv, ra = ref.d_mm, ref.v_mm_s, ref.a_mm_s2
         # reference model, started on the record: x_ref' = A_ref (x_ref - x*) + x*'
-        if self.xr is None:
-            self.xr = np.array((0.0, r, rv))
         xr = self.xr
+        if xr is None:
+            xr = self.xr = [0.0, r, rv]
         e0 = self.x_i - xr[0]
         e1 = dm - xr[1]
         e2 = vm - xr[2]
-        kx = self.kx
+        kx = self._kx
         if self._uff is not None:
-            k = min(int(round(t_s / dt)), self._uff.size - 1)
+            k = min(int(t_s / dt + 0.5), self._nff - 1)
             u_ff = self._uff[k]
         else:
             u_ff = r + self._c1 * rv + self._c2 * ra
@@ -491,39 +525,42 @@ class MRAC:
         nd = min(int(round(delay / dt)), hist.maxlen - 1)
         bi = self._bank_in
         nx = self._nx
-        bi[nx] = hist[-nd] if nd > 0 else hist[-1]  # replaced below when nd == 0
+        ny = self._ny
+        bi[nx] = hist[-nd] if nd > 0 else 0.0
         bi[nx + 1] = a1
         bi[nx + 2] = a2
         bi[nx + 3] = dm
         th = self.theta
-        y = self._bank_cd @ bi
+        out = self._bank @ bi
+        y = out[:ny].tolist()
         if self._obs:
-            d_fb = y[6] + th[0] * y[7] + (th[1] * y[8] + th[2] * y[9]) * d.mass_scale_kg
+            d_fb = y[9] + th[0] * y[1] + (th[1] * y[3] + th[2] * y[6]) * d.mass_scale_kg
         else:
             d_fb = dm
         ms = d.mass_scale_kg
         gain_hat = th[0]
         w1 = th[1] * ms * 1e-3 * self.v_per_n / gain_hat  # V per mm/s^2
         w2 = th[2] * ms * 1e-3 * self.v_per_n / gain_hat
-        u_ad = (w1 * y[4] + w2 * y[5]) if d.force_compensation else 0.0
+        u_ad = (w1 * y[4] + w2 * y[7]) if d.force_compensation else 0.0
         g_in = 1.0 / gain_hat if d.gain_compensation else 1.0
         u_v, sat = self.inner.inner(d_cmd, d_fb, g_in, u_ad)
         hist.append(u_v)
+        xn = out[ny:]
         if nd == 0:
-            bi[nx] = u_v
+            xn += self._bank_ucol * u_v
+        bi[:nx] = xn
         # adaptation: epsilon = z - theta^T psi, normalised, with projection
         self._k += 1
         if d.adapt and not sat and self._k % d.adapt_every == 0:
-            self._adapt(y[0], y[1] * ms, y[2] * ms, y[3])
-        bi[:nx] = self._bank_ab @ bi
+            self._adapt(y[0], y[2] * ms, y[5] * ms, y[8])
         # integral state and reference model
         if not sat:
             self.x_i += (dm - r) * dt
         er0, er1, er2 = xr[0], xr[1] - r, xr[2] - rv
-        ar = self.a_ref
-        xr[0] += dt * (ar[0, 0] * er0 + ar[0, 1] * er1 + ar[0, 2] * er2)
-        xr[1] += dt * (ar[1, 0] * er0 + ar[1, 1] * er1 + ar[1, 2] * er2 + rv)
-        xr[2] += dt * (ar[2, 0] * er0 + ar[2, 1] * er1 + ar[2, 2] * er2 + ra)
+        ar = self._aref
+        xr[0] += dt * (ar[0] * er0 + ar[1] * er1 + ar[2] * er2)
+        xr[1] += dt * (ar[3] * er0 + ar[4] * er1 + ar[5] * er2 + rv)
+        xr[2] += dt * (ar[6] * er0 + ar[7] * er1 + ar[8] * er2 + ra)
         self._sat = sat
         dg = self._diag
         dg["w_floor1"] = w1

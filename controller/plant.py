@@ -163,16 +163,26 @@ class _LinearZOH:
         self.ad, bd = zoh(a, b, self.dt_s)
         self.bd = bd[:, 0].copy()
         self.cy = np.ascontiguousarray(cy)
-        self.x = np.zeros(a.shape[0])
+        n = a.shape[0]
+        # one product per step: [x+; y+] = [[Ad, Bd], [Cy Ad, Cy Bd]] [x; u]
+        top = np.hstack([self.ad, self.bd[:, None]])
+        self._m = np.ascontiguousarray(np.vstack([top, self.cy @ top]))
+        self._n = n
+        self._z = np.zeros(n + 1)
+        self.x = self._z[:n]
         self.y = self.cy @ self.x
 
     def reset(self) -> None:
-        self.x[:] = 0.0
+        self._z[:] = 0.0
         self.y = self.cy @ self.x
 
     def step(self, u: float) -> None:
-        self.x = self.ad @ self.x + self.bd * u
-        self.y = self.cy @ self.x
+        z = self._z
+        z[self._n] = u
+        r = self._m @ z
+        n = self._n
+        z[:n] = r[:n]
+        self.y = r[n:]
 
 
 class TransferFunctionTable:
@@ -383,7 +393,7 @@ class ServoHydraulicTable:
     def outputs(self) -> PlantOutputs:
         y = self._sys.y
         if self.has_frame:
-            return PlantOutputs(*(float(v) for v in y))
+            return PlantOutputs(*y.tolist())
         return PlantOutputs(float(y[0]), float(y[1]), float(y[2]), force_N=float(y[9]))
 
     def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:

@@ -436,6 +436,7 @@ def estimate_arrays(
     *,
     positions: str = "smoothed",
     estimate: bool = True,
+    trust_sigma: bool = False,
     **kwargs: Any,
 ) -> tuple[dict[str, np.ndarray], bool]:
     """Estimate states for T targets from measured displacement arrays.
@@ -443,6 +444,9 @@ def estimate_arrays(
     Parameters
     ----------
     t_s : (N,), z_mm : (N, T, 2), cov_mm2 : (N, T, 2, 2), valid : (N, T)
+    trust_sigma : bool
+        Pass the tracker's standard deviations to the estimator as absolute measurement
+        noise (default False: the estimator fits the noise level from the data).
 
     Returns
     -------
@@ -473,7 +477,12 @@ def estimate_arrays(
         z = np.where(ok[:, None], z_mm[:, j], np.nan)
         with np.errstate(invalid="ignore"):
             sig = np.sqrt(np.stack([cov_mm2[:, j, 0, 0], cov_mm2[:, j, 1, 1]], axis=1))
-        sigma = sig if np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0) else None
+        # The trackers' covariances rank observations well but are not calibrated in
+        # absolute terms (under-reported by several times on synthetic truth), and trusting
+        # them makes the noise fit choose far too wide a bandwidth. Unless told to trust
+        # them, let the estimator fit the measurement noise level from the data.
+        trusted = trust_sigma and np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0)
+        sigma = sig if trusted else None
         try:
             res = smooth(t_s, z, sigma, ok, **kwargs)
         except (ValueError, np.linalg.LinAlgError) as exc:

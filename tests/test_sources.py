@@ -49,6 +49,24 @@ def test_video_timestamps_from_container_and_override(tmp_path):
     assert frames[0].image.ndim == 3 and frames[0].t_capture_ns == 0
 
 
+@pytest.mark.parametrize("fps", [120.0, 240.0, 59.94])
+def test_millisecond_stamps_are_snapped_to_the_frame_grid(tmp_path, fps):
+    """Matroska stores whole-ms stamps (8, 8, 9 ms steps at 120 fps); the source restores the
+    uniform grid, since +-0.5 ms of jitter would become acceleration noise downstream."""
+    p = write_video(tmp_path / "fast.mkv", n=40, fps=fps)
+    cap = cv2.VideoCapture(str(p))
+    raw = []
+    while cap.read()[0]:
+        raw.append(cap.get(cv2.CAP_PROP_POS_MSEC))
+    cap.release()
+    steps = np.diff(raw)
+    assert np.allclose(raw, np.round(raw)) and np.ptp(steps) >= 1.0  # the container jitters
+    with VideoSource(p, grey=True) as src:
+        t = np.array([f.t_s for f in src])
+    np.testing.assert_allclose(np.diff(t), 1 / fps, atol=1e-9)
+    assert np.max(np.abs(t * 1000 - (np.array(raw) - raw[0]))) <= 0.5 + 1e-6
+
+
 def test_truncated_video_keeps_decoded_frames(tmp_path, caplog):
     p = write_video(tmp_path / "a.mkv", n=40)
     data = p.read_bytes()

@@ -73,6 +73,19 @@ class EstimateResult:
         Accelerometer clock minus camera clock used (fusion only).
     model_params : ndarray or None
         ``car`` model only: ``(f1_hz, zeta1, f2_hz, zeta2)`` per axis (``(4,)`` or ``(D, 4)``).
+    sigma_scale : float or ndarray or None
+        Factor applied to the given ``sigma_mm`` (fitted by maximum likelihood with
+        ``sigma_scale="auto"``, or the number given); a calibration of the tracker's
+        uncertainty: > 1 means the tracker under-reports its error. NaN for an axis whose
+        sigma was not given (estimated from the data); None for fusion.
+    has_signal : bool or ndarray or None
+        Per axis: whether the fitted motion rises above the measurement noise (its
+        equivalent bandwidth exceeds the record's frequency resolution). False is normal
+        for an axis that does not move (e.g. y of a horizontal motion).
+    search_edge : str or ndarray or None
+        Per axis: ``""``, or ``"low"``/``"high"`` when the maximum-likelihood bandwidth
+        hit the lower/upper end of its search range (``"high"``: the data hardly smooth
+        and a warning was logged).
     """
 
     t_s: np.ndarray
@@ -94,6 +107,9 @@ class EstimateResult:
     bias_std_mm_s2: np.ndarray | None = None
     clock_offset_s: float | None = None
     model_params: np.ndarray | None = None
+    sigma_scale: float | np.ndarray | None = None
+    has_signal: bool | np.ndarray | None = None
+    search_edge: str | np.ndarray | None = None
 
     @property
     def q_units(self) -> str:
@@ -120,6 +136,8 @@ class NoiseChoice:
     bandwidth_hz: np.ndarray
     loglik: np.ndarray
     method: str
+    edge: np.ndarray | None = None
+    """Per axis ``""``, ``"low"`` or ``"high"``: the search ended at that end of its range."""
 
 
 def q_from_bandwidth(bandwidth_hz: float, sigma_mm: float, dt_s: float, order: int = 3) -> float:
@@ -179,9 +197,30 @@ class _Prepared:
     known: np.ndarray  # (D,) bool: sigma given
     T: float  # median step
     squeeze: bool
+    fit_scale: np.ndarray | None = None  # (D,) bool: sigma given as relative weights only
+    scale_given: float = 1.0  # factor applied to the given sigmas (sigma_scale a number)
+
+    @property
+    def trusted(self) -> np.ndarray:
+        """(D,) bool: sigma given and trusted in absolute terms."""
+        fit = np.zeros_like(self.known) if self.fit_scale is None else self.fit_scale
+        return self.known & ~fit
 
 
-def _prepare(t_s, z_mm, sigma_mm, valid) -> _Prepared:
+def _sigma_scale_arg(sigma_scale) -> float | None:
+    """None for ``"auto"``, else the positive factor."""
+    if isinstance(sigma_scale, str):
+        if sigma_scale != "auto":
+            raise ValueError(f"sigma_scale must be 'auto' or a number > 0, got {sigma_scale!r}")
+        return None
+    f = float(sigma_scale)
+    if not (f > 0 and np.isfinite(f)):
+        raise ValueError(f"sigma_scale must be 'auto' or a number > 0, got {sigma_scale!r}")
+    return f
+
+
+def _prepare(t_s, z_mm, sigma_mm, valid, sigma_scale="auto") -> _Prepared:
+    factor = _sigma_scale_arg(sigma_scale)
     t = np.asarray(t_s, dtype=float).reshape(-1)
     z = np.asarray(z_mm, dtype=float)
     squeeze = z.ndim == 1
@@ -221,11 +260,12 @@ def _prepare(t_s, z_mm, sigma_mm, valid) -> _Prepared:
             if np.any(ok & m):
                 fill = float(np.median(sd[ok & m]))
                 sd = np.where(ok, sd, fill)
-                w[:, d] = np.maximum(sd, 1e-9) ** 2
+                w[:, d] = np.maximum(sd * (factor or 1.0), 1e-9) ** 2
                 known[d] = True
                 continue
         w[:, d] = _rough_noise_var(t, z[:, d], m)
-    return _Prepared(t, dt, z, meas, w, known, T, squeeze)
+    fit = known & (factor is None)
+    return _Prepared(t, dt, z, meas, w, known, T, squeeze, fit, factor or 1.0)
 
 
 def _rough_noise_var(t: np.ndarray, z: np.ndarray, m: np.ndarray) -> float:
@@ -348,7 +388,7 @@ def _tune(
     auto = q is None or (isinstance(q, str) and q == "auto")
     if isinstance(q, str) and q != "auto":
         raise ValueError(f"q must be 'auto', None or a number, got {q!r}")
-    known = p.known
+    known = p.trusted  # sigma given and trusted; else its scale is fitted (concentrated)
 
     if not auto:
         q_arr = np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,)).astype(float)

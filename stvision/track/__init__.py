@@ -31,6 +31,12 @@ _TAG_OPTIONS = {
     "min_roi_margin_px",
     "reacquire_every",
     "threads",
+    "mode",
+    "warp",
+    "ecc_blur",
+    "ecc_min_corr",
+    "check_every",
+    "workers",
 }
 _PATCH_OPTIONS = {
     "search_px",
@@ -55,7 +61,12 @@ def make_tracker(
     **options
         Tag options: ``refine`` (bool, default True), ``decimate`` (full-frame detector,
         2.0), ``blur`` (0.8), ``roi_margin`` (0.6 of the tag edge), ``min_roi_margin_px``
-        (12), ``reacquire_every`` (1), ``threads`` (1). Template/dot options:
+        (12), ``reacquire_every`` (1), ``threads`` (1), ``mode`` (``"ecc"``: align the
+        tag's frame-0 image in steady state; ``"detect"``: ROI detection + edge fits every
+        frame), ``warp`` (``"translation"``, ``"affine"`` or ``"homography"``),
+        ``ecc_blur`` (ECC pre-filter size, 9), ``ecc_min_corr`` (0.9), ``check_every``
+        (identity check by ROI detection every N frames per tag, 30; 0: never),
+        ``workers`` (threads aligning tags in parallel, 1). Template/dot options:
         ``search_px`` (search half-width, default 2x the patch), ``min_corr`` (0.6),
         ``groups`` (``"prefix"``: targets whose names share the part before the last
         ``_`` form a rigid group searched together; None to disable; or a list of lists of

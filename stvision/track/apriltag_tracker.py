@@ -1,11 +1,21 @@
-"""AprilTag targets: full-frame detection to acquire, region-of-interest detection to track.
+"""AprilTag targets: full-frame detection to acquire, template alignment to track.
 
 - The first frame, and any frame where a tag is lost, runs one full-frame detection
-  (``decimate`` 2 and a light blur by default); every other frame detects each tag only in
-  a small window around its constant-velocity prediction, so the per-frame cost does not
-  grow with the image size.
-- Each detection is refined by edge fits of the outer border (:mod:`stvision.track.refine`)
-  and reported as one centre with a covariance propagated from the fits.
+  (``decimate`` 2 and a light blur by default). The first detection of a tag is refined by
+  edge fits of the outer border (:mod:`stvision.track.refine`) and its image patch becomes
+  the tag's reference template (:mod:`stvision.track.align`).
+- ``mode="ecc"`` (default): every later frame aligns that frame-0 template to a small window
+  around the constant-velocity prediction (ECC, translation warp by default), without the
+  detector: the corners are the warp applied to the reference corners. The correlation is
+  the quality; below ``ecc_min_corr`` (or far worse than the tag's usual correlation) a
+  coarse ZNCC search is tried once, then the tag is invalid for that frame and re-acquired
+  by detection (initial warp from the detected corners, then aligned to the *same*
+  reference, so a re-acquired tag does not jump). Every ``check_every`` frames the detector
+  runs in the tag's window as an identity check (a detection of the tag's ID elsewhere
+  re-initialises the warp).
+- ``mode="detect"``: every frame detects each tag in a small window around its prediction
+  and refines it by edge fits (the former method; slower and noisier).
+- Both keep the per-frame cost independent of the image size.
 - Identity and geometry checks: the tag ID must match, a second detection of the same ID
   is disambiguated by distance to the prediction, and a detection whose size differs by
   more than a factor 1.6 from the tag's previous size is rejected.
@@ -29,6 +39,15 @@ from stvision.camera import CameraModel
 from stvision.records import Frame, Observation
 from stvision.targets import Target
 from stvision.track._common import MotionPredictor, invalid_observation, to_gray
+from stvision.track.align import (
+    ALIGN_FLOOR_PX,
+    WARPS,
+    TagTemplate,
+    align,
+    apply_warp,
+    make_template,
+    warp_from_corners,
+)
 from stvision.track.refine import border_cells, refine_tag
 
 __all__ = ["AprilTagTracker", "corners_from_detection", "sort_corners_image_order"]
@@ -96,11 +115,22 @@ class _TagState:
     predictor: MotionPredictor = field(default_factory=MotionPredictor)
     corners: np.ndarray | None = None  # last valid corners (image order)
     lost: bool = True
+    template: TagTemplate | None = None  # frame-0 reference (kept through losses)
+    warp: np.ndarray | None = None  # last valid warp, template crop -> image
+    wvel: np.ndarray = field(default_factory=lambda: np.zeros(2))  # warp translation / frame
+    last_frame: int | None = None
+    one_minus_rho: float = float("nan")  # the tag's usual 1 - correlation (running)
+    check_phase: int = 0
 
     def reset(self) -> None:
         self.predictor.reset()
         self.corners = None
         self.lost = True
+        self.template = None
+        self.warp = None
+        self.wvel = np.zeros(2)
+        self.last_frame = None
+        self.one_minus_rho = float("nan")
 
 
 class AprilTagTracker:
@@ -126,6 +156,18 @@ class AprilTagTracker:
         While a tag is lost, run the full-frame detection every this many frames.
     threads : int
         Detector threads.
+    mode : "ecc" or "detect"
+        Steady-state tracking: template alignment (default) or ROI detection + edge fits.
+    warp : "translation", "affine" or "homography"
+        ECC warp model.
+    ecc_blur : int
+        ECC Gaussian pre-filter size (odd; ``gaussFiltSize``), see :mod:`~stvision.track.align`.
+    ecc_min_corr : float
+        Minimum ECC correlation of a valid observation.
+    check_every : int
+        Identity check by ROI detection every this many frames per tag (0: never).
+    workers : int
+        Threads aligning tags in parallel (OpenCV releases the GIL); 1: none.
     """
 
     def __init__(
@@ -141,8 +183,30 @@ class AprilTagTracker:
         min_roi_margin_px: float = 12.0,
         reacquire_every: int = 1,
         threads: int = 1,
+        mode: str = "ecc",
+        warp: str = "translation",
+        ecc_blur: int = 9,
+        ecc_min_corr: float = 0.9,
+        check_every: int = 30,
+        workers: int = 1,
     ) -> None:
         import apriltag
+
+        from stvision.errors import ConfigError
+
+        if mode not in ("ecc", "detect"):
+            raise ConfigError(f"tracker option mode must be 'ecc' or 'detect', got {mode!r}")
+        if warp not in WARPS:
+            raise ConfigError(f"tracker option warp must be one of {', '.join(WARPS)}: {warp!r}")
+        if int(ecc_blur) < 1 or int(ecc_blur) % 2 == 0:
+            raise ConfigError(f"tracker option ecc_blur must be an odd integer >= 1: {ecc_blur}")
+        self.mode = mode
+        self.warp_model = warp
+        self.ecc_blur = int(ecc_blur)
+        self.ecc_min_corr = float(ecc_min_corr)
+        self.check_every = max(0, int(check_every))
+        self.workers = max(1, int(workers))
+        self._pool = None
 
         self.family = family
         self.camera = camera
@@ -165,9 +229,13 @@ class AprilTagTracker:
             ),
         }
         self.states = [_TagState(t) for t in targets]
+        for i, st in enumerate(self.states):
+            st.check_phase = i
         self._by_id = {t.tag_id: i for i, t in enumerate(targets)}
         self._since_full = 10**9
         self.n_full = 0  # full-frame detections run (diagnostics)
+        self.n_roi_detect = 0  # ROI detections run (diagnostics)
+        self.n_ecc_fail = 0  # steady-state alignments rejected (diagnostics)
 
     # ------------------------------------------------------------------ detection
     def _detect(self, det, img: np.ndarray, decimate: float) -> list[dict]:
@@ -225,6 +293,7 @@ class AprilTagTracker:
 
     # ------------------------------------------------------------------ observation
     def _observe(self, gray, frame: Frame, st: _TagState, corners, det) -> Observation:
+        """Observation from detector corners (refined by edge fits when enabled)."""
         quality = float(det.get("margin", np.nan))
         res = None
         if self.cells is not None:
@@ -240,6 +309,12 @@ class AprilTagTracker:
         st.corners = corners_out
         st.lost = False
         st.predictor.update(frame.index, centre)
+        if self.mode == "ecc" and st.template is None:
+            tpl = make_template(gray, corners_out, centre, cells=self.cells or 8)
+            if tpl is not None:
+                st.template = tpl
+                st.warp = _translation(tpl.origin)
+                st.last_frame = frame.index
         return Observation(
             frame.index,
             frame.t_s,
@@ -252,32 +327,169 @@ class AprilTagTracker:
             True,
         )
 
+    # ------------------------------------------------------------------ ECC tracking
+    def _accept(self, st: _TagState, rho: float) -> bool:
+        if not rho >= self.ecc_min_corr:
+            return False
+        typ = st.one_minus_rho
+        return not (np.isfinite(typ) and (1.0 - rho) > 4.0 * typ + 0.02)
+
+    def _align(self, gray, st: _TagState, W0: np.ndarray, pad: int) -> tuple | None:
+        assert st.template is not None
+        r = align(
+            gray, st.template, W0, model=self.warp_model, pad_px=pad, gauss_size=self.ecc_blur
+        )
+        if r is not None and self._accept(st, r[1]):
+            return r
+        return None
+
+    def _coarse(self, gray, st: _TagState, W0: np.ndarray, radius: int) -> np.ndarray | None:
+        """Integer ZNCC search of the template around the predicted warp."""
+        import cv2
+
+        tpl = st.template
+        assert tpl is not None
+        th, tw = tpl.shape
+        o = apply_warp(W0, np.zeros((1, 2)))[0]
+        x0, y0 = int(round(o[0])) - radius, int(round(o[1])) - radius
+        h, w = gray.shape
+        xa, ya = max(0, x0), max(0, y0)
+        xb, yb = min(w, x0 + tw + 2 * radius), min(h, y0 + th + 2 * radius)
+        if xb - xa < tw + 2 or yb - ya < th + 2:
+            return None
+        m = cv2.matchTemplate(gray[ya:yb, xa:xb], tpl.image.astype(np.uint8), cv2.TM_CCOEFF_NORMED)
+        _, best, _, loc = cv2.minMaxLoc(m)
+        if best < 0.5 * self.ecc_min_corr:
+            return None
+        d = np.array([xa + loc[0] - o[0], ya + loc[1] - o[1]])
+        return _translation(d) @ W0
+
+    def _ecc_track(self, gray, st: _TagState, frame: int) -> tuple | None:
+        """Steady-state alignment of one tag: (warp, rho) or None (lost)."""
+        assert st.warp is not None and st.template is not None
+        step = st.predictor.step(frame)
+        W0 = _translation(step) @ st.warp
+        v = float(np.abs(st.predictor.velocity).max())
+        pad = int(6 + 0.5 * v)
+        r = self._align(gray, st, W0, pad)
+        if r is None:
+            radius = int(max(10, 0.5 * st.template.edge_px) + v)
+            W1 = self._coarse(gray, st, W0, radius)
+            if W1 is not None:
+                r = self._align(gray, st, W1, 6)
+        if r is None:
+            self.n_ecc_fail += 1
+            return None
+        if self.check_every and (frame + st.check_phase) % self.check_every == 0:
+            r = self._id_check(gray, st, frame, r)
+        return r
+
+    def _id_check(self, gray, st: _TagState, frame: int, r: tuple) -> tuple | None:
+        """Detector in the tag's window: re-initialise if it sees the tag elsewhere."""
+        assert st.template is not None
+        self.n_roi_detect += 1
+        st.corners = apply_warp(r[0], st.template.corners)
+        found = self._roi_detect(gray, st, frame)
+        if found is None:
+            return r  # blur or low contrast can defeat the detector: the correlation decides
+        c_det = found[0]
+        c_ecc = st.corners
+        tol = max(1.5, 0.05 * st.template.edge_px)
+        if float(np.linalg.norm(c_det.mean(axis=0) - c_ecc.mean(axis=0))) <= tol:
+            return r
+        log.info("tag %s: identity check moved the track; re-initialising", st.target.name)
+        return self._align(gray, st, warp_from_corners(st.template, c_det, self.warp_model), 6)
+
+    def _emit_ecc(self, frame: Frame, st: _TagState, W: np.ndarray, rho: float) -> Observation:
+        tpl = st.template
+        assert tpl is not None
+        corners = apply_warp(W, tpl.corners)
+        centre = apply_warp(W, tpl.center[None])[0]
+        omr = max(1.0 - rho, 1e-6)
+        typ = st.one_minus_rho
+        infl = 1.0 if not np.isfinite(typ) else max(1.0, omr / max(typ, 1e-6))
+        st.one_minus_rho = omr if not np.isfinite(typ) else 0.9 * typ + 0.1 * min(omr, 3 * typ)
+        cov = 2.0 * tpl.sigma_n**2 * infl * tpl.hessian_inv + np.eye(2) * ALIGN_FLOOR_PX**2
+        st.warp = W
+        st.corners = corners
+        st.lost = False
+        st.last_frame = frame.index
+        st.predictor.update(frame.index, centre)
+        return Observation(
+            frame.index,
+            frame.t_s,
+            st.target.name,
+            float(centre[0]),
+            float(centre[1]),
+            cov,
+            corners,
+            float(rho),
+            True,
+        )
+
+    def _reacquire(self, gray, st: _TagState, corners: np.ndarray) -> tuple | None:
+        """Warp of a re-detected tag aligned to its original reference (None: rejected)."""
+        assert st.template is not None
+        return self._align(gray, st, warp_from_corners(st.template, corners, self.warp_model), 6)
+
+    def _map(self, fn, items: list) -> list:
+        if self.workers > 1 and len(items) > 1:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="stvision-tag")
+            return list(self._pool.map(fn, items))
+        return [fn(x) for x in items]
+
+    # ------------------------------------------------------------------ per frame
     def track_gray(self, gray: np.ndarray, frame: Frame) -> list[Observation]:
         """Track on an already converted grey image (see :meth:`track`)."""
-        results: list[tuple | None] = [None] * len(self.states)
+        n = len(self.states)
+        results: list[tuple | None] = [None] * n  # ("det", corners, det) or ("ecc", W, rho)
         need_full = False
+        steady = []
         for i, st in enumerate(self.states):
             if st.lost or st.corners is None:
                 need_full = True
-                continue
-            results[i] = self._roi_detect(gray, st, frame.index)
-            if results[i] is None:
-                st.lost = True
-                need_full = True
+            elif self.mode == "ecc" and st.template is not None and st.warp is not None:
+                steady.append(i)
+            else:
+                r = self._roi_detect(gray, st, frame.index)
+                results[i] = None if r is None else ("det", r[0], r[1])
+                if r is None:
+                    st.lost = True
+                    need_full = True
+        if steady:
+            outs = self._map(lambda i: self._ecc_track(gray, self.states[i], frame.index), steady)
+            for i, r in zip(steady, outs, strict=True):
+                if r is None:
+                    self.states[i].lost = True
+                    need_full = True
+                else:
+                    results[i] = ("ecc", r[0], r[1])
         self._since_full += 1
         if need_full and self._since_full >= self.reacquire_every:
             self._since_full = 0
             found = self._full_frame(gray)
             for i, st in enumerate(self.states):
                 if results[i] is None and st.target.tag_id in found:
-                    results[i] = self._choose(found[st.target.tag_id], st, frame.index)
+                    r = self._choose(found[st.target.tag_id], st, frame.index)
+                    if r is None:
+                        continue
+                    if self.mode == "ecc" and st.template is not None:
+                        a = self._reacquire(gray, st, r[0])
+                        results[i] = None if a is None else ("ecc", a[0], a[1])
+                    else:
+                        results[i] = ("det", r[0], r[1])
         out = []
         for st, r in zip(self.states, results, strict=True):
             if r is None:
                 st.lost = True
                 out.append(invalid_observation(frame.index, frame.t_s, st.target.name))
+            elif r[0] == "ecc":
+                out.append(self._emit_ecc(frame, st, r[1], r[2]))
             else:
-                out.append(self._observe(gray, frame, st, r[0], r[1]))
+                out.append(self._observe(gray, frame, st, r[1], r[2]))
         return out
 
     def track(self, frame: Frame) -> list[Observation]:
@@ -288,6 +500,23 @@ class AprilTagTracker:
         for st in self.states:
             st.reset()
         self._since_full = 10**9
+
+    def close(self) -> None:
+        """Stop the worker threads (if any)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False)
+
+
+def _translation(d) -> np.ndarray:
+    M = np.eye(3)
+    M[0, 2], M[1, 2] = float(d[0]), float(d[1])
+    return M
 
 
 def _diag_centre(c: np.ndarray) -> np.ndarray:

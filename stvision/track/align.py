@@ -1,0 +1,247 @@
+"""Direct image alignment of a tag against its own reference image (ECC, frame-0 template).
+
+After a tag is acquired (detected and, optionally, edge-refined), the image patch covering
+the tag and one cell of its white quiet zone becomes its *reference template*, kept for the
+whole video: every later frame is aligned to that same reference (never frame to frame, so
+there is no drift). The alignment is OpenCV's ECC (``cv2.findTransformECCWithMask``): it
+maximises the zero-mean normalised correlation, so it is invariant to lighting gain and
+offset drift, and it uses every edge of the tag (border *and* interior bits), which carries
+many times the information of the outer border alone.
+
+The warp ``W`` (3x3) maps template-crop pixels to full-image pixels; the tag's current
+corners and centre are ``W`` applied to the reference corners and centre, so geometry still
+receives four corners. Warp models: ``translation`` (2 parameters; the fastest, and as
+accurate as the others for in-plane motions of a few tag sizes), ``affine`` (6) and
+``homography`` (8; perspective change of large motions).
+
+Accuracy notes (measured on this project's renders):
+
+- ECC warps the input by *bilinear* interpolation, whose phase error biases the shift
+  periodically with its sub-pixel part (``~ A sin(2 pi frac)``; ``A`` ~ 0.01 px on sharp
+  renders without pre-filter). A Gaussian pre-filter (``gaussFiltSize``, applied to both
+  images) band-limits them and shrinks ``A`` roughly with the square of the total blur:
+  ~0.0045 px at size 5, ~0.002 px at 9 (default), for a few percent more noise.
+- Float32 input and an integer-aligned template crop (the template is *not* resampled at a
+  sub-pixel origin: resampling smooths it unlike the frames) matter for the same reason.
+
+Covariance: the Cramer-Rao bound of a translation from the template's gradients,
+``2 sigma_n^2 (sum g g^T)^-1`` (noise in both the frame and the template; ``sigma_n``
+estimated once from the template), inflated when the correlation is worse than the tag's
+usual one, plus a floor for the interpolation bias above.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["TagTemplate", "make_template", "align", "noise_sigma"]
+
+WARPS = ("translation", "affine", "homography")
+
+#: Floor of the position standard deviation (px): the residual interpolation bias.
+ALIGN_FLOOR_PX = 0.003
+
+
+def noise_sigma(img: np.ndarray) -> float:
+    """Gaussian noise sigma of an image (Immerkaer's Laplacian-difference estimator)."""
+    import cv2
+
+    k = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    f = cv2.filter2D(np.asarray(img, np.float32), -1, k, borderType=cv2.BORDER_REFLECT)
+    f = f[1:-1, 1:-1]
+    # robust: median absolute value (edges of the tag inflate the mean)
+    return float(np.median(np.abs(f)) * 1.4826 / 6.0)
+
+
+@dataclass
+class TagTemplate:
+    """A tag's reference image and geometry (template-crop coordinates).
+
+    Attributes
+    ----------
+    image : ndarray
+        ``float32`` template (integer crop of the reference frame).
+    mask : ndarray
+        ``uint8`` mask of the tag plus ``margin`` cells of its quiet zone.
+    origin : ndarray
+        ``(2,)`` full-image position (x, y) of the crop's pixel (0, 0).
+    corners, center : ndarray
+        Reference corners ``(4, 2)`` (TL, TR, BR, BL) and centre ``(2,)`` in crop coordinates.
+    hessian_inv : ndarray
+        ``(2, 2)`` inverse of ``sum g g^T`` over the mask (unblurred template gradients).
+    sigma_n : float
+        Noise sigma of the reference frame around the tag.
+    edge_px : float
+        Mean edge length of the tag (px).
+    """
+
+    image: np.ndarray
+    mask: np.ndarray
+    origin: np.ndarray
+    corners: np.ndarray
+    center: np.ndarray
+    hessian_inv: np.ndarray
+    sigma_n: float
+    edge_px: float
+    blurred: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.image.shape  # type: ignore[return-value]
+
+
+def make_template(
+    gray: np.ndarray,
+    corners_px: np.ndarray,
+    center_px: np.ndarray,
+    *,
+    cells: int = 8,
+    margin_cells: float = 1.0,
+) -> TagTemplate | None:
+    """Cut a tag's reference template from ``gray`` (None when it leaves the image).
+
+    Parameters
+    ----------
+    gray : ndarray
+        ``uint8`` full image.
+    corners_px : ndarray
+        ``(4, 2)`` tag corners TL, TR, BR, BL (OpenCV convention).
+    center_px : ndarray
+        ``(2,)`` image of the tag centre.
+    cells : int
+        Cells across the black border (8 for tag36h11).
+    margin_cells : float
+        Quiet-zone cells around the border included in the mask.
+    """
+    import cv2
+
+    c = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
+    n = float(cells)
+    unit = np.float32([[0, 0], [n, 0], [n, n], [0, n]])
+    H = cv2.getPerspectiveTransform(unit, c.astype(np.float32))
+    m = margin_cells
+    ext = np.float32([[[-m, -m], [n + m, -m], [n + m, n + m], [-m, n + m]]])
+    ext = cv2.perspectiveTransform(ext, H)[0].astype(np.float64)
+    x0, y0 = np.floor(ext.min(axis=0)).astype(int) - 1
+    x1, y1 = np.ceil(ext.max(axis=0)).astype(int) + 2
+    h, w = gray.shape
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    crop = gray[y0:y1, x0:x1]
+    tpl = crop.astype(np.float32)
+    mask = np.zeros(tpl.shape, np.uint8)
+    pts = np.round((ext - [x0, y0]) * 16).astype(np.int32)
+    cv2.fillConvexPoly(mask, pts, 255, cv2.LINE_8, 4)
+    gx = cv2.Sobel(tpl, cv2.CV_32F, 1, 0, ksize=1) * 0.5
+    gy = cv2.Sobel(tpl, cv2.CV_32F, 0, 1, ksize=1) * 0.5
+    sel = mask > 0
+    G = np.stack([gx[sel], gy[sel]], axis=1).astype(np.float64)
+    Hs = G.T @ G
+    try:
+        Hinv = np.linalg.inv(Hs)
+    except np.linalg.LinAlgError:
+        return None
+    edge = float(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1).mean())
+    origin = np.array([x0, y0], dtype=np.float64)
+    return TagTemplate(
+        tpl,
+        mask,
+        origin,
+        c - origin,
+        np.asarray(center_px, dtype=np.float64) - origin,
+        Hinv,
+        max(noise_sigma(crop), 0.3),
+        edge,
+    )
+
+
+_MOTION = {"translation": 0, "affine": 2, "homography": 3}  # cv2.MOTION_* values
+
+
+def align(
+    gray: np.ndarray,
+    tpl: TagTemplate,
+    warp: np.ndarray,
+    *,
+    model: str = "translation",
+    pad_px: int = 6,
+    gauss_size: int = 9,
+    iterations: int = 40,
+    eps: float = 1e-6,
+) -> tuple[np.ndarray, float] | None:
+    """Align ``tpl`` to ``gray`` starting from ``warp`` (3x3, template crop -> image).
+
+    Returns ``(warp, correlation)`` or None when the window leaves the image or ECC does
+    not converge.
+    """
+    import cv2
+
+    th, tw = tpl.shape
+    W = np.asarray(warp, dtype=np.float64)
+    # window: the template's box under the warp, plus padding
+    box = np.array([[0, 0], [tw - 1, 0], [tw - 1, th - 1], [0, th - 1]], np.float64)
+    q = np.c_[box, np.ones(4)] @ W.T
+    q = q[:, :2] / q[:, 2:3]
+    h, w = gray.shape
+    x0 = int(np.floor(q[:, 0].min())) - pad_px
+    y0 = int(np.floor(q[:, 1].min())) - pad_px
+    x1 = int(np.ceil(q[:, 0].max())) + pad_px + 1
+    y1 = int(np.ceil(q[:, 1].max())) + pad_px + 1
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    roi = gray[y0:y1, x0:x1].astype(np.float32)
+    T = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    Wr = T @ W
+    motion = _MOTION[model]
+    init = (Wr if model == "homography" else Wr[:2]).astype(np.float32)
+    in_mask = np.full(roi.shape, 255, np.uint8)
+    try:
+        rho, out = cv2.findTransformECCWithMask(
+            tpl.image,
+            roi,
+            tpl.mask,
+            in_mask,
+            init,
+            motion,
+            (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, eps),
+            gauss_size,
+        )
+    except cv2.error:
+        return None
+    out = np.asarray(out, dtype=np.float64)
+    if out.shape == (2, 3):
+        out = np.vstack([out, [0.0, 0.0, 1.0]])
+    Tinv = np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+    res = Tinv @ out
+    if not np.all(np.isfinite(res)):
+        return None
+    return res, float(rho)
+
+
+def apply_warp(warp: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply a 3x3 warp to ``(N, 2)`` points."""
+    p = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    q = np.c_[p, np.ones(len(p))] @ np.asarray(warp, dtype=np.float64).T
+    return q[:, :2] / q[:, 2:3]
+
+
+def warp_from_corners(tpl: TagTemplate, corners_px: np.ndarray, model: str) -> np.ndarray:
+    """Initial warp (template crop -> image) that maps the reference corners to ``corners_px``."""
+    import cv2
+
+    src = (tpl.corners + tpl.origin).astype(np.float64)
+    dst = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
+    O = np.array([[1.0, 0.0, tpl.origin[0]], [0.0, 1.0, tpl.origin[1]], [0.0, 0.0, 1.0]])
+    if model == "translation":
+        M = np.eye(3)
+        M[:2, 2] = (dst - src).mean(axis=0)
+    elif model == "affine":
+        X = np.c_[src, np.ones(4)]
+        M = np.eye(3)
+        M[:2] = np.linalg.lstsq(X, dst, rcond=None)[0].T
+    else:
+        M = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+        M = np.asarray(M, dtype=np.float64)
+    return M @ O
