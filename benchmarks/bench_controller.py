@@ -94,7 +94,7 @@ def run(quick: bool = False) -> list[dict]:
                 "ours": _fmt3(n),
                 "anchor": _fmt3(ls["nrmse_pct"]) if "nrmse_pct" in ls else "diverged",
                 "target": "<= 0.5/2/5",
-                "pass": ok,
+                "pass": bool(ok),
                 "pid": _fmt3(pid["nrmse_pct"]) if "nrmse_pct" in pid else "diverged",
                 "weight_ratio": m.get("weight_ratio"),
                 "gain_hat": m.get("gain_hat"),
@@ -109,7 +109,7 @@ def run(quick: bool = False) -> list[dict]:
                     "ours": ratio,
                     "anchor": pid["nrmse_pct"]["acceleration"],
                     "target": ">= 3",
-                    "pass": ratio >= 3.0,
+                    "pass": bool(ratio >= 3.0),
                 }
             )
         if "nrmse_pct" in ls:
@@ -120,7 +120,7 @@ def run(quick: bool = False) -> list[dict]:
                     "ours": ratio,
                     "anchor": ls["nrmse_pct"]["acceleration"],
                     "target": ">= 2",
-                    "pass": ratio >= 2.0,
+                    "pass": bool(ratio >= 2.0),
                 }
             )
         wr = m.get("weight_ratio")
@@ -131,7 +131,7 @@ def run(quick: bool = False) -> list[dict]:
                     "metric": f"adapted floor weights / ideal at end ({tag})",
                     "ours": f"{wr[0]:.3f}/{wr[1]:.3f}",
                     "target": "within 20 %",
-                    "pass": worst <= 0.2,
+                    "pass": bool(worst <= 0.2),
                 }
             )
     tm = _timing()

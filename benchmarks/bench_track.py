@@ -3,12 +3,12 @@
 Anchor: full-frame apriltag detection on every frame (apriltag-python defaults: decimate 2,
 no blur), tag centre = mean of its four corners. Ours: ``stvision.track.make_tracker``.
 
-Scenes (rendered with :mod:`stvision.track.testing`: exact distortion, pixel-area
-integration): 720p, four tags (one fixed), sinusoidal in-plane motion.
+Scenes (rendered with :mod:`stvision.synth`, see :func:`_render`): 720p, four tags (one
+fixed), shake-table motion, mid-exposure truth.
 
-- clean: ~77 px tags, noise sigma 1.5, optical blur 0.7 px.
-- hard: ~38 px tags, noise sigma 3, optical blur 1.0 px + motion blur, lighting gain drift
-  1.0 -> 0.75, one tag occluded for a window of frames; and the same frames through mp4v.
+- clean: ~75 px tags, noise sigma 1.5, lens blur 0.7 px.
+- hard: ~37 px tags, noise sigma 3, lens blur 1.0 px + full-interval motion blur, lighting
+  drift +-20 %, one tag occluded for 10 % of the clip; and the same frames through mp4v.
 
 Metric: displacement RMS error in pixels (position minus its frame-0 value, against the
 same for the truth projected through the true camera), over frames where the method
@@ -30,63 +30,53 @@ from pathlib import Path
 import numpy as np
 
 from stvision.records import Frame
-from stvision.targets import load_targets, parse_targets
+from stvision.targets import load_targets
 from stvision.track import make_tracker
 from stvision.track.apriltag_tracker import corners_from_detection
-from stvision.track.testing import TagScene, default_camera
 
 REPO = Path(__file__).resolve().parents[1]
 VIDEO = REPO.parent / "shared" / "datasets" / "building-model-4storey"
-TAGS = [
-    ("ref", 0, (-380.0, -180.0)),
-    ("t1", 1, (380.0, -180.0)),
-    ("t2", 2, (-380.0, 180.0)),
-    ("t3", 3, (380.0, 200.0)),
-]
 
 
-def _motion(k: int, amp: float) -> dict[str, tuple[float, float]]:
-    d = {"ref": (0.0, 0.0)}
-    for j, (n, _, _) in enumerate(TAGS[1:], start=1):
-        d[n] = (amp * np.sin(0.11 * k + j), 0.6 * amp * np.sin(0.07 * k + 2 * j))
-    return d
+def _render(hard: bool, n: int):
+    """Frames, truth tag-centre pixels (N, 4, 2), camera and targets of a synthetic scene.
 
+    Scenes from :mod:`stvision.synth` (exact distortion, pixel-area integration, mid-exposure
+    truth): 720p, the default four tags (reference ``ground``, ``table``, ``floor1``,
+    ``floor2``). clean: ~75 px tags (``tag_mm`` 150), noise sigma 1.5, lens blur 0.7 px.
+    hard: ~37 px tags (``tag_mm`` 75), noise sigma 3, lens blur 1.0 px, exposure = the
+    whole frame interval (motion blur), lighting drift +-20 %, ``floor1`` occluded for 10 %
+    of the clip.
+    """
+    from stvision.synth.render import SynthSource
+    from stvision.synth.scene import SceneSpec
 
-def _render(size_mm: float, n: int, hard: bool, seed: int):
-    cam = default_camera()
-    sc = TagScene.with_tags(cam, TAGS, size_mm, 1500.0, travel_mm=25.0, S=4, seed=seed)
-    rng = np.random.default_rng(seed)
+    if hard:
+        spec = SceneSpec(
+            noise_sigma=3.0,
+            tag_mm=75.0,
+            exposure=1.0,
+            psf_px=1.0,
+            gain_drift=0.2,
+            gain_period_s=3.0,
+            duration_s=n / 120.0,
+            seed=12,
+            occlusions=(("floor1", 0.4 * n / 120, 0.5 * n / 120),),
+        )
+    else:
+        spec = SceneSpec(
+            noise_sigma=1.5, gain_drift=0.0, exposure=0.3, psf_px=0.7, duration_s=n / 120, seed=11
+        )
+    src = SynthSource(spec)
+    sc = src.scene
+    names = [nm for nm, _ in spec.targets]
     frames, truth = [], []
-    amp = 15.0
-    for k in range(n):
-        d = _motion(k, amp)
-        if hard:
-            d1 = _motion(k + 0.5, amp)
-            d0 = _motion(k - 0.5, amp)
-            mot = {t: (0.5 * (d1[t][0] - d0[t][0]), 0.5 * (d1[t][1] - d0[t][1])) for t in d}
-            occ = {"t2": 0.6} if n // 2 <= k < n // 2 + 10 else None
-            gain = 1.0 - 0.25 * k / max(n - 1, 1)
-            img = sc.render(
-                d, noise=3.0, blur_px=1.0, gain=gain, motion_mm=mot, occlude=occ, rng=rng
-            )
-        else:
-            img = sc.render(d, noise=1.5, blur_px=0.7, rng=rng)
-        frames.append(img)
-        truth.append([sc.truth_px(t, d[t]) for t, _, _ in TAGS])
-    cfg = parse_targets(
-        {
-            "targets": [
-                {
-                    "name": t,
-                    "tag_id": i,
-                    "size_mm": size_mm,
-                    **({"role": "reference"} if t == "ref" else {}),
-                }
-                for t, i, _ in TAGS
-            ]
-        }
-    )
-    return cam, cfg, frames, np.array(truth)
+    for i in range(len(src)):
+        fr, _ = src.frame(i)
+        t = float(spec.frame_time_s(i))
+        frames.append(fr.image)
+        truth.append([sc.target_center_px(nm, src.displacement_mm(nm, t)[0]) for nm in names])
+    return sc.camera, sc.targets_config(), frames, np.array(truth)
 
 
 def _mp4v(frames: list[np.ndarray], tmp: Path) -> tuple[list[np.ndarray], float]:
@@ -110,9 +100,9 @@ def _mp4v(frames: list[np.ndarray], tmp: Path) -> tuple[list[np.ndarray], float]
     return out, len(out) / max(dt, 1e-9)
 
 
-def _run_ours(cam, cfg, frames):
-    trk = make_tracker(cfg, camera=cam)
-    P = np.full((len(frames), len(TAGS), 2), np.nan)
+def _run_ours(cam, cfg, frames, **opts):
+    trk = make_tracker(cfg, camera=cam, **opts)
+    P = np.full((len(frames), len(cfg.targets), 2), np.nan)
     t0 = time.perf_counter()
     for k, img in enumerate(frames):
         for j, o in enumerate(trk.track(Frame(k, k / 30.0, img))):
@@ -120,15 +110,15 @@ def _run_ours(cam, cfg, frames):
     return P, len(frames) / (time.perf_counter() - t0)
 
 
-def _run_anchor(frames):
+def _run_anchor(frames, cfg):
     import apriltag
 
     det = apriltag.apriltag("tag36h11")
-    P = np.full((len(frames), len(TAGS), 2), np.nan)
+    P = np.full((len(frames), len(cfg.targets), 2), np.nan)
     t0 = time.perf_counter()
     for k, img in enumerate(frames):
         found = {d["id"]: d for d in det.detect(img)}
-        for j, (_, tid, _) in enumerate(TAGS):
+        for j, tid in enumerate(t.tag_id for t in cfg.targets):
             if tid in found:
                 P[k, j] = corners_from_detection(found[tid]).mean(axis=0)
     return P, len(frames) / (time.perf_counter() - t0)
@@ -157,16 +147,16 @@ def _row(bench, metric, ours, anchor, target, passed, **extra):
 def _scenes(quick: bool) -> list[dict]:
     import tempfile
 
-    n = 40 if quick else 120
+    n = 60 if quick else 240
     rows = []
-    cam, cfg, frames, truth = _render(100.0, n, hard=False, seed=1)
+    cam, cfg, frames, truth = _render(False, n)
     P, fps = _run_ours(cam, cfg, frames)
-    A, fps_a = _run_anchor(frames)
+    A, fps_a = _run_anchor(frames, cfg)
     r, cov = _disp_rms(P, truth)
     ra, cova = _disp_rms(A, truth)
     rows.append(
         _row(
-            "clean 77px",
+            "clean 75px",
             "disp RMS px",
             round(r, 4),
             round(ra, 4),
@@ -177,7 +167,7 @@ def _scenes(quick: bool) -> list[dict]:
     )
     rows.append(
         _row(
-            "clean 77px",
+            "clean 75px",
             "tracking fps (720p, 4 tags)",
             round(fps, 1),
             round(fps_a, 1),
@@ -186,14 +176,28 @@ def _scenes(quick: bool) -> list[dict]:
             ratio=round(fps / fps_a, 2),
         )
     )
-    cam, cfg, frames, truth = _render(50.0, n, hard=True, seed=2)
+    for label, opts in (("warp affine", {"warp": "affine"}), ("mode detect", {"mode": "detect"})):
+        Po, fpo = _run_ours(cam, cfg, frames, **opts)
+        ro, _ = _disp_rms(Po, truth)
+        rows.append(
+            _row(
+                f"clean 75px {label}",
+                "disp RMS px",
+                round(ro, 4),
+                round(ra, 4),
+                "info",
+                True,
+                fps=round(fpo, 1),
+            )
+        )
+    cam, cfg, frames, truth = _render(True, n)
     P, fps = _run_ours(cam, cfg, frames)
-    A, fps_a = _run_anchor(frames)
+    A, fps_a = _run_anchor(frames, cfg)
     r, cov = _disp_rms(P, truth)
     ra, cova = _disp_rms(A, truth)
     rows.append(
         _row(
-            "hard 38px",
+            "hard 37px",
             "disp RMS px",
             round(r, 4),
             round(ra, 4),
@@ -202,16 +206,16 @@ def _scenes(quick: bool) -> list[dict]:
             coverage=f"{cov:.2f}/{cova:.2f}",
         )
     )
-    rows.append(_row("hard 38px", "tracking fps", round(fps, 1), round(fps_a, 1), "info", True))
+    rows.append(_row("hard 37px", "tracking fps", round(fps, 1), round(fps_a, 1), "info", True))
     with tempfile.TemporaryDirectory() as tmp:
         dec, dec_fps = _mp4v(frames, Path(tmp))
     P, fps = _run_ours(cam, cfg, dec)
-    A, fps_a = _run_anchor(dec)
+    A, fps_a = _run_anchor(dec, cfg)
     r, cov = _disp_rms(P, truth[: len(dec)])
     ra, cova = _disp_rms(A, truth[: len(dec)])
     rows.append(
         _row(
-            "hard 38px mp4v",
+            "hard 37px mp4v",
             "disp RMS px",
             round(r, 4),
             round(ra, 4),
@@ -221,13 +225,18 @@ def _scenes(quick: bool) -> list[dict]:
         )
     )
     rows.append(
-        _row("hard 38px mp4v", "decode fps (720p mp4v)", round(dec_fps, 1), None, "info", True)
+        _row("hard 37px mp4v", "decode fps (720p mp4v)", round(dec_fps, 1), None, "info", True)
     )
     return rows
 
 
-def floor_consistency(P: np.ndarray, x0: np.ndarray) -> dict[str, np.ndarray]:
-    """Per floor (7 consecutive targets): RMS of gain-fitted residuals (x, y; and with rotation)."""
+def floor_consistency(
+    P: np.ndarray, x0: np.ndarray, exclude: slice | None = None
+) -> dict[str, np.ndarray]:
+    """Per floor (7 consecutive targets): RMS of gain-fitted residuals (x, y; and with rotation).
+
+    ``exclude``: frames left out of the RMS (not of the fit), for diagnostics.
+    """
     D = P - P[0]
     out = {"gain_x": [], "gain_y": [], "rot_x": [], "rot_y": []}
     for fl in range(P.shape[1] // 7):
@@ -247,7 +256,11 @@ def floor_consistency(P: np.ndarray, x0: np.ndarray) -> dict[str, np.ndarray]:
                 A2 = np.stack([one, refx, refy, rot], axis=1)
                 res[f"rot_{'xy'[ax]}"].append(y - A2 @ np.linalg.lstsq(A2, y, rcond=None)[0])
         for k in out:
-            out[k].append(float(np.sqrt(np.mean(np.square(res[k])))))
+            r = np.array(res[k])
+            if exclude is not None:
+                f_ok = np.nonzero(ok)[0]
+                r = r[:, ~((f_ok >= exclude.start) & (f_ok < exclude.stop))]
+            out[k].append(float(np.sqrt(np.mean(np.square(r)))))
     return {k: np.array(v) for k, v in out.items()}
 
 
@@ -277,6 +290,7 @@ def _video(quick: bool) -> list[dict]:
     P, fps, dfps = track_video(200 if quick else None)
     valid = np.isfinite(P[..., 0])
     cons = floor_consistency(P, P[0, :, 0])
+    pull = floor_consistency(P, P[0, :, 0], exclude=slice(50, 87))
     n = P.shape[0]
     rows = [
         _row(
@@ -314,6 +328,15 @@ def _video(quick: bool) -> list[dict]:
             True,
             per_floor_x=np.round(cons["rot_x"], 3).tolist(),
             per_floor_y=np.round(cons["rot_y"], 3).tolist(),
+        ),
+        _row(
+            f"recorded ({n} frames)",
+            "floor x RMS px (own gain) w/o the pull, frames 50-86",
+            round(float(pull["gain_x"].max()), 3),
+            None,
+            "diagnostic",
+            True,
+            per_floor=np.round(pull["gain_x"], 3).tolist(),
         ),
         _row(
             f"recorded ({n} frames)",

@@ -1,6 +1,89 @@
-"""Model-reference adaptive control of the table (the paper's section 2.2, made correct).
+"""Model-reference adaptive control of the table: the paper's section 2.2, made correct.
 
-(Full formulation and symbol mapping: see the section "Formulation" below and docs/controller.md.)
+What is implemented
+-------------------
+Three parts, all active by default (``MRACDesign`` switches each off for ablations):
+
+1. **Baseline outer loop and reference model** (unchanged design). The "plant" of the outer
+   loop is the table closed by the inner loop-shaping controller (nominal eq. 15), fitted as
+   ``d'' = w_m^2 (u - d) - 2 z_m w_m d'``. Integral-augmented state ``x = [x_I, d, d']``
+   (``x_I' = d - r``), LQR gain ``K_x``, Hurwitz ``A_ref = A - B K_x`` and the reference model
+   ``x_ref' = A_ref (x_ref - x*) + x*'`` with ``x* = [0, r, r']``, started on the record (zero
+   lag). Reference feedforward: the stable (offline, FFT) inverse of the nominal inner loop on
+   the known drive record (``prepare``), or ``r + 2 z_m r'/w_m + r''/w_m^2`` without preview.
+   ``u_bl = u_ff - K_x (x - x_ref)`` goes through the paper's 50 Hz Butterworth as the
+   displacement command of the inner loop.
+
+2. **Adaptive law** (the paper's eqs. 9-14 on the error model that the plant really has).
+   With the specimen, the table obeys (eq. 1 with the servo-valve of eq. 15; the oil column
+   is eq. 15's 21 Hz pair, see :mod:`controller.plant`) ::
+
+       d = gamma G_n(s) u  -  P_n(s) F_b,      F_b = m_1 d1'' + m_2 d2''
+
+   ``G_n`` = eq. (15), ``P_n`` = force -> displacement of the nominal table, ``gamma`` the
+   unknown valve-gain factor (the paper's control effectiveness ``wedge = 1/m_t``), ``m_1,
+   m_2`` the unknown floor masses, ``d1'', d2''`` the floor accelerations measured by vision.
+   Filtering both sides by a stable ``F(s)`` (0.3 Hz high-pass x 20 Hz low-pass; it removes
+   the integrator) gives a linear-in-the-weights error model ::
+
+       z = F d_meas = theta^T psi,   theta = [gamma, m_1, m_2],
+       psi = [F G_n u(t - tau), -F P_n d1''(t), -F P_n d2''(t)]
+
+   (``u`` delayed by the feedback's own latency ``tau = t - feedback.t_s``; exact zero-/first-
+   order-hold discretisation). The estimation error ``eps = z - theta_hat^T psi`` plays the
+   role of ``e^T P B`` of eq. (14) and ``psi`` (the filtered regressor) that of ``phi``::
+
+       theta_hat' = Gamma Proj(theta_hat, psi eps / m^2),   m^2 = 1 + |psi|^2 / psi_0^2
+
+   with ``Gamma(t)`` the least-squares covariance (``law="ls"``, default; Lyapunov function
+   ``V = theta~^T Gamma^-1 theta~``, ``V' <= -eps^2/m^2`` without forgetting) or a constant
+   ``Gamma`` (``law="gradient"``: ``V = theta~^T Gamma^-1 theta~`` as eq. 11 without the
+   ``e`` term). Least squares is the default because the two floor regressors are ~98 %
+   correlated (the frame moves almost rigidly below its first mode): a constant gain converges
+   only along their sum. Robustness: smooth projection on ``gamma in [0.5, 2]`` and ``m_i in
+   [0, 2000] kg``, normalisation, forgetting with a covariance bound, optional dead zone and
+   sigma-modification, adaptation frozen while the valve saturates (anti-windup).
+
+3. **Use of the weights (certainty equivalence).**
+   * specimen-force compensation at the valve, where the force is matched:
+     ``u_ad = w_1 L~(s) d1'' + w_2 L~(s) d2''`` with ``w_i = m_i_hat v_n / gamma_hat`` in V per
+     mm/s^2 (``v_n`` = volts that balance 1 N at DC; the true values are
+     :meth:`controller.plant.ServoHydraulicTable.ideal_floor_weights`), and ``L~`` a causal
+     approximation of ``L = P_n / (G_n v_n)`` times the feedback delay's lead, fitted with a
+     penalty on the table-acceleration noise it would inject (``comp_noise_weight``);
+   * gain compensation: the inner loop's output is scaled by ``1/gamma_hat``;
+   * model-based displacement feedback for the inner loop (noise): ``d_fb = F_o d_meas +
+     (1 - F_o)(gamma_hat G_n u - P_n F_b_hat)``, ``F_o`` a 5 Hz 2nd-order low-pass. With an
+     exact model ``d_fb = d + F_o noise``: the loop is unchanged, the 0.02 mm displacement
+     noise no longer reaches the valve above 5 Hz.
+
+Symbols (paper -> here): ``X_p = [d_t, d_t']`` -> ``[d, v]``; ``X`` (eq. 3) -> ``[x_I, d,
+v]``; ``E_r = I`` (eq. 4) -> integral state ``x_I`` (the paper's ``A`` cannot be made
+Hurwitz); ``A_r``, ``K`` (eq. 6) -> ``A_ref``, ``K_x`` (LQR); ``c(t)`` (eq. 5) -> ``x*``
+and the preview; ``wedge = 1/m_t`` -> ``gamma`` (valve gain); ``W_p = [-m_1/m_t, -m_2/m_t]``,
+``sigma_p = [d1'', d2'']`` -> ``m_1, m_2`` (diagnostics ``m1_hat_kg``, ``w_floor1`` ...),
+regressor ``psi``; ``W^T phi`` with ``phi = [sigma_p, -K X]`` -> ``u_ad`` plus the
+``1/gamma_hat`` scaling of the baseline (inner-loop) command; ``e^T P B`` (eq. 14) -> the
+normalised estimation error ``eps/m^2``; ``gamma`` (eq. 11) -> ``Gamma``; the Lyapunov
+equation ``A_r^T P + P A_r = -I`` (eq. 13) is kept for the reference model (``self.P``, with a
+general ``Q``) but the adaptive law's Lyapunov function is the one above.
+
+Departures from the paper and why: (i) the specimen force enters the actuator's flow
+equation, the MRAC's command the inner loop's displacement set-point: the paper's error
+equation (10) does not hold for this plant (the adaptation based on ``e^T P B`` of the
+tracking error diverged), so the adaptive law runs on the identifier error model above (an
+indirect / certainty-equivalence MRAC) and the compensation is injected at the valve, not
+through the 50 Hz filter; (ii) a valve-gain estimate instead of ``wedge = 1/m_t``; (iii)
+integral state, preview feedforward, projection, normalisation, least squares, anti-windup;
+(iv) the model-based displacement feedback. What is known to the controller: eq. (15), the
+choice of its 21 Hz pair as the oil column and the nominal table mass (500 kg); not the
+specimen's masses, stiffnesses or damping, nor the valve gain.
+
+Known limits: with the white 100 mm/s^2 acceleration noise of the vision model the split
+between ``m_1`` and ``m_2`` is biased (errors in variables on strongly correlated
+regressors: typically ``w_1`` 10-25 % low, ``w_2`` 0-12 % high, their sum within ~7 %);
+without noise the weights converge to within a few per cent. ``L~`` trades in-band accuracy
+(phase error ~15 deg at 2.5 Hz, ~40 deg at 6.4 Hz, ~50 deg at 8 Hz) for noise.
 """
 
 from __future__ import annotations
@@ -51,8 +134,8 @@ class MRACDesign:
     adapt: bool = True
     law: str = "ls"  # "ls": Gamma(t) = least-squares covariance; "gradient": constant Gamma
     gamma: tuple[float, float, float] = (20.0, 20.0, 20.0)  # gradient rates (normalised)
-    ls_initial: tuple[float, float, float] = (1.0, 100.0, 100.0)  # P(0) (normalised units)
-    ls_forget_s: float | None = 10.0  # forgetting time constant of the least squares
+    ls_initial: tuple[float, float, float] = (1.0, 1e4, 1e4)  # P(0) (normalised units)
+    ls_forget_s: float | None = 30.0  # forgetting time constant of the least squares
     adapt_every: int = 4  # adaptation period in control periods
     mass_scale_kg: float = 100.0  # normalisation of the mass weights (a unit, not a prior)
     psi_scale_mm: float = 0.05  # regressor normalisation m^2 = 1 + |psi|^2 / psi_scale^2

@@ -81,7 +81,8 @@ TABLE = "table"
 FLOORS = ("floor1", "floor2")
 #: order of the watchdog's elements: x, vx, ax of floor1, then of floor2
 TERM_NAMES = ("x1_mm", "v1_mm_s", "a1_mm_s2", "x2_mm", "v2_mm_s", "a2_mm_s2")
-_HASHES = {name_hash(n): n for n in (TABLE, *FLOORS)}
+#: names recognised in the stream (``ground``: the default scene's reference, for reports)
+_HASHES = {name_hash(n): n for n in (TABLE, *FLOORS, "ground")}
 _STATUS_CODE = {
     WatchdogStatus.WAITING: 0,
     WatchdogStatus.LIVE: 1,
@@ -186,7 +187,8 @@ class RealtimeResult:
     vision : dict of ndarray
         Per tick: ``term_<x1_mm|...|a2_mm_s2>`` the watchdog's output given to the
         controller, ``rx_a1_mm_s2``/``rx_a2_mm_s2`` the newest received value (NaN before
-        any), ``weight`` (smallest share of live data over the floor accelerations),
+        any), ``rx_table_x_mm`` the newest vision table displacement (recorded only: the
+        loop uses the table's own sensors), ``vision_weight`` (smallest share of live data over the floor accelerations),
         ``watchdog_state`` (0 waiting, 1 live, 2 recovering, 3 hold, 4 faded).
     wall_s, late_ms, compute_ms : ndarray
         Per tick: monotonic time since the start, lateness of the tick's start, compute time.
@@ -423,7 +425,7 @@ class _VisionInput:
         for r in dg.targets:
             name = _HASHES.get(r.name_hash)
             names.append(name or f"target{r.index}")
-            if name is None:
+            if name is None or name == "ground":
                 continue
             if name == TABLE:
                 if r.valid:
@@ -453,6 +455,7 @@ def run_realtime(
     on_progress: Callable[[Progress], None] | None = None,
     on_event: Callable[[WatchdogEvent], None] | None = None,
     stop: threading.Event | None = None,
+    on_start: Callable[[], None] | None = None,
     clock_ns: Callable[[], int] = time.monotonic_ns,
 ) -> RealtimeResult:
     """Run the closed loop in real time at the motion's sample rate (see module docstring).
@@ -472,6 +475,9 @@ def run_realtime(
         Called with every :class:`Progress` report and every :class:`WatchdogEvent`.
     stop : threading.Event, optional
         Set it to end the run early (``ended_by = "stopped"``).
+    on_start : callable, optional
+        Called once when the set-up (controller design, preview) is done, just before
+        tick 0 is scheduled.
 
     Returns
     -------
@@ -516,7 +522,7 @@ def run_realtime(
     diag_keys = list(controller.diagnostics().keys())
     diag = np.full((n, len(diag_keys)), np.nan)
     term = np.full((n, 6), np.nan)
-    rx_a = np.full((n, 2), np.nan)
+    rx_a = np.full((n, 3), np.nan)
     weight = np.full(n, np.nan)
     wd_state = np.zeros(n)
     wall = np.full(n, np.nan)
@@ -579,6 +585,8 @@ def run_realtime(
     status = wd.status
     ended_by = "motion end"
     k = 0
+    if on_start is not None:
+        on_start()
     t0 = clock_ns()
     shift = 0
     try:
@@ -613,7 +621,7 @@ def run_realtime(
                 event(t, st, _describe(status, st, cfg, wd.timeouts > 0))
                 status = st
             term[k] = v
-            rx_a[k] = vin.raw[2], vin.raw[5]
+            rx_a[k] = vin.raw[2], vin.raw[5], vin.table_x_mm
             w = wd.weight
             weight[k] = min(w[2], w[5])
             wd_state[k] = _STATUS_CODE.get(st, -1)
@@ -717,6 +725,7 @@ def run_realtime(
     vision = {f"term_{nm}": term[:k, i] for i, nm in enumerate(TERM_NAMES)}
     vision["rx_a1_mm_s2"] = rx_a[:k, 0]
     vision["rx_a2_mm_s2"] = rx_a[:k, 1]
+    vision["rx_table_x_mm"] = rx_a[:k, 2]
     vision["vision_weight"] = weight[:k]
     vision["watchdog_state"] = wd_state[:k]
     lat_all = np.asarray(rs.latencies_ms, float)

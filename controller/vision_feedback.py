@@ -269,32 +269,51 @@ class VisionFeedback:
         self.scene = _scene(spec, travel)
         self.camera = self.scene.camera
         self.targets = self.scene.targets_config()
-        self._boxes = self._noise_boxes() if self.render_mode == "roi" else []
+        self._halves = self._box_halves()
+        q = (np.arange(1 << 16) + 0.5) / (1 << 16)
+        from scipy.special import ndtri
 
-    def _noise_boxes(self) -> list[tuple[int, int, int, int]]:
-        """Pixel boxes (x0, y0, x1, y1) that any tracker ROI may read (tags over travel)."""
+        g = ndtri(q)
+        self._ntab = (g / g.std()).astype(np.float32)  # equiprobable N(0, 1) quantiles
+
+    def _box_halves(self) -> dict[str, tuple[float, float, float, float]]:
+        """Per tag: pixel extents of the tracker's region around the tag's centre.
+
+        ``(left, right, up, down)`` distances from the centre (at rest) to the edges of a
+        box that covers the tag's border plus the tracker's ROI margin (``max(0.6 edge,
+        12 px)`` plus half a frame of motion), with slack.
+        """
         sc = self.scene
-        spec = self.spec
-        plate = (8 + 2 * spec.quiet_cells) / 8  # plate edge / tag edge
-        boxes = []
-        for name, _ in spec.targets:
-            tr = self.travel_mm.get(name, (0.0, 0.0, 0.0, 0.0))
-            pts = []
-            for dx in (tr[0], tr[1]):
-                for dy in (tr[2], tr[3]):
-                    c = sc.tag_corners_px(name, (dx, dy))
-                    m = c.mean(axis=0)
-                    pts.append(m + (c - m) * plate)
-            pts = np.concatenate(pts)
-            edge = float(sc.pixel_footprint()[name]["tag_edge_px"])
-            # tracker ROI: max(0.6 edge, 12) + half the per-frame motion; be generous
-            mg = 0.8 * edge + 24.0
-            x0 = max(0, int(math.floor(pts[:, 0].min() - mg)))
-            y0 = max(0, int(math.floor(pts[:, 1].min() - mg)))
-            x1 = min(spec.width, int(math.ceil(pts[:, 0].max() + mg)) + 1)
-            y1 = min(spec.height, int(math.ceil(pts[:, 1].max() + mg)) + 1)
-            boxes.append((x0, y0, x1, y1))
-        return boxes
+        out = {}
+        for name, _ in self.spec.targets:
+            c = sc.tag_corners_px(name)
+            m = sc.target_center_px(name)
+            edge = float(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1).mean())
+            mg = 0.75 * edge + 16.0
+            out[name] = (
+                m[0] - c[:, 0].min() + mg,
+                c[:, 0].max() - m[0] + mg,
+                m[1] - c[:, 1].min() + mg,
+                c[:, 1].max() - m[1] + mg,
+            )
+        return out
+
+    def _boxes(self, disp: Mapping[str, np.ndarray]) -> list[tuple[int, int, int, int]]:
+        """Pixel boxes (x0, y0, x1, y1) that a tracker ROI may read in this frame."""
+        sc = self.scene
+        w, h = self.spec.width, self.spec.height
+        out = []
+        for name, (left, right, up, down) in self._halves.items():
+            d = disp.get(name)
+            d = (0.0, 0.0) if d is None else (float(d[:, 0].mean()), float(d[:, 1].mean()))
+            m = sc.target_center_px(name, d)
+            x0 = max(0, int(m[0] - left))
+            x1 = min(w, int(math.ceil(m[0] + right)) + 1)
+            y0 = max(0, int(m[1] - up))
+            y1 = min(h, int(math.ceil(m[1] + down)) + 1)
+            if x1 > x0 and y1 > y0:
+                out.append((x0, y0, x1, y1))
+        return out
 
     def reset(self, dt_s: float) -> None:
         """Start a run with simulation period ``dt_s`` (re-creates tracker and estimators)."""
@@ -408,11 +427,11 @@ class VisionFeedback:
         img = sc.render_float(t0, pos)
         out = self._base.copy()
         sigma = float(self.spec.noise_sigma)
-        for x0, y0, x1, y1 in self._boxes:
+        ntab = self._ntab * np.float32(sigma)
+        for x0, y0, x1, y1 in self._boxes(pos):
             sub = img[y0:y1, x0:x1]
             if sigma > 0:
-                noise = rng.standard_normal(sub.shape, dtype=np.float32)
-                noise *= np.float32(sigma)
+                noise = np.take(ntab, rng.integers(0, 1 << 16, sub.shape, np.uint16))
                 out[y0:y1, x0:x1] = cv2.add(sub, noise, dtype=cv2.CV_8U)
             else:
                 out[y0:y1, x0:x1] = cv2.convertScaleAbs(sub)

@@ -111,7 +111,7 @@ def test_mrac_better_than_loopshaping_on_bare_table(motion):
     ls = sim.run_case("loopshaping", motion, specimen="bare")
     assert m.nrmse_pct["displacement"] < ls.nrmse_pct["displacement"]
     assert all(np.isfinite(v) for v in m.nrmse_pct.values())
-    assert set(m.diagnostics) >= {"w_floor1", "w_floor2", "w_u"}
+    assert set(m.diagnostics) >= {"w_floor1", "w_floor2", "gain_hat"}
 
 
 def test_diverging_loop_is_stopped(motion):

@@ -130,14 +130,14 @@ def test_two_axes_and_filterpy_reference_agree():
     z[100:110, 1] = np.nan
     sig = np.full(z.shape, 0.02)
     sig[::7, 0] = 0.05
-    r1 = smooth(t, z, sig, model="cj")
-    r2 = smooth(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj")
+    r1 = smooth(t, z, sig, model="cj", sigma_scale=1.0)  # sigmas trusted as given
+    r2 = smooth(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj", sigma_scale=1.0)
     np.testing.assert_allclose(r2.x_mm, r1.x_mm, atol=1e-7)
     np.testing.assert_allclose(r2.a_mm_s2, r1.a_mm_s2, rtol=1e-6, atol=1e-3)
     np.testing.assert_allclose(r2.a_std_mm_s2, r1.a_std_mm_s2, rtol=1e-6)
     np.testing.assert_allclose(r2.loglik, r1.loglik, rtol=1e-9)
-    f1 = kalman_filter(t, z, sig, q=r1.q_psd, model="cj")
-    f2 = kalman_filter(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj")
+    f1 = kalman_filter(t, z, sig, q=r1.q_psd, model="cj", sigma_scale=1.0)
+    f2 = kalman_filter(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj", sigma_scale=1.0)
     np.testing.assert_allclose(f2.v_mm_s, f1.v_mm_s, rtol=1e-6, atol=1e-5)
     assert r1.x_mm.shape == (300, 2) and np.shape(r1.q_psd) == (2,)
 

@@ -135,6 +135,38 @@ def test_tag_occlusion_invalid_then_reacquired_others_undisturbed(tag_scene):
             assert np.hypot(*(np.array([o.u_px, o.v_px]) - sc.truth_px(n, d[n]))) < 0.05
 
 
+@pytest.mark.parametrize(
+    "opts",
+    [{"warp": "affine"}, {"warp": "homography"}, {"mode": "detect"}, {"refine": False}],
+)
+def test_tag_modes_displacement_vs_truth_under_gain_drift(tag_scene, opts):
+    """Every mode tracks displacement to < 0.012 px RMS; lighting drifts by 30 % meanwhile."""
+    cam, sc, cfg = tag_scene
+    trk = make_tracker(cfg, camera=cam, **opts)
+    rng = np.random.default_rng(8)
+    P, Tr = [], []
+    for k in range(10):
+        d = _motion(k)
+        img = sc.render(d, noise=1.5, blur_px=0.7, gain=1.0 - 0.03 * k, rng=rng)
+        obs = trk.track(Frame(k, k / 30, img))
+        assert all(o.valid for o in obs)
+        P.append([[o.u_px, o.v_px] for o in obs])
+        Tr.append([sc.truth_px(n, d[n]) for n in ("ref", "a", "b")])
+    P, Tr = np.array(P), np.array(Tr)
+    e = (P - P[0]) - (Tr - Tr[0])
+    rms = float(np.sqrt(np.mean(e**2)))
+    limit = 0.012 if opts.get("mode") != "detect" else 0.02
+    assert rms < limit, (opts, rms)
+    if opts.get("mode") != "detect":
+        assert trk.tag_tracker.n_full == 1  # no detector in steady state
+
+
+def test_bad_tag_options_are_config_errors(tag_scene):
+    for bad in ({"mode": "x"}, {"warp": "spline"}, {"ecc_blur": 4}):
+        with pytest.raises(ConfigError):
+            make_tracker(tag_scene[2], **bad)
+
+
 def test_unknown_option_is_a_config_error(tag_scene):
     with pytest.raises(ConfigError):
         make_tracker(tag_scene[2], bogus=1)
@@ -191,30 +223,44 @@ def test_dots_large_jumps_group_search_and_occlusion():
     assert trk.patch_tracker.n_group_search >= 1
 
 
-def test_template_target_subpixel():
+def _fourier_shift(img: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Exact sub-pixel shift of a periodic image (content moves by +sx, +sy)."""
+    F = np.fft.fft2(img)
+    fy = np.fft.fftfreq(img.shape[0])[:, None]
+    fx = np.fft.fftfreq(img.shape[1])[None, :]
+    return np.real(np.fft.ifft2(F * np.exp(-2j * np.pi * (fx * sx + fy * sy))))
+
+
+@pytest.mark.parametrize("subpixel, tol", [("ecc", 0.012), ("parabola", 0.06)])
+def test_template_target_subpixel(subpixel, tol):
     import cv2
 
     rng = np.random.default_rng(6)
     H, W = 240, 320
-    base = cv2.GaussianBlur(rng.uniform(0, 255, (H, W)).astype(np.float32), (0, 0), 2.0)
-    base = cv2.normalize(base, None, 20, 235, cv2.NORM_MINMAX)
+    # periodic band-limited texture, shifted exactly in the Fourier domain: the truth carries
+    # no interpolation bias (cv2.warpAffine INTER_CUBIC shifts of this texture are biased by
+    # up to ~0.045 px, which is what a "template ECC gap" of 0.02-0.04 px measured)
+    base = rng.uniform(0, 255, (H, W))
+    F = np.fft.fft2(base)
+    fy, fx = np.fft.fftfreq(H)[:, None], np.fft.fftfreq(W)[None, :]
+    base = np.real(np.fft.ifft2(F * np.exp(-2 * (np.pi * 2.0) ** 2 * (fx**2 + fy**2))))
+    base = cv2.normalize(base.astype(np.float32), None, 20, 235, cv2.NORM_MINMAX)
     cfg = parse_targets(
         {
             "targets": [{"name": "p", "template": {"center_px": [160, 120], "size_px": 40}}],
             "scale_mm_per_px": 1.0,
         }
     )
-    trk = make_tracker(cfg)
+    trk = make_tracker(cfg, subpixel=subpixel)
     errs = []
     for k in range(12):
         sx, sy = 3.3 * np.sin(0.5 * k), 2.1 * np.cos(0.4 * k) - 2.1
-        M = np.array([[1, 0, sx], [0, 1, sy]], np.float64)
-        img = cv2.warpAffine(base, M, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        img = _fourier_shift(base, sx, sy)
         img = np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
         (o,) = trk.track(Frame(k, k / 30, img))
         assert o.valid and o.quality > 0.9
         errs.append([o.u_px - 160 - sx, o.v_px - 120 - sy])
-    assert np.sqrt(np.mean(np.square(errs))) < 0.05
+    assert np.sqrt(np.mean(np.square(errs))) < tol
     # a blank frame: the target is lost, not reported at a wrong place
     (o,) = trk.track(Frame(12, 0.4, np.full((H, W), 128, np.uint8)))
     assert not o.valid and np.isnan(o.u_px)

@@ -436,6 +436,7 @@ def _tune(
         return ll, cc
 
     search = np.isin(modes, (0, 1)) & (bandwidth_hz is None) | (modes == 2)
+    edge = np.full(D, "", dtype=object)
     theta_hat = np.zeros(D)
     if bandwidth_hz is not None:
         theta_hat[:] = np.log(bandwidth_hz)
@@ -449,10 +450,13 @@ def _tune(
                 coarse[d] = np.linspace(lo_f, hi_f, COARSE_POINTS)
         ll, _ = evaluate(coarse)
         fine = np.empty((D, FINE_POINTS))
-        edge = np.zeros(D, dtype=bool)
         for d in range(D):
             i = int(np.nanargmax(ll[d]))
-            edge[d] = i in (0, COARSE_POINTS - 1)
+            if search[d] and i in (0, COARSE_POINTS - 1):
+                # bandwidth search: index 0 = lowest bandwidth; r search: index 0 = least
+                # noise, i.e. the widest bandwidth
+                low = (i == 0) != (modes[d] == 2)
+                edge[d] = "low" if low else "high"
             a = coarse[d, max(i - 1, 0)]
             b = coarse[d, min(i + 1, COARSE_POINTS - 1)]
             fine[d] = np.linspace(a, b, FINE_POINTS)
@@ -470,10 +474,11 @@ def _tune(
                     th = th + 0.5 * h * (y0 - y2) / den
             theta_hat[d] = th
             if edge[d]:
-                log.warning(
-                    "axis %d: maximum-likelihood noise level at the edge of the search range "
-                    "(%s = %.3g); the data may not constrain it",
+                log.debug(
+                    "axis %d: maximum-likelihood noise level at the %s edge of the search "
+                    "range (%s = %.3g)",
                     d,
+                    edge[d],
                     "r" if modes[d] == 2 else "bandwidth_hz",
                     float(np.exp(th)),
                 )
@@ -504,7 +509,7 @@ def _tune(
     method = ", ".join(sorted({methods[int(mo)] for mo in modes}))
     r_used = r_nom * rs_out
     bw = np.array([bandwidth_from_q(q_out[d], np.sqrt(r_used[d]), T, order) for d in range(D)])
-    return NoiseChoice(q_out, rs_out, r_used, bw, ll_final[:, 0], method)
+    return NoiseChoice(q_out, rs_out, r_used, bw, ll_final[:, 0], method, edge)
 
 
 def _finish(
@@ -548,6 +553,19 @@ def _result(
     def sc(a):
         return float(a[0]) if p.squeeze else np.asarray(a)
 
+    D = p.z.shape[1]
+    scale = np.where(p.known, np.sqrt(choice.r_scale) * p.scale_given, np.nan)
+    edge = np.full(D, "", dtype=object) if choice.edge is None else np.asarray(choice.edge)
+    signal = np.zeros(D, dtype=bool)
+    for d in range(D):
+        tm = p.t[p.meas[:, d]]
+        span = float(tm[-1] - tm[0]) if tm.size > 1 else 0.0
+        res_hz = 1.0 / span if span > 0 else np.inf
+        signal[d] = bool(choice.bandwidth_hz[d] > res_hz) and edge[d] != "low"
+
+    def sv(a):
+        return a[0] if p.squeeze else a
+
     return EstimateResult(
         t_s=p.t,
         x_mm=sq(xs[..., 0]),
@@ -565,7 +583,31 @@ def _result(
         nis_mean=sc(nis),
         smoothed=smoothed,
         model_params=None if params is None else (params[0] if p.squeeze else params),
+        sigma_scale=sc(scale),
+        has_signal=sv(signal),
+        search_edge=sv(edge),
     )
+
+
+def _report(res: EstimateResult) -> EstimateResult:
+    """Log the noise fit's diagnostics: WARNING only where they degrade the estimate."""
+    edge = np.atleast_1d(np.asarray(res.search_edge, dtype=object))
+    signal = np.atleast_1d(np.asarray(res.has_signal, dtype=bool))
+    bw = np.atleast_1d(np.asarray(res.bandwidth_hz, dtype=float))
+    for d in range(edge.size):
+        if edge[d] == "high":
+            log.warning(
+                "axis %d: maximum-likelihood bandwidth at the upper edge of the search range "
+                "(%.3g Hz, model %s): the estimate is hardly smoothed; the measurement noise "
+                "may be under-stated (use sigma_scale='auto') or the motion not resolved by "
+                "the frame rate",
+                d,
+                bw[d],
+                res.model,
+            )
+        elif not signal[d]:
+            log.info("axis %d: no motion above the measurement noise (model %s)", d, res.model)
+    return res
 
 
 def _filterpy_pass(p: _Prepared, F, Q1, choice: NoiseChoice, *, smoothed: bool):
@@ -629,12 +671,15 @@ def tune_noise(
     *,
     model: Literal["ca", "cj", "singer"] = "cj",
     tau_s: float = 0.1,
+    sigma_scale: float | Literal["auto"] = "auto",
 ) -> NoiseChoice:
-    """Choose the process noise (and, if ``sigma_mm`` is None, the measurement noise) by ML.
+    """Choose the process noise (and the measurement noise's scale) by maximum likelihood.
 
-    Parameters as :func:`smooth`. Returns a :class:`NoiseChoice` (per axis).
+    Parameters as :func:`smooth`; with ``sigma_scale="auto"`` (default) or ``sigma_mm``
+    None the measurement variances are fitted too (``r_scale`` the factor on the given
+    variances). Returns a :class:`NoiseChoice` (per axis).
     """
-    p = _prepare(t_s, z_mm, sigma_mm, valid)
+    p = _prepare(t_s, z_mm, sigma_mm, valid, sigma_scale)
     F, Q1 = _matrices(p, model, tau_s)
     return _tune(p, F, Q1, "auto", None)
 
@@ -652,6 +697,7 @@ def smooth(
     coast_s: float = 0.1,
     backend: Literal["numpy", "filterpy"] = "numpy",
     model_params: np.ndarray | None = None,
+    sigma_scale: float | Literal["auto"] = "auto",
 ) -> EstimateResult:
     """Zero-lag offline estimate: forward Kalman filter and Rauch-Tung-Striebel smoother.
 
@@ -683,6 +729,13 @@ def smooth(
         ``KalmanFilter`` and ``rts_smoother`` (not for ``car``; ``auto`` then means ``cj``).
     model_params : ndarray, optional
         ``car`` with a fixed ``q``: ``(f1_hz, zeta1, f2_hz, zeta2)``, ``(4,)`` or ``(D, 4)``.
+    sigma_scale : "auto" or float
+        How to use ``sigma_mm``. ``"auto"`` (default): as *relative* weights, with a common
+        factor per axis fitted by maximum likelihood together with the process noise
+        (robust to trackers whose covariance is right in shape but not in scale);
+        reported in :attr:`EstimateResult.sigma_scale`. A number: the sigmas times it are
+        trusted as the absolute noise (``1.0``: as given). Ignored when ``sigma_mm`` is
+        None. (With the ``car`` model and a fixed ``q`` the given scale is used.)
 
     Returns
     -------
@@ -701,6 +754,7 @@ def smooth(
         backend=backend,
         smoothed=True,
         model_params=model_params,
+        sigma_scale=sigma_scale,
     )
 
 
@@ -717,6 +771,7 @@ def kalman_filter(
     coast_s: float = 0.1,
     backend: Literal["numpy", "filterpy"] = "numpy",
     model_params: np.ndarray | None = None,
+    sigma_scale: float | Literal["auto"] = "auto",
 ) -> EstimateResult:
     """Causal (filtered, not smoothed) estimate over a whole record; parameters as :func:`smooth`.
 
@@ -735,6 +790,7 @@ def kalman_filter(
         backend=backend,
         smoothed=False,
         model_params=model_params,
+        sigma_scale=sigma_scale,
     )
 
 
@@ -752,10 +808,11 @@ def _estimate(
     backend,
     smoothed,
     model_params=None,
+    sigma_scale="auto",
 ) -> EstimateResult:
     if model not in (*MODELS, "auto"):
         raise ValueError(f"unknown model {model!r}; expected one of {(*MODELS, 'auto')}")
-    p = _prepare(t_s, z_mm, sigma_mm, valid)
+    p = _prepare(t_s, z_mm, sigma_mm, valid, sigma_scale)
     if not np.any(p.meas):
         raise ValueError("no valid measurement")
     auto_q = (q is None or (isinstance(q, str) and q == "auto")) and bandwidth_hz is None
@@ -775,7 +832,7 @@ def _estimate(
         if car is None and model == "car":
             raise ValueError("too few regularly spaced samples to fit the car model (need 32)")
         if model == "car":
-            return car
+            return _report(car)
     if model == "auto":
         model = "cj"
     F, Q1 = _matrices(p, model, tau_s)
@@ -795,10 +852,10 @@ def _estimate(
         ll_car = float(np.sum(car.loglik))
         log.debug("auto model: loglik car %.2f, cj %.2f", ll_car, ll_cj)
         if ll_car > ll_cj:
-            return car
+            return _report(car)
     log.debug("noise choice: %s", choice)
-    return _finish(
-        p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model, backend=backend
+    return _report(
+        _finish(p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model, backend=backend)
     )
 
 
@@ -812,14 +869,16 @@ def estimate_states(
     coast_s: float = 0.1,
     smoothed: bool = True,
     min_points: int = 4,
+    sigma_scale: float | Literal["auto"] = "auto",
 ) -> list[State]:
     """Turn plane points of many targets into states (one per input point, same order).
 
     Each target's points are estimated together (both axes), with the measurement
     standard deviations taken from the diagonal of ``cov_mm2`` (estimated from the data
-    when they are NaN; the x-y correlation is ignored). Points with ``valid=False`` or
-    NaN coordinates are predicted through. A target with fewer than ``min_points``
-    valid points gets invalid NaN states.
+    when they are NaN; the x-y correlation is ignored); ``sigma_scale`` as in
+    :func:`smooth` (default: relative weights, scale fitted per axis). Points with
+    ``valid=False`` or NaN coordinates are predicted through. A target with fewer than
+    ``min_points`` valid points gets invalid NaN states.
     """
     pts = list(points)
     out: list[State | None] = [None] * len(pts)
@@ -856,6 +915,10 @@ def estimate_states(
             coast_s=coast_s,
             backend="numpy",
             smoothed=smoothed,
+            sigma_scale=sigma_scale,
+        )
+        log.debug(
+            "target %r: sigma scale %s, has signal %s", target, res.sigma_scale, res.has_signal
         )
         vv = res.valid.all(axis=1)
         for j, i in enumerate(idx):
@@ -938,13 +1001,14 @@ def _regular(p: _Prepared, d: int) -> np.ndarray | None:
     return np.interp(tg, tm, zm)
 
 
-def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool):
+def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: bool = False):
     """Whittle (frequency-domain) ML fit of the ``car`` model to regularly sampled data.
 
     The fit uses the periodogram of the Hann-tapered second difference of the data, which
     removes the model's double integrator (trends, drift, leakage from the record's ends);
     its expectation is ``(2 - 2 cos wT)^2 (S_p,sampled(w) / T + r)``. Returns
-    ``(params, q, r)``.
+    ``(params, q, r)``, or with ``candidates`` the local optima found from several starts
+    as ``[(params, q, r, whittle_nll), ...]`` (best first).
     """
     from scipy.optimize import minimize
 
@@ -993,23 +1057,36 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool):
                 u = np.r_[u4, lq, np.log(r)] if free_r else np.r_[u4, lq]
                 cands.append((nll(u, free_r), u))
     cands.sort(key=lambda c: c[0])
-    bounds = list(zip(lo, hi, strict=True)) + [(None, None)] * (2 if free_r else 1)
-    best = None
+    bounds = list(zip(lo, hi, strict=True)) + [(None, None)]
+    if free_r:  # the noise level: a floor keeps a noise-free record from degenerating
+        bounds.append((float(np.log(max(r * 1e-6, 1e-14))), float(np.log(r * 1e6))))
     opts = {"maxfev": 1200, "xatol": 1e-3, "fatol": 1e-4}
-    for _, u0 in cands[:4]:
+    # starts: the best grid points, plus the best one whose factors both stay below an
+    # eighth of the sampling rate (the fit otherwise tends to settle on a weakly damped
+    # factor near Nyquist that mimics the noise; the exact likelihood decides, see
+    # _estimate_car)
+    starts = [u0 for _, u0 in cands[:4]]
+    low = [u0 for _, u0 in cands if np.all(np.exp(u0[[0, 2]]) < 0.125 / T)]
+    if low and not any(low[0] is u0 for u0 in starts):
+        starts.append(low[0])
+    found = []
+    for u0 in starts:
         res = minimize(nll, u0, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts)
-        if best is None or res.fun < best.fun:
-            best = res
-    # restart from the best point (Nelder-Mead stalls in curved valleys)
-    res = minimize(nll, best.x, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts)
-    if res.fun < best.fun:
-        best = res
-    u = best.x
-    params = np.exp(u[:4])
-    if params[0] > params[2]:  # order the pairs by frequency
-        params = params[[2, 3, 0, 1]]
-    rr = float(np.exp(u[5])) if free_r else r
-    return params, float(np.exp(u[4])), rr
+        # restart (Nelder-Mead stalls in curved valleys)
+        res2 = minimize(
+            nll, res.x, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts
+        )
+        found.append(res2 if res2.fun < res.fun else res)
+    found.sort(key=lambda r_: r_.fun)
+    out = []
+    for res in found:
+        u = res.x
+        params = np.exp(u[:4])
+        if params[0] > params[2]:  # order the pairs by frequency
+            params = params[[2, 3, 0, 1]]
+        rr = float(np.exp(u[5])) if free_r else r
+        out.append((params, float(np.exp(u[4])), rr, float(res.fun)))
+    return out if candidates else out[0][:3]
 
 
 def car_bandwidth_hz(params: np.ndarray, q: float, r_mm2: float, dt_s: float) -> float:
@@ -1047,6 +1124,36 @@ def _car_pass(p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed:
     return fp, xs[:, 0] / g, Ps[:, 0] / np.outer(g, g)
 
 
+CAR_LL_TIE = 2.0  # exact log-likelihood units within which candidates count as tied
+
+
+def _car_select(p: _Prepared, d: int, zg: np.ndarray, r_nom: float):
+    """Car parameters of axis ``d``: Whittle local optima ranked by the exact likelihood.
+
+    The Whittle fit weighs every periodogram bin alike, so a sharp, weakly damped factor
+    near Nyquist fitted to the noise can win it; the exact (time-domain, prediction-error)
+    likelihood on the real time stamps ranks the candidates instead, and among those
+    within :data:`CAR_LL_TIE` of the best the one with the lowest equivalent bandwidth is
+    kept (the data cannot tell them apart; the smoother one leaks less noise into the
+    acceleration).
+    """
+    cands = _car_whittle(zg, p.T, r_nom, bool(p.trusted[d]), candidates=True)
+    scored = []
+    for pd, qd, rd, _ in cands:
+        fp, _, _ = _car_pass(p, d, pd, qd, rd / r_nom, store=False, smoothed=False)
+        ll = float(fp.loglik()[0])
+        scored.append((ll, car_bandwidth_hz(pd, qd, rd, p.T), pd, qd, rd))
+    best = max(s_[0] for s_ in scored)
+    tied = [s_ for s_ in scored if s_[0] >= best - CAR_LL_TIE]
+    ll, bw, pd, qd, rd = min(tied, key=lambda s_: s_[1])
+    log.debug(
+        "axis %d: car candidates (ll, bw) %s",
+        d,
+        [(round(a, 1), round(b, 1)) for a, b, *_ in scored],
+    )
+    return pd, qd, rd
+
+
 def _estimate_car(
     p: _Prepared,
     *,
@@ -1068,7 +1175,7 @@ def _estimate_car(
             zg = _regular(p, d)
             if zg is None:
                 return None
-            pd, qd, rd = _car_whittle(zg, p.T, float(r_nom[d]), bool(p.known[d]))
+            pd, qd, rd = _car_select(p, d, zg, float(r_nom[d]))
         else:
             pp = np.asarray(params, dtype=float)
             pd = pp.reshape(-1, 4)[d if pp.size > 4 else 0]
@@ -1082,7 +1189,8 @@ def _estimate_car(
         nis[d] = float(fp.sum_nis[0] / max(fp.m[0], 1))
         bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
         log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
-    choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)")
+    edge = np.where(bw >= 0.45 / p.T, "high", "").astype(object)
+    choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)", edge)
     return _result(
         p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model="car", params=pars
     )

@@ -32,7 +32,7 @@ usual one, plus a floor for the interpolation bias above.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -85,7 +85,8 @@ class TagTemplate:
     hessian_inv: np.ndarray
     sigma_n: float
     edge_px: float
-    blurred: np.ndarray | None = None
+    fast: dict | None = None  # precomputed translation solver (see align_translation)
+    ref_cov: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))  # reference centre
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -99,6 +100,7 @@ def make_template(
     *,
     cells: int = 8,
     margin_cells: float = 1.0,
+    gauss_size: int = 9,
 ) -> TagTemplate | None:
     """Cut a tag's reference template from ``gray`` (None when it leaves the image).
 
@@ -114,6 +116,8 @@ def make_template(
         Cells across the black border (8 for tag36h11).
     margin_cells : float
         Quiet-zone cells around the border included in the mask.
+    gauss_size : int
+        Pre-filter size of the translation solver (:func:`align_translation`).
     """
     import cv2
 
@@ -145,6 +149,34 @@ def make_template(
         return None
     edge = float(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1).mean())
     origin = np.array([x0, y0], dtype=np.float64)
+    # translation solver: blurred template (from a padded crop: no border effects)
+    b = gauss_size // 2 + 1
+    xa, ya, xb, yb = max(0, x0 - b), max(0, y0 - b), min(w, x1 + b), min(h, y1 + b)
+    big = gray[ya:yb, xa:xb].astype(np.float32)
+    if gauss_size > 1:
+        big = cv2.GaussianBlur(big, (gauss_size, gauss_size), 0)
+    tb = np.ascontiguousarray(big[y0 - ya : y1 - ya, x0 - xa : x1 - xa])
+    gbx = cv2.Sobel(tb, cv2.CV_32F, 1, 0, ksize=1) * 0.5
+    gby = cv2.Sobel(tb, cv2.CV_32F, 0, 1, ksize=1) * 0.5
+    m = (mask > 0).astype(np.float64).ravel()
+    D = np.stack([tb.ravel(), gbx.ravel(), gby.ravel(), np.ones(tb.size)], axis=1).astype(
+        np.float64
+    )
+    Dm = D * m[:, None]
+    try:
+        pinv = np.linalg.solve(Dm.T @ D, Dm.T)  # (4, N): masked least squares
+        Hb_inv = np.linalg.inv(Dm[:, 1:3].T @ D[:, 1:3])
+    except np.linalg.LinAlgError:
+        return None
+    fast = {
+        "pinv": np.ascontiguousarray(pinv.astype(np.float32)),
+        "m": np.ascontiguousarray(m.astype(np.float32)),
+        "n": float(m.sum()),
+        "Hb_inv": Hb_inv,
+        "gauss": int(gauss_size),
+        "var_t": float(np.var(tb.ravel()[m > 0])),
+        "tb": tb,
+    }
     return TagTemplate(
         tpl,
         mask,
@@ -154,6 +186,7 @@ def make_template(
         Hinv,
         max(noise_sigma(crop), 0.3),
         edge,
+        fast,
     )
 
 
@@ -192,6 +225,14 @@ def align(
     if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
         return None
     roi = gray[y0:y1, x0:x1].astype(np.float32)
+    template = tpl.image
+    fast = tpl.fast
+    if gauss_size > 1 and fast is not None and fast["gauss"] == gauss_size:
+        # pre-filter ourselves: the template was blurred from a padded crop, so its border
+        # band is not distorted by the reflected border ECC's own pre-filter would use
+        template = fast["tb"]
+        roi = cv2.GaussianBlur(roi, (gauss_size, gauss_size), 0)
+        gauss_size = 1
     T = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
     Wr = T @ W
     motion = _MOTION[model]
@@ -199,7 +240,7 @@ def align(
     in_mask = np.full(roi.shape, 255, np.uint8)
     try:
         rho, out = cv2.findTransformECCWithMask(
-            tpl.image,
+            template,
             roi,
             tpl.mask,
             in_mask,
@@ -218,6 +259,85 @@ def align(
     if not np.all(np.isfinite(res)):
         return None
     return res, float(rho)
+
+
+#: Noise-correlation factor of the translation covariance (blurred residuals are correlated;
+#: calibrated on pure-noise renders so that the predicted scatter matches the measured one).
+_KAPPA = 1.0
+
+
+def align_translation(
+    gray: np.ndarray,
+    tpl: TagTemplate,
+    warp: np.ndarray,
+    *,
+    pad_px: int = 6,
+    iterations: int = 10,
+    tol_px: float = 1e-4,
+) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Translation + gain/offset alignment (inverse-compositional Gauss-Newton).
+
+    Same objective as ECC with a translation warp (least squares of ``I(x + t)`` against
+    ``a T(x) + b`` on the pre-filtered images, i.e. maximal normalised correlation) but the
+    template side (its gradients and the 4x4 normal equations) is precomputed, so an
+    iteration costs one bilinear warp of the window and a 4xN product: several times faster
+    than ``cv2.findTransformECC`` on small windows.
+
+    Returns ``(warp, correlation, cov_px2)`` or None (window outside the image, no
+    convergence, or a degenerate fit).
+    """
+    import cv2
+
+    fast = tpl.fast
+    assert fast is not None
+    th, tw = tpl.shape
+    t = np.asarray(warp, dtype=np.float64)[:2, 2].copy()
+    h, w = gray.shape
+    g = fast["gauss"]
+    pad = max(int(pad_px), g // 2 + 2)
+    x0 = int(np.floor(t[0])) - pad
+    y0 = int(np.floor(t[1])) - pad
+    x1 = int(np.ceil(t[0])) + tw + pad + 1
+    y1 = int(np.ceil(t[1])) + th + pad + 1
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    roi = gray[y0:y1, x0:x1].astype(np.float32)
+    if g > 1:
+        roi = cv2.GaussianBlur(roi, (g, g), 0)
+    pinv, m = fast["pinv"], fast["m"]
+    M = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    p = None
+    Iw = None
+    for _ in range(iterations):
+        M[0, 2], M[1, 2] = t[0] - x0, t[1] - y0
+        if not (0 <= M[0, 2] <= x1 - x0 - tw and 0 <= M[1, 2] <= y1 - y0 - th):
+            return None
+        Iw = cv2.warpAffine(roi, M, (tw, th), flags=flags).ravel()
+        p = pinv @ Iw
+        if not p[0] > 1e-6:
+            return None
+        d = p[1:3] / p[0]
+        t -= d
+        if abs(d[0]) < tol_px and abs(d[1]) < tol_px:
+            break
+    else:
+        if p is None or np.hypot(*(p[1:3] / p[0])) > 0.05:
+            return None
+    assert Iw is not None and p is not None
+    n = fast["n"]
+    s1 = float(m @ Iw)
+    s2 = float(m @ (Iw * Iw))
+    var_i = max(s2 / n - (s1 / n) ** 2, 1e-12)
+    # fitted model a T + b over the mask: its variance is the explained part
+    a = float(p[0])
+    var_model = a * a * fast["var_t"]
+    rho = float(np.sqrt(min(var_model / var_i, 1.0)))
+    res_var = max(var_i - var_model, 1e-12)
+    cov = _KAPPA * res_var / (a * a) * fast["Hb_inv"]
+    out = np.eye(3)
+    out[:2, 2] = t
+    return out, rho, cov
 
 
 def apply_warp(warp: np.ndarray, pts: np.ndarray) -> np.ndarray:

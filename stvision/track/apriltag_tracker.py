@@ -44,6 +44,7 @@ from stvision.track.align import (
     WARPS,
     TagTemplate,
     align,
+    align_translation,
     apply_warp,
     make_template,
     warp_from_corners,
@@ -56,6 +57,9 @@ log = logging.getLogger(__name__)
 
 #: Corner standard deviation assumed for unrefined detector corners (px), see PITFALLS.md.
 DETECTOR_CORNER_SIGMA_PX = 0.05
+#: Absolute accuracy floor of an edge-refined reference centre (px; measured ~0.01 per axis
+#: on 75 px renders). Displacements do not carry it (it is common to all frames).
+REF_FLOOR_PX = 0.01
 
 
 def sort_corners_image_order(corners: np.ndarray) -> np.ndarray:
@@ -310,8 +314,12 @@ class AprilTagTracker:
         st.lost = False
         st.predictor.update(frame.index, centre)
         if self.mode == "ecc" and st.template is None:
-            tpl = make_template(gray, corners_out, centre, cells=self.cells or 8)
+            tpl = make_template(
+                gray, corners_out, centre, cells=self.cells or 8, gauss_size=self.ecc_blur
+            )
             if tpl is not None:
+                # the reference centre's own error is common to every later frame
+                tpl.ref_cov = np.asarray(cov, dtype=np.float64) + np.eye(2) * REF_FLOOR_PX**2
                 st.template = tpl
                 st.warp = _translation(tpl.origin)
                 st.last_frame = frame.index
@@ -335,10 +343,16 @@ class AprilTagTracker:
         return not (np.isfinite(typ) and (1.0 - rho) > 4.0 * typ + 0.02)
 
     def _align(self, gray, st: _TagState, W0: np.ndarray, pad: int) -> tuple | None:
-        assert st.template is not None
-        r = align(
-            gray, st.template, W0, model=self.warp_model, pad_px=pad, gauss_size=self.ecc_blur
-        )
+        """(warp, rho, cov) of one alignment, or None when rejected."""
+        tpl = st.template
+        assert tpl is not None
+        if self.warp_model == "translation":
+            r = align_translation(gray, tpl, W0, pad_px=pad)
+        else:
+            r = align(gray, tpl, W0, model=self.warp_model, pad_px=pad, gauss_size=self.ecc_blur)
+            if r is not None:
+                # Cramer-Rao bound of the translation (noise in frame and template)
+                r = (r[0], r[1], 2.0 * tpl.sigma_n**2 * tpl.hessian_inv)
         if r is not None and self._accept(st, r[1]):
             return r
         return None
@@ -400,7 +414,9 @@ class AprilTagTracker:
         log.info("tag %s: identity check moved the track; re-initialising", st.target.name)
         return self._align(gray, st, warp_from_corners(st.template, c_det, self.warp_model), 6)
 
-    def _emit_ecc(self, frame: Frame, st: _TagState, W: np.ndarray, rho: float) -> Observation:
+    def _emit_ecc(
+        self, frame: Frame, st: _TagState, W: np.ndarray, rho: float, cov_fit: np.ndarray
+    ) -> Observation:
         tpl = st.template
         assert tpl is not None
         corners = apply_warp(W, tpl.corners)
@@ -409,7 +425,7 @@ class AprilTagTracker:
         typ = st.one_minus_rho
         infl = 1.0 if not np.isfinite(typ) else max(1.0, omr / max(typ, 1e-6))
         st.one_minus_rho = omr if not np.isfinite(typ) else 0.9 * typ + 0.1 * min(omr, 3 * typ)
-        cov = 2.0 * tpl.sigma_n**2 * infl * tpl.hessian_inv + np.eye(2) * ALIGN_FLOOR_PX**2
+        cov = infl * cov_fit + tpl.ref_cov + np.eye(2) * ALIGN_FLOOR_PX**2
         st.warp = W
         st.corners = corners
         st.lost = False
@@ -466,7 +482,7 @@ class AprilTagTracker:
                     self.states[i].lost = True
                     need_full = True
                 else:
-                    results[i] = ("ecc", r[0], r[1])
+                    results[i] = ("ecc", r[0], r[1], r[2])
         self._since_full += 1
         if need_full and self._since_full >= self.reacquire_every:
             self._since_full = 0
@@ -478,7 +494,7 @@ class AprilTagTracker:
                         continue
                     if self.mode == "ecc" and st.template is not None:
                         a = self._reacquire(gray, st, r[0])
-                        results[i] = None if a is None else ("ecc", a[0], a[1])
+                        results[i] = None if a is None else ("ecc", a[0], a[1], a[2])
                     else:
                         results[i] = ("det", r[0], r[1])
         out = []
@@ -487,7 +503,7 @@ class AprilTagTracker:
                 st.lost = True
                 out.append(invalid_observation(frame.index, frame.t_s, st.target.name))
             elif r[0] == "ecc":
-                out.append(self._emit_ecc(frame, st, r[1], r[2]))
+                out.append(self._emit_ecc(frame, st, r[1], r[2], r[3]))
             else:
                 out.append(self._observe(gray, frame, st, r[1], r[2]))
         return out

@@ -31,7 +31,7 @@ from stvision.targets import Target
 from stvision.track._common import MotionPredictor, invalid_observation, to_gray
 from stvision.track.dot import fit_dot
 
-__all__ = ["PatchTracker", "zncc_subpixel"]
+__all__ = ["PatchTracker", "zncc_subpixel", "blurred_template"]
 
 log = logging.getLogger(__name__)
 
@@ -46,13 +46,39 @@ def _parabola(m: np.ndarray, y: int, x: int) -> tuple[float, float]:
     return dx, dy
 
 
+#: Gaussian pre-filter size of the template ECC (see :func:`zncc_subpixel`).
+ECC_BLUR = 5
+
+
+def blurred_template(gray: np.ndarray, x0: int, y0: int, size: int) -> np.ndarray:
+    """``float32`` template ``gray[y0:y0+size, x0:x0+size]`` pre-filtered like the ECC windows.
+
+    Blurred from a padded crop, so the border band is not distorted by a reflected border.
+    """
+    import cv2
+
+    h, w = gray.shape
+    b = ECC_BLUR // 2 + 1
+    xa, ya = max(0, x0 - b), max(0, y0 - b)
+    xb, yb = min(w, x0 + size + b), min(h, y0 + size + b)
+    big = cv2.GaussianBlur(gray[ya:yb, xa:xb].astype(np.float32), (ECC_BLUR, ECC_BLUR), 0)
+    return np.ascontiguousarray(big[y0 - ya : y0 - ya + size, x0 - xa : x0 - xa + size])
+
+
 def zncc_subpixel(
-    gray: np.ndarray, template: np.ndarray, guess_xy: np.ndarray, radius: int, *, ecc: bool = True
+    gray: np.ndarray,
+    template: np.ndarray,
+    guess_xy: np.ndarray,
+    radius: int,
+    *,
+    ecc: bool = True,
+    template_blur: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float] | None:
     """Locate ``template``'s centre near ``guess_xy`` (within ``radius`` px), sub-pixel.
 
     Returns ``(centre_xy, zncc)`` or None when the window leaves the image.
     The template centre is at ``((tw - 1) / 2, (th - 1) / 2)`` of the template.
+    ``template_blur`` (from :func:`blurred_template`) enables the pre-filtered ECC.
     """
     import cv2
 
@@ -73,20 +99,29 @@ def zncc_subpixel(
     dx, dy = _parabola(m, by, bx)
     pos = np.array([x0c + bx + dx + hx, y0c + by + dy + hy])
     if ecc and 0 < bx < m.shape[1] - 1 and 0 < by < m.shape[0] - 1:
-        # ECC (translation): the template against a patch 2 px larger on each side; the warp
-        # maps template pixel (x, y) to patch pixel (x + ex, y + ey)
-        pad = 2
+        # ECC (translation) of the float32 template against a window 4 px larger on each
+        # side, both pre-filtered by a Gaussian (size 5) that band-limits them: it cuts the
+        # bilinear-interpolation bias of the warp (~A sin(2 pi frac), A ~0.01 px
+        # unfiltered) several-fold. The template is blurred from a padded crop (ECC's own
+        # pre-filter would reflect the template's border and bias the result by ~0.03 px).
+        # The warp maps template (x, y) to window (x + ex, y + ey).
+        pad = 4
         px0, py0 = x0c + bx - pad, y0c + by - pad
         if px0 >= 0 and py0 >= 0 and px0 + tw + 2 * pad <= w and py0 + th + 2 * pad <= h:
             img = gray[py0 : py0 + th + 2 * pad, px0 : px0 + tw + 2 * pad].astype(np.float32)
+            if template_blur is not None:
+                tplf = template_blur
+                img = cv2.GaussianBlur(img, (ECC_BLUR, ECC_BLUR), 0)
+            else:
+                tplf = template.astype(np.float32)
             warp = np.array([[1, 0, pad + dx], [0, 1, pad + dy]], np.float32)
             try:
                 _, warp = cv2.findTransformECC(
-                    template.astype(np.float32),
+                    tplf,
                     img,
                     warp,
                     cv2.MOTION_TRANSLATION,
-                    (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-5),
+                    (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-6),
                     None,
                     1,
                 )
@@ -139,12 +174,16 @@ class _PatchState:
     last: np.ndarray | None = None  # last valid position
     last_group_d: np.ndarray | None = None  # group displacement at the last valid frame
     predictor: MotionPredictor = field(default_factory=MotionPredictor)
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(2))  # target - crop centre
+    template_blur: np.ndarray | None = None
     dot_area: float = float("nan")
     dot_contrast: float = float("nan")
     valid_last: bool = False
 
     def reset(self) -> None:
         self.template = self.template_half = self.p0 = self.last = self.last_group_d = None
+        self.offset = np.zeros(2)
+        self.template_blur = None
         self.predictor.reset()
         self.valid_last = False
 
@@ -223,12 +262,14 @@ class PatchTracker:
                     c = fit.center_px
                     st.dot_area, st.dot_contrast = fit.area_px, fit.contrast
             half = (size - 1) / 2
-            # template sampled with its centre exactly at c (sub-pixel shift by remap)
-            xs = np.arange(size) - half + c[0]
-            ys = np.arange(size) - half + c[1]
-            mx, my = (a.astype(np.float32) for a in np.meshgrid(xs, ys))
-            tpl = cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            st.template = tpl.astype(np.uint8)
+            # integer crop (resampling at a sub-pixel origin would smooth the template unlike
+            # the frames, and biases ECC); the target's offset from the crop centre is kept
+            x0 = int(np.clip(np.round(c[0] - half), 0, gray.shape[1] - size))
+            y0 = int(np.clip(np.round(c[1] - half), 0, gray.shape[0] - size))
+            crop = gray[y0 : y0 + size, x0 : x0 + size]
+            st.template = crop.astype(np.uint8)
+            st.template_blur = blurred_template(gray, x0, y0, size)
+            st.offset = c - np.array([x0 + half, y0 + half])
             st.template_half = cv2.resize(
                 st.template, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA
             )
@@ -240,11 +281,17 @@ class PatchTracker:
         """Refine one target near ``guess``: (pos, cov, quality) or None when invalid."""
         assert st.template is not None
         r = zncc_subpixel(
-            gray, st.template, guess, radius, ecc=self.ecc and st.target.kind != "dot"
+            gray,
+            st.template,
+            np.asarray(guess) - st.offset,
+            radius,
+            ecc=self.ecc and st.target.kind != "dot",
+            template_blur=st.template_blur,
         )
         if r is None:
             return None
         pos, corr = r
+        pos = pos + st.offset
         if st.target.kind == "dot":
             size = int(st.target.size_px or 48)
             fit = fit_dot(gray, pos, size // 2)
