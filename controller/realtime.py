@@ -188,7 +188,8 @@ class RealtimeResult:
         Per tick: ``term_<x1_mm|...|a2_mm_s2>`` the watchdog's output given to the
         controller, ``rx_a1_mm_s2``/``rx_a2_mm_s2`` the newest received value (NaN before
         any), ``rx_table_x_mm`` the newest vision table displacement (recorded only: the
-        loop uses the table's own sensors), ``vision_weight`` (smallest share of live data over the floor accelerations),
+        loop uses the table's own sensors), ``vision_weight`` (smallest share of live data
+        over the floor accelerations),
         ``watchdog_state`` (0 waiting, 1 live, 2 recovering, 3 hold, 4 faded).
     wall_s, late_ms, compute_ms : ndarray
         Per tick: monotonic time since the start, lateness of the tick's start, compute time.

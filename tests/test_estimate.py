@@ -239,9 +239,13 @@ def test_smoother_vs_filter(ca_runs):
 def test_auto_q_recovers_true_level(ca_runs):
     t, x, z, q, sigma = ca_runs
     zz = z[:, :6]
-    known = tune_noise(t, zz, sigma, model="ca")
+    known = tune_noise(t, zz, sigma, model="ca", sigma_scale=1.0)
     assert np.all((known.q_psd > q / 2) & (known.q_psd < q * 2))
     assert np.all(known.r_scale == 1.0)
+    # default: the given sigma as relative weights, its scale fitted (4x under-reported)
+    fitted = tune_noise(t, zz, sigma / 4, model="ca")
+    np.testing.assert_allclose(np.sqrt(fitted.r_scale), 4.0, rtol=0.1)
+    assert np.all((fitted.q_psd > q / 2) & (fitted.q_psd < q * 2))
     r = smooth(t, zz, None, model="ca")  # unknown sigma: concentrated likelihood
     assert np.all((r.q_psd > q / 3) & (r.q_psd < q * 3))
     np.testing.assert_allclose(np.nanmedian(r.sigma_mm, axis=0), sigma, rtol=0.2)
@@ -260,8 +264,14 @@ def test_bandwidth_and_fixed_q_options(caplog):
     r2 = smooth(t, z, None, q=r.q_psd, model="cj")  # ... is also the ML r for that q
     assert np.nanmedian(r2.sigma_mm) == pytest.approx(np.nanmedian(r.sigma_mm), rel=0.03)
     with caplog.at_level(logging.WARNING):
-        smooth(t, 2.0 * t, 0.02)  # noise-free line: ML q at the grid edge
-    assert "edge" in caplog.text
+        line = smooth(t, 2.0 * t + 0.02 * rng.standard_normal(t.size), 0.02)
+    # a line has no motion above the noise: reported in the result, no warning
+    assert not line.has_signal and line.search_edge == "low"
+    assert "edge" not in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):  # trusted sigma 20x too small: hardly smoothed
+        bad = smooth(t, z, 0.001, sigma_scale=1.0, model="cj")
+    assert bad.search_edge == "high" and "upper edge" in caplog.text
 
 
 # ----------------------------------------------------------------------------- batch helper
@@ -352,13 +362,9 @@ def test_car_whittle_recovers_model(car_runs):
     assert auto.model == "car"
 
 
-@pytest.mark.xfail(
-    reason="known defect: the Whittle fit can land on a local optimum for the roll-off "
-    "factor (f2 -> 30-50 Hz), and the likelihood still prefers it; the acceleration is "
-    "then worse than cj's",
-    strict=False,
-)
 def test_car_auto_beats_cj_on_car_data(car_runs):
+    # the Whittle fit alone used to settle on a spurious weakly damped factor near Nyquist
+    # on some paths; candidates are now ranked by the exact likelihood
     t, x, z, q, sigma = car_runs
     auto = smooth(t, z[:, :4], sigma)
     cj = smooth(t, z[:, :4], sigma, model="cj")
@@ -400,3 +406,33 @@ def test_car_online_matches_batch_filter(car_runs):
     np.testing.assert_allclose(a[240:], kf.a_mm_s2[240:], atol=1e-3 * scale)  # prior forgotten
     with pytest.raises(ValueError):
         OnlineEstimator("g", model="car")
+
+
+def test_sigma_under_reported_gives_same_accuracy(car_runs):
+    """Tracker sigmas 4x too small (and varying): sigma_scale='auto' recovers the scale."""
+    t, x, z, q, sigma = car_runs
+    rng = np.random.default_rng(5)
+    rel = rng.uniform(0.7, 1.4, (t.size, 2))  # per-sample noise, known up to a factor
+    zz = x[:, :2, 0] + sigma * rel * rng.standard_normal((t.size, 2))
+    good = smooth(t, zz, sigma * rel, sigma_scale=1.0)
+    low = smooth(t, zz, sigma * rel / 4)
+    np.testing.assert_allclose(low.sigma_scale, 4.0, rtol=0.15)
+    err = lambda e: np.sqrt(np.mean((e.a_mm_s2 - x[:, :2, 2])[30:-30] ** 2, axis=0))  # noqa: E731
+    assert np.all(err(low) < 1.1 * err(good))
+    trusted = smooth(t, zz, sigma * rel / 4, sigma_scale=1.0)  # trusting them hurts
+    assert np.all(err(trusted) > 1.3 * err(good))
+
+
+def test_still_axis_has_no_signal_and_no_warning(caplog):
+    rng = np.random.default_rng(8)
+    t = np.arange(0, 2, 1 / 120)
+    w = 2 * np.pi * 2.5
+    z = np.c_[3 * np.sin(w * t), np.zeros(t.size)] + 0.015 * rng.standard_normal((t.size, 2))
+    with caplog.at_level(logging.WARNING):
+        r = smooth(t, z, np.full(z.shape, 0.004))  # under-reported, as the trackers do
+    assert caplog.text == ""
+    assert list(r.has_signal) == [True, False]
+    assert r.search_edge[1] == "low"
+    a_err = np.sqrt(np.mean((r.a_mm_s2[30:-30, 0] + 3 * w**2 * np.sin(w * t[30:-30])) ** 2))
+    assert a_err < 0.02 * 3 * w**2
+    assert np.std(r.a_mm_s2[:, 1]) < 0.01 * 3 * w**2  # the still axis stays still

@@ -816,11 +816,10 @@ def _estimate(
     if not np.any(p.meas):
         raise ValueError("no valid measurement")
     auto_q = (q is None or (isinstance(q, str) and q == "auto")) and bandwidth_hz is None
-    car = None
-    if model == "car" or (model == "auto" and auto_q and backend == "numpy"):
-        if model == "car" and backend != "numpy":
+    if model == "car":
+        if backend != "numpy":
             raise ValueError("the car model has the numpy backend only")
-        if model == "car" and not auto_q and model_params is None:
+        if not auto_q and model_params is None:
             raise ValueError("a fixed q for the car model needs model_params")
         car = _estimate_car(
             p,
@@ -829,30 +828,42 @@ def _estimate(
             coast_s=coast_s,
             smoothed=smoothed,
         )
-        if car is None and model == "car":
+        if car is None:
             raise ValueError("too few regularly spaced samples to fit the car model (need 32)")
-        if model == "car":
-            return _report(car)
+        return _report(car)
+    try_car = model == "auto" and auto_q and backend == "numpy"
     if model == "auto":
         model = "cj"
     F, Q1 = _matrices(p, model, tau_s)
     choice = _tune(p, F, Q1, q, bandwidth_hz)
-    if car is not None:  # model == "auto": rank both by the likelihood of the same samples
-        fp = _run(
-            p,
-            F,
-            Q1,
-            choice.q_psd,
-            choice.r_scale,
-            np.arange(p.z.shape[1]),
-            store=False,
-            n_diffuse=N_DIFFUSE_CAR,
-        )
-        ll_cj = float(np.sum(fp.loglik()))
-        ll_car = float(np.sum(car.loglik))
-        log.debug("auto model: loglik car %.2f, cj %.2f", ll_car, ll_cj)
-        if ll_car > ll_cj:
-            return _report(car)
+    if try_car:
+        # axes where cj finds no motion above the noise: the car fit would only model the
+        # noise's periodogram (sharp spurious factors); give them a quiet car model
+        quiet = {
+            d: float(choice.r_mm2[d])
+            for d in range(p.z.shape[1])
+            if choice.edge is not None and choice.edge[d] == "low"
+        }
+        car = _estimate_car(p, params=None, q=None, coast_s=coast_s, smoothed=smoothed, quiet=quiet)
+        if car is not None:  # rank both by the likelihood of the same samples (AIC)
+            fp = _run(
+                p,
+                F,
+                Q1,
+                choice.q_psd,
+                choice.r_scale,
+                np.arange(p.z.shape[1]),
+                store=False,
+                n_diffuse=N_DIFFUSE_CAR,
+            )
+            ll_cj = float(np.sum(fp.loglik()))
+            ll_car = float(np.sum(car.loglik))
+            extra = CAR_EXTRA_PARAMS * (p.z.shape[1] - len(quiet))
+            log.debug(
+                "auto model: loglik car %.2f (%d more parameters), cj %.2f", ll_car, extra, ll_cj
+            )
+            if ll_car - extra > ll_cj:
+                return _report(car)
     log.debug("noise choice: %s", choice)
     return _report(
         _finish(p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model, backend=backend)
@@ -1124,6 +1135,7 @@ def _car_pass(p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed:
     return fp, xs[:, 0] / g, Ps[:, 0] / np.outer(g, g)
 
 
+CAR_EXTRA_PARAMS = 4  # car has 4 more free parameters per axis than cj (AIC penalty)
 CAR_LL_TIE = 2.0  # exact log-likelihood units within which candidates count as tied
 
 
@@ -1161,8 +1173,15 @@ def _estimate_car(
     q: float | np.ndarray | None,
     coast_s: float,
     smoothed: bool,
+    quiet: dict[int, float] | None = None,
 ) -> EstimateResult | None:
-    """``car`` estimate of every axis (None when an axis has too few samples to fit)."""
+    """``car`` estimate of every axis (None when an axis has too few samples to fit).
+
+    ``quiet`` maps axes without motion above the noise to their measurement variance
+    (mm^2): they get critically damped factors at the record's frequency resolution and
+    the ``q`` that puts the model's spectrum at the noise floor there (no fit).
+    """
+    quiet = quiet or {}
     N, D = p.z.shape
     r_nom = _median_r(p)
     n = 6
@@ -1171,7 +1190,13 @@ def _estimate_car(
     pars = np.empty((D, 4))
     qs, rs, ll, nis, bw = (np.empty(D) for _ in range(5))
     for d in range(D):
-        if params is None:
+        if params is None and d in quiet:
+            tm = p.t[p.meas[:, d]]
+            f_q = max(CAR_F_MIN_HZ, 1.0 / max(float(tm[-1] - tm[0]), p.T))
+            pd = np.array([f_q, 1.0, f_q, 1.0])
+            rd = quiet[d]
+            qd = float(rd * p.T / _car_gain2(pd, np.array([2.0 * np.pi * f_q]))[0])
+        elif params is None:
             zg = _regular(p, d)
             if zg is None:
                 return None
@@ -1190,6 +1215,7 @@ def _estimate_car(
         bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
         log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
     edge = np.where(bw >= 0.45 / p.T, "high", "").astype(object)
+    edge[list(quiet)] = "low"
     choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)", edge)
     return _result(
         p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model="car", params=pars
