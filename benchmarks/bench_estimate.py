@@ -107,24 +107,68 @@ def anchor(z: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
     return v, acc
 
 
-def online(t, z, res) -> tuple[np.ndarray, np.ndarray, float]:
-    """Causal estimates with the smoother's model; also times update + predict per frame."""
+def online(t, z, res, lag_frames: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
+    """Causal (or fixed-lag) estimates with the smoother's model, aligned to ``t``.
+
+    Also times update + predict per frame in steady state (after 100 frames, so the
+    one-off discretisations are excluded; best of 3 passes, the machine is shared; the
+    prediction horizon varies per frame like a wall-clock latency).
+    """
     from stvision.estimate import OnlineEstimator
     from stvision.records import PlanePoint
 
-    est = OnlineEstimator.from_result(res, "x")
     cov = np.eye(2) * float(np.nanmedian(res.sigma_mm)) ** 2
     pts = [PlanePoint(i, float(t[i]), "x", float(z[i]), 0.0, cov) for i in range(t.size)]
-    v = np.empty(t.size)
-    a = np.empty(t.size)
-    t0 = time.perf_counter()
-    for i, p in enumerate(pts):
-        s = est.update(p)
-        est.predict(p.t_s + 0.01)
-        v[i] = s.vx_mm_s
-        a[i] = s.ax_mm_s2
-    per_us = (time.perf_counter() - t0) / t.size * 1e6
-    return v, a, per_us
+    horizon = 0.008 + 0.002 * np.random.default_rng(0).random(t.size)
+    v = np.full(t.size, np.nan)
+    a = np.full(t.size, np.nan)
+    best = np.inf
+    for _ in range(3):
+        est = OnlineEstimator.from_result(res, "x", lag_frames=lag_frames)
+        for i, p in enumerate(pts):
+            if i == 100:
+                t0 = time.perf_counter()
+            s = est.update(p)
+            est.predict(p.t_s + horizon[i])
+            j = i - lag_frames  # the lagged output refers to sample j
+            if j >= 0:
+                v[j] = s.vx_mm_s
+                a[j] = s.ax_mm_s2
+        best = min(best, (time.perf_counter() - t0) / (t.size - 100) * 1e6)
+    return v, a, best
+
+
+def lag_rows(truth, rng) -> list[dict]:
+    """Online acceleration accuracy vs fixed lag (0, 1, 2, 4 frames) at 240 fps."""
+    from stvision.estimate import smooth
+
+    rows = []
+    if 240 not in truth:
+        return rows
+    t, tr = truth[240]
+    for sig in (0.02, 0.1):
+        for name in SIGNALS:
+            x, vx, ax = tr[name]
+            z = x + sig * rng.standard_normal(t.size)
+            res = smooth(t, z, sig)
+            full = nrmse(ax, res.a_mm_s2)
+            for lag in (0, 1, 2, 4):
+                _, ao, per_us = online(t, z, res, lag)
+                ok = slice(0, t.size - lag)
+                rows.append(
+                    {
+                        "benchmark": "estimate",
+                        "metric": f"online acceleration NRMSE % ({name} 240 fps, noise {sig} mm, "
+                        f"lag {lag} frames = {1e3 * lag / 240:.1f} ms)",
+                        "ours": round(nrmse(ax[ok], ao[ok]), 3),
+                        "smoother": round(full, 3),
+                        "us_per_step": round(per_us, 1),
+                        "model": res.model,
+                        "target": "report",
+                        "pass": True,
+                    }
+                )
+    return rows
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -132,12 +176,12 @@ def run(quick: bool = False) -> list[dict]:
     from stvision.estimate import fuse, smooth
     from stvision.synth.accelerometer import simulate_accelerometer
 
-    fps_list = (120,) if quick else (60, 120, 240)
+    fps_list = (120, 240) if quick else (60, 120, 240)
     truth, (tf, fine) = scene_truth(fps_list)
     rng = np.random.default_rng(1)
     rows: list[dict] = []
     speeds = []
-    cases = [(fps, s) for fps in fps_list for s in (0.02, 0.1)]
+    cases = [(fps, s) for fps in fps_list for s in (0.02, 0.1) if not (quick and fps == 240)]
     if not quick:
         cases += [(120, 0.01), (120, 0.03)]
     vision_cache = {}
@@ -239,10 +283,11 @@ def run(quick: bool = False) -> list[dict]:
                 "pass": bool(fx <= vx_),
             }
         )
+    rows += lag_rows(truth, rng)
     rows.append(
         {
             "benchmark": "estimate",
-            "metric": "online update+predict, us per target (median over cases)",
+            "metric": "online update+predict, us per target, steady state (median over cases)",
             "ours": round(float(np.median(speeds)), 1),
             "target": "< 50",
             "pass": bool(np.median(speeds) < 50.0),
@@ -254,7 +299,8 @@ def run(quick: bool = False) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     rows = run(quick="--quick" in argv)
-    cols = ["metric", "ours", "online", "anchor", "wiener", "ratio", "model", "target", "pass"]
+    cols = ["metric", "ours", "online", "anchor", "wiener", "smoother", "us_per_step", "model"]
+    cols += ["target", "pass"]
     w = [max(len(c), *(len(str(r.get(c, "-"))) for r in rows)) for c in cols]
     print("  ".join(c.ljust(n) for c, n in zip(cols, w, strict=True)))
     print("  ".join("-" * n for n in w))

@@ -446,7 +446,7 @@ def estimate_arrays(
     t_s : (N,), z_mm : (N, T, 2), cov_mm2 : (N, T, 2, 2), valid : (N, T)
     trust_sigma : bool
         Pass the tracker's standard deviations to the estimator as absolute measurement
-        noise (default False: the estimator fits the noise level from the data).
+        noise (default False: they are relative weights whose scale the estimator fits).
 
     Returns
     -------
@@ -478,17 +478,23 @@ def estimate_arrays(
         with np.errstate(invalid="ignore"):
             sig = np.sqrt(np.stack([cov_mm2[:, j, 0, 0], cov_mm2[:, j, 1, 1]], axis=1))
         # The trackers' covariances rank observations well but are not calibrated in
-        # absolute terms (under-reported by several times on synthetic truth), and trusting
-        # them makes the noise fit choose far too wide a bandwidth. Unless told to trust
-        # them, let the estimator fit the measurement noise level from the data.
-        trusted = trust_sigma and np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0)
-        sigma = sig if trusted else None
+        # absolute terms: unless told to trust them, they are relative weights and the
+        # estimator fits their common scale per axis (maximum likelihood).
+        usable = bool(np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0))
+        sigma = sig if usable else None
+        kwargs.setdefault("sigma_scale", 1.0 if (trust_sigma and usable) else "auto")
         try:
             res = smooth(t_s, z, sigma, ok, **kwargs)
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.warning("estimator failed for target %d: %s", j, exc)
             continue
         any_done = True
+        log.info(
+            "target %d: tracker sigma calibration x%s, motion on axes %s",
+            j,
+            np.round(np.atleast_1d(res.sigma_scale), 2),
+            np.atleast_1d(res.has_signal),
+        )
         ev = np.all(np.asarray(res.valid, bool).reshape(N, -1), axis=1)
         xs, vs, as_ = (
             np.asarray(a, float).reshape(N, 2) for a in (res.x_mm, res.v_mm_s, res.a_mm_s2)

@@ -355,7 +355,9 @@ def test_car_whittle_recovers_model(car_runs):
     t, x, z, q, sigma = car_runs
     r = smooth(t, z[:, :4], sigma, model="car")
     p = np.asarray(r.model_params)
-    np.testing.assert_allclose(p[:, 0], 3.0, rtol=0.1)  # the resonance; the second
+    np.testing.assert_allclose(
+        p[:, 0], 3.0, rtol=0.15
+    )  # the resonance (4 s: 0.25 Hz bins); the second
     # (roll-off) factor is weakly identified under the noise floor and is not checked
     # (q trades off against that factor's frequency, so it is not checked either)
     auto = smooth(t, z[:, :4], sigma)  # ranks car above cj by likelihood on car data

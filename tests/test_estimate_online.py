@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -28,7 +26,7 @@ def test_matches_batch_filter_after_transient():
     for model in ("cj", "ca"):
         est = OnlineEstimator("f", model=model, bandwidth_hz=10.0)
         out = [est.update(p) for p in points(t, x, y)]
-        kf = kalman_filter(t, np.c_[x, y], 0.02, model=model, q=est.q)
+        kf = kalman_filter(t, np.c_[x, y], 0.02, model=model, q=est.q, sigma_scale=1.0)
         ax = np.array([[s.ax_mm_s2, s.ay_mm_s2] for s in out])
         np.testing.assert_allclose(ax[240:], kf.a_mm_s2[240:], rtol=1e-6, atol=1e-4)
         sd = np.array([s.std[4] for s in out])
@@ -125,15 +123,30 @@ def test_bank_and_from_result():
     assert bank.estimators["b"].coast_s == 0.05
 
 
-def test_speed_per_update_and_predict():
-    t = np.arange(2000) / 120.0
-    pts = points(t, np.sin(t), np.cos(t))
-    est = OnlineEstimator("f")
-    for p in pts[:100]:
-        est.update(p)
-    t0 = time.perf_counter()
-    for p in pts[100:]:
-        est.update(p)
-        est.predict(p.t_s + 0.01)
-    per = (time.perf_counter() - t0) / (len(pts) - 100)
-    assert per < 200e-6  # target < 50 us on an idle core; loose for shared CI machines
+def test_fixed_lag_equals_batch_smoother_on_the_window():
+    """Lag k: the state k updates back equals the RTS smoother of the data up to now."""
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 2.5, 1 / 240)
+    w = 2 * np.pi * 3
+    x = 5 * np.sin(w * t) + 0.02 * rng.standard_normal(t.size)
+    y = 2 * np.cos(w * t) + 0.02 * rng.standard_normal(t.size)
+    pts = points(t, x, y)
+    k = 4
+    est = OnlineEstimator("f", model="cj", bandwidth_hz=15.0, sigma_mm=0.02, lag_frames=k)
+    out = [est.update(p) for p in pts]
+    assert out[k].t_s == pytest.approx(t[0]) and out[-1].t_s == pytest.approx(t[-1 - k])
+    for j in (400, 500):  # prior forgotten: the batch smoother over t[: j + 1]
+        sm = smooth(t[: j + 1], np.c_[x, y][: j + 1], 0.02, model="cj", q=est.q, sigma_scale=1.0)
+        s = out[j]
+        assert s.t_s == pytest.approx(t[j - k])
+        np.testing.assert_allclose([s.ax_mm_s2, s.ay_mm_s2], sm.a_mm_s2[j - k], rtol=1e-5)
+        np.testing.assert_allclose(s.std[4], sm.a_std_mm_s2[j - k, 0], rtol=1e-5)
+    # accuracy: lagged smoother beats the causal filter on the acceleration
+    filt = OnlineEstimator("f", model="cj", bandwidth_hz=15.0, sigma_mm=0.02)
+    f_out = [filt.update(p) for p in pts]
+    ta = np.array([s.t_s for s in out[200:]])
+    err_lag = np.array([s.ax_mm_s2 for s in out[200:]]) + 5 * w * w * np.sin(w * ta)
+    err_f = np.array([s.ax_mm_s2 for s in f_out[200:]]) + 5 * w * w * np.sin(w * t[200:])
+    assert np.sqrt(np.mean(err_lag**2)) < 0.8 * np.sqrt(np.mean(err_f**2))
+    with pytest.raises(ValueError):
+        OnlineEstimator("g", lag_frames=-1)

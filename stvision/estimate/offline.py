@@ -858,6 +858,10 @@ def _estimate(
             )
             ll_cj = float(np.sum(fp.loglik()))
             ll_car = float(np.sum(car.loglik))
+            if quiet:  # quiet axes: nothing to rank, compare on the moving axes only
+                moving = [d for d in range(p.z.shape[1]) if d not in quiet]
+                ll_cj = float(np.sum(fp.loglik()[moving]))
+                ll_car = float(np.sum(np.atleast_1d(car.loglik)[moving]))
             extra = CAR_EXTRA_PARAMS * (p.z.shape[1] - len(quiet))
             log.debug(
                 "auto model: loglik car %.2f (%d more parameters), cj %.2f", ll_car, extra, ll_cj
@@ -969,6 +973,8 @@ def _diag2(cov) -> tuple[float, float]:
 # --------------------------------------------------------------------------- car model
 
 CAR_F_MIN_HZ = 0.05
+CAR_SHARP_MAX = 0.4  # factors above this fraction of Nyquist ...
+CAR_SHARP_ZETA = 0.3  # ... need at least this damping (a sharp one only fits noise there)
 CAR_ZETA = (0.005, 3.0)
 
 
@@ -1043,6 +1049,9 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: 
         return np.sum(_car_gain2(np.exp(u[:4]), walias), axis=0) / T
 
     def nll(u, free_r):
+        fz = np.exp(u[:4])
+        if np.any((fz[[0, 2]] > CAR_SHARP_MAX * f_hi) & (fz[[1, 3]] < CAR_SHARP_ZETA)):
+            return 1e300  # no sharp factor in the upper band: there it only fits noise
         g = shape(u)
         rr = np.exp(u[5]) if free_r else r
         S = Dw * (np.exp(u[4]) * g + rr)

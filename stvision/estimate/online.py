@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from collections.abc import Iterable
 from math import factorial
 
@@ -43,6 +44,8 @@ class _Discretiser:
                 raise ValueError("the car model needs model_params (f1_hz, zeta1, f2_hz, zeta2)")
             pp = np.broadcast_to(np.asarray(params, dtype=float).reshape(-1, 4), (2, 4))
             self.systems = [car_system(pp[a]) for a in range(2)]
+            self._A = np.stack([A for A, _ in self.systems])
+            self._I = np.eye(self._A.shape[-1])
         n = ORDER[model]
         self.n = n
         i, j = np.indices((n, n))
@@ -55,17 +58,33 @@ class _Discretiser:
         )
         self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def __call__(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``F``, ``Q1`` and ``F.T`` (contiguous) for the step ``dt``."""
+    def __call__(self, dt: float, exact: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``F``, ``Q1`` and ``F.T`` (contiguous) for the step ``dt``.
+
+        ``exact=False`` (predictions): for ``car``, an uncached step may use the nearest
+        0.1 ms grid step's ``Q1`` and a corrected ``F`` (relative error < 1e-7).
+        """
         key = round(dt * 1e9)
         hit = self._cache.get(key)
         if hit is not None:
             return hit
+        if self.systems is not None and dt > 0 and not exact:
+            # car: a matrix exponential per new step is ~ms; steps off the cached ones
+            # (e.g. wall-clock prediction horizons) use the nearest 0.1 ms grid step and
+            # an exact-to-1e-8 Taylor correction F(dt) = F(dt_q) expm(A delta)
+            dq = round(dt * 1e4) * 1e-4
+            delta = dt - dq
+            if dq > 0 and abs(delta) > 1e-9:
+                Fq, Qq, _ = self(dq)
+                Ad = self._A * delta
+                E = self._I + Ad @ (self._I + Ad @ (self._I + Ad / 3.0) / 2.0)
+                F = E @ Fq
+                return F, Qq, np.ascontiguousarray(np.swapaxes(F, -1, -2))
         if self.systems is not None:  # one system per axis: (2, n, n)
             FQ = [van_loan(A, G, np.array([dt])) for A, G in self.systems]
             F = np.stack([f[0][0] for f in FQ])
             Q = np.stack([f[1][0] for f in FQ])
-            if len(self._cache) > 256:
+            if len(self._cache) > 4096:
                 self._cache.clear()
             out = (F, Q, np.ascontiguousarray(np.swapaxes(F, -1, -2)))
             self._cache[key] = out
@@ -122,6 +141,18 @@ class OnlineEstimator:
     model_params : array_like, optional
         ``car`` model: ``(f1_hz, zeta1, f2_hz, zeta2)``, one row or one per axis ``(2, 4)``
         (:attr:`EstimateResult.model_params`; :meth:`from_result` passes them).
+    lag_frames : int
+        0 (default): :meth:`update` returns the filtered (causal) state at the point's
+        time. ``k > 0``: fixed-lag smoother; :meth:`update` returns the state ``k``
+        updates back (time ``t - k dt``) smoothed with the ``k`` later measurements
+        (a Rauch-Tung-Striebel pass over the last ``k + 1`` steps, cost ``O(k)`` per step);
+        :meth:`predict` still extrapolates the filtered state to any later time (the
+        alternative: no lag, filter accuracy). :meth:`lagged` gives the last lagged state.
+
+    Notes
+    -----
+    ``F`` and ``Q`` are cached per distinct step (1 ns resolution), so at a constant frame
+    interval a step costs a few small matrix products.
     """
 
     def __init__(
@@ -139,7 +170,12 @@ class OnlineEstimator:
         init_std: tuple[float, ...] = (500.0, 2.0e4, 2.0e6),
         tau_s: float = 0.1,
         model_params: np.ndarray | None = None,
+        lag_frames: int = 0,
     ) -> None:
+        if int(lag_frames) != lag_frames or lag_frames < 0:
+            raise ValueError(f"lag_frames must be an integer >= 0, got {lag_frames!r}")
+        self.lag_frames = int(lag_frames)
+        self._hist: deque = deque(maxlen=self.lag_frames + 1)
         self.target = target
         self.model = model
         self._disc = _Discretiser(model, tau_s, model_params)
@@ -193,6 +229,30 @@ class OnlineEstimator:
         """Forget everything; the next valid point initialises."""
         self.initialised = False
         self._t = self._t_meas = math.nan
+        self._hist.clear()
+
+    def lagged(self) -> State:
+        """Fixed-lag smoothed state ``lag_frames`` updates back (the filtered state while
+        fewer updates are buffered, or with ``lag_frames=0``)."""
+        h = self._hist
+        if not h:
+            return nan_state(self._frame, self._t, self.target)
+        if len(h) == 1 or self.lag_frames == 0:
+            t, fr, _, _, x, P, _ = h[-1]
+            return self._state(fr, t, x, P)
+        # RTS backward over the buffer: entries (t, frame, xp, Pp, xf, Pf, F) where F moves
+        # the previous entry to this one
+        xs, Ps = h[-1][4], h[-1][5]
+        for j in range(len(h) - 2, -1, -1):
+            _, _, _, _, xf, Pf, _ = h[j]
+            _, _, xp1, Pp1, _, _, F1 = h[j + 1]
+            A = F1 @ Pf  # (2, n, n): C^T = solve(Pp1, F1 Pf)
+            Ct = np.linalg.solve(Pp1, A)
+            C = Ct.transpose(0, 2, 1)
+            xs = xf + (C @ (xs - xp1)[..., None])[..., 0]
+            Ps = Pf + C @ (Ps - Pp1) @ Ct
+        t, fr = h[0][0], h[0][1]
+        return self._state(fr, t, xs, 0.5 * (Ps + Ps.transpose(0, 2, 1)))
 
     # ------------------------------------------------------------------ steps
     def _init(self, t: float, z: np.ndarray, r: np.ndarray, frame: int) -> None:
@@ -246,16 +306,19 @@ class OnlineEstimator:
                     t - self._t_meas,
                 )
             self._init(t, meas[0], meas[1], point.frame)
-            return self._state(point.frame, t, self._x, self._P)
+            self._hist.clear()
+            return self._out(point.frame, t, None, None, None)
         if not self.initialised:
             return nan_state(point.frame, t, self.target)
         dt = t - self._t
+        F = None
         if dt > 0:
             F, Q, FT = self._disc(dt)
             self._x = _apply(self._x, FT)
             self._P = F @ self._P @ FT + self._qcol * Q
             self._t = t
         self._frame = point.frame
+        xp, Pp = self._x, self._P
         if meas is not None:
             z, r = meas
             P = self._P
@@ -270,7 +333,20 @@ class OnlineEstimator:
                 P = P - K[:, :, None] * Ph[:, None, :]
                 self._P = 0.5 * (P + P.transpose(0, 2, 1))
                 self._t_meas = t
-        return self._state(point.frame, t, self._x, self._P)
+        return self._out(point.frame, t, xp, Pp, F)
+
+    def _out(self, frame: int, t: float, xp, Pp, F) -> State:
+        if self.lag_frames == 0:
+            return self._state(frame, t, self._x, self._P)
+        if F is None:  # first point or no time step: restart the buffer here
+            F = np.broadcast_to(np.eye(self._disc.n), (2, self._disc.n, self._disc.n))
+            if self._hist and self._hist[-1][0] == t:
+                self._hist.pop()
+            xp, Pp = self._x, self._P
+        elif F.ndim == 2:
+            F = np.broadcast_to(F, (2, *F.shape))
+        self._hist.append((t, frame, xp, Pp, self._x, self._P, F))
+        return self.lagged()
 
     def predict(self, t_s: float, frame: int | None = None) -> State:
         """State predicted to ``t_s`` (>= the current time), without changing the filter."""
@@ -280,7 +356,7 @@ class OnlineEstimator:
         dt = t_s - self._t
         if dt <= 0:
             return self._state(fr, t_s, self._x, self._P)
-        F, Q, FT = self._disc(dt)
+        F, Q, FT = self._disc(dt, exact=False)
         x = _apply(self._x, FT)
         P = F @ self._P @ FT + self._qcol * Q
         return self._state(fr, t_s, x, P)
