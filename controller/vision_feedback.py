@@ -8,29 +8,25 @@ controller never sees a plant state except through a sensor a lab would have.
 
 Which signal comes from where
 -----------------------------
-========================  =================================================================
-``floor1``, ``floor2``     **vision**: AprilTag tracking -> plane geometry (reference tag
-                           pose) -> online Kalman estimator (:class:`OnlineEstimator`, model
-                           ``cj``). The MRAC uses their accelerations ``ax_mm_s2`` =
-                           ``d1''``, ``d2''`` (the regressor of eq. 1); position and velocity
-                           are published too. Absolute accelerations (the ground reference
-                           tag is fixed).
-``table`` (default,        **the table's own sensors**: LVDT displacement, velocity and the
-``table_source=            table accelerometer, sampled at the control rate with
-"sensors"``)               ``table_sensor`` (a :class:`~controller.simulate.SensorModel`;
-                           default: 2 um / 0.5 mm/s / 20 mm/s^2 RMS noise, no delay). This is
-                           the paper's Fig. 2: the inner loop-shaping controller closes on the
-                           table's LVDT. The MRAC in :mod:`controller.mrac` reads one
-                           ``table`` state for both its outer (reference-model error) and
-                           its inner loop, so with ``"sensors"`` its table displacement
-                           comes from the LVDT everywhere.
-``table`` (with            **vision** for the table as well (position, velocity,
-``table_source=            acceleration of the table tag): every use of the table
-"vision"``)                displacement by the controller, inner loop included, is then
-                           vision-measured -- the stress case of the paper's section 5.1.
-``table_vision``           always the vision estimate of the table tag (extra key, for
-                           logging and comparison; the built-in controllers ignore it).
-========================  =================================================================
+- ``floor1``, ``floor2`` -- **vision**: AprilTag tracking -> plane geometry (reference-tag
+  pose) -> online Kalman estimator (:class:`stvision.estimate.OnlineEstimator`, model
+  ``cj``, 25 Hz equivalent bandwidth). The MRAC uses their accelerations ``ax_mm_s2`` =
+  ``d1''``, ``d2''`` (the regressor of eq. 1); position and velocity are published too.
+  Absolute accelerations (the ground reference tag is fixed).
+- ``table`` with ``table_source="sensors"`` (default) -- **the table's own sensors**: LVDT
+  displacement, velocity and the table accelerometer, sampled at the control rate through
+  ``table_sensor`` (a :class:`~controller.simulate.SensorModel`; default
+  :data:`LAB_TABLE_SENSOR`: 2 um / 0.5 mm/s / 20 mm/s^2 RMS noise, no delay). This is the
+  paper's Fig. 2: the inner loop-shaping controller closes on the table's LVDT. The MRAC of
+  :mod:`controller.mrac` reads one ``table`` state for both its outer loop (reference-
+  model error, integral) and its inner loop, so in this mode every table displacement the
+  MRAC uses is the LVDT's.
+- ``table`` with ``table_source="vision"`` -- **vision** for the table too (position,
+  velocity, acceleration of the table tag): every use of the table displacement by the
+  controller, inner loop included, is vision-measured (the paper's section 5.1 plan; a
+  stress case here, since the inner loop then closes through the camera's delay).
+- ``table_vision`` -- always the vision estimate of the table tag (an extra key, for
+  logging and comparison; the built-in controllers ignore it).
 
 Timing model
 ------------
@@ -51,10 +47,16 @@ published filter state would do); ``predict="delivery"`` predicts once to the de
 time and holds it until the next frame (like :class:`stvision.live.PredictingStage`
 publishing at the send time); ``predict="none"`` holds the mid-exposure estimate.
 
-Until the plane pose is known (``pose_frames`` frames of the reference tag) and a target
-has been tracked, its states are published ``valid=False`` (zeros before any
-measurement, then the last valid values are held): never NaN, so a controller that does
-not check validity does not diverge on start-up. (The MRAC ignores invalid floor states.)
+Start-up: the camera runs before the test. Before ``t = 0`` the provider renders
+``pose_frames`` frames plus ``rest_s`` of the table at rest (the plant's state before the
+run), so the plane pose (averaged over ``pose_frames`` frames of the reference tag) and
+each target's rest position are known and the states are valid from the first control
+step. (Records from :func:`controller.motions.prepare` are not exactly at rest during
+their padding -- the band-pass and baseline correction leave a slow drift of ~0.1 mm --
+so a rest window inside the run would bias the displacements.) Whenever a state is not
+valid (target lost, coasting beyond ``coast_s``) the last valid values are held and
+flagged ``valid=False`` (zeros before any): never NaN, so a controller that does not
+check validity cannot diverge on a NaN. (The MRAC ignores invalid floor states.)
 
 Pipeline and scene
 ------------------
@@ -125,6 +127,7 @@ LAB_TABLE_SENSOR = SensorModel(
 )
 
 _MOVING = ("table", "floor1", "floor2")
+_EPOCH_S = 1000.0  # simulation time 0 on the pipeline's (positive) nanosecond clock
 _ZERO6 = np.zeros(6)
 _ZERO6.setflags(write=False)
 
@@ -175,9 +178,8 @@ class VisionFeedback:
     pose_frames : int
         Frames of the reference tag averaged for the plane pose.
     rest_s : float
-        Displacements are relative to each target's mean over its first ``rest_s`` of
-        sightings (the plant must be at rest then; motions from :func:`prepare` start
-        with 0.5 s of rest).
+        Displacements are relative to each target's mean position over ``rest_s`` of
+        pre-roll frames (before ``t = 0``, table at rest).
     phase_s : float
         Start of frame 0's exposure on the simulation clock.
     seed : int
@@ -203,8 +205,8 @@ class VisionFeedback:
         samples_per_px: int = 3,
         stroke_mm: float | None = None,
         drift_mm: float = 30.0,
-        bandwidth_hz: float = 15.0,
-        sigma_mm: float = 0.01,
+        bandwidth_hz: float = 25.0,
+        sigma_mm: float = 0.025,
         model: str = "cj",
         coast_s: float = 0.1,
         pose_frames: int = 10,
@@ -378,7 +380,7 @@ class VisionFeedback:
         self._log: list[tuple] = []
 
     def _clock_ns(self) -> int:
-        return int(round(self._now_s * 1e9))
+        return int(round((self._now_s + _EPOCH_S) * 1e9))
 
     # ------------------------------------------------------------------ frames
     def _positions(self, ts: np.ndarray) -> dict[str, np.ndarray]:
@@ -402,15 +404,20 @@ class VisionFeedback:
             out[name] = np.column_stack([x, np.zeros_like(x)])
         return out
 
-    def _render(self, k: int) -> np.ndarray:
+    def _render(self, k: int, at_rest: bool = False) -> np.ndarray:
         import cv2
 
         sc = self.scene
         t0 = self.phase_s + k / self.camera_fps
         t1 = t0 + self.spec.exposure_s
-        ends = self._positions(np.array([t0, t1]))
-        n = sc.blur_samples({m: e[0] for m, e in ends.items()}, {m: e[1] for m, e in ends.items()})
-        pos = self._positions(sc.sub_exposure_times(t0, n))
+        if at_rest:
+            pos = {m: np.zeros((1, 2)) for m in _MOVING}
+        else:
+            ends = self._positions(np.array([t0, t1]))
+            n = sc.blur_samples(
+                {m: e[0] for m, e in ends.items()}, {m: e[1] for m, e in ends.items()}
+            )
+            pos = self._positions(sc.sub_exposure_times(t0, n))
         for name, p in pos.items():
             tr = self.travel_mm[name]
             if p[:, 0].min() < tr[0] or p[:, 0].max() > tr[1]:
@@ -419,7 +426,7 @@ class VisionFeedback:
                     f"the camera scene was prepared for ({tr[0]:g}..{tr[1]:g} mm); "
                     "raise drift_mm / stroke_mm"
                 )
-        rng = np.random.default_rng([self.seed, 0xF8A, k])
+        rng = np.random.default_rng([self.seed, 0xF8A, k + (1 << 20)])  # k >= -2^20
         if self.render_mode == "full":
             return sc.render(t0, pos, rng=rng)
         if self._base is None:
@@ -445,6 +452,8 @@ class VisionFeedback:
             self._bare = True
             d1 = v1 = d2 = v2 = 0.0
         self._hist.append((t_s, truth.d_mm, truth.v_mm_s, d1, v1, d2, v2))
+        if len(self._hist) == 1:
+            self._preroll()
         if len(self._hist) < 2:
             return
         f = self.camera_fps
@@ -454,17 +463,35 @@ class VisionFeedback:
             t_end = self.phase_s + k / f + te
             if t_end > t_s + 1e-12:
                 break
-            if self.phase_s + k / f < self._hist[0][0] - 1e-12:
-                # exposure started before the history (start-up): the plant was at rest
-                pass
-            w0 = time.perf_counter()
-            img = self._render(k)
-            self.render_s += time.perf_counter() - w0
-            t_mid = self.phase_s + k / f + 0.5 * te
-            frame = Frame(k, t_mid, img, int(round(t_end * 1e9)))
-            self._pending.append((t_end + self.latency_s, frame))
+            self._pending.append((t_end + self.latency_s, self._frame(k)))
             self._next_frame += 1
             self.n_frames += 1
+
+    def _frame(self, k: int, at_rest: bool = False) -> Frame:
+        f = self.camera_fps
+        te = self.spec.exposure_s
+        w0 = time.perf_counter()
+        img = self._render(k, at_rest)
+        self.render_s += time.perf_counter() - w0
+        t_end = self.phase_s + k / f + te
+        # t_capture_ns: end of exposure on the simulation clock (offset: pre-roll frames
+        # have negative times, and 0 means "unknown" to the pipeline)
+        return Frame(k, t_end - 0.5 * te, img, int(round((t_end + _EPOCH_S) * 1e9)))
+
+    def _preroll(self) -> None:
+        """The camera runs before the test: frames of the table at rest before t = 0.
+
+        ``pose_frames`` frames for the plane pose and ``rest_s`` for the rest positions
+        (plus two), so that the states are valid from the first control step.
+        """
+        n = self.pose_frames + int(math.ceil(self.rest_s * self.camera_fps)) + 2
+        for k in range(-n, 0):
+            fr = self._frame(k, at_rest=True)
+            t_avail = fr.t_capture_ns * 1e-9 - _EPOCH_S + self.latency_s
+            if t_avail <= 0.0:
+                self._deliver(t_avail, fr)
+            else:  # still in flight at t = 0: the latency holds for these too
+                self._pending.append((t_avail, fr))
 
     # ------------------------------------------------------------------ delivery
     def _deliver(self, t_avail: float, frame: Frame) -> None:

@@ -37,10 +37,10 @@ def test_floor_accelerations_agree_with_truth_within_reported_std(loop_runs):
     lg = fb.log()
     n = res.t_s.size
     assert lg["t_s"].size == n
-    after = lg["t_s"] > 0.4  # start-up: pose (10 frames) and rest window (0.1 s)
+    after = lg["t_s"] > 0.05  # pose and rest positions come from a pre-roll before t=0
     for k, truth_key in (("f1", "a1_mm_s2"), ("f2", "a2_mm_s2")):
         ok = after & lg[f"{k}_valid"].astype(bool)
-        assert ok.mean() > 0.95 * after.mean()  # tracked all the time after start-up
+        assert ok.mean() > 0.99 * after.mean()  # tracked all the time
         # the state refers to the control instant it is used at (predicted to it)
         np.testing.assert_allclose(lg[f"{k}_t_s"][ok], lg["t_s"][ok], atol=1e-9)
         a_true = res.out[truth_key][ok]
@@ -50,10 +50,11 @@ def test_floor_accelerations_agree_with_truth_within_reported_std(loop_runs):
         assert np.all(np.isfinite(z))
         assert np.sqrt(np.mean(z**2)) < 1.5, f"{k}: errors exceed the reported std"
         assert np.mean(np.abs(z) < 3.0) > 0.97
-        # the std is informative, not inflated: small against the motion
+        # accurate, and the std is informative (not inflated to the size of the motion)
         peak = np.abs(res.out[truth_key]).max()
         assert peak > 1000.0  # the floors really move (mm/s^2)
-        assert np.median(std) < 0.1 * peak
+        assert np.sqrt(np.mean((a_vis - a_true) ** 2)) < 0.1 * peak
+        assert np.median(std) < 0.5 * peak
         # and vision tracks the floor displacement to a small fraction of a mm
         d_key = truth_key.replace("a", "d", 1).replace("_s2", "")
         e_x = lg[f"{k}_x_mm"][ok] - res.out[d_key][ok]

@@ -2,7 +2,8 @@
 
 - The first frame, and any frame where a tag is lost, runs one full-frame detection
   (``decimate`` 2 and a light blur by default). The first detection of a tag is refined by
-  edge fits of the outer border (:mod:`stvision.track.refine`) and its image patch becomes
+  fitting the tag's own blurred bit pattern (:mod:`stvision.track.model_fit`; edge fits of
+  the outer border, :mod:`stvision.track.refine`, as fallback) and its image patch becomes
   the tag's reference template (:mod:`stvision.track.align`).
 - ``mode="ecc"`` (default): every later frame aligns that frame-0 template to a small window
   around the constant-velocity prediction (ECC, translation warp by default), without the
@@ -49,6 +50,7 @@ from stvision.track.align import (
     make_template,
     warp_from_corners,
 )
+from stvision.track.model_fit import fit_tag_model
 from stvision.track.refine import border_cells, refine_tag
 
 __all__ = ["AprilTagTracker", "corners_from_detection", "sort_corners_image_order"]
@@ -125,8 +127,10 @@ class _TagState:
     last_frame: int | None = None
     one_minus_rho: float = float("nan")  # the tag's usual 1 - correlation (running)
     check_phase: int = 0
+    ref_fits: list = field(default_factory=list)  # reference tag: per-frame corner fits
 
     def reset(self) -> None:
+        self.ref_fits = []
         self.predictor.reset()
         self.corners = None
         self.lost = True
@@ -149,7 +153,7 @@ class AprilTagTracker:
     camera : CameraModel, optional
         Used by the refinement to straighten edges.
     refine : bool
-        Refine corners by edge fits (default True).
+        Refine corners by a model fit of the tag (edge fits as fallback; default True).
     decimate, blur : float
         Full-frame detector settings.
     roi_margin : float
@@ -161,7 +165,7 @@ class AprilTagTracker:
     threads : int
         Detector threads.
     mode : "ecc" or "detect"
-        Steady-state tracking: template alignment (default) or ROI detection + edge fits.
+        Steady-state tracking: template alignment (default) or ROI detection + refinement.
     warp : "translation", "affine" or "homography"
         ECC warp model.
     ecc_blur : int
@@ -172,6 +176,12 @@ class AprilTagTracker:
         Identity check by ROI detection every this many frames per tag (0: never).
     workers : int
         Threads aligning tags in parallel (OpenCV releases the GIL); 1: none.
+    ref_refine_frames : int
+        ECC mode: the *reference* tag's corners are model-fitted in each of its first this
+        many frames (reported as such, so the plane pose averages independent fits), then
+        its template corners become their mean. Its tracking warp is a translation, so the
+        single first-frame fit's noise would otherwise be frozen into every frame's corners
+        (and into the pose's tilt, i.e. a scale error far from the tag). 0: off.
     """
 
     def __init__(
@@ -193,6 +203,7 @@ class AprilTagTracker:
         ecc_min_corr: float = 0.9,
         check_every: int = 30,
         workers: int = 1,
+        ref_refine_frames: int = 30,
     ) -> None:
         import apriltag
 
@@ -210,6 +221,7 @@ class AprilTagTracker:
         self.ecc_min_corr = float(ecc_min_corr)
         self.check_every = max(0, int(check_every))
         self.workers = max(1, int(workers))
+        self.ref_refine_frames = max(0, int(ref_refine_frames)) if refine else 0
         self._pool = None
 
         self.family = family
@@ -297,14 +309,17 @@ class AprilTagTracker:
 
     # ------------------------------------------------------------------ observation
     def _observe(self, gray, frame: Frame, st: _TagState, corners, det) -> Observation:
-        """Observation from detector corners (refined by edge fits when enabled)."""
+        """Observation from detector corners (refined when enabled)."""
         quality = float(det.get("margin", np.nan))
         res = None
-        if self.cells is not None:
-            res = refine_tag(gray, corners, self.cells, self.camera)
+        if self.refine:
+            # model fit of the whole tag (unbiased on small tags); edge fits as fallback
+            res = fit_tag_model(gray, corners, st.target.tag_id, self.family, self.camera)
+            if res is None and self.cells is not None:
+                res = refine_tag(gray, corners, self.cells, self.camera)
         if res is not None:
             corners_out, centre, cov = res.corners_px, res.center_px, res.cov_px2
-            # floor: model error of the edge fits (bit-pattern leakage, interpolation)
+            # floor: model error of the fits (blur-shape mismatch, interpolation)
             cov = cov + np.eye(2) * (0.002**2)
         else:
             corners_out = corners
@@ -322,6 +337,7 @@ class AprilTagTracker:
                 tpl.ref_cov = np.asarray(cov, dtype=np.float64) + np.eye(2) * REF_FLOOR_PX**2
                 st.template = tpl
                 st.warp = _translation(tpl.origin)
+                st.ref_fits = [tpl.corners.copy()] if res is not None else []
                 st.last_frame = frame.index
         return Observation(
             frame.index,
@@ -415,11 +431,23 @@ class AprilTagTracker:
         return self._align(gray, st, warp_from_corners(st.template, c_det, self.warp_model), 6)
 
     def _emit_ecc(
-        self, frame: Frame, st: _TagState, W: np.ndarray, rho: float, cov_fit: np.ndarray
+        self,
+        frame: Frame,
+        st: _TagState,
+        W: np.ndarray,
+        rho: float,
+        cov_fit: np.ndarray,
+        gray: np.ndarray | None = None,
     ) -> Observation:
         tpl = st.template
         assert tpl is not None
         corners = apply_warp(W, tpl.corners)
+        if (
+            gray is not None
+            and st.target.role == "reference"
+            and len(st.ref_fits) < self.ref_refine_frames
+        ):
+            corners = self._reference_fit(gray, st, W, corners)
         centre = apply_warp(W, tpl.center[None])[0]
         omr = max(1.0 - rho, 1e-6)
         typ = st.one_minus_rho
@@ -442,6 +470,21 @@ class AprilTagTracker:
             float(rho),
             True,
         )
+
+    def _reference_fit(
+        self, gray: np.ndarray, st: _TagState, W: np.ndarray, corners: np.ndarray
+    ) -> np.ndarray:
+        """Model-fit the reference tag in this frame; the template corners become the mean."""
+        tpl = st.template
+        assert tpl is not None
+        res = fit_tag_model(gray, corners, st.target.tag_id, self.family, self.camera)
+        if res is None:
+            return corners
+        # back to template coordinates (the warp maps template crop -> image)
+        st.ref_fits.append(apply_warp(np.linalg.inv(W), res.corners_px))
+        if len(st.ref_fits) >= self.ref_refine_frames:
+            tpl.corners = np.mean(st.ref_fits, axis=0)
+        return res.corners_px
 
     def _reacquire(self, gray, st: _TagState, corners: np.ndarray) -> tuple | None:
         """Warp of a re-detected tag aligned to its original reference (None: rejected)."""
@@ -503,7 +546,7 @@ class AprilTagTracker:
                 st.lost = True
                 out.append(invalid_observation(frame.index, frame.t_s, st.target.name))
             elif r[0] == "ecc":
-                out.append(self._emit_ecc(frame, st, r[1], r[2], r[3]))
+                out.append(self._emit_ecc(frame, st, r[1], r[2], r[3], gray))
             else:
                 out.append(self._observe(gray, frame, st, r[1], r[2]))
         return out

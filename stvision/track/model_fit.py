@@ -123,29 +123,89 @@ def _ndtr(x: np.ndarray) -> np.ndarray:
     return ndtr(x)
 
 
-def _tables(B: np.ndarray, sigma: float, lo: float, h: float, K: int) -> np.ndarray:
-    """``(4, K, K)`` float32 grids of M, dM/du, dM/dv, dM/dsigma (rows v, columns u)."""
+def _window_funcs(x: np.ndarray, sigma: float, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Blurred cell profiles of the ``2w + 1`` cells around each coordinate.
+
+    For ``x`` in cell ``k = floor(x)``, the cells ``k - w .. k + w``: ``(3, 2w + 1, N)`` array
+    of ``phi_i(x) = Phi((x - i) / sigma) - Phi((x - i - 1) / sigma)``, its derivative in
+    ``x`` and in ``sigma``; and ``k``. Edges farther than ``w >= 4.5 sigma`` count as 0/1
+    (error < 4e-6 of the contrast).
+    """
+    kf = np.floor(x)
+    inv = 1.0 / sigma
+    t = ((x - kf)[None, :] - np.arange(1 - w, w + 1, dtype=np.float64)[:, None]) * inv
+    e = 2 * w + 2
+    P = np.empty((e, x.size))
+    P[0] = 1.0
+    P[-1] = 0.0
+    P[1:-1] = _ndtr(t)
+    D = np.zeros((e, x.size))
+    D[1:-1] = np.exp(-0.5 * t * t) * (_INV_SQRT_2PI * inv)  # includes 1 / sigma
+    tD = np.zeros((e, x.size))
+    np.multiply(t, D[1:-1], out=tD[1:-1])
+    out = np.empty((3, e - 1, x.size))
+    np.subtract(P[:-1], P[1:], out=out[0])
+    np.subtract(D[:-1], D[1:], out=out[1])
+    np.subtract(tD[1:], tD[:-1], out=out[2])
+    return out, kf.astype(np.intp)
+
+
+def _model(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndarray:
+    """``(4, N)``: M, dM/du, dM/dv, dM/dsigma at tag coordinates ``(u, v)``.
+
+    ``M = 1 - sum_rc B[r, c] phi_r(v) phi_c(u)``, evaluated on the few cells near each point.
+    """
     n = B.shape[0]
-    g = lo + h * np.arange(K)
-    t = (g[:, None] - np.arange(n + 1)[None, :]) / sigma  # (K, n + 1)
-    P = _ndtr(t)
-    D = np.exp(-0.5 * t * t) * _INV_SQRT_2PI
-    phi = P[:, :-1] - P[:, 1:]  # (K, n)
-    dphi = (D[:, :-1] - D[:, 1:]) / sigma
-    tD = -t * D / sigma
-    sphi = tD[:, :-1] - tD[:, 1:]  # d phi / d sigma
-    phi32, dphi32, sphi32 = (a.astype(np.float32) for a in (phi, dphi, sphi))
-    B32 = B.astype(np.float32)
-    BphiT = B32 @ phi32.T  # (n, K): columns u
-    out = np.empty((4, K, K), np.float32)
-    np.matmul(phi32, BphiT, out=out[0])
-    np.subtract(1.0, out[0], out=out[0])
-    np.matmul(phi32, B32 @ dphi32.T, out=out[1])
-    np.matmul(dphi32, BphiT, out=out[2])
-    np.matmul(sphi32, BphiT, out=out[3])
-    out[3] += phi32 @ (B32 @ sphi32.T)
-    out[1:] *= -1.0
+    N = u.size
+    w = max(1, int(np.ceil(4.5 * sigma)))
+    F, k = _window_funcs(np.concatenate([u, v]), sigma, w)
+    Fu, Fv = F[:, :, :N], F[:, :, N:]
+    pad = w + 3
+    Wd = n + 2 * pad
+    Bp = np.zeros((Wd, Wd))
+    Bp[pad : pad + n, pad : pad + n] = B
+    # flat index of the window's first cell (row kv - w, column ku - w), clipped far outside
+    ku = np.clip(k[:N], w - pad, n + pad - w - 1)
+    kv = np.clip(k[N:], w - pad, n + pad - w - 1)
+    base = (kv + (pad - w)) * Wd + (ku + (pad - w))
+    nw = 2 * w + 1
+    off = (np.arange(nw)[:, None] * Wd + np.arange(nw)[None, :]).ravel()
+    Bw = np.take(Bp.ravel(), off[:, None] + base[None, :]).reshape(nw, nw, N)  # (r, c, N)
+    # Pv[ch, c] = sum_r Fv[ch, r] Bw[r, c]
+    Pv = np.einsum("krn,rcn->kcn", Fv, Bw, optimize=False)
+    out = np.empty((4, N))
+    out[0] = 1.0 - np.einsum("cn,cn->n", Pv[0], Fu[0])
+    out[1] = -np.einsum("cn,cn->n", Pv[0], Fu[1])
+    out[2] = -np.einsum("cn,cn->n", Pv[1], Fu[0])
+    out[3] = -(np.einsum("cn,cn->n", Pv[2], Fu[0]) + np.einsum("cn,cn->n", Pv[0], Fu[2]))
     return out
+
+
+def _model_dense(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndarray:
+    """Reference implementation of :func:`_model` over all cells (tests)."""
+    n = B.shape[0]
+
+    def funcs(x):
+        t = (x[:, None] - np.arange(n + 1)[None, :]) / sigma
+        P = _ndtr(t)
+        D = np.exp(-0.5 * t * t) * _INV_SQRT_2PI
+        tD = t * D
+        return (
+            P[:, :-1] - P[:, 1:],
+            (D[:, :-1] - D[:, 1:]) / sigma,
+            (tD[:, 1:] - tD[:, :-1]) / sigma,
+        )
+
+    fu, du, su = funcs(u)
+    fv, dv, sv = funcs(v)
+    return np.stack(
+        [
+            1.0 - np.sum((fv @ B) * fu, axis=1),
+            -np.sum((fv @ B) * du, axis=1),
+            -np.sum((dv @ B) * fu, axis=1),
+            -np.sum((sv @ B) * fu + (fv @ B) * su, axis=1),
+        ]
+    )
 
 
 def _apply_h(G: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -216,10 +276,11 @@ def fit_tag_model(
     *,
     margin_cells: float = 0.75,
     max_iterations: int = 12,
-    tol_px: float = 2e-4,
+    tol_px: float = 1e-3,
+    max_pixels: int = 6000,
     min_contrast: float = 20.0,
     min_correlation: float = 0.9,
-    sigma0_px: float = 1.0,
+    sigma0_px: float = 0.8,
     return_info: bool = False,
 ) -> RefineResult | None | tuple[RefineResult | None, ModelFitInfo | None]:
     """Refine a tag's four corners by fitting its blurred bit pattern (see module docstring).
@@ -238,6 +299,8 @@ def fit_tag_model(
     camera : CameraModel, optional
         With a camera, the fit runs in undistorted pixels (the tag's image is then exactly a
         homography); the corners returned are distorted image coordinates.
+    max_pixels : int
+        Pixels fitted at most (a regular subset of larger tags).
     margin_cells : float
         Quiet-zone band (cells) around the black border included in the fit. The tag must
         have at least this much white around it.
@@ -256,7 +319,7 @@ def fit_tag_model(
     -------
     RefineResult or None
         Corners, centre (the image of the tag centre) and its covariance (Cramer-Rao bound
-        from the fit's residual), RMS residual (grey levels) in ``residual_px``... see notes.
+        from the fit's residual); see the notes for ``residual_px`` and ``n_points``.
         None when the family/ID is unknown, the tag leaves the image, the pattern does not
         match, or the fit does not converge to a consistent result.
 
@@ -288,84 +351,75 @@ def fit_tag_model(
     def to_img(p: np.ndarray) -> np.ndarray:
         return undistorted_to_image(camera, p) if dist else p
 
-    cu0 = to_u(c0)
-    ctr = cu0.mean(axis=0)
-    s = 0.5 * L
-    xh0 = (cu0 - ctr) / s
     tag_c = np.float32([[0, 0], [n, 0], [n, n], [0, n]])
-    G = np.asarray(cv2.getPerspectiveTransform(xh0.astype(np.float32), tag_c), np.float64)
-    if not np.all(np.isfinite(G)) or abs(G[2, 2]) < 1e-12:
-        return done(None)
-    G /= G[2, 2]
-
-    # pixels of the fit: tag + margin under the initial homography (fixed set)
     m = float(margin_cells)
+    # candidate pixels from the homography of the distorted corners (slightly wider band),
+    # then the exact selection in undistorted coordinates
+    Gd = np.asarray(cv2.getPerspectiveTransform(c0.astype(np.float32), tag_c), np.float64)
     ext = np.array([[-m, -m], [n + m, -m], [n + m, n + m], [-m, n + m]])
-    Hi = np.linalg.inv(G)
-    q = np.c_[ext, np.ones(4)] @ Hi.T
-    ext_img = to_img(q[:, :2] / q[:, 2:3] * s + ctr)
-    x0 = int(np.floor(ext_img[:, 0].min())) - 1
-    y0 = int(np.floor(ext_img[:, 1].min())) - 1
-    x1 = int(np.ceil(ext_img[:, 0].max())) + 2
-    y1 = int(np.ceil(ext_img[:, 1].max())) + 2
+    q = np.c_[ext, np.ones(4)] @ np.linalg.inv(Gd).T
+    ext_img = q[:, :2] / q[:, 2:3]
+    pad = 2 + int(np.ceil(0.3 * cell_px))
+    x0 = int(np.floor(ext_img[:, 0].min())) - pad
+    y0 = int(np.floor(ext_img[:, 1].min())) - pad
+    x1 = int(np.ceil(ext_img[:, 0].max())) + pad + 1
+    y1 = int(np.ceil(ext_img[:, 1].max())) + pad + 1
     if x0 < 0 or y0 < 0 or x1 > img_w or y1 > img_h:
         return done(None)
     yy, xx = np.mgrid[y0:y1, x0:x1]
-    pix = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
-    I_all = np.asarray(gray[y0:y1, x0:x1], dtype=np.float64).ravel()
-    pu = to_u(pix)
-    xh = (pu[:, 0] - ctr[0]) / s
-    yh = (pu[:, 1] - ctr[1]) / s
+    xx = xx.ravel().astype(np.float64)
+    yy = yy.ravel().astype(np.float64)
+    ud, vd, _ = _apply_h(Gd, xx, yy)
+    mm = m + 0.3
+    cand = (ud >= -mm) & (ud <= n + mm) & (vd >= -mm) & (vd <= n + mm)
+    I = np.asarray(gray[y0:y1, x0:x1], dtype=np.float64).ravel()[cand]
+    pu = to_u(np.stack([xx[cand], yy[cand]], axis=1))
+    cu0 = to_u(c0)
+    ctr = cu0.mean(axis=0)
+    sc = 0.5 * L
+    G = np.asarray(
+        cv2.getPerspectiveTransform(((cu0 - ctr) / sc).astype(np.float32), tag_c), np.float64
+    )
+    if not np.all(np.isfinite(G)) or abs(G[2, 2]) < 1e-12:
+        return done(None)
+    G /= G[2, 2]
+    xh = (pu[:, 0] - ctr[0]) / sc
+    yh = (pu[:, 1] - ctr[1]) / sc
     u, v, _ = _apply_h(G, xh, yh)
     sel = (u >= -m) & (u <= n + m) & (v >= -m) & (v <= n + m)
-    xh, yh, I = xh[sel], yh[sel], I_all[sel]
+    if sel.sum() > max_pixels:  # large tags: a regular subset is plenty
+        idx = np.flatnonzero(sel)
+        sel = np.zeros_like(sel)
+        sel[idx[:: int(np.ceil(idx.size / max_pixels))]] = True
+    xh, yh, I = xh[sel], yh[sel], I[sel]
     N = I.size
     if N < 4 * n * n:
         return done(None)
+    Hi = np.linalg.inv(G)
 
     # pattern rotation matching the caller's corner order
     def tag_to_img(uu: np.ndarray, vv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w = Hi[2, 0] * uu + Hi[2, 1] * vv + Hi[2, 2]
-        px_ = (Hi[0, 0] * uu + Hi[0, 1] * vv + Hi[0, 2]) / w * s + ctr[0]
-        py_ = (Hi[1, 0] * uu + Hi[1, 1] * vv + Hi[1, 2]) / w * s + ctr[1]
+        px_ = (Hi[0, 0] * uu + Hi[0, 1] * vv + Hi[0, 2]) / w * sc + ctr[0]
+        py_ = (Hi[1, 0] * uu + Hi[1, 1] * vv + Hi[1, 2]) / w * sc + ctr[1]
         p = to_img(np.stack([px_, py_], axis=1))
         return p[:, 0], p[:, 1]
 
     rot, best, second = _choose_rotation(gray, cells0, tag_to_img)
     if best < 0.5 or best - second < 0.2:
         return done(None)
-    B = 1.0 - np.rot90(cells0, rot)  # black indicator, rows v, columns u
+    B = np.ascontiguousarray(1.0 - np.rot90(cells0, rot))  # black cells, rows v, columns u
 
-    # parameters: g (8 homography entries), sigma (cells), a, b, c1, c2
+    # parameters: g (8 homography entries), sigma (cells), a, b (levels), c1, c2 (gradient)
     g = G.ravel()[:8].copy()
     sigma = max(float(sigma0_px) / cell_px, 0.03)
-    lo_lim = -m - 0.05
-    hi_lim = n + m + 0.05
-    xi = np.stack([xh, yh], axis=1)
 
     def evaluate(g, sigma):
-        h = min(sigma / 2.5, 1.0 / 6.0)
-        K = int(np.ceil((hi_lim - lo_lim) / h)) + 4
-        if K > 700:
-            return None
-        lo = lo_lim - 1.5 * h
-        T = _tables(B, sigma, lo, h, K)
-        Gm = _g_to_mat(g)
-        uu, vv, ww = _apply_h(Gm, xh, yh)
-        mx = ((uu - lo) / h).astype(np.float32).reshape(1, -1)
-        my = ((vv - lo) / h).astype(np.float32).reshape(1, -1)
-        S = np.empty((4, N))
-        for c in range(4):
-            S[c] = cv2.remap(T[c], mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)[0]
-        return S, uu, vv, ww
+        uu, vv, ww = _apply_h(_g_to_mat(g), xh, yh)
+        return _model(B, uu, vv, sigma), uu, vv, ww
 
-    ev = evaluate(g, sigma)
-    if ev is None:
-        return done(None)
-    S, uu, vv, ww = ev
-    # initial photometric parameters by linear least squares
-    A0 = np.stack([np.ones(N), S[0]], axis=1)
-    a, b = np.linalg.lstsq(A0, I, rcond=None)[0]
+    S, uu, vv, ww = evaluate(g, sigma)
+    a, b = np.linalg.lstsq(np.stack([np.ones(N), S[0]], axis=1), I, rcond=None)[0]
     if not b > min_contrast:
         return done(None)
     c1 = c2 = 0.0
@@ -377,41 +431,41 @@ def fit_tag_model(
     r, gain = residual(S, a, b, c1, c2)
     cost = float(r @ r)
     lam = 1e-4
-    move = np.inf
     corners_n = _corners_from_g(g, n)
     it = 0
     converged = False
     JTJ = None
+    J = np.empty((13, N))
+    move = np.inf
     for it in range(1, max_iterations + 1):  # noqa: B007
-        # Jacobian (N, 13): g0..g7, sigma, a, b, c1, c2
         k = gain * b
         du = k * S[1]
         dv = k * S[2]
-        J = np.empty((N, 13))
-        inv_w = 1.0 / ww
-        J[:, 0] = du * xh * inv_w
-        J[:, 1] = du * yh * inv_w
-        J[:, 2] = du * inv_w
-        J[:, 3] = dv * xh * inv_w
-        J[:, 4] = dv * yh * inv_w
-        J[:, 5] = dv * inv_w
-        t6 = -(du * uu + dv * vv) * inv_w
-        J[:, 6] = t6 * xh
-        J[:, 7] = t6 * yh
-        J[:, 8] = k * S[3]
-        J[:, 9] = gain
-        J[:, 10] = gain * S[0]
+        iw = 1.0 / ww
+        xw = xh * iw
+        yw = yh * iw
+        np.multiply(du, xw, out=J[0])
+        np.multiply(du, yw, out=J[1])
+        np.multiply(du, iw, out=J[2])
+        np.multiply(dv, xw, out=J[3])
+        np.multiply(dv, yw, out=J[4])
+        np.multiply(dv, iw, out=J[5])
+        t6 = -(du * uu + dv * vv)
+        np.multiply(t6, xw, out=J[6])
+        np.multiply(t6, yw, out=J[7])
+        np.multiply(k, S[3], out=J[8])
+        J[9] = gain
+        np.multiply(gain, S[0], out=J[10])
         base = a + b * S[0]
-        J[:, 11] = xh * base
-        J[:, 12] = yh * base
-        JTJ = J.T @ J
-        JTr = J.T @ r
-        dg = np.sqrt(np.maximum(np.diag(JTJ), 1e-30))
+        np.multiply(xh, base, out=J[11])
+        np.multiply(yh, base, out=J[12])
+        JTJ = J @ J.T
+        JTr = J @ r
+        dg2 = np.maximum(np.diag(JTJ), 1e-30)
         accepted = False
         for _try in range(6):
-            A = JTJ + lam * np.diag(dg * dg)
             try:
-                delta = np.linalg.solve(A, JTr)
+                delta = np.linalg.solve(JTJ + np.diag(lam * dg2), JTr)
             except np.linalg.LinAlgError:
                 return done(None)
             if not np.all(np.isfinite(delta)):
@@ -423,23 +477,18 @@ def fit_tag_model(
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
-            move = float(np.max(np.abs(new_corners - corners_n))) * s
-            if move < tol_px and abs(delta[8]) < 1e-3 * sigma:
-                converged = True  # the (undamped) step is negligible: at the optimum
+            move = float(np.max(np.abs(new_corners - corners_n))) * sc
+            if move < tol_px and abs(delta[8]) < 1e-2 * sigma:
+                converged = True  # the step is negligible: at the optimum
                 break
             if not (0.02 < sig_new < 2.0):
                 lam *= 10.0
                 continue
-            ev = evaluate(g_new, sig_new)
-            if ev is None:
-                lam *= 10.0
-                continue
-            S_new, uu_n, vv_n, ww_n = ev
+            S_new, uu_n, vv_n, ww_n = evaluate(g_new, sig_new)
             a_n, b_n = a + delta[9], b + delta[10]
             c1_n, c2_n = c1 + delta[11], c2 + delta[12]
             r_new, gain_new = residual(S_new, a_n, b_n, c1_n, c2_n)
             cost_new = float(r_new @ r_new)
-            log.debug("it %d try %d cost %.6g -> %.6g move %.2e sig %.4f", it, _try, cost, cost_new, move, sig_new)
             if cost_new <= cost:
                 accepted = True
                 break
@@ -456,11 +505,8 @@ def fit_tag_model(
             break
     if not converged or JTJ is None:
         return done(None)
-    cu = corners_n * s + ctr
-    corners = to_img(cu)
-    if not np.all(np.isfinite(corners)) or np.max(np.abs(corners - c0)) > max(
-        0.35 * cell_px, 1.5
-    ):
+    corners = to_img(corners_n * sc + ctr)
+    if not np.all(np.isfinite(corners)) or np.max(np.abs(corners - c0)) > max(0.35 * cell_px, 1.5):
         return done(None)
     model = gain * (a + b * S[0])
     mc = model - model.mean()
@@ -471,23 +517,27 @@ def fit_tag_model(
         log.debug("tag %s: model fit rejected (%r)", tag_id, info)
         return done(None, info)
     # covariance of the geometry from the final normal equations (Cramer-Rao bound)
-    dof = max(N - 13, 1)
-    sig2 = cost / dof
+    sig2 = cost / max(N - 13, 1)
     try:
-        cov_p = sig2 * np.linalg.inv(JTJ)
+        cov_g = sig2 * np.linalg.inv(JTJ)[:8, :8]
     except np.linalg.LinAlgError:
         return done(None, info)
-    cov_g = cov_p[:8, :8]
-    cen_u = _centre_from_g(g, n) * s + ctr
-    # Jacobian of the centre (image px) w.r.t. g, numerically
+    cen_n = _centre_from_g(g, n)
     Jc = np.empty((2, 8))
-    cen_img = to_img(cen_u[None])[0]
     for j in range(8):
         e = np.zeros(8)
-        step = 1e-6 * max(1.0, abs(g[j]))
+        step = 1e-7 * max(1.0, abs(g[j]))
         e[j] = step
-        cj = to_img((_centre_from_g(g + e, n) * s + ctr)[None])[0]
-        Jc[:, j] = (cj - cen_img) / step
+        Jc[:, j] = (_centre_from_g(g + e, n) - cen_n) / step * sc
+    cen_u = cen_n * sc + ctr
+    cen_img = to_img(cen_u[None])[0]
+    if dist:  # Jacobian of the distortion at the centre
+        Dd = np.empty((2, 2))
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = 1e-3
+            Dd[:, j] = (to_img((cen_u + e)[None])[0] - cen_img) / 1e-3
+        Jc = Dd @ Jc
     cov = Jc @ cov_g @ Jc.T
     res = RefineResult(corners, cen_img, cov, float(np.sqrt(sig2)), int(N))
     return done(res, info)
