@@ -152,7 +152,7 @@ def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
         else:
             cell.update({SHORT[k]: round(r.nrmse_pct[k], 4) for k in KEYS})
         grid[(f, lat)] = cell
-        log.info("sweep %s", cell)
+        print(f"[loop sweep] {cell}", file=sys.stderr, flush=True)
         ok = r is not None and all(r.nrmse_pct[k] <= 1.5 * ni[k] for k in KEYS)
         rows.append(
             {

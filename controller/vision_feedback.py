@@ -108,7 +108,7 @@ from typing import Any
 import numpy as np
 
 from controller.plant import HydraulicParams, PlantOutputs
-from controller.simulate import IdealSensorFeedback, SensorModel
+from controller.simulate import IdealSensorFeedback, LoopDiverged, SensorModel
 from stvision.errors import UserError
 from stvision.records import Feedback, Frame, State
 
@@ -171,7 +171,8 @@ class VisionFeedback:
         Renderer rays per pixel along each axis in target regions.
     stroke_mm, drift_mm : float
         Travel the scene supports: the table over ``+-stroke_mm``, the floors over
-        ``+-(stroke_mm + drift_mm)`` (a render beyond raises :class:`UserError`).
+        ``+-(stroke_mm + drift_mm)`` (beyond it the run stops with
+        :class:`~controller.simulate.LoopDiverged`, a :class:`UserError`).
     bandwidth_hz, sigma_mm, model, coast_s : float, float, str, float
         Online estimator: equivalent bandwidth, nominal measurement std (sets ``q`` with
         the bandwidth), kinematic model and longest coast before a state is invalid.
@@ -421,10 +422,11 @@ class VisionFeedback:
         for name, p in pos.items():
             tr = self.travel_mm[name]
             if p[:, 0].min() < tr[0] or p[:, 0].max() > tr[1]:
-                raise UserError(
-                    f"vision feedback: {name} at {p[:, 0].max():.1f} mm is beyond the travel "
-                    f"the camera scene was prepared for ({tr[0]:g}..{tr[1]:g} mm); "
-                    "raise drift_mm / stroke_mm"
+                worst = float(p[np.argmax(np.abs(p[:, 0])), 0])
+                raise LoopDiverged(
+                    f"vision feedback: {name} at {worst:.1f} mm at t = {t0:.3f} s is beyond "
+                    f"the travel the camera scene was prepared for ({tr[0]:g}..{tr[1]:g} mm; "
+                    "drift_mm / stroke_mm); the loop was stopped"
                 )
         rng = np.random.default_rng([self.seed, 0xF8A, k + (1 << 20)])  # k >= -2^20
         if self.render_mode == "full":

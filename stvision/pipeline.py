@@ -38,6 +38,7 @@ import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -655,6 +656,226 @@ def run_offline(
         interrupted,
         problems,
         source_name,
+    )
+
+
+# ---------------------------------------------------------------------------- segments
+def _merge(stores: Sequence[_Store]) -> _Store:
+    """Concatenate segment stores (in frame order) into one."""
+    out = _Store(stores[0].names, stores[0]._has_corners)
+    n = sum(s.n for s in stores)
+    out._alloc(max(n, 1))
+    keys = ["frame", "t_s", "t_capture_ns", "uv", "cov", "quality", "valid"]
+    if out._has_corners:
+        keys.append("corners")
+    i = 0
+    for st in stores:
+        for k in keys:
+            getattr(out, k)[i : i + st.n] = st.view(k)
+        i += st.n
+    out.n = n
+    return out
+
+
+_SEGMENT_COUNTER: Any = None
+
+
+def _init_segment_worker(counter: Any) -> None:
+    global _SEGMENT_COUNTER
+    _SEGMENT_COUNTER = counter
+
+
+def _track_segment(
+    path: str,
+    start: int,
+    stop: int,
+    t_first_s: float,
+    fps: float | None,
+    config: TargetsConfig,
+    camera: CameraModel | None,
+    tracker_options: dict[str, Any],
+) -> tuple[_Store, float, float, bool, list[str]]:
+    """Worker: track frames ``start .. stop-1`` of a video into a store (own process)."""
+    import signal
+
+    from stvision.sources import VideoSource
+    from stvision.track import make_tracker
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    tracker = make_tracker(config, camera=camera, **tracker_options)
+    store = _Store(list(config.names), any(t.kind == "tag" for t in config.targets))
+    t_decode = t_track = 0.0
+    interrupted = False
+    with VideoSource(
+        path,
+        fps,
+        grey=True,
+        start_frame=start,
+        stop_frame=stop,
+        t_first_s=t_first_s,
+        decode_threads=1,
+    ) as src:
+        it = iter(src)
+        try:
+            while True:
+                ta = time.perf_counter()
+                try:
+                    frame = next(it)
+                except StopIteration:
+                    break
+                tb = time.perf_counter()
+                store.append(frame, tracker.track(frame))
+                t_decode += tb - ta
+                t_track += time.perf_counter() - tb
+                if _SEGMENT_COUNTER is not None:
+                    with _SEGMENT_COUNTER.get_lock():
+                        _SEGMENT_COUNTER.value += 1
+        except KeyboardInterrupt:
+            interrupted = True
+        problems = list(src.problems)
+    close = getattr(tracker, "close", None)
+    if close is not None:
+        close()
+    return store, t_decode, t_track, interrupted, problems
+
+
+def run_offline_segments(
+    path: str | Path,
+    config: TargetsConfig,
+    camera: CameraModel | None = None,
+    *,
+    jobs: int = 2,
+    fps: float | None = None,
+    options: ExtractOptions | None = None,
+    sinks: SinkFactory | Sequence[Any] = (),
+    progress: Callable[[int], None] | None = None,
+    tracker_options: dict[str, Any] | None = None,
+    min_frames_per_job: int = 240,
+) -> ExtractResult:
+    """Offline extraction of one video split into ``jobs`` consecutive segments in parallel.
+
+    Decoding dominates the cost of a long lossless video (FFV1 720p decodes at ~40
+    frames/s on one core against ~1 ms of tracking): each segment is decoded and tracked
+    in its own process from its own seek point, then the per-frame observations are joined
+    in frame order and the geometry (one reference pose for the whole video) and the
+    zero-lag smoother run once on the whole record, exactly as in :func:`run_offline`.
+    Each segment's tracker starts by detecting every tag afresh; with unbiased
+    model-fitted corners the step this leaves at a segment boundary is far below the
+    tracking noise. Falls back to :func:`run_offline` when the file is not frame-exactly
+    seekable or too short to split.
+
+    Parameters
+    ----------
+    path : path
+        Video file.
+    jobs : int
+        Number of segments (processes).
+    min_frames_per_job : int
+        Do not split below this many frames per segment.
+    Other parameters as :func:`run_offline`; ``tracker_options`` go to ``make_tracker``.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from stvision.sources import VideoSource
+    from stvision.track import make_tracker
+
+    opt = options or ExtractOptions()
+    topt = dict(tracker_options or {})
+    path = Path(path)
+    with VideoSource(path, fps, grey=True) as src:
+        n = src.frame_count or 0
+        size = src.size
+        split = jobs > 1 and n >= jobs * min_frames_per_job
+        if split:
+            split, t_first = src.probe_seeking()
+        if not split:
+            log.info("%s: not split into segments (frames %d, jobs %d)", path.name, n, jobs)
+            return run_offline(
+                src,
+                make_tracker(config, camera=camera, **topt),
+                config,
+                camera,
+                options=opt,
+                sinks=sinks,
+                progress=progress,
+                source_name=src.name,
+            )
+        if fps is not None:
+            t_first = 0.0
+        if size is not None:
+            check_resolution(camera, size, f"the video {src.name}")
+    t_wall0 = time.perf_counter()
+    bounds = np.linspace(0, n, jobs + 1).round().astype(int)
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    counter = ctx.Value("q", 0)
+    stores: list[_Store] = []
+    t_decode = t_track = 0.0
+    interrupted = False
+    problems: list[str] = []
+    with ProcessPoolExecutor(
+        max_workers=jobs,
+        mp_context=ctx,
+        initializer=_init_segment_worker,
+        initargs=(counter,),
+    ) as pool:
+        futs = [
+            pool.submit(
+                _track_segment,
+                str(path),
+                int(a),
+                int(b),
+                t_first,
+                fps,
+                config,
+                camera,
+                topt,
+            )
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
+        done = 0
+        try:
+            while not all(f.done() for f in futs):
+                time.sleep(0.05)
+                if progress is not None:
+                    v = counter.value
+                    if v > done:
+                        progress(v - done)
+                        done = v
+        except KeyboardInterrupt:
+            interrupted = True
+            log.warning("interrupted: collecting what the segments measured")
+        for f in futs:
+            st, td, tt, intr, probs = f.result()
+            if st.n:
+                stores.append(st)
+            t_decode += td / jobs
+            t_track += tt / jobs
+            interrupted |= intr
+            problems += probs
+        if progress is not None and counter.value > done:
+            progress(counter.value - done)
+    if not stores:
+        raise InputError(f"no frame could be read from {path.name}")
+    store = _merge(stores)
+    if not interrupted:
+        first = store.view("t_s")[0]
+        cut = store.view("t_s") <= first + opt.check_seen_s
+        sub = _merge([store])
+        sub.n = int(np.count_nonzero(cut))
+        _check_seen(sub, config, None, None, opt.check_seen_s)
+    return _finish(
+        store,
+        config,
+        camera,
+        opt,
+        sinks,
+        t_wall0,
+        t_decode,
+        t_track,
+        interrupted,
+        problems,
+        path.name,
     )
 
 

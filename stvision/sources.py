@@ -70,8 +70,11 @@ def natural_key(s: str) -> list[Any]:
     return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", s)]
 
 
-def _quiet_open(path: str) -> Any:
-    """``cv2.VideoCapture(path)`` without OpenCV's own warnings (we report problems)."""
+def _quiet_open(path: str, threads: int | None = None) -> Any:
+    """``cv2.VideoCapture(path)`` without OpenCV's own warnings (we report problems).
+
+    ``threads`` sets the decoder's thread count (None: FFmpeg's default).
+    """
     import cv2
 
     lg = getattr(getattr(cv2, "utils", None), "logging", None)
@@ -83,7 +86,8 @@ def _quiet_open(path: str) -> Any:
         except Exception:  # pragma: no cover - logging API absent
             old = None
     try:
-        return cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+        params = [] if threads is None else [cv2.CAP_PROP_N_THREADS, int(threads)]
+        return cv2.VideoCapture(path, cv2.CAP_FFMPEG, params)
     finally:
         if old is not None:
             lg.setLogLevel(old)
@@ -148,6 +152,15 @@ class VideoSource(Source):
         Constant added to every time stamp (see module docstring).
     max_bad_frames : int
         Consecutive undecodable frames tolerated before the file is considered to end.
+    start_frame, stop_frame : int, optional
+        Read only frames ``start_frame .. stop_frame - 1`` (a segment, for parallel
+        extraction: see :func:`stvision.pipeline.run_offline_segments`). Frame indices and
+        times stay those of the whole file.
+    t_first_s : float, optional
+        Container stamp (s) of the file's frame 0, the origin of ``t_s``; needed when
+        ``start_frame > 0`` (see :meth:`probe_seeking`).
+    decode_threads : int, optional
+        Decoder threads (None: FFmpeg's default); 1 when several processes share the cores.
 
     Raises
     ------
@@ -163,10 +176,21 @@ class VideoSource(Source):
         grey: bool = False,
         t_offset_s: float = 0.0,
         max_bad_frames: int = 50,
+        start_frame: int = 0,
+        stop_frame: int | None = None,
+        t_first_s: float | None = None,
+        decode_threads: int | None = None,
     ) -> None:
         import cv2
 
         super().__init__()
+        if start_frame < 0 or (stop_frame is not None and stop_frame <= start_frame):
+            raise InputError(f"bad frame range {start_frame}:{stop_frame}")
+        if start_frame > 0 and t_first_s is None and fps is None:
+            raise InputError("a segment starting after frame 0 needs t_first_s (or fps)")
+        self.start_frame = int(start_frame)
+        self.stop_frame = stop_frame
+        self._t_first_s = t_first_s
         self.path = Path(path)
         self.name = self.path.name
         if not self.path.exists():
@@ -177,7 +201,7 @@ class VideoSource(Source):
             raise InputError(f"cannot read video {self.path}: permission denied")
         if fps is not None and not fps > 0:
             raise InputError(f"--fps must be > 0, got {fps}")
-        self._cap = _quiet_open(str(self.path))
+        self._cap = _quiet_open(str(self.path), decode_threads)
         if not self._cap.isOpened():
             self._cap.release()
             raise InputError(
@@ -240,12 +264,18 @@ class VideoSource(Source):
         cap = self._cap
         if cap is None:
             return
-        index = 0
+        index = self.start_frame
+        if index > 0:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+            if int(round(cap.get(cv2.CAP_PROP_POS_FRAMES))) != index:
+                raise InputError(f"{self.name}: cannot seek to frame {index}")
+            # the whole file's millisecond grid through frame 0 (see _snap)
+            self._anchor = (0, 0.0)
         bad_run = 0
-        t_first: float | None = None
+        t_first: float | None = self._t_first_s
         t_prev = -np.inf
         skipped_at: list[int] = []
-        while True:
+        while self.stop_frame is None or index < self.stop_frame:
             ok, image = cap.read()
             if not ok or image is None:
                 # a failed read either is the end or an undecodable frame: retry a little
@@ -293,7 +323,31 @@ class VideoSource(Source):
             self.last_good = (index, t_s)
             yield Frame(index, t_s + self.t_offset_s, image, 0)
             index += 1
-        self._check_end(index)
+        if self.stop_frame is None:
+            self._check_end(index)
+
+    def probe_seeking(self) -> tuple[bool, float]:
+        """``(seekable, t_first_s)``: whether frame-exact seeking works on this file (seek to
+        the middle, read, check the frame position and time stamp) and frame 0's stamp."""
+        import cv2
+
+        probe = _quiet_open(str(self.path), 1)
+        try:
+            probe.grab()
+            t0 = probe.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            n = self.frame_count
+            if n is None or n < 3:
+                return False, t0
+            k = n // 2
+            probe.set(cv2.CAP_PROP_POS_FRAMES, k)
+            ok = probe.grab()
+            at = int(round(probe.get(cv2.CAP_PROP_POS_FRAMES)))
+            t_ms = probe.get(cv2.CAP_PROP_POS_MSEC)
+        finally:
+            probe.release()
+        fps = self.container_fps
+        on_time = fps is None or abs(t_ms / 1000.0 - (k / fps + t0)) < 0.75 / fps
+        return bool(ok and at == k + 1 and on_time), t0
 
     def _warn_skip(self, n: int) -> None:
         lg = self.last_good

@@ -335,3 +335,38 @@ def test_synthetic_source_over_renderer():
         out = list(src)
     assert [f.index for f in out] == [0, 1, 2] and out[0].image.shape == (240, 320)
     assert out[1].t_s > out[0].t_s
+
+
+def test_segments_in_parallel_match_the_serial_run(tmp_path):
+    """One video split into two segments tracked in two processes gives the serial result:
+    the same frames and times, positions equal within the tracking noise."""
+    from stvision.camera import CameraModel
+    from stvision.pipeline import ExtractOptions, run_offline_segments
+    from stvision.synth.render import render_scene
+    from stvision.synth.scene import SceneSpec
+    from stvision.targets import load_targets
+
+    d = tmp_path / "scene"
+    render_scene(
+        SceneSpec(width=480, height=320, fps=60, duration_s=2.0, samples_per_px=2),
+        d,
+        progress=False,
+    )
+    cfg, cam = load_targets(d / "targets.yaml"), CameraModel.load(d / "camera.yaml")
+    opt = ExtractOptions(estimate=False)
+    a = run_offline_segments(d / "video.mkv", cfg, cam, jobs=1, options=opt)
+    b = run_offline_segments(d / "video.mkv", cfg, cam, jobs=2, options=opt, min_frames_per_job=30)
+    assert a.n_frames == b.n_frames == 120
+    np.testing.assert_array_equal(a.frame, b.frame)
+    np.testing.assert_allclose(a.t_s, b.t_s, atol=1e-12)
+    assert np.all(b.measured_valid)
+    # the first segment is the serial run; the second starts its own tag references, so
+    # it differs by tracking noise only (~0.01 px), while a frame or time misalignment
+    # would differ by velocity x frame interval (millimetres)
+    np.testing.assert_array_equal(a.measured_mm[:60], b.measured_mm[:60])
+    import json
+
+    fp = json.loads((d / "scene.json").read_text())["pixel_footprint"]
+    mm_per_px = np.array([fp[n]["mm_per_px"] for n in a.names])
+    diff_px = np.abs(a.measured_mm[60:] - b.measured_mm[60:]) / mm_per_px[None, :, None]
+    assert np.sqrt(np.mean(diff_px**2)) < 0.01 and diff_px.max() < 0.03, diff_px.max()

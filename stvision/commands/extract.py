@@ -78,7 +78,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out-dir", metavar="DIR", help="one result per video in DIR")
     parser.add_argument(
-        "--jobs", type=int, default=1, metavar="N", help="videos processed in parallel"
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="parallel processes: several videos at once, or one long video split into N "
+        "segments (seekable files, >= 240 frames per segment)",
     )
     parser.add_argument(
         "--no-reference", action="store_true", help="leave the reference target out of outputs"
@@ -161,6 +166,7 @@ def extract_one(
     max_frames: int | None = None,
     check_seconds: float = 2.0,
     progress: bool = False,
+    jobs: int = 1,
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
@@ -212,6 +218,8 @@ def extract_one(
             sinks.append(PlotSink(outputs["plot"], result.names, title=Path(video).name))
         return sinks
 
+    if jobs > 1 and Path(video).is_file():
+        return _extract_segments(video, config, cam, opts, make_sinks, outputs, fps, jobs, progress)
     with open_source(video, fps=fps, grey=True) as src:
         tracker = make_tracker(config, camera=cam)
         bar = None
@@ -243,6 +251,47 @@ def extract_one(
     text = result.summary_text()
     written = ", ".join(str(p) for p in outputs.values() if p is not None)
     text += f"\n  wrote {written}"
+    return text, (130 if result.interrupted else 0)
+
+
+def _extract_segments(
+    video: str,
+    config: Any,
+    cam: Any,
+    opts: Any,
+    make_sinks: Any,
+    outputs: dict[str, Path | None],
+    fps: float | None,
+    jobs: int,
+    progress: bool,
+) -> tuple[str, int]:
+    """One video split into ``jobs`` segments tracked in parallel processes."""
+    from stvision.pipeline import run_offline_segments
+    from stvision.sources import VideoSource
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        with VideoSource(video, fps) as probe:
+            total = probe.frame_count
+        bar = tqdm(total=total, unit="fr", desc=Path(video).name, leave=False, file=sys.stderr)
+    try:
+        result = run_offline_segments(
+            video,
+            config,
+            cam,
+            jobs=jobs,
+            fps=fps,
+            options=opts,
+            sinks=make_sinks,
+            progress=bar.update if bar is not None else None,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    text = result.summary_text()
+    text += "\n  wrote " + ", ".join(str(p) for p in outputs.values() if p is not None)
     return text, (130 if result.interrupted else 0)
 
 
@@ -302,7 +351,8 @@ def run(args: argparse.Namespace) -> int:
     tty = sys.stderr.isatty()
     if not multi or (args.jobs == 1 and len(videos) == 1):
         outs = _outputs(videos[0], args, multi)
-        text, code = extract_one(videos[0], outputs=outs, progress=tty, **kwargs)
+        # one video: --jobs N splits it into N segments tracked in parallel
+        text, code = extract_one(videos[0], outputs=outs, progress=tty, jobs=args.jobs, **kwargs)
         print(text)
         return code
     # several videos: in parallel processes (or one after another with --jobs 1)
