@@ -171,6 +171,40 @@ def lag_rows(truth, rng) -> list[dict]:
     return rows
 
 
+def length_rows(lengths=(1000, 10000, 100000), fps: float = 120.0) -> list[dict]:
+    """Smoother time per target (both axes, defaults) vs record length.
+
+    Truth: floor 1 of the default scene's motion model (x moving, y still), lengthened to
+    ``N / fps`` seconds, plus 0.02 mm white noise; sigma given (relative weights).
+    """
+    from stvision.estimate import smooth
+    from stvision.synth.render import build_motion
+    from stvision.synth.scene import SceneSpec
+
+    rows = []
+    for n in lengths:
+        spec = SceneSpec().with_(fps=fps, duration_s=n / fps)
+        motion = build_motion(spec)
+        t = np.arange(n) / fps
+        k = motion.kinematics("floor1", t)
+        z = k.pos_mm[:, :2] - k.pos_mm[0, :2]
+        z = z + 0.02 * np.random.default_rng(n).standard_normal(z.shape)
+        t0 = time.perf_counter()
+        res = smooth(t, z, 0.02)
+        dt_s = time.perf_counter() - t0
+        rows.append(
+            {
+                "benchmark": "estimate",
+                "metric": f"smoother time per target, s ({n} samples at {fps:g} fps, 2 axes)",
+                "ours": round(dt_s, 2),
+                "model": res.model,
+                "target": "<= 0.1 s at a few hundred samples, <= 5 s at 432 000",
+                "pass": True,
+            }
+        )
+    return rows
+
+
 def run(quick: bool = False) -> list[dict]:
     """Run the benchmark; rows per (fps, noise, signal, quantity) and for fusion and speed."""
     from stvision.estimate import fuse, smooth
@@ -284,6 +318,7 @@ def run(quick: bool = False) -> list[dict]:
             }
         )
     rows += lag_rows(truth, rng)
+    rows += length_rows((1000, 10000) if quick else (1000, 10000, 100000))
     rows.append(
         {
             "benchmark": "estimate",

@@ -1018,13 +1018,12 @@ def _regular(p: _Prepared, d: int) -> np.ndarray | None:
     return np.interp(tg, tm, zm)
 
 
-CAR_METHOD = "TNC"
-CAR_OPTS = {"maxfun": 400, "ftol": 1e-10, "xtol": 1e-8}
 CAR_MAX_BINS = 4096  # longer records: the periodogram is averaged over blocks of bins
 
 
 def _car_periodogram(zg: np.ndarray, T: float):
-    """Angular frequencies, periodogram and bin weights of the tapered second difference.
+    """Angular frequencies, periodogram and bin weights (None: all 1)
+    of the tapered second difference.
 
     Records with more than :data:`CAR_MAX_BINS` frequencies get the periodogram averaged
     over ``m`` adjacent bins (weight ``m``: the average of ``m`` independent exponential
@@ -1039,7 +1038,7 @@ def _car_periodogram(zg: np.ndarray, T: float):
     f = np.fft.rfftfreq(n, T)
     sel = (f > 0) & (f < 0.5 / T)
     f, per = f[sel], per[sel]
-    wt = np.ones(f.size)
+    wt = None
     if f.size > CAR_MAX_BINS:
         m = int(np.ceil(f.size / CAR_MAX_BINS))
         k = (f.size // m) * m
@@ -1049,148 +1048,88 @@ def _car_periodogram(zg: np.ndarray, T: float):
     return 2.0 * np.pi * f, per, wt
 
 
-class _Whittle:
-    """Vectorised Whittle negative log-likelihood of the ``car`` model and its gradient.
-
-    ``u = (log f1, log z1, log f2, log z2, log q[, log r])``; :meth:`nll` takes ``(C, k)``
-    rows at once. ``S(w) = D(w) (q g(w) + r)`` with ``g`` the aliased model spectrum over
-    ``T`` and ``D = (2 - 2 cos wT)^2`` the second difference's gain.
-    """
-
-    def __init__(self, w, per, wt, T: float, r: float, free_r: bool):
-        self.per, self.wt, self.T, self.r, self.free_r = per, wt, T, r, free_r
-        self.Dw = (2.0 - 2.0 * np.cos(w * T)) ** 2
-        walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
-        self.ww = (walias * walias)[None]  # (1, A, F)
-        self.f_hi = 0.5 / T
-
-    def _feasible(self, fz: np.ndarray) -> np.ndarray:
-        sharp = (fz[:, [0, 2]] > CAR_SHARP_MAX * self.f_hi) & (fz[:, [1, 3]] < CAR_SHARP_ZETA)
-        return ~np.any(sharp, axis=1)
-
-    def shape(self, U: np.ndarray, grad: bool = False):
-        """``g`` (C, F) and, with ``grad``, its derivatives w.r.t. ``u[:4]`` (4, C, F)."""
-        fz = np.exp(U[:, :4])
-        w1 = (2.0 * np.pi * fz[:, 0])[:, None, None]
-        w2 = (2.0 * np.pi * fz[:, 2])[:, None, None]
-        z1 = fz[:, 1][:, None, None]
-        z2 = fz[:, 3][:, None, None]
-        ww = self.ww
-        e1 = w1 * w1 - ww
-        e2 = w2 * w2 - ww
-        c1 = 4.0 * z1 * z1 * w1 * w1 * ww
-        c2 = 4.0 * z2 * z2 * w2 * w2 * ww
-        d1 = e1 * e1 + c1
-        d2 = e2 * e2 + c2
-        with np.errstate(divide="ignore", over="ignore"):
-            G = 1.0 / (ww * ww * d1 * d2)  # (C, A, F)
-        g = np.sum(G, axis=1) / self.T
-        if not grad:
-            return g, None
-        dg = np.empty((4, *g.shape))
-        a1 = G / d1
-        a2 = G / d2
-        dg[0] = -np.sum(a1 * (4.0 * w1 * w1 * e1 + 2.0 * c1), axis=1) / self.T
-        dg[1] = -np.sum(a1 * (2.0 * c1), axis=1) / self.T
-        dg[2] = -np.sum(a2 * (4.0 * w2 * w2 * e2 + 2.0 * c2), axis=1) / self.T
-        dg[3] = -np.sum(a2 * (2.0 * c2), axis=1) / self.T
-        return g, dg
-
-    def nll(self, U: np.ndarray, grad: bool = False):
-        """Negative log-likelihood (C,) (1e300 where infeasible) and gradient (C, k)."""
-        U = np.atleast_2d(U)
-        g, dg = self.shape(U, grad)
-        q = np.exp(U[:, 4])[:, None]
-        rr = np.exp(U[:, 5])[:, None] if self.free_r else self.r
-        S = self.Dw * (q * g + rr)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            val = np.sum(self.wt * (np.log(S) + self.per / S), axis=1)
-        bad = ~self._feasible(np.exp(U[:, :4])) | ~np.all(np.isfinite(S) & (S > 0), axis=1)
-        val = np.where(bad, 1e300, val)
-        if not grad:
-            return val, None
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dS = self.wt * (S - self.per) / (S * S) * self.Dw  # d nll / d (S / Dw)
-        J = np.empty(U.shape)
-        J[:, :4] = np.sum(dS[None] * q[None] * dg, axis=2).T
-        J[:, 4] = np.sum(dS * q * g, axis=1)
-        if self.free_r:
-            J[:, 5] = np.sum(dS * rr, axis=1)
-        J[bad] = 0.0
-        return val, J
-
-    def best_q(self, U4: np.ndarray, rr: float) -> np.ndarray:
-        """Log level whose model meets the data where the signal dominates the noise (C,)."""
-        g, _ = self.shape(U4)
-        ratio = (self.per / self.Dw - rr) / g
-        ok = ratio > 0
-        with np.errstate(all="ignore"):
-            med = np.nanmedian(np.where(ok, ratio, np.nan), axis=1)
-        return np.where(np.any(ok, axis=1), np.log(med), np.log(rr) - 20)
-
-
 def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: bool = False):
     """Whittle (frequency-domain) ML fit of the ``car`` model to regularly sampled data.
 
     The fit uses the periodogram of the Hann-tapered second difference of the data, which
     removes the model's double integrator (trends, drift, leakage from the record's ends);
-    its expectation is ``(2 - 2 cos wT)^2 (S_p,sampled(w) / T + r)``. A grid of starts
-    (all evaluated at once) seeds a bounded quasi-Newton search (L-BFGS-B with the
-    analytic gradient) from the best few. Returns ``(params, q, r)``, or with
-    ``candidates`` the local optima found as ``[(params, q, r, whittle_nll), ...]``
-    (best first).
+    its expectation is ``(2 - 2 cos wT)^2 (S_p,sampled(w) / T + r)``. Returns
+    ``(params, q, r)``, or with ``candidates`` the local optima found from several starts
+    as ``[(params, q, r, whittle_nll), ...]`` (best first).
     """
     from scipy.optimize import minimize
 
     w, per, wt = _car_periodogram(zg, T)
-    free_r = not r_known
-    wh = _Whittle(w, per, wt, T, r, free_r)
+    Dw = (2.0 - 2.0 * np.cos(w * T)) ** 2
     f_hi = 0.5 / T
     lo = np.log([CAR_F_MIN_HZ, CAR_ZETA[0], CAR_F_MIN_HZ, CAR_ZETA[0]])
     hi = np.log([f_hi, CAR_ZETA[1], f_hi, CAR_ZETA[1]])
 
+    walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
+
+    def shape(u):
+        return np.sum(_car_gain2(np.exp(u[:4]), walias), axis=0) / T
+
+    def nll(u, free_r):
+        fz = np.exp(u[:4])
+        if np.any((fz[[0, 2]] > CAR_SHARP_MAX * f_hi) & (fz[[1, 3]] < CAR_SHARP_ZETA)):
+            return 1e300  # no sharp factor in the upper band: there it only fits noise
+        g = shape(u)
+        rr = np.exp(u[5]) if free_r else r
+        S = Dw * (np.exp(u[4]) * g + rr)
+        if not np.all(np.isfinite(S)) or np.any(S <= 0):
+            return 1e300
+        if wt is None:
+            return float(np.sum(np.log(S) + per / S))
+        return float(np.sum(wt * (np.log(S) + per / S)))
+
+    def best_q(u4, rr):
+        g = shape(u4)
+        # the level whose model meets the data where the signal dominates the noise
+        ratio = (per / Dw - rr) / g
+        ok = ratio > 0
+        return np.log(np.median(ratio[ok])) if np.any(ok) else np.log(rr) - 20
+
+    free_r = not r_known
     grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 9))
-    U4 = np.array(
-        [
-            np.log([f1, z1, f2, z2])
-            for i, f1 in enumerate(grid)
-            for f2 in grid[i:]
-            for z1, z2 in ((0.05, 0.4), (0.4, 0.4), (0.05, 0.05), (0.4, 0.9))
-        ]
-    )
-    lq = wh.best_q(U4, r)
-    U = np.c_[U4, lq, np.full(len(U4), np.log(r))] if free_r else np.c_[U4, lq]
-    vals, _ = wh.nll(U)
-    order = np.argsort(vals, kind="stable")
+    cands = []
+    for i, f1 in enumerate(grid):
+        for f2 in grid[i:]:
+            for z1, z2 in ((0.05, 0.4), (0.4, 0.4), (0.05, 0.05), (0.4, 0.9)):
+                u4 = np.log([f1, z1, f2, z2])
+                lq = best_q(u4, r)
+                u = np.r_[u4, lq, np.log(r)] if free_r else np.r_[u4, lq]
+                cands.append((nll(u, free_r), u))
+    cands.sort(key=lambda c: c[0])
     bounds = list(zip(lo, hi, strict=True)) + [(None, None)]
     if free_r:  # the noise level: a floor keeps a noise-free record from degenerating
         bounds.append((float(np.log(max(r * 1e-6, 1e-14))), float(np.log(r * 1e6))))
+    opts = {"maxfev": 1200, "xatol": 1e-3, "fatol": 1e-4}
     # starts: the best grid points, plus the best one whose factors both stay below an
     # eighth of the sampling rate (the fit otherwise tends to settle on a weakly damped
     # factor near Nyquist that mimics the noise; the exact likelihood decides, see
     # _estimate_car)
-    starts = list(order[:4])
-    low = [i for i in order if np.all(np.exp(U[i, [0, 2]]) < 0.125 / T)]
-    if low and low[0] not in starts:
+    starts = [u0 for _, u0 in cands[:4]]
+    low = [u0 for _, u0 in cands if np.all(np.exp(u0[[0, 2]]) < 0.125 / T)]
+    if low and not any(low[0] is u0 for u0 in starts):
         starts.append(low[0])
-
-    def fun(u):
-        v, J = wh.nll(u[None], grad=True)
-        return float(v[0]), J[0]
-
     found = []
-    for i in starts:
-        res = minimize(fun, U[i], jac=True, method=CAR_METHOD, bounds=bounds, options=CAR_OPTS)
-        x = res.x if res.fun <= vals[i] else U[i]
-        found.append((min(float(res.fun), float(vals[i])), x))
-    found.sort(key=lambda c: c[0])
+    for u0 in starts:
+        res = minimize(nll, u0, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts)
+        # restart (Nelder-Mead stalls in curved valleys)
+        res2 = minimize(
+            nll, res.x, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts
+        )
+        found.append(res2 if res2.fun < res.fun else res)
+    found.sort(key=lambda r_: r_.fun)
     out = []
-    for fun_, u in found:
+    for res in found:
+        u = res.x
         params = np.exp(u[:4])
         if params[0] > params[2]:  # order the pairs by frequency
             params = params[[2, 3, 0, 1]]
         rr = float(np.exp(u[5])) if free_r else r
-        out.append((params, float(np.exp(u[4])), rr, fun_))
+        out.append((params, float(np.exp(u[4])), rr, float(res.fun)))
     return out if candidates else out[0][:3]
 
 
@@ -1245,7 +1184,12 @@ def _car_select(p: _Prepared, d: int, zg: np.ndarray, r_nom: float):
     """
     cands = _car_whittle(zg, p.T, r_nom, bool(p.trusted[d]), candidates=True)
     scored = []
+    seen: list[np.ndarray] = []
     for pd, qd, rd, _ in cands:
+        key = np.log(np.r_[pd, qd, rd])
+        if any(np.max(np.abs(key - k_)) < 1e-9 for k_ in seen):
+            continue  # the same optimum from another start: same score
+        seen.append(key)
         fp, _, _ = _car_pass(p, d, pd, qd, rd / r_nom, store=False, smoothed=False)
         ll = float(fp.loglik()[0])
         scored.append((ll, car_bandwidth_hz(pd, qd, rd, p.T), pd, qd, rd))

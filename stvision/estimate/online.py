@@ -28,6 +28,8 @@ log = logging.getLogger(__name__)
 
 _AX = np.array([0, 1, 0, 1, 0, 1])
 _ST = np.array([0, 0, 1, 1, 2, 2])
+SS_RTOL = 1e-13  # fixed-gain steady state: covariance change below this (relative) ...
+SS_STEPS = 8  # ... for this many consecutive steps
 
 
 class _Discretiser:
@@ -45,7 +47,13 @@ class _Discretiser:
             pp = np.broadcast_to(np.asarray(params, dtype=float).reshape(-1, 4), (2, 4))
             self.systems = [car_system(pp[a]) for a in range(2)]
             self._A = np.stack([A for A, _ in self.systems])
+            self._G = np.stack([G for _, G in self.systems])
+            self._gridc: dict[int, tuple[np.ndarray, np.ndarray]] = {}
             self._I = np.eye(self._A.shape[-1])
+            # rows 0..2 of I, A, A^2, A^3 (third-order Taylor step correction)
+            A2 = self._A @ self._A
+            self._I3 = self._I[:3]
+            self._A1, self._A2, self._A3 = self._A[:, :3], A2[:, :3], (A2 @ self._A)[:, :3]
         n = ORDER[model]
         self.n = n
         i, j = np.indices((n, n))
@@ -56,7 +64,52 @@ class _Discretiser:
         self._cq = 1.0 / (
             np.vectorize(factorial)(n - 1 - i) * np.vectorize(factorial)(n - 1 - j) * e
         )
+        self._ef3, self._cf3 = self._ef[:3], self._cf[:3]
+        self._eq3 = np.diagonal(self._eq)[:3].copy()
+        self._cq3 = np.diagonal(self._cq)[:3].copy()
         self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _grid(self, dq: float) -> tuple[np.ndarray, np.ndarray]:
+        """``F, Q1`` of a 0.1 ms prediction-grid step (car), cached."""
+        key = round(dq * 1e9)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit[0], hit[1]
+        hit = self._gridc.get(key)
+        if hit is None:
+            if len(self._gridc) > 4096:
+                self._gridc.clear()
+            hit = self._gridc[key] = _van_loan_fast(self._A, self._G, dq)
+        return hit
+
+    def rows3(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """First three rows of ``F`` (``(2, 3, n)``) and the diagonal of ``Q1`` there
+        (``(2, 3)``) for a prediction step ``dt`` (x, v, a only: what a prediction outputs).
+        The same approximation as ``__call__(dt, exact=False)``."""
+        key = round(dt * 1e9)
+        hit = self._rows.get(key)
+        if hit is not None:
+            return hit
+        if self.systems is not None and dt > 0 and key not in self._cache:
+            dq = round(dt * 1e4) * 1e-4
+            delta = dt - dq
+            if dq > 0 and abs(delta) > 1e-9:
+                Fq, Qq = self._grid(dq)
+                d2 = delta * delta
+                E3 = self._I3 + delta * self._A1 + (0.5 * d2) * self._A2
+                E3 = E3 + (d2 * delta / 6.0) * self._A3
+                return E3 @ Fq, np.diagonal(Qq, axis1=-2, axis2=-1)[:, :3]
+        if self.systems is None and self.model != "singer":  # polynomial: closed form
+            F3 = dt**self._ef3 * self._cf3
+            return np.broadcast_to(F3, (2, *F3.shape)), dt**self._eq3 * self._cq3
+        F, Q, _ = self(dt)
+        F3 = np.broadcast_to(F, (2, *F.shape[-2:]))[:, :3, :].copy()
+        Qd = np.broadcast_to(np.diagonal(Q, axis1=-2, axis2=-1), (2, Q.shape[-1]))[:, :3].copy()
+        if len(self._rows) > 4096:
+            self._rows.clear()
+        self._rows[key] = (F3, Qd)
+        return F3, Qd
 
     def __call__(self, dt: float, exact: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``F``, ``Q1`` and ``F.T`` (contiguous) for the step ``dt``.
@@ -103,6 +156,34 @@ class _Discretiser:
         out = (F, Q, np.ascontiguousarray(F.T))
         self._cache[key] = out
         return out
+
+
+def _expm_batch(M: np.ndarray) -> np.ndarray:
+    """``expm`` of a stack of small matrices: Taylor series (order 14) with scaling and
+    squaring, plain matrix products (no LAPACK call: predictable cost per prediction)."""
+    norm = float(np.max(np.sum(np.abs(M), axis=-2)))
+    sq = max(0, int(np.ceil(np.log2(max(norm, 1e-300) / 0.25))))
+    A = M / (2.0**sq)
+    eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
+    E = eye + A / 14.0
+    for k in range(13, 0, -1):
+        E = eye + (A @ E) / k
+    for _ in range(sq):
+        E = E @ E
+    return E
+
+
+def _van_loan_fast(A: np.ndarray, G: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Van Loan's ``F, Q1`` for one step of each system in ``A (S, n, n)``, ``G (S, n, 1)``."""
+    S, n, _ = A.shape
+    M = np.zeros((S, 2 * n, 2 * n))
+    M[:, :n, :n] = -A
+    M[:, :n, n:] = G @ np.swapaxes(G, -1, -2)
+    M[:, n:, n:] = np.swapaxes(A, -1, -2)
+    E = _expm_batch(M * dt)
+    F = np.swapaxes(E[:, n:, n:], -1, -2)
+    Q = F @ E[:, :n, n:]
+    return F, 0.5 * (Q + np.swapaxes(Q, -1, -2))
 
 
 def _apply(x: np.ndarray, FT: np.ndarray) -> np.ndarray:
@@ -152,7 +233,11 @@ class OnlineEstimator:
     Notes
     -----
     ``F`` and ``Q`` are cached per distinct step (1 ns resolution), so at a constant frame
-    interval a step costs a few small matrix products.
+    interval a step costs a few small matrix products. Once the covariance has converged
+    (same step and measurement variances, change below :data:`SS_RTOL` for
+    :data:`SS_STEPS` steps) the filter runs on the fixed gain (the Riccati recursion's
+    fixed point, exact to rounding) until the step, the variances or the gating change.
+    :meth:`predict` computes only the position, velocity and acceleration rows.
     """
 
     def __init__(
@@ -188,6 +273,7 @@ class OnlineEstimator:
         qa = np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (2,))
         self.q = qa.copy()
         self._qcol = self.q.reshape(2, 1, 1)
+        self._qrow = self.q.reshape(2, 1)
         self.sigma_mm = float(sigma_mm)
         self.coast_s = float(coast_s)
         self.reinit_s = float(reinit_s)
@@ -203,6 +289,11 @@ class OnlineEstimator:
         self._frame = -1
         self.initialised = False
         self.n_rejected = 0
+        self._key = None  # step of the cached F, Q (ns)
+        self._FQ = None
+        self._ss = None  # steady state: (rx, ry, Pp, K, S, Pf)
+        self._Pf_prev = None
+        self._n_same = 0
 
     @classmethod
     def from_result(cls, result: EstimateResult, target: str = "", **kwargs) -> OnlineEstimator:
@@ -267,6 +358,9 @@ class OnlineEstimator:
         self._t = self._t_meas = t
         self._frame = frame
         self.initialised = True
+        self._ss = None
+        self._Pf_prev = None
+        self._n_same = 0
 
     def _measurement(self, point: PlanePoint) -> tuple[np.ndarray, np.ndarray] | None:
         if not point.valid:
@@ -312,28 +406,78 @@ class OnlineEstimator:
             return nan_state(point.frame, t, self.target)
         dt = t - self._t
         F = None
+        key = None
         if dt > 0:
-            F, Q, FT = self._disc(dt)
+            key = round(dt * 1e9)
+            if key == self._key:
+                F, Q, FT = self._FQ
+            else:
+                F, Q, FT = self._FQ = self._disc(dt)
+                self._key = key
+                self._ss = None
             self._x = _apply(self._x, FT)
-            self._P = F @ self._P @ FT + self._qcol * Q
+            ss = self._ss
+            if ss is not None and meas is not None and ss[0] == meas[1][0] and ss[1] == meas[1][1]:
+                # steady state (same step and measurement variances, converged
+                # covariance): the Riccati recursion is at its fixed point
+                self._P = ss[2]
+            else:
+                self._P = F @ self._P @ FT + self._qcol * Q
             self._t = t
         self._frame = point.frame
         xp, Pp = self._x, self._P
         if meas is not None:
             z, r = meas
+            ss = self._ss
+            if key is not None and ss is not None and ss[0] == r[0] and ss[1] == r[1]:
+                K, S, Pf = ss[3], ss[4], ss[5]
+                nu = z - self._x[:, 0]
+                if self.gate_nis is not None and np.any(nu * nu / S > self.gate_nis):
+                    self.n_rejected += 1
+                    self._ss = None
+                else:
+                    self._x = self._x + K * nu[:, None]
+                    self._P = Pf
+                    self._t_meas = t
+                return self._out(point.frame, t, xp, Pp, F)
             P = self._P
             Ph = P[:, :, 0].copy()
             S = Ph[:, 0] + r
             nu = z - self._x[:, 0]
             if self.gate_nis is not None and np.any(nu * nu / S > self.gate_nis):
                 self.n_rejected += 1
+                self._ss = None
+                self._Pf_prev = None
             else:
                 K = Ph / S[:, None]
                 self._x = self._x + K * nu[:, None]
                 P = P - K[:, :, None] * Ph[:, None, :]
                 self._P = 0.5 * (P + P.transpose(0, 2, 1))
                 self._t_meas = t
+                if key is not None:
+                    self._track_convergence(key, r, Pp, K, S)
+        else:
+            self._ss = None
+            self._Pf_prev = None
         return self._out(point.frame, t, xp, Pp, F)
+
+    def _track_convergence(self, key: int, r: np.ndarray, Pp, K, S) -> None:
+        """Enter the fixed-gain steady state once the filtered covariance stops changing
+        (to 1e-13 relative over :data:`SS_STEPS` steps of the same length and variances)."""
+        prev = self._Pf_prev
+        P = self._P
+        if prev is not None and prev[0] == key and prev[1] == r[0] and prev[2] == r[1]:
+            d = np.abs(P - prev[3])
+            scale = np.sqrt(np.einsum("aii,ajj->aij", np.abs(P), np.abs(P)))
+            if np.all(d <= SS_RTOL * scale):
+                self._n_same += 1
+                if self._n_same >= SS_STEPS:
+                    self._ss = (float(r[0]), float(r[1]), Pp, K, S, P)
+            else:
+                self._n_same = 0
+        else:
+            self._n_same = 0
+        self._Pf_prev = (key, float(r[0]), float(r[1]), P)
 
     def _out(self, frame: int, t: float, xp, Pp, F) -> State:
         if self.lag_frames == 0:
@@ -356,10 +500,18 @@ class OnlineEstimator:
         dt = t_s - self._t
         if dt <= 0:
             return self._state(fr, t_s, self._x, self._P)
-        F, Q, FT = self._disc(dt, exact=False)
-        x = _apply(self._x, FT)
-        P = F @ self._P @ FT + self._qcol * Q
-        return self._state(fr, t_s, x, P)
+        F3, Qd3 = self._disc.rows3(dt)
+        # only position, velocity and acceleration are output: first three rows of F
+        x3 = (F3 @ self._x[:, :, None])[:, :, 0]
+        pd = np.sum((F3 @ self._P) * F3, axis=-1) + self._qrow * Qd3
+        return State(
+            fr,
+            t_s,
+            self.target,
+            *x3.T.reshape(-1).tolist(),
+            np.sqrt(np.abs(pd.T.reshape(-1))),
+            (t_s - self._t_meas) <= self.coast_s + 1e-12,
+        )
 
     def _state(self, frame: int, t: float, x: np.ndarray, P: np.ndarray) -> State:
         # (x, y, vx, vy, ax, ay) order: axis index _AX, state index _ST
