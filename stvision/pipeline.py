@@ -470,7 +470,15 @@ def estimate_arrays(
     smooth = _estimator() if estimate else None
     if smooth is None or N < 4:
         return st, False
-    any_done = False
+    # The trackers' covariances rank observations well but are not calibrated in absolute
+    # terms (measured x0.1-x0.4 of the true error on synthetic truth). Unless told to trust
+    # them they are relative weights: the estimator fits their scale per axis by maximum
+    # likelihood. That fit is one number for the tracker and the scene, so it is pooled
+    # (median over all axes of all targets); an axis whose own fit strays from the pool by
+    # more than x3 has explained motion as noise (a short or under-sampled record) and is
+    # refitted with the pooled scale.
+    inputs: dict[int, tuple[np.ndarray, np.ndarray | None, np.ndarray]] = {}
+    results: dict[int, Any] = {}
     for j in range(T):
         ok = valid[:, j] & np.all(np.isfinite(z_mm[:, j]), axis=1)
         if np.count_nonzero(ok) < 4:
@@ -478,17 +486,42 @@ def estimate_arrays(
         z = np.where(ok[:, None], z_mm[:, j], np.nan)
         with np.errstate(invalid="ignore"):
             sig = np.sqrt(np.stack([cov_mm2[:, j, 0, 0], cov_mm2[:, j, 1, 1]], axis=1))
-        # The trackers' covariances rank observations well but are not calibrated in
-        # absolute terms: unless told to trust them, they are relative weights and the
-        # estimator fits their common scale per axis (maximum likelihood).
         usable = bool(np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0))
-        sigma = sig if usable else None
-        kwargs.setdefault("sigma_scale", 1.0 if (trust_sigma and usable) else "auto")
+        inputs[j] = (z, sig if usable else None, ok)
+        kw = dict(kwargs)
+        kw.setdefault("sigma_scale", 1.0 if (trust_sigma and usable) else "auto")
         try:
-            res = smooth(t_s, z, sigma, ok, **kwargs)
+            results[j] = smooth(t_s, z, inputs[j][1], ok, **kw)
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.warning("estimator failed for target %d: %s", j, exc)
-            continue
+    fitted = [
+        np.atleast_1d(np.asarray(r.sigma_scale, float))
+        for j, r in results.items()
+        if inputs[j][1] is not None and "sigma_scale" not in kwargs and not trust_sigma
+    ]
+    scales = np.concatenate(fitted) if fitted else np.zeros(0)
+    scales = scales[np.isfinite(scales) & (scales > 0)]
+    if scales.size:
+        pooled = float(np.median(scales))
+        for j, r in list(results.items()):
+            own = np.atleast_1d(np.asarray(r.sigma_scale, float))
+            if inputs[j][1] is None or not np.any(np.abs(np.log(own / pooled)) > np.log(3.0)):
+                continue
+            log.info(
+                "target %d: noise fit x%s strays from the pooled tracker calibration x%.2f: "
+                "refitted with it",
+                j,
+                np.round(own, 2),
+                pooled,
+            )
+            z, sig, ok = inputs[j]
+            try:
+                results[j] = smooth(t_s, z, sig, ok, **{**kwargs, "sigma_scale": pooled})
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                log.warning("estimator failed for target %d: %s", j, exc)
+    any_done = False
+    for j, res in results.items():
+        ok = inputs[j][2]
         any_done = True
         log.info(
             "target %d: tracker sigma calibration x%s, motion on axes %s",
