@@ -132,8 +132,10 @@ def test_cli_simulate_writes_outputs(tmp_path, capsys):
 
 
 def test_cli_simulate_errors(tmp_path, capsys):
-    assert main(["simulate", "--feedback", "vision", "--duration", "1"]) == 2
-    assert "issue 8" in capsys.readouterr().err
+    assert main(["simulate", "--feedback", "vision", "--camera-fps", "0", "--duration", "1"]) == 2
+    assert "--camera-fps" in capsys.readouterr().err
+    assert main(["simulate", "--feedback", "vision", "--latency-ms", "-1", "--duration", "1"]) == 2
+    assert "--latency-ms" in capsys.readouterr().err
     assert main(["simulate", "--controller", "nope", "--duration", "1"]) == 2
     assert "registered" in capsys.readouterr().err
     bad = tmp_path / "bad.AT2"

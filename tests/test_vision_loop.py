@@ -126,3 +126,33 @@ def test_bad_options_are_user_errors():
         make_vision_feedback(240.0, 0.0, no_such_option=1)
     fb = make_vision_feedback(120.0, 5.0, render="full")
     assert fb.camera_fps == 120.0 and fb.latency_s == pytest.approx(5e-3)
+
+
+def test_cli_simulate_with_vision_feedback(tmp_path, capsys):
+    """`stvision simulate --feedback vision` runs the loop through the rendered frames and
+    writes the simulation contract."""
+    import json
+
+    from stvision.cli import main
+
+    out = tmp_path / "sim"
+    code = main(
+        [
+            "simulate",
+            "--feedback",
+            "vision",
+            "--camera-fps",
+            "120",
+            "--duration",
+            "1",
+            "--controller",
+            "loopshaping",
+            "-o",
+            str(out),
+        ]
+    )
+    assert code == 0
+    assert "vision feedback at 120 frames/s" in capsys.readouterr().out
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["controller"] == "loopshaping"
+    assert all(v == v and v < 50 for v in m["nrmse_pct"].values())  # finite, loop stable

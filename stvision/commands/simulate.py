@@ -47,7 +47,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help="valve gain x this (unknown to the controllers)",
     )
-    parser.add_argument("--feedback", choices=("ideal", "vision"), default="ideal")
+    parser.add_argument(
+        "--feedback",
+        choices=("ideal", "vision"),
+        default="ideal",
+        help="ideal: plant states through the sensor model; vision: floors (and table "
+        "displacement) measured from rendered frames through the real pipeline",
+    )
+    parser.add_argument(
+        "--camera-fps",
+        type=float,
+        default=240.0,
+        help="with --feedback vision: camera frame rate, frames/s",
+    )
+    parser.add_argument(
+        "--latency-ms",
+        type=float,
+        default=0.0,
+        help="with --feedback vision: added latency from end of exposure to use, ms",
+    )
     parser.add_argument(
         "--peak-disp-mm",
         type=float,
@@ -141,8 +159,10 @@ def _write(res, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.feedback == "vision":
-        raise UserError("--feedback vision is not available yet (issue 8); use --feedback ideal")
+    if args.feedback == "vision" and not args.camera_fps > 0:
+        raise UserError("--camera-fps must be > 0")
+    if args.feedback == "vision" and args.latency_ms < 0:
+        raise UserError("--latency-ms must be >= 0")
     for name in ("mass_factor", "gain_factor"):
         if getattr(args, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive")
@@ -169,6 +189,11 @@ def run(args: argparse.Namespace) -> int:
     sensor = sim.SensorModel() if args.noise == "vision" else sim.SensorModel.perfect()
     rows, results = [], []
     for name in names:
+        feedback = None
+        if args.feedback == "vision":
+            from controller.vision_feedback import make_vision_feedback
+
+            feedback = make_vision_feedback(args.camera_fps, args.latency_ms)
         res = sim.run_case(
             name,
             motion,
@@ -176,12 +201,21 @@ def run(args: argparse.Namespace) -> int:
             mass_factor=args.mass_factor,
             gain_factor=args.gain_factor,
             sensor=sensor,
+            feedback=feedback,
         )
+        if feedback is not None:
+            res.info.update(feedback.info())
         results.append(res)
         rows.append(res.metrics())
+    fb_text = (
+        f"vision feedback at {args.camera_fps:g} frames/s, +{args.latency_ms:g} ms"
+        if args.feedback == "vision"
+        else f"ideal sensors ({args.noise} noise)"
+    )
     print(
         f"motion {motion.name} ({motion.duration_s:.1f} s, peak {args.peak_disp_mm:g} mm), "
-        f"specimen {args.specimen}, mass x{args.mass_factor:g}, gain x{args.gain_factor:g}"
+        f"specimen {args.specimen}, mass x{args.mass_factor:g}, gain x{args.gain_factor:g}, "
+        f"{fb_text}"
     )
     print(_table(rows))
     if args.output:
