@@ -4,7 +4,10 @@
 2. extract every target's displacement, velocity and acceleration from it
    (``stvision extract``) and print the accuracy against truth;
 3. simulate the closed loop on the two-storey specimen with every registered controller
-   (``stvision simulate --compare``) and print the NRMSE table.
+   (``stvision simulate --compare``) and print the NRMSE table;
+4. close the loop through the camera: the MRAC's floor feedback measured from frames
+   rendered from the simulated motion (``stvision simulate --feedback vision``), beside the
+   same run with ideal sensors.
 
 It needs no camera, no download and no file outside the package. Each step prints the
 equivalent command, so the demo doubles as a tour of the command line.
@@ -133,6 +136,22 @@ def run(args: argparse.Namespace) -> int:
             f"{sim_duration:g}",
             "-o",
             str(out / "simulation"),
+        ],
+    )
+    vision_s = min(sim_duration, 3.0 if args.quick else 6.0)
+    _step(
+        "4. vision in the loop: the MRAC fed by the camera pipeline (rendered frames, 240 "
+        "frames/s), beside the same run with ideal sensors",
+        [
+            "simulate",
+            "--feedback",
+            "vision",
+            "--camera-fps",
+            "240",
+            "--duration",
+            f"{vision_s:g}",
+            "-o",
+            str(out / "vision-in-the-loop"),
         ],
     )
     print(f"\nstvision demo: done in {time.perf_counter() - t_all:.0f} s; files in {out}")

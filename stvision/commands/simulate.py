@@ -98,12 +98,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _table(rows: list[dict]) -> str:
-    hdr = f"{'controller':<12} {'disp %':>8} {'vel %':>8} {'acc %':>8} {'wall s':>7}"
+    hdr = f"{'controller':<18} {'disp %':>8} {'vel %':>8} {'acc %':>8} {'wall s':>7}"
     lines = [hdr, "-" * len(hdr)]
     for r in rows:
         n = r["nrmse_pct"]
         lines.append(
-            f"{r['controller']:<12} {n['displacement']:8.3f} {n['velocity']:8.3f} "
+            f"{r['controller']:<18} {n['displacement']:8.3f} {n['velocity']:8.3f} "
             f"{n['acceleration']:8.3f} {r['wall_s']:7.2f}"
         )
     return "\n".join(lines)
@@ -188,23 +188,31 @@ def run(args: argparse.Namespace) -> int:
     )
     sensor = sim.SensorModel() if args.noise == "vision" else sim.SensorModel.perfect()
     rows, results = [], []
+    ideal_results = []
     for name in names:
-        feedback = None
         if args.feedback == "vision":
-            from controller.vision_feedback import make_vision_feedback
+            # the same case twice: feedback from rendered frames, and from ideal sensors
+            from controller.vision_feedback import make_vision_feedback, run_with_ideal
 
-            feedback = make_vision_feedback(args.camera_fps, args.latency_ms)
-        res = sim.run_case(
-            name,
-            motion,
-            specimen=args.specimen,
-            mass_factor=args.mass_factor,
-            gain_factor=args.gain_factor,
-            sensor=sensor,
-            feedback=feedback,
-        )
-        if feedback is not None:
-            res.info.update(feedback.info())
+            res, res_ideal = run_with_ideal(
+                name,
+                motion,
+                args.specimen,
+                args.mass_factor,
+                args.gain_factor,
+                vision=make_vision_feedback(args.camera_fps, args.latency_ms),
+                ideal=sensor,
+            )
+            ideal_results.append(res_ideal)
+        else:
+            res = sim.run_case(
+                name,
+                motion,
+                specimen=args.specimen,
+                mass_factor=args.mass_factor,
+                gain_factor=args.gain_factor,
+                sensor=sensor,
+            )
         results.append(res)
         rows.append(res.metrics())
     fb_text = (
@@ -217,14 +225,27 @@ def run(args: argparse.Namespace) -> int:
         f"specimen {args.specimen}, mass x{args.mass_factor:g}, gain x{args.gain_factor:g}, "
         f"{fb_text}"
     )
-    print(_table(rows))
+    if ideal_results:
+        both = []
+        for rv, ri in zip(rows, (r.metrics() for r in ideal_results), strict=True):
+            both += [
+                {**rv, "controller": f"{rv['controller']} vision"},
+                {**ri, "controller": f"{ri['controller']} ideal"},
+            ]
+        print(_table(both))
+    else:
+        print(_table(rows))
     if args.output:
         out = Path(args.output)
         if len(results) == 1:
             _write(results[0], out)
+            if ideal_results:
+                _write(ideal_results[0], out / "ideal-sensors")
         else:
             for res in results:
                 _write(res, out / res.controller)
+            for res in ideal_results:
+                _write(res, out / res.controller / "ideal-sensors")
             (out / "compare.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
         print(f"wrote {out}")
     if args.bode:
