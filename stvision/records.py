@@ -71,7 +71,10 @@ class Observation:
         Position of the target's centre (OpenCV convention, pixel centres at integers;
         distorted image coordinates as seen in the image). NaN when invalid.
     cov_px2 : ndarray
-        ``(2, 2)`` covariance of ``(u_px, v_px)`` in px^2.
+        ``(2, 2)`` covariance of ``(u_px, v_px)`` in px^2: the frame-to-frame (random)
+        uncertainty that displacements and the estimator see. An error common to every
+        frame of a track (e.g. of a tracked template's reference position) cancels in
+        displacement and is not included.
     corners_px : ndarray or None
         ``(4, 2)`` tag corners in the image (OpenCV convention) in the order
         top-left, top-right, bottom-right, bottom-left *as seen in the image*;

@@ -453,7 +453,10 @@ class AprilTagTracker:
         typ = st.one_minus_rho
         infl = 1.0 if not np.isfinite(typ) else max(1.0, omr / max(typ, 1e-6))
         st.one_minus_rho = omr if not np.isfinite(typ) else 0.9 * typ + 0.1 * min(omr, 3 * typ)
-        cov = infl * cov_fit + tpl.ref_cov + np.eye(2) * ALIGN_FLOOR_PX**2
+        # frame-to-frame uncertainty only: the reference template's own error (ref_cov) is
+        # the same in every frame of the track, cancels in displacement, and would make a
+        # white-noise filter distrust the measurements several-fold
+        cov = infl * cov_fit + np.eye(2) * ALIGN_FLOOR_PX**2
         st.warp = W
         st.corners = corners
         st.lost = False
