@@ -13,8 +13,10 @@ every frame (the binding's defaults: decimate 2, no blur, refine_edges), tag cen
 its four corners, reference-tag pose by ``solvePnP`` (IPPE_SQUARE with the distortion) in
 every frame, ray-plane intersection of the centre ray; displacement relative to frame 0.
 
-Ours: ``stvision extract`` in a subprocess (wall time includes Python start-up) with the
-default settings (smoothed positions).
+Ours: ``stvision extract`` through the CLI's entry point in this process (neither side pays
+the interpreter's start-up) with the default settings (smoothed positions), serial and with
+``--jobs 2`` (the video split into two segments tracked in two processes; files shorter than
+2 x 240 frames are not split).
 
 Metrics, over the moving targets and the frames both the method and the truth call valid:
 displacement RMS error per axis ``sqrt(mean((ex^2 + ey^2) / 2))`` in mm and in
@@ -30,7 +32,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import subprocess
 import sys
 import tempfile
 import time
@@ -144,14 +145,17 @@ def anchor(scene: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ ours
-def ours(scene: Path, out: Path) -> dict[str, Any]:
+def ours(scene: Path, out: Path, jobs: int = 1) -> dict[str, Any]:
+    """``stvision extract`` on the scene, in this process like the anchor (so neither pays
+    the interpreter's start-up), with ``--jobs`` segments."""
+    import contextlib
+    import io
+
+    from stvision.cli import main
     from stvision.sinks.csv import read_result_csv
 
     video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
-    cmd = [
-        sys.executable,
-        "-m",
-        "stvision",
+    argv = [
         "extract",
         str(video),
         "--camera",
@@ -161,12 +165,21 @@ def ours(scene: Path, out: Path) -> dict[str, Any]:
         "-o",
         str(out),
         "--no-reference",
+        "--jobs",
+        str(jobs),
     ]
+    buf = io.StringIO()
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    with contextlib.redirect_stdout(buf):
+        code = main(argv)
     wall = time.perf_counter() - t0
-    if p.returncode != 0:
-        raise RuntimeError(f"stvision extract failed: {p.stderr.strip()[-500:]}")
+    if code != 0:
+        raise RuntimeError(f"stvision extract failed with exit status {code}")
+
+    class _P:
+        stdout = buf.getvalue()
+
+    p = _P()
     m = re.search(r"tracking ([\d.]+) frames/s, decode ([\d.]+) frames/s", p.stdout)
     res = read_result_csv(out)
     names = list(res)
@@ -235,12 +248,13 @@ def run(quick: bool = False) -> list[dict]:
         or Path(tempfile.gettempdir()) / "stvision-bench-extract"
     )
     root.mkdir(parents=True, exist_ok=True)
-    duration = 1.0 if quick else 3.0
+    duration = 4.0 if quick else 8.0
     rows: list[dict] = []
     for name in SCENES:
         scene = render(name, root, duration)
         a = anchor(scene)
         o = ours(scene, scene / "ours.csv")
+        o2 = ours(scene, scene / "ours-jobs2.csv", jobs=2)
         ea, eo = errors(scene, a), errors(scene, o)
         dec = decode_rate(scene)
         anchor_fps = a["detect_fps"]  # full-frame detection only, excluding decode
@@ -286,6 +300,14 @@ def run(quick: bool = False) -> list[dict]:
                 "anchor": a["wall_s"],
                 "target": "<= anchor / 3",
                 "pass": o["wall_s"] <= a["wall_s"] / 3,
+            },
+            {
+                "benchmark": b,
+                "metric": "wall time (s), --jobs 2 (segments in 2 processes)",
+                "ours": o2["wall_s"],
+                "anchor": a["wall_s"],
+                "target": "<= anchor / 3",
+                "pass": o2["wall_s"] <= a["wall_s"] / 3,
             },
             {
                 "benchmark": b,
