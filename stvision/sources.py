@@ -418,40 +418,8 @@ class ImageSequenceSource(Source):
         self.decoded = 0
         self.skipped = 0
 
-    def _snap(self, index: int, t_s: float, t_ms: float) -> float:
-        """Undo the container's time-stamp quantisation on constant-rate stretches.
-
-        Matroska and most muxers store stamps in whole milliseconds: at 120 frames/s the
-        steps alternate 8, 8, 9 ms, a +-0.5 ms jitter that a Kalman filter turns into
-        acceleration noise (0.5 ms at 300 mm/s is 0.15 mm). While every stamp is a whole
-        number of milliseconds and lies within half a millisecond of the nominal-rate grid
-        through the last anchor, the grid time is used; a stamp off the grid (a variable
-        frame rate, a dropped frame) becomes the new anchor, so real timing is kept.
-        """
-        fps = self.container_fps
-        whole_ms = abs(t_ms - round(t_ms)) < 1e-6
-        if fps is None or not whole_ms:
-            self._anchor = None
-            return t_s
-        if self._anchor is not None:
-            i0, t0 = self._anchor
-            grid = t0 + (index - i0) / fps
-            if abs(grid - t_s) <= 0.5e-3 + 1e-9:
-                if not self._snapping:
-                    self._snapping = True
-                    log.info(
-                        "%s: millisecond time stamps snapped to the %.6g fps grid", self.name, fps
-                    )
-                    self.timestamps = "container, ms quantisation removed (nominal-rate grid)"
-                return grid
-        self._anchor = (index, t_s)
-        return t_s
-
     def _frames(self) -> Iterator[Frame]:
         import cv2
-
-        self._anchor: tuple[int, float] | None = None
-        self._snapping = False
 
         flag = cv2.IMREAD_GRAYSCALE if self.grey else cv2.IMREAD_COLOR
         for i, f in enumerate(self.files):

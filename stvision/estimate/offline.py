@@ -1048,6 +1048,98 @@ def _car_periodogram(zg: np.ndarray, T: float):
     return 2.0 * np.pi * f, per, wt
 
 
+def _nelder_mead_batch(
+    fun,
+    x0: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    *,
+    maxfev: int,
+    xatol: float,
+    fatol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bounded Nelder-Mead (the algorithm of ``scipy.optimize.minimize``) on ``P`` problems.
+
+    The problems advance in lock-step, so that each stage of an iteration (reflection,
+    expansion or contraction, shrink) costs one call of the vectorised objective
+    ``fun(X) -> (M,)`` for ``X`` of shape ``(M, n)``. Per problem the sequence of points
+    is that of scipy's ``method="Nelder-Mead"`` (non-adaptive coefficients, its initial
+    simplex and bounds handling); a problem stops at convergence or when it has used
+    ``maxfev`` evaluations (checked per iteration). Returns ``x (P, n)`` and ``f (P,)``.
+    """
+    rho, chi, psi, sig = 1.0, 2.0, 0.5, 0.5
+    x0 = np.clip(np.asarray(x0, dtype=float), lb, ub)
+    P, n = x0.shape
+    sim = np.repeat(x0[:, None, :], n + 1, axis=1)
+    idx = np.arange(n)
+    diag = sim[:, idx + 1, idx]
+    sim[:, idx + 1, idx] = np.where(diag != 0, (1 + 0.05) * diag, 0.00025)
+    sim = np.where(sim > ub, 2 * ub - sim, sim)
+    sim = np.clip(sim, lb, ub)
+    fsim = fun(sim.reshape(-1, n)).reshape(P, n + 1)
+    nfev = np.full(P, n + 1)
+    order = np.argsort(fsim, axis=1, kind="stable")
+    sim = np.take_along_axis(sim, order[:, :, None], axis=1)
+    fsim = np.take_along_axis(fsim, order, axis=1)
+    active = np.ones(P, dtype=bool)
+    while True:
+        conv = (np.max(np.abs(sim[:, 1:] - sim[:, :1]), axis=(1, 2)) <= xatol) & (
+            np.max(np.abs(fsim[:, :1] - fsim[:, 1:]), axis=1) <= fatol
+        )
+        active &= ~conv & (nfev < maxfev)
+        a = np.flatnonzero(active)
+        if a.size == 0:
+            break
+        s, fs = sim[a], fsim[a]
+        xbar = np.sum(s[:, :-1], axis=1) / n
+        worst = s[:, -1]
+        xr = np.clip((1 + rho) * xbar - rho * worst, lb, ub)
+        fxr = fun(xr)
+        nfev[a] += 1
+        new_x = xr.copy()
+        new_f = fxr.copy()
+        # expansion
+        e = fxr < fs[:, 0]
+        if np.any(e):
+            xe = np.clip((1 + rho * chi) * xbar[e] - rho * chi * worst[e], lb, ub)
+            fxe = fun(xe)
+            nfev[a[e]] += 1
+            better = fxe < fxr[e]
+            ie = np.flatnonzero(e)[better]
+            new_x[ie], new_f[ie] = xe[better], fxe[better]
+        # contraction (outside if fxr < f_worst, else inside)
+        c = ~e & (fxr >= fs[:, -2])
+        shrink = np.zeros(a.size, dtype=bool)
+        if np.any(c):
+            outside = fxr[c] < fs[c, -1]
+            xc = np.where(
+                outside[:, None],
+                (1 + psi * rho) * xbar[c] - psi * rho * worst[c],
+                (1 - psi) * xbar[c] + psi * worst[c],
+            )
+            xc = np.clip(xc, lb, ub)
+            fxc = fun(xc)
+            nfev[a[c]] += 1
+            ok = np.where(outside, fxc <= fxr[c], fxc < fs[c, -1])
+            ic = np.flatnonzero(c)
+            new_x[ic[ok]], new_f[ic[ok]] = xc[ok], fxc[ok]
+            shrink[ic[~ok]] = True
+        keep = ~shrink
+        s[keep, -1] = new_x[keep]
+        fs[keep, -1] = new_f[keep]
+        if np.any(shrink):
+            ss = s[shrink]
+            ss[:, 1:] = np.clip(ss[:, :1] + sig * (ss[:, 1:] - ss[:, :1]), lb, ub)
+            fs_s = fs[shrink]
+            fs_s[:, 1:] = fun(ss[:, 1:].reshape(-1, n)).reshape(-1, n)
+            s[shrink], fs[shrink] = ss, fs_s
+            nfev[a[shrink]] += n
+        order = np.argsort(fs, axis=1, kind="stable")
+        sim[a] = np.take_along_axis(s, order[:, :, None], axis=1)
+        fsim[a] = np.take_along_axis(fs, order, axis=1)
+    return sim[:, 0], np.min(fsim, axis=1)
+
+
 def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: bool = False):
     """Whittle (frequency-domain) ML fit of the ``car`` model to regularly sampled data.
 
@@ -1056,9 +1148,11 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: 
     its expectation is ``(2 - 2 cos wT)^2 (S_p,sampled(w) / T + r)``. Returns
     ``(params, q, r)``, or with ``candidates`` the local optima found from several starts
     as ``[(params, q, r, whittle_nll), ...]`` (best first).
-    """
-    from scipy.optimize import minimize
 
+    The likelihood is vectorised over parameter points and every start's Nelder-Mead
+    runs at once (:func:`_nelder_mead_batch`): the cost is set by the number of
+    iterations of the slowest start, not by their sum.
+    """
     w, per, wt = _car_periodogram(zg, T)
     Dw = (2.0 - 2.0 * np.cos(w * T)) ** 2
     f_hi = 0.5 / T
@@ -1066,70 +1160,99 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: 
     hi = np.log([f_hi, CAR_ZETA[1], f_hi, CAR_ZETA[1]])
 
     walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
+    ww = walias * walias  # parameter-free terms of the model's gain, cached
+    ww2 = ww * ww
+    wsum = None if wt is None else wt
 
-    def shape(u):
-        return np.sum(_car_gain2(np.exp(u[:4]), walias), axis=0) / T
+    def shape(U):
+        """(M, nf) sampled position spectrum / T per parameter row of ``U`` (M, >= 4)."""
+        fz = np.exp(U[:, :4])
+        w1 = 2.0 * np.pi * fz[:, 0, None, None]
+        w2 = 2.0 * np.pi * fz[:, 2, None, None]
+        z1 = fz[:, 1, None, None]
+        z2 = fz[:, 3, None, None]
+        d1 = (w1 * w1 - ww) ** 2 + (2.0 * z1 * w1) ** 2 * ww
+        d2 = (w2 * w2 - ww) ** 2 + (2.0 * z2 * w2) ** 2 * ww
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            return np.sum(1.0 / (ww2 * d1 * d2), axis=1) / T
 
-    def nll(u, free_r):
-        fz = np.exp(u[:4])
-        if np.any((fz[[0, 2]] > CAR_SHARP_MAX * f_hi) & (fz[[1, 3]] < CAR_SHARP_ZETA)):
-            return 1e300  # no sharp factor in the upper band: there it only fits noise
-        g = shape(u)
-        rr = np.exp(u[5]) if free_r else r
-        S = Dw * (np.exp(u[4]) * g + rr)
-        if not np.all(np.isfinite(S)) or np.any(S <= 0):
-            return 1e300
-        if wt is None:
-            return float(np.sum(np.log(S) + per / S))
-        return float(np.sum(wt * (np.log(S) + per / S)))
+    def nll(U, free_r):
+        U = np.atleast_2d(U)
+        out = np.full(U.shape[0], 1e300)
+        with np.errstate(over="ignore", invalid="ignore"):
+            fz = np.exp(U[:, :4])
+            # no sharp factor in the upper band: there it only fits noise
+            sharp = np.any((fz[:, [0, 2]] > CAR_SHARP_MAX * f_hi) & (fz[:, [1, 3]] < CAR_SHARP_ZETA), 1)
+            ok = np.flatnonzero(~sharp)
+            if ok.size == 0:
+                return out
+            V = U[ok]
+            g = shape(V)
+            rr = np.exp(V[:, 5, None]) if free_r else r
+            S = Dw * (np.exp(V[:, 4, None]) * g + rr)
+            good = np.all(np.isfinite(S), axis=1) & ~np.any(S <= 0, axis=1)
+            terms = np.log(np.where(good[:, None], S, 1.0)) + per / np.where(good[:, None], S, 1.0)
+            if wsum is not None:
+                terms = wsum * terms
+            val = np.sum(terms, axis=1)
+        out[ok] = np.where(good, val, 1e300)
+        return out
 
-    def best_q(u4, rr):
-        g = shape(u4)
+    def best_q(U4, rr):
+        g = shape(U4)
         # the level whose model meets the data where the signal dominates the noise
         ratio = (per / Dw - rr) / g
-        ok = ratio > 0
-        return np.log(np.median(ratio[ok])) if np.any(ok) else np.log(rr) - 20
+        okr = ratio > 0
+        med = np.array(
+            [np.median(ratio[i, okr[i]]) if np.any(okr[i]) else np.nan for i in range(len(U4))]
+        )
+        return np.where(np.isfinite(med), np.log(np.where(np.isfinite(med), med, 1.0)), np.log(rr) - 20)
 
     free_r = not r_known
     grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 9))
-    cands = []
+    rows = []
     for i, f1 in enumerate(grid):
         for f2 in grid[i:]:
             for z1, z2 in ((0.05, 0.4), (0.4, 0.4), (0.05, 0.05), (0.4, 0.9)):
-                u4 = np.log([f1, z1, f2, z2])
-                lq = best_q(u4, r)
-                u = np.r_[u4, lq, np.log(r)] if free_r else np.r_[u4, lq]
-                cands.append((nll(u, free_r), u))
-    cands.sort(key=lambda c: c[0])
-    bounds = list(zip(lo, hi, strict=True)) + [(None, None)]
+                rows.append(np.log([f1, z1, f2, z2]))
+    U4 = np.array(rows)
+    lq = best_q(U4, r)
+    U0 = np.c_[U4, lq, np.full(len(U4), np.log(r))] if free_r else np.c_[U4, lq]
+    f0 = nll(U0, free_r)
+    order = np.argsort(f0, kind="stable")
+    lo_all = np.r_[lo, -np.inf]
+    hi_all = np.r_[hi, np.inf]
     if free_r:  # the noise level: a floor keeps a noise-free record from degenerating
-        bounds.append((float(np.log(max(r * 1e-6, 1e-14))), float(np.log(r * 1e6))))
+        lo_all = np.r_[lo_all, float(np.log(max(r * 1e-6, 1e-14)))]
+        hi_all = np.r_[hi_all, float(np.log(r * 1e6))]
     opts = {"maxfev": 1200, "xatol": 1e-3, "fatol": 1e-4}
     # starts: the best grid points, plus the best one whose factors both stay below an
     # eighth of the sampling rate (the fit otherwise tends to settle on a weakly damped
     # factor near Nyquist that mimics the noise; the exact likelihood decides, see
     # _estimate_car)
-    starts = [u0 for _, u0 in cands[:4]]
-    low = [u0 for _, u0 in cands if np.all(np.exp(u0[[0, 2]]) < 0.125 / T)]
-    if low and not any(low[0] is u0 for u0 in starts):
-        starts.append(low[0])
-    found = []
-    for u0 in starts:
-        res = minimize(nll, u0, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts)
-        # restart (Nelder-Mead stalls in curved valleys)
-        res2 = minimize(
-            nll, res.x, args=(free_r,), method="Nelder-Mead", bounds=bounds, options=opts
-        )
-        found.append(res2 if res2.fun < res.fun else res)
-    found.sort(key=lambda r_: r_.fun)
+    sel = list(order[:4])
+    low = [i for i in order if np.all(np.exp(U0[i, [0, 2]]) < 0.125 / T)]
+    if low and low[0] not in sel:
+        sel.append(low[0])
+    starts = U0[sel]
+
+    def f(X):
+        return nll(X, free_r)
+
+    x1, f1_ = _nelder_mead_batch(f, starts, lo_all, hi_all, **opts)
+    # restart (Nelder-Mead stalls in curved valleys)
+    x2, f2_ = _nelder_mead_batch(f, x1, lo_all, hi_all, **opts)
+    take2 = f2_ < f1_
+    X = np.where(take2[:, None], x2, x1)
+    fX = np.where(take2, f2_, f1_)
     out = []
-    for res in found:
-        u = res.x
+    for j in np.argsort(fX, kind="stable"):
+        u = X[j]
         params = np.exp(u[:4])
         if params[0] > params[2]:  # order the pairs by frequency
             params = params[[2, 3, 0, 1]]
         rr = float(np.exp(u[5])) if free_r else r
-        out.append((params, float(np.exp(u[4])), rr, float(res.fun)))
+        out.append((params, float(np.exp(u[4])), rr, float(fX[j])))
     return out if candidates else out[0][:3]
 
 
