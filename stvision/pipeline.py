@@ -571,9 +571,15 @@ def _seen_ids(tracker: Any, image: np.ndarray | None, family: str) -> list[int] 
 
 
 def _check_seen(
-    store: _Store, config: TargetsConfig, tracker: Any, image: Any, within_s: float
+    store: _Store,
+    config: TargetsConfig,
+    tracker: Any,
+    image: Any,
+    within_s: float,
+    upto: int | None = None,
 ) -> None:
-    seen = store.view("valid").any(axis=0)
+    """Raise if a target was not seen in the first ``upto`` frames (default: all stored)."""
+    seen = store.view("valid")[:upto].any(axis=0)
     missing = [config.by_name(n) for n, s in zip(store.names, seen, strict=True) if not s]
     if not missing:
         return
@@ -892,11 +898,9 @@ def run_offline_segments(
         raise InputError(f"no frame could be read from {path.name}")
     store = _merge(stores)
     if not interrupted:
-        first = store.view("t_s")[0]
-        cut = store.view("t_s") <= first + opt.check_seen_s
-        sub = _merge([store])
-        sub.n = int(np.count_nonzero(cut))
-        _check_seen(sub, config, None, None, opt.check_seen_s)
+        t = store.view("t_s")
+        upto = int(np.count_nonzero(t <= t[0] + opt.check_seen_s))
+        _check_seen(store, config, None, None, opt.check_seen_s, upto)
     return _finish(
         store,
         config,
