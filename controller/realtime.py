@@ -59,7 +59,7 @@ import numpy as np
 from controller.api import Controller, Reference
 from controller.motions import Motion
 from controller.plant import Plant, PlantOutputs
-from controller.simulate import IdealSensorFeedback, SensorModel, SimResult
+from controller.simulate import OUTPUT_NAMES, IdealSensorFeedback, SensorModel, SimResult
 from stvision.feedback_client import FeedbackReceiver, VisionWatchdog, WatchdogStatus
 from stvision.protocol import Datagram, name_hash
 from stvision.records import Feedback, State
@@ -699,17 +699,7 @@ def run_realtime(
         out[0] = _row(y)
     wall_total = (clock_ns() - t0) * 1e-9
     rs = receiver.stats
-    names = (
-        "d_mm",
-        "v_mm_s",
-        "a_mm_s2",
-        "d1_mm",
-        "v1_mm_s",
-        "a1_mm_s2",
-        "d2_mm",
-        "v2_mm_s",
-        "a2_mm_s2",
-    )
+    names = OUTPUT_NAMES
     sim = SimResult(
         controller=controller.name,
         specimen=specimen,

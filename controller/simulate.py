@@ -47,6 +47,20 @@ log = logging.getLogger(__name__)
 TARGETS = ("table", "floor1", "floor2")
 
 
+#: Plant outputs logged by the runners, in column order (table, floor 1, floor 2).
+OUTPUT_NAMES = (
+    "d_mm",
+    "v_mm_s",
+    "a_mm_s2",
+    "d1_mm",
+    "v1_mm_s",
+    "a1_mm_s2",
+    "d2_mm",
+    "v2_mm_s",
+    "a2_mm_s2",
+)
+
+
 class LoopDiverged(UserError):
     """The closed loop left the stroke or produced non-finite values; the run was stopped."""
 
@@ -294,17 +308,7 @@ def run(
             diag[k] = [dg[key] for key in diag_keys]
         plant.step(u)
     wall = time.perf_counter() - t0
-    names = (
-        "d_mm",
-        "v_mm_s",
-        "a_mm_s2",
-        "d1_mm",
-        "v1_mm_s",
-        "a1_mm_s2",
-        "d2_mm",
-        "v2_mm_s",
-        "a2_mm_s2",
-    )
+    names = OUTPUT_NAMES
     return SimResult(
         controller=controller.name,
         specimen=specimen,
