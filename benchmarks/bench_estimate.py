@@ -192,14 +192,17 @@ def length_rows(lengths=(1000, 10000, 100000), fps: float = 120.0) -> list[dict]
         t0 = time.perf_counter()
         res = smooth(t, z, 0.02)
         dt_s = time.perf_counter() - t0
+        # stated target: <= 0.1 s at a few hundred samples, <= 5 s at 432 000; in between
+        # (and beyond) the budget grows linearly from 0.1 s at 500 samples
+        limit = 0.1 if n <= 500 else max(0.1, 5.0 * n / 432000)
         rows.append(
             {
                 "benchmark": "estimate",
                 "metric": f"smoother time per target, s ({n} samples at {fps:g} fps, 2 axes)",
-                "ours": round(dt_s, 2),
+                "ours": round(dt_s, 3),
                 "model": res.model,
-                "target": "<= 0.1 s at a few hundred samples, <= 5 s at 432 000",
-                "pass": True,
+                "target": f"<= {limit:.3g} s",
+                "pass": bool(dt_s <= limit),
             }
         )
     return rows
@@ -318,7 +321,7 @@ def run(quick: bool = False) -> list[dict]:
             }
         )
     rows += lag_rows(truth, rng)
-    rows += length_rows((1000, 10000) if quick else (1000, 10000, 100000))
+    rows += length_rows((240, 1000, 10000) if quick else (240, 1000, 10000, 100000))
     rows.append(
         {
             "benchmark": "estimate",

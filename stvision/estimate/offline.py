@@ -1137,6 +1137,7 @@ def _nelder_mead_batch(
         order = np.argsort(fs, axis=1, kind="stable")
         sim[a] = np.take_along_axis(s, order[:, :, None], axis=1)
         fsim[a] = np.take_along_axis(fs, order, axis=1)
+    log.debug("nelder-mead nfev %s", nfev)
     return sim[:, 0], np.min(fsim, axis=1)
 
 
@@ -1182,7 +1183,9 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: 
         with np.errstate(over="ignore", invalid="ignore"):
             fz = np.exp(U[:, :4])
             # no sharp factor in the upper band: there it only fits noise
-            sharp = np.any((fz[:, [0, 2]] > CAR_SHARP_MAX * f_hi) & (fz[:, [1, 3]] < CAR_SHARP_ZETA), 1)
+            sharp = np.any(
+                (fz[:, [0, 2]] > CAR_SHARP_MAX * f_hi) & (fz[:, [1, 3]] < CAR_SHARP_ZETA), 1
+            )
             ok = np.flatnonzero(~sharp)
             if ok.size == 0:
                 return out
@@ -1206,7 +1209,9 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: 
         med = np.array(
             [np.median(ratio[i, okr[i]]) if np.any(okr[i]) else np.nan for i in range(len(U4))]
         )
-        return np.where(np.isfinite(med), np.log(np.where(np.isfinite(med), med, 1.0)), np.log(rr) - 20)
+        return np.where(
+            np.isfinite(med), np.log(np.where(np.isfinite(med), med, 1.0)), np.log(rr) - 20
+        )
 
     free_r = not r_known
     grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 9))
