@@ -429,6 +429,45 @@ def _estimator() -> Callable[..., Any] | None:
     return smooth
 
 
+def _smooth_one(args: tuple[Any, ...]) -> Any:
+    smooth, t_s, z, sig, ok, kw = args
+    try:
+        return smooth(t_s, z, sig, ok, **kw)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return exc
+
+
+def _smooth_many(
+    smooth: Callable[..., Any],
+    t_s: np.ndarray,
+    inputs: Mapping[int, tuple[np.ndarray, np.ndarray | None, np.ndarray]],
+    jobs: Mapping[int, dict[str, Any]],
+    workers: int | None,
+) -> dict[int, Any]:
+    """Run ``smooth`` for each target of ``jobs`` (in worker processes when worth it)."""
+    import os
+
+    keys = list(jobs)
+    work = [(smooth, t_s, *inputs[j], jobs[j]) for j in keys]
+    n = min(len(keys), workers if workers is not None else (os.cpu_count() or 1))
+    if n > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
+            got = list(pool.map(_smooth_one, work))
+    else:
+        got = [_smooth_one(w) for w in work]
+    out: dict[int, Any] = {}
+    for j, r in zip(keys, got, strict=True):
+        if isinstance(r, Exception):
+            log.warning("estimator failed for target %d: %s", j, r)
+        else:
+            out[j] = r
+    return out
+
+
 def estimate_arrays(
     t_s: np.ndarray,
     z_mm: np.ndarray,
@@ -438,6 +477,7 @@ def estimate_arrays(
     positions: str = "smoothed",
     estimate: bool = True,
     trust_sigma: bool = False,
+    workers: int | None = None,
     **kwargs: Any,
 ) -> tuple[dict[str, np.ndarray], bool]:
     """Estimate states for T targets from measured displacement arrays.
@@ -445,6 +485,9 @@ def estimate_arrays(
     Parameters
     ----------
     t_s : (N,), z_mm : (N, T, 2), cov_mm2 : (N, T, 2, 2), valid : (N, T)
+    workers : int, optional
+        Processes estimating targets in parallel (default: one per core, at most one per
+        target; 1: in this process).
     trust_sigma : bool
         Pass the tracker's standard deviations to the estimator as absolute measurement
         noise (default False: they are relative weights whose scale the estimator fits).
@@ -488,12 +531,14 @@ def estimate_arrays(
             sig = np.sqrt(np.stack([cov_mm2[:, j, 0, 0], cov_mm2[:, j, 1, 1]], axis=1))
         usable = bool(np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0))
         inputs[j] = (z, sig if usable else None, ok)
-        kw = dict(kwargs)
-        kw.setdefault("sigma_scale", 1.0 if (trust_sigma and usable) else "auto")
-        try:
-            results[j] = smooth(t_s, z, inputs[j][1], ok, **kw)
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            log.warning("estimator failed for target %d: %s", j, exc)
+    jobs = {
+        j: {**kwargs, "sigma_scale": kwargs.get("sigma_scale", 1.0 if trust_sigma else "auto")}
+        for j in inputs
+    }
+    for j in jobs:
+        if inputs[j][1] is None and jobs[j]["sigma_scale"] != "auto":
+            jobs[j]["sigma_scale"] = "auto"
+    results.update(_smooth_many(smooth, t_s, inputs, jobs, workers))
     fitted = [
         np.atleast_1d(np.asarray(r.sigma_scale, float))
         for j, r in results.items()
@@ -503,6 +548,7 @@ def estimate_arrays(
     scales = scales[np.isfinite(scales) & (scales > 0)]
     if scales.size:
         pooled = float(np.median(scales))
+        redo: dict[int, dict[str, Any]] = {}
         for j, r in list(results.items()):
             own = np.atleast_1d(np.asarray(r.sigma_scale, float))
             if inputs[j][1] is None or not np.any(np.abs(np.log(own / pooled)) > np.log(3.0)):
@@ -514,11 +560,8 @@ def estimate_arrays(
                 np.round(own, 2),
                 pooled,
             )
-            z, sig, ok = inputs[j]
-            try:
-                results[j] = smooth(t_s, z, sig, ok, **{**kwargs, "sigma_scale": pooled})
-            except (ValueError, np.linalg.LinAlgError) as exc:
-                log.warning("estimator failed for target %d: %s", j, exc)
+            redo[j] = {**kwargs, "sigma_scale": pooled}
+        results.update(_smooth_many(smooth, t_s, inputs, redo, workers))
     any_done = False
     for j, res in results.items():
         ok = inputs[j][2]
