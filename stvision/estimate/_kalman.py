@@ -1,10 +1,12 @@
 """Vectorised linear Kalman filter and Rauch-Tung-Striebel smoother (array in, array out).
 
-The filter runs ``B`` independent problems at once that share their time axis, their
-transition matrices and their measurement rows but have their own measurements,
-measurement variances and process-noise scale: the ``B`` axis holds axes, targets and
-candidate process-noise levels of a maximum-likelihood search, so that a search costs
-about one pass of Python-level loop. Measurements are scalar (one row ``h_k`` per step).
+The filter runs ``B`` independent problems at once that share their time axis and their
+measurement rows (and usually their transition matrices) but have their own
+measurements, measurement variances and process-noise scale: the ``B`` axis holds axes,
+targets and candidate process-noise levels of a maximum-likelihood search, so that a
+search costs about one pass of Python-level loop. Transitions and process noise may
+also be given per problem (``(N, B, n, n)``): candidate models scored in one pass.
+Measurements are scalar (one row ``h_k`` per step).
 
 Conventions: step ``k`` first predicts from step ``k-1`` with ``F[k]`` and
 ``qscale * Qa[k] + Qc[k]`` (not at ``k = 0``, where the prior ``x0, P0`` applies), then
@@ -79,8 +81,10 @@ def kalman_forward(
 
     Parameters
     ----------
-    F, Qa : ndarray, shape (N, n, n)
-        Transitions and unit process noise (``F[0]``, ``Qa[0]`` unused).
+    F, Qa : ndarray, shape (N, n, n) or (N, B, n, n)
+        Transitions and unit process noise (``F[0]``, ``Qa[0]`` unused); shared by all
+        problems, or one per problem (a batch of different models on one time grid, so
+        that scoring ``B`` candidate models costs one pass).
     qscale : ndarray, shape (B,)
         Process-noise scale per problem.
     H : ndarray, shape (N, n) or (n,)
@@ -121,9 +125,10 @@ def kalman_forward(
     Rv = np.where(valid, R, np.inf)  # infinite variance: no update where not valid
     any_valid = valid.any(axis=1)
     FT = np.swapaxes(F, -1, -2)
+    batched = F.ndim == 4
     for k in range(N):
         if k > 0:
-            x = x @ FT[k]
+            x = (x[:, None, :] @ FT[k])[:, 0] if batched else x @ FT[k]
             Qk = qs * Qa[k]
             if Qc is not None:
                 Qk += Qc[k]
@@ -174,7 +179,7 @@ def rts_backward(F: np.ndarray, fp: ForwardPass) -> tuple[np.ndarray, np.ndarray
         return xs, Ps
     # Smoother gains C_k = Pf_k F_{k+1}^T Pp_{k+1}^{-1}, all at once (they depend only on
     # the forward pass): C_k^T = solve(Pp_{k+1}, F_{k+1} Pf_k).
-    A = F[1:, None] @ Pf[:-1]
+    A = (F[1:] if F.ndim == 4 else F[1:, None]) @ Pf[:-1]
     try:
         Ct = np.linalg.solve(Pp[1:], A)
     except np.linalg.LinAlgError:

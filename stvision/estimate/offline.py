@@ -1057,88 +1057,316 @@ def _nelder_mead_batch(
     maxfev: int,
     xatol: float,
     fatol: float,
+    indexed: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Bounded Nelder-Mead (the algorithm of ``scipy.optimize.minimize``) on ``P`` problems.
 
-    The problems advance in lock-step, so that each stage of an iteration (reflection,
-    expansion or contraction, shrink) costs one call of the vectorised objective
-    ``fun(X) -> (M,)`` for ``X`` of shape ``(M, n)``. Per problem the sequence of points
-    is that of scipy's ``method="Nelder-Mead"`` (non-adaptive coefficients, its initial
-    simplex and bounds handling); a problem stops at convergence or when it has used
-    ``maxfev`` evaluations (checked per iteration). Returns ``x (P, n)`` and ``f (P,)``.
+    The problems advance in lock-step, so that each iteration costs at most two calls of
+    the vectorised objective ``fun(X) -> (M,)`` for ``X`` of shape ``(M, n)`` (the
+    reflection, then the expansion or contraction that it calls for; a shrink adds one).
+    The objective must treat its rows independently (the value of a row does not depend
+    on the others). Per problem the sequence of points is that of scipy's
+    ``method="Nelder-Mead"`` (non-adaptive coefficients, its initial simplex and bounds
+    handling); a problem stops at convergence or when it has used ``maxfev`` evaluations
+    (checked per iteration). ``lb, ub`` are ``(n,)`` or per problem ``(P, n)``. With
+    ``indexed`` the objective is called as ``fun(X, which)``, ``which (M,)`` the problem
+    of each row (problems may have different objectives). Returns ``x (P, n)`` and
+    ``f (P,)``.
     """
     rho, chi, psi, sig = 1.0, 2.0, 0.5, 0.5
-    x0 = np.clip(np.asarray(x0, dtype=float), lb, ub)
+    x0 = np.asarray(x0, dtype=float)
     P, n = x0.shape
+    lb = np.broadcast_to(np.asarray(lb, dtype=float), (P, n))
+    ub = np.broadcast_to(np.asarray(ub, dtype=float), (P, n))
+    x0 = np.clip(x0, lb, ub)
     sim = np.repeat(x0[:, None, :], n + 1, axis=1)
     idx = np.arange(n)
     diag = sim[:, idx + 1, idx]
     sim[:, idx + 1, idx] = np.where(diag != 0, (1 + 0.05) * diag, 0.00025)
-    sim = np.where(sim > ub, 2 * ub - sim, sim)
-    sim = np.clip(sim, lb, ub)
-    fsim = fun(sim.reshape(-1, n)).reshape(P, n + 1)
+    sim = np.where(sim > ub[:, None], 2 * ub[:, None] - sim, sim)
+    sim = np.clip(sim, lb[:, None], ub[:, None])
+
+    def call(X, which):
+        return fun(X, which) if indexed else fun(X)
+
+    fsim = call(sim.reshape(-1, n), np.repeat(np.arange(P), n + 1)).reshape(P, n + 1)
     nfev = np.full(P, n + 1)
     order = np.argsort(fsim, axis=1, kind="stable")
     sim = np.take_along_axis(sim, order[:, :, None], axis=1)
     fsim = np.take_along_axis(fsim, order, axis=1)
-    active = np.ones(P, dtype=bool)
+    a = np.arange(P)  # the active problems
     while True:
-        conv = (np.max(np.abs(sim[:, 1:] - sim[:, :1]), axis=(1, 2)) <= xatol) & (
-            np.max(np.abs(fsim[:, :1] - fsim[:, 1:]), axis=1) <= fatol
+        s, fs = sim[a], fsim[a]
+        conv = (np.max(np.abs(s[:, 1:] - s[:, :1]), axis=(1, 2)) <= xatol) & (
+            np.max(np.abs(fs[:, :1] - fs[:, 1:]), axis=1) <= fatol
         )
-        active &= ~conv & (nfev < maxfev)
-        a = np.flatnonzero(active)
+        go = ~conv & (nfev[a] < maxfev)
+        if not go.all():
+            a, s, fs = a[go], s[go], fs[go]
         if a.size == 0:
             break
-        s, fs = sim[a], fsim[a]
-        xbar = np.sum(s[:, :-1], axis=1) / n
+        la, ua = lb[a], ub[a]
+        xbar = s[:, :-1].sum(axis=1) / n
         worst = s[:, -1]
-        xr = np.clip((1 + rho) * xbar - rho * worst, lb, ub)
-        fxr = fun(xr)
+        xr = np.clip((1 + rho) * xbar - rho * worst, la, ua)
+        fxr = call(xr, a)
         nfev[a] += 1
         new_x = xr.copy()
         new_f = fxr.copy()
-        # expansion
-        e = fxr < fs[:, 0]
-        if np.any(e):
-            xe = np.clip((1 + rho * chi) * xbar[e] - rho * chi * worst[e], lb, ub)
-            fxe = fun(xe)
-            nfev[a[e]] += 1
-            better = fxe < fxr[e]
-            ie = np.flatnonzero(e)[better]
-            new_x[ie], new_f[ie] = xe[better], fxe[better]
-        # contraction (outside if fxr < f_worst, else inside)
-        c = ~e & (fxr >= fs[:, -2])
+        e = fxr < fs[:, 0]  # expansion
+        c = ~e & (fxr >= fs[:, -2])  # contraction (outside if fxr < f_worst, else inside)
         shrink = np.zeros(a.size, dtype=bool)
-        if np.any(c):
-            outside = fxr[c] < fs[c, -1]
+        ec = e | c
+        if np.any(ec):
+            outside = fxr < fs[:, -1]
+            xe = (1 + rho * chi) * xbar - rho * chi * worst
             xc = np.where(
                 outside[:, None],
-                (1 + psi * rho) * xbar[c] - psi * rho * worst[c],
-                (1 - psi) * xbar[c] + psi * worst[c],
+                (1 + psi * rho) * xbar - psi * rho * worst,
+                (1 - psi) * xbar + psi * worst,
             )
-            xc = np.clip(xc, lb, ub)
-            fxc = fun(xc)
-            nfev[a[c]] += 1
-            ok = np.where(outside, fxc <= fxr[c], fxc < fs[c, -1])
-            ic = np.flatnonzero(c)
-            new_x[ic[ok]], new_f[ic[ok]] = xc[ok], fxc[ok]
-            shrink[ic[~ok]] = True
+            x2 = np.clip(np.where(e[:, None], xe, xc), la, ua)[ec]
+            f2 = np.empty(a.size)
+            f2[ec] = call(x2, a[ec])
+            x2full = np.empty_like(xr)
+            x2full[ec] = x2
+            nfev[a[ec]] += 1
+            better = e & (f2 < fxr)
+            ok = c & np.where(outside, f2 <= fxr, f2 < fs[:, -1])
+            take = better | ok
+            new_x[take], new_f[take] = x2full[take], f2[take]
+            shrink = c & ~ok
         keep = ~shrink
         s[keep, -1] = new_x[keep]
         fs[keep, -1] = new_f[keep]
         if np.any(shrink):
             ss = s[shrink]
-            ss[:, 1:] = np.clip(ss[:, :1] + sig * (ss[:, 1:] - ss[:, :1]), lb, ub)
+            ls, us = la[shrink][:, None], ua[shrink][:, None]
+            ss[:, 1:] = np.clip(ss[:, :1] + sig * (ss[:, 1:] - ss[:, :1]), ls, us)
             fs_s = fs[shrink]
-            fs_s[:, 1:] = fun(ss[:, 1:].reshape(-1, n)).reshape(-1, n)
+            fs_s[:, 1:] = call(ss[:, 1:].reshape(-1, n), np.repeat(a[shrink], n)).reshape(-1, n)
             s[shrink], fs[shrink] = ss, fs_s
             nfev[a[shrink]] += n
         order = np.argsort(fs, axis=1, kind="stable")
-        sim[a] = np.take_along_axis(s, order[:, :, None], axis=1)
-        fsim[a] = np.take_along_axis(fs, order, axis=1)
+        ar = np.arange(a.size)[:, None]
+        sim[a] = s[ar, order]
+        fsim[a] = fs[ar, order]
     log.debug("nelder-mead nfev %s", nfev)
     return sim[:, 0], np.min(fsim, axis=1)
+
+
+@dataclass
+class _Whittle:
+    """Data of one axis' Whittle fit (:func:`_whittle_setup`)."""
+
+    T: float
+    per: np.ndarray  # (nf,) periodogram
+    wt: np.ndarray | None  # (nf,) bin weights or None
+    Dw: np.ndarray  # (nf,) squared gain of the second difference
+    ww: np.ndarray  # (7, nf) squared angular frequencies with aliases
+    ww2: np.ndarray
+    r: float
+    free_r: bool
+    starts: np.ndarray | None = None
+    lo: np.ndarray | None = None
+    hi: np.ndarray | None = None
+
+
+def _whittle_shape(s: _Whittle, U: np.ndarray, fz: np.ndarray | None = None) -> np.ndarray:
+    """(M, nf) sampled position spectrum / T per parameter row of ``U`` (M, >= 4).
+
+    ``fz`` is ``exp(U[:, :4])`` when already at hand.
+    """
+    ww, T = s.ww, s.T
+    if fz is None:
+        fz = np.exp(U[:, :4])
+    w1 = 2.0 * np.pi * fz[:, 0, None, None]
+    w2 = 2.0 * np.pi * fz[:, 2, None, None]
+    z1 = fz[:, 1, None, None]
+    z2 = fz[:, 3, None, None]
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        # d1 = (w1^2 - ww)^2 + (2 z1 w1)^2 ww, d2 alike; in place (the same operations)
+        d1 = np.subtract(w1 * w1, ww)
+        np.multiply(d1, d1, out=d1)
+        d1 += (2.0 * z1 * w1) ** 2 * ww
+        d2 = np.subtract(w2 * w2, ww)
+        np.multiply(d2, d2, out=d2)
+        d2 += (2.0 * z2 * w2) ** 2 * ww
+        np.multiply(s.ww2, d1, out=d1)
+        d1 *= d2
+        np.divide(1.0, d1, out=d1)
+        return d1.sum(axis=1) / T
+
+
+def _whittle_nll(s: _Whittle, U: np.ndarray, per: np.ndarray, r) -> np.ndarray:
+    """Whittle negative log-likelihood per row of ``U``.
+
+    ``per`` is the periodogram ``(nf,)`` or one per row ``(M, nf)``; ``r`` the noise
+    variance when it is not free (a number, or ``(M, 1)`` per row). Each row's value is
+    computed independently of the other rows.
+    """
+    U = np.atleast_2d(U)
+    free_r = s.free_r
+    f_hi = 0.5 / s.T
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        fz = np.exp(U[:, :4])
+        # no sharp factor in the upper band: there it only fits noise
+        sharp = ((fz[:, 0::2] > CAR_SHARP_MAX * f_hi) & (fz[:, 1::2] < CAR_SHARP_ZETA)).any(1)
+        if not sharp.any():
+            V = U
+        else:
+            out = np.full(U.shape[0], 1e300)
+            ok = np.flatnonzero(~sharp)
+            if ok.size == 0:
+                return out
+            V, fz = U[ok], fz[ok]
+            if per.ndim == 2:
+                per = per[ok]
+            if not free_r and np.ndim(r) == 2:
+                r = r[ok]
+        g = _whittle_shape(s, V, fz)
+        rr = np.exp(V[:, 5, None]) if free_r else r
+        S = np.exp(V[:, 4, None]) * g
+        S += rr
+        np.multiply(s.Dw, S, out=S)
+        good = np.isfinite(S).all(axis=1) & ~(S <= 0).any(axis=1)
+        Sg = S if good.all() else np.where(good[:, None], S, 1.0)
+        terms = np.log(Sg)
+        terms += per / Sg
+        if s.wt is not None:
+            np.multiply(s.wt, terms, out=terms)
+        val = terms.sum(axis=1)
+    if V is U:
+        return np.where(good, val, 1e300)
+    out[ok] = np.where(good, val, 1e300)
+    return out
+
+
+def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittle:
+    """Periodogram, starting points and bounds of one axis' Whittle fit."""
+    w, per, wt = _car_periodogram(zg, T)
+    Dw = (2.0 - 2.0 * np.cos(w * T)) ** 2
+    f_hi = 0.5 / T
+    lo = np.log([CAR_F_MIN_HZ, CAR_ZETA[0], CAR_F_MIN_HZ, CAR_ZETA[0]])
+    hi = np.log([f_hi, CAR_ZETA[1], f_hi, CAR_ZETA[1]])
+    walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
+    ww = walias * walias  # parameter-free terms of the model's gain, cached
+    s = _Whittle(T, per, wt, Dw, ww, ww * ww, r, not r_known)
+
+    def best_q(U4, rr):
+        g = _whittle_shape(s, U4)
+        # the level whose model meets the data where the signal dominates the noise
+        ratio = (per / Dw - rr) / g
+        okr = ratio > 0
+        med = np.array(
+            [np.median(ratio[i, okr[i]]) if np.any(okr[i]) else np.nan for i in range(len(U4))]
+        )
+        return np.where(
+            np.isfinite(med), np.log(np.where(np.isfinite(med), med, 1.0)), np.log(rr) - 20
+        )
+
+    free_r = s.free_r
+    grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 9))
+    rows = []
+    for i, f1 in enumerate(grid):
+        for f2 in grid[i:]:
+            for z1, z2 in ((0.05, 0.4), (0.4, 0.4), (0.05, 0.05), (0.4, 0.9)):
+                rows.append(np.log([f1, z1, f2, z2]))
+    U4 = np.array(rows)
+    lq = best_q(U4, r)
+    U0 = np.c_[U4, lq, np.full(len(U4), np.log(r))] if free_r else np.c_[U4, lq]
+    f0 = _whittle_nll(s, U0, per, r)
+    order = np.argsort(f0, kind="stable")
+    lo_all = np.r_[lo, -np.inf]
+    hi_all = np.r_[hi, np.inf]
+    if free_r:  # the noise level: a floor keeps a noise-free record from degenerating
+        lo_all = np.r_[lo_all, float(np.log(max(r * 1e-6, 1e-14)))]
+        hi_all = np.r_[hi_all, float(np.log(r * 1e6))]
+    # starts: the best grid points, plus the best one whose factors both stay below an
+    # eighth of the sampling rate (the fit otherwise tends to settle on a weakly damped
+    # factor near Nyquist that mimics the noise; the exact likelihood decides, see
+    # _estimate_car)
+    sel = list(order[:4])
+    low = [i for i in order if np.all(np.exp(U0[i, [0, 2]]) < 0.125 / T)]
+    if low and low[0] not in sel:
+        sel.append(low[0])
+    s.starts, s.lo, s.hi = U0[sel], lo_all, hi_all
+    return s
+
+
+def _whittle_fit_group(group: list[_Whittle]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Nelder-Mead of several axes' fits (same parameter count) in one lock-step batch.
+
+    Returns per axis the optima of its starts and their values ``(X, fX)``. Each start
+    follows the same sequence of points as when fitted alone.
+    """
+    opts = {"maxfev": 1200, "xatol": 1e-3, "fatol": 1e-4}
+    s0 = group[0]
+    owner = np.concatenate([np.full(len(s.starts), a) for a, s in enumerate(group)])
+    starts = np.concatenate([s.starts for s in group])
+    lb = np.concatenate([np.broadcast_to(s.lo, s.starts.shape) for s in group])
+    ub = np.concatenate([np.broadcast_to(s.hi, s.starts.shape) for s in group])
+    stack = len(group) > 1 and all(
+        s.per.shape == s0.per.shape
+        and (s.wt is None) == (s0.wt is None)
+        and (s.wt is None or np.array_equal(s.wt, s0.wt))
+        for s in group
+    )
+    if stack:
+        PER = np.stack([s.per for s in group])
+        RR = np.array([[s.r] for s in group])
+
+        def f(X, which):
+            o = owner[which]
+            return _whittle_nll(s0, X, PER[o], RR[o])
+
+    else:
+
+        def f(X, which):
+            o = owner[which]
+            out = np.empty(X.shape[0])
+            for a, s in enumerate(group):
+                m = o == a
+                if np.any(m):
+                    out[m] = _whittle_nll(s, X[m], s.per, s.r)
+            return out
+
+    x1, f1_ = _nelder_mead_batch(f, starts, lb, ub, indexed=True, **opts)
+    # restart (Nelder-Mead stalls in curved valleys)
+    x2, f2_ = _nelder_mead_batch(f, x1, lb, ub, indexed=True, **opts)
+    take2 = f2_ < f1_
+    X = np.where(take2[:, None], x2, x1)
+    fX = np.where(take2, f2_, f1_)
+    return [(X[owner == a], fX[owner == a]) for a in range(len(group))]
+
+
+def _whittle_candidates(s: _Whittle, X: np.ndarray, fX: np.ndarray):
+    out = []
+    for j in np.argsort(fX, kind="stable"):
+        u = X[j]
+        params = np.exp(u[:4])
+        if params[0] > params[2]:  # order the pairs by frequency
+            params = params[[2, 3, 0, 1]]
+        rr = float(np.exp(u[5])) if s.free_r else s.r
+        out.append((params, float(np.exp(u[4])), rr, float(fX[j])))
+    return out
+
+
+def _car_whittle_multi(T: float, axes: list[tuple[np.ndarray, float, bool]]):
+    """:func:`_car_whittle` (candidates) of several axes ``[(zg, r, r_known), ...]``.
+
+    The Nelder-Mead searches of all axes with the same parameter count run in one batch.
+    """
+    setups = [_whittle_setup(zg, T, r, rk) for zg, r, rk in axes]
+    res: list = [None] * len(setups)
+    for free in (True, False):
+        ids = [i for i, s in enumerate(setups) if s.free_r == free]
+        if not ids:
+            continue
+        fits = _whittle_fit_group([setups[i] for i in ids])
+        for i, (X, fX) in zip(ids, fits, strict=True):
+            res[i] = _whittle_candidates(setups[i], X, fX)
+    return res
 
 
 def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: bool = False):
@@ -1154,110 +1382,7 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: 
     runs at once (:func:`_nelder_mead_batch`): the cost is set by the number of
     iterations of the slowest start, not by their sum.
     """
-    w, per, wt = _car_periodogram(zg, T)
-    Dw = (2.0 - 2.0 * np.cos(w * T)) ** 2
-    f_hi = 0.5 / T
-    lo = np.log([CAR_F_MIN_HZ, CAR_ZETA[0], CAR_F_MIN_HZ, CAR_ZETA[0]])
-    hi = np.log([f_hi, CAR_ZETA[1], f_hi, CAR_ZETA[1]])
-
-    walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
-    ww = walias * walias  # parameter-free terms of the model's gain, cached
-    ww2 = ww * ww
-    wsum = None if wt is None else wt
-
-    def shape(U):
-        """(M, nf) sampled position spectrum / T per parameter row of ``U`` (M, >= 4)."""
-        fz = np.exp(U[:, :4])
-        w1 = 2.0 * np.pi * fz[:, 0, None, None]
-        w2 = 2.0 * np.pi * fz[:, 2, None, None]
-        z1 = fz[:, 1, None, None]
-        z2 = fz[:, 3, None, None]
-        d1 = (w1 * w1 - ww) ** 2 + (2.0 * z1 * w1) ** 2 * ww
-        d2 = (w2 * w2 - ww) ** 2 + (2.0 * z2 * w2) ** 2 * ww
-        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            return np.sum(1.0 / (ww2 * d1 * d2), axis=1) / T
-
-    def nll(U, free_r):
-        U = np.atleast_2d(U)
-        out = np.full(U.shape[0], 1e300)
-        with np.errstate(over="ignore", invalid="ignore"):
-            fz = np.exp(U[:, :4])
-            # no sharp factor in the upper band: there it only fits noise
-            sharp = np.any(
-                (fz[:, [0, 2]] > CAR_SHARP_MAX * f_hi) & (fz[:, [1, 3]] < CAR_SHARP_ZETA), 1
-            )
-            ok = np.flatnonzero(~sharp)
-            if ok.size == 0:
-                return out
-            V = U[ok]
-            g = shape(V)
-            rr = np.exp(V[:, 5, None]) if free_r else r
-            S = Dw * (np.exp(V[:, 4, None]) * g + rr)
-            good = np.all(np.isfinite(S), axis=1) & ~np.any(S <= 0, axis=1)
-            terms = np.log(np.where(good[:, None], S, 1.0)) + per / np.where(good[:, None], S, 1.0)
-            if wsum is not None:
-                terms = wsum * terms
-            val = np.sum(terms, axis=1)
-        out[ok] = np.where(good, val, 1e300)
-        return out
-
-    def best_q(U4, rr):
-        g = shape(U4)
-        # the level whose model meets the data where the signal dominates the noise
-        ratio = (per / Dw - rr) / g
-        okr = ratio > 0
-        med = np.array(
-            [np.median(ratio[i, okr[i]]) if np.any(okr[i]) else np.nan for i in range(len(U4))]
-        )
-        return np.where(
-            np.isfinite(med), np.log(np.where(np.isfinite(med), med, 1.0)), np.log(rr) - 20
-        )
-
-    free_r = not r_known
-    grid = np.exp(np.linspace(np.log(0.3), np.log(0.4 / T), 9))
-    rows = []
-    for i, f1 in enumerate(grid):
-        for f2 in grid[i:]:
-            for z1, z2 in ((0.05, 0.4), (0.4, 0.4), (0.05, 0.05), (0.4, 0.9)):
-                rows.append(np.log([f1, z1, f2, z2]))
-    U4 = np.array(rows)
-    lq = best_q(U4, r)
-    U0 = np.c_[U4, lq, np.full(len(U4), np.log(r))] if free_r else np.c_[U4, lq]
-    f0 = nll(U0, free_r)
-    order = np.argsort(f0, kind="stable")
-    lo_all = np.r_[lo, -np.inf]
-    hi_all = np.r_[hi, np.inf]
-    if free_r:  # the noise level: a floor keeps a noise-free record from degenerating
-        lo_all = np.r_[lo_all, float(np.log(max(r * 1e-6, 1e-14)))]
-        hi_all = np.r_[hi_all, float(np.log(r * 1e6))]
-    opts = {"maxfev": 1200, "xatol": 1e-3, "fatol": 1e-4}
-    # starts: the best grid points, plus the best one whose factors both stay below an
-    # eighth of the sampling rate (the fit otherwise tends to settle on a weakly damped
-    # factor near Nyquist that mimics the noise; the exact likelihood decides, see
-    # _estimate_car)
-    sel = list(order[:4])
-    low = [i for i in order if np.all(np.exp(U0[i, [0, 2]]) < 0.125 / T)]
-    if low and low[0] not in sel:
-        sel.append(low[0])
-    starts = U0[sel]
-
-    def f(X):
-        return nll(X, free_r)
-
-    x1, f1_ = _nelder_mead_batch(f, starts, lo_all, hi_all, **opts)
-    # restart (Nelder-Mead stalls in curved valleys)
-    x2, f2_ = _nelder_mead_batch(f, x1, lo_all, hi_all, **opts)
-    take2 = f2_ < f1_
-    X = np.where(take2[:, None], x2, x1)
-    fX = np.where(take2, f2_, f1_)
-    out = []
-    for j in np.argsort(fX, kind="stable"):
-        u = X[j]
-        params = np.exp(u[:4])
-        if params[0] > params[2]:  # order the pairs by frequency
-            params = params[[2, 3, 0, 1]]
-        rr = float(np.exp(u[5])) if free_r else r
-        out.append((params, float(np.exp(u[4])), rr, float(fX[j])))
+    out = _car_whittle_multi(T, [(zg, r, r_known)])[0]
     return out if candidates else out[0][:3]
 
 
@@ -1296,6 +1421,39 @@ def _car_pass(p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed:
     return fp, xs[:, 0] / g, Ps[:, 0] / np.outer(g, g)
 
 
+def _car_loglik_batch(p: _Prepared, items) -> np.ndarray:
+    """Exact log-likelihoods of ``car`` models ``items = [(axis, params, q, rscale), ...]``.
+
+    The same as :func:`_car_pass` per item (``store=False``), in one filter pass over the
+    batch (one transition matrix per problem).
+    """
+    from stvision.estimate._models import car_matrices
+
+    n = 6
+    g = p.T ** np.arange(n)
+    Fs, Qs = [], []
+    cols = np.array([it[0] for it in items], dtype=int)
+    for _, pd, _, _ in items:
+        F, Q1 = car_matrices(p.dt, pd)
+        Fs.append(F * (g[:, None] / g[None, :]))
+        Qs.append(Q1 * np.outer(g, g))
+    F = np.stack(Fs, axis=1)
+    Q1 = np.stack(Qs, axis=1)
+    qv = np.array([float(it[2]) for it in items])
+    rv = np.array([float(it[3]) for it in items])
+    z = p.z[:, cols]
+    R = p.w[:, cols] * rv[None, :]
+    x0, P0 = _prior_cols(p, R, cols, n)
+    x0 = x0 * g
+    P0 = P0 * np.outer(g, g)
+    h = np.zeros(n)
+    h[0] = 1.0
+    fp = kalman_forward(
+        F, Q1, qv, h, z, R, p.meas[:, cols], x0, P0, store=False, n_diffuse=N_DIFFUSE_CAR
+    )
+    return fp.loglik()
+
+
 CAR_EXTRA_PARAMS = 4  # car has 4 more free parameters per axis than cj (AIC penalty)
 CAR_LL_TIE = 2.0  # exact log-likelihood units within which candidates count as tied
 
@@ -1310,26 +1468,44 @@ def _car_select(p: _Prepared, d: int, zg: np.ndarray, r_nom: float):
     kept (the data cannot tell them apart; the smoother one leaks less noise into the
     acceleration).
     """
-    cands = _car_whittle(zg, p.T, r_nom, bool(p.trusted[d]), candidates=True)
-    scored = []
-    seen: list[np.ndarray] = []
-    for pd, qd, rd, _ in cands:
-        key = np.log(np.r_[pd, qd, rd])
-        if any(np.max(np.abs(key - k_)) < 1e-9 for k_ in seen):
-            continue  # the same optimum from another start: same score
-        seen.append(key)
-        fp, _, _ = _car_pass(p, d, pd, qd, rd / r_nom, store=False, smoothed=False)
-        ll = float(fp.loglik()[0])
-        scored.append((ll, car_bandwidth_hz(pd, qd, rd, p.T), pd, qd, rd))
-    best = max(s_[0] for s_ in scored)
-    tied = [s_ for s_ in scored if s_[0] >= best - CAR_LL_TIE]
-    ll, bw, pd, qd, rd = min(tied, key=lambda s_: s_[1])
-    log.debug(
-        "axis %d: car candidates (ll, bw) %s",
-        d,
-        [(round(a, 1), round(b, 1)) for a, b, *_ in scored],
+    return _car_select_axes(p, [d], [zg], np.array([r_nom]))[0]
+
+
+def _car_select_axes(p: _Prepared, axes: list[int], zgs: list[np.ndarray], r_noms: np.ndarray):
+    """:func:`_car_select` of several axes: one batched Whittle search, one scoring pass."""
+    all_cands = _car_whittle_multi(
+        p.T,
+        [(zg, float(r), bool(p.trusted[d])) for d, zg, r in zip(axes, zgs, r_noms, strict=True)],
     )
-    return pd, qd, rd
+    per_axis = []
+    items = []
+    for d, cands, r_nom in zip(axes, all_cands, r_noms, strict=True):
+        scored = []
+        seen: list[np.ndarray] = []
+        for pd, qd, rd, _ in cands:
+            key = np.log(np.r_[pd, qd, rd])
+            if any(np.max(np.abs(key - k_)) < 1e-9 for k_ in seen):
+                continue  # the same optimum from another start: same score
+            seen.append(key)
+            scored.append([0.0, car_bandwidth_hz(pd, qd, rd, p.T), pd, qd, rd])
+            items.append((d, pd, qd, rd / float(r_nom)))
+        per_axis.append(scored)
+    # the exact likelihood of every distinct candidate of every axis: one filter pass
+    lls = iter(_car_loglik_batch(p, items))
+    out = []
+    for d, scored in zip(axes, per_axis, strict=True):
+        for s_ in scored:
+            s_[0] = float(next(lls))
+        best = max(s_[0] for s_ in scored)
+        tied = [s_ for s_ in scored if s_[0] >= best - CAR_LL_TIE]
+        ll, bw, pd, qd, rd = min(tied, key=lambda s_: s_[1])
+        log.debug(
+            "axis %d: car candidates (ll, bw) %s",
+            d,
+            [(round(a, 1), round(b, 1)) for a, b, *_ in scored],
+        )
+        out.append((pd, qd, rd))
+    return out
 
 
 def _estimate_car(
@@ -1355,6 +1531,15 @@ def _estimate_car(
     Ps = np.empty((N, D, n, n))
     pars = np.empty((D, 4))
     qs, rs, ll, nis, bw = (np.empty(D) for _ in range(5))
+    fitted = {}
+    if params is None:  # the axes to fit: all at once (one Whittle batch, one scoring pass)
+        fit_axes = [d for d in range(D) if d not in quiet]
+        zgs = [_regular(p, d) for d in fit_axes]
+        if any(zg is None for zg in zgs):
+            return None
+        if fit_axes:
+            sel = _car_select_axes(p, fit_axes, zgs, r_nom[fit_axes])
+            fitted = dict(zip(fit_axes, sel, strict=True))
     for d in range(D):
         if params is None and d in quiet:
             tm = p.t[p.meas[:, d]]
@@ -1363,10 +1548,7 @@ def _estimate_car(
             rd = quiet[d]
             qd = float(rd * p.T / _car_gain2(pd, np.array([2.0 * np.pi * f_q]))[0])
         elif params is None:
-            zg = _regular(p, d)
-            if zg is None:
-                return None
-            pd, qd, rd = _car_select(p, d, zg, float(r_nom[d]))
+            pd, qd, rd = fitted[d]
         else:
             pp = np.asarray(params, dtype=float)
             pd = pp.reshape(-1, 4)[d if pp.size > 4 else 0]
