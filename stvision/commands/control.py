@@ -9,6 +9,7 @@ import math
 import sys
 from pathlib import Path
 
+from stvision.commands._case import add_case_arguments
 from stvision.errors import UserError
 
 HELP = "run a controller and plant simulator in real time, fed by the live UDP stream"
@@ -32,19 +33,12 @@ __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_case_arguments(parser)
     parser.add_argument(
         "--listen",
         required=True,
         metavar="udp://HOST:PORT",
         help="address to receive the feedback stream on (as given to 'stvision live --publish')",
-    )
-    parser.add_argument("--controller", default="mrac", help="registered controller name")
-    parser.add_argument("--specimen", choices=("bare", "two-storey"), default="two-storey")
-    parser.add_argument(
-        "--motion",
-        metavar="FILE",
-        help="PEER .AT2 or CSV (time_s,acc_g | time_s,disp_mm); default: a "
-        "seeded synthetic Kanai-Tajimi record",
     )
     parser.add_argument(
         "--duration",
@@ -54,8 +48,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run S seconds (the reference is the record's first S - 1 s, padded and tapered); "
         "default: the whole record",
     )
-    parser.add_argument("--rate-hz", type=float, default=1000.0, help="control rate")
-    parser.add_argument("-o", "--output", metavar="DIR", help="write results to DIR")
     parser.add_argument(
         "--timeout-ms",
         type=float,
@@ -65,25 +57,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fade-ms", type=float, default=200.0, help="watchdog: fade-out and fade-in duration"
     )
-    parser.add_argument(
-        "--peak-disp-mm",
-        type=float,
-        default=40.0,
-        help="scale the reference to this peak displacement",
-    )
-    parser.add_argument(
-        "--mass-factor",
-        type=float,
-        default=1.0,
-        help="specimen masses x this (unknown to the controllers)",
-    )
-    parser.add_argument(
-        "--gain-factor",
-        type=float,
-        default=1.0,
-        help="valve gain x this (unknown to the controllers)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic record")
     parser.add_argument(
         "--noise",
         choices=("vision", "none"),

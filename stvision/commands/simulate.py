@@ -7,6 +7,7 @@ import json
 import logging
 from pathlib import Path
 
+from stvision.commands._case import add_case_arguments
 from stvision.errors import UserError
 
 HELP = "closed-loop shake-table simulation with a controller plug-in"
@@ -22,30 +23,11 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--motion",
-        metavar="FILE",
-        help="PEER .AT2 or CSV (time_s,acc_g | time_s,disp_mm); default: a "
-        "seeded synthetic Kanai-Tajimi record",
-    )
-    parser.add_argument("--controller", default="mrac", help="registered controller name")
+    add_case_arguments(parser)
     parser.add_argument(
         "--compare",
         action="store_true",
         help="run every registered controller and print them side by side",
-    )
-    parser.add_argument("--specimen", choices=("bare", "two-storey"), default="two-storey")
-    parser.add_argument(
-        "--mass-factor",
-        type=float,
-        default=1.0,
-        help="specimen masses x this (unknown to the controllers)",
-    )
-    parser.add_argument(
-        "--gain-factor",
-        type=float,
-        default=1.0,
-        help="valve gain x this (unknown to the controllers)",
     )
     parser.add_argument(
         "--feedback",
@@ -67,12 +49,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --feedback vision: added latency from end of exposure to use, ms",
     )
     parser.add_argument(
-        "--peak-disp-mm",
-        type=float,
-        default=40.0,
-        help="scale the reference to this peak displacement",
-    )
-    parser.add_argument(
         "--time-scale",
         type=float,
         default=1.0,
@@ -85,16 +61,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="use only the first S seconds of the record",
     )
-    parser.add_argument("--rate-hz", type=float, default=1000.0, help="control rate")
     parser.add_argument(
         "--noise",
         choices=("vision", "none"),
         default="vision",
         help="sensor noise/delay model of the ideal feedback",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic record")
     parser.add_argument("--bode", metavar="PNG", help="also write the plant Bode overlay")
-    parser.add_argument("-o", "--output", metavar="DIR", help="write results to DIR")
 
 
 def _table(rows: list[dict]) -> str:
