@@ -25,6 +25,10 @@ def run(args: argparse.Namespace) -> int:
     from stvision.errors import InputError
     from stvision.recording import recover
 
+    if not args.input.is_file():
+        raise InputError(f"recording not found: {args.input}")
+    if args.output.resolve() == args.input.resolve():
+        raise InputError("OUTPUT must differ from INPUT (the damaged file is kept as it is)")
     if args.output.exists() and not args.force:
         raise InputError(f"{args.output} exists (use --force to overwrite)")
     rep = recover(args.input, args.output)
