@@ -435,15 +435,13 @@ def run_live(
     try:
         if record:
             from stvision.recording import camera_metadata, targets_metadata
-            from stvision.sinks.base import BackgroundSink
             from stvision.sinks.mcap import McapSink
 
             meta = {"targets": targets_metadata(config)}
             if camera is not None:
                 meta["camera"] = camera_metadata(camera)
             mcap = McapSink(record, names, metadata=meta)
-            # JSON encoding, chunk compression and disk writes off the frame loop
-            sinks.append(BackgroundSink(mcap))
+            sinks.append(mcap)
         sinks.extend(extra_sinks)
     except BaseException:
         udp.close()

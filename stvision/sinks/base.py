@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 from stvision.records import Feedback, Observation
 
-__all__ = ["Sink", "BackgroundSink"]
+__all__ = ["Sink"]
 
 
 @runtime_checkable
@@ -29,81 +29,3 @@ class Sink(Protocol):
     def close(self) -> None:
         """Flush and close; idempotent."""
         ...
-
-
-class BackgroundSink:
-    """Run another sink's ``write`` in a worker thread, so the caller never waits on it.
-
-    For recorders in the live path (MCAP: JSON encoding, chunk compression, disk writes):
-    the frame loop hands each record to a bounded queue and goes on. If the recorder
-    falls behind by more than ``max_queue`` frames, further frames are dropped and
-    counted (``dropped``) rather than stalling the measurement; ``close()`` drains the
-    queue, then closes the wrapped sink.
-
-    Parameters
-    ----------
-    sink : Sink
-        The sink to run in the background.
-    max_queue : int
-        Frames that may wait (e.g. 10 s at 240 frames/s).
-    """
-
-    _STOP = object()
-
-    def __init__(self, sink: Sink, max_queue: int = 2400) -> None:
-        import queue
-        import threading
-
-        self.sink = sink
-        self.dropped = 0
-        self._q: queue.Queue = queue.Queue(maxsize=max(1, int(max_queue)))
-        self._error: BaseException | None = None
-        self._closed = False
-        self._t = threading.Thread(target=self._run, name="stvision-sink", daemon=True)
-        self._t.start()
-
-    def _run(self) -> None:
-        while True:
-            item = self._q.get()
-            if item is self._STOP:
-                return
-            if self._error is not None:
-                continue
-            try:
-                self.sink.write(*item)
-            except BaseException as exc:  # reported on close
-                self._error = exc
-
-    def write(
-        self, feedback: Feedback, observations: Mapping[str, Observation] | None = None
-    ) -> None:
-        import queue
-
-        try:
-            self._q.put_nowait((feedback, observations))
-        except queue.Full:
-            self.dropped += 1
-
-    def close(self) -> None:
-        """Drain the queue, close the wrapped sink; re-raise an error of the worker."""
-        if self._closed:
-            return
-        self._closed = True
-        self._q.put(self._STOP)
-        self._t.join()
-        try:
-            self.sink.close()
-        finally:
-            if self.dropped:
-                import logging
-
-                logging.getLogger(__name__).warning(
-                    "%s fell behind: %d frame(s) not recorded",
-                    type(self.sink).__name__,
-                    self.dropped,
-                )
-        if self._error is not None:
-            raise self._error
-
-    def __getattr__(self, name: str) -> object:  # e.g. path, flush of the wrapped sink
-        return getattr(self.sink, name)
