@@ -521,7 +521,6 @@ def estimate_arrays(
     # more than x3 has explained motion as noise (a short or under-sampled record) and is
     # refitted with the pooled scale.
     inputs: dict[int, tuple[np.ndarray, np.ndarray | None, np.ndarray]] = {}
-    results: dict[int, Any] = {}
     for j in range(T):
         ok = valid[:, j] & np.all(np.isfinite(z_mm[:, j]), axis=1)
         if np.count_nonzero(ok) < 4:
@@ -531,25 +530,23 @@ def estimate_arrays(
             sig = np.sqrt(np.stack([cov_mm2[:, j, 0, 0], cov_mm2[:, j, 1, 1]], axis=1))
         usable = bool(np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0))
         inputs[j] = (z, sig if usable else None, ok)
+    scale = kwargs.get("sigma_scale", 1.0 if trust_sigma else "auto")
     jobs = {
-        j: {**kwargs, "sigma_scale": kwargs.get("sigma_scale", 1.0 if trust_sigma else "auto")}
-        for j in inputs
+        j: {**kwargs, "sigma_scale": scale if inputs[j][1] is not None else "auto"} for j in inputs
     }
-    for j in jobs:
-        if inputs[j][1] is None and jobs[j]["sigma_scale"] != "auto":
-            jobs[j]["sigma_scale"] = "auto"
-    results.update(_smooth_many(smooth, t_s, inputs, jobs, workers))
+    results = _smooth_many(smooth, t_s, inputs, jobs, workers)
+    pool = "sigma_scale" not in kwargs and not trust_sigma
     fitted = [
         np.atleast_1d(np.asarray(r.sigma_scale, float))
         for j, r in results.items()
-        if inputs[j][1] is not None and "sigma_scale" not in kwargs and not trust_sigma
+        if pool and inputs[j][1] is not None
     ]
     scales = np.concatenate(fitted) if fitted else np.zeros(0)
     scales = scales[np.isfinite(scales) & (scales > 0)]
     if scales.size:
         pooled = float(np.median(scales))
         redo: dict[int, dict[str, Any]] = {}
-        for j, r in list(results.items()):
+        for j, r in results.items():
             own = np.atleast_1d(np.asarray(r.sigma_scale, float))
             if inputs[j][1] is None or not np.any(np.abs(np.log(own / pooled)) > np.log(3.0)):
                 continue
