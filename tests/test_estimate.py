@@ -438,3 +438,51 @@ def test_still_axis_has_no_signal_and_no_warning(caplog):
     a_err = np.sqrt(np.mean((r.a_mm_s2[30:-30, 0] + 3 * w**2 * np.sin(w * t[30:-30])) ** 2))
     assert a_err < 0.02 * 3 * w**2
     assert np.std(r.a_mm_s2[:, 1]) < 0.01 * 3 * w**2  # the still axis stays still
+
+
+def test_car_stationary_cov_matches_spectrum():
+    from stvision.estimate._models import car_stationary_cov
+    from stvision.estimate.offline import car_psd
+
+    P = car_stationary_cov(CAR_PARAMS, 3.0)
+    w = np.linspace(1e-3, 2e3, 400001)
+    for k in range(3):  # variance of the k-th derivative of a: integral of w^(4+2k) S(w)
+        var = np.trapezoid(w ** (4 + 2 * k) * car_psd(CAR_PARAMS, 3.0, w / (2 * np.pi)), w) / np.pi
+        np.testing.assert_allclose(P[k, k], var, rtol=2e-3)
+    assert np.allclose(P, P.T) and np.all(np.linalg.eigvalsh(P) > 0)
+
+
+def test_car_record_edges_are_time_symmetric():
+    """A stationary path's first and last accelerations are equally well determined.
+
+    The smoother's estimate at the first sample is conditioned on the future only, at the
+    last on the past only; for a stationary process they are mirror images, so their
+    errors must agree in size and be covered by the reported standard deviations (a
+    diffuse acceleration prior let the first sample's noise through: ~3x the error).
+    """
+    from stvision.estimate._models import car_stationary_cov
+
+    rng = np.random.default_rng(5)
+    t = np.arange(0, 2, 1 / 120)
+    dt = np.diff(t, prepend=t[0])
+    F, Q1 = model_matrices("car", dt, params=CAR_PARAMS)
+    runs, n = 200, 6
+    L = np.linalg.cholesky(Q1[1] + 1e-30 * np.eye(n))
+    x = np.zeros((t.size, runs, n))
+    x[0, :, 2:] = (
+        rng.standard_normal((runs, 4)) @ np.linalg.cholesky(car_stationary_cov(CAR_PARAMS, 1.0)).T
+    )
+    for k in range(1, t.size):
+        x[k] = x[k - 1] @ F[k].T + rng.standard_normal((runs, n)) @ L.T
+    s = 2000.0 / np.std(x[:, :, 2])
+    x *= s
+    sigma = 0.02
+    z = x[..., 0] + sigma * rng.standard_normal((t.size, runs))
+    r = smooth(t, z, sigma, model="car", q=s * s, model_params=CAR_PARAMS)
+    e0 = r.a_mm_s2[0] - x[0, :, 2]
+    e1 = r.a_mm_s2[-1] - x[-1, :, 2]
+    rms0, rms1 = np.sqrt(np.mean(e0**2)), np.sqrt(np.mean(e1**2))
+    assert 0.75 < rms0 / rms1 < 1.33, (rms0, rms1)
+    for e, sd in ((e0, r.a_std_mm_s2[0]), (e1, r.a_std_mm_s2[-1])):
+        lo, hi = stats.chi2.ppf([0.0005, 0.9995], runs)
+        assert lo < np.sum((e / sd) ** 2) < hi

@@ -40,6 +40,7 @@ __all__ = [
     "car_polynomial",
     "car_system",
     "car_matrices",
+    "car_stationary_cov",
 ]
 
 MODELS = ("ca", "cj", "singer", "car")
@@ -178,6 +179,24 @@ def car_matrices(dt_s: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.n
     """``F, Q1`` of the ``car`` model (``Q1`` for unit PSD of the driving noise)."""
     A, G = car_system(params)
     return van_loan(A, G, dt_s)
+
+
+def car_stationary_cov(params: np.ndarray, q: float) -> np.ndarray:
+    """Stationary covariance of acceleration and its next three derivatives in ``car``.
+
+    The acceleration obeys the stable fourth-order part of the model,
+    ``(s^2 + 2 z1 w1 s + w1^2)(s^2 + 2 z2 w2 s + w2^2) a = w`` with ``w`` white of PSD
+    ``q``, so it has a finite stationary covariance: the solution of the Lyapunov equation
+    ``A P + P A^T + q e e^T = 0`` (``A``: companion matrix of that factor). Position and
+    velocity, its integrals, have none. Entry ``(i, j)`` is in mm^2 / s^(4 + i + j).
+    """
+    from scipy.linalg import solve_continuous_lyapunov
+
+    A, G = car_system(params)
+    A4 = A[2:, 2:]
+    G4 = G[2:]
+    P = solve_continuous_lyapunov(A4, -float(q) * (G4 @ G4.T))
+    return 0.5 * (P + P.T)
 
 
 def model_matrices(

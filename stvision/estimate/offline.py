@@ -1395,6 +1395,23 @@ def car_bandwidth_hz(params: np.ndarray, q: float, r_mm2: float, dt_s: float) ->
     return float(f[np.flatnonzero(above)[-1]])
 
 
+def _car_prior(P0: np.ndarray, params, qs) -> np.ndarray:
+    """The ``car`` prior: acceleration and its derivatives at their stationary covariance.
+
+    ``P0`` (B, 6, 6) is the diffuse prior of :func:`_prior_cols`; position and velocity
+    keep it. The model's acceleration is stationary, so its own covariance is the exact
+    prior (a diffuse one lets the first samples' noise into the first accelerations).
+    """
+    from stvision.estimate._models import car_stationary_cov
+
+    P0 = P0.copy()
+    P0[:, 2:, :] = 0.0
+    P0[:, :, 2:] = 0.0
+    for b, (pd, qd) in enumerate(zip(params, qs, strict=True)):
+        P0[b, 2:, 2:] = car_stationary_cov(pd, float(qd))
+    return P0
+
+
 def _car_pass(p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed: bool):
     """Filter (and smooth) axis ``d`` with the ``car`` model, in scaled coordinates."""
     from stvision.estimate._models import car_matrices
@@ -1408,6 +1425,7 @@ def _car_pass(p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed:
     z = p.z[:, cols]
     R = p.w[:, cols] * rscale
     x0, P0 = _prior_cols(p, R, cols, n)
+    P0 = _car_prior(P0, [params], [q])
     x0 = x0 * g
     P0 = P0 * np.outer(g, g)
     h = np.zeros(n)
@@ -1444,6 +1462,7 @@ def _car_loglik_batch(p: _Prepared, items) -> np.ndarray:
     z = p.z[:, cols]
     R = p.w[:, cols] * rv[None, :]
     x0, P0 = _prior_cols(p, R, cols, n)
+    P0 = _car_prior(P0, [it[1] for it in items], qv)
     x0 = x0 * g
     P0 = P0 * np.outer(g, g)
     h = np.zeros(n)
