@@ -246,6 +246,7 @@ class PlaneMapper:
     pose: PlanePose | None = None
     scale_mm_per_px: float | None = None
     meta: dict[str, str] = field(default_factory=dict)
+    _ginv: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def mode(self) -> str:
@@ -323,18 +324,26 @@ class PlaneMapper:
             return out
         assert self.camera is not None
         xy = self.camera.undistort(uv[ok])
-        d = np.column_stack([xy, np.ones(len(xy))])  # rays in the camera frame
-        R, t = self.pose.R, self.pose.t
-        n = R[:, 2]
-        denom = d @ n
+        # the ray through (x, y, 1) meets the plane X_cam = R[:, :2] (X, Y) + t where
+        # (X, Y, 1) / s = G^-1 (x, y, 1), G = [r1 r2 t], s the ray's depth: exact ray-plane
+        # intersection as one projective map
+        Gi = self._plane_inverse()
+        q = xy @ Gi[:, :2].T + Gi[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = (n @ t) / denom
-        X = d * s[:, None]
-        pw = (X - t) @ R  # R^T (X - t)
-        bad = ~(s > 0)  # ray parallel to or away from the plane
-        pw[bad] = np.nan
-        out[ok] = pw[:, :2]
+            pw = q[:, :2] / q[:, 2:3]
+        pw[~(q[:, 2] > 0)] = np.nan  # ray parallel to or away from the plane
+        out[ok] = pw
         return out
+
+    def _plane_inverse(self) -> np.ndarray:
+        """``G^-1`` for ``G = [r1 r2 t]`` of the plane pose (cached per pose)."""
+        pose = self.pose
+        assert pose is not None
+        cached = self._ginv
+        if cached is None or cached[0] is not pose:
+            G = np.column_stack([pose.R[:, 0], pose.R[:, 1], pose.t])
+            cached = self._ginv = (pose, np.linalg.inv(G))
+        return cached[1]
 
     def jacobian(self, uv_px: np.ndarray, step_px: float = _JAC_STEP_PX) -> np.ndarray:
         """``(N, 2, 2)`` Jacobians d(x_mm, y_mm)/d(u_px, v_px) at ``(N, 2)`` pixels."""
@@ -373,26 +382,40 @@ class PlaneMapper:
         """
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         N = len(uv)
-        xy = self.map_px(uv)
         centre = uv.copy()
+        has = np.zeros(N, dtype=bool)
+        c = None
         if corners_px is not None:
             c = np.asarray(corners_px, dtype=np.float64).reshape(N, 4, 2)
             has = np.all(np.isfinite(c), axis=(1, 2))
-            if np.any(has):
-                mc = self.map_px(c[has].reshape(-1, 2)).reshape(-1, 4, 2).mean(axis=1)
-                miss = has & ~np.all(np.isfinite(uv), axis=1)
-                centre[miss] = c[miss].mean(axis=1)
-                if self.pose is not None:
-                    xy[has] = mc
-                else:  # scale mode: the tracker's centre, else the corners' image mean
-                    xy[miss] = self.map_px(centre[miss])
-        cov = np.full((N, 2, 2), np.nan)
+            miss = has & ~np.all(np.isfinite(uv), axis=1)
+            centre[miss] = c[miss].mean(axis=1)
+        jac = np.zeros(N, dtype=bool)
+        C = None
         if cov_px2 is not None:
             C = np.asarray(cov_px2, dtype=np.float64).reshape(N, 2, 2)
-            ok = np.all(np.isfinite(centre), axis=1) & np.all(np.isfinite(C), axis=(1, 2))
-            if np.any(ok):
-                J = self.jacobian(centre[ok])
-                cov[ok] = J @ C[ok] @ np.transpose(J, (0, 2, 1))
+            jac = np.all(np.isfinite(centre), axis=1) & np.all(np.isfinite(C), axis=(1, 2))
+        # one mapping call for centres, corners and the Jacobian's stencil (the per-call
+        # cost of the iterated undistortion dominates at a few targets per frame)
+        h = _JAC_STEP_PX
+        offs = np.array([[h, 0], [-h, 0], [0, h], [0, -h]])
+        nc, nj = 4 * int(has.sum()), 4 * int(jac.sum())
+        parts = [centre]
+        if nc:
+            parts.append(c[has].reshape(-1, 2))
+        if nj:
+            parts.append((centre[jac][:, None, :] + offs[None]).reshape(-1, 2))
+        m = self.map_px(np.concatenate(parts) if len(parts) > 1 else centre)
+        xy = m[:N].copy()
+        if nc and self.pose is not None:  # the corner average: the square's exact centre
+            xy[has] = m[N : N + nc].reshape(-1, 4, 2).mean(axis=1)
+        cov = np.full((N, 2, 2), np.nan)
+        if nj:
+            mj = m[N + nc :].reshape(-1, 4, 2)
+            J = np.empty((len(mj), 2, 2))
+            J[:, :, 0] = (mj[:, 0] - mj[:, 1]) / (2 * h)
+            J[:, :, 1] = (mj[:, 2] - mj[:, 3]) / (2 * h)
+            cov[jac] = J @ C[jac] @ np.transpose(J, (0, 2, 1))
         return xy, cov
 
     def map_observations(self, observations: Sequence[Observation]) -> list[PlanePoint]:
@@ -400,22 +423,25 @@ class PlaneMapper:
         obs = list(observations)
         if not obs:
             return []
-        uv = np.array([[o.u_px, o.v_px] if o.valid else [np.nan, np.nan] for o in obs], float)
-        corners = np.full((len(obs), 4, 2), np.nan)
+        n = len(obs)
+        uv = np.full((n, 2), np.nan)
+        corners = np.full((n, 4, 2), np.nan)
+        cov = np.empty((n, 2, 2))
         for i, o in enumerate(obs):
-            if o.valid and o.corners_px is not None:
-                corners[i] = np.asarray(o.corners_px, float).reshape(4, 2)
-        cov = np.array([np.asarray(o.cov_px2, float).reshape(2, 2) for o in obs])
+            if o.valid:
+                uv[i] = o.u_px, o.v_px
+                if o.corners_px is not None:
+                    corners[i] = o.corners_px
+            cov[i] = o.cov_px2 if o.cov_px2 is not None else np.nan
         xy, cmm = self.map_arrays(uv, corners, cov)
-        out = []
-        for i, o in enumerate(obs):
-            valid = bool(o.valid) and bool(np.all(np.isfinite(xy[i])))
-            out.append(
-                PlanePoint(
-                    o.frame, o.t_s, o.target, float(xy[i, 0]), float(xy[i, 1]), cmm[i], valid
-                )
+        fin = np.isfinite(xy).all(axis=1).tolist()
+        xs = xy.tolist()
+        return [
+            PlanePoint(
+                o.frame, o.t_s, o.target, xs[i][0], xs[i][1], cmm[i], bool(o.valid) and fin[i]
             )
-        return out
+            for i, o in enumerate(obs)
+        ]
 
     def metadata(self) -> Mapping[str, str]:
         return dict(self.meta)

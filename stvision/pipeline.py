@@ -1125,6 +1125,9 @@ class LivePipeline:
         Displacement relative to each target's mean over its first ``rest_s`` seconds of
         sightings after the pose is known (0: its first sighting).
     include_reference : bool
+    defer_checks : bool
+        Trackers that support it (``run_deferred``) run their periodic identity checks
+        after the frame's feedback is written to the sinks, not before (latency).
     clock_ns : callable
         Monotonic clock (for tests).
     """
@@ -1140,9 +1143,13 @@ class LivePipeline:
         pose_frames: int = 15,
         rest_s: float = 0.0,
         include_reference: bool = True,
+        defer_checks: bool = True,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.tracker = tracker
+        self._deferred = bool(defer_checks) and callable(getattr(tracker, "run_deferred", None))
+        if self._deferred:
+            tracker.defer_checks = True
         self.config = config
         self.camera = camera
         self.sinks = list(sinks)
@@ -1244,6 +1251,8 @@ class LivePipeline:
                 del self._lat_ms[:50000]
         for s in self.sinks:
             s.write(fb, by_name)
+        if self._deferred:
+            self.tracker.run_deferred()
         return fb
 
     def run(self, source: Iterable[Frame], max_frames: int | None = None) -> int:

@@ -290,3 +290,48 @@ def test_cli_bad_input(tmp_path: Path, capsys) -> None:
     assert main(["listen", "udp://127.0.0.1:notaport", "-o", str(tmp_path / "x.csv")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all("error" in e for e in err)
+
+
+def test_identity_checks_run_after_publish_and_correct_a_wrong_track(clip) -> None:
+    from stvision.pipeline import LivePipeline
+    from stvision.track.align import apply_warp
+
+    images, cam, cfg, _ = clip
+    inline, deferred = _tracker(clip), _tracker(clip)
+    tags = deferred.tag_tracker
+
+    class CountAtWrite:
+        at_write: list[int] = []
+
+        def write(self, fb, obs=None):
+            self.at_write.append(tags.n_roi_detect)
+
+        def close(self):
+            pass
+
+    sink = CountAtWrite()
+    pipe = LivePipeline(deferred, cfg, cam, [sink])
+    after, uv_d, uv_i = [], [], []
+    for k in range(90):
+        fr = Frame(k, k / FPS, images[k % CYCLE], 0)
+        pipe.process(fr)
+        after.append(tags.n_roi_detect)
+        uv_d.append([(s.warp[0, 2], s.warp[1, 2]) for s in tags.states])
+        inline.track(fr)
+        uv_i.append([(s.warp[0, 2], s.warp[1, 2]) for s in inline.tag_tracker.states])
+    # the same checks ran, none of them before its frame was published
+    assert tags.n_roi_detect == inline.tag_tracker.n_roi_detect >= 10
+    assert sink.at_write[1:] == after[:-1]
+    assert sum(b > a for a, b in zip(sink.at_write, after, strict=True)) >= 3
+    np.testing.assert_allclose(uv_d, uv_i, atol=1e-9)
+    # a track displaced to a wrong place is moved back by the deferred check
+    st = tags.states[1]
+    good = st.warp.copy()
+    st.warp = good.copy()
+    st.warp[0, 2] += 6.0
+    st.corners = apply_warp(st.warp, st.template.corners)
+    gray = images[89 % CYCLE] if images[0].ndim == 2 else images[89 % CYCLE][..., 0]
+    tags._pending, tags._pending_gray = [(st, 89)], np.ascontiguousarray(gray)
+    assert tags.run_deferred() == 1
+    assert not st.lost
+    np.testing.assert_allclose(st.warp[:2, 2], good[:2, 2], atol=0.05)

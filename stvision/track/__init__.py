@@ -36,6 +36,7 @@ _TAG_OPTIONS = {
     "ecc_blur",
     "ecc_min_corr",
     "check_every",
+    "defer_checks",
     "workers",
 }
 _PATCH_OPTIONS = {
@@ -66,6 +67,7 @@ def make_tracker(
         frame), ``warp`` (``"translation"``, ``"affine"`` or ``"homography"``),
         ``ecc_blur`` (ECC pre-filter size, 9), ``ecc_min_corr`` (0.9), ``check_every``
         (identity check by ROI detection every N frames per tag, 30; 0: never),
+        ``defer_checks`` (run those checks after the frame is published, live; False),
         ``workers`` (threads aligning tags in parallel, 1). Template/dot options:
         ``search_px`` (search half-width, default 2x the patch), ``min_corr`` (0.6),
         ``groups`` (``"prefix"``: targets whose names share the part before the last

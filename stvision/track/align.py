@@ -343,8 +343,11 @@ def align_translation(
 def apply_warp(warp: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Apply a 3x3 warp to ``(N, 2)`` points."""
     p = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    q = np.c_[p, np.ones(len(p))] @ np.asarray(warp, dtype=np.float64).T
-    return q[:, :2] / q[:, 2:3]
+    W = np.asarray(warp, dtype=np.float64)
+    q = p @ W[:2, :2].T + W[:2, 2]
+    if W[2, 0] == 0.0 and W[2, 1] == 0.0 and W[2, 2] == 1.0:  # affine: no division
+        return q
+    return q / (p @ W[2, :2] + W[2, 2])[:, None]
 
 
 def warp_from_corners(tpl: TagTemplate, corners_px: np.ndarray, model: str) -> np.ndarray:

@@ -174,6 +174,12 @@ class AprilTagTracker:
         Minimum ECC correlation of a valid observation.
     check_every : int
         Identity check by ROI detection every this many frames per tag (0: never).
+    defer_checks : bool
+        Live use: the identity checks due in a frame are not run inside :meth:`track`
+        but by :meth:`run_deferred`, which the live pipeline calls after the frame's
+        datagram is sent (a check moves a wrong track from the next frame on instead of
+        this one: it is a periodic safety net, and its ROI detection, ~0.7 ms, would
+        otherwise sit in the latency of one frame in ``check_every / n_tags``).
     workers : int
         Threads aligning tags in parallel (OpenCV releases the GIL); 1: none.
     ref_refine_frames : int
@@ -202,6 +208,7 @@ class AprilTagTracker:
         ecc_blur: int = 9,
         ecc_min_corr: float = 0.9,
         check_every: int = 30,
+        defer_checks: bool = False,
         workers: int = 1,
         ref_refine_frames: int = 30,
     ) -> None:
@@ -220,6 +227,9 @@ class AprilTagTracker:
         self.ecc_blur = int(ecc_blur)
         self.ecc_min_corr = float(ecc_min_corr)
         self.check_every = max(0, int(check_every))
+        self.defer_checks = bool(defer_checks)
+        self._pending: list[tuple[_TagState, int]] = []
+        self._pending_gray: np.ndarray | None = None
         self.workers = max(1, int(workers))
         self.ref_refine_frames = max(0, int(ref_refine_frames)) if refine else 0
         self._pool = None
@@ -411,8 +421,36 @@ class AprilTagTracker:
             self.n_ecc_fail += 1
             return None
         if self.check_every and (frame + st.check_phase) % self.check_every == 0:
-            r = self._id_check(gray, st, frame, r)
+            if self.defer_checks:
+                self._pending.append((st, frame))
+                self._pending_gray = gray
+            else:
+                r = self._id_check(gray, st, frame, r)
         return r
+
+    def run_deferred(self) -> int:
+        """Run the identity checks deferred from the last tracked frame (``defer_checks``).
+
+        A check that finds its tag elsewhere re-initialises the track there, so the next
+        frame follows the detected tag. Returns the number of checks run.
+        """
+        pending, gray = self._pending, self._pending_gray
+        self._pending, self._pending_gray = [], None
+        n = 0
+        for st, frame in pending:
+            if st.lost or st.warp is None or st.last_frame != frame or gray is None:
+                continue  # lost or re-acquired meanwhile: nothing to check
+            n += 1
+            r0 = (st.warp, 1.0, None)
+            r = self._id_check(gray, st, frame, r0)
+            if r is None:  # moved, but the new place did not align: search next frame
+                st.lost = True
+            elif r is not r0:
+                st.warp = r[0]
+                st.corners = apply_warp(r[0], st.template.corners)
+                st.predictor.reset()
+                st.predictor.update(frame, apply_warp(r[0], st.template.center[None])[0])
+        return n
 
     def _id_check(self, gray, st: _TagState, frame: int, r: tuple) -> tuple | None:
         """Detector in the tag's window: re-initialise if it sees the tag elsewhere."""
@@ -562,6 +600,7 @@ class AprilTagTracker:
         for st in self.states:
             st.reset()
         self._since_full = 10**9
+        self._pending, self._pending_gray = [], None
 
     def close(self) -> None:
         """Stop the worker threads (if any)."""

@@ -59,6 +59,20 @@ class CompositeTracker:
                 obs[o.target] = o
         return [obs[n] for n in self._order]
 
+    @property
+    def defer_checks(self) -> bool:
+        """Tag identity checks deferred to :meth:`run_deferred` (live use)."""
+        return bool(self.tag_tracker is not None and self.tag_tracker.defer_checks)
+
+    @defer_checks.setter
+    def defer_checks(self, value: bool) -> None:
+        if self.tag_tracker is not None:
+            self.tag_tracker.defer_checks = bool(value)
+
+    def run_deferred(self) -> int:
+        """Run the work deferred from the last frame (tag identity checks)."""
+        return self.tag_tracker.run_deferred() if self.tag_tracker is not None else 0
+
     def reset(self) -> None:
         """Forget all state (the next frame is treated as the first)."""
         if self.tag_tracker is not None:
