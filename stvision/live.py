@@ -21,6 +21,7 @@ mapping, displacement); this module adds what a live sensor needs around it:
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time
@@ -43,6 +44,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+_FREEZE_AFTER_FRAMES = 60  # the pipeline is set up by then (pose, templates, filters)
 
 
 # ---------------------------------------------------------------------------- estimator
@@ -94,6 +97,9 @@ class PredictingStage:
         self.predict = bool(predict)
         self.capture_offset_s = float(capture_offset_s)
         self._clock = clock_ns
+        # the stvision estimator can skip building the filtered state (only the
+        # prediction is published); other factories' estimators are called plainly
+        self._quiet_update = estimator_factory is None
         if estimator_factory is None:
             cls = _online_estimator_class()
             if cls is not None:
@@ -154,8 +160,11 @@ class PredictingStage:
                     out[name] = nan_state(frame, t_s, name)
                     continue
                 est = self._est[name] = self._factory(name)
-            if p is not None:
-                est.update(p)  # advances the filter; uses the point only if valid
+            if p is not None:  # advances the filter; uses the point only if valid
+                if self._quiet_update:
+                    est.update(p, output=False)
+                else:
+                    est.update(p)
             if age > self.coast_s:
                 out[name] = nan_state(frame, t_s, name)
                 continue
@@ -460,6 +469,12 @@ def run_live(
     last_index: int | None = None
     error: BaseException | None = None
     it = iter(source)
+    # the garbage collector's full passes scan every object alive (tens of thousands after
+    # importing OpenCV, SciPy and the renderer): 2-25 ms stalls, i.e. dropped frames.
+    # Objects alive at start-up (and once the pipeline is set up) are moved out of its
+    # reach; per-frame garbage is freed by reference counting.
+    gc.collect()
+    gc.freeze()
     try:
         while True:
             if max_frames is not None and rep.frames >= max_frames:
@@ -481,6 +496,9 @@ def run_live(
             fb = pipe.process(frame)
             probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
             rep.frames += 1
+            if rep.frames == _FREEZE_AFTER_FRAMES:
+                gc.collect()
+                gc.freeze()
             if on_frame is not None:
                 on_frame(fb)
     except KeyboardInterrupt:
@@ -490,6 +508,7 @@ def run_live(
         rep.ended_by = f"source error: {type(exc).__name__}: {exc}"
         log.error("live run stopped: %s", rep.ended_by)
     finally:
+        gc.unfreeze()
         rep.duration_s = time.monotonic() - t0
         if error is not None or not rep.ended_by:
             udp.end(error=True)

@@ -150,3 +150,28 @@ def test_fixed_lag_equals_batch_smoother_on_the_window():
     assert np.sqrt(np.mean(err_lag**2)) < 0.8 * np.sqrt(np.mean(err_f**2))
     with pytest.raises(ValueError):
         OnlineEstimator("g", lag_frames=-1)
+
+
+def test_update_without_output_keeps_the_same_filter():
+    rng = np.random.default_rng(3)
+    t = np.cumsum(np.full(300, 1 / 240))
+    x = 5 * np.sin(2 * np.pi * 2 * t)
+    a, b = OnlineEstimator("a", rate_hz=240.0), OnlineEstimator("a", rate_hz=240.0)
+    for k in range(t.size):
+        valid = k % 50 != 7  # include invalid points and the steady-state path
+        p = PlanePoint(
+            k,
+            float(t[k]),
+            "a",
+            float(x[k] + 0.02 * rng.standard_normal()),
+            0.0,
+            np.eye(2) * 4e-4,
+            valid,
+        )
+        sa = a.update(p)
+        assert b.update(p, output=False) is None
+        pa, pb = a.predict(t[k] + 0.003), b.predict(t[k] + 0.003)
+        assert sa.frame == k
+        np.testing.assert_array_equal(
+            [pa.x_mm, pa.vx_mm_s, pa.ax_mm_s2, *pa.std], [pb.x_mm, pb.vx_mm_s, pb.ax_mm_s2, *pb.std]
+        )

@@ -380,8 +380,16 @@ class OnlineEstimator:
             ry = s2
         return np.array((x, y)), np.array((rx, ry), dtype=float)
 
-    def update(self, point: PlanePoint) -> State:
-        """Advance to ``point.t_s``, use the point if valid, and return the filtered state."""
+    def update(self, point: PlanePoint, *, output: bool = True) -> State | None:
+        """Advance to ``point.t_s``, use the point if valid, and return the filtered state.
+
+        ``output=False`` returns None and, in the steady state, skips building the state
+        (a caller that only publishes :meth:`predict` ions saves its cost).
+        """
+        st = self._update(point, output)
+        return st if output else None
+
+    def _update(self, point: PlanePoint, output: bool) -> State | None:
         t = float(point.t_s)
         meas = self._measurement(point)
         if self.initialised and t < self._t - 1e-9:
@@ -439,7 +447,7 @@ class OnlineEstimator:
                     self._x = self._x + K * nu[:, None]
                     self._P = Pf
                     self._t_meas = t
-                return self._out(point.frame, t, xp, Pp, F)
+                return self._out(point.frame, t, xp, Pp, F) if output or self.lag_frames else None
             P = self._P
             Ph = P[:, :, 0].copy()
             S = Ph[:, 0] + r
@@ -459,7 +467,7 @@ class OnlineEstimator:
         else:
             self._ss = None
             self._Pf_prev = None
-        return self._out(point.frame, t, xp, Pp, F)
+        return self._out(point.frame, t, xp, Pp, F) if output or self.lag_frames else None
 
     def _track_convergence(self, key: int, r: np.ndarray, Pp, K, S) -> None:
         """Enter the fixed-gain steady state once the filtered covariance stops changing
