@@ -291,9 +291,12 @@ def run(quick: bool = False) -> list[dict]:
         x_ref = np.interp(tt, tf, xf + (x[0] - np.interp(t[0], tf, xf)))
         ok = (tt > t[0]) & (tt < t[-1])
         fa = nrmse(a_ref[ok], fu.a_mm_s2[ok])
-        fx = nrmse(x_ref[ok], fu.x_mm[ok] - fu.x_mm[ok][0] + x_ref[ok][0])
+        # both estimates share the truth's origin (z = x + noise): compared as they are
+        # (re-zeroing each on its first sample would add that one edge sample's error to
+        # the whole record)
+        fx = nrmse(x_ref[ok], fu.x_mm[ok])
         vis_a = nrmse(ax, vis.a_mm_s2)
-        vx_ = nrmse(x, vis.x_mm - vis.x_mm[0] + x[0])
+        vx_ = nrmse(x, vis.x_mm)
         common = {
             "benchmark": "estimate",
             "clock_offset_err_ms": round(1e3 * (fu.clock_offset_s - offset), 3),

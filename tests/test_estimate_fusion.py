@@ -74,3 +74,58 @@ def test_clock_offset_and_noise_helpers(scene):
     assert accel_noise_std(am) == pytest.approx(1.0 * np.sqrt(400.0), rel=0.1)
     tau = estimate_clock_offset(tv, acc(tv), ta, am, max_offset_s=0.05)
     assert tau == pytest.approx(0.0073, abs=1e-4)
+
+
+# three structural-like modes: a large slow one (as a top floor's), two smaller faster ones
+MODES = ((1.2, 30.0, 0.4), (3.7, 4.0, 1.1), (9.0, 0.5, 2.0))  # (Hz, mm, rad)
+
+
+def modes_disp(t):
+    return sum(amp * np.sin(2 * np.pi * f * t + ph) for f, amp, ph in MODES)
+
+
+def modes_acc(t):
+    return sum(-amp * (2 * np.pi * f) ** 2 * np.sin(2 * np.pi * f * t + ph) for f, amp, ph in MODES)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fused_displacement_beats_vision_alone_multimode(seed):
+    """Fused displacement (bias, drift, clock offset all estimated) vs the vision smoother.
+
+    Whole-record RMS error against the analytic truth, each at its own output times: the
+    fused one must be clearly below the vision-only smoother's (default model), for
+    independent vision and accelerometer noise, and its stated std must be honest. With
+    seed 2 the accelerometer starts after the camera, so the first vision sample precedes
+    all accelerometer data (its prior must not count that sample twice).
+    """
+    rng = np.random.default_rng([31, seed])
+    tv = np.arange(0.0, 3.0, 1 / 120) + 1 / 240  # mid-exposure times
+    zv = modes_disp(tv) + 0.02 * rng.standard_normal(tv.size)
+    fine = np.arange(0.0, 3.01, 1 / 4000)
+    ta, am = simulate_accelerometer(
+        fine,
+        modes_acc(fine),
+        rate_hz=1000.0,
+        noise_density_mm_s2_rt_hz=1.0,
+        bias_mm_s2=-196.0,
+        bias_drift_mm_s2_rt_s=0.5,
+        clock_offset_s=-0.004,
+        seed=[32, seed],
+    )
+    if seed == 2:
+        keep = ta - (-0.004) >= tv[0] + 0.003
+        ta, am = ta[keep], am[keep]
+    r = fuse((tv, zv, 0.02), (ta, am), clock_offset_s="auto")
+    assert r.clock_offset_s == pytest.approx(-0.004, abs=2e-4)
+    ok = (r.t_s >= tv[0]) & (r.t_s <= tv[-1])
+    ef = r.x_mm[ok] - modes_disp(r.t_s[ok])
+    vis = smooth(tv, zv, 0.02)
+    ev = vis.x_mm - modes_disp(tv)
+    rms_f, rms_v = np.sqrt(np.mean(ef**2)), np.sqrt(np.mean(ev**2))
+    assert rms_f <= 0.8 * rms_v
+    # the start of the record, where only one side informs the estimate
+    assert np.abs(ef[0]) <= 4.0 * r.x_std_mm[ok][0]
+    # calibrated: errors of the order of the stated standard deviation
+    ratio = np.sqrt(np.mean((ef / r.x_std_mm[ok]) ** 2))
+    assert 0.5 < ratio < 2.0
+    assert nrmse(modes_acc(r.t_s[ok]), r.a_mm_s2[ok]) < 0.01

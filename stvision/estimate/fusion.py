@@ -245,8 +245,10 @@ def fuse(
     x0[0], x0[2] = val[iv], val[ia]
     vstd = max(5.0 * float(np.nanmax(np.abs(vis.v_mm_s))), 10.0)
     astd = max(5.0 * float(np.nanmax(np.abs(vis.a_mm_s2))), 1000.0)
-    lead = times[iv] - times[0]
-    stds = [np.sqrt(var[iv] + (vstd * lead) ** 2), vstd, astd]
+    # position: diffuse (x0[0] only centres it): a prior of the first sample's variance
+    # would count that sample twice and pull the record's start towards its noise
+    pstd = max(float(np.ptp(val[kind == 0])), 1.0) + vstd * (times[iv] - times[0])
+    stds = [pstd, vstd, astd]
     if n == 5:
         stds.append(astd * 2.0 * np.pi * 50.0)  # jerk: up to ~50 Hz content
     stds.append(bias_prior_std_mm_s2)
