@@ -133,6 +133,23 @@ def test_tag_occlusion_invalid_then_reacquired_others_undisturbed(tag_scene):
             o = obs[n]
             assert o.valid
             assert np.hypot(*(np.array([o.u_px, o.v_px]) - sc.truth_px(n, d[n]))) < 0.05
+    # one full-frame detection at the start, one when "a" was lost; it reappeared in the
+    # window searched around its last place
+    assert trk.tag_tracker.n_full == 2
+    # a tag lost whose last place is far from where it reappears: found by the full-frame
+    # detection, run every `reacquire_every` (4) frames while it stays lost
+    st = next(s for s in trk.tag_tracker.states if s.target.name == "a")
+    for k in range(10, 20):
+        d = _motion(k)
+        occl = {"a": 0.7} if k == 10 else None
+        img = sc.render(d, noise=1.5, blur_px=0.7, occlude=occl, rng=rng)
+        if k == 11:
+            st.corners = st.corners + 300.0  # its last place is now far from it
+        a = {o.target: o for o in trk.track(Frame(k, k / 30, img))}["a"]
+        assert a.valid == (k >= 14), k  # lost at 10 (full frame), full frame again at 14
+        if a.valid:
+            assert np.hypot(*(np.array([a.u_px, a.v_px]) - sc.truth_px("a", d["a"]))) < 0.05
+    assert trk.tag_tracker.n_full == 4
 
 
 @pytest.mark.parametrize(

@@ -30,6 +30,7 @@ _TAG_OPTIONS = {
     "roi_margin",
     "min_roi_margin_px",
     "reacquire_every",
+    "lost_margin",
     "threads",
     "mode",
     "warp",
@@ -62,9 +63,11 @@ def make_tracker(
     **options
         Tag options: ``refine`` (bool, default True), ``decimate`` (full-frame detector,
         2.0), ``blur`` (0.8), ``roi_margin`` (0.6 of the tag edge), ``min_roi_margin_px``
-        (12), ``reacquire_every`` (1), ``threads`` (1), ``mode`` (``"ecc"``: align the
-        tag's frame-0 image in steady state; ``"detect"``: ROI detection + edge fits every
-        frame), ``warp`` (``"translation"``, ``"affine"`` or ``"homography"``),
+        (12), ``reacquire_every`` (4: full-frame detection while lost), ``lost_margin``
+        (1.5 tag edges: the window searched in between), ``threads`` (1), ``mode``
+        (``"ecc"``: align the tag's frame-0 image in steady state; ``"detect"``: ROI
+        detection + edge fits every frame), ``warp`` (``"translation"``, ``"affine"`` or
+        ``"homography"``),
         ``ecc_blur`` (ECC pre-filter size, 9), ``ecc_min_corr`` (0.9), ``check_every``
         (identity check by ROI detection every N frames per tag, 30; 0: never),
         ``defer_checks`` (run those checks after the frame is published, live; False),

@@ -161,7 +161,11 @@ class AprilTagTracker:
     min_roi_margin_px : float
         Minimum ROI margin in pixels.
     reacquire_every : int
-        While a tag is lost, run the full-frame detection every this many frames.
+        While a tag stays lost, run the full-frame detection every this many frames (always
+        in the frame it is lost); in the frames between, it is searched for by detection
+        in a window of ``lost_margin`` tag edges around its last place.
+    lost_margin : float
+        Margin of that window, in tag edges.
     threads : int
         Detector threads.
     mode : "ecc" or "detect"
@@ -201,7 +205,8 @@ class AprilTagTracker:
         blur: float = 0.8,
         roi_margin: float = 0.6,
         min_roi_margin_px: float = 12.0,
-        reacquire_every: int = 1,
+        reacquire_every: int = 4,
+        lost_margin: float = 1.5,
         threads: int = 1,
         mode: str = "ecc",
         warp: str = "translation",
@@ -241,6 +246,7 @@ class AprilTagTracker:
         self.roi_margin = roi_margin
         self.min_roi_margin_px = min_roi_margin_px
         self.reacquire_every = max(1, int(reacquire_every))
+        self.lost_margin = float(lost_margin)
         self.blur = blur
         self._full = apriltag.apriltag(
             family, threads=threads, maxhamming=1, decimate=decimate, blur=blur, refine_edges=True
@@ -279,13 +285,16 @@ class AprilTagTracker:
                 found.setdefault(int(d["id"]), []).append(d)
         return found
 
-    def _roi_detect(self, gray: np.ndarray, st: _TagState, frame: int) -> tuple | None:
+    def _roi_detect(
+        self, gray: np.ndarray, st: _TagState, frame: int, margin_edges: float | None = None
+    ) -> tuple | None:
+        """Detect the tag in a window around its predicted place (margin in tag edges:
+        ``roi_margin`` unless given)."""
         assert st.corners is not None
         pred = st.corners + st.predictor.step(frame)
         L = _edge_px(st.corners)
-        m = max(self.roi_margin * L, self.min_roi_margin_px) + 0.5 * float(
-            np.abs(st.predictor.velocity).max()
-        )
+        frac = self.roi_margin if margin_edges is None else margin_edges
+        m = max(frac * L, self.min_roi_margin_px) + 0.5 * float(np.abs(st.predictor.velocity).max())
         h, w = gray.shape
         x0 = int(max(0, np.floor(pred[:, 0].min() - m)))
         y0 = int(max(0, np.floor(pred[:, 1].min() - m)))
@@ -527,6 +536,13 @@ class AprilTagTracker:
             tpl.corners = np.mean(st.ref_fits, axis=0)
         return res.corners_px
 
+    def _reacquired(self, gray, st: _TagState, r: tuple) -> tuple | None:
+        """Result entry of a re-detected tag ``r = (corners, detection)`` (None: rejected)."""
+        if self.mode == "ecc" and st.template is not None:
+            a = self._reacquire(gray, st, r[0])
+            return None if a is None else ("ecc", a[0], a[1], a[2])
+        return ("det", r[0], r[1])
+
     def _reacquire(self, gray, st: _TagState, corners: np.ndarray) -> tuple | None:
         """Warp of a re-detected tag aligned to its original reference (None: rejected)."""
         assert st.template is not None
@@ -547,10 +563,14 @@ class AprilTagTracker:
         n = len(self.states)
         results: list[tuple | None] = [None] * n  # ("det", corners, det) or ("ecc", W, rho)
         need_full = False
+        fresh_loss = False  # a tag lost in this frame: full-frame detection now
         steady = []
+        searching = []
         for i, st in enumerate(self.states):
-            if st.lost or st.corners is None:
+            if st.corners is None:
                 need_full = True
+            elif st.lost:
+                searching.append(i)
             elif self.mode == "ecc" and st.template is not None and st.warp is not None:
                 steady.append(i)
             else:
@@ -558,29 +578,33 @@ class AprilTagTracker:
                 results[i] = None if r is None else ("det", r[0], r[1])
                 if r is None:
                     st.lost = True
-                    need_full = True
+                    need_full = fresh_loss = True
         if steady:
             outs = self._map(lambda i: self._ecc_track(gray, self.states[i], frame.index), steady)
             for i, r in zip(steady, outs, strict=True):
                 if r is None:
                     self.states[i].lost = True
-                    need_full = True
+                    need_full = fresh_loss = True
                 else:
                     results[i] = ("ecc", r[0], r[1], r[2])
+        # tags lost in earlier frames: detection in a wide window around their last place
+        # (an occluded target reappears near it), the full frame only every few frames
+        for i in searching:
+            st = self.states[i]
+            r = self._roi_detect(gray, st, frame.index, margin_edges=self.lost_margin)
+            if r is not None:
+                results[i] = self._reacquired(gray, st, r)
+            if results[i] is None:
+                need_full = True
         self._since_full += 1
-        if need_full and self._since_full >= self.reacquire_every:
+        if need_full and (fresh_loss or self._since_full >= self.reacquire_every):
             self._since_full = 0
             found = self._full_frame(gray)
             for i, st in enumerate(self.states):
                 if results[i] is None and st.target.tag_id in found:
                     r = self._choose(found[st.target.tag_id], st, frame.index)
-                    if r is None:
-                        continue
-                    if self.mode == "ecc" and st.template is not None:
-                        a = self._reacquire(gray, st, r[0])
-                        results[i] = None if a is None else ("ecc", a[0], a[1], a[2])
-                    else:
-                        results[i] = ("det", r[0], r[1])
+                    if r is not None:
+                        results[i] = self._reacquired(gray, st, r)
         out = []
         for st, r in zip(self.states, results, strict=True):
             if r is None:
