@@ -67,19 +67,15 @@ def _sink_costs(names: list[str]) -> tuple[float, float]:
     return float(np.median(udp_t)) / 1e3, float(np.median(mcap_t)) / 1e3
 
 
-def run(quick: bool = False) -> list[dict]:
-    from stvision.live import periodic_synthetic_clip, run_live, synthetic_camera
+def _session(images, cam, cfg, duration: float) -> dict:
+    """One live run against a ``stvision listen`` process; latency, drops, end to end."""
+    from stvision.live import run_live, synthetic_camera
     from stvision.track import make_tracker
 
-    cycle = 48 if quick else 120
-    duration = 3.0 if quick else 10.0
-    t0 = time.perf_counter()
-    images, cam, cfg, _ = periodic_synthetic_clip(fps=FPS, cycle_frames=cycle, amplitude_mm=5.0)
-    t_render = time.perf_counter() - t0
-    names = [t.name for t in cfg.targets]
     port = _free_port()
+    out: dict = {}
     with tempfile.TemporaryDirectory() as d:
-        out = Path(d) / "received.csv"
+        received = Path(d) / "received.csv"
         listener = subprocess.Popen(
             [
                 sys.executable,
@@ -88,7 +84,7 @@ def run(quick: bool = False) -> list[dict]:
                 "listen",
                 f"udp://127.0.0.1:{port}",
                 "-o",
-                str(out),
+                str(received),
                 "--duration",
                 str(duration + 30),
             ],
@@ -99,7 +95,7 @@ def run(quick: bool = False) -> list[dict]:
         try:
             listener.stderr.readline()  # "listening on ..."
             n_frames = int(duration * FPS)
-            rep = run_live(
+            out["rep"] = run_live(
                 synthetic_camera(images, FPS, n_frames=n_frames),
                 make_tracker(cfg, camera=cam, refine=False),
                 cfg,
@@ -113,16 +109,19 @@ def run(quick: bool = False) -> list[dict]:
             listener.kill()
             listener.wait(timeout=10)
     m = re.search(r"median ([\d.]+) ms, p99 ([\d.]+) ms", text)
-    e2e_med, e2e_p99 = (float(m.group(1)), float(m.group(2))) if m else (np.nan, np.nan)
+    out["e2e"] = (float(m.group(1)), float(m.group(2))) if m else (np.nan, np.nan)
     m2 = re.search(r"lost (\d+)", text)
-    lost = int(m2.group(1)) if m2 else -1
-    udp_us, mcap_us = _sink_costs(names)
+    out["lost"] = int(m2.group(1)) if m2 else -1
+    return out
+
+
+def _session_rows(bench: str, s: dict, expected: int) -> list[dict]:
+    rep = s["rep"]
     lat = rep.latency_ms
     rate = rep.frames / rep.duration_s
-    expected = int(duration * FPS)
-    rows = [
+    return [
         {
-            "benchmark": "live 720p 4 tags",
+            "benchmark": bench,
             "metric": "frame available -> datagram sent, median ms",
             "ours": round(lat["median"], 3),
             "anchor": "mocap camera latency 1-5.6 ms",
@@ -130,7 +129,7 @@ def run(quick: bool = False) -> list[dict]:
             "pass": lat["median"] <= 2.0,
         },
         {
-            "benchmark": "live 720p 4 tags",
+            "benchmark": bench,
             "metric": "frame available -> datagram sent, p99 ms",
             "ours": round(lat["p99"], 3),
             "anchor": "",
@@ -138,7 +137,7 @@ def run(quick: bool = False) -> list[dict]:
             "pass": lat["p99"] <= 5.0,
         },
         {
-            "benchmark": "live 720p 4 tags",
+            "benchmark": bench,
             "metric": "processing per frame, median ms",
             "ours": round(rep.process_ms["median"], 3),
             "anchor": "1000/240 = 4.17 ms budget",
@@ -146,15 +145,15 @@ def run(quick: bool = False) -> list[dict]:
             "pass": rep.process_ms["median"] < 1000 / FPS,
         },
         {
-            "benchmark": "live 240 fps synthetic camera",
-            "metric": "sustained frames/s",
+            "benchmark": bench,
+            "metric": "sustained frames/s (240 fps synthetic camera)",
             "ours": round(rate, 1),
             "anchor": f"{expected} frames offered",
             "target": ">= 240",
             "pass": rate >= 0.99 * FPS and rep.dropped_frames == 0,
         },
         {
-            "benchmark": "live 240 fps synthetic camera",
+            "benchmark": bench,
             "metric": "frames dropped",
             "ours": rep.dropped_frames,
             "anchor": f"of {expected}",
@@ -162,29 +161,46 @@ def run(quick: bool = False) -> list[dict]:
             "pass": rep.dropped_frames == 0,
         },
         {
-            "benchmark": "end to end to `stvision listen`",
-            "metric": "capture -> received, median ms",
-            "ours": e2e_med,
+            "benchmark": bench,
+            "metric": "capture -> received by `stvision listen`, median ms",
+            "ours": s["e2e"][0],
             "anchor": "UDP loopback RTT ~0.02 ms",
             "target": "report",
-            "pass": bool(np.isfinite(e2e_med)),
+            "pass": bool(np.isfinite(s["e2e"][0])),
         },
         {
-            "benchmark": "end to end to `stvision listen`",
-            "metric": "capture -> received, p99 ms",
-            "ours": e2e_p99,
+            "benchmark": bench,
+            "metric": "capture -> received by `stvision listen`, p99 ms",
+            "ours": s["e2e"][1],
             "anchor": "",
             "target": "report",
-            "pass": bool(np.isfinite(e2e_p99)),
+            "pass": bool(np.isfinite(s["e2e"][1])),
         },
         {
-            "benchmark": "end to end to `stvision listen`",
+            "benchmark": bench,
             "metric": "datagrams lost",
-            "ours": lost,
+            "ours": s["lost"],
             "anchor": f"{rep.datagrams_sent} sent",
             "target": "0",
-            "pass": lost == 0,
+            "pass": s["lost"] == 0,
         },
+    ]
+
+
+def run(quick: bool = False) -> list[dict]:
+    """One live run (720p, 4 tags, 240 fps) and the sinks' own costs."""
+    from stvision.live import periodic_synthetic_clip
+
+    cycle = 48 if quick else 120
+    duration = 3.0 if quick else 10.0
+    t0 = time.perf_counter()
+    images, cam, cfg, _ = periodic_synthetic_clip(fps=FPS, cycle_frames=cycle, amplitude_mm=5.0)
+    t_render = time.perf_counter() - t0
+    names = [t.name for t in cfg.targets]
+    expected = int(duration * FPS)
+    rows = _session_rows("live 720p 4 tags", _session(images, cam, cfg, duration), expected)
+    udp_us, mcap_us = _sink_costs(names)
+    rows += [
         {
             "benchmark": "sinks, 4 targets",
             "metric": "UDP encode+send per frame, µs",
