@@ -93,6 +93,18 @@ def _quiet_open(path: str, threads: int | None = None) -> Any:
             lg.setLogLevel(old)
 
 
+_GREY_FOURCCS = {"Y800", "GREY", "Y8  "}
+
+
+def _codec_is_grey(cap: Any) -> bool:
+    """Whether the decoder's output pixel format is single-channel grey."""
+    import cv2
+
+    code = int(cap.get(cv2.CAP_PROP_CODEC_PIXEL_FORMAT) or 0)
+    fourcc = "".join(chr((code >> (8 * k)) & 0xFF) for k in range(4))
+    return fourcc in _GREY_FOURCCS
+
+
 def _to_grey(image: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -209,6 +221,9 @@ class VideoSource(Source):
             )
         self._fps_override = fps
         self.grey = grey
+        if grey and _codec_is_grey(self._cap):
+            # a grey video is otherwise expanded to BGR by FFmpeg and converted back here
+            self._cap.set(cv2.CAP_PROP_CONVERT_RGB, 0.0)
         self.t_offset_s = float(t_offset_s)
         self.max_bad_frames = int(max_bad_frames)
         n = self._cap.get(cv2.CAP_PROP_FRAME_COUNT)

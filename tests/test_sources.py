@@ -157,3 +157,25 @@ def test_camera_source_on_a_stream(tmp_path):
     assert frames[0].t_s == 0.0 and frames[-1].t_s > 0
     with pytest.raises(InputError):
         CameraSource(str(tmp_path / "missing.mkv"))
+
+
+def test_grey_video_decoded_grey_directly_and_identically(tmp_path):
+    from stvision.sources import _codec_is_grey
+
+    p = write_video(tmp_path / "g.mkv", n=6)
+    with VideoSource(p, grey=True) as src:
+        assert _codec_is_grey(src._cap)
+        direct = [f.image for f in src]
+    with VideoSource(p) as src:  # the BGR expansion, converted here
+        via_bgr = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in src]
+    assert all(a.ndim == 2 and a.dtype == np.uint8 for a in direct)
+    np.testing.assert_array_equal(np.array(direct), np.array(via_bgr))
+    # a colour video is not grey at the decoder: converted after decoding as before
+    q = tmp_path / "c.avi"
+    w = cv2.VideoWriter(str(q), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (64, 48), True)
+    for i in range(3):
+        w.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    w.release()
+    with VideoSource(q, grey=True) as src:
+        assert not _codec_is_grey(src._cap)
+        assert all(f.image.ndim == 2 for f in src)
