@@ -214,34 +214,54 @@ def paced(
     *,
     spin_s: float = 0.0008,
     drop_late: bool = False,
+    buffer_frames: int = 1,
 ) -> Iterator[Frame]:
     """Release frames at their time stamps (sleep, then a short spin for precision).
 
     ``t_capture_ns`` of each frame is its due time (when a camera would have delivered
     it), so time a slow consumer keeps a frame waiting counts as latency. A consumer slower than
     the frame rate does not make the source wait: late frames are released at once
-    (the lag shows as latency) or, with ``drop_late``, skipped when the next frame is
-    already due (as a camera overwriting its buffer does); :func:`run_live` counts the
-    skipped frames from the gaps in frame indices.
+    (the lag shows as latency) or, with ``drop_late``, dropped as a camera with
+    ``buffer_frames`` frame buffers drops them: a frame is lost once ``buffer_frames``
+    newer frames are due (overwritten); :func:`run_live` counts the skipped frames from
+    the gaps in frame indices. (OpenCV's V4L2 capture, for one, queues 4 buffers.)
     """
+    from collections import deque
+
+    depth = max(1, int(buffer_frames))
     t0_ns: int | None = None
     t0_s = 0.0
     it = iter(frames)
-    nxt = next(it, None)
-    while nxt is not None:
-        fr, nxt = nxt, next(it, None)
+    ahead: deque[Frame] = deque()  # frames after the current one, read ahead
+
+    def fill(k: int) -> None:
+        while len(ahead) < k:
+            f = next(it, None)
+            if f is None:
+                return
+            ahead.append(f)
+
+    def due_ns(f: Frame) -> int:
+        return t0_ns + int(round((f.t_s - t0_s) * 1e9))  # type: ignore[operator]
+
+    fill(1)
+    while ahead:
+        fr = ahead.popleft()
         if t0_ns is None:
             t0_ns, t0_s = clock_ns(), fr.t_s
         if drop_late:
-            # a camera hands over its newest frame: skip those whose successor is due
-            while nxt is not None and t0_ns + (nxt.t_s - t0_s) * 1e9 <= clock_ns():
-                fr, nxt = nxt, next(it, None)
-        due = t0_ns + int(round((fr.t_s - t0_s) * 1e9))
+            # the buffers hold the newest `depth` due frames: older ones were overwritten
+            fill(depth)
+            while len(ahead) >= depth and due_ns(ahead[depth - 1]) <= clock_ns():
+                fr = ahead.popleft()
+                fill(depth)
+        due = due_ns(fr)
         now = clock_ns()
         if due - now > spin_s * 1e9:
             time.sleep((due - now) / 1e9 - spin_s)
         while clock_ns() < due:
             pass
+        fill(1)
         # available at its due time (a late consumer's wait counts as latency)
         yield Frame(fr.index, fr.t_s, fr.image, due)
 
@@ -308,11 +328,14 @@ def synthetic_camera(
     n_frames: int | None = None,
     realtime: bool = True,
     drop_late: bool = True,
+    buffer_frames: int = 4,
     clock_ns: Callable[[], int] = time.monotonic_ns,
 ) -> Iterator[Frame]:
     """Replay ``images`` in a loop as a live camera at ``fps`` (``n_frames`` or forever).
 
-    Like a camera, it drops frames a slow consumer did not take in time (``drop_late``).
+    Like a camera, it drops frames a slow consumer did not take in time (``drop_late``):
+    those overwritten in its ``buffer_frames`` buffers (4, as OpenCV's V4L2 capture
+    queues; 1: only the newest frame is kept).
     """
 
     def gen() -> Iterator[Frame]:
@@ -322,7 +345,9 @@ def synthetic_camera(
             yield Frame(i, i / fps, images[i % n], 0)
             i += 1
 
-    return paced(gen(), clock_ns, drop_late=drop_late) if realtime else stamped(gen(), clock_ns)
+    if not realtime:
+        return stamped(gen(), clock_ns)
+    return paced(gen(), clock_ns, drop_late=drop_late, buffer_frames=buffer_frames)
 
 
 # ---------------------------------------------------------------------------- runner

@@ -192,6 +192,29 @@ def test_paced_releases_frames_on_time() -> None:
     assert abs((t_cap[-1] - t_cap[0]) * 1e-9 - 47 / FPS) < 0.01
 
 
+@pytest.mark.parametrize(
+    ("stall_ms", "depth", "lost"), [(12, 1, [11]), (12, 4, []), (40, 4, list(range(11, 16)))]
+)
+def test_paced_camera_buffers_absorb_a_stall(stall_ms, depth, lost) -> None:
+    """A consumer stalled after frame 10: with ``depth`` buffers, frames are only lost once
+    ``depth`` newer ones are due (overwritten), like a camera's queue."""
+    now = [0]
+
+    def clock() -> int:  # fake monotonic clock: 50 us per reading, plus the stall
+        now[0] += 50_000
+        return now[0]
+
+    img = np.zeros((4, 4), np.uint8)
+    frames = (Frame(i, i / FPS, img) for i in range(30))
+    got = []
+    for f in paced(frames, clock, drop_late=True, buffer_frames=depth, spin_s=1.0):
+        got.append(f.index)
+        if f.index == 10:
+            now[0] += stall_ms * 1_000_000
+    assert sorted(set(range(30)) - set(got)) == lost
+    assert got == sorted(got)
+
+
 def _free_port() -> int:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
