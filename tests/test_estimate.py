@@ -486,3 +486,84 @@ def test_car_record_edges_are_time_symmetric():
     for e, sd in ((e0, r.a_std_mm_s2[0]), (e1, r.a_std_mm_s2[-1])):
         lo, hi = stats.chi2.ppf([0.0005, 0.9995], runs)
         assert lo < np.sum((e / sd) ** 2) < hi
+
+
+# ----------------------------------------------------------------------------- adaptive q
+
+
+def enveloped_car_paths(t: np.ndarray, runs: int, seed: int):
+    """Exact car-model paths whose driving-noise level follows a rise/hold/decay envelope.
+
+    The process noise at step k is ``q env(t_k)^2`` (known truth of the local level), with
+    quiet ends (``env`` = 0.02 there): an earthquake-like non-stationary record.
+    """
+    from stvision.estimate._models import car_stationary_cov
+
+    rng = np.random.default_rng(seed)
+    dt = np.diff(t, prepend=t[0])
+    F, Q1 = model_matrices("car", dt, params=CAR_PARAMS)
+    n = 6
+    u = np.clip((t - t[0] - 0.3) / (t[-1] - t[0] - 0.6), 0, 1)
+    env = np.maximum(np.sin(np.pi * u) ** 3, 0.02)
+    L = np.linalg.cholesky(Q1 + 1e-30 * np.eye(n))  # per step (irregular steps)
+    x = np.zeros((t.size, runs, n))
+    P = car_stationary_cov(CAR_PARAMS, 1.0)
+    x[0, :, 2:] = env[0] * rng.standard_normal((runs, 4)) @ np.linalg.cholesky(P).T
+    for k in range(1, t.size):
+        x[k] = x[k - 1] @ F[k].T + env[k] * rng.standard_normal((runs, n)) @ L[k].T
+    x *= 3000.0 / np.max(np.std(x[:, :, 2], axis=1))
+    return x, env
+
+
+def test_adaptive_q_on_enveloped_record():
+    rng = np.random.default_rng(4)
+    T = 1 / 120
+    t = np.arange(0, 5, T) + 2e-4 * rng.integers(-4, 5, 600)  # irregular steps (jitter)
+    runs, sigma = 8, 0.02
+    x, env = enveloped_car_paths(t, runs, seed=4)
+    z = x[..., 0] + sigma * rng.standard_normal((t.size, runs))
+    gap = (t > 2.0) & (t < 2.25)  # occlusion in the strong phase, axes 0 and 1
+    z[gap, :2] = np.nan
+    ad = smooth(t, z, sigma)
+    st = smooth(t, z, sigma, adaptive=False)
+    assert ad.model == st.model == "car"
+    assert ad.adaptive.all() and st.adaptive is None and st.q_scale_t is None
+    assert np.all(ad.loglik - ad.loglik_stationary > 20)
+    np.testing.assert_allclose(ad.loglik_stationary, st.loglik)
+    # the local level follows the envelope: quiet ends, strong middle
+    mid = np.abs(t - 2.5) < 0.5
+    ends = (t < 0.3) | (t > 4.7)
+    lvl = np.median(ad.q_scale_t[mid], axis=0) / np.median(ad.q_scale_t[ends], axis=0)
+    assert np.all(lvl > 8), lvl  # true: (1 / 0.02)^2 = 2500, blurred by the frames
+
+    def rms(r, i, attr):
+        return np.sqrt(np.mean((getattr(r, attr) - x[:, :, i])[~gap] ** 2))
+
+    assert rms(ad, 2, "a_mm_s2") < 0.85 * rms(st, 2, "a_mm_s2")
+    assert rms(ad, 1, "v_mm_s") < 0.92 * rms(st, 1, "v_mm_s")
+    # consistency: NEES at well-separated samples (independent errors) within chi-square
+    ks = np.arange(15, t.size, 60)
+    ks = ks[~gap[ks]]
+    ests = ((ad.x_mm, ad.x_std_mm), (ad.v_mm_s, ad.v_std_mm_s), (ad.a_mm_s2, ad.a_std_mm_s2))
+    for i, (e, sd) in enumerate(ests):
+        nees = np.sum(((e[ks] - x[ks, :, i]) / sd[ks]) ** 2)
+        lo, hi = stats.chi2.ppf([0.0005, 0.9995], ks.size * runs)
+        assert lo < nees < hi, (i, nees / (ks.size * runs))
+    # through the gap the covariance grows with the local level: errors stay covered
+    g = np.flatnonzero(gap)[::6]
+    nees = np.sum(((ad.a_mm_s2[g, :2] - x[g, :2, 2]) / ad.a_std_mm_s2[g, :2]) ** 2)
+    assert nees < stats.chi2.ppf(0.9995, 2 * g.size)
+    assert np.all(ad.a_std_mm_s2[gap, 0] > 1.5 * np.median(ad.a_std_mm_s2[mid & ~gap, 0]))
+    assert kalman_filter(t, z[:, :1], sigma).adaptive is None  # causal: off by default
+
+
+def test_adaptive_q_leaves_stationary_data_alone(car_runs):
+    t, x, z, q, sigma = car_runs
+    ad = smooth(t, z[:, :10], sigma)
+    st = smooth(t, z[:, :10], sigma, adaptive=False)
+    assert np.count_nonzero(ad.adaptive) <= 2
+    assert np.all(ad.loglik >= ad.loglik_stationary - 1e-6)
+    err = lambda r: np.sqrt(np.mean((r.a_mm_s2 - x[:, :10, 2]) ** 2, axis=0))  # noqa: E731
+    assert np.all(err(ad) < 1.03 * err(st))
+    same = ~ad.adaptive
+    np.testing.assert_array_equal(ad.a_mm_s2[:, same], st.a_mm_s2[:, same])

@@ -76,6 +76,7 @@ def kalman_forward(
     store: bool = True,
     n_diffuse: int = 0,
     store_innovations: bool = False,
+    qscale_t: np.ndarray | None = None,
 ) -> ForwardPass:
     """Run ``B`` scalar-measurement Kalman filters over ``N`` steps.
 
@@ -103,12 +104,18 @@ def kalman_forward(
         Number of first measurements per problem excluded from the likelihood.
     store_innovations : bool
         Keep innovations ``nu`` and their variances ``S`` ``(N, B)`` (NaN when unused).
+    qscale_t : ndarray, shape (N, B), optional
+        Per-step factor on ``qscale`` (a time-varying process-noise level: step ``k``
+        predicts with ``qscale * qscale_t[k] * Qa[k]``).
     """
     N = z.shape[0]
     B = z.shape[1]
     n = x0.shape[1]
     H = np.broadcast_to(np.asarray(H, dtype=float), (N, n)) if np.ndim(H) == 1 else H
     qs = np.asarray(qscale, dtype=float).reshape(B, 1, 1)
+    qst = None
+    if qscale_t is not None:
+        qst = np.broadcast_to(np.asarray(qscale_t, dtype=float), (N, B))[:, :, None, None] * qs
     valid = np.asarray(valid, dtype=bool)
     x = np.array(x0, dtype=float)
     P = np.array(P0, dtype=float)
@@ -129,7 +136,7 @@ def kalman_forward(
     for k in range(N):
         if k > 0:
             x = (x[:, None, :] @ FT[k])[:, 0] if batched else x @ FT[k]
-            Qk = qs * Qa[k]
+            Qk = qs * Qa[k] if qst is None else qst[k] * Qa[k]
             if Qc is not None:
                 Qk += Qc[k]
             P = F[k] @ P @ FT[k] + Qk

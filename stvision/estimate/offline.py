@@ -86,6 +86,16 @@ class EstimateResult:
         Per axis: ``""``, or ``"low"``/``"high"`` when the maximum-likelihood bandwidth
         hit the lower/upper end of its search range (``"high"``: the data hardly smooth
         and a warning was logged).
+    adaptive : bool or ndarray or None
+        Per axis: whether the variance-adaptive process noise was used (the process-noise
+        PSD at sample ``k`` is ``q_psd * q_scale_t[k]``); None when it was not tried.
+    q_scale_t : ndarray or None
+        The adaptive process noise's local level per sample (``(N,)`` or ``(N, D)``;
+        1 on axes that stay stationary), None when no axis is adaptive. :attr:`q_psd`
+        stays the stationary maximum-likelihood level (the online filter's).
+    loglik_stationary : float or ndarray or None
+        Log-likelihood of the stationary model (one ``q`` for the whole record), beside
+        :attr:`loglik` of the model used; None when the adaptive noise was not tried.
     """
 
     t_s: np.ndarray
@@ -110,6 +120,9 @@ class EstimateResult:
     sigma_scale: float | np.ndarray | None = None
     has_signal: bool | np.ndarray | None = None
     search_edge: str | np.ndarray | None = None
+    adaptive: bool | np.ndarray | None = None
+    q_scale_t: np.ndarray | None = None
+    loglik_stationary: float | np.ndarray | None = None
 
     @property
     def q_units(self) -> str:
@@ -331,8 +344,12 @@ def _run(
     *,
     store: bool,
     n_diffuse: int | None = None,
+    qscale_t: np.ndarray | None = None,
 ) -> ForwardPass:
-    """Filter the axes ``cols`` (B,) with process scale ``qscale`` and R = rscale * w."""
+    """Filter the axes ``cols`` (B,) with process scale ``qscale`` and R = rscale * w.
+
+    ``qscale_t`` (N, B): per-step factor on ``qscale`` (adaptive process noise).
+    """
     z = p.z[:, cols]
     R = p.w[:, cols] * rscale[None, :]
     meas = p.meas[:, cols]
@@ -340,7 +357,9 @@ def _run(
     h = np.zeros(F.shape[-1])
     h[0] = 1.0
     nd = max(N_DIFFUSE, F.shape[-1]) if n_diffuse is None else n_diffuse
-    return kalman_forward(F, Q1, qscale, h, z, R, meas, x0, P0, store=store, n_diffuse=nd)
+    return kalman_forward(
+        F, Q1, qscale, h, z, R, meas, x0, P0, store=store, n_diffuse=nd, qscale_t=qscale_t
+    )
 
 
 def _prior_cols(p: _Prepared, R: np.ndarray, cols: np.ndarray, n: int):
@@ -522,11 +541,17 @@ def _finish(
     coast_s: float,
     model: str,
     backend: str,
+    adaptive: bool = False,
+    tau_s: float = 0.1,
 ) -> EstimateResult:
     D = p.z.shape[1]
     cols = np.arange(D)
+    extra = {}
     if backend == "numpy":
-        fp = _run(p, F, Q1, choice.q_psd, choice.r_scale, cols, store=True)
+        rho = None
+        if adaptive:
+            rho, extra = _adapt_poly(p, F, Q1, choice, model, tau_s)
+        fp = _run(p, F, Q1, choice.q_psd, choice.r_scale, cols, store=True, qscale_t=rho)
         if smoothed:
             xs, Ps = rts_backward(F, fp)
         else:
@@ -537,11 +562,68 @@ def _finish(
         xs, Ps, ll, nis = _filterpy_pass(p, F, Q1, choice, smoothed=smoothed)
     else:
         raise ValueError(f"backend must be 'numpy' or 'filterpy', got {backend!r}")
-    return _result(p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model=model)
+    return _result(
+        p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model=model, **extra
+    )
+
+
+def _adapt_poly(p: _Prepared, F, Q1, choice: NoiseChoice, model: str, tau_s: float):
+    """Adaptive process noise of the ``ca``/``cj``/``singer`` axes (see :func:`_adapt_axis`).
+
+    Returns the per-sample level ``(N, D)`` (None when no axis is adaptive) and the
+    result's adaptive fields.
+    """
+    D = p.z.shape[1]
+    gain2, m = _model_spectrum(model, None, tau_s)
+    rho = np.ones((p.t.size, D))
+    used = np.zeros(D, dtype=bool)
+    ll_stat = np.full(D, np.nan)
+    for d in range(D):
+        if choice.edge is not None and choice.edge[d] == "low":
+            continue  # no motion above the noise: nothing to adapt to
+
+        def score(rhos, d=d):
+            K = rhos.shape[1]
+            fp = _run(
+                p,
+                F,
+                Q1,
+                np.full(K, choice.q_psd[d]),
+                np.full(K, choice.r_scale[d]),
+                np.full(K, d),
+                store=False,
+                qscale_t=rhos,
+            )
+            return fp.loglik()
+
+        f_lo = float(choice.bandwidth_hz[d]) / ADAPT_POLY_BW
+        r_d, ll_stat[d] = _adapt_axis(
+            p, d, gain2, m, float(choice.q_psd[d]), float(choice.r_mm2[d]), f_lo, score
+        )
+        if r_d is not None:
+            rho[:, d], used[d] = r_d, True
+    extra = {"adaptive": used, "loglik_stationary": ll_stat}
+    if used.any():
+        extra["q_scale_t"] = rho
+        return rho, extra
+    return None, extra
 
 
 def _result(
-    p: _Prepared, xs, Ps, choice: NoiseChoice, ll, nis, *, smoothed, coast_s, model, params=None
+    p: _Prepared,
+    xs,
+    Ps,
+    choice: NoiseChoice,
+    ll,
+    nis,
+    *,
+    smoothed,
+    coast_s,
+    model,
+    params=None,
+    adaptive=None,
+    q_scale_t=None,
+    loglik_stationary=None,
 ) -> EstimateResult:
     std = np.sqrt(np.maximum(np.diagonal(Ps, axis1=-2, axis2=-1), 0.0))  # (N, D, n)
     valid = coast_mask(p.t, p.meas, coast_s, two_sided=smoothed)
@@ -586,6 +668,9 @@ def _result(
         sigma_scale=sc(scale),
         has_signal=sv(signal),
         search_edge=sv(edge),
+        adaptive=None if adaptive is None else sv(np.asarray(adaptive, dtype=bool)),
+        q_scale_t=None if q_scale_t is None else sq(np.asarray(q_scale_t, dtype=float)),
+        loglik_stationary=None if loglik_stationary is None else sc(loglik_stationary),
     )
 
 
@@ -698,6 +783,7 @@ def smooth(
     backend: Literal["numpy", "filterpy"] = "numpy",
     model_params: np.ndarray | None = None,
     sigma_scale: float | Literal["auto"] = "auto",
+    adaptive: bool = True,
 ) -> EstimateResult:
     """Zero-lag offline estimate: forward Kalman filter and Rauch-Tung-Striebel smoother.
 
@@ -736,6 +822,14 @@ def smooth(
         reported in :attr:`EstimateResult.sigma_scale`. A number: the sigmas times it are
         trusted as the absolute noise (``1.0``: as given). Ignored when ``sigma_mm`` is
         None. (With the ``car`` model and a fixed ``q`` the given scale is used.)
+    adaptive : bool
+        With ``q`` fitted (``"auto"``, numpy backend): also try a variance-adaptive
+        process noise, ``q * rho(t)`` with ``rho`` the motion's local level fitted per
+        frame of a few of the model's periods, and keep it where its exact likelihood
+        beats the stationary model's by more than its degrees of freedom (AIC), so that
+        records that rise, hold and decay (earthquake-like) are smoothed by their local
+        signal power while stationary data keep one ``q``. Reported in
+        :attr:`EstimateResult.adaptive` and :attr:`EstimateResult.q_scale_t`.
 
     Returns
     -------
@@ -755,6 +849,7 @@ def smooth(
         smoothed=True,
         model_params=model_params,
         sigma_scale=sigma_scale,
+        adaptive=adaptive,
     )
 
 
@@ -772,10 +867,13 @@ def kalman_filter(
     backend: Literal["numpy", "filterpy"] = "numpy",
     model_params: np.ndarray | None = None,
     sigma_scale: float | Literal["auto"] = "auto",
+    adaptive: bool = False,
 ) -> EstimateResult:
     """Causal (filtered, not smoothed) estimate over a whole record; parameters as :func:`smooth`.
 
     Validity is one-sided here: invalid more than ``coast_s`` after the last measurement.
+    ``adaptive`` is off by default: its local level is fitted from the whole record
+    (past and future samples), so the estimate would no longer be causal.
     """
     return _estimate(
         t_s,
@@ -791,6 +889,7 @@ def kalman_filter(
         smoothed=False,
         model_params=model_params,
         sigma_scale=sigma_scale,
+        adaptive=adaptive,
     )
 
 
@@ -809,6 +908,7 @@ def _estimate(
     smoothed,
     model_params=None,
     sigma_scale="auto",
+    adaptive=False,
 ) -> EstimateResult:
     if model not in (*MODELS, "auto"):
         raise ValueError(f"unknown model {model!r}; expected one of {(*MODELS, 'auto')}")
@@ -816,6 +916,7 @@ def _estimate(
     if not np.any(p.meas):
         raise ValueError("no valid measurement")
     auto_q = (q is None or (isinstance(q, str) and q == "auto")) and bandwidth_hz is None
+    adaptive = bool(adaptive) and auto_q and backend == "numpy"
     if model == "car":
         if backend != "numpy":
             raise ValueError("the car model has the numpy backend only")
@@ -827,6 +928,7 @@ def _estimate(
             q=None if auto_q else q,
             coast_s=coast_s,
             smoothed=smoothed,
+            adaptive=adaptive,
         )
         if car is None:
             raise ValueError("too few regularly spaced samples to fit the car model (need 32)")
@@ -844,7 +946,15 @@ def _estimate(
             for d in range(p.z.shape[1])
             if choice.edge is not None and choice.edge[d] == "low"
         }
-        car = _estimate_car(p, params=None, q=None, coast_s=coast_s, smoothed=smoothed, quiet=quiet)
+        car = _estimate_car(
+            p,
+            params=None,
+            q=None,
+            coast_s=coast_s,
+            smoothed=smoothed,
+            quiet=quiet,
+            adaptive=adaptive,
+        )
         if car is not None:  # rank both by the likelihood of the same samples (AIC)
             fp = _run(
                 p,
@@ -856,12 +966,14 @@ def _estimate(
                 store=False,
                 n_diffuse=N_DIFFUSE_CAR,
             )
+            # both stationary (the adaptive noise, tried on the winner, is not ranked here)
+            car_ll = car.loglik if car.loglik_stationary is None else car.loglik_stationary
             ll_cj = float(np.sum(fp.loglik()))
-            ll_car = float(np.sum(car.loglik))
+            ll_car = float(np.sum(car_ll))
             if quiet:  # quiet axes: nothing to rank, compare on the moving axes only
                 moving = [d for d in range(p.z.shape[1]) if d not in quiet]
                 ll_cj = float(np.sum(fp.loglik()[moving]))
-                ll_car = float(np.sum(np.atleast_1d(car.loglik)[moving]))
+                ll_car = float(np.sum(np.atleast_1d(car_ll)[moving]))
             extra = CAR_EXTRA_PARAMS * (p.z.shape[1] - len(quiet))
             log.debug(
                 "auto model: loglik car %.2f (%d more parameters), cj %.2f", ll_car, extra, ll_cj
@@ -870,7 +982,18 @@ def _estimate(
                 return _report(car)
     log.debug("noise choice: %s", choice)
     return _report(
-        _finish(p, F, Q1, choice, smoothed=smoothed, coast_s=coast_s, model=model, backend=backend)
+        _finish(
+            p,
+            F,
+            Q1,
+            choice,
+            smoothed=smoothed,
+            coast_s=coast_s,
+            model=model,
+            backend=backend,
+            adaptive=adaptive,
+            tau_s=tau_s,
+        )
     )
 
 
@@ -885,6 +1008,7 @@ def estimate_states(
     smoothed: bool = True,
     min_points: int = 4,
     sigma_scale: float | Literal["auto"] = "auto",
+    adaptive: bool | None = None,
 ) -> list[State]:
     """Turn plane points of many targets into states (one per input point, same order).
 
@@ -893,7 +1017,8 @@ def estimate_states(
     when they are NaN; the x-y correlation is ignored); ``sigma_scale`` as in
     :func:`smooth` (default: relative weights, scale fitted per axis). Points with
     ``valid=False`` or NaN coordinates are predicted through. A target with fewer than
-    ``min_points`` valid points gets invalid NaN states.
+    ``min_points`` valid points gets invalid NaN states. ``adaptive`` as in :func:`smooth`
+    (default: on when ``smoothed``).
     """
     pts = list(points)
     out: list[State | None] = [None] * len(pts)
@@ -931,6 +1056,7 @@ def estimate_states(
             backend="numpy",
             smoothed=smoothed,
             sigma_scale=sigma_scale,
+            adaptive=smoothed if adaptive is None else adaptive,
         )
         log.debug(
             "target %r: sigma scale %s, has signal %s", target, res.sigma_scale, res.has_signal
@@ -1007,15 +1133,15 @@ def _car_gain2(params: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def _regular(p: _Prepared, d: int) -> np.ndarray | None:
-    """The axis' measurements on a regular grid of the median step (linear across gaps)."""
-    m = p.meas[:, d]
-    tm, zm = p.t[m], p.z[m, d]
-    if tm.size < 32:
+    """The axis' measurements on a regular grid of the median step (for the Whittle fit).
+
+    Linear interpolation between measurements; grid samples farther than half a step
+    from any measurement (inside gaps) are NaN: the periodogram leaves them out.
+    """
+    if np.count_nonzero(p.meas[:, d]) < 32:
         return None
-    keep = np.r_[True, np.diff(tm) > 0]
-    tm, zm = tm[keep], zm[keep]
-    tg = np.arange(tm[0], tm[-1] + 0.5 * p.T, p.T)
-    return np.interp(tg, tm, zm)
+    _, zg, real = _regular_real(p, d)
+    return np.where(real, zg, np.nan)
 
 
 CAR_MAX_BINS = 4096  # longer records: the periodogram is averaged over blocks of bins
@@ -1033,8 +1159,14 @@ def _car_periodogram(zg: np.ndarray, T: float):
     d2 = np.diff(zg, 2)
     n = d2.size
     win = np.hanning(n)
-    win /= np.sqrt(np.mean(win**2))
-    per = np.abs(np.fft.rfft((d2 - d2.mean()) * win)) ** 2 / n
+    ok = np.isfinite(d2)  # gaps (NaN samples): left out, the taper's energy renormalised
+    if ok.all():
+        win /= np.sqrt(np.mean(win**2))
+        per = np.abs(np.fft.rfft((d2 - d2.mean()) * win)) ** 2 / n
+    else:
+        win = np.where(ok, win, 0.0)
+        d2 = np.where(ok, d2 - np.mean(d2[ok]), 0.0)
+        per = np.abs(np.fft.rfft(d2 * win)) ** 2 / np.sum(win**2)
     f = np.fft.rfftfreq(n, T)
     sel = (f > 0) & (f < 0.5 / T)
     f, per = f[sel], per[sel]
@@ -1412,26 +1544,50 @@ def _car_prior(P0: np.ndarray, params, qs) -> np.ndarray:
     return P0
 
 
-def _car_pass(p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed: bool):
-    """Filter (and smooth) axis ``d`` with the ``car`` model, in scaled coordinates."""
+def _car_scaled(p: _Prepared, params):
+    """``F, Q1`` of the ``car`` model in scaled coordinates (state i in mm / T^i) and ``g``."""
     from stvision.estimate._models import car_matrices
 
     F, Q1 = car_matrices(p.dt, params)
+    g = p.T ** np.arange(F.shape[-1])  # well-conditioned covariances
+    return F * (g[:, None] / g[None, :]), Q1 * np.outer(g, g), g
+
+
+def _car_pass(
+    p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed: bool, rho=None, FQg=None
+):
+    """Filter (and smooth) axis ``d`` with the ``car`` model, in scaled coordinates.
+
+    ``rho`` (N, K): ``K`` problems of axis ``d`` with the process-noise levels
+    ``q * rho[:, j]`` (the prior's stationary acceleration covariance at ``q * rho[0, j]``);
+    None: one problem at ``q``. ``FQg``: :func:`_car_scaled` when at hand.
+    """
+    F, Q1, g = _car_scaled(p, params) if FQg is None else FQg
     n = F.shape[-1]
-    g = p.T ** np.arange(n)  # state i in units of mm / T^i: well-conditioned covariances
-    F = F * (g[:, None] / g[None, :])
-    Q1 = Q1 * np.outer(g, g)
-    cols = np.array([d])
+    rho = np.ones((p.t.size, 1)) if rho is None else np.asarray(rho, dtype=float)
+    K = rho.shape[1]
+    cols = np.full(K, d)
     z = p.z[:, cols]
     R = p.w[:, cols] * rscale
     x0, P0 = _prior_cols(p, R, cols, n)
-    P0 = _car_prior(P0, [params], [q])
+    P0 = _car_prior(P0, [params] * K, q * rho[0])
     x0 = x0 * g
     P0 = P0 * np.outer(g, g)
     h = np.zeros(n)
     h[0] = 1.0
     fp = kalman_forward(
-        F, Q1, np.array([q]), h, z, R, p.meas[:, cols], x0, P0, store=store, n_diffuse=N_DIFFUSE_CAR
+        F,
+        Q1,
+        np.full(K, float(q)),
+        h,
+        z,
+        R,
+        p.meas[:, cols],
+        x0,
+        P0,
+        store=store,
+        n_diffuse=N_DIFFUSE_CAR,
+        qscale_t=None if np.all(rho == 1.0) else rho,
     )
     if not store:
         return fp, None, None
@@ -1535,12 +1691,15 @@ def _estimate_car(
     coast_s: float,
     smoothed: bool,
     quiet: dict[int, float] | None = None,
+    adaptive: bool = False,
 ) -> EstimateResult | None:
     """``car`` estimate of every axis (None when an axis has too few samples to fit).
 
     ``quiet`` maps axes without motion above the noise to their measurement variance
     (mm^2): they get critically damped factors at the record's frequency resolution and
     the ``q`` that puts the model's spectrum at the noise floor there (no fit).
+    ``adaptive``: try the variance-adaptive process noise on the other axes
+    (:func:`_adapt_axis`).
     """
     quiet = quiet or {}
     N, D = p.z.shape
@@ -1550,6 +1709,9 @@ def _estimate_car(
     Ps = np.empty((N, D, n, n))
     pars = np.empty((D, 4))
     qs, rs, ll, nis, bw = (np.empty(D) for _ in range(5))
+    used = np.zeros(D, dtype=bool)
+    ll_stat = np.full(D, np.nan)
+    rho_all = np.ones((N, D))
     fitted = {}
     if params is None:  # the axes to fit: all at once (one Whittle batch, one scoring pass)
         fit_axes = [d for d in range(D) if d not in quiet]
@@ -1574,7 +1736,26 @@ def _estimate_car(
             qd = float(np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,))[d])
             rd = float(r_nom[d])
         rscale = rd / r_nom[d]
-        fp, x, P = _car_pass(p, d, pd, qd, rscale, store=True, smoothed=smoothed)
+        FQg = _car_scaled(p, pd)
+        rho_d = None
+        if adaptive and d not in quiet:
+
+            def score(rhos, d=d, pd=pd, qd=qd, rscale=rscale, FQg=FQg):
+                fp_, _, _ = _car_pass(
+                    p, d, pd, qd, rscale, store=False, smoothed=False, rho=rhos, FQg=FQg
+                )
+                return fp_.loglik()
+
+            f_lo = float(min(pd[0], pd[2]))
+            rho_d, ll_stat[d] = _adapt_axis(p, d, _car_gain2_of(pd), 2, qd, rd, f_lo, score)
+            if rho_d is not None:
+                rho_all[:, d], used[d] = rho_d, True
+                rho_d = rho_d[:, None]
+        fp, x, P = _car_pass(
+            p, d, pd, qd, rscale, store=True, smoothed=smoothed, rho=rho_d, FQg=FQg
+        )
+        if adaptive and np.isnan(ll_stat[d]):
+            ll_stat[d] = float(fp.loglik()[0])
         xs[:, d], Ps[:, d] = x, P
         pars[d], qs[d], rs[d] = pd, qd, rscale
         ll[d] = float(fp.loglik()[0])
@@ -1584,6 +1765,201 @@ def _estimate_car(
     edge = np.where(bw >= 0.45 / p.T, "high", "").astype(object)
     edge[list(quiet)] = "low"
     choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)", edge)
+    extra = {}
+    if adaptive:
+        extra = {"adaptive": used, "loglik_stationary": ll_stat}
+        if used.any():
+            extra["q_scale_t"] = rho_all
     return _result(
-        p, xs, Ps, choice, ll, nis, smoothed=smoothed, coast_s=coast_s, model="car", params=pars
+        p,
+        xs,
+        Ps,
+        choice,
+        ll,
+        nis,
+        smoothed=smoothed,
+        coast_s=coast_s,
+        model="car",
+        params=pars,
+        **extra,
     )
+
+
+# --------------------------------------------------------------------------- adaptive q
+
+ADAPT_PERIODS = (1.5, 3.0, 6.0)
+"""Candidate frame lengths of the local level, in periods of the model's lowest frequency."""
+ADAPT_POLY_BW = 4.0  # ca/cj/singer: that frequency is the equivalent bandwidth / this
+ADAPT_MIN_FRAME = 16  # samples per frame at least
+ADAPT_MIN_FRAMES = 4  # frames per record at least
+ADAPT_RHO = (1e-4, 1e3)  # range of the local level (factor on the stationary q)
+ADAPT_GRID = 57  # log-spaced levels searched per frame (then a parabola)
+ADAPT_REAL = 0.8  # a frame needs this fraction of measured (not interpolated) grid samples
+
+
+def _car_gain2_of(params):
+    pp = np.asarray(params, dtype=float)
+    return lambda w: _car_gain2(pp, w)
+
+
+def _model_spectrum(model: str, params, tau_s: float):
+    """``(gain2, m)``: the model's position PSD per unit ``q`` as a function of angular
+    frequency, and its number of poles at zero (the differences that make it stationary).
+    """
+    if model == "car":
+        return _car_gain2_of(params), 2
+    if model == "cj":
+        return (lambda w: 1.0 / w**8), 4
+    if model == "ca":
+        return (lambda w: 1.0 / w**6), 3
+    if model == "singer":
+        return (lambda w: 1.0 / (w**4 * (w * w + 1.0 / tau_s**2))), 2
+    raise ValueError(f"unknown model {model!r}")
+
+
+def _regular_real(p: _Prepared, d: int):
+    """The axis' measurements linearly interpolated on a regular grid of the median step:
+    ``(t_grid, z_grid, real)``, ``real`` False for grid samples inside a gap (between
+    measurements more than 1.5 steps apart, and farther than half a step from both).
+    Needs two distinct measurement times."""
+    m = p.meas[:, d]
+    tm, zm = p.t[m], p.z[m, d]
+    keep = np.r_[True, np.diff(tm) > 0]
+    tm, zm = tm[keep], zm[keep]
+    tg = np.arange(tm[0], tm[-1] + 0.5 * p.T, p.T)
+    i = np.clip(np.searchsorted(tm, tg), 1, tm.size - 1)
+    near = np.minimum(np.abs(tg - tm[i - 1]), np.abs(tm[i] - tg))
+    span = tm[i] - tm[i - 1]
+    return tg, np.interp(tg, tm, zm), (span <= 1.5 * p.T) | (near <= 0.5 * p.T)
+
+
+def _frame_moments(gain2, m: int, q: float, r: float, T: float, L: int):
+    """Expected Hann-windowed periodogram of ``L`` samples of the ``m``-th difference,
+    ``rho * A + B`` at the frequencies ``2 pi j / L``, ``j = 1 .. L/2 - 1``: the model's
+    signal part ``A`` (at ``q``) and the white measurement noise's ``B`` (variance ``r``),
+    from their autocovariances (the window's leakage included)."""
+    M = 1 << int(np.ceil(np.log2(max(16 * L, 4096))))
+    w = 2.0 * np.pi * np.fft.rfftfreq(M, T)
+    walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
+    Dw = (2.0 - 2.0 * np.cos(w * T)) ** m
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        fs = Dw * q * np.sum(gain2(walias), axis=0) / T
+    fs[0] = fs[1]  # the limit at zero frequency (0 * inf numerically)
+    gs = np.fft.irfft(fs, M)
+    gn = np.fft.irfft(Dw * r, M)
+    win = _frame_window(L)
+    c = np.correlate(win, win, "full")
+    lags = np.arange(-(L - 1), L)
+    j = np.arange(1, L // 2)
+    E = np.cos(2.0 * np.pi * j[:, None] * lags[None, :] / L)  # c and the autocovariances are even
+    A = E @ (gs[lags % M] * c) / L
+    B = E @ (gn[lags % M] * c) / L
+    return A, B
+
+
+def _frame_window(L: int) -> np.ndarray:
+    win = np.hanning(L + 2)[1:-1]
+    return win / np.sqrt(np.mean(win**2))
+
+
+def _local_level(p: _Prepared, d: int, gain2, m: int, q: float, r: float, L: int):
+    """Local level of the process noise (factor on ``q``) per frame of ``L`` grid samples.
+
+    Locally stationary Whittle estimate (Dahlhaus 1997): the record (on its regular grid,
+    differenced ``m`` times) is cut into Hann frames with half overlap; in each, the
+    periodogram's expectation under the model is ``rho * A + B`` (:func:`_frame_moments`)
+    and ``rho`` maximises the frame's Whittle likelihood (a log grid, then a parabola).
+    Frames mostly interpolated across gaps are skipped. Returns the frame centres' times
+    and ``log rho``, or None when fewer than :data:`ADAPT_MIN_FRAMES` frames remain.
+    """
+    tg, zg, real = _regular_real(p, d)
+    dm = np.diff(zg, m)
+    n = dm.size
+    hop = L // 2
+    if n < L + (ADAPT_MIN_FRAMES - 1) * hop:
+        return None
+    starts = np.arange(0, n - L + 1, hop)
+    if starts[-1] != n - L:
+        starts = np.r_[starts, n - L]
+    cr = np.r_[0, np.cumsum(real)]
+    frac = (cr[starts + L + m] - cr[starts]) / (L + m)
+    starts = starts[frac >= ADAPT_REAL]
+    if starts.size < ADAPT_MIN_FRAMES:
+        return None
+    A, B = _frame_moments(gain2, m, q, r, p.T, L)
+    if not (np.all(np.isfinite(A)) and np.all(A >= 0) and np.any(A > 0) and np.all(B > 0)):
+        return None
+    # differences touching an interpolated sample are left out (their taper's energy
+    # renormalised): linear interpolation across a gap would read as a quiet stretch
+    ok = (cr[m + 1 :] - cr[: -m - 1]) == m + 1  # (n,)
+    idx = starts[:, None] + np.arange(L)[None, :]
+    okf = ok[idx]
+    win = _frame_window(L)[None, :] * okf
+    fr = np.where(okf, dm[idx], 0.0)
+    fr = np.where(okf, fr - fr.sum(axis=1, keepdims=True) / okf.sum(axis=1, keepdims=True), 0.0)
+    per = np.abs(np.fft.rfft(fr * win, axis=1)) ** 2 / np.sum(win**2, axis=1, keepdims=True)
+    per = per[:, 1 : L // 2]
+    lg = np.linspace(np.log(ADAPT_RHO[0]), np.log(ADAPT_RHO[1]), ADAPT_GRID)
+    lr = np.empty(starts.size)
+    S = np.exp(lg)[:, None] * A[None, :] + B[None, :]  # (G, J)
+    logS = np.log(S)
+    for a in range(0, starts.size, 256):  # chunks: bounded memory on long records
+        pa = per[a : a + 256]
+        nll = logS.sum(axis=1)[None, :] + pa @ (1.0 / S).T  # (F, G)
+        i = np.argmin(nll, axis=1)
+        ii = np.clip(i, 1, lg.size - 2)
+        k = np.arange(pa.shape[0])
+        y0, y1, y2 = nll[k, ii - 1], nll[k, ii], nll[k, ii + 1]
+        den = y0 - 2.0 * y1 + y2
+        inner = (i > 0) & (i < lg.size - 1) & (den > 0)
+        h = lg[1] - lg[0]
+        step = 0.5 * h * (y0 - y2) / np.where(inner, den, 1.0)
+        lr[a : a + 256] = np.where(inner, lg[ii] + np.clip(step, -h, h), lg[i])
+    tc = tg[0] + (starts + 0.5 * m + 0.5 * (L - 1)) * p.T
+    return tc, lr
+
+
+def _adapt_axis(p: _Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: float, score):
+    """Variance-adaptive process noise of axis ``d``: the level ``rho(t)`` or None.
+
+    Earthquake-like records are not stationary: the motion rises, holds and decays, and
+    one ``q`` for the whole record under-smooths the quiet parts (and its ends). Here the
+    process noise at sample ``k`` is ``q * rho(t_k)``, ``rho`` the local level of
+    :func:`_local_level` (interpolated in ``log`` between frame centres, held beyond),
+    for frames of :data:`ADAPT_PERIODS` periods of ``f_lo``; through gaps (unmeasured
+    samples, steps over 1.5 median steps), where the data cannot tell the level, it is at
+    least the stationary one (the covariance grows as in the stationary model, or more).
+    ``score(rhos (N, K))``
+    returns the exact (prediction-error) log-likelihood of each level; the stationary
+    model (``rho = 1``) is scored with them, and the best by AIC wins, one degree of
+    freedom counted per frame. Returns ``(rho (N,) or None, stationary loglik)``.
+    """
+    T = p.T
+    blind = ~p.meas[:, d] | (p.dt > 1.5 * T)
+    cands, dofs, lengths = [np.ones(p.t.size)], [0], []
+    if f_lo > 0 and np.isfinite(f_lo):
+        for c in ADAPT_PERIODS:
+            L = 2 * int(round(0.5 * c / (f_lo * T)))
+            L = max(L, ADAPT_MIN_FRAME)
+            if L in lengths:
+                continue
+            lengths.append(L)
+            lev = _local_level(p, d, gain2, m, q, r, L)
+            if lev is None:
+                continue
+            tc, lr = lev
+            rho = np.exp(np.interp(p.t, tc, lr))
+            cands.append(np.where(blind, np.maximum(rho, 1.0), rho))
+            dofs.append(lr.size)
+    lls = np.asarray(score(np.stack(cands, axis=1)), dtype=float)
+    aic = np.where(np.isfinite(lls), lls - np.asarray(dofs, dtype=float), -np.inf)
+    best = int(np.argmax(aic))
+    log.debug(
+        "axis %d: adaptive q, frames %s: loglik %s, dof %s -> %s",
+        d,
+        lengths,
+        np.round(lls, 1),
+        dofs,
+        "stationary" if best == 0 else f"candidate {best}",
+    )
+    return (None if best == 0 else cands[best]), float(lls[0])
