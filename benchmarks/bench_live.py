@@ -118,7 +118,8 @@ def _session(images, cam, cfg, duration: float) -> dict:
 def _session_rows(bench: str, s: dict, expected: int) -> list[dict]:
     rep = s["rep"]
     lat = rep.latency_ms
-    rate = rep.frames / rep.duration_s
+    steady_s = rep.duration_s - rep.startup_s
+    rate = (rep.frames - rep.startup_frames) / steady_s if steady_s > 0 else float("nan")
     return [
         {
             "benchmark": bench,
@@ -146,7 +147,7 @@ def _session_rows(bench: str, s: dict, expected: int) -> list[dict]:
         },
         {
             "benchmark": bench,
-            "metric": "sustained frames/s (240 fps synthetic camera)",
+            "metric": "sustained frames/s after the start-up (240 fps synthetic camera)",
             "ours": round(rate, 1),
             "anchor": f"{expected} frames offered",
             "target": ">= 240",
@@ -154,11 +155,19 @@ def _session_rows(bench: str, s: dict, expected: int) -> list[dict]:
         },
         {
             "benchmark": bench,
-            "metric": "frames dropped",
+            "metric": "frames dropped after the start-up",
             "ours": rep.dropped_frames,
-            "anchor": f"of {expected}",
+            "anchor": f"of {expected - rep.startup_frames - rep.startup_dropped}",
             "target": "0",
             "pass": rep.dropped_frames == 0,
+        },
+        {
+            "benchmark": bench,
+            "metric": "start-up to the first valid datagram, s (frames dropped meanwhile)",
+            "ours": f"{rep.startup_s:.3f} ({rep.startup_dropped})",
+            "anchor": f"{rep.startup_frames} frames (reference pose averaged)",
+            "target": "report",
+            "pass": True,
         },
         {
             "benchmark": bench,

@@ -356,20 +356,25 @@ class LiveReport:
     """What a live run did."""
 
     frames: int = 0
-    dropped_frames: int = 0  # gaps in the source's frame indices (camera-side drops)
+    dropped_frames: int = 0  # gaps in the source's frame indices (camera-side drops), steady
+    startup_frames: int = 0  # frames until the first valid feedback (pose, first detections)
+    startup_s: float = 0.0  # time from the start to the first valid feedback
+    startup_dropped: int = 0  # source frames dropped during the start-up
     datagrams_sent: int = 0
     datagrams_dropped: int = 0
     mcap_messages: int = 0
     duration_s: float = 0.0
     ended_by: str = ""  # "source end", "duration", "interrupt", "source error: ..."
-    latency_ms: dict[str, float] = field(default_factory=dict)  # capture -> sent
-    process_ms: dict[str, float] = field(default_factory=dict)  # per-frame processing
+    latency_ms: dict[str, float] = field(default_factory=dict)  # capture -> sent, steady
+    process_ms: dict[str, float] = field(default_factory=dict)  # per-frame processing, steady
 
     def text(self) -> str:
         lat = self.latency_ms
         rate = self.frames / self.duration_s if self.duration_s > 0 else float("nan")
         return (
-            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s), "
+            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s); "
+            f"start-up {self.startup_frames} frames, {self.startup_s:.3f} s "
+            f"({self.startup_dropped} dropped by the source); then "
             f"{self.dropped_frames} dropped by the source; "
             f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped; "
             f"capture->sent latency median {lat.get('median', float('nan')):.3f} ms, "
@@ -399,10 +404,11 @@ class _LatencyProbe:
         self.stage = stage
         self.lat_ms: list[float] = []
         self.proc_ms: list[float] = []
+        self.steady = False  # latency recorded after the start-up (run_live sets it)
 
     def write(self, feedback: Any, observations: Any = None) -> None:
         t_sent = self.udp.last_send_ns
-        if feedback.t_capture_ns and t_sent:
+        if self.steady and feedback.t_capture_ns and t_sent:
             self.lat_ms.append((t_sent - feedback.t_capture_ns) * 1e-6)
         if self.stage is not None and feedback.t_publish_ns and t_sent:
             # learn how long pipeline-publish -> sendto takes, to predict to the send time
@@ -514,12 +520,22 @@ def run_live(
                 rep.ended_by = "source end"
                 break
             if last_index is not None and frame.index > last_index + 1:
-                rep.dropped_frames += frame.index - last_index - 1
+                if probe.steady:
+                    rep.dropped_frames += frame.index - last_index - 1
+                else:
+                    rep.startup_dropped += frame.index - last_index - 1
             last_index = frame.index
             stage.capture_ns = frame.t_capture_ns
             a = time.perf_counter_ns()
             fb = pipe.process(frame)
-            probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
+            if probe.steady:
+                probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
+            elif pipe.ready and any(st.valid for st in fb.states.values()):
+                # the first valid feedback ends the start-up (first detections, the
+                # reference pose): latency and drops are counted from the next frame
+                probe.steady = True
+                rep.startup_frames = rep.frames + 1
+                rep.startup_s = time.monotonic() - t0
             rep.frames += 1
             if rep.frames == _FREEZE_AFTER_FRAMES:
                 gc.collect()

@@ -91,7 +91,10 @@ def test_end_to_end_accuracy_eos_and_recording(clip, tmp_path: Path) -> None:
             assert np.ptp(tx) > 15.0  # the motion is really there
             ev = np.array([r.vx_mm_s for _, _, r in rows])[20:]
             assert np.corrcoef(ev, vx[20:])[0, 1] > 0.9
-    assert rep.latency_ms["n"] == n and rep.latency_ms["median"] > 0
+    # latency is counted from the first valid feedback on (the pose warm-up excluded)
+    first_valid = min(d.frame for d in data if any(t.valid for t in d.targets))
+    assert rep.startup_frames == first_valid + 1 and 0 < rep.startup_s < rep.duration_s
+    assert rep.latency_ms["n"] == n - rep.startup_frames and rep.latency_ms["median"] > 0
     # the recording: complete, one message per frame and target, metadata
     r = read_recording(rec)
     assert r.complete and len(r.messages) == n * len(names) == rep.mcap_messages
