@@ -53,6 +53,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _JAC_STEP_PX = 0.25
+_JAC_OFFSETS = np.array(
+    [[_JAC_STEP_PX, 0], [-_JAC_STEP_PX, 0], [0, _JAC_STEP_PX], [0, -_JAC_STEP_PX]]
+)
 
 
 def tag_object_points(size_mm: float) -> np.ndarray:
@@ -312,10 +315,12 @@ class PlaneMapper:
         Non-finite input rows give NaN rows.
         """
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        ok = np.isfinite(uv).all(axis=1)
+        if ok.all():  # the usual case: no row selection
+            ok = slice(None)
+        elif not ok.any():
+            return np.full(uv.shape, np.nan)
         out = np.full(uv.shape, np.nan)
-        ok = np.all(np.isfinite(uv), axis=1)
-        if not np.any(ok):
-            return out
         if self.pose is None:
             p = self.camera.undistort_px(uv[ok]) if self.camera is not None else uv[ok]
             s = float(self.scale_mm_per_px)  # type: ignore[arg-type]
@@ -332,6 +337,8 @@ class PlaneMapper:
         with np.errstate(divide="ignore", invalid="ignore"):
             pw = q[:, :2] / q[:, 2:3]
         pw[~(q[:, 2] > 0)] = np.nan  # ray parallel to or away from the plane
+        if isinstance(ok, slice):
+            return pw
         out[ok] = pw
         return out
 
@@ -383,39 +390,40 @@ class PlaneMapper:
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         N = len(uv)
         centre = uv.copy()
+        uv_ok = np.isfinite(uv).all(axis=1)
         has = np.zeros(N, dtype=bool)
         c = None
         if corners_px is not None:
             c = np.asarray(corners_px, dtype=np.float64).reshape(N, 4, 2)
-            has = np.all(np.isfinite(c), axis=(1, 2))
-            miss = has & ~np.all(np.isfinite(uv), axis=1)
-            centre[miss] = c[miss].mean(axis=1)
+            has = np.isfinite(c).all(axis=(1, 2))
+            miss = has & ~uv_ok
+            if miss.any():
+                centre[miss] = c[miss].mean(axis=1)
         jac = np.zeros(N, dtype=bool)
         C = None
         if cov_px2 is not None:
             C = np.asarray(cov_px2, dtype=np.float64).reshape(N, 2, 2)
-            jac = np.all(np.isfinite(centre), axis=1) & np.all(np.isfinite(C), axis=(1, 2))
+            jac = np.isfinite(centre).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
         # one mapping call for centres, corners and the Jacobian's stencil (the per-call
         # cost of the iterated undistortion dominates at a few targets per frame)
         h = _JAC_STEP_PX
-        offs = np.array([[h, 0], [-h, 0], [0, h], [0, -h]])
         nc, nj = 4 * int(has.sum()), 4 * int(jac.sum())
         parts = [centre]
         if nc:
             parts.append(c[has].reshape(-1, 2))
         if nj:
-            parts.append((centre[jac][:, None, :] + offs[None]).reshape(-1, 2))
+            parts.append((centre[jac][:, None, :] + _JAC_OFFSETS).reshape(-1, 2))
         m = self.map_px(np.concatenate(parts) if len(parts) > 1 else centre)
         xy = m[:N].copy()
         if nc and self.pose is not None:  # the corner average: the square's exact centre
-            xy[has] = m[N : N + nc].reshape(-1, 4, 2).mean(axis=1)
+            xy[has] = m[N : N + nc].reshape(-1, 4, 2).sum(axis=1) * 0.25
         cov = np.full((N, 2, 2), np.nan)
         if nj:
             mj = m[N + nc :].reshape(-1, 4, 2)
             J = np.empty((len(mj), 2, 2))
-            J[:, :, 0] = (mj[:, 0] - mj[:, 1]) / (2 * h)
-            J[:, :, 1] = (mj[:, 2] - mj[:, 3]) / (2 * h)
-            cov[jac] = J @ C[jac] @ np.transpose(J, (0, 2, 1))
+            J[:, :, 0] = (mj[:, 0] - mj[:, 1]) * (0.5 / h)
+            J[:, :, 1] = (mj[:, 2] - mj[:, 3]) * (0.5 / h)
+            cov[jac] = J @ C[jac] @ J.transpose(0, 2, 1)
         return xy, cov
 
     def map_observations(self, observations: Sequence[Observation]) -> list[PlanePoint]:

@@ -178,6 +178,8 @@ class PredictingStage:
 def _as_state(st: Any, frame: int, t_s: float, name: str) -> State:
     """Accept a State or an estimator's own record/array as a State at ``t_s``."""
     if isinstance(st, State):
+        if st.frame == frame and st.t_s == t_s and st.target == name:
+            return st  # already the record wanted (the stvision estimator's prediction)
         return State(
             frame,
             t_s,

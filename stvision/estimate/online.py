@@ -84,8 +84,9 @@ class _Discretiser:
         return hit
 
     def rows3(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """First three rows of ``F`` (``(2, 3, n)``) and the diagonal of ``Q1`` there
-        (``(2, 3)``) for a prediction step ``dt`` (x, v, a only: what a prediction outputs).
+        """First three rows of ``F`` (``(2, 3, n)``, or ``(3, n)`` when both axes share
+        it) and the diagonal of ``Q1`` there (``(2, 3)`` or ``(3,)``) for a prediction
+        step ``dt`` (x, v, a only: what a prediction outputs).
         The same approximation as ``__call__(dt, exact=False)``."""
         key = round(dt * 1e9)
         hit = self._rows.get(key)
@@ -101,8 +102,8 @@ class _Discretiser:
                 E3 = E3 + (d2 * delta / 6.0) * self._A3
                 return E3 @ Fq, np.diagonal(Qq, axis1=-2, axis2=-1)[:, :3]
         if self.systems is None and self.model != "singer":  # polynomial: closed form
-            F3 = dt**self._ef3 * self._cf3
-            return np.broadcast_to(F3, (2, *F3.shape)), dt**self._eq3 * self._cq3
+            # (3, n) and (3,): they broadcast against both axes' (2, n) states
+            return dt**self._ef3 * self._cf3, dt**self._eq3 * self._cq3
         F, Q, _ = self(dt)
         F3 = np.broadcast_to(F, (2, *F.shape[-2:]))[:, :3, :].copy()
         Qd = np.broadcast_to(np.diagonal(Q, axis1=-2, axis2=-1), (2, Q.shape[-1]))[:, :3].copy()
@@ -511,7 +512,7 @@ class OnlineEstimator:
         F3, Qd3 = self._disc.rows3(dt)
         # only position, velocity and acceleration are output: first three rows of F
         x3 = (F3 @ self._x[:, :, None])[:, :, 0]
-        pd = np.sum((F3 @ self._P) * F3, axis=-1) + self._qrow * Qd3
+        pd = ((F3 @ self._P) * F3).sum(axis=-1) + self._qrow * Qd3
         return State(
             fr,
             t_s,
