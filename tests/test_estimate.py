@@ -364,6 +364,39 @@ def test_car_whittle_recovers_model(car_runs):
     assert auto.model == "car"
 
 
+def test_car_whittle_scoring_matches_dense_reference(car_runs):
+    # the Whittle fit's Fisher scoring (analytic gradient) must reach the optimum that a
+    # thorough reference search finds: scipy's Nelder-Mead started from the truth and
+    # restarted to convergence, on exact car paths
+    from scipy.optimize import minimize
+
+    from stvision.estimate import offline as off
+
+    t, x, z, q, sigma = car_runs
+    T = float(t[1] - t[0])
+    for j in range(2):
+        s = off._whittle_setup(z[:, j], T, sigma**2, False)
+        # gradient of the objective against central differences at the starts
+        U = s.starts
+        f, g, _ = off._whittle_nll_grad(s, U, s.per, s.r)
+        np.testing.assert_allclose(f, off._whittle_nll(s, U, s.per, s.r))
+        for i in range(U.shape[1]):
+            e = np.zeros(U.shape[1])
+            e[i] = 1e-6
+            num = off._whittle_nll(s, U + e, s.per, s.r) - off._whittle_nll(s, U - e, s.per, s.r)
+            np.testing.assert_allclose(g[:, i], num / 2e-6, rtol=1e-4, atol=1e-3)
+        (X, fX) = off._whittle_fit_group([s])[0]
+        u0 = np.r_[np.log(CAR_PARAMS), np.log(q), np.log(sigma**2)]
+        fun = lambda u, s=s: float(off._whittle_nll(s, u[None], s.per, s.r)[0])  # noqa: E731
+        best = minimize(fun, u0, method="Nelder-Mead", options={"maxfev": 6000, "xatol": 1e-6})
+        for _ in range(3):  # restarts: Nelder-Mead stalls in curved valleys
+            best = minimize(fun, best.x, method="Nelder-Mead", options={"maxfev": 6000})
+        assert np.min(fX) <= best.fun + 1e-3
+        k = int(np.argmin(fX))
+        # the same optimum: the resonance's frequency and damping agree
+        np.testing.assert_allclose(np.exp(X[k, :2]), np.exp(best.x[:2]), rtol=0.02)
+
+
 def test_car_auto_beats_cj_on_car_data(car_runs):
     # the Whittle fit alone used to settle on a spurious weakly damped factor near Nyquist
     # on some paths; candidates are now ranked by the exact likelihood

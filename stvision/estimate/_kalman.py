@@ -111,11 +111,24 @@ def kalman_forward(
     N = z.shape[0]
     B = z.shape[1]
     n = x0.shape[1]
-    H = np.broadcast_to(np.asarray(H, dtype=float), (N, n)) if np.ndim(H) == 1 else H
+    H = np.asarray(H, dtype=float)
+    # a constant unit measurement row (the usual h = e_j): P h and x h are slices
+    unit = -1
+    if H.ndim == 1 and np.count_nonzero(H) == 1 and H[np.flatnonzero(H)[0]] == 1.0:
+        unit = int(np.flatnonzero(H)[0])
+    H = np.broadcast_to(H, (N, n)) if H.ndim == 1 else H
     qs = np.asarray(qscale, dtype=float).reshape(B, 1, 1)
-    qst = None
+    batched = F.ndim == 4
+    # process noise per step, built in one go: (N, n, n) shared or (N, B, n, n)
     if qscale_t is not None:
         qst = np.broadcast_to(np.asarray(qscale_t, dtype=float), (N, B))[:, :, None, None] * qs
+        Qall = qst * (Qa if batched else Qa[:, None])
+    elif batched or Qa.ndim == 4:
+        Qall = qs[None] * (Qa if Qa.ndim == 4 else Qa[:, None])
+    else:
+        Qall = qs[None] * Qa[:, None]  # (N, B, n, n)
+    if Qc is not None:
+        Qall = Qall + (Qc if Qc.ndim == 4 else Qc[:, None])
     valid = np.asarray(valid, dtype=bool)
     x = np.array(x0, dtype=float)
     P = np.array(P0, dtype=float)
@@ -132,26 +145,32 @@ def kalman_forward(
     Rv = np.where(valid, R, np.inf)  # infinite variance: no update where not valid
     any_valid = valid.any(axis=1)
     FT = np.swapaxes(F, -1, -2)
-    batched = F.ndim == 4
     for k in range(N):
         if k > 0:
-            x = (x[:, None, :] @ FT[k])[:, 0] if batched else x @ FT[k]
-            Qk = qs * Qa[k] if qst is None else qst[k] * Qa[k]
-            if Qc is not None:
-                Qk += Qc[k]
-            P = F[k] @ P @ FT[k] + Qk
+            if batched:
+                x = (x[:, None, :] @ FT[k])[:, 0]
+            else:
+                x = x @ FT[k]
+            P = F[k] @ P @ FT[k]
+            P += Qall[k]
         if store:
             xp[k] = x
             Pp[k] = P
         if any_valid[k]:
-            h = H[k]
-            Ph = P @ h
-            S = Ph @ h + Rv[k]
-            nu = zz[k] - x @ h
+            if unit >= 0:
+                Ph = P[:, :, unit]
+                S = Ph[:, unit] + Rv[k]
+                nu = zz[k] - x[:, unit]
+            else:
+                h = H[k]
+                Ph = P @ h
+                S = Ph @ h + Rv[k]
+                nu = zz[k] - x @ h
             K = Ph / S[:, None]
             x = x + K * nu[:, None]
             P = P - K[:, :, None] * Ph[:, None, :]
-            P = 0.5 * (P + np.swapaxes(P, -1, -2))
+            P += P.transpose(0, 2, 1)
+            P *= 0.5
             nu_all[k] = nu
             S_all[k] = S
         if store:

@@ -1180,113 +1180,6 @@ def _car_periodogram(zg: np.ndarray, T: float):
     return 2.0 * np.pi * f, per, wt
 
 
-def _nelder_mead_batch(
-    fun,
-    x0: np.ndarray,
-    lb: np.ndarray,
-    ub: np.ndarray,
-    *,
-    maxfev: int,
-    xatol: float,
-    fatol: float,
-    indexed: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Bounded Nelder-Mead (the algorithm of ``scipy.optimize.minimize``) on ``P`` problems.
-
-    The problems advance in lock-step, so that each iteration costs at most two calls of
-    the vectorised objective ``fun(X) -> (M,)`` for ``X`` of shape ``(M, n)`` (the
-    reflection, then the expansion or contraction that it calls for; a shrink adds one).
-    The objective must treat its rows independently (the value of a row does not depend
-    on the others). Per problem the sequence of points is that of scipy's
-    ``method="Nelder-Mead"`` (non-adaptive coefficients, its initial simplex and bounds
-    handling); a problem stops at convergence or when it has used ``maxfev`` evaluations
-    (checked per iteration). ``lb, ub`` are ``(n,)`` or per problem ``(P, n)``. With
-    ``indexed`` the objective is called as ``fun(X, which)``, ``which (M,)`` the problem
-    of each row (problems may have different objectives). Returns ``x (P, n)`` and
-    ``f (P,)``.
-    """
-    rho, chi, psi, sig = 1.0, 2.0, 0.5, 0.5
-    x0 = np.asarray(x0, dtype=float)
-    P, n = x0.shape
-    lb = np.broadcast_to(np.asarray(lb, dtype=float), (P, n))
-    ub = np.broadcast_to(np.asarray(ub, dtype=float), (P, n))
-    x0 = np.clip(x0, lb, ub)
-    sim = np.repeat(x0[:, None, :], n + 1, axis=1)
-    idx = np.arange(n)
-    diag = sim[:, idx + 1, idx]
-    sim[:, idx + 1, idx] = np.where(diag != 0, (1 + 0.05) * diag, 0.00025)
-    sim = np.where(sim > ub[:, None], 2 * ub[:, None] - sim, sim)
-    sim = np.clip(sim, lb[:, None], ub[:, None])
-
-    def call(X, which):
-        return fun(X, which) if indexed else fun(X)
-
-    fsim = call(sim.reshape(-1, n), np.repeat(np.arange(P), n + 1)).reshape(P, n + 1)
-    nfev = np.full(P, n + 1)
-    order = np.argsort(fsim, axis=1, kind="stable")
-    sim = np.take_along_axis(sim, order[:, :, None], axis=1)
-    fsim = np.take_along_axis(fsim, order, axis=1)
-    a = np.arange(P)  # the active problems
-    while True:
-        s, fs = sim[a], fsim[a]
-        conv = (np.max(np.abs(s[:, 1:] - s[:, :1]), axis=(1, 2)) <= xatol) & (
-            np.max(np.abs(fs[:, :1] - fs[:, 1:]), axis=1) <= fatol
-        )
-        go = ~conv & (nfev[a] < maxfev)
-        if not go.all():
-            a, s, fs = a[go], s[go], fs[go]
-        if a.size == 0:
-            break
-        la, ua = lb[a], ub[a]
-        xbar = s[:, :-1].sum(axis=1) / n
-        worst = s[:, -1]
-        xr = np.clip((1 + rho) * xbar - rho * worst, la, ua)
-        fxr = call(xr, a)
-        nfev[a] += 1
-        new_x = xr.copy()
-        new_f = fxr.copy()
-        e = fxr < fs[:, 0]  # expansion
-        c = ~e & (fxr >= fs[:, -2])  # contraction (outside if fxr < f_worst, else inside)
-        shrink = np.zeros(a.size, dtype=bool)
-        ec = e | c
-        if np.any(ec):
-            outside = fxr < fs[:, -1]
-            xe = (1 + rho * chi) * xbar - rho * chi * worst
-            xc = np.where(
-                outside[:, None],
-                (1 + psi * rho) * xbar - psi * rho * worst,
-                (1 - psi) * xbar + psi * worst,
-            )
-            x2 = np.clip(np.where(e[:, None], xe, xc), la, ua)[ec]
-            f2 = np.empty(a.size)
-            f2[ec] = call(x2, a[ec])
-            x2full = np.empty_like(xr)
-            x2full[ec] = x2
-            nfev[a[ec]] += 1
-            better = e & (f2 < fxr)
-            ok = c & np.where(outside, f2 <= fxr, f2 < fs[:, -1])
-            take = better | ok
-            new_x[take], new_f[take] = x2full[take], f2[take]
-            shrink = c & ~ok
-        keep = ~shrink
-        s[keep, -1] = new_x[keep]
-        fs[keep, -1] = new_f[keep]
-        if np.any(shrink):
-            ss = s[shrink]
-            ls, us = la[shrink][:, None], ua[shrink][:, None]
-            ss[:, 1:] = np.clip(ss[:, :1] + sig * (ss[:, 1:] - ss[:, :1]), ls, us)
-            fs_s = fs[shrink]
-            fs_s[:, 1:] = call(ss[:, 1:].reshape(-1, n), np.repeat(a[shrink], n)).reshape(-1, n)
-            s[shrink], fs[shrink] = ss, fs_s
-            nfev[a[shrink]] += n
-        order = np.argsort(fs, axis=1, kind="stable")
-        ar = np.arange(a.size)[:, None]
-        sim[a] = s[ar, order]
-        fsim[a] = fs[ar, order]
-    log.debug("nelder-mead nfev %s", nfev)
-    return sim[:, 0], np.min(fsim, axis=1)
-
-
 @dataclass
 class _Whittle:
     """Data of one axis' Whittle fit (:func:`_whittle_setup`)."""
@@ -1374,6 +1267,164 @@ def _whittle_nll(s: _Whittle, U: np.ndarray, per: np.ndarray, r) -> np.ndarray:
     return out
 
 
+def _whittle_nll_grad(s: _Whittle, U: np.ndarray, per: np.ndarray, r):
+    """Whittle negative log-likelihood, its gradient and Fisher information per row of ``U``.
+
+    As :func:`_whittle_nll` (same value), plus the analytic gradient ``(M, n)`` and the
+    expected Hessian ``sum_k wt_k dlogS_k dlogS_k^T`` ``(M, n, n)`` (the Fisher
+    information of the Whittle likelihood, positive semi-definite: a Gauss-Newton
+    matrix for Fisher scoring). Rows outside the model's domain get ``1e300``.
+    """
+    U = np.atleast_2d(U)
+    M, n = U.shape
+    f_hi = 0.5 / s.T
+    f = np.full(M, 1e300)
+    g = np.zeros((M, n))
+    H = np.broadcast_to(np.eye(n), (M, n, n)).copy()
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        fz = np.exp(U[:, :4])
+        sharp = ((fz[:, 0::2] > CAR_SHARP_MAX * f_hi) & (fz[:, 1::2] < CAR_SHARP_ZETA)).any(1)
+        ok = np.flatnonzero(~sharp)
+        if ok.size == 0:
+            return f, g, H
+        V, fz = U[ok], fz[ok]
+        if per.ndim == 2:
+            per = per[ok]
+        if not s.free_r and np.ndim(r) == 2:
+            r = r[ok]
+        ww = s.ww  # (7, nf)
+        w1 = 2.0 * np.pi * fz[:, 0, None, None]
+        w2 = 2.0 * np.pi * fz[:, 2, None, None]
+        z1 = fz[:, 1, None, None]
+        z2 = fz[:, 3, None, None]
+        a1 = w1 * w1 - ww
+        b1 = (2.0 * z1 * w1) ** 2 * ww
+        d1 = a1 * a1 + b1
+        a2 = w2 * w2 - ww
+        b2 = (2.0 * z2 * w2) ** 2 * ww
+        d2 = a2 * a2 + b2
+        ga = 1.0 / (s.ww2 * d1 * d2)  # (m, 7, nf)
+        G = ga.sum(axis=1) / s.T
+        # dG/du: d(1/d)/du = -(dd/du) / d^2; u = log f (dw/du = w), log zeta
+        e1 = ga / d1
+        e2 = ga / d2
+        dG = np.empty((ok.size, 4, G.shape[1]))
+        dG[:, 0] = -(e1 * (4.0 * w1 * w1 * a1 + 2.0 * b1)).sum(axis=1) / s.T
+        dG[:, 1] = -(e1 * (2.0 * b1)).sum(axis=1) / s.T
+        dG[:, 2] = -(e2 * (4.0 * w2 * w2 * a2 + 2.0 * b2)).sum(axis=1) / s.T
+        dG[:, 3] = -(e2 * (2.0 * b2)).sum(axis=1) / s.T
+        q = np.exp(V[:, 4, None])
+        rr = np.exp(V[:, 5, None]) if s.free_r else r
+        Sm = q * G + rr  # S / Dw
+        S = s.Dw * Sm
+        good = np.isfinite(S).all(axis=1) & ~(S <= 0).any(axis=1) & np.isfinite(dG).all((1, 2))
+        Sg = np.where(good[:, None], S, 1.0)
+        Smg = np.where(good[:, None], Sm, 1.0)
+        wt = 1.0 if s.wt is None else s.wt
+        terms = np.log(Sg) + per / Sg
+        val = np.sum(wt * terms, axis=1)
+        J = np.empty((ok.size, n, G.shape[1]))  # dlogS/du
+        J[:, :4] = q[:, :, None] * dG / Smg[:, None, :]
+        J[:, 4] = q * G / Smg
+        if s.free_r:
+            J[:, 5] = np.broadcast_to(rr, Sm.shape) / Smg
+        J = np.where(good[:, None, None], J, 0.0)
+        res = wt * (1.0 - per / Sg)
+        gr = np.einsum("mk,mik->mi", res, J)
+        Hm = np.einsum("mik,mjk->mij", J * wt, J)
+    f[ok] = np.where(good, val, 1e300)
+    g[ok] = np.where(good[:, None], gr, 0.0)
+    H[ok] = np.where(good[:, None, None], Hm, np.eye(n))
+    return f, g, H
+
+
+def _scoring_batch(
+    fun,
+    x0: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    *,
+    project=None,
+    maxiter: int = 200,
+    ftol: float = 1e-9,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bounded Levenberg-Marquardt Fisher scoring of ``P`` problems in lock-step.
+
+    ``fun(X, which) -> (f (M,), grad (M, n), fisher (M, n, n))`` for rows ``X`` of the
+    problems ``which``. A step solves ``(I + lam diag(I)) d = -grad`` (the bounds by
+    projection: components pinned at a bound by a descent direction are held), is kept
+    when it lowers ``f`` (``lam`` then shrinks) and otherwise retried with a larger
+    ``lam``. A problem stops when a kept step lowers ``f`` by less than ``ftol``
+    (relative, plus 1e-9 absolute) twice in a row, or ``lam`` exceeds 1e10. ``project``
+    (optional) maps rows into a further feasible set (after the bounds), and components
+    that it moves on a small descent step are held too. Returns ``x (P, n)`` and
+    ``f (P,)``.
+    """
+    x = np.clip(np.asarray(x0, dtype=float), lb, ub)
+    P, n = x.shape
+    lb = np.broadcast_to(np.asarray(lb, dtype=float), (P, n))
+    ub = np.broadcast_to(np.asarray(ub, dtype=float), (P, n))
+    if project is not None:
+        x = project(x)
+    fx, gx, Hx = fun(x, np.arange(P))
+    lam = np.full(P, 1e-3)
+    small = np.zeros(P, dtype=int)
+    active = np.isfinite(fx) & (fx < 1e299)
+    eye = np.eye(n)
+    for _ in range(maxiter):
+        a = np.flatnonzero(active)
+        if a.size == 0:
+            break
+        g, H = gx[a], Hx[a]
+        # hold the components at a bound that the gradient pushes outward
+        held = ((x[a] <= lb[a]) & (g > 0)) | ((x[a] >= ub[a]) & (g < 0))
+        if project is not None:
+            probe = x[a] - 1e-6 * np.sign(g)
+            held |= np.abs(project(probe) - probe) > 0
+        g = np.where(held, 0.0, g)
+        dg = np.maximum(np.diagonal(H, axis1=1, axis2=2), 1e-12)
+        A = H + lam[a, None, None] * (dg[:, :, None] * eye)
+        A = np.where(held[:, :, None] | held[:, None, :], eye * dg[:, :, None], A)
+        try:
+            d = -np.linalg.solve(A, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            d = -g / dg
+        d = np.where(held, 0.0, d)
+        d = np.clip(d, -2.0, 2.0)  # at most a factor e^2 per step in any parameter
+        xt = np.clip(x[a] + d, lb[a], ub[a])
+        if project is not None:
+            xt = project(xt)
+        ft, gt, Ht = fun(xt, a)
+        acc = ft < fx[a]
+        gain = fx[a] - ft
+        ia = a[acc]
+        tiny = gain[acc] <= ftol * np.abs(fx[ia]) + 1e-9
+        x[ia], fx[ia], gx[ia], Hx[ia] = xt[acc], ft[acc], gt[acc], Ht[acc]
+        lam[ia] = np.maximum(lam[ia] / 3.0, 1e-9)
+        small[ia] = np.where(tiny, small[ia] + 1, 0)
+        rej = a[~acc]
+        lam[rej] *= 4.0
+        active[ia[small[ia] >= 2]] = False
+        active[rej[lam[rej] > 1e10]] = False
+    return x, fx
+
+
+def _whittle_project(T: float):
+    """Projection onto the Whittle fit's domain: a factor above :data:`CAR_SHARP_MAX` of
+    Nyquist gets its damping raised to :data:`CAR_SHARP_ZETA` (log parameters)."""
+    lf = np.log(CAR_SHARP_MAX * 0.5 / T)
+    lz = np.log(CAR_SHARP_ZETA)
+
+    def project(U: np.ndarray) -> np.ndarray:
+        U = U.copy()
+        for j in (0, 2):
+            bad = (U[:, j] > lf) & (U[:, j + 1] < lz)
+            U[bad, j + 1] = lz
+        return U
+
+    return project
+
+
 def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittle:
     """Periodogram, starting points and bounds of one axis' Whittle fit."""
     w, per, wt = _car_periodogram(zg, T)
@@ -1389,10 +1440,12 @@ def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittl
         g = _whittle_shape(s, U4)
         # the level whose model meets the data where the signal dominates the noise
         ratio = (per / Dw - rr) / g
-        okr = ratio > 0
-        med = np.array(
-            [np.median(ratio[i, okr[i]]) if np.any(okr[i]) else np.nan for i in range(len(U4))]
-        )
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: NaN
+                med = np.nanmedian(np.where(ratio > 0, ratio, np.nan), axis=1)
         return np.where(
             np.isfinite(med), np.log(np.where(np.isfinite(med), med, 1.0)), np.log(rr) - 20
         )
@@ -1427,12 +1480,12 @@ def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittl
 
 
 def _whittle_fit_group(group: list[_Whittle]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Nelder-Mead of several axes' fits (same parameter count) in one lock-step batch.
+    """Fisher scoring of several axes' fits (same parameter count) in one lock-step batch.
 
     Returns per axis the optima of its starts and their values ``(X, fX)``. Each start
-    follows the same sequence of points as when fitted alone.
+    follows the same sequence of points as when fitted alone (:func:`_scoring_batch`
+    with the analytic gradient and Fisher information of :func:`_whittle_nll_grad`).
     """
-    opts = {"maxfev": 1200, "xatol": 1e-3, "fatol": 1e-4}
     s0 = group[0]
     owner = np.concatenate([np.full(len(s.starts), a) for a, s in enumerate(group)])
     starts = np.concatenate([s.starts for s in group])
@@ -1444,31 +1497,29 @@ def _whittle_fit_group(group: list[_Whittle]) -> list[tuple[np.ndarray, np.ndarr
         and (s.wt is None or np.array_equal(s.wt, s0.wt))
         for s in group
     )
-    if stack:
+    if stack or len(group) == 1:
         PER = np.stack([s.per for s in group])
         RR = np.array([[s.r] for s in group])
 
         def f(X, which):
             o = owner[which]
-            return _whittle_nll(s0, X, PER[o], RR[o])
+            return _whittle_nll_grad(s0, X, PER[o], RR[o])
 
     else:
+        n = starts.shape[1]
 
         def f(X, which):
             o = owner[which]
-            out = np.empty(X.shape[0])
+            M = X.shape[0]
+            out = (np.empty(M), np.empty((M, n)), np.empty((M, n, n)))
             for a, s in enumerate(group):
                 m = o == a
                 if np.any(m):
-                    out[m] = _whittle_nll(s, X[m], s.per, s.r)
+                    for dst, src in zip(out, _whittle_nll_grad(s, X[m], s.per, s.r), strict=True):
+                        dst[m] = src
             return out
 
-    x1, f1_ = _nelder_mead_batch(f, starts, lb, ub, indexed=True, **opts)
-    # restart (Nelder-Mead stalls in curved valleys)
-    x2, f2_ = _nelder_mead_batch(f, x1, lb, ub, indexed=True, **opts)
-    take2 = f2_ < f1_
-    X = np.where(take2[:, None], x2, x1)
-    fX = np.where(take2, f2_, f1_)
+    X, fX = _scoring_batch(f, starts, lb, ub, project=_whittle_project(s0.T))
     return [(X[owner == a], fX[owner == a]) for a in range(len(group))]
 
 
@@ -1510,9 +1561,8 @@ def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: 
     ``(params, q, r)``, or with ``candidates`` the local optima found from several starts
     as ``[(params, q, r, whittle_nll), ...]`` (best first).
 
-    The likelihood is vectorised over parameter points and every start's Nelder-Mead
-    runs at once (:func:`_nelder_mead_batch`): the cost is set by the number of
-    iterations of the slowest start, not by their sum.
+    Every start is refined at once by Fisher scoring with the analytic gradient
+    (:func:`_scoring_batch`): the cost is set by the iterations of the slowest start.
     """
     out = _car_whittle_multi(T, [(zg, r, r_known)])[0]
     return out if candidates else out[0][:3]
@@ -1553,24 +1603,29 @@ def _car_scaled(p: _Prepared, params):
     return F * (g[:, None] / g[None, :]), Q1 * np.outer(g, g), g
 
 
-def _car_pass(
-    p: _Prepared, d: int, params, q, rscale, *, store: bool, smoothed: bool, rho=None, FQg=None
-):
-    """Filter (and smooth) axis ``d`` with the ``car`` model, in scaled coordinates.
+CAR_BATCH_MAX = 400_000  # batched car passes: at most this many (step x problem) matrices
 
-    ``rho`` (N, K): ``K`` problems of axis ``d`` with the process-noise levels
-    ``q * rho[:, j]`` (the prior's stationary acceleration covariance at ``q * rho[0, j]``);
-    None: one problem at ``q``. ``FQg``: :func:`_car_scaled` when at hand.
+
+def _car_multi_pass(p: _Prepared, items, rho: np.ndarray, *, store: bool, smoothed: bool):
+    """Filter (and smooth) several ``car`` problems ``items = [(axis, params, q, rscale,
+    FQg)]`` with levels ``rho (N, B)`` (column ``b`` for item ``b``) in one pass, in
+    scaled coordinates (state ``i`` in mm / T^i).
+
+    Returns the forward pass and, with ``store``, the smoothed (or filtered) means
+    ``(N, B, 6)`` and covariances ``(N, B, 6, 6)`` in the model's own units.
     """
-    F, Q1, g = _car_scaled(p, params) if FQg is None else FQg
-    n = F.shape[-1]
-    rho = np.ones((p.t.size, 1)) if rho is None else np.asarray(rho, dtype=float)
-    K = rho.shape[1]
-    cols = np.full(K, d)
+    n = 6
+    g = p.T ** np.arange(n)
+    cols = np.array([it[0] for it in items], dtype=int)
+    F = np.stack([it[4][0] for it in items], axis=1)
+    Q1 = np.stack([it[4][1] for it in items], axis=1)
+    qv = np.array([float(it[2]) for it in items])
+    rv = np.array([float(it[3]) for it in items])
+    rho = np.asarray(rho, dtype=float)
     z = p.z[:, cols]
-    R = p.w[:, cols] * rscale
+    R = p.w[:, cols] * rv[None, :]
     x0, P0 = _prior_cols(p, R, cols, n)
-    P0 = _car_prior(P0, [params] * K, q * rho[0])
+    P0 = _car_prior(P0, [it[1] for it in items], qv * rho[0])
     x0 = x0 * g
     P0 = P0 * np.outer(g, g)
     h = np.zeros(n)
@@ -1578,7 +1633,7 @@ def _car_pass(
     fp = kalman_forward(
         F,
         Q1,
-        np.full(K, float(q)),
+        qv,
         h,
         z,
         R,
@@ -1592,14 +1647,14 @@ def _car_pass(
     if not store:
         return fp, None, None
     xs, Ps = rts_backward(F, fp) if smoothed else (fp.xf, fp.Pf)
-    return fp, xs[:, 0] / g, Ps[:, 0] / np.outer(g, g)
+    return fp, xs / g, Ps / np.outer(g, g)
 
 
 def _car_loglik_batch(p: _Prepared, items) -> np.ndarray:
     """Exact log-likelihoods of ``car`` models ``items = [(axis, params, q, rscale), ...]``.
 
-    The same as :func:`_car_pass` per item (``store=False``), in one filter pass over the
-    batch (one transition matrix per problem).
+    The same as :func:`_car_multi_pass` without levels and storage, in one filter pass
+    over the batch (one transition matrix per problem).
     """
     from stvision.estimate._models import car_matrices
 
@@ -1721,6 +1776,7 @@ def _estimate_car(
         if fit_axes:
             sel = _car_select_axes(p, fit_axes, zgs, r_nom[fit_axes])
             fitted = dict(zip(fit_axes, sel, strict=True))
+    setup = []
     for d in range(D):
         if params is None and d in quiet:
             tm = p.t[p.meas[:, d]]
@@ -1735,33 +1791,54 @@ def _estimate_car(
             pd = pp.reshape(-1, 4)[d if pp.size > 4 else 0]
             qd = float(np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,))[d])
             rd = float(r_nom[d])
-        rscale = rd / r_nom[d]
-        FQg = _car_scaled(p, pd)
-        rho_d = None
-        if adaptive and d not in quiet:
-
-            def score(rhos, d=d, pd=pd, qd=qd, rscale=rscale, FQg=FQg):
-                fp_, _, _ = _car_pass(
-                    p, d, pd, qd, rscale, store=False, smoothed=False, rho=rhos, FQg=FQg
-                )
-                return fp_.loglik()
-
-            f_lo = float(min(pd[0], pd[2]))
-            rho_d, ll_stat[d] = _adapt_axis(p, d, _car_gain2_of(pd), 2, qd, rd, f_lo, score)
+        setup.append((d, pd, qd, rd / r_nom[d], _car_scaled(p, pd), rd))
+    if adaptive:  # the adaptive candidates of every axis, scored in one pass where it fits
+        ad = [d for d in range(D) if d not in quiet]
+        cand = {}
+        for d in ad:
+            _, pd, qd, _, _, rd = setup[d]
+            cand[d] = _adapt_candidates(
+                p, d, _car_gain2_of(pd), 2, qd, rd, float(min(pd[0], pd[2]))
+            )
+        total = sum(len(cand[d][0]) for d in ad)
+        if ad and N * total <= CAR_BATCH_MAX:
+            items = [setup[d][:5] for d in ad for _ in cand[d][0]]
+            rhos = np.stack([c for d in ad for c in cand[d][0]], axis=1)
+            lls = _car_multi_pass(p, items, rhos, store=False, smoothed=False)[0].loglik()
+            split = np.cumsum([len(cand[d][0]) for d in ad])[:-1]
+            scores = dict(zip(ad, np.split(lls, split), strict=True))
+        else:
+            scores = {
+                d: _car_multi_pass(
+                    p,
+                    [setup[d][:5]] * len(cand[d][0]),
+                    np.stack(cand[d][0], axis=1),
+                    store=False,
+                    smoothed=False,
+                )[0].loglik()
+                for d in ad
+            }
+        for d in ad:
+            rho_d, ll_stat[d] = _adapt_choose(d, *cand[d], scores[d])
             if rho_d is not None:
                 rho_all[:, d], used[d] = rho_d, True
-                rho_d = rho_d[:, None]
-        fp, x, P = _car_pass(
-            p, d, pd, qd, rscale, store=True, smoothed=smoothed, rho=rho_d, FQg=FQg
+    # the final pass of every axis (batched where it fits)
+    groups = [list(range(D))] if N * D <= CAR_BATCH_MAX else [[d] for d in range(D)]
+    for grp in groups:
+        fp, x, P = _car_multi_pass(
+            p, [setup[d][:5] for d in grp], rho_all[:, grp], store=True, smoothed=smoothed
         )
-        if adaptive and np.isnan(ll_stat[d]):
-            ll_stat[d] = float(fp.loglik()[0])
-        xs[:, d], Ps[:, d] = x, P
-        pars[d], qs[d], rs[d] = pd, qd, rscale
-        ll[d] = float(fp.loglik()[0])
-        nis[d] = float(fp.sum_nis[0] / max(fp.m[0], 1))
-        bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
-        log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
+        llg = fp.loglik()
+        for j, d in enumerate(grp):
+            _, pd, qd, rscale, _, rd = setup[d]
+            if adaptive and np.isnan(ll_stat[d]):
+                ll_stat[d] = float(llg[j])
+            xs[:, d], Ps[:, d] = x[:, j], P[:, j]
+            pars[d], qs[d], rs[d] = pd, qd, rscale
+            ll[d] = float(llg[j])
+            nis[d] = float(fp.sum_nis[j] / max(fp.m[j], 1))
+            bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
+            log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
     edge = np.where(bw >= 0.45 / p.T, "high", "").astype(object)
     edge[list(quiet)] = "low"
     choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)", edge)
@@ -1934,6 +2011,14 @@ def _adapt_axis(p: _Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: f
     model (``rho = 1``) is scored with them, and the best by AIC wins, one degree of
     freedom counted per frame. Returns ``(rho (N,) or None, stationary loglik)``.
     """
+    cands, dofs, lengths = _adapt_candidates(p, d, gain2, m, q, r, f_lo)
+    lls = np.asarray(score(np.stack(cands, axis=1)), dtype=float)
+    return _adapt_choose(d, cands, dofs, lengths, lls)
+
+
+def _adapt_candidates(p: _Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: float):
+    """Candidate levels of :func:`_adapt_axis`: ``(cands, dofs, lengths)``, the first the
+    stationary model (``rho = 1``, no degree of freedom)."""
     T = p.T
     blind = ~p.meas[:, d] | (p.dt > 1.5 * T)
     cands, dofs, lengths = [np.ones(p.t.size)], [0], []
@@ -1951,7 +2036,12 @@ def _adapt_axis(p: _Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: f
             rho = np.exp(np.interp(p.t, tc, lr))
             cands.append(np.where(blind, np.maximum(rho, 1.0), rho))
             dofs.append(lr.size)
-    lls = np.asarray(score(np.stack(cands, axis=1)), dtype=float)
+    return cands, dofs, lengths
+
+
+def _adapt_choose(d: int, cands, dofs, lengths, lls: np.ndarray):
+    """The AIC choice of :func:`_adapt_axis` among ``cands`` scored ``lls``."""
+    lls = np.asarray(lls, dtype=float)
     aic = np.where(np.isfinite(lls), lls - np.asarray(dofs, dtype=float), -np.inf)
     best = int(np.argmax(aic))
     log.debug(
