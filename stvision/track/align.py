@@ -33,6 +33,7 @@ usual one, plus a floor for the interpolation bias above.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -261,6 +262,14 @@ def align(
     return res, float(rho)
 
 
+@lru_cache(maxsize=8)
+def _gauss_kernel(size: int) -> np.ndarray:
+    """The 1-D kernel ``cv2.GaussianBlur`` uses for ``(size, size)`` and sigma 0."""
+    import cv2
+
+    return cv2.getGaussianKernel(int(size), 0)
+
+
 #: Noise-correlation factor of the translation covariance (blurred residuals are correlated;
 #: calibrated on pure-noise renders so that the predicted scatter matches the measured one).
 _KAPPA = 1.0
@@ -307,9 +316,11 @@ def align_translation(
     y1 = int(np.ceil(t[1])) + th + pad + 1
     if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
         return None
-    roi = gray[y0:y1, x0:x1].astype(np.float32)
-    if g > 1:
-        roi = cv2.GaussianBlur(roi, (g, g), 0)
+    roi = gray[y0:y1, x0:x1]
+    if g > 1:  # = GaussianBlur of the float window (bit-identical), without the copy
+        roi = cv2.sepFilter2D(roi, cv2.CV_32F, _gauss_kernel(g), _gauss_kernel(g))
+    else:
+        roi = roi.astype(np.float32)
     pinv, m = fast["pinv"], fast["m"]
     M = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
