@@ -502,10 +502,11 @@ def run_live(
     last_index: int | None = None
     error: BaseException | None = None
     it = iter(source)
-    # the garbage collector's full passes scan every object alive (tens of thousands after
-    # importing OpenCV, SciPy and the renderer): 2-25 ms stalls, i.e. dropped frames.
+    # the garbage collector's full passes scan every object alive (~59 000 after importing
+    # OpenCV, SciPy and the renderer: 39 ms measured, ten dropped frames at 240 frames/s).
     # Objects alive at start-up (and once the pipeline is set up) are moved out of its
-    # reach; per-frame garbage is freed by reference counting.
+    # reach (a full pass then takes 0.1 ms); per-frame garbage is freed by reference
+    # counting.
     gc.collect()
     gc.freeze()
     try:
