@@ -1536,9 +1536,16 @@ def _whittle_candidates(s: _Whittle, X: np.ndarray, fX: np.ndarray):
 
 
 def _car_whittle_multi(T: float, axes: list[tuple[np.ndarray, float, bool]]):
-    """:func:`_car_whittle` (candidates) of several axes ``[(zg, r, r_known), ...]``.
+    """Whittle (frequency-domain) ML fits of the ``car`` model to regularly sampled axes
+    ``[(zg, r, r_known), ...]``: per axis the local optima found from several starts,
+    ``[(params, q, r, whittle_nll), ...]`` (best first).
 
-    The Nelder-Mead searches of all axes with the same parameter count run in one batch.
+    The fit uses the periodogram of the Hann-tapered second difference of the data, which
+    removes the model's double integrator (trends, drift, leakage from the record's ends);
+    its expectation is ``(2 - 2 cos wT)^2 (S_p,sampled(w) / T + r)``. Every start of every
+    axis with the same parameter count is refined at once by Fisher scoring with the
+    analytic gradient (:func:`_scoring_batch`): the cost is set by the iterations of the
+    slowest start.
     """
     setups = [_whittle_setup(zg, T, r, rk) for zg, r, rk in axes]
     res: list = [None] * len(setups)
@@ -1550,22 +1557,6 @@ def _car_whittle_multi(T: float, axes: list[tuple[np.ndarray, float, bool]]):
         for i, (X, fX) in zip(ids, fits, strict=True):
             res[i] = _whittle_candidates(setups[i], X, fX)
     return res
-
-
-def _car_whittle(zg: np.ndarray, T: float, r: float, r_known: bool, candidates: bool = False):
-    """Whittle (frequency-domain) ML fit of the ``car`` model to regularly sampled data.
-
-    The fit uses the periodogram of the Hann-tapered second difference of the data, which
-    removes the model's double integrator (trends, drift, leakage from the record's ends);
-    its expectation is ``(2 - 2 cos wT)^2 (S_p,sampled(w) / T + r)``. Returns
-    ``(params, q, r)``, or with ``candidates`` the local optima found from several starts
-    as ``[(params, q, r, whittle_nll), ...]`` (best first).
-
-    Every start is refined at once by Fisher scoring with the analytic gradient
-    (:func:`_scoring_batch`): the cost is set by the iterations of the slowest start.
-    """
-    out = _car_whittle_multi(T, [(zg, r, r_known)])[0]
-    return out if candidates else out[0][:3]
 
 
 def car_bandwidth_hz(params: np.ndarray, q: float, r_mm2: float, dt_s: float) -> float:
@@ -1688,21 +1679,16 @@ CAR_EXTRA_PARAMS = 4  # car has 4 more free parameters per axis than cj (AIC pen
 CAR_LL_TIE = 2.0  # exact log-likelihood units within which candidates count as tied
 
 
-def _car_select(p: _Prepared, d: int, zg: np.ndarray, r_nom: float):
-    """Car parameters of axis ``d``: Whittle local optima ranked by the exact likelihood.
+def _car_select_axes(p: _Prepared, axes: list[int], zgs: list[np.ndarray], r_noms: np.ndarray):
+    """Car parameters of each axis: Whittle local optima ranked by the exact likelihood.
 
     The Whittle fit weighs every periodogram bin alike, so a sharp, weakly damped factor
     near Nyquist fitted to the noise can win it; the exact (time-domain, prediction-error)
     likelihood on the real time stamps ranks the candidates instead, and among those
     within :data:`CAR_LL_TIE` of the best the one with the lowest equivalent bandwidth is
     kept (the data cannot tell them apart; the smoother one leaks less noise into the
-    acceleration).
+    acceleration). All axes: one batched Whittle search, one scoring pass.
     """
-    return _car_select_axes(p, [d], [zg], np.array([r_nom]))[0]
-
-
-def _car_select_axes(p: _Prepared, axes: list[int], zgs: list[np.ndarray], r_noms: np.ndarray):
-    """:func:`_car_select` of several axes: one batched Whittle search, one scoring pass."""
     all_cands = _car_whittle_multi(
         p.T,
         [(zg, float(r), bool(p.trusted[d])) for d, zg, r in zip(axes, zgs, r_noms, strict=True)],
