@@ -344,7 +344,7 @@ def car_runs():
 
 def test_car_psd_matches_polynomial():
     from stvision.estimate._models import car_polynomial
-    from stvision.estimate.offline import car_psd
+    from stvision.estimate._whittle import car_psd
 
     f = np.array([0.5, 3.0, 7.0, 20.0])
     ref = 2.0 / np.abs(np.polyval(car_polynomial(CAR_PARAMS), 2j * np.pi * f)) ** 2
@@ -370,7 +370,7 @@ def test_car_whittle_scoring_matches_dense_reference(car_runs):
     # restarted to convergence, on exact car paths
     from scipy.optimize import minimize
 
-    from stvision.estimate import offline as off
+    from stvision.estimate import _whittle as off
 
     t, x, z, q, sigma = car_runs
     T = float(t[1] - t[0])
@@ -475,7 +475,7 @@ def test_still_axis_has_no_signal_and_no_warning(caplog):
 
 def test_car_stationary_cov_matches_spectrum():
     from stvision.estimate._models import car_stationary_cov
-    from stvision.estimate.offline import car_psd
+    from stvision.estimate._whittle import car_psd
 
     P = car_stationary_cov(CAR_PARAMS, 3.0)
     w = np.linspace(1e-3, 2e3, 400001)
