@@ -52,6 +52,20 @@ stays one-dimensional over the ratio ``lambda = q / r`` and yields both ``q`` an
 Likelihood also ranks models: on shake-table motions ``cj`` beats ``ca`` (the white-jerk
 model cannot predict the jerk of an oscillation and its ML bandwidth comes out too high).
 
+The ``car`` model's acceleration is stationary, so its filter starts from the model's
+stationary acceleration covariance (position and velocity diffuse). Its Whittle fit
+(:mod:`stvision.estimate._whittle`) runs batched Fisher scoring with the analytic gradient
+from several starts; the local optima are ranked by the exact likelihood.
+
+Non-stationary motion (default with a fitted ``q``)
+---------------------------------------------------
+An earthquake record rises, holds and decays; one ``q`` over-smooths its strong phase or
+under-smooths the rest and its ends. After the stationary fit, the process noise becomes
+``q rho(t)``, the motion's local level fitted frame by frame with the model's shape held
+(:mod:`stvision.estimate._adaptive`), kept only when the exact likelihood beats the
+stationary model's by more than one unit per frame (AIC). ``smooth(adaptive=False)`` keeps
+one ``q``; ``EstimateResult.adaptive``, ``q_scale_t`` and ``loglik_stationary`` report it.
+
 Offline
 -------
 :func:`smooth` (forward filter + Rauch-Tung-Striebel smoother, zero lag; ``backend=
