@@ -600,3 +600,34 @@ def test_adaptive_q_leaves_stationary_data_alone(car_runs):
     assert np.all(err(ad) < 1.03 * err(st))
     same = ~ad.adaptive
     np.testing.assert_array_equal(ad.a_mm_s2[:, same], st.a_mm_s2[:, same])
+
+
+def test_kalman_blocks_of_steps_change_nothing(monkeypatch):
+    """Process noise and smoother gains are built per block of steps (memory): any block
+    size gives bit-identical results (per-step noise levels, extra noise, gaps)."""
+    from stvision.estimate import _kalman
+
+    rng = np.random.default_rng(8)
+    N, B = 200, 3
+    dt = np.full(N, 1 / 120)
+    dt[50] = 0.03
+    F, Q1 = model_matrices("cj", dt)
+    z = np.cumsum(rng.standard_normal((N, B)), axis=0)
+    valid = rng.random((N, B)) > 0.1
+    R = np.full((N, B), 0.04)
+    x0, P0 = np.zeros((B, 4)), np.tile(np.eye(4) * 1e4, (B, 1, 1))
+    kw = dict(qscale_t=np.exp(rng.standard_normal((N, B))), Qc=0.1 * Q1, n_diffuse=3)
+    h = np.array([1.0, 0, 0, 0])
+
+    def run():
+        fp = _kalman.kalman_forward(F, Q1, np.array([1.0, 2.0, 5.0]), h, z, R, valid, x0, P0, **kw)
+        return fp, _kalman.rts_backward(F, fp)
+
+    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 10**9)
+    fa, (xa, Pa) = run()
+    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 7)
+    fb, (xb, Pb) = run()
+    np.testing.assert_array_equal(fa.xf, fb.xf)
+    np.testing.assert_array_equal(fa.sum_logS, fb.sum_logS)
+    np.testing.assert_array_equal(xa, xb)
+    np.testing.assert_array_equal(Pa, Pb)

@@ -61,6 +61,9 @@ class ForwardPass:
         return ll, c
 
 
+_BLOCK_STEPS = 4096  # steps whose process noise / smoother gains are built at once
+
+
 def kalman_forward(
     F: np.ndarray,
     Qa: np.ndarray,
@@ -119,16 +122,22 @@ def kalman_forward(
     H = np.broadcast_to(H, (N, n)) if H.ndim == 1 else H
     qs = np.asarray(qscale, dtype=float).reshape(B, 1, 1)
     batched = F.ndim == 4
-    # process noise per step, built in one go: (N, n, n) shared or (N, B, n, n)
-    if qscale_t is not None:
-        qst = np.broadcast_to(np.asarray(qscale_t, dtype=float), (N, B))[:, :, None, None] * qs
-        Qall = qst * (Qa if batched else Qa[:, None])
-    elif batched or Qa.ndim == 4:
-        Qall = qs[None] * (Qa if Qa.ndim == 4 else Qa[:, None])
-    else:
-        Qall = qs[None] * Qa[:, None]  # (N, B, n, n)
-    if Qc is not None:
-        Qall = Qall + (Qc if Qc.ndim == 4 else Qc[:, None])
+    qst_all = (
+        None if qscale_t is None else np.broadcast_to(np.asarray(qscale_t, dtype=float), (N, B))
+    )
+
+    def process_noise(k0: int, k1: int) -> np.ndarray:
+        """Process noise of steps ``k0 .. k1 - 1``, ``(k1 - k0, B, n, n)`` (built per block
+        of steps: all at once would take N B n^2 doubles, gigabytes for an hour)."""
+        Qb = Qa[k0:k1] if Qa.ndim == 4 else Qa[k0:k1, None]
+        if qst_all is not None:
+            Qb = (qst_all[k0:k1, :, None, None] * qs) * Qb
+        else:
+            Qb = qs[None] * Qb
+        if Qc is not None:
+            Qb = Qb + (Qc[k0:k1] if Qc.ndim == 4 else Qc[k0:k1, None])
+        return Qb
+
     valid = np.asarray(valid, dtype=bool)
     x = np.array(x0, dtype=float)
     P = np.array(P0, dtype=float)
@@ -145,6 +154,8 @@ def kalman_forward(
     Rv = np.where(valid, R, np.inf)  # infinite variance: no update where not valid
     any_valid = valid.any(axis=1)
     FT = np.swapaxes(F, -1, -2)
+    Qblk = process_noise(0, 0)
+    k_blk = 0
     for k in range(N):
         if k > 0:
             if batched:
@@ -152,7 +163,10 @@ def kalman_forward(
             else:
                 x = x @ FT[k]
             P = F[k] @ P @ FT[k]
-            P += Qall[k]
+            if k - k_blk >= len(Qblk):
+                k_blk = k
+                Qblk = process_noise(k, min(N, k + _BLOCK_STEPS))
+            P += Qblk[k - k_blk]
         if store:
             xp[k] = x
             Pp[k] = P
@@ -203,19 +217,22 @@ def rts_backward(F: np.ndarray, fp: ForwardPass) -> tuple[np.ndarray, np.ndarray
     Ps = Pf.copy()
     if N < 2:
         return xs, Ps
-    # Smoother gains C_k = Pf_k F_{k+1}^T Pp_{k+1}^{-1}, all at once (they depend only on
-    # the forward pass): C_k^T = solve(Pp_{k+1}, F_{k+1} Pf_k).
-    A = (F[1:] if F.ndim == 4 else F[1:, None]) @ Pf[:-1]
-    try:
-        Ct = np.linalg.solve(Pp[1:], A)
-    except np.linalg.LinAlgError:
-        Ct = np.linalg.pinv(Pp[1:], hermitian=True) @ A
-    C = np.swapaxes(Ct, -1, -2)
-    for k in range(N - 2, -1, -1):
-        Ck = C[k]
-        dx = xs[k + 1] - xp[k + 1]
-        xs[k] = xf[k] + (Ck @ dx[..., None])[..., 0]
-        dP = Ps[k + 1] - Pp[k + 1]
-        Pk = Pf[k] + Ck @ dP @ Ct[k]
-        Ps[k] = 0.5 * (Pk + np.swapaxes(Pk, -1, -2))
+    # Smoother gains C_k = Pf_k F_{k+1}^T Pp_{k+1}^{-1}, a block of steps at once (they
+    # depend only on the forward pass): C_k^T = solve(Pp_{k+1}, F_{k+1} Pf_k).
+    for b1 in range(N - 1, 0, -_BLOCK_STEPS):
+        b0 = max(0, b1 - _BLOCK_STEPS)  # gains of steps b0 .. b1 - 1
+        Fb = F[b0 + 1 : b1 + 1]
+        A = (Fb if F.ndim == 4 else Fb[:, None]) @ Pf[b0:b1]
+        try:
+            Ct = np.linalg.solve(Pp[b0 + 1 : b1 + 1], A)
+        except np.linalg.LinAlgError:
+            Ct = np.linalg.pinv(Pp[b0 + 1 : b1 + 1], hermitian=True) @ A
+        C = np.swapaxes(Ct, -1, -2)
+        for k in range(b1 - 1, b0 - 1, -1):
+            Ck = C[k - b0]
+            dx = xs[k + 1] - xp[k + 1]
+            xs[k] = xf[k] + (Ck @ dx[..., None])[..., 0]
+            dP = Ps[k + 1] - Pp[k + 1]
+            Pk = Pf[k] + Ck @ dP @ Ct[k - b0]
+            Ps[k] = 0.5 * (Pk + np.swapaxes(Pk, -1, -2))
     return xs, Ps

@@ -1150,6 +1150,7 @@ def _car_scaled(p: _Prepared, params):
 
 
 CAR_BATCH_MAX = 400_000  # batched car passes: at most this many (step x problem) matrices
+CAR_SCORE_MAX = 1_600_000  # the same for likelihood-only scoring (F and Q: ~0.9 GB)
 
 
 def _car_multi_pass(p: _Prepared, items, rho: np.ndarray, *, store: bool, smoothed: bool):
@@ -1200,8 +1201,14 @@ def _car_loglik_batch(p: _Prepared, items) -> np.ndarray:
     """Exact log-likelihoods of ``car`` models ``items = [(axis, params, q, rscale), ...]``.
 
     The same as :func:`_car_multi_pass` without levels and storage, in one filter pass
-    over the batch (one transition matrix per problem).
+    over the batch (one transition matrix per problem); long records in several passes of
+    at most :data:`CAR_SCORE_MAX` (step x problem) matrices.
     """
+    per = max(1, CAR_SCORE_MAX // max(p.z.shape[0], 1))
+    if len(items) > per:
+        return np.concatenate(
+            [_car_loglik_batch(p, items[i : i + per]) for i in range(0, len(items), per)]
+        )
     from stvision.estimate._models import car_matrices
 
     n = 6
