@@ -270,12 +270,6 @@ def synthetic_record(
     return Record(f"synthetic-{seed}", dt_s, a, "g")
 
 
-def _to_mm_s2(rec: Record) -> np.ndarray:
-    if rec.unit != "g":
-        raise InputError(f"{rec.name}: expected an acceleration record, got unit {rec.unit}")
-    return rec.values * G_MM_S2
-
-
 def _taper_end(d, v, a, dt_s: float, t_ramp_s: float):
     """Multiply ``d`` by a raised-cosine end taper, with ``v``, ``a`` by the product rule."""
     n = d.size

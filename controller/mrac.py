@@ -297,14 +297,6 @@ def _parallel(s1, s2):
     return a, b, c, d
 
 
-def _blockdiag(systems):
-    a = scipy.linalg.block_diag(*[s[0] for s in systems])
-    b = scipy.linalg.block_diag(*[s[1] for s in systems])
-    c = scipy.linalg.block_diag(*[s[2] for s in systems])
-    d = scipy.linalg.block_diag(*[s[3] for s in systems])
-    return a, b, c, d
-
-
 def _freq(sys, f_hz):
     a, b, c, d = sys
     out = np.empty(np.size(f_hz), complex)

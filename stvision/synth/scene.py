@@ -1024,14 +1024,6 @@ class Scene:
         return out
 
 
-def _to_u8(img: np.ndarray) -> np.ndarray:
-    """Round and saturate float grey levels to uint8."""
-    import cv2
-
-    np.clip(img, 0.0, 255.0, out=img)
-    return cv2.convertScaleAbs(img)  # rounds; values are >= 0 after the clip
-
-
 def _remap2(data: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
     """Bilinear look-up of a 2-channel texture (zero outside)."""
     import cv2
