@@ -138,6 +138,21 @@ class PlantOutputs:
     a2_mm_s2: float = math.nan
     force_N: float = math.nan
 
+    def kinematics(self) -> tuple[float, ...]:
+        """Table, floor 1 and floor 2 displacement, velocity and acceleration, in the order
+        of :data:`controller.simulate.OUTPUT_NAMES`."""
+        return (
+            self.d_mm,
+            self.v_mm_s,
+            self.a_mm_s2,
+            self.d1_mm,
+            self.v1_mm_s,
+            self.a1_mm_s2,
+            self.d2_mm,
+            self.v2_mm_s,
+            self.a2_mm_s2,
+        )
+
 
 class Plant(Protocol):
     """What the closed-loop runner needs from a plant."""

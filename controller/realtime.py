@@ -148,20 +148,6 @@ class WatchdogEvent:
     message: str
 
 
-def _row(y: PlantOutputs) -> tuple[float, ...]:
-    return (
-        y.d_mm,
-        y.v_mm_s,
-        y.a_mm_s2,
-        y.d1_mm,
-        y.v1_mm_s,
-        y.a1_mm_s2,
-        y.d2_mm,
-        y.v2_mm_s,
-        y.a2_mm_s2,
-    )
-
-
 def _summary_ms(a: np.ndarray) -> dict[str, float]:
     a = np.asarray(a, float)
     a = a[np.isfinite(a)]
@@ -384,7 +370,7 @@ class PlantScenePublisher:
             if snap is None:
                 continue
             t_ns, y = snap
-            v = np.array(_row(y)) + rng.standard_normal(9) * sig
+            v = np.array(y.kinematics()) + rng.standard_normal(9) * sig
             if self.delay_s and self._stop.wait(self.delay_s):
                 break
             t_s = t_ns * 1e-9
@@ -628,7 +614,7 @@ def run_realtime(
             wd_state[k] = _STATUS_CODE.get(st, -1)
             # plant and the table's own sensors
             y = plant.outputs()
-            out[k] = _row(y)
+            out[k] = y.kinematics()
             if scene is not None:
                 scene.observe(now, y)
             if not (abs(y.d_mm) <= cfg.stroke_mm):
@@ -696,7 +682,7 @@ def run_realtime(
     if k == 0:
         k = 1  # keep one (initial) sample so that the record is well formed
         y = plant.outputs()
-        out[0] = _row(y)
+        out[0] = y.kinematics()
     wall_total = (clock_ns() - t0) * 1e-9
     rs = receiver.stats
     names = OUTPUT_NAMES

@@ -279,17 +279,7 @@ def run(
     for k in range(n):
         t = k * dt
         y = plant.outputs()
-        out[k] = (
-            y.d_mm,
-            y.v_mm_s,
-            y.a_mm_s2,
-            y.d1_mm,
-            y.v1_mm_s,
-            y.a1_mm_s2,
-            y.d2_mm,
-            y.v2_mm_s,
-            y.a2_mm_s2,
-        )
+        out[k] = y.kinematics()
         if not (abs(y.d_mm) <= stroke_mm):  # also catches NaN
             raise LoopDiverged(
                 f"{controller.name}: table displacement {y.d_mm:.1f} mm beyond the stroke "
