@@ -7,6 +7,14 @@ and three moving tags (table, floor1, floor2) with an earthquake-like motion.
 - ``clean``: ~75 px tags (150 mm), noise sigma 1.5, exposure 0.5 frame.
 - ``hard``: ~38 px tags (75 mm), noise sigma 3, exposure 1.0 frame (long blur), lighting
   drift 10 %, floor1 occluded for 0.4 s; ``hard-mp4v``: the same frames mp4v-compressed.
+- ``clean-ffv1``: the ``clean`` frames in lossless FFV1 instead of uncompressed AVI.
+
+Containers: ``clean`` and ``hard`` are written as uncompressed 8-bit grey AVI (``Y800``),
+the export format of lab high-speed cameras, which decodes at memory speed, so the wall
+times compare the processing. FFV1 is lossless too but its range coder decodes 720p with
+noise sigma 1.5 at only ~80-100 frames/s on both cores: decoding alone then takes more than
+a third of the anchor's wall time, and ``clean-ffv1`` shows that decode-bound case (its
+"decode time alone" row).
 
 Anchor (implemented here, run on the same video file): full-frame apriltag detection on
 every frame (the binding's defaults: decimate 2, no blur, refine_edges), tag centre = mean of
@@ -40,7 +48,15 @@ from typing import Any
 
 import numpy as np
 
-SCENES = ("clean", "hard", "hard-mp4v")
+SCENES = ("clean", "hard", "hard-mp4v", "clean-ffv1")
+_CODECS = {"clean": "raw", "hard": "raw", "hard-mp4v": "mp4v", "clean-ffv1": "ffv1"}
+
+
+def video_of(scene: Path) -> Path:
+    """The scene's video file (``video.avi``, ``.mkv`` or ``.mp4``)."""
+    return next(
+        scene / f"video.{e}" for e in ("avi", "mkv", "mp4") if (scene / f"video.{e}").exists()
+    )
 
 
 def _spec(name: str, duration_s: float):
@@ -61,13 +77,12 @@ def _spec(name: str, duration_s: float):
 
 def render(name: str, root: Path, duration_s: float) -> Path:
     """Render scene ``name`` into ``root/<name>-<duration>`` once (cached)."""
-    from stvision.synth.render import render_scene
+    from stvision.synth.render import _VIDEO_NAMES, render_scene
 
-    base = "clean" if name == "clean" else "hard"
-    codec = "mp4v" if name.endswith("mp4v") else "ffv1"
+    base = name.split("-")[0]
+    codec = _CODECS[name]
     d = root / f"{name}-{duration_s:g}s"
-    video = d / ("video.mp4" if codec == "mp4v" else "video.mkv")
-    if not video.exists():
+    if not (d / _VIDEO_NAMES[codec]).exists():
         render_scene(_spec(base, duration_s), d, codec=codec, progress=False)
     return d
 
@@ -93,7 +108,7 @@ def anchor(scene: Path) -> dict[str, Any]:
     cfg = load_targets(scene / "targets.yaml")
     ref = cfg.reference
     det = apriltag.apriltag(cfg.family)
-    video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
+    video = video_of(scene)
     cap = cv2.VideoCapture(str(video))
     names = [t.name for t in cfg.moving]
     ids = {t.tag_id: t.name for t in cfg.targets}
@@ -154,7 +169,7 @@ def ours(scene: Path, out: Path, jobs: int = 1) -> dict[str, Any]:
     from stvision.cli import main
     from stvision.sinks.csv import read_result_csv
 
-    video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
+    video = video_of(scene)
     argv = [
         "extract",
         str(video),
@@ -198,7 +213,7 @@ def ours(scene: Path, out: Path, jobs: int = 1) -> dict[str, Any]:
 def decode_rate(scene: Path) -> float:
     import cv2
 
-    video = next(p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists())
+    video = video_of(scene)
     cap = cv2.VideoCapture(str(video))
     n = 0
     t0 = time.perf_counter()
@@ -327,6 +342,14 @@ def run(quick: bool = False) -> list[dict]:
                 "ours": dec,
                 "anchor": None,
                 "target": "",
+                "pass": None,
+            },
+            {
+                "benchmark": b,
+                "metric": "decode time alone (s) against the anchor's wall time",
+                "ours": a["frames"] / dec,
+                "anchor": a["wall_s"],
+                "target": "info (> anchor / 3: decode-bound)",
                 "pass": None,
             },
         ]

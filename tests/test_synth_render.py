@@ -211,3 +211,22 @@ def test_cli_synth(tmp_path, capsys):
         assert main(["synth", "--out", str(tmp_path / "bad"), *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_raw_codec_is_lossless_grey(tmp_path):
+    """``codec="raw"``: an uncompressed grey AVI whose decoded frames equal the rendered ones."""
+    from stvision.errors import UserError
+    from stvision.sources import VideoSource
+
+    spec = SceneSpec(duration_s=0.1, fps=60.0, seed=5, width=320, height=240)
+    src = SynthSource(spec)
+    paths = render_scene(spec, tmp_path, codec="raw", source=src, progress=False)
+    assert paths["video"].name == "video.avi"
+    assert paths["video"].stat().st_size >= spec.frame_count * spec.width * spec.height
+    decoded = list(VideoSource(paths["video"], grey=True))
+    assert len(decoded) == spec.frame_count
+    for i, fr in enumerate(decoded):
+        assert fr.image.shape == (spec.height, spec.width)
+        assert np.array_equal(fr.image, src.frame(i)[0].image)
+    with pytest.raises(UserError, match="codec must be one of"):
+        render_scene(spec, tmp_path / "x", codec="h264", progress=False)

@@ -12,7 +12,8 @@ DESCRIPTION = (
     "Render a synthetic shake-table video (a fixed reference AprilTag on the ground, tags on "
     "the table and on each floor of a two-storey shear frame) seen by a slightly oblique, "
     "distorted camera, with motion blur, sensor noise and lighting drift. Writes DIR/video.mkv "
-    "(lossless FFV1; .mp4 with --codec mp4v), DIR/truth.csv (frame,time_s,target,x_mm,y_mm,"
+    "(lossless FFV1; .mp4 with --codec mp4v, uncompressed .avi with --codec raw), "
+    "DIR/truth.csv (frame,time_s,target,x_mm,y_mm,"
     "vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2; time at mid-exposure; x toward image-right, y up, "
     "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json."
 )
@@ -124,9 +125,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--codec",
-        choices=("ffv1", "mp4v"),
+        choices=("ffv1", "mp4v", "raw"),
         default="ffv1",
-        help="ffv1: lossless video.mkv; mp4v: lossy video.mp4",
+        help="ffv1: lossless video.mkv; mp4v: lossy video.mp4; raw: uncompressed 8-bit grey "
+        "video.avi (fast to decode, 0.9 MB per 720p frame)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -12,7 +12,7 @@ Python API
 - :class:`SynthSource` -- a prepared scene + motion; ``frame(i)`` renders one frame and its
   truth; iterating yields :class:`~stvision.records.Frame` objects (a live synthetic source).
 - :func:`iter_frames` -- generator of ``(Frame, truth_rows)``.
-- :func:`render_scene` -- writes ``video.mkv``/``.mp4``, ``truth.csv``, ``camera.yaml``,
+- :func:`render_scene` -- writes ``video.mkv``/``.mp4``/``.avi``, ``truth.csv``, ``camera.yaml``,
   ``targets.yaml`` and ``scene.json`` into a folder.
 """
 
@@ -244,11 +244,18 @@ def iter_frames(
         yield src.frame(i)
 
 
+_VIDEO_NAMES = {"ffv1": "video.mkv", "mp4v": "video.mp4", "raw": "video.avi"}
+
+
 def _video_writer(path: Path, codec: str, fps: float, size: tuple[int, int]) -> Any:
     import cv2
 
-    fourcc = {"ffv1": "FFV1", "mp4v": "mp4v"}[codec]
+    fourcc = {"ffv1": "FFV1", "mp4v": "mp4v", "raw": "Y800"}[codec]
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size, isColor=False)
+    if codec == "raw":  # uncompressed 8-bit grey: no colour fallback (it would triple the size)
+        if not w.isOpened():
+            raise UserError(f"cannot open an uncompressed (Y800) video writer for {path}")
+        return w, False
     if not w.isOpened():
         w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size, True)
         if not w.isOpened():
@@ -266,7 +273,8 @@ def render_scene(
 ) -> dict[str, Path]:
     """Render a scene to a folder.
 
-    Writes ``video.mkv`` (lossless FFV1; ``video.mp4`` with ``codec="mp4v"``), ``truth.csv``,
+    Writes ``video.mkv`` (lossless FFV1; ``video.mp4`` with ``codec="mp4v"``; ``video.avi``,
+    uncompressed 8-bit grey, with ``codec="raw"``), ``truth.csv``,
     ``camera.yaml``, ``targets.yaml`` and ``scene.json``.
 
     Parameters
@@ -274,7 +282,10 @@ def render_scene(
     spec : SceneSpec
     out_dir : path
         Output folder (created).
-    codec : {"ffv1", "mp4v"}
+    codec : {"ffv1", "mp4v", "raw"}
+        ``ffv1`` lossless and compact but slow to decode (~100 frames/s at 720p on 2
+        cores); ``raw`` lossless uncompressed AVI (``Y800``, 0.9 MB per 720p frame), the
+        export format of lab high-speed cameras, decoded at memory speed; ``mp4v`` lossy.
     progress : bool, optional
         Show a tqdm progress bar (default: when stderr is a terminal).
     source : SynthSource, optional
@@ -287,8 +298,8 @@ def render_scene(
     """
     import cv2
 
-    if codec not in ("ffv1", "mp4v"):
-        raise UserError(f"codec must be ffv1 or mp4v, got {codec!r}")
+    if codec not in _VIDEO_NAMES:
+        raise UserError(f"codec must be one of {', '.join(_VIDEO_NAMES)}, got {codec!r}")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -299,7 +310,7 @@ def render_scene(
     t_prep = time.perf_counter() - t_prep
     sc = src.scene
     paths = {
-        "video": out / ("video.mkv" if codec == "ffv1" else "video.mp4"),
+        "video": out / _VIDEO_NAMES[codec],
         "truth": out / "truth.csv",
         "camera": out / "camera.yaml",
         "targets": out / "targets.yaml",
