@@ -17,8 +17,12 @@ reports the tag (both methods' coverage reported).
 Recorded video (``../shared/datasets/building-model-4storey``): share of the 28 dots valid in
 every frame, and floor consistency: per floor, each dot's x (and y) displacement fitted to
 the mean displacement of the other six with its own gain and offset; RMS of the residuals
-(the issue's metric), and, as a diagnostic, with the floor's mean x, y displacement and
-in-plane rotation as regressors (rotation during the pull is not a linear gain).
+(the issue's metric), and, as diagnostics, with the floor's mean x, y displacement and
+in-plane rotation as regressors (rotation during the pull is not a linear gain), per dot
+for the worst floor, and the same metric on independent positions (darkness-weighted dot
+centroids, :func:`dark_centroids`): where those reach the same figure, the excess over a
+linear gain is in the scene (the floor twisting, the hand on the right-hand column), not
+in the tracker.
 """
 
 from __future__ import annotations
@@ -288,6 +292,48 @@ def floor_consistency(
     return {k: np.array(v) for k, v in out.items()}
 
 
+def dark_centroids(files: list[str], P: np.ndarray, r: int = 14) -> np.ndarray:
+    """Independent positions: the darkness-weighted centroid of each dot near the track.
+
+    Per frame and target, in the ``(2r+1)^2`` window centred on the tracked position
+    rounded to a pixel: weight ``w = clip((white - g) / (white - min), 0, 1)`` with ``white``
+    the window's 90th percentile, weights below 0.25 set to 0 (the white square's noise).
+    A cross-check of the tracker that shares nothing with it but the window's place.
+    """
+    import cv2
+
+    Q = np.full_like(P, np.nan)
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+    for k, f in enumerate(files):
+        g = cv2.imread(f, cv2.IMREAD_GRAYSCALE).astype(float)
+        for j in range(P.shape[1]):
+            if not np.all(np.isfinite(P[k, j])):
+                continue
+            cu, cv_ = (int(round(c)) for c in P[k, j])
+            c = g[cv_ - r : cv_ + r + 1, cu - r : cu + r + 1]
+            if c.shape != xx.shape:
+                continue
+            white, dark = np.percentile(c, 90), c.min()
+            w = np.clip((white - c) / max(white - dark, 1e-9), 0.0, 1.0)
+            w[w < 0.25] = 0.0
+            Q[k, j] = (cu + (w * xx).sum() / w.sum(), cv_ + (w * yy).sum() / w.sum())
+    return Q
+
+
+def _per_dot(P: np.ndarray, floor: int) -> np.ndarray:
+    """x residual RMS of each of the floor's 7 dots against the other six (own gain)."""
+    D = P - P[0]
+    idx = list(range(7 * floor, 7 * floor + 7))
+    ok = np.isfinite(D[:, idx]).all(axis=(1, 2))
+    out = []
+    for i in idx:
+        ref = D[ok][:, [j for j in idx if j != i], 0].mean(axis=1)
+        A = np.stack([np.ones(ok.sum()), ref], axis=1)
+        y = D[ok][:, i, 0]
+        out.append(np.sqrt(np.mean((y - A @ np.linalg.lstsq(A, y, rcond=None)[0]) ** 2)))
+    return np.array(out)
+
+
 def track_video(n: int | None = None) -> tuple[np.ndarray, float, float]:
     """Track the recorded video; returns positions (N, 28, 2), tracking fps, decode fps."""
     import cv2
@@ -314,6 +360,12 @@ def _video(quick: bool) -> list[dict]:
     P, fps, dfps = track_video(200 if quick else None)
     valid = np.isfinite(P[..., 0])
     cons = floor_consistency(P, P[0, :, 0])
+    files = sorted(glob.glob(str(VIDEO / "frames" / "*.jpg")))[: P.shape[0]]
+    Q = dark_centroids(files, P)
+    cons_q = floor_consistency(Q, Q[0, :, 0])
+    d = (P - P[0]) - (Q - Q[0])
+    worst = int(np.argmax(cons["gain_x"]))
+    right = 7 * worst + 6  # the floor's rightmost dot, on the column the hand touches
     pull = floor_consistency(P, P[0, :, 0], exclude=slice(50, 87))
     n = P.shape[0]
     rows = [
@@ -352,6 +404,28 @@ def _video(quick: bool) -> list[dict]:
             True,
             per_floor_x=np.round(cons["rot_x"], 3).tolist(),
             per_floor_y=np.round(cons["rot_y"], 3).tolist(),
+        ),
+        _row(
+            f"recorded ({n} frames)",
+            "cross-check: worst floor x RMS px (own gain) of independent dark centroids",
+            round(float(cons_q["gain_x"].max()), 3),
+            None,
+            "diagnostic",
+            True,
+            per_floor=np.round(cons_q["gain_x"], 3).tolist(),
+            tracker_minus_centroid_rms_px=round(float(np.sqrt(np.nanmean(d**2))), 3),
+        ),
+        _row(
+            f"recorded ({n} frames)",
+            "worst floor: x RMS px (own gain) per dot, left to right",
+            round(float(cons["gain_x"].max()), 3),
+            None,
+            "diagnostic",
+            True,
+            floor=worst,
+            per_dot=np.round(_per_dot(P, worst), 3).tolist(),
+            rightmost_dot_per_dot_centroids=round(float(_per_dot(Q, worst)[6]), 3),
+            rightmost_dot=right,
         ),
         _row(
             f"recorded ({n} frames)",
