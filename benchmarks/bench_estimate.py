@@ -18,6 +18,19 @@ Compared, by NRMSE of eq. (17) (RMS(ref - meas) / max|ref|, %):
   ``w^2k (|1-H|^2 S + H^2 N)`` with ``H = S / (S + N)``): what the best linear
   time-invariant smoother knowing the truth's spectrum achieves. A target below it is out
   of reach of any such estimator;
+- oracle TF (info rows): a zero-lag Wiener filter in the short-time Fourier domain with
+  the *true local* spectrum: the truth and the measurement made periodic as for ``wiener``
+  (the same cubic removed from both), differentiated spectrally to the quantity's order
+  (which whitens the f^-4.. spectra, so the window's leakage from the strong low
+  frequencies does not mask the crossover band), cut into circular Hann frames with 75 %
+  overlap; per bin ``G = |X|^2 / (|X|^2 + E|N|^2)`` (``X`` the truth's frame spectrum,
+  ``E|N|^2`` the exact expected noise power of that bin), applied to the measurement's
+  frame spectrum, weighted overlap-add, NRMSE against the truth in the time domain. The
+  lowest over frame lengths 0.5 / 0.75 / 1 / 1.5 s is reported (and which). An ideal
+  time-varying mask that no estimator from the data can beat in practice: a target below
+  it is out of reach of a local-spectrum (Wiener-type) smoother. For the table the
+  error's split over 0-12 / 12-25 / > 25 Hz (our smoother's and the oracle's) is
+  reported too;
 - fusion: :func:`stvision.estimate.fuse` with a simulated 1 kHz accelerometer
   (100 ug/sqrt(Hz), 0.02 g bias, 0.5 mm/s^2/sqrt(s) drift, 7.3 ms clock offset estimated).
 
@@ -89,6 +102,106 @@ def wiener_bound(t, x, v, a, sigma_mm: float, order: int, smooth_bins: int = 3) 
     if n % 2 == 0:
         w[-1] = 1.0
     return float(np.sqrt(np.sum(w * err)) / n)
+
+
+ORACLE_FRAMES_S = (0.5, 0.75, 1.0, 1.5)
+"""Frame lengths (s) tried by :func:`oracle_tf_bound` (the lowest error is reported)."""
+BANDS_HZ = (12.0, 25.0)
+"""Band edges of the error split (Hz): 0-12, 12-25, above 25."""
+
+
+def _periodize(t, x, v, a):
+    """The truth minus the cubic that makes it C2-periodic, and that cubic's 3 derivatives."""
+    n = x.size
+    T = float(t[1] - t[0])
+    L = n * T
+    j0 = x[-1] + v[-1] * T + 0.5 * a[-1] * T * T - x[0]
+    j1 = v[-1] + a[-1] * T - v[0]
+    j2 = a[-1] - a[0]
+    g = j2 * L * L / 6
+    b = (j1 * L - 3 * g) / 2
+    c1 = j0 - b - g
+    u = (t - t[0]) / L
+    cub = c1 * u + b * u * u + g * u**3
+    dcub = (c1 + 2 * b * u + 3 * g * u * u) / L
+    ddcub = (2 * b + 6 * g * u) / L**2
+    return x - cub, (cub, dcub, ddcub)
+
+
+def _spectral_diff(y: np.ndarray, T: float, k: int) -> np.ndarray:
+    """``k``-th derivative of the periodic sequence ``y`` (sampling step ``T``)."""
+    n = y.size
+    f = np.fft.rfftfreq(n, T)
+    Y = np.fft.rfft(y) * (2j * np.pi * f) ** k
+    if n % 2 == 0 and k % 2 == 1:
+        Y[-1] = 0.0  # the Nyquist bin of an odd derivative is not real
+    return np.fft.irfft(Y, n)
+
+
+def _frame_noise(n: int, T: float, sigma_mm: float, k: int, win: np.ndarray) -> np.ndarray:
+    """Exact expected ``|STFT|^2`` per bin of the ``k``-th (spectral) derivative of white
+    noise of std ``sigma_mm`` on a circular record of ``n`` samples, window ``win``."""
+    f = np.fft.rfftfreq(n, T)
+    psd = sigma_mm**2 * (2 * np.pi * f) ** (2 * k)
+    if n % 2 == 0 and k % 2 == 1:
+        psd[-1] = 0.0
+    c = np.fft.irfft(psd, n)  # circular autocovariance
+    L = win.size
+    lags = np.arange(-(L - 1), L)
+    cw = np.correlate(win, win, "full")
+    j = np.arange(L // 2 + 1)
+    E = np.cos(2 * np.pi * j[:, None] * lags[None, :] / L)
+    return E @ (c[lags % n] * cw)
+
+
+def oracle_tf_estimate(t, x, v, a, z, sigma_mm: float, order: int, frame_s: float):
+    """The oracle time-varying Wiener estimate of the ``order``-th derivative (see above)."""
+    T = float(t[1] - t[0])
+    n = x.size
+    p, cubs = _periodize(t, x, v, a)
+    pk = _spectral_diff(p, T, order)
+    zk = _spectral_diff(z - cubs[0], T, order)
+    L = max(8, 4 * int(round(frame_s / T / 4)))
+    hop = L // 4
+    win = np.hanning(L + 1)[:-1]  # periodic Hann
+    idx = (np.arange(0, n, hop)[:, None] + np.arange(L)[None, :]) % n
+    S = np.abs(np.fft.rfft(pk[idx] * win, axis=1)) ** 2
+    N = _frame_noise(n, T, sigma_mm, order, win)
+    G = S / (S + N[None, :])
+    y = np.fft.irfft(G * np.fft.rfft(zk[idx] * win, axis=1), L, axis=1) * win
+    out = np.zeros(n)
+    nrm = np.zeros(n)
+    np.add.at(out, idx, y)
+    np.add.at(nrm, idx, np.broadcast_to(win**2, idx.shape))
+    return out / nrm + cubs[order]
+
+
+def oracle_tf_bound(t, x, v, a, z, sigma_mm: float, order: int):
+    """``(nrmse %, frame_s, estimate)`` of the best oracle frame length."""
+    ref = (x, v, a)[order]
+    best = None
+    for fr in ORACLE_FRAMES_S:
+        est = oracle_tf_estimate(t, x, v, a, z, sigma_mm, order, fr)
+        e = nrmse(ref, est)
+        if best is None or e < best[0]:
+            best = (e, fr, est)
+    return best
+
+
+def band_split(err: np.ndarray, T: float, edges=BANDS_HZ) -> list[float]:
+    """Fractions of the error's energy (DFT, Parseval) in the bands cut at ``edges`` Hz."""
+    n = err.size
+    f = np.fft.rfftfreq(n, T)
+    w = np.full(f.size, 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    E = w * np.abs(np.fft.rfft(err)) ** 2
+    lims = [0.0, *edges, np.inf]
+    return [
+        float(np.sum(E[(f >= lo) & (f < hi)]) / np.sum(E))
+        for lo, hi in zip(lims[:-1], lims[1:], strict=True)
+    ]
 
 
 def anchor(z: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -267,6 +380,36 @@ def run(quick: bool = False) -> list[dict]:
                         "pass": bool(ok),
                     }
                 )
+                ob, fr, oe = oracle_tf_bound(t, x, vx, ax, z, sig, k)
+                info = {
+                    "benchmark": "estimate",
+                    "metric": f"{qty} NRMSE % vs the oracle TF Wiener bound ({case}; best frame "
+                    f"{fr:g} s)",
+                    "ours": round(o, 3),
+                    "oracle": round(ob, 3),
+                    "anchor": round(an, 3),
+                    "wiener": round(wb, 3),
+                    "frame_s": fr,
+                    "target": "info",
+                    "reachable": bool(ob <= an / 2),
+                    "pass": True,
+                }
+                rows.append(info)
+                if name == "table":
+                    T = float(t[1] - t[0])
+                    sm = band_split(ours - ref, T)
+                    orc = band_split(oe - ref, T)
+                    rows.append(
+                        {
+                            "benchmark": "estimate",
+                            "metric": f"{qty} error share 0-12/12-25/>25 Hz ({case}): smoother, "
+                            "oracle",
+                            "ours": "/".join(f"{b:.2f}" for b in sm),
+                            "oracle": "/".join(f"{b:.2f}" for b in orc),
+                            "target": "info",
+                            "pass": True,
+                        }
+                    )
     # fusion with a simulated accelerometer (120 fps, 0.02 mm)
     offset = 0.0073
     for k, name in enumerate(SIGNALS):
@@ -340,7 +483,8 @@ def run(quick: bool = False) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     rows = run(quick="--quick" in argv)
-    cols = ["metric", "ours", "online", "anchor", "wiener", "smoother", "us_per_step", "model"]
+    cols = ["metric", "ours", "online", "anchor", "wiener", "smoother", "oracle", "us_per_step"]
+    cols += ["model"]
     cols += ["target", "pass"]
     w = [max(len(c), *(len(str(r.get(c, "-"))) for r in rows)) for c in cols]
     print("  ".join(c.ljust(n) for c, n in zip(cols, w, strict=True)))

@@ -437,6 +437,43 @@ def _smooth_one(args: tuple[Any, ...]) -> Any:
         return exc
 
 
+#: Peak memory of the smoother for one target (both axes): a fixed part and a part per
+#: sample, fitted to measurements (30 000 samples: 0.41 GB; an hour at 120 frames/s,
+#: 432 000 samples: 2.3 GB).
+SMOOTH_BYTES_FIXED = 280e6
+SMOOTH_BYTES_PER_SAMPLE = 4700.0
+
+
+def _available_memory_bytes() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` (Linux), else None."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _workers_fitting_memory(n_samples: int, available: int | None = None) -> int:
+    """How many targets may be smoothed at once within 3/4 of the available memory (>= 1)."""
+    avail = _available_memory_bytes() if available is None else available
+    if avail is None:
+        return 1 << 30
+    need = SMOOTH_BYTES_FIXED + max(1, n_samples) * SMOOTH_BYTES_PER_SAMPLE
+    n = int(0.75 * avail // need)
+    if n < 1:
+        log.warning(
+            "smoothing %d samples needs about %.1f GB per target, more than the %.1f GB "
+            "available; it may swap",
+            n_samples,
+            need / 1e9,
+            avail / 1e9,
+        )
+    return max(1, n)
+
+
 def _smooth_many(
     smooth: Callable[..., Any],
     t_s: np.ndarray,
@@ -450,6 +487,7 @@ def _smooth_many(
     keys = list(jobs)
     work = [(smooth, t_s, *inputs[j], jobs[j]) for j in keys]
     n = min(len(keys), workers if workers is not None else (os.cpu_count() or 1))
+    n = min(n, _workers_fitting_memory(len(t_s)))
     if n > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor

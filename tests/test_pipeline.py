@@ -370,3 +370,20 @@ def test_segments_in_parallel_match_the_serial_run(tmp_path):
     mm_per_px = np.array([fp[n]["mm_per_px"] for n in a.names])
     diff_px = np.abs(a.measured_mm[60:] - b.measured_mm[60:]) / mm_per_px[None, :, None]
     assert np.sqrt(np.mean(diff_px**2)) < 0.01 and diff_px.max() < 0.03, diff_px.max()
+
+
+def test_parallel_smoothing_is_capped_by_available_memory(caplog):
+    from stvision.pipeline import (
+        SMOOTH_BYTES_FIXED,
+        SMOOTH_BYTES_PER_SAMPLE,
+        _workers_fitting_memory,
+    )
+
+    n = 432_000  # an hour at 120 frames/s
+    need = SMOOTH_BYTES_FIXED + n * SMOOTH_BYTES_PER_SAMPLE
+    assert _workers_fitting_memory(n, available=int(4 * need / 0.75) + 1) == 4
+    assert _workers_fitting_memory(n, available=int(1.5 * need / 0.75)) == 1
+    with caplog.at_level("WARNING", logger="stvision.pipeline"):
+        assert _workers_fitting_memory(n, available=int(need / 2)) == 1
+    assert "may swap" in caplog.text
+    assert _workers_fitting_memory(1000) >= 1  # this machine's own figure
