@@ -34,7 +34,13 @@ Compared, by NRMSE of eq. (17) (RMS(ref - meas) / max|ref|, %):
 - fusion: :func:`stvision.estimate.fuse` with a simulated 1 kHz accelerometer
   (100 ug/sqrt(Hz), 0.02 g bias, 0.5 mm/s^2/sqrt(s) drift, 7.3 ms clock offset estimated).
 
-``python -m benchmarks.bench_estimate [--quick]`` prints the table.
+The 120 fps accuracy rows (the targets of issue 5) are evaluated over several noise seeds
+(:func:`seed_rows`: 8 quick, 10 full; each figure the RMS over the seeds of the per-seed
+NRMSE, ``k/N seeds`` in the target text = on how many seeds ours <= anchor/2; ``pass`` =
+RMS ours <= RMS anchor / 2): one draw moves a figure by several percent, enough to flip a
+verdict near the target. The other rows use one draw and say so ("seed 1").
+
+``python -m benchmarks.bench_estimate [--quick] [--seeds N]`` prints the table.
 """
 
 from __future__ import annotations
@@ -220,12 +226,12 @@ def anchor(z: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
     return v, acc
 
 
-def online(t, z, res, lag_frames: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
+def online(t, z, res, lag_frames: int = 0, passes: int = 3) -> tuple[np.ndarray, np.ndarray, float]:
     """Causal (or fixed-lag) estimates with the smoother's model, aligned to ``t``.
 
     Also times update + predict per frame in steady state (after 100 frames, so the
-    one-off discretisations are excluded; best of 3 passes, the machine is shared; the
-    prediction horizon varies per frame like a wall-clock latency).
+    one-off discretisations are excluded; best of ``passes`` passes, the machine is shared;
+    the prediction horizon varies per frame like a wall-clock latency).
     """
     from stvision.estimate import OnlineEstimator
     from stvision.records import PlanePoint
@@ -236,7 +242,7 @@ def online(t, z, res, lag_frames: int = 0) -> tuple[np.ndarray, np.ndarray, floa
     v = np.full(t.size, np.nan)
     a = np.full(t.size, np.nan)
     best = np.inf
-    for _ in range(3):
+    for _ in range(passes):
         est = OnlineEstimator.from_result(res, "x", lag_frames=lag_frames)
         for i, p in enumerate(pts):
             if i == 100:
@@ -249,6 +255,110 @@ def online(t, z, res, lag_frames: int = 0) -> tuple[np.ndarray, np.ndarray, floa
                 a[j] = s.ax_mm_s2
         best = min(best, (time.perf_counter() - t0) / (t.size - 100) * 1e6)
     return v, a, best
+
+
+SEEDS_QUICK = 8
+"""Noise seeds of the multi-seed 120 fps accuracy rows in the quick run."""
+SEEDS_FULL = 10
+"""Noise seeds of the multi-seed 120 fps accuracy rows in the full run."""
+SEED0 = 101
+"""First noise seed of the multi-seed rows (seeds ``SEED0 .. SEED0 + N - 1``; the quick
+run's seeds are the first ones of the full run's)."""
+
+
+def _models(names: list[str]) -> str:
+    """``"car"`` if all the same, else ``"car 3, cj 1"``."""
+    u, c = np.unique(names, return_counts=True)
+    return str(u[0]) if u.size == 1 else ", ".join(f"{m} {k}" for m, k in zip(u, c, strict=True))
+
+
+def seed_rows(truth, noises=(0.02, 0.1), n_seeds: int = SEEDS_QUICK, fps: int = 120) -> list[dict]:
+    """The ``fps`` accuracy rows over ``n_seeds`` noise draws (the benchmark's primary rows).
+
+    Per noise level, signal and seed the measurement is ``x + sigma * N(0, 1)`` drawn from
+    ``np.random.default_rng((seed, round(1e4 * sigma), signal index))`` (independent draws,
+    the same in the quick and the full run), seeds ``SEED0 ..``. Per seed, ours (smoother),
+    online, anchor and the oracle TF bound are computed as in :func:`run`; each figure
+    reported is the **RMS over the seeds of the per-seed NRMSE** (the same as the NRMSE of
+    all seeds' errors pooled, since the truth, and so the normaliser, is common). The Wiener
+    bound depends on the truth and sigma only (not on the draw): one value. ``passes`` = on
+    how many seeds ``ours <= anchor / 2`` (that seed's anchor). ``pass`` = ``ours_rms <=
+    anchor_rms / 2`` (and ``<= 5`` for the acceleration). ``ratio_range`` = min-max over the
+    seeds of ``anchor / ours``.
+    """
+    from stvision.estimate import smooth
+
+    rows: list[dict] = []
+    if fps not in truth or n_seeds < 1:
+        return rows
+    t, tr = truth[fps]
+    seeds = list(range(SEED0, SEED0 + n_seeds))
+    for sig in noises:
+        for i_name, name in enumerate(SIGNALS):
+            x, vx, ax = tr[name]
+            t0 = time.perf_counter()
+            # per quantity (velocity, acceleration): per seed (ours, online, anchor, oracle)
+            e = np.zeros((2, n_seeds, 4))
+            frames = np.zeros((2, n_seeds))
+            models = []
+            bw = []
+            for j, seed in enumerate(seeds):
+                rng = np.random.default_rng((seed, round(sig * 1e4), i_name))
+                z = x + sig * rng.standard_normal(t.size)
+                va, aa = anchor(z, fps)
+                res = smooth(t, z, sig)
+                vo, ao, _ = online(t, z, res, passes=1)
+                models.append(res.model)
+                bw.append(float(np.median(res.bandwidth_hz)))
+                for k, (ref, ours, anc, onl) in enumerate(
+                    ((vx, res.v_mm_s, va, vo), (ax, res.a_mm_s2, aa, ao))
+                ):
+                    ob, fr, _ = oracle_tf_bound(t, x, vx, ax, z, sig, k + 1)
+                    e[k, j] = (nrmse(ref, ours), nrmse(ref, onl), nrmse(ref, anc), ob)
+                    frames[k, j] = fr
+            eval_s = time.perf_counter() - t0
+            for k, (qty, ref) in enumerate((("velocity", vx), ("acceleration", ax))):
+                o, on, an, ob = np.sqrt(np.mean(e[k] ** 2, axis=0))
+                wb = 100 * wiener_bound(t, x, vx, ax, sig, k + 1) / np.max(np.abs(ref))
+                k_pass = int(np.sum(e[k, :, 0] <= e[k, :, 2] / 2))
+                ratios = e[k, :, 2] / e[k, :, 0]
+                target = "<= anchor/2"
+                ok = o <= an / 2
+                if qty == "acceleration":
+                    target += ", <= 5"
+                    ok = ok and o <= 5.0
+                fr_u, fr_c = np.unique(frames[k], return_counts=True)
+                rows.append(
+                    {
+                        "benchmark": "estimate",
+                        "metric": f"{qty} NRMSE % ({name} {fps} fps, noise {sig} mm; "
+                        f"RMS of {n_seeds} seeds)",
+                        "signal": name,
+                        "noise_mm": sig,
+                        "quantity": qty,
+                        "ours": round(float(o), 3),
+                        "online": round(float(on), 3),
+                        "anchor": round(float(an), 3),
+                        "anchor_half": round(float(an) / 2, 3),
+                        "wiener": round(float(wb), 3),
+                        "oracle": round(float(ob), 3),
+                        "passes": f"{k_pass}/{n_seeds}",
+                        "ratio": round(float(an / o), 2),
+                        "ratio_range": f"{ratios.min():.2f}-{ratios.max():.2f}",
+                        "ours_per_seed": [round(float(v), 3) for v in e[k, :, 0]],
+                        "anchor_per_seed": [round(float(v), 3) for v in e[k, :, 2]],
+                        "oracle_frame_s": float(fr_u[np.argmax(fr_c)]),
+                        "seeds": seeds,
+                        "model": _models(models),
+                        "bandwidth_hz": round(float(np.median(bw)), 1),
+                        "eval_s": round(eval_s, 1),
+                        "target": f"{target}; {k_pass}/{n_seeds} seeds",
+                        "reachable": bool(wb <= an / 2),
+                        "reachable_oracle": bool(ob <= an / 2),
+                        "pass": bool(ok),
+                    }
+                )
+    return rows
 
 
 def lag_rows(truth, rng) -> list[dict]:
@@ -321,8 +431,29 @@ def length_rows(lengths=(1000, 10000, 100000), fps: float = 120.0) -> list[dict]
     return rows
 
 
-def run(quick: bool = False) -> list[dict]:
-    """Run the benchmark; rows per (fps, noise, signal, quantity) and for fusion and speed."""
+def _band_row(qty: str, case: str, err_ours, err_oracle, t) -> dict:
+    """Info row: the error's energy split 0-12 / 12-25 / > 25 Hz, smoother and oracle."""
+    T = float(t[1] - t[0])
+    return {
+        "benchmark": "estimate",
+        "metric": f"{qty} error share 0-12/12-25/>25 Hz ({case}): smoother, oracle",
+        "ours": "/".join(f"{b:.2f}" for b in band_split(err_ours, T)),
+        "oracle": "/".join(f"{b:.2f}" for b in band_split(err_oracle, T)),
+        "target": "info",
+        "pass": True,
+    }
+
+
+def run(quick: bool = False, n_seeds: int | None = None) -> list[dict]:
+    """Run the benchmark; rows per (fps, noise, signal, quantity) and for fusion and speed.
+
+    The 120 fps accuracy rows are the multi-seed ones of :func:`seed_rows` (``n_seeds``
+    draws, default :data:`SEEDS_QUICK` / :data:`SEEDS_FULL`), listed first. The other rows
+    use one noise draw (the stream of ``default_rng(1)``, marked "seed 1"): the 60 / 240 fps
+    accuracy rows of the full run, the table's error band split, the fusion, the lag and the
+    speed rows. The seed-1 figures of the 120 fps cases are kept in the multi-seed rows
+    (``ours_seed1``, ``anchor_seed1``; not printed) for comparison with earlier runs.
+    """
     from stvision.estimate import fuse, smooth
     from stvision.synth.accelerometer import simulate_accelerometer
 
@@ -334,8 +465,11 @@ def run(quick: bool = False) -> list[dict]:
     cases = [(fps, s) for fps in fps_list for s in (0.02, 0.1) if not (quick and fps == 240)]
     if not quick:
         cases += [(120, 0.01), (120, 0.03)]
+    seed_noises = tuple(sorted(s for fps, s in cases if fps == 120))
+    seed1: dict[tuple, tuple[float, float]] = {}  # (noise, signal, quantity): (ours, anchor)
     vision_cache = {}
     for fps, sig in cases:
+        multi = fps == 120 and sig in seed_noises  # covered by the multi-seed rows
         t, tr = truth[fps]
         for name in SIGNALS:
             x, vx, ax = tr[name]
@@ -348,7 +482,7 @@ def run(quick: bool = False) -> list[dict]:
             speeds.append(per_us)
             if fps == 120 and sig == 0.02:
                 vision_cache[name] = (t, z, res)
-            case = f"{name} {fps} fps, noise {sig} mm"
+            case = f"{name} {fps} fps, noise {sig} mm; seed 1"
             for k, (qty, ref, ours, anc, onl) in enumerate(
                 (
                     ("velocity", vx, res.v_mm_s, va, vo),
@@ -357,6 +491,12 @@ def run(quick: bool = False) -> list[dict]:
                 start=1,
             ):
                 o, an, on = nrmse(ref, ours), nrmse(ref, anc), nrmse(ref, onl)
+                if multi:
+                    seed1[(sig, name, qty)] = (round(o, 3), round(an, 3))
+                    if name == "table":
+                        _, _, oe = oracle_tf_bound(t, x, vx, ax, z, sig, k)
+                        rows.append(_band_row(qty, case, ours - ref, oe - ref, t))
+                    continue
                 wb = 100 * wiener_bound(t, x, vx, ax, sig, k) / np.max(np.abs(ref))
                 target = "<= anchor/2"
                 ok = o <= an / 2
@@ -396,20 +536,7 @@ def run(quick: bool = False) -> list[dict]:
                 }
                 rows.append(info)
                 if name == "table":
-                    T = float(t[1] - t[0])
-                    sm = band_split(ours - ref, T)
-                    orc = band_split(oe - ref, T)
-                    rows.append(
-                        {
-                            "benchmark": "estimate",
-                            "metric": f"{qty} error share 0-12/12-25/>25 Hz ({case}): smoother, "
-                            "oracle",
-                            "ours": "/".join(f"{b:.2f}" for b in sm),
-                            "oracle": "/".join(f"{b:.2f}" for b in orc),
-                            "target": "info",
-                            "pass": True,
-                        }
-                    )
+                    rows.append(_band_row(qty, case, ours - ref, oe - ref, t))
     # fusion with a simulated accelerometer (120 fps, 0.02 mm)
     offset = 0.0073
     for k, name in enumerate(SIGNALS):
@@ -467,6 +594,11 @@ def run(quick: bool = False) -> list[dict]:
             }
         )
     rows += lag_rows(truth, rng)
+    n_seeds = (SEEDS_QUICK if quick else SEEDS_FULL) if n_seeds is None else n_seeds
+    multi_rows = seed_rows(truth, seed_noises, n_seeds)
+    for r in multi_rows:
+        r["ours_seed1"], r["anchor_seed1"] = seed1[(r["noise_mm"], r["signal"], r["quantity"])]
+    rows = multi_rows + rows
     rows += length_rows((240, 1000, 10000) if quick else (240, 1000, 10000, 100000))
     rows.append(
         {
@@ -481,13 +613,30 @@ def run(quick: bool = False) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    rows = run(quick="--quick" in argv)
-    cols = ["metric", "ours", "online", "anchor", "wiener", "smoother", "oracle", "us_per_step"]
-    cols += ["model"]
-    cols += ["target", "pass"]
-    w = [max(len(c), *(len(str(r.get(c, "-"))) for r in rows)) for c in cols]
-    print("  ".join(c.ljust(n) for c, n in zip(cols, w, strict=True)))
+    """``python -m benchmarks.bench_estimate [--quick] [--seeds N]``: print the table."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_estimate")
+    ap.add_argument("--quick", action="store_true", help="smaller cases")
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        default=None,
+        help=f"noise seeds of the 120 fps accuracy rows (default {SEEDS_QUICK} quick, "
+        f"{SEEDS_FULL} full)",
+    )
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.seeds is not None and args.seeds < 1:
+        ap.error("--seeds must be >= 1")
+    rows = run(quick=args.quick, n_seeds=args.seeds)
+    cols = ["metric", "ours", "online", "anchor", "anchor_half", "wiener", "oracle"]
+    cols += ["smoother", "us_per_step", "model", "target", "pass"]
+    heads = [{"anchor_half": "anchor/2"}.get(c, c) for c in cols]
+    w = [
+        max(len(h), *(len(str(r.get(c, "-"))) for r in rows))
+        for c, h in zip(cols, heads, strict=True)
+    ]
+    print("  ".join(c.ljust(n) for c, n in zip(heads, w, strict=True)))
     print("  ".join("-" * n for n in w))
     for r in rows:
         print("  ".join(str(r.get(c, "-")).ljust(n) for c, n in zip(cols, w, strict=True)))
