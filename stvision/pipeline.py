@@ -438,10 +438,11 @@ def _smooth_one(args: tuple[Any, ...]) -> Any:
 
 
 #: Peak memory of the smoother for one target (both axes): a fixed part and a part per
-#: sample, fitted to measurements (30 000 samples: 0.41 GB; an hour at 120 frames/s,
-#: 432 000 samples: 2.3 GB).
-SMOOTH_BYTES_FIXED = 280e6
-SMOOTH_BYTES_PER_SAMPLE = 4700.0
+#: sample, fitted with a margin to measurements of the process' maximum resident set
+#: (30 000 samples: 0.14 GB; an hour at 120 frames/s, 432 000 samples: 0.31 GB, of which
+#: 0.13 GB interpreter, numpy/scipy and inputs; the smoother keeps no per-step covariance).
+SMOOTH_BYTES_FIXED = 140e6
+SMOOTH_BYTES_PER_SAMPLE = 450.0
 
 
 def _available_memory_bytes() -> int | None:

@@ -624,6 +624,7 @@ def test_kalman_blocks_of_steps_change_nothing(monkeypatch):
         return fp, _kalman.rts_backward(F, fp)
 
     monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 10**9)
+    monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", 10**12)
     fa, (xa, Pa) = run()
     monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 7)
     fb, (xb, Pb) = run()

@@ -34,6 +34,7 @@ ADAPT_MIN_FRAMES = 4  # frames per record at least
 ADAPT_RHO = (1e-4, 1e3)  # range of the local level (factor on the stationary q)
 ADAPT_GRID = 57  # log-spaced levels searched per frame (then a parabola)
 ADAPT_REAL = 0.8  # a frame needs this fraction of measured (not interpolated) grid samples
+ADAPT_CHUNK = 256  # frames handled at once (memory)
 
 
 def _car_gain2_of(params):
@@ -115,19 +116,20 @@ def _local_level(p: _Prepared, d: int, gain2, m: int, q: float, r: float, L: int
     # differences touching an interpolated sample are left out (their taper's energy
     # renormalised): linear interpolation across a gap would read as a quiet stretch
     ok = (cr[m + 1 :] - cr[: -m - 1]) == m + 1  # (n,)
-    idx = starts[:, None] + np.arange(L)[None, :]
-    okf = ok[idx]
-    win = _frame_window(L)[None, :] * okf
-    fr = np.where(okf, dm[idx], 0.0)
-    fr = np.where(okf, fr - fr.sum(axis=1, keepdims=True) / okf.sum(axis=1, keepdims=True), 0.0)
-    per = np.abs(np.fft.rfft(fr * win, axis=1)) ** 2 / np.sum(win**2, axis=1, keepdims=True)
-    per = per[:, 1 : L // 2]
     lg = np.linspace(np.log(ADAPT_RHO[0]), np.log(ADAPT_RHO[1]), ADAPT_GRID)
     lr = np.empty(starts.size)
     S = np.exp(lg)[:, None] * A[None, :] + B[None, :]  # (G, J)
     logS = np.log(S)
-    for a in range(0, starts.size, 256):  # chunks: bounded memory on long records
-        pa = per[a : a + 256]
+    win0 = _frame_window(L)[None, :]
+    chunk = ADAPT_CHUNK
+    for a in range(0, starts.size, chunk):  # frames in chunks: bounded memory on long records
+        idx = starts[a : a + chunk, None] + np.arange(L)[None, :]
+        okf = ok[idx]
+        win = win0 * okf
+        fr = np.where(okf, dm[idx], 0.0)
+        fr = np.where(okf, fr - fr.sum(axis=1, keepdims=True) / okf.sum(axis=1, keepdims=True), 0.0)
+        pa = np.abs(np.fft.rfft(fr * win, axis=1)) ** 2 / np.sum(win**2, axis=1, keepdims=True)
+        pa = pa[:, 1 : L // 2]
         nll = logS.sum(axis=1)[None, :] + pa @ (1.0 / S).T  # (F, G)
         i = np.argmin(nll, axis=1)
         ii = np.clip(i, 1, lg.size - 2)
@@ -137,7 +139,7 @@ def _local_level(p: _Prepared, d: int, gain2, m: int, q: float, r: float, L: int
         inner = (i > 0) & (i < lg.size - 1) & (den > 0)
         h = lg[1] - lg[0]
         step = 0.5 * h * (y0 - y2) / np.where(inner, den, 1.0)
-        lr[a : a + 256] = np.where(inner, lg[ii] + np.clip(step, -h, h), lg[i])
+        lr[a : a + chunk] = np.where(inner, lg[ii] + np.clip(step, -h, h), lg[i])
     tc = tg[0] + (starts + 0.5 * m + 0.5 * (L - 1)) * p.T
     return tc, lr
 

@@ -28,6 +28,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
+from stvision.estimate._kalman import StepTable
+
 __all__ = [
     "MODELS",
     "ORDER",
@@ -41,6 +43,8 @@ __all__ = [
     "car_system",
     "car_matrices",
     "car_stationary_cov",
+    "model_steps",
+    "car_steps",
 ]
 
 MODELS = ("ca", "cj", "singer", "car")
@@ -123,6 +127,12 @@ def van_loan(A: np.ndarray, G: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray
     -------
     F, Q1 : ndarray, shape (N, n, n)
     """
+    F, Q = van_loan_steps(A, G, dt_s)
+    return F.dense(), Q.dense()
+
+
+def van_loan_steps(A: np.ndarray, G: np.ndarray, dt_s: np.ndarray) -> tuple[StepTable, StepTable]:
+    """:func:`van_loan` as :class:`StepTable` s (one matrix per distinct step)."""
     dt = np.asarray(dt_s, dtype=float).reshape(-1)
     n = A.shape[0]
     key = np.round(dt * 1e9).astype(np.int64)
@@ -137,7 +147,7 @@ def van_loan(A: np.ndarray, G: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray
     Fu = np.swapaxes(E[:, n:, n:], -1, -2)
     Qu = Fu @ E[:, :n, n:]
     Qu = 0.5 * (Qu + np.swapaxes(Qu, -1, -2))
-    return Fu[inv], Qu[inv]
+    return StepTable(Fu, inv), StepTable(Qu, inv)
 
 
 def singer_matrices(dt_s: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -145,11 +155,15 @@ def singer_matrices(dt_s: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndar
 
     Returns ``F, Q1`` as :func:`ca_matrices`; ``Q1`` is for unit PSD of the driving noise.
     """
+    return van_loan(*_singer_system(tau_s), dt_s)
+
+
+def _singer_system(tau_s: float) -> tuple[np.ndarray, np.ndarray]:
     if not tau_s > 0:
         raise ValueError(f"singer tau_s must be > 0, got {tau_s}")
     A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau_s]])
     G = np.array([[0.0], [0.0], [1.0]])
-    return van_loan(A, G, dt_s)
+    return A, G
 
 
 def car_polynomial(params: np.ndarray) -> np.ndarray:
@@ -199,6 +213,12 @@ def car_stationary_cov(params: np.ndarray, q: float) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
+def car_steps(dt_s: np.ndarray, params: np.ndarray) -> tuple[StepTable, StepTable]:
+    """:func:`car_matrices` as :class:`StepTable` s (one matrix per distinct step)."""
+    A, G = car_system(params)
+    return van_loan_steps(A, G, dt_s)
+
+
 def model_matrices(
     model: str, dt_s: np.ndarray, *, tau_s: float = 0.1, params: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -214,6 +234,26 @@ def model_matrices(
     if model == "singer":
         return singer_matrices(dt_s, tau_s)
     raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
+
+
+def model_steps(
+    model: str, dt_s: np.ndarray, *, tau_s: float = 0.1, params: np.ndarray | None = None
+) -> tuple[StepTable, StepTable]:
+    """:func:`model_matrices` as :class:`StepTable` s: the same matrices per step, each
+    computed once per distinct step (memory that does not grow with the record)."""
+    if model == "car":
+        if params is None:
+            raise ValueError("the car model needs params (f1_hz, zeta1, f2_hz, zeta2)")
+        return car_steps(dt_s, params)
+    if model == "singer":
+        return van_loan_steps(*_singer_system(tau_s), dt_s)
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
+    # ca, cj: closed forms, elementwise in the step: computed on the distinct steps
+    dt = np.asarray(dt_s, dtype=float).reshape(-1)
+    u, inv = np.unique(dt, return_inverse=True)
+    F, Q = model_matrices(model, u, tau_s=tau_s)
+    return StepTable(F, inv), StepTable(Q, inv)
 
 
 def fusion_matrices(

@@ -63,6 +63,7 @@ def _regular(p: _Prepared, d: int) -> np.ndarray | None:
 
 
 CAR_MAX_BINS = 4096  # longer records: the periodogram is averaged over blocks of bins
+SETUP_ROWS = 24  # starting-grid rows evaluated at once (memory: rows x 7 aliases x bins)
 
 
 def _car_periodogram(zg: np.ndarray, T: float):
@@ -376,9 +377,12 @@ def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittl
             for z1, z2 in ((0.05, 0.4), (0.4, 0.4), (0.05, 0.05), (0.4, 0.9)):
                 rows.append(np.log([f1, z1, f2, z2]))
     U4 = np.array(rows)
-    lq = best_q(U4, r)
+    # rows in chunks (each row's value is computed on its own): bounded memory
+    lq = np.concatenate([best_q(U4[i : i + SETUP_ROWS], r) for i in range(0, len(U4), SETUP_ROWS)])
     U0 = np.c_[U4, lq, np.full(len(U4), np.log(r))] if free_r else np.c_[U4, lq]
-    f0 = _whittle_nll(s, U0, per, r)
+    f0 = np.concatenate(
+        [_whittle_nll(s, U0[i : i + SETUP_ROWS], per, r) for i in range(0, len(U0), SETUP_ROWS)]
+    )
     order = np.argsort(f0, kind="stable")
     lo_all = np.r_[lo, -np.inf]
     hi_all = np.r_[hi, np.inf]

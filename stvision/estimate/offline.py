@@ -20,8 +20,16 @@ from stvision.estimate._adaptive import (
     _car_gain2_of,
     _model_spectrum,
 )
-from stvision.estimate._kalman import ForwardPass, kalman_forward, rts_backward
-from stvision.estimate._models import MODELS, model_matrices
+from stvision.estimate._kalman import (
+    LOG2PI,
+    Columns,
+    ForwardPass,
+    StepTable,
+    kalman_checkpoints,
+    kalman_forward,
+    kalman_smooth,
+)
+from stvision.estimate._models import MODELS, model_steps
 from stvision.estimate._whittle import (
     CAR_F_MIN_HZ,
     _car_gain2,
@@ -360,26 +368,55 @@ def _run(
     store: bool,
     n_diffuse: int | None = None,
     qscale_t: np.ndarray | None = None,
+    n_diffuse_alt: int | None = None,
 ) -> ForwardPass:
     """Filter the axes ``cols`` (B,) with process scale ``qscale`` and R = rscale * w.
 
-    ``qscale_t`` (N, B): per-step factor on ``qscale`` (adaptive process noise).
+    ``qscale_t`` (N, B): per-step factor on ``qscale`` (adaptive process noise);
+    ``n_diffuse_alt``: also the likelihood after that many first measurements.
+    ``store``: also smooth (:func:`_run_final`, which returns the moments too).
     """
-    z = p.z[:, cols]
-    R = p.w[:, cols] * rscale[None, :]
-    meas = p.meas[:, cols]
-    x0, P0 = _prior_cols(p, R, cols, F.shape[-1])
-    h = np.zeros(F.shape[-1])
-    h[0] = 1.0
-    nd = max(N_DIFFUSE, F.shape[-1]) if n_diffuse is None else n_diffuse
+    if store:
+        raise ValueError("use _run_final for the moments")
+    args, nd = _problem(p, F, Q1, qscale, rscale, cols, n_diffuse)
     return kalman_forward(
-        F, Q1, qscale, h, z, R, meas, x0, P0, store=store, n_diffuse=nd, qscale_t=qscale_t
+        *args, store=False, n_diffuse=nd, qscale_t=qscale_t, n_diffuse_alt=n_diffuse_alt
     )
 
 
-def _prior_cols(p: _Prepared, R: np.ndarray, cols: np.ndarray, n: int):
-    # compute one prior per distinct axis, then map
-    D = p.z.shape[1]
+def _problem(p: _Prepared, F, Q1, qscale, rscale, cols, n_diffuse):
+    """Arguments of the filter for the axes ``cols`` (the columns are not copied)."""
+    rscale = np.asarray(rscale, dtype=float)
+    cols = np.asarray(cols, dtype=int)
+    z = Columns(p.z, cols)
+    R = Columns(p.w, cols, rscale)
+    meas = Columns(p.meas, cols)
+    x0, P0 = _prior_cols(p, rscale, cols, F.shape[-1])
+    h = np.zeros(F.shape[-1])
+    h[0] = 1.0
+    nd = max(N_DIFFUSE, F.shape[-1]) if n_diffuse is None else n_diffuse
+    return (F, Q1, qscale, h, z, R, meas, x0, P0), nd
+
+
+def _run_final(
+    p: _Prepared,
+    F,
+    Q1,
+    qscale: np.ndarray,
+    rscale: np.ndarray,
+    cols: np.ndarray,
+    *,
+    smoothed: bool,
+    qscale_t: np.ndarray | None = None,
+) -> tuple[ForwardPass, np.ndarray, np.ndarray]:
+    """:func:`_run` with the moments: the smoothed (or filtered) means of position,
+    velocity and acceleration ``(N, B, 3)`` and their variances ``(N, B, 3)``."""
+    args, nd = _problem(p, F, Q1, qscale, rscale, cols, None)
+    return kalman_smooth(*args, n_diffuse=nd, qscale_t=qscale_t, smoothed=smoothed, states=3)
+
+
+def _prior_cols(p: _Prepared, rscale: np.ndarray, cols: np.ndarray, n: int):
+    """Prior of each problem: axis ``cols[b]``, measurement variances ``rscale[b] * w``."""
     x0d, P0d = _prior(p, p.w, n)  # (D, 3), using absolute-ish w for the position prior
     x0 = x0d[cols].copy()
     P0 = P0d[cols].copy()
@@ -387,15 +424,14 @@ def _prior_cols(p: _Prepared, R: np.ndarray, cols: np.ndarray, n: int):
     for b, d in enumerate(cols):
         idx = np.flatnonzero(p.meas[:, d])
         if idx.size:
-            P0[b, 0, 0] += R[idx[0], b] - p.w[idx[0], d]
-    del D
+            P0[b, 0, 0] += p.w[idx[0], d] * rscale[b] - p.w[idx[0], d]
     return x0, P0
 
 
 def _matrices(p: _Prepared, model: str, tau_s: float):
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
-    return model_matrices(model, p.dt, tau_s=tau_s)
+    return model_steps(model, p.dt, tau_s=tau_s)
 
 
 def _median_r(p: _Prepared) -> np.ndarray:
@@ -413,7 +449,14 @@ def _tune(
     Q1: np.ndarray,
     q: float | Sequence[float] | np.ndarray | str | None,
     bandwidth_hz: float | None,
-) -> NoiseChoice:
+    rank_diffuse: int | None = None,
+):
+    """The noise levels by maximum likelihood (:class:`NoiseChoice`).
+
+    With ``rank_diffuse``, returns ``(choice, loglik (D,))``, the latter the likelihood at
+    the choice after that many first measurements (to rank models; for a concentrated
+    scale, with the prior scaled as the noise), from the same filter pass.
+    """
     D = p.z.shape[1]
     T = p.T
     r_nom = _median_r(p)
@@ -453,21 +496,28 @@ def _tune(
             return np.full_like(theta, q_arr[d]), np.exp(theta) / r_nom[d]
         return np.full_like(theta, q_fixed[d]), np.ones_like(theta)
 
-    def evaluate(thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """thetas (D, K) -> loglik (D, K), scale c (D, K)."""
+    def evaluate(thetas: np.ndarray, alt: int | None = None):
+        """thetas (D, K) -> loglik (D, K), scale c (D, K) (and, with ``alt``, the
+        likelihood after ``alt`` first measurements at scale c, (D, K))."""
         Dd, K = thetas.shape
         qs = np.empty((Dd, K))
         rs = np.empty((Dd, K))
         for d in range(Dd):
             qs[d], rs[d] = qr(d, thetas[d])
         cols = np.repeat(np.arange(Dd), K)
-        fp = _run(p, F, Q1, qs.reshape(-1), rs.reshape(-1), cols, store=False)
+        fp = _run(p, F, Q1, qs.reshape(-1), rs.reshape(-1), cols, store=False, n_diffuse_alt=alt)
         ll_plain = fp.loglik()
         ll_conc, c = fp.concentrated()
         conc = np.repeat(modes == 1, K)
         ll = np.where(conc, ll_conc, ll_plain).reshape(Dd, K)
         cc = np.where(conc, c, 1.0).reshape(Dd, K)
-        return ll, cc
+        if alt is None:
+            return ll, cc
+        a = fp.alt
+        # R, Q and P0 all scaled by c: S by c, the innovations unchanged
+        ll_alt = -0.5 * (a.sum_logS + a.m * np.log(cc.reshape(-1)) + a.sum_nis / cc.reshape(-1))
+        ll_alt = np.where(conc, ll_alt - 0.5 * a.m * LOG2PI, a.loglik())
+        return ll, cc, ll_alt.reshape(Dd, K)
 
     search = np.isin(modes, (0, 1)) & (bandwidth_hz is None) | (modes == 2)
     edge = np.full(D, "", dtype=object)
@@ -529,7 +579,7 @@ def _tune(
             rs_out[d] = float(np.exp(theta_hat[d]) / r_nom[d])
         else:  # mode 3
             q_out[d] = q_fixed[d]
-    ll_final, c = evaluate(theta_hat[:, None])
+    ll_final, c, *rank = evaluate(theta_hat[:, None], rank_diffuse)
     for d in range(D):
         if need_c[d]:
             q_out[d] *= c[d, 0]
@@ -543,7 +593,8 @@ def _tune(
     method = ", ".join(sorted({methods[int(mo)] for mo in modes}))
     r_used = r_nom * rs_out
     bw = np.array([bandwidth_from_q(q_out[d], np.sqrt(r_used[d]), T, order) for d in range(D)])
-    return NoiseChoice(q_out, rs_out, r_used, bw, ll_final[:, 0], method, edge)
+    choice = NoiseChoice(q_out, rs_out, r_used, bw, ll_final[:, 0], method, edge)
+    return choice if rank_diffuse is None else (choice, rank[0][:, 0])
 
 
 def _finish(
@@ -566,11 +617,9 @@ def _finish(
         rho = None
         if adaptive:
             rho, extra = _adapt_poly(p, F, Q1, choice, model, tau_s)
-        fp = _run(p, F, Q1, choice.q_psd, choice.r_scale, cols, store=True, qscale_t=rho)
-        if smoothed:
-            xs, Ps = rts_backward(F, fp)
-        else:
-            xs, Ps = fp.xf, fp.Pf
+        fp, xs, Ps = _run_final(
+            p, F, Q1, choice.q_psd, choice.r_scale, cols, smoothed=smoothed, qscale_t=rho
+        )
         ll = fp.loglik()
         nis = fp.sum_nis / np.maximum(fp.m, 1)
     elif backend == "filterpy":
@@ -627,7 +676,7 @@ def _adapt_poly(p: _Prepared, F, Q1, choice: NoiseChoice, model: str, tau_s: flo
 def _result(
     p: _Prepared,
     xs,
-    Ps,
+    Pd,
     choice: NoiseChoice,
     ll,
     nis,
@@ -640,7 +689,7 @@ def _result(
     q_scale_t=None,
     loglik_stationary=None,
 ) -> EstimateResult:
-    std = np.sqrt(np.maximum(np.diagonal(Ps, axis1=-2, axis2=-1), 0.0))  # (N, D, n)
+    std = np.sqrt(np.maximum(Pd, 0.0))  # (N, D, >= 3): Pd the variances
     valid = coast_mask(p.t, p.meas, coast_s, two_sided=smoothed)
     sigma = np.where(p.meas, np.sqrt(p.w * choice.r_scale[None, :]), np.nan)
 
@@ -721,7 +770,9 @@ def _filterpy_pass(p: _Prepared, F, Q1, choice: NoiseChoice, *, smoothed: bool):
     ll = np.zeros(D)
     nis = np.zeros(D)
     R_all = p.w * choice.r_scale[None, :]
-    x0, P0 = _prior_cols(p, R_all, np.arange(D), n)
+    x0, P0 = _prior_cols(p, choice.r_scale, np.arange(D), n)
+    F = F.dense() if hasattr(F, "dense") else F
+    Q1 = Q1.dense() if hasattr(Q1, "dense") else Q1
     H = np.zeros((1, n))
     H[0, 0] = 1.0
     n_diffuse = max(N_DIFFUSE, n)
@@ -757,7 +808,7 @@ def _filterpy_pass(p: _Prepared, F, Q1, choice: NoiseChoice, *, smoothed: bool):
         else:
             xs[:, d] = Xf
             Ps[:, d] = Pf
-    return xs, Ps, ll, nis
+    return xs, np.diagonal(Ps, axis1=-2, axis2=-1), ll, nis
 
 
 # --------------------------------------------------------------------------- public
@@ -952,7 +1003,10 @@ def _estimate(
     if model == "auto":
         model = "cj"
     F, Q1 = _matrices(p, model, tau_s)
-    choice = _tune(p, F, Q1, q, bandwidth_hz)
+    if try_car:  # cj's likelihood for the ranking below from the same pass
+        choice, ll_rank = _tune(p, F, Q1, q, bandwidth_hz, rank_diffuse=N_DIFFUSE_CAR)
+    else:
+        choice = _tune(p, F, Q1, q, bandwidth_hz)
     if try_car:
         # axes where cj finds no motion above the noise: the car fit would only model the
         # noise's periodogram (sharp spurious factors); give them a quiet car model
@@ -971,23 +1025,13 @@ def _estimate(
             adaptive=adaptive,
         )
         if car is not None:  # rank both by the likelihood of the same samples (AIC)
-            fp = _run(
-                p,
-                F,
-                Q1,
-                choice.q_psd,
-                choice.r_scale,
-                np.arange(p.z.shape[1]),
-                store=False,
-                n_diffuse=N_DIFFUSE_CAR,
-            )
             # both stationary (the adaptive noise, tried on the winner, is not ranked here)
             car_ll = car.loglik if car.loglik_stationary is None else car.loglik_stationary
-            ll_cj = float(np.sum(fp.loglik()))
+            ll_cj = float(np.sum(ll_rank))
             ll_car = float(np.sum(car_ll))
             if quiet:  # quiet axes: nothing to rank, compare on the moving axes only
                 moving = [d for d in range(p.z.shape[1]) if d not in quiet]
-                ll_cj = float(np.sum(fp.loglik()[moving]))
+                ll_cj = float(np.sum(ll_rank[moving]))
                 ll_car = float(np.sum(np.atleast_1d(car_ll)[moving]))
             extra = CAR_EXTRA_PARAMS * (p.z.shape[1] - len(quiet))
             log.debug(
@@ -1141,98 +1185,87 @@ def _car_prior(P0: np.ndarray, params, qs) -> np.ndarray:
 
 
 def _car_scaled(p: _Prepared, params):
-    """``F, Q1`` of the ``car`` model in scaled coordinates (state i in mm / T^i) and ``g``."""
-    from stvision.estimate._models import car_matrices
+    """``F, Q1`` of the ``car`` model in scaled coordinates (state i in mm / T^i) and ``g``
+    (:class:`~stvision.estimate._kalman.StepTable` s)."""
+    from stvision.estimate._models import car_steps
 
-    F, Q1 = car_matrices(p.dt, params)
+    F, Q1 = car_steps(p.dt, params)
     g = p.T ** np.arange(F.shape[-1])  # well-conditioned covariances
-    return F * (g[:, None] / g[None, :]), Q1 * np.outer(g, g), g
+    Fg = F.with_table(F.table * (g[:, None] / g[None, :]))
+    return Fg, Q1.with_table(Q1.table * np.outer(g, g)), g
 
 
-CAR_BATCH_MAX = 400_000  # batched car passes: at most this many (step x problem) matrices
-CAR_SCORE_MAX = 1_600_000  # the same for likelihood-only scoring (F and Q: ~0.9 GB)
+def _stack_steps(tables) -> StepTable:
+    """One :class:`StepTable` ``(N, B, n, n)`` of ``B`` of them on the same steps."""
+    index = tables[0].index
+    for t_ in tables[1:]:
+        if t_.index is not index and not np.array_equal(t_.index, index):
+            raise ValueError("step tables on different steps")
+    return StepTable(np.stack([t_.table for t_ in tables], axis=1), index)
 
 
-def _car_multi_pass(p: _Prepared, items, rho: np.ndarray, *, store: bool, smoothed: bool):
+def _car_multi_pass(
+    p: _Prepared, items, rho: np.ndarray, *, store: bool | str, smoothed: bool = True
+):
     """Filter (and smooth) several ``car`` problems ``items = [(axis, params, q, rscale,
     FQg)]`` with levels ``rho (N, B)`` (column ``b`` for item ``b``) in one pass, in
     scaled coordinates (state ``i`` in mm / T^i).
 
-    Returns the forward pass and, with ``store``, the smoothed (or filtered) means
-    ``(N, B, 6)`` and covariances ``(N, B, 6, 6)`` in the model's own units.
+    Returns the forward pass and, with ``store``, the smoothed (or filtered) means of
+    position, velocity and acceleration ``(N, B, 3)`` and their variances ``(N, B, 3)``;
+    with ``store="checkpoints"`` the :class:`~stvision.estimate._kalman.Checkpoints` of
+    the pass (smooth the chosen problems with them, then divide by ``g``).
     """
     n = 6
     g = p.T ** np.arange(n)
     cols = np.array([it[0] for it in items], dtype=int)
-    F = np.stack([it[4][0] for it in items], axis=1)
-    Q1 = np.stack([it[4][1] for it in items], axis=1)
+    F = _stack_steps([it[4][0] for it in items])
+    Q1 = _stack_steps([it[4][1] for it in items])
     qv = np.array([float(it[2]) for it in items])
     rv = np.array([float(it[3]) for it in items])
     rho = np.asarray(rho, dtype=float)
-    z = p.z[:, cols]
-    R = p.w[:, cols] * rv[None, :]
-    x0, P0 = _prior_cols(p, R, cols, n)
+    x0, P0 = _prior_cols(p, rv, cols, n)
     P0 = _car_prior(P0, [it[1] for it in items], qv * rho[0])
     x0 = x0 * g
     P0 = P0 * np.outer(g, g)
     h = np.zeros(n)
     h[0] = 1.0
-    fp = kalman_forward(
-        F,
-        Q1,
-        qv,
-        h,
-        z,
-        R,
-        p.meas[:, cols],
-        x0,
-        P0,
-        store=store,
-        n_diffuse=N_DIFFUSE_CAR,
-        qscale_t=None if np.all(rho == 1.0) else rho,
-    )
+    args = (F, Q1, qv, h, Columns(p.z, cols), Columns(p.w, cols, rv), Columns(p.meas, cols))
+    kw = dict(n_diffuse=N_DIFFUSE_CAR, qscale_t=None if np.all(rho == 1.0) else rho)
+    if store == "checkpoints":
+        return kalman_checkpoints(*args, x0, P0, **kw)
     if not store:
-        return fp, None, None
-    xs, Ps = rts_backward(F, fp) if smoothed else (fp.xf, fp.Pf)
-    return fp, xs / g, Ps / np.outer(g, g)
+        return kalman_forward(*args, x0, P0, store=False, **kw), None, None
+    fp, xs, Pd = kalman_smooth(*args, x0, P0, smoothed=smoothed, states=3, **kw)
+    g3 = g[:3]
+    return fp, xs / g3, Pd / (g3 * g3)
 
 
 def _car_loglik_batch(p: _Prepared, items) -> np.ndarray:
     """Exact log-likelihoods of ``car`` models ``items = [(axis, params, q, rscale), ...]``.
 
     The same as :func:`_car_multi_pass` without levels and storage, in one filter pass
-    over the batch (one transition matrix per problem); long records in several passes of
-    at most :data:`CAR_SCORE_MAX` (step x problem) matrices.
+    over the batch (one transition matrix per problem and distinct step; memory per
+    block of steps).
     """
-    per = max(1, CAR_SCORE_MAX // max(p.z.shape[0], 1))
-    if len(items) > per:
-        return np.concatenate(
-            [_car_loglik_batch(p, items[i : i + per]) for i in range(0, len(items), per)]
-        )
-    from stvision.estimate._models import car_matrices
-
     n = 6
     g = p.T ** np.arange(n)
-    Fs, Qs = [], []
     cols = np.array([it[0] for it in items], dtype=int)
-    for _, pd, _, _ in items:
-        F, Q1 = car_matrices(p.dt, pd)
-        Fs.append(F * (g[:, None] / g[None, :]))
-        Qs.append(Q1 * np.outer(g, g))
-    F = np.stack(Fs, axis=1)
-    Q1 = np.stack(Qs, axis=1)
+    FQ = [_car_scaled(p, pd) for _, pd, _, _ in items]
+    F = _stack_steps([f[0] for f in FQ])
+    Q1 = _stack_steps([f[1] for f in FQ])
     qv = np.array([float(it[2]) for it in items])
     rv = np.array([float(it[3]) for it in items])
-    z = p.z[:, cols]
-    R = p.w[:, cols] * rv[None, :]
-    x0, P0 = _prior_cols(p, R, cols, n)
+    z = Columns(p.z, cols)
+    R = Columns(p.w, cols, rv)
+    x0, P0 = _prior_cols(p, rv, cols, n)
     P0 = _car_prior(P0, [it[1] for it in items], qv)
     x0 = x0 * g
     P0 = P0 * np.outer(g, g)
     h = np.zeros(n)
     h[0] = 1.0
     fp = kalman_forward(
-        F, Q1, qv, h, z, R, p.meas[:, cols], x0, P0, store=False, n_diffuse=N_DIFFUSE_CAR
+        F, Q1, qv, h, z, R, Columns(p.meas, cols), x0, P0, store=False, n_diffuse=N_DIFFUSE_CAR
     )
     return fp.loglik()
 
@@ -1307,9 +1340,8 @@ def _estimate_car(
     quiet = quiet or {}
     N, D = p.z.shape
     r_nom = _median_r(p)
-    n = 6
-    xs = np.empty((N, D, n))
-    Ps = np.empty((N, D, n, n))
+    xs = np.empty((N, D, 3))
+    Ps = np.empty((N, D, 3))  # variances
     pars = np.empty((D, 4))
     qs, rs, ll, nis, bw = (np.empty(D) for _ in range(5))
     used = np.zeros(D, dtype=bool)
@@ -1340,7 +1372,8 @@ def _estimate_car(
             qd = float(np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,))[d])
             rd = float(r_nom[d])
         setup.append((d, pd, qd, rd / r_nom[d], _car_scaled(p, pd), rd))
-    if adaptive:  # the adaptive candidates of every axis, scored in one pass where it fits
+    final = None  # the final pass when the candidates' pass gives it
+    if adaptive:  # the adaptive candidates of every axis, scored in one pass
         ad = [d for d in range(D) if d not in quiet]
         cand = {}
         for d in ad:
@@ -1348,45 +1381,48 @@ def _estimate_car(
             cand[d] = _adapt_candidates(
                 p, d, _car_gain2_of(pd), 2, qd, rd, float(min(pd[0], pd[2]))
             )
-        total = sum(len(cand[d][0]) for d in ad)
-        if ad and N * total <= CAR_BATCH_MAX:
-            items = [setup[d][:5] for d in ad for _ in cand[d][0]]
-            rhos = np.stack([c for d in ad for c in cand[d][0]], axis=1)
-            lls = _car_multi_pass(p, items, rhos, store=False, smoothed=False)[0].loglik()
-            split = np.cumsum([len(cand[d][0]) for d in ad])[:-1]
-            scores = dict(zip(ad, np.split(lls, split), strict=True))
-        else:
-            scores = {
-                d: _car_multi_pass(
-                    p,
-                    [setup[d][:5]] * len(cand[d][0]),
-                    np.stack(cand[d][0], axis=1),
-                    store=False,
-                    smoothed=False,
-                )[0].loglik()
-                for d in ad
-            }
+        # the other axes' stationary models ride along: the pass then holds every axis'
+        # final model, smoothed from its checkpoints without filtering again
+        owner = [d for d in ad for _ in cand[d][0]]
+        rhos = [c for d in ad for c in cand[d][0]]
+        if smoothed:
+            owner += [d for d in range(D) if d not in ad]
+            rhos += [np.ones(N)] * (D - len(ad))
+        items = [setup[d][:5] for d in owner]
+        if smoothed:
+            ck = _car_multi_pass(p, items, np.stack(rhos, axis=1), store="checkpoints")
+            fp = ck.fp
+        elif owner:
+            fp = _car_multi_pass(p, items, np.stack(rhos, axis=1), store=False, smoothed=False)[0]
+        lls = fp.loglik() if owner else np.zeros(0)
+        col = np.array([owner.index(d) if d in owner else -1 for d in range(D)])
         for d in ad:
-            rho_d, ll_stat[d] = _adapt_choose(d, *cand[d], scores[d])
+            rho_d, ll_stat[d] = _adapt_choose(d, *cand[d], lls[col[d] : col[d] + len(cand[d][0])])
             if rho_d is not None:
                 rho_all[:, d], used[d] = rho_d, True
-    # the final pass of every axis (batched where it fits)
-    groups = [list(range(D))] if N * D <= CAR_BATCH_MAX else [[d] for d in range(D)]
+                col[d] += next(i for i, c in enumerate(cand[d][0]) if c is rho_d)
+        if smoothed:
+            g3 = p.T ** np.arange(3)
+            x, P = ck.smooth(col, states=3)
+            final = (fp.loglik()[col], fp.sum_nis[col], fp.m[col], x / g3, P / (g3 * g3))
+    # the final pass of every axis (unless done above)
+    groups = [] if final is not None else [list(range(D))]
     for grp in groups:
         fp, x, P = _car_multi_pass(
             p, [setup[d][:5] for d in grp], rho_all[:, grp], store=True, smoothed=smoothed
         )
-        llg = fp.loglik()
-        for j, d in enumerate(grp):
-            _, pd, qd, rscale, _, rd = setup[d]
-            if adaptive and np.isnan(ll_stat[d]):
-                ll_stat[d] = float(llg[j])
-            xs[:, d], Ps[:, d] = x[:, j], P[:, j]
-            pars[d], qs[d], rs[d] = pd, qd, rscale
-            ll[d] = float(llg[j])
-            nis[d] = float(fp.sum_nis[j] / max(fp.m[j], 1))
-            bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
-            log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
+        final = (fp.loglik(), fp.sum_nis, fp.m, x, P)
+    llg, snis, mm, x, P = final
+    for d in range(D):
+        _, pd, qd, rscale, _, rd = setup[d]
+        if adaptive and np.isnan(ll_stat[d]):
+            ll_stat[d] = float(llg[d])
+        xs[:, d], Ps[:, d] = x[:, d], P[:, d]
+        pars[d], qs[d], rs[d] = pd, qd, rscale
+        ll[d] = float(llg[d])
+        nis[d] = float(snis[d] / max(mm[d], 1))
+        bw[d] = car_bandwidth_hz(pd, qd, rd, p.T)
+        log.debug("axis %d: car params %s, q %.4g, r %.4g, loglik %.2f", d, pd, qd, rd, ll[d])
     edge = np.where(bw >= 0.45 / p.T, "high", "").astype(object)
     edge[list(quiet)] = "low"
     choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)", edge)
