@@ -507,6 +507,34 @@ def _smooth_many(
     return out
 
 
+def _report_search_edges(results: Mapping[int, Any], names: Sequence[str] | None) -> None:
+    """One WARNING for all target axes whose fitted bandwidth hit the top of its range."""
+    hit: list[str] = []
+    bw: list[float] = []
+    for j, res in sorted(results.items()):
+        se = getattr(res, "search_edge", None)
+        edge = np.atleast_1d(np.asarray("" if se is None else se, dtype=object))
+        band = np.atleast_1d(np.asarray(res.bandwidth_hz, dtype=float))
+        for d in range(edge.size):
+            if edge[d] == "high":
+                name = names[j] if names is not None and j < len(names) else f"target {j}"
+                hit.append(f"{name}.{'xy'[d] if edge.size == 2 else d}")
+                bw.append(float(band[d if band.size > d else 0]))
+    if not hit:
+        return
+    listed = ", ".join(hit[:6]) + (f" and {len(hit) - 6} more" if len(hit) > 6 else "")
+    log.warning(
+        "estimator: for %d of %d target axes (%s) the fitted bandwidth is at the top of its "
+        "search range (%.3g-%.3g Hz): velocity and acceleration there are hardly smoothed; "
+        "the motion is not resolved by the frame rate, or the tracker's noise is under-stated",
+        len(hit),
+        2 * len(results),
+        listed,
+        min(bw),
+        max(bw),
+    )
+
+
 def estimate_arrays(
     t_s: np.ndarray,
     z_mm: np.ndarray,
@@ -517,6 +545,7 @@ def estimate_arrays(
     estimate: bool = True,
     trust_sigma: bool = False,
     workers: int | None = None,
+    names: Sequence[str] | None = None,
     **kwargs: Any,
 ) -> tuple[dict[str, np.ndarray], bool]:
     """Estimate states for T targets from measured displacement arrays.
@@ -530,6 +559,8 @@ def estimate_arrays(
     trust_sigma : bool
         Pass the tracker's standard deviations to the estimator as absolute measurement
         noise (default False: they are relative weights whose scale the estimator fits).
+    names : sequence of str, optional
+        The T targets' names, for the diagnostics (logged once for all targets).
 
     Returns
     -------
@@ -571,7 +602,12 @@ def estimate_arrays(
         inputs[j] = (z, sig if usable else None, ok)
     scale = kwargs.get("sigma_scale", 1.0 if trust_sigma else "auto")
     jobs = {
-        j: {**kwargs, "sigma_scale": scale if inputs[j][1] is not None else "auto"} for j in inputs
+        j: {
+            "report": False,
+            **kwargs,
+            "sigma_scale": scale if inputs[j][1] is not None else "auto",
+        }
+        for j in inputs
     }
     results = _smooth_many(smooth, t_s, inputs, jobs, workers)
     pool = "sigma_scale" not in kwargs and not trust_sigma
@@ -596,8 +632,9 @@ def estimate_arrays(
                 np.round(own, 2),
                 pooled,
             )
-            redo[j] = {**kwargs, "sigma_scale": pooled}
+            redo[j] = {"report": False, **kwargs, "sigma_scale": pooled}
         results.update(_smooth_many(smooth, t_s, inputs, redo, workers))
+    _report_search_edges(results, names)
     any_done = False
     for j, res in results.items():
         ok = inputs[j][2]
@@ -1052,7 +1089,14 @@ def _finish(
 
     te = time.perf_counter()
     state, estimated = estimate_arrays(
-        t, disp, cov, valid, positions=opt.positions, estimate=opt.estimate, **opt.estimator_kwargs
+        t,
+        disp,
+        cov,
+        valid,
+        positions=opt.positions,
+        estimate=opt.estimate,
+        names=names,
+        **opt.estimator_kwargs,
     )
     t_est = time.perf_counter() - te
 

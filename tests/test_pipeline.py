@@ -387,3 +387,25 @@ def test_parallel_smoothing_is_capped_by_available_memory(caplog):
         assert _workers_fitting_memory(n, available=int(need / 2)) == 1
     assert "may swap" in caplog.text
     assert _workers_fitting_memory(1000) >= 1  # this machine's own figure
+
+
+def test_estimator_edge_warnings_are_reported_once_for_all_targets(caplog):
+    """Motion unresolved by the frame rate (white steps far above the noise): one WARNING
+    naming the target axes, not one per axis from the estimator."""
+    from stvision.pipeline import estimate_arrays
+
+    rng = np.random.default_rng(3)
+    N, T = 300, 5
+    t = np.arange(N) / 20.0
+    z = np.cumsum(rng.normal(0.0, 5.0, (N, T, 2)), axis=0)  # jumps of ~5 mm per frame
+    cov = np.broadcast_to(np.eye(2) * 1e-4, (N, T, 2, 2)).copy()
+    valid = np.ones((N, T), bool)
+    names = [f"dot{j}" for j in range(T)]
+    with caplog.at_level("WARNING"):
+        st, done = estimate_arrays(t, z, cov, valid, names=names, workers=1, trust_sigma=True)
+    assert done
+    est = [r for r in caplog.records if r.name.startswith("stvision.estimate")]
+    pipe = [r for r in caplog.records if r.name == "stvision.pipeline"]
+    assert not est
+    assert len(pipe) == 1 and "top of its search range" in pipe[0].getMessage()
+    assert "dot0.x" in pipe[0].getMessage() and "of 10 target axes" in pipe[0].getMessage()

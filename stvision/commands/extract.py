@@ -189,9 +189,8 @@ def extract_one(
             f"{targets} has a reference tag: give --camera (or use scale_mm_per_px without a "
             "reference)"
         )
-    if cam is None:
-        log.warning("no --camera: lens distortion is ignored (scale_mm_per_px on raw pixels)")
-    elif config.reference is None:
+    # without --camera, stvision.geometry warns that distortion is ignored
+    if cam is not None and config.reference is None:
         log.info("no reference tag: using scale_mm_per_px on undistorted pixels")
     for p in outputs.values():
         if p is not None:

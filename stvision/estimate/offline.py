@@ -759,6 +759,10 @@ def _report(res: EstimateResult) -> EstimateResult:
     return res
 
 
+def _unreported(res: EstimateResult) -> EstimateResult:
+    return res
+
+
 def _filterpy_pass(p: _Prepared, F, Q1, choice: NoiseChoice, *, smoothed: bool):
     """Reference implementation with filterpy's KalmanFilter and RTS smoother."""
     from filterpy.kalman import KalmanFilter
@@ -850,6 +854,7 @@ def smooth(
     model_params: np.ndarray | None = None,
     sigma_scale: float | Literal["auto"] = "auto",
     adaptive: bool = True,
+    report: bool = True,
 ) -> EstimateResult:
     """Zero-lag offline estimate: forward Kalman filter and Rauch-Tung-Striebel smoother.
 
@@ -896,6 +901,10 @@ def smooth(
         records that rise, hold and decay (earthquake-like) are smoothed by their local
         signal power while stationary data keep one ``q``. Reported in
         :attr:`EstimateResult.adaptive` and :attr:`EstimateResult.q_scale_t`.
+    report : bool
+        Log the noise fit's diagnostics (a WARNING per axis whose bandwidth hit the top of
+        its search range). False when the caller reports them itself from
+        :attr:`EstimateResult.search_edge`, e.g. once for many targets.
 
     Returns
     -------
@@ -916,6 +925,7 @@ def smooth(
         model_params=model_params,
         sigma_scale=sigma_scale,
         adaptive=adaptive,
+        report=report,
     )
 
 
@@ -975,7 +985,9 @@ def _estimate(
     model_params=None,
     sigma_scale="auto",
     adaptive=False,
+    report=True,
 ) -> EstimateResult:
+    _done = _report if report else _unreported
     if model not in (*MODELS, "auto"):
         raise ValueError(f"unknown model {model!r}; expected one of {(*MODELS, 'auto')}")
     p = _prepare(t_s, z_mm, sigma_mm, valid, sigma_scale)
@@ -998,7 +1010,7 @@ def _estimate(
         )
         if car is None:
             raise ValueError("too few regularly spaced samples to fit the car model (need 32)")
-        return _report(car)
+        return _done(car)
     try_car = model == "auto" and auto_q and backend == "numpy"
     if model == "auto":
         model = "cj"
@@ -1038,9 +1050,9 @@ def _estimate(
                 "auto model: loglik car %.2f (%d more parameters), cj %.2f", ll_car, extra, ll_cj
             )
             if ll_car - extra > ll_cj:
-                return _report(car)
+                return _done(car)
     log.debug("noise choice: %s", choice)
-    return _report(
+    return _done(
         _finish(
             p,
             F,
