@@ -254,7 +254,7 @@ def test_scale_targets_without_camera(scene, tmp_path, capsys, caplog):
         ]
     )
     assert code == 0, capsys.readouterr().err
-    assert "distortion is ignored" in caplog.text
+    assert "distortion ignored" in caplog.text
     res, tru = read_result_csv(out), read_result_csv(scene / "truth.csv")
     # ~2 mm/px in this scene: the scale result follows the motion roughly, x right, y up
     assert np.corrcoef(res["table"]["x_mm"], tru["table"]["x_mm"])[0, 1] > 0.99
