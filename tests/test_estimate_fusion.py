@@ -129,3 +129,115 @@ def test_fused_displacement_beats_vision_alone_multimode(seed):
     ratio = np.sqrt(np.mean((ef / r.x_std_mm[ok]) ** 2))
     assert 0.5 < ratio < 2.0
     assert nrmse(modes_acc(r.t_s[ok]), r.a_mm_s2[ok]) < 0.01
+
+
+# bounded memory: the final pass is the checkpointed smoother
+
+
+def _record(T_s: float, seed: int = 5):
+    """``T_s`` of the three-mode motion: vision at 120 fps, a 1 kHz accelerometer."""
+    rng = np.random.default_rng([41, seed])
+    tv = np.arange(0.0, T_s, 1 / 120) + 1 / 240
+    zv = modes_disp(tv) + 0.02 * rng.standard_normal(tv.size)
+    fine = np.arange(0.0, T_s + 0.01, 1 / 4000)
+    ta, am = simulate_accelerometer(
+        fine,
+        modes_acc(fine),
+        rate_hz=1000.0,
+        noise_density_mm_s2_rt_hz=1.0,
+        bias_mm_s2=80.0,
+        bias_drift_mm_s2_rt_s=0.5,
+        clock_offset_s=0.003,
+        seed=[42, seed],
+    )
+    return tv, zv, ta, am
+
+
+RESULT_ARRAYS = (
+    "t_s",
+    "x_mm",
+    "v_mm_s",
+    "a_mm_s2",
+    "x_std_mm",
+    "v_std_mm_s",
+    "a_std_mm_s2",
+    "valid",
+    "bias_mm_s2",
+    "bias_std_mm_s2",
+)
+
+
+def test_fusion_step_tables_are_the_dense_matrices():
+    """The per-distinct-step tables of the fusion model are fusion_matrices' dense ones."""
+    from stvision.estimate._models import fusion_matrices
+    from stvision.estimate.fusion import _fusion_steps
+
+    rng = np.random.default_rng(8)
+    t = np.sort(np.concatenate([np.arange(600) / 120, np.arange(5000) / 1000 - 0.0041]))
+    t = t + 1e-7 * rng.integers(-2, 3, t.size)  # jitter below singer's 1 ns grouping too
+    dt = np.diff(t, prepend=t[0])
+    for model in ("ca", "cj", "singer"):
+        F, Qa, Qc = _fusion_steps(model, dt, 0.2, 2.5)
+        Fd, Qad, Qbd = fusion_matrices(model, dt, tau_s=0.2)
+        assert F.table.shape[0] < dt.size // 2
+        np.testing.assert_array_equal(F.dense(), Fd)
+        np.testing.assert_array_equal(Qa.dense(), Qad)
+        np.testing.assert_array_equal(Qc.dense(), 2.5 * Qbd)
+
+
+@pytest.mark.parametrize(("model", "smoothed"), [("cj", True), ("singer", True), ("ca", False)])
+def test_fusion_does_not_depend_on_blocks(monkeypatch, model, smoothed):
+    """The fused result (noise search and final pass) with small blocks, each re-filtered
+    from its checkpoint, is the same as with the whole record in one block (the stored
+    forward pass)."""
+    from stvision.estimate import _kalman
+
+    tv, zv, ta, am = _record(2.5)
+    kw = dict(clock_offset_s="auto", model=model, smoothed=smoothed)
+    runs = []
+    for steps, doubles, keep in ((10**9, 10**12, 64 << 20), (257, 4 * 257 * 25, 0)):
+        monkeypatch.setattr(_kalman, "_BLOCK_STEPS", steps)
+        monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", doubles)
+        monkeypatch.setattr(_kalman, "_KEEP_LAST_BYTES", keep)
+        runs.append(fuse((tv, zv, 0.02), (ta, am), **kw))
+    one, small = runs
+    assert one.t_s.size == ta.size and 8 < (tv.size + ta.size) / 257  # several blocks
+    for f in RESULT_ARRAYS:
+        np.testing.assert_array_equal(getattr(small, f), getattr(one, f), err_msg=f)
+    for f in ("q_psd", "loglik", "nis_mean", "clock_offset_s"):
+        assert getattr(small, f) == getattr(one, f), f
+    # and it is still the motion (the accelerometer's bias found)
+    assert np.median(one.bias_mm_s2) == pytest.approx(80.0, abs=10.0)
+
+
+def test_fusion_memory_does_not_double_with_the_record(monkeypatch):
+    """Peak traced memory of fuse beyond its result, with blocks of 128 steps: twice the
+    record (8 -> 17 blocks), about the same memory; the growth per sample is well below
+    what a stored forward pass (predicted and filtered moments, 2 (n + n^2) doubles per
+    step) would take alone."""
+    import tracemalloc
+
+    from stvision.estimate import _kalman
+
+    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 128)
+    monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", 4 * 128 * 25 * 4)
+    tv, zv, ta, am = _record(1.0)
+    fuse((tv, zv, 0.02), (ta, am), clock_offset_s="auto")  # imports and caches: not traced
+    extra, events = [], []
+    for T_s in (1.0, 2.0):
+        tv, zv, ta, am = _record(T_s)
+        tracemalloc.start()
+        try:
+            base = tracemalloc.get_traced_memory()[0]
+            r = fuse((tv, zv, 0.02), (ta, am), clock_offset_s="auto")
+            peak = tracemalloc.get_traced_memory()[1] - base
+        finally:
+            tracemalloc.stop()
+        kept = sum(np.asarray(getattr(r, f)).nbytes for f in RESULT_ARRAYS)
+        extra.append(peak - kept)
+        events.append(tv.size + ta.size)
+    n = 5  # (p, v, a, j, b)
+    stored_per_step = 2 * (n + n * n) * 8
+    growth = (extra[1] - extra[0]) / (events[1] - events[0])
+    assert extra[1] < 1.3 * extra[0], extra
+    assert growth < 0.75 * stored_per_step, (growth, extra)

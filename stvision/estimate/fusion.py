@@ -22,8 +22,8 @@ from typing import Literal
 
 import numpy as np
 
-from stvision.estimate._kalman import kalman_forward, rts_backward
-from stvision.estimate._models import fusion_matrices
+from stvision.estimate._kalman import Columns, StepTable, kalman_forward, kalman_smooth
+from stvision.estimate._models import model_steps
 from stvision.estimate.offline import Q_UNITS, EstimateResult, smooth
 
 __all__ = ["fuse", "estimate_clock_offset", "accel_noise_std"]
@@ -212,7 +212,7 @@ def fuse(
         out_kind = 1
         tv_i = tv[okv]
         times = np.concatenate([tv_i, tac])
-        kind = np.concatenate([np.zeros(tv_i.size, int), np.ones(tac.size, int)])
+        kind = np.concatenate([np.zeros(tv_i.size, np.int8), np.ones(tac.size, np.int8)])
         val = np.concatenate([zv[okv], aa])
         var = np.concatenate([sig_v[okv] ** 2, np.full(tac.size, sa**2)])
     else:
@@ -221,15 +221,21 @@ def fuse(
         tv_i = tv[okv]
         times = np.concatenate([tv_i, tac, tout])
         kind = np.concatenate(
-            [np.zeros(tv_i.size, int), np.ones(tac.size, int), np.full(tout.size, 2)]
+            [
+                np.zeros(tv_i.size, np.int8),
+                np.ones(tac.size, np.int8),
+                np.full(tout.size, 2, np.int8),
+            ]
         )
         val = np.concatenate([zv[okv], aa, np.zeros(tout.size)])
         var = np.concatenate([sig_v[okv] ** 2, np.full(tac.size, sa**2), np.ones(tout.size)])
     order = np.lexsort((kind, times))
     times, kind, val, var = times[order], kind[order], val[order], var[order]
+    del order
+    # transitions and process noise once per distinct step (StepTables)
     dt = np.diff(times, prepend=times[0])
-    F, Qa, Qb = fusion_matrices(model, dt, tau_s=tau_s)
-    Qc = bias_rw_mm_s2_rt_s**2 * Qb
+    F, Qa, Qc = _fusion_steps(model, dt, tau_s, bias_rw_mm_s2_rt_s**2)
+    del dt
     n = F.shape[-1]
     h_vision = np.zeros(n)
     h_vision[0] = 1.0
@@ -254,22 +260,23 @@ def fuse(
     stds.append(bias_prior_std_mm_s2)
     P0 = np.diag(np.square(stds))
 
-    def run(qs: np.ndarray, store: bool):
-        B = qs.size
-        return kalman_forward(
-            F,
-            Qa,
-            qs,
-            H,
-            np.repeat(val[:, None], B, axis=1),
-            np.repeat(var[:, None], B, axis=1),
-            np.repeat(meas[:, None], B, axis=1),
+    # one column per input, viewed (not copied) by each of the B problems
+    val_c, var_c, meas_c = val[:, None], var[:, None], meas[:, None]
+
+    def per_problem(B: int) -> tuple:
+        """``z, R, valid, x0, P0`` of ``B`` problems measured alike."""
+        cols = np.zeros(B, dtype=np.intp)
+        return (
+            Columns(val_c, cols),
+            Columns(var_c, cols),
+            Columns(meas_c, cols),
             np.repeat(x0[None], B, axis=0),
             np.repeat(P0[None], B, axis=0),
-            Qc=Qc,
-            store=store,
-            n_diffuse=N_DIFFUSE,
         )
+
+    def run(qs: np.ndarray):
+        args = per_problem(qs.size)
+        return kalman_forward(F, Qa, qs, H, *args, Qc=Qc, store=False, n_diffuse=N_DIFFUSE)
 
     dta = float(np.median(np.diff(tac))) if tac.size > 1 else 1e-3
     ex = 2 * (n - 1 - 2)  # the acceleration's spectrum falls as q / w**ex
@@ -280,10 +287,10 @@ def fuse(
             return (2 * np.pi * np.exp(logf)) ** ex * sa**2 * dta
 
         coarse = np.linspace(np.log(0.5), np.log(0.5 / dta), 16)
-        ll = run(q_of(coarse), False).loglik()
+        ll = run(q_of(coarse)).loglik()
         i = int(np.argmax(ll))
         fine = np.linspace(coarse[max(i - 1, 0)], coarse[min(i + 1, coarse.size - 1)], 7)
-        llf = run(q_of(fine), False).loglik()
+        llf = run(q_of(fine)).loglik()
         j = int(np.argmax(llf))
         th = fine[j]
         if 0 < j < fine.size - 1:
@@ -296,15 +303,17 @@ def fuse(
         q_used = float(q_of(th))
     else:
         q_used = float(q)
-    fp = run(np.array([q_used]), True)
-    if smoothed:
-        xs, Ps = rts_backward(F, fp)
-    else:
-        xs, Ps = fp.xf, fp.Pf
-    xs, Ps = xs[:, 0], Ps[:, 0]
+    # final pass: the checkpointed smoother (no stored forward pass: its memory beyond
+    # its outputs is a few blocks of moments, however long the record)
+    args = per_problem(1)
+    fp, xs, Pd = kalman_smooth(
+        F, Qa, np.array([q_used]), H, *args, Qc=Qc, n_diffuse=N_DIFFUSE, smoothed=smoothed
+    )
     sel = kind == out_kind  # accel outputs keep their order (times are non-decreasing)
-    xo, Po = xs[sel], Ps[sel]
-    std = np.sqrt(np.maximum(np.diagonal(Po, axis1=-2, axis2=-1), 0.0))
+    xo = xs[sel, 0]
+    del xs
+    std = np.sqrt(np.maximum(Pd[sel, 0], 0.0))
+    del Pd
     to = times[sel]
     if out_kind == 2:
         back = np.argsort(np.argsort(tout, kind="stable"), kind="stable")
@@ -345,6 +354,28 @@ def fuse(
         bias_std_mm_s2=bias_std,
         clock_offset_s=off,
     )
+
+
+def _fusion_steps(
+    model: str, dt_s: np.ndarray, tau_s: float, bias_psd: float
+) -> tuple[StepTable, StepTable, StepTable]:
+    """:func:`~stvision.estimate._models.fusion_matrices` as
+    :class:`~stvision.estimate._kalman.StepTable` s (the same matrices, each computed
+    once per distinct step; the bias noise times ``bias_psd``): ``F, Qa, Qc``.
+    """
+    F3, Q3 = model_steps(model, dt_s, tau_s=tau_s)
+    t, k = F3.table.shape[0], F3.table.shape[1]
+    F = np.zeros((t, k + 1, k + 1))
+    F[:, :k, :k] = F3.table
+    F[:, k, k] = 1.0
+    Qa = np.zeros((t, k + 1, k + 1))
+    Qa[:, :k, :k] = Q3.table
+    # the bias noise is the step itself: a table of exact steps (singer's groups steps
+    # that agree to 1 ns)
+    u, inv = np.unique(np.asarray(dt_s, dtype=float).reshape(-1), return_inverse=True)
+    Qc = np.zeros((u.size, k + 1, k + 1))
+    Qc[:, k, k] = u
+    return StepTable(F, F3.index), StepTable(Qa, Q3.index), StepTable(bias_psd * Qc, inv)
 
 
 def _near(t: np.ndarray, tm: np.ndarray, coast_s: float) -> np.ndarray:
