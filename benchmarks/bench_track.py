@@ -466,5 +466,5 @@ if __name__ == "__main__":
         print(
             f"{row['benchmark']:<22} {row['metric']:<46} ours={row['ours']!s:<8} "
             f"anchor={row['anchor']!s:<8} target={row['target']:<24} "
-            f"{'PASS' if row['pass'] else 'FAIL'} {extra if extra else ''}"
+            f"{'-' if row['pass'] is None else 'PASS' if row['pass'] else 'FAIL'} {extra or ''}"
         )
