@@ -87,15 +87,7 @@ def wiener_bound(t, x, v, a, sigma_mm: float, order: int, smooth_bins: int = 3) 
     """RMS error of the zero-lag Wiener estimate of the ``order``-th derivative (see above)."""
     n = x.size
     T = float(t[1] - t[0])
-    L = n * T
-    # remove the cubic that makes the record C2-periodic (its jumps across the wrap)
-    j0 = x[-1] + v[-1] * T + 0.5 * a[-1] * T * T - x[0]
-    j1 = v[-1] + a[-1] * T - v[0]
-    j2 = a[-1] - a[0]
-    g = j2 * L * L / 6
-    b = (j1 * L - 3 * g) / 2
-    u = (t - t[0]) / L
-    p = x - ((j0 - b - g) * u + b * u * u + g * u**3)
+    p, _ = _periodize(t, x, v, a)  # without the cubic of its jumps across the wrap
     X = np.fft.rfft(p)
     f = np.fft.rfftfreq(n, T)
     N = sigma_mm**2 * n
