@@ -217,9 +217,7 @@ def test_ranking_likelihood_from_the_tuning_pass():
         F, Q1 = off._matrices(p, "cj", 0.1)
         choice, ll = off._tune(p, F, Q1, "auto", None, rank_diffuse=off.N_DIFFUSE_CAR)
         np.testing.assert_array_equal(choice.q_psd, off._tune(p, F, Q1, "auto", None).q_psd)
-        fp = off._run(
-            p, F, Q1, choice.q_psd, choice.r_scale, np.arange(2), store=False, n_diffuse=6
-        )
+        fp = off._run(p, F, Q1, choice.q_psd, choice.r_scale, np.arange(2), n_diffuse=6)
         if exact:
             np.testing.assert_array_equal(ll, fp.loglik())
         else:

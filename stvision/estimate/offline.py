@@ -365,7 +365,6 @@ def _run(
     rscale: np.ndarray,
     cols: np.ndarray,
     *,
-    store: bool,
     n_diffuse: int | None = None,
     qscale_t: np.ndarray | None = None,
     n_diffuse_alt: int | None = None,
@@ -374,10 +373,8 @@ def _run(
 
     ``qscale_t`` (N, B): per-step factor on ``qscale`` (adaptive process noise);
     ``n_diffuse_alt``: also the likelihood after that many first measurements.
-    ``store``: also smooth (:func:`_run_final`, which returns the moments too).
+    The likelihood only; :func:`_run_final` also smooths and returns the moments.
     """
-    if store:
-        raise ValueError("use _run_final for the moments")
     args, nd = _problem(p, F, Q1, qscale, rscale, cols, n_diffuse)
     return kalman_forward(
         *args, store=False, n_diffuse=nd, qscale_t=qscale_t, n_diffuse_alt=n_diffuse_alt
@@ -505,7 +502,7 @@ def _tune(
         for d in range(Dd):
             qs[d], rs[d] = qr(d, thetas[d])
         cols = np.repeat(np.arange(Dd), K)
-        fp = _run(p, F, Q1, qs.reshape(-1), rs.reshape(-1), cols, store=False, n_diffuse_alt=alt)
+        fp = _run(p, F, Q1, qs.reshape(-1), rs.reshape(-1), cols, n_diffuse_alt=alt)
         ll_plain = fp.loglik()
         ll_conc, c = fp.concentrated()
         conc = np.repeat(modes == 1, K)
@@ -655,7 +652,6 @@ def _adapt_poly(p: _Prepared, F, Q1, choice: NoiseChoice, model: str, tau_s: flo
                 np.full(K, choice.q_psd[d]),
                 np.full(K, choice.r_scale[d]),
                 np.full(K, d),
-                store=False,
                 qscale_t=rhos,
             )
             return fp.loglik()
