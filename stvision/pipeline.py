@@ -429,6 +429,19 @@ def _estimator() -> Callable[..., Any] | None:
     return smooth
 
 
+def _one_blas_thread() -> None:
+    """Worker initializer: a single BLAS thread per process (the smoother's small matrix
+    products gain nothing from BLAS threads, and N processes x N threads oversubscribe the
+    cores: 28 targets took 11 s in 2 processes against 7 s with this)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a declared dependency
+        return
+    import scipy.linalg  # noqa: F401 - load scipy's own BLAS first: only loaded ones are limited
+
+    threadpool_limits(limits=1, user_api="blas")
+
+
 def _smooth_one(args: tuple[Any, ...]) -> Any:
     smooth, t_s, z, sig, ok, kw = args
     try:
@@ -494,7 +507,9 @@ def _smooth_many(
         from concurrent.futures import ProcessPoolExecutor
 
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(
+            max_workers=n, mp_context=ctx, initializer=_one_blas_thread
+        ) as pool:
             got = list(pool.map(_smooth_one, work))
     else:
         got = [_smooth_one(w) for w in work]

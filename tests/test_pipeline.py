@@ -409,3 +409,26 @@ def test_estimator_edge_warnings_are_reported_once_for_all_targets(caplog):
     assert not est
     assert len(pipe) == 1 and "top of its search range" in pipe[0].getMessage()
     assert "dot0.x" in pipe[0].getMessage() and "of 10 target axes" in pipe[0].getMessage()
+
+
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    # numpy's and scipy's BLAS (the smoother's); OpenCV bundles its own, unused there
+    return [
+        i["num_threads"]
+        for i in threadpool_info()
+        if i["user_api"] == "blas" and ("numpy" in i["filepath"] or "scipy" in i["filepath"])
+    ]
+
+
+def test_smoothing_workers_run_one_blas_thread():
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from stvision.pipeline import _one_blas_thread
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(1, mp_context=ctx, initializer=_one_blas_thread) as pool:
+        threads = pool.submit(_blas_threads).result()
+    assert len(threads) >= 1 and all(n == 1 for n in threads)
