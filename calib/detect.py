@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from calib.boards import APRILTAG_FAMILIES, AprilGrid, Board, CharucoBoard, Checkerboard
+from stvision.imaging import to_grey
 
 __all__ = ["Detection", "Detector", "estimate_blur_px"]
 
@@ -230,10 +231,8 @@ class Detector:
     # ------------------------------------------------------------------ public
     def detect(self, image: np.ndarray, name: str = "image") -> Detection:
         """Detect the board in one image (grey or BGR) and judge the view."""
-        import cv2
 
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        gray = np.ascontiguousarray(gray, dtype=np.uint8)
+        gray = to_grey(image)
         size = (int(gray.shape[1]), int(gray.shape[0]))
         if isinstance(self.board, Checkerboard):
             ids, pts = self._checkerboard(gray)

@@ -63,6 +63,7 @@ from controller.simulate import OUTPUT_NAMES, IdealSensorFeedback, SensorModel, 
 from stvision.feedback_client import FeedbackReceiver, VisionWatchdog, WatchdogStatus
 from stvision.protocol import Datagram, name_hash
 from stvision.records import Feedback, State
+from stvision.stats import summary_ms
 
 __all__ = [
     "TABLE",
@@ -146,19 +147,6 @@ class WatchdogEvent:
     t_s: float
     kind: str  # watchdog status name, or "stream-missing-targets", "end-of-stream", ...
     message: str
-
-
-def _summary_ms(a: np.ndarray) -> dict[str, float]:
-    a = np.asarray(a, float)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        return {k: math.nan for k in ("median", "p99", "max", "mean")}
-    return {
-        "median": float(np.median(a)),
-        "p99": float(np.percentile(a, 99)),
-        "max": float(a.max()),
-        "mean": float(a.mean()),
-    }
 
 
 @dataclass
@@ -715,7 +703,7 @@ def run_realtime(
         "foreign": rs.foreign,
         "malformed": rs.malformed,
         "rate_hz": (rs.received - rs.end_of_stream) / wall_total if wall_total > 0 else math.nan,
-        "latency_ms": _summary_ms(lat_all),
+        "latency_ms": summary_ms(lat_all),
         "latency_note": "receive time (select wake-up) minus the frame's capture time",
     }
     done = np.isfinite(late[:k])
@@ -726,8 +714,8 @@ def run_realtime(
         "overruns": overruns,
         "slips": slips,
         "wall_s": wall_total,
-        "late_ms": _summary_ms(late[:k]),
-        "compute_ms": _summary_ms(comp[:k]),
+        "late_ms": summary_ms(late[:k]),
+        "compute_ms": summary_ms(comp[:k]),
     }
     watchdog = {
         "timeout_s": cfg.timeout_s,

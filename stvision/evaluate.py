@@ -20,25 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from stvision.errors import InputError
+from stvision.stats import nrmse_pct
 
 __all__ = ["TargetAccuracy", "read_table", "nrmse_pct", "compare_to_truth"]
-
-
-def nrmse_pct(reference: np.ndarray, measured: np.ndarray) -> float:
-    """Eq. (17) of the paper: ``RMS(reference - measured) / max|reference|`` in percent.
-
-    Non-finite samples (in either array) are left out; NaN if nothing is left or the
-    reference is identically zero.
-    """
-    r = np.asarray(reference, dtype=np.float64)
-    m = np.asarray(measured, dtype=np.float64)
-    ok = np.isfinite(r) & np.isfinite(m)
-    if not ok.any():
-        return float("nan")
-    peak = np.max(np.abs(r[ok]))
-    if peak == 0:
-        return float("nan")
-    return float(100.0 * np.sqrt(np.mean((r[ok] - m[ok]) ** 2)) / peak)
 
 
 def read_table(path: str | Path) -> dict[str, dict[str, np.ndarray]]:

@@ -26,7 +26,6 @@ Example
 from __future__ import annotations
 
 import logging
-import math
 import select
 import socket
 import time
@@ -48,6 +47,7 @@ from stvision.protocol import (
     decode,
     parse_udp_url,
 )
+from stvision.stats import summary_ms
 
 __all__ = ["FeedbackReceiver", "ReceiverStats", "VisionWatchdog", "WatchdogStatus"]
 
@@ -77,16 +77,8 @@ class ReceiverStats:
         return 100.0 * self.lost / expected if expected > 0 else 0.0
 
     def latency_summary(self) -> dict[str, float]:
-        """``median``, ``p99``, ``max``, ``mean`` latency in ms (NaN when none)."""
-        a = np.asarray([x for x in self.latencies_ms if math.isfinite(x)])
-        if a.size == 0:
-            return {k: math.nan for k in ("median", "p99", "max", "mean")}
-        return {
-            "median": float(np.median(a)),
-            "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()),
-            "mean": float(a.mean()),
-        }
+        """Latency in ms: see :func:`stvision.stats.summary_ms` (NaN statistics when none)."""
+        return summary_ms(self.latencies_ms)
 
 
 class FeedbackReceiver:

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from stvision.records import Frame, PlanePoint, State, nan_state
+from stvision.stats import summary_ms
 
 __all__ = [
     "PredictingStage",
@@ -386,18 +387,6 @@ class LiveReport:
         )
 
 
-def _summary(a: list[float]) -> dict[str, float]:
-    if not a:
-        return {"median": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
-    x = np.asarray(a)
-    return {
-        "median": float(np.median(x)),
-        "p99": float(np.percentile(x, 99)),
-        "max": float(x.max()),
-        "n": int(x.size),
-    }
-
-
 class _LatencyProbe:
     """A sink placed after the UDP sink: records capture -> sent from its stamp."""
 
@@ -566,8 +555,8 @@ def run_live(
     rep.datagrams_sent = udp.stats.sent
     rep.datagrams_dropped = udp.stats.dropped
     rep.mcap_messages = mcap.message_count if mcap is not None else 0
-    rep.latency_ms = _summary(probe.lat_ms)
-    rep.process_ms = _summary(probe.proc_ms)
+    rep.latency_ms = summary_ms(probe.lat_ms)
+    rep.process_ms = summary_ms(probe.proc_ms)
     if error is not None:
         raise error
     return rep

@@ -47,6 +47,7 @@ from stvision.camera import CameraModel
 from stvision.errors import ConfigError, InputError
 from stvision.geometry import PlaneMapper, check_resolution, rest_positions
 from stvision.records import Feedback, Frame, Observation, PlanePoint, State
+from stvision.stats import summary_ms
 from stvision.targets import TargetsConfig
 
 __all__ = [
@@ -693,10 +694,10 @@ def _seen_ids(tracker: Any, image: np.ndarray | None, family: str) -> list[int] 
     try:
         import apriltag
 
-        from stvision.sources import _to_grey
+        from stvision.imaging import to_grey
 
         det = apriltag.apriltag(family, threads=1, maxhamming=1, decimate=2.0, blur=0.8)
-        return sorted({int(d["id"]) for d in det.detect(np.ascontiguousarray(_to_grey(image)))})
+        return sorted({int(d["id"]) for d in det.detect(to_grey(image))})
     except Exception:  # pragma: no cover - diagnostics only
         return None
 
@@ -1370,16 +1371,8 @@ class LivePipeline:
         return n
 
     def latency_ms(self) -> dict[str, float]:
-        """Publish minus capture time (ms): ``median``, ``p99``, ``max``, ``n``."""
-        if not self._lat_ms:
-            return {"median": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
-        a = np.asarray(self._lat_ms)
-        return {
-            "median": float(np.median(a)),
-            "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()),
-            "n": int(a.size),
-        }
+        """Publish minus capture time (ms), summarised by :func:`stvision.stats.summary_ms`."""
+        return summary_ms(self._lat_ms)
 
     def close(self) -> None:
         for s in self.sinks:

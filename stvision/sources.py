@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from stvision.errors import InputError
+from stvision.imaging import to_grey
 from stvision.records import Frame
 
 __all__ = [
@@ -103,16 +104,6 @@ def _codec_is_grey(cap: Any) -> bool:
     code = int(cap.get(cv2.CAP_PROP_CODEC_PIXEL_FORMAT) or 0)
     fourcc = "".join(chr((code >> (8 * k)) & 0xFF) for k in range(4))
     return fourcc in _GREY_FOURCCS
-
-
-def _to_grey(image: np.ndarray) -> np.ndarray:
-    import cv2
-
-    if image.ndim == 2:
-        return image
-    if image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
 class Source:
@@ -333,7 +324,7 @@ class VideoSource(Source):
                     t_s = index / self._fps_override
             t_prev = t_s
             if self.grey:
-                image = _to_grey(image)
+                image = to_grey(image)
             self.decoded += 1
             self.last_good = (index, t_s)
             yield Frame(index, t_s + self.t_offset_s, image, 0)
@@ -517,7 +508,7 @@ class CameraSource(Source):
             if t0_ns is None:
                 t0_ns = t_ns
             if self.grey:
-                image = _to_grey(image)
+                image = to_grey(image)
             if self.size is None:
                 self.size = (image.shape[1], image.shape[0])
             yield Frame(index, (t_ns - t0_ns) / 1e9 - self.latency_s, image, t_ns)
@@ -591,7 +582,7 @@ class SyntheticSource(Source):
                 if not self.fps:
                     raise InputError("SyntheticSource needs fps for bare images")
                 fr = Frame(i, i / self.fps, np.asarray(item), 0)
-            image = _to_grey(fr.image) if self.grey else fr.image
+            image = to_grey(fr.image) if self.grey else fr.image
             t_cap = fr.t_capture_ns
             if self.realtime:
                 if t0_ns is None:

@@ -6,26 +6,9 @@ import numpy as np
 
 from stvision.records import Observation
 
-__all__ = ["to_gray", "invalid_observation", "MotionPredictor", "NAN_COV"]
+__all__ = ["invalid_observation", "MotionPredictor", "NAN_COV"]
 
 NAN_COV = np.full((2, 2), np.nan)
-
-
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """A C-contiguous 2-D ``uint8`` grey image from a grey or BGR(A) ``uint8`` frame."""
-    img = np.asarray(image)
-    if img.ndim == 3:
-        import cv2
-
-        if img.shape[2] == 1:
-            img = img[:, :, 0]
-        elif img.shape[2] == 4:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
-        else:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    if img.dtype != np.uint8:
-        img = np.clip(img, 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(img)
 
 
 def invalid_observation(frame: int, t_s: float, target: str, quality: float = 0.0) -> Observation:

@@ -5,9 +5,9 @@ from __future__ import annotations
 from typing import Any
 
 from stvision.camera import CameraModel
+from stvision.imaging import to_grey
 from stvision.records import Frame, Observation
 from stvision.targets import TargetsConfig
-from stvision.track._common import to_gray
 
 __all__ = ["CompositeTracker"]
 
@@ -49,7 +49,7 @@ class CompositeTracker:
 
     def track(self, frame: Frame) -> list[Observation]:
         """One observation per target (reference included), in targets-file order."""
-        gray = to_gray(frame.image)
+        gray = to_grey(frame.image)
         obs: dict[str, Observation] = {}
         if self.tag_tracker is not None:
             for o in self.tag_tracker.track_gray(gray, frame):

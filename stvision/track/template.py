@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stvision.camera import CameraModel
+from stvision.imaging import to_grey
 from stvision.records import Frame, Observation
 from stvision.targets import Target
-from stvision.track._common import MotionPredictor, invalid_observation, to_gray
+from stvision.track._common import MotionPredictor, invalid_observation
 from stvision.track.dot import fit_dot
 
 __all__ = ["PatchTracker", "zncc_subpixel", "blurred_template"]
@@ -456,7 +457,7 @@ class PatchTracker:
 
     def track(self, frame: Frame) -> list[Observation]:
         """One observation per target, in the order given at construction."""
-        return self.track_gray(to_gray(frame.image), frame)
+        return self.track_gray(to_grey(frame.image), frame)
 
     def reset(self) -> None:
         for st in self.states:
