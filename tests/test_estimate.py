@@ -370,24 +370,26 @@ def test_car_whittle_scoring_matches_dense_reference(car_runs):
     # restarted to convergence, on exact car paths
     from scipy.optimize import minimize
 
-    from stvision.estimate import _whittle as off
+    from stvision.estimate import _whittle
 
     t, x, z, q, sigma = car_runs
     T = float(t[1] - t[0])
     for j in range(2):
-        s = off._whittle_setup(z[:, j], T, sigma**2, False)
+        s = _whittle.whittle_setup(z[:, j], T, sigma**2, False)
         # gradient of the objective against central differences at the starts
         U = s.starts
-        f, g, _ = off._whittle_nll_grad(s, U, s.per, s.r)
-        np.testing.assert_allclose(f, off._whittle_nll(s, U, s.per, s.r))
+        f, g, _ = _whittle.whittle_nll_grad(s, U, s.per, s.r)
+        np.testing.assert_allclose(f, _whittle.whittle_nll(s, U, s.per, s.r))
         for i in range(U.shape[1]):
             e = np.zeros(U.shape[1])
             e[i] = 1e-6
-            num = off._whittle_nll(s, U + e, s.per, s.r) - off._whittle_nll(s, U - e, s.per, s.r)
+            num = _whittle.whittle_nll(s, U + e, s.per, s.r) - _whittle.whittle_nll(
+                s, U - e, s.per, s.r
+            )
             np.testing.assert_allclose(g[:, i], num / 2e-6, rtol=1e-4, atol=1e-3)
-        (X, fX) = off._whittle_fit_group([s])[0]
+        (X, fX) = _whittle.whittle_fit_group([s])[0]
         u0 = np.r_[np.log(CAR_PARAMS), np.log(q), np.log(sigma**2)]
-        fun = lambda u, s=s: float(off._whittle_nll(s, u[None], s.per, s.r)[0])  # noqa: E731
+        fun = lambda u, s=s: float(_whittle.whittle_nll(s, u[None], s.per, s.r)[0])  # noqa: E731
         best = minimize(fun, u0, method="Nelder-Mead", options={"maxfev": 6000, "xatol": 1e-6})
         for _ in range(3):  # restarts: Nelder-Mead stalls in curved valleys
             best = minimize(fun, best.x, method="Nelder-Mead", options={"maxfev": 6000})
@@ -616,17 +618,19 @@ def test_kalman_blocks_of_steps_change_nothing(monkeypatch):
     valid = rng.random((N, B)) > 0.1
     R = np.full((N, B), 0.04)
     x0, P0 = np.zeros((B, 4)), np.tile(np.eye(4) * 1e4, (B, 1, 1))
-    kw = dict(qscale_t=np.exp(rng.standard_normal((N, B))), Qc=0.1 * Q1, n_diffuse=3)
+    qscale_t, Qc = np.exp(rng.standard_normal((N, B))), 0.1 * Q1
     h = np.array([1.0, 0, 0, 0])
 
     def run():
-        fp = _kalman.kalman_forward(F, Q1, np.array([1.0, 2.0, 5.0]), h, z, R, valid, x0, P0, **kw)
+        qs = np.array([1.0, 2.0, 5.0])
+        problem = _kalman.KalmanProblem(F, Q1, qs, h, z, R, valid, x0, P0, Qc=Qc, qscale_t=qscale_t)
+        fp = _kalman.kalman_forward(problem, n_diffuse=3)
         return fp, _kalman.rts_backward(F, fp)
 
-    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 10**9)
-    monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", 10**12)
+    monkeypatch.setattr(_kalman, "BLOCK_STEPS", 10**9)
+    monkeypatch.setattr(_kalman, "BLOCK_DOUBLES", 10**12)
     fa, (xa, Pa) = run()
-    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 7)
+    monkeypatch.setattr(_kalman, "BLOCK_STEPS", 7)
     fb, (xb, Pb) = run()
     np.testing.assert_array_equal(fa.xf, fb.xf)
     np.testing.assert_array_equal(fa.sum_logS, fb.sum_logS)

@@ -169,15 +169,14 @@ RESULT_ARRAYS = (
 
 def test_fusion_step_tables_are_the_dense_matrices():
     """The per-distinct-step tables of the fusion model are fusion_matrices' dense ones."""
-    from stvision.estimate._models import fusion_matrices
-    from stvision.estimate.fusion import _fusion_steps
+    from stvision.estimate._models import fusion_matrices, fusion_steps
 
     rng = np.random.default_rng(8)
     t = np.sort(np.concatenate([np.arange(600) / 120, np.arange(5000) / 1000 - 0.0041]))
     t = t + 1e-7 * rng.integers(-2, 3, t.size)  # jitter below singer's 1 ns grouping too
     dt = np.diff(t, prepend=t[0])
     for model in ("ca", "cj", "singer"):
-        F, Qa, Qc = _fusion_steps(model, dt, 0.2, 2.5)
+        F, Qa, Qc = fusion_steps(model, dt, 0.2, 2.5)
         Fd, Qad, Qbd = fusion_matrices(model, dt, tau_s=0.2)
         assert F.table.shape[0] < dt.size // 2
         np.testing.assert_array_equal(F.dense(), Fd)
@@ -196,9 +195,9 @@ def test_fusion_does_not_depend_on_blocks(monkeypatch, model, smoothed):
     kw = dict(clock_offset_s="auto", model=model, smoothed=smoothed)
     runs = []
     for steps, doubles, keep in ((10**9, 10**12, 64 << 20), (257, 4 * 257 * 25, 0)):
-        monkeypatch.setattr(_kalman, "_BLOCK_STEPS", steps)
-        monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", doubles)
-        monkeypatch.setattr(_kalman, "_KEEP_LAST_BYTES", keep)
+        monkeypatch.setattr(_kalman, "BLOCK_STEPS", steps)
+        monkeypatch.setattr(_kalman, "BLOCK_DOUBLES", doubles)
+        monkeypatch.setattr(_kalman, "KEEP_LAST_BYTES", keep)
         runs.append(fuse((tv, zv, 0.02), (ta, am), **kw))
     one, small = runs
     assert one.t_s.size == ta.size and 8 < (tv.size + ta.size) / 257  # several blocks
@@ -219,8 +218,8 @@ def test_fusion_memory_does_not_double_with_the_record(monkeypatch):
 
     from stvision.estimate import _kalman
 
-    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 128)
-    monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", 4 * 128 * 25 * 4)
+    monkeypatch.setattr(_kalman, "BLOCK_STEPS", 128)
+    monkeypatch.setattr(_kalman, "BLOCK_DOUBLES", 4 * 128 * 25 * 4)
     tv, zv, ta, am = _record(1.0)
     fuse((tv, zv, 0.02), (ta, am), clock_offset_s="auto")  # imports and caches: not traced
     extra, events = [], []

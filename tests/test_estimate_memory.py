@@ -8,20 +8,20 @@ import numpy as np
 import pytest
 
 from stvision.estimate import _kalman, kalman_filter, smooth
-from stvision.estimate._kalman import Columns, kalman_forward, kalman_smooth
+from stvision.estimate._kalman import Columns, KalmanProblem, kalman_forward, kalman_smooth
 from stvision.estimate._models import car_matrices, car_steps, model_matrices, model_steps
 
 CAR = np.array([1.5, 0.1, 8.0, 0.6])
 
 
 def one_block(monkeypatch):
-    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", 10**9)
-    monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", 10**12)
+    monkeypatch.setattr(_kalman, "BLOCK_STEPS", 10**9)
+    monkeypatch.setattr(_kalman, "BLOCK_DOUBLES", 10**12)
 
 
 def small_blocks(monkeypatch, steps):
-    monkeypatch.setattr(_kalman, "_BLOCK_STEPS", steps)
-    monkeypatch.setattr(_kalman, "_BLOCK_DOUBLES", 4 * steps * 36)
+    monkeypatch.setattr(_kalman, "BLOCK_STEPS", steps)
+    monkeypatch.setattr(_kalman, "BLOCK_DOUBLES", 4 * steps * 36)
 
 
 def car_problem(N: int, B: int, seed: int):
@@ -67,18 +67,17 @@ def test_checkpointed_smoother_equals_stored_pass(monkeypatch, N, steps):
     B = 2
     F, Q1, qs, h, z, R, valid, x0, P0, rho = car_problem(N, B, seed=5)
     one_block(monkeypatch)
-    fp = kalman_forward(F, Q1, qs, h, z, R, valid, x0, P0, n_diffuse=6, qscale_t=rho)
+    problem = KalmanProblem(F, Q1, qs, h, z, R, valid, x0, P0, qscale_t=rho)
+    fp = kalman_forward(problem, n_diffuse=6)
     xs, Ps = _kalman.rts_backward(F, fp)
     small_blocks(monkeypatch, steps)
-    fs, xb, Pb = kalman_smooth(F, Q1, qs, h, z, R, valid, x0, P0, n_diffuse=6, qscale_t=rho)
+    fs, xb, Pb = kalman_smooth(problem, n_diffuse=6)
     np.testing.assert_array_equal(xb, xs)
     np.testing.assert_array_equal(Pb, np.diagonal(Ps, axis1=-2, axis2=-1))
     for a in ("sum_logS", "sum_nis", "m"):
         np.testing.assert_array_equal(getattr(fs, a), getattr(fp, a))
     # the filter's own moments, and the first states only
-    ff, xf, Pf = kalman_smooth(
-        F, Q1, qs, h, z, R, valid, x0, P0, n_diffuse=6, qscale_t=rho, smoothed=False, states=3
-    )
+    ff, xf, Pf = kalman_smooth(problem, n_diffuse=6, smoothed=False, states=3)
     np.testing.assert_array_equal(xf, fp.xf[..., :3])
     np.testing.assert_array_equal(Pf, np.diagonal(fp.Pf, axis1=-2, axis2=-1)[..., :3])
     np.testing.assert_array_equal(ff.sum_nis, fp.sum_nis)
@@ -97,13 +96,18 @@ def test_columns_and_one_problem_sums(monkeypatch):
     dense = (z[:, cols], R[:, cols] * rs, valid[:, cols])
     view = (Columns(z, cols), Columns(R, cols, rs), Columns(valid, cols))
     one_block(monkeypatch)
-    ref = kalman_forward(F, Q1, qs, h, *dense, x0[cols], P0[cols], store=False, n_diffuse=6)
-    ref1 = kalman_forward(F, Q1, qs[:1], h, *(a[:, :1] for a in dense), x0[:1], P0[:1])
+    one = KalmanProblem(F, Q1, qs[:1], h, *(a[:, :1] for a in dense), x0[:1], P0[:1])
+    ref = kalman_forward(
+        KalmanProblem(F, Q1, qs, h, *dense, x0[cols], P0[cols]), store=False, n_diffuse=6
+    )
+    ref1 = kalman_forward(one)
     small_blocks(monkeypatch, 64)
-    got = kalman_forward(F, Q1, qs, h, *view, x0[cols], P0[cols], store=False, n_diffuse=6)
+    got = kalman_forward(
+        KalmanProblem(F, Q1, qs, h, *view, x0[cols], P0[cols]), store=False, n_diffuse=6
+    )
     np.testing.assert_array_equal(got.sum_logS, ref.sum_logS)
     np.testing.assert_array_equal(got.sum_nis, ref.sum_nis)
-    got1 = kalman_forward(F, Q1, qs[:1], h, *(a[:, :1] for a in dense), x0[:1], P0[:1])
+    got1 = kalman_forward(one)
     np.testing.assert_array_equal(got1.sum_logS, ref1.sum_logS)
     np.testing.assert_array_equal(got1.xf, ref1.xf)
 
@@ -154,7 +158,7 @@ def test_smoother_memory_does_not_grow_with_the_record(monkeypatch):
     peaks = []
     for N in (1500, 3000):
         *args, rho = car_problem(N, 2, seed=7)
-        extra, _ = _extra_peak(kalman_smooth, *args, qscale_t=rho, states=3)
+        extra, _ = _extra_peak(kalman_smooth, KalmanProblem(*args, qscale_t=rho), states=3)
         peaks.append(extra)
     assert peaks[1] < 1.3 * peaks[0], peaks
     # the stored pass, for scale: its moments alone are 2 (n + n^2) doubles per step
@@ -168,7 +172,7 @@ def test_checkpoints_smooth_chosen_problems(monkeypatch):
     from stvision.estimate._kalman import StepTable, kalman_checkpoints
 
     small_blocks(monkeypatch, 400)
-    monkeypatch.setattr(_kalman, "_KEEP_LAST_BYTES", 0)  # the last block re-run too
+    monkeypatch.setattr(_kalman, "KEEP_LAST_BYTES", 0)  # the last block re-run too
     N, B = 3000, 5
     F, Q1, _, h, z, R, valid, x0, P0, rho = car_problem(N, B, seed=9)
     valid = np.repeat(valid[:, :1], B, axis=1)
@@ -177,12 +181,13 @@ def test_checkpoints_smooth_chosen_problems(monkeypatch):
     Qb = StepTable(np.stack([Q1.table] * B, axis=1), Q1.index)
     qs, rs, cols = np.geomspace(1e2, 1e4, B), np.linspace(1, 2, B), np.arange(B)
     args = (Fb, Qb, qs, h, Columns(z, cols), Columns(R, cols, rs), Columns(valid, cols), x0, P0)
-    ck = kalman_checkpoints(*args, n_diffuse=6, qscale_t=rho)
+    problem = KalmanProblem(*args, qscale_t=rho)
+    ck = kalman_checkpoints(problem, n_diffuse=6)
     sel = np.array([3, 0])
     xs, Pd = ck.smooth(sel, states=3)
     with pytest.raises(RuntimeError):
         ck.smooth(sel)
-    fa, xa, Pa = kalman_smooth(*args, n_diffuse=6, qscale_t=rho, states=3)
+    fa, xa, Pa = kalman_smooth(problem, n_diffuse=6, states=3)
     np.testing.assert_array_equal(xs, xa[:, sel])
     np.testing.assert_array_equal(Pd, Pa[:, sel])
     np.testing.assert_array_equal(ck.fp.sum_nis, fa.sum_nis)
@@ -197,7 +202,7 @@ def test_checkpoints_smooth_chosen_problems(monkeypatch):
         x0[sel],
         P0[sel],
     )
-    _, x1, P1 = kalman_smooth(*alone, n_diffuse=6, qscale_t=rho[:, sel], states=3)
+    _, x1, P1 = kalman_smooth(KalmanProblem(*alone, qscale_t=rho[:, sel]), n_diffuse=6, states=3)
     np.testing.assert_array_equal(xs, x1)
     np.testing.assert_array_equal(Pd, P1)
 
@@ -206,18 +211,20 @@ def test_ranking_likelihood_from_the_tuning_pass():
     """cj's likelihood for the car/cj ranking comes from the noise search's last pass: with
     the given sigma trusted it is that of a separate pass; with its scale fitted, that of
     the prior scaled as the noise (the separate pass keeps the prior: nearly the same)."""
-    from stvision.estimate import offline as off
+    from stvision.estimate._passes import forward_pass, model_steps_of
+    from stvision.estimate._tune import tune, tune_ranked
+    from stvision.estimate._types import N_DIFFUSE_CAR, prepare
 
     rng = np.random.default_rng(4)
     t = np.arange(1500) / 120
     z = np.stack([np.sin(2 * np.pi * 1.3 * t), 0.5 * np.cos(2 * np.pi * 0.7 * t)], axis=1)
     z = z * 20 + 0.02 * rng.standard_normal(z.shape)
     for scale, exact in ((1.0, True), ("auto", False)):
-        p = off._prepare(t, z, 0.02, None, scale)
-        F, Q1 = off._matrices(p, "cj", 0.1)
-        choice, ll = off._tune(p, F, Q1, "auto", None, rank_diffuse=off.N_DIFFUSE_CAR)
-        np.testing.assert_array_equal(choice.q_psd, off._tune(p, F, Q1, "auto", None).q_psd)
-        fp = off._run(p, F, Q1, choice.q_psd, choice.r_scale, np.arange(2), n_diffuse=6)
+        rec = prepare(t, z, 0.02, None, scale)
+        F, Q1 = model_steps_of(rec, "cj", 0.1)
+        choice, ll = tune_ranked(rec, F, Q1, "auto", None, rank_diffuse=N_DIFFUSE_CAR)
+        np.testing.assert_array_equal(choice.q_psd, tune(rec, F, Q1, "auto", None).q_psd)
+        fp = forward_pass(rec, F, Q1, choice.q_psd, choice.r_scale, np.arange(2), n_diffuse=6)
         if exact:
             np.testing.assert_array_equal(ll, fp.loglik())
         else:

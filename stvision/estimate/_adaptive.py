@@ -6,22 +6,35 @@ fitted frame by frame with the model's shape held fixed (a locally stationary Wh
 fit: each Hann frame's periodogram of the differenced record against ``rho A + B``,
 ``A`` the model's signal part, ``B`` the measurement noise, both from their exact
 autocovariances); ``log rho`` is interpolated between frame centres. Candidates of several
-frame lengths, scored with the exact likelihood by the filter passes of
-:mod:`stvision.estimate.offline`, are chosen here against the stationary model with an AIC
+frame lengths, scored with the exact likelihood by filter passes (one pass for all the
+candidates of the ``ca``/``cj``/``singer`` axes here, of the ``car`` axes in
+:mod:`stvision.estimate._car`), are chosen against the stationary model with an AIC
 penalty (one degree of freedom per frame).
 """
 
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
-from stvision.estimate._whittle import _car_gain2, _regular_real
+from stvision.estimate._kalman import StepTable
+from stvision.estimate._passes import forward_pass
+from stvision.estimate._result import AdaptiveReport
+from stvision.estimate._types import NoiseChoice, Prepared
+from stvision.estimate._whittle import car_gain2, regular_grid
 
-if TYPE_CHECKING:
-    from stvision.estimate.offline import _Prepared
+__all__ = [
+    "ADAPT_POLY_BW",
+    "Candidates",
+    "adapt_poly",
+    "candidates",
+    "car_gain2_of",
+    "choose_level",
+    "model_spectrum",
+]
 
 log = logging.getLogger(__name__)
 
@@ -37,17 +50,18 @@ ADAPT_REAL = 0.8  # a frame needs this fraction of measured (not interpolated) g
 ADAPT_CHUNK = 256  # frames handled at once (memory)
 
 
-def _car_gain2_of(params):
+def car_gain2_of(params) -> Callable[[np.ndarray], np.ndarray]:
+    """The ``car`` model's :func:`~stvision.estimate._whittle.car_gain2` at ``params``."""
     pp = np.asarray(params, dtype=float)
-    return lambda w: _car_gain2(pp, w)
+    return lambda w: car_gain2(pp, w)
 
 
-def _model_spectrum(model: str, params, tau_s: float):
+def model_spectrum(model: str, params, tau_s: float):
     """``(gain2, m)``: the model's position PSD per unit ``q`` as a function of angular
     frequency, and its number of poles at zero (the differences that make it stationary).
     """
     if model == "car":
-        return _car_gain2_of(params), 2
+        return car_gain2_of(params), 2
     if model == "cj":
         return (lambda w: 1.0 / w**8), 4
     if model == "ca":
@@ -86,7 +100,7 @@ def _frame_window(L: int) -> np.ndarray:
     return win / np.sqrt(np.mean(win**2))
 
 
-def _local_level(p: _Prepared, d: int, gain2, m: int, q: float, r: float, L: int):
+def _local_level(rec: Prepared, d: int, gain2, m: int, q: float, r: float, L: int):
     """Local level of the process noise (factor on ``q``) per frame of ``L`` grid samples.
 
     Locally stationary Whittle estimate (Dahlhaus 1997): the record (on its regular grid,
@@ -96,7 +110,7 @@ def _local_level(p: _Prepared, d: int, gain2, m: int, q: float, r: float, L: int
     Frames mostly interpolated across gaps are skipped. Returns the frame centres' times
     and ``log rho``, or None when fewer than :data:`ADAPT_MIN_FRAMES` frames remain.
     """
-    tg, zg, real = _regular_real(p, d)
+    tg, zg, real = regular_grid(rec, d)
     dm = np.diff(zg, m)
     n = dm.size
     hop = L // 2
@@ -110,7 +124,7 @@ def _local_level(p: _Prepared, d: int, gain2, m: int, q: float, r: float, L: int
     starts = starts[frac >= ADAPT_REAL]
     if starts.size < ADAPT_MIN_FRAMES:
         return None
-    A, B = _frame_moments(gain2, m, q, r, p.T, L)
+    A, B = _frame_moments(gain2, m, q, r, rec.step_s, L)
     if not (np.all(np.isfinite(A)) and np.all(A >= 0) and np.any(A > 0) and np.all(B > 0)):
         return None
     # differences touching an interpolated sample are left out (their taper's energy
@@ -140,12 +154,22 @@ def _local_level(p: _Prepared, d: int, gain2, m: int, q: float, r: float, L: int
         h = lg[1] - lg[0]
         step = 0.5 * h * (y0 - y2) / np.where(inner, den, 1.0)
         lr[a : a + chunk] = np.where(inner, lg[ii] + np.clip(step, -h, h), lg[i])
-    tc = tg[0] + (starts + 0.5 * m + 0.5 * (L - 1)) * p.T
+    tc = tg[0] + (starts + 0.5 * m + 0.5 * (L - 1)) * rec.step_s
     return tc, lr
 
 
-def _adapt_axis(p: _Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: float, score):
-    """Variance-adaptive process noise of axis ``d``: the level ``rho(t)`` or None.
+@dataclass(frozen=True)
+class Candidates:
+    """Candidate levels of one axis: ``levels[0]`` the stationary model (``rho = 1``, no
+    degree of freedom), then one per frame length that gave enough frames."""
+
+    levels: list[np.ndarray]  # (N,) each
+    dofs: list[int]  # degrees of freedom (frames) of each
+    frame_lengths: list[int]  # the frame lengths tried (grid samples)
+
+
+def candidates(rec: Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: float) -> Candidates:
+    """Candidate levels ``rho(t)`` of the process noise of axis ``d``.
 
     Earthquake-like records are not stationary: the motion rises, holds and decays, and
     one ``q`` for the whole record under-smooths the quiet parts (and its ends). Here the
@@ -154,50 +178,80 @@ def _adapt_axis(p: _Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: f
     for frames of :data:`ADAPT_PERIODS` periods of ``f_lo``; through gaps (unmeasured
     samples, steps over 1.5 median steps), where the data cannot tell the level, it is at
     least the stationary one (the covariance grows as in the stationary model, or more).
-    ``score(rhos (N, K))``
-    returns the exact (prediction-error) log-likelihood of each level; the stationary
-    model (``rho = 1``) is scored with them, and the best by AIC wins, one degree of
-    freedom counted per frame. Returns ``(rho (N,) or None, stationary loglik)``.
+    ``gain2, m``: :func:`model_spectrum`; ``q``, ``r`` the stationary process-noise PSD
+    and the median measurement variance (mm^2).
     """
-    cands, dofs, lengths = _adapt_candidates(p, d, gain2, m, q, r, f_lo)
-    lls = np.asarray(score(np.stack(cands, axis=1)), dtype=float)
-    return _adapt_choose(d, cands, dofs, lengths, lls)
-
-
-def _adapt_candidates(p: _Prepared, d: int, gain2, m: int, q: float, r: float, f_lo: float):
-    """Candidate levels of :func:`_adapt_axis`: ``(cands, dofs, lengths)``, the first the
-    stationary model (``rho = 1``, no degree of freedom)."""
-    T = p.T
-    blind = ~p.meas[:, d] | (p.dt > 1.5 * T)
-    cands, dofs, lengths = [np.ones(p.t.size)], [0], []
+    T = rec.step_s
+    blind = ~rec.measured[:, d] | (rec.dt_s > 1.5 * T)
+    out = Candidates([np.ones(rec.t_s.size)], [0], [])
     if f_lo > 0 and np.isfinite(f_lo):
         for c in ADAPT_PERIODS:
             L = 2 * int(round(0.5 * c / (f_lo * T)))
             L = max(L, ADAPT_MIN_FRAME)
-            if L in lengths:
+            if L in out.frame_lengths:
                 continue
-            lengths.append(L)
-            lev = _local_level(p, d, gain2, m, q, r, L)
+            out.frame_lengths.append(L)
+            lev = _local_level(rec, d, gain2, m, q, r, L)
             if lev is None:
                 continue
             tc, lr = lev
-            rho = np.exp(np.interp(p.t, tc, lr))
-            cands.append(np.where(blind, np.maximum(rho, 1.0), rho))
-            dofs.append(lr.size)
-    return cands, dofs, lengths
+            rho = np.exp(np.interp(rec.t_s, tc, lr))
+            out.levels.append(np.where(blind, np.maximum(rho, 1.0), rho))
+            out.dofs.append(lr.size)
+    return out
 
 
-def _adapt_choose(d: int, cands, dofs, lengths, lls: np.ndarray):
-    """The AIC choice of :func:`_adapt_axis` among ``cands`` scored ``lls``."""
+def choose_level(d: int, cands: Candidates, lls: np.ndarray) -> tuple[int, float]:
+    """The AIC choice among ``cands`` scored ``lls`` (their exact log-likelihoods):
+    the index of the best (0: stationary) and the stationary model's log-likelihood."""
     lls = np.asarray(lls, dtype=float)
-    aic = np.where(np.isfinite(lls), lls - np.asarray(dofs, dtype=float), -np.inf)
+    aic = np.where(np.isfinite(lls), lls - np.asarray(cands.dofs, dtype=float), -np.inf)
     best = int(np.argmax(aic))
     log.debug(
         "axis %d: adaptive q, frames %s: loglik %s, dof %s -> %s",
         d,
-        lengths,
+        cands.frame_lengths,
         np.round(lls, 1),
-        dofs,
+        cands.dofs,
         "stationary" if best == 0 else f"candidate {best}",
     )
-    return (None if best == 0 else cands[best]), float(lls[0])
+    return best, float(lls[0])
+
+
+def adapt_poly(
+    rec: Prepared, F: StepTable, Q1: StepTable, choice: NoiseChoice, model: str, tau_s: float
+) -> tuple[np.ndarray | None, AdaptiveReport]:
+    """Adaptive process noise of the ``ca``/``cj``/``singer`` axes at ``choice``.
+
+    Per axis, the candidates of :func:`candidates` (frames of a few periods of the
+    equivalent bandwidth / :data:`ADAPT_POLY_BW`) are scored in one filter pass and
+    chosen by :func:`choose_level`. Returns the per-sample level ``(N, D)`` (None when no
+    axis is adaptive) and the report.
+    """
+    D = rec.n_axes
+    gain2, m = model_spectrum(model, None, tau_s)
+    rho = np.ones((rec.t_s.size, D))
+    used = np.zeros(D, dtype=bool)
+    ll_stat = np.full(D, np.nan)
+    for d in range(D):
+        if choice.edge is not None and choice.edge[d] == "low":
+            continue  # no motion above the noise: nothing to adapt to
+        f_lo = float(choice.bandwidth_hz[d]) / ADAPT_POLY_BW
+        q, r = float(choice.q_psd[d]), float(choice.r_mm2[d])
+        cands = candidates(rec, d, gain2, m, q, r, f_lo)
+        K = len(cands.levels)
+        fp = forward_pass(
+            rec,
+            F,
+            Q1,
+            np.full(K, choice.q_psd[d]),
+            np.full(K, choice.r_scale[d]),
+            np.full(K, d),
+            q_scale_t=np.stack(cands.levels, axis=1),
+        )
+        best, ll_stat[d] = choose_level(d, cands, np.asarray(fp.loglik(), dtype=float))
+        if best:
+            rho[:, d], used[d] = cands.levels[best], True
+    if used.any():
+        return rho, AdaptiveReport(used, ll_stat, rho)
+    return None, AdaptiveReport(used, ll_stat)

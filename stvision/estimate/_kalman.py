@@ -13,7 +13,7 @@ Conventions: step ``k`` first predicts from step ``k-1`` with ``F[k]`` and
 updates with ``z[k]`` where ``valid[k]``. This is filterpy's convention for
 ``KalmanFilter.rts_smoother`` (``Fs[k]`` moves step ``k-1`` to ``k``).
 
-Memory. Everything per step is handled a block of :data:`_BLOCK_STEPS` steps at a time:
+Memory. Everything per step is handled a block of :data:`BLOCK_STEPS` steps at a time:
 process noise, measurements and likelihood terms of the filter, and the smoother's gains.
 Per-step matrices may be given as a :class:`StepTable` (one matrix per distinct step and
 an index), and per-problem inputs as a :class:`Columns` view of shared columns, so that
@@ -36,6 +36,7 @@ import numpy as np
 __all__ = [
     "Columns",
     "ForwardPass",
+    "KalmanProblem",
     "StepTable",
     "Checkpoints",
     "kalman_checkpoints",
@@ -85,8 +86,8 @@ class ForwardPass:
         return ll, c
 
 
-_BLOCK_STEPS = 4096  # steps handled at once (process noise, inputs, smoother blocks)
-_BLOCK_DOUBLES = 1 << 19  # and at most this many numbers per (step x problem x n x n) array
+BLOCK_STEPS = 4096  # steps handled at once (process noise, inputs, smoother blocks)
+BLOCK_DOUBLES = 1 << 19  # and at most this many numbers per (step x problem x n x n) array
 
 
 class StepTable:
@@ -150,6 +151,59 @@ class Columns:
         return out if self.scale is None else out * self.scale[None, :]
 
 
+@dataclass(frozen=True)
+class KalmanProblem:
+    """``B`` scalar-measurement filtering problems over ``N`` steps (one time axis).
+
+    Attributes
+    ----------
+    F, Qa : ndarray or StepTable, shape (N, n, n) or (N, B, n, n)
+        Transitions and unit process noise (``F[0]``, ``Qa[0]`` unused); shared by all
+        problems, or one per problem (a batch of different models on one time grid, so
+        that scoring ``B`` candidate models costs one pass).
+    qscale : ndarray, shape (B,)
+        Process-noise scale per problem.
+    H : ndarray, shape (N, n) or (n,)
+        Measurement row per step.
+    z, R : ndarray or Columns, shape (N, B)
+        Measurements and their variances.
+    valid : ndarray of bool or Columns, shape (N, B)
+        Whether ``z[k, b]`` is used.
+    x0, P0 : ndarray, shapes (B, n), (B, n, n)
+        Prior at step 0.
+    Qc : ndarray or StepTable, shape (N, n, n), optional
+        Additional process noise not scaled by ``qscale``.
+    qscale_t : ndarray, shape (N, B), optional
+        Per-step factor on ``qscale`` (a time-varying process-noise level: step ``k``
+        predicts with ``qscale * qscale_t[k] * Qa[k]``).
+    """
+
+    F: np.ndarray | StepTable
+    Qa: np.ndarray | StepTable
+    qscale: np.ndarray
+    H: np.ndarray
+    z: np.ndarray | Columns
+    R: np.ndarray | Columns
+    valid: np.ndarray | Columns
+    x0: np.ndarray
+    P0: np.ndarray
+    Qc: np.ndarray | StepTable | None = None
+    qscale_t: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(N, B)``: steps and problems."""
+        return self.z.shape
+
+    @property
+    def n_states(self) -> int:
+        return self.x0.shape[1]
+
+    def prior(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of ``x0, P0`` (as float arrays) to run the filter from."""
+        return np.array(self.x0, dtype=float), np.array(self.P0, dtype=float)
+
+
 def _rows(a, k0: int, k1: int) -> np.ndarray:
     return a[k0:k1]
 
@@ -157,7 +211,10 @@ def _rows(a, k0: int, k1: int) -> np.ndarray:
 class _Filter:
     """The forward filter of :func:`kalman_forward`, runnable over any range of steps."""
 
-    def __init__(self, F, Qa, qscale, H, z, R, valid, *, Qc, qscale_t):
+    def __init__(self, problem: KalmanProblem):
+        F, Qa, qscale, H = problem.F, problem.Qa, problem.qscale, problem.H
+        z, R, valid = problem.z, problem.R, problem.valid
+        Qc, qscale_t = problem.Qc, problem.qscale_t
         N, B = z.shape
         self.N, self.B = N, B
         n = F.shape[-1]
@@ -237,7 +294,7 @@ class _Filter:
         nxf = self.n if xf_o is None else xf_o.shape[-1]
         npd = self.n if Pd_o is None else Pd_o.shape[-1]
         marks = sorted(k for k in (ckpt or {}) if k0 <= k < k1)
-        step = max(1, min(_BLOCK_STEPS, _BLOCK_DOUBLES // (self.B * self.n * self.n)))
+        step = max(1, min(BLOCK_STEPS, BLOCK_DOUBLES // (self.B * self.n * self.n)))
         for c0 in range(k0, k1, step):
             c1 = min(k1, c0 + step)
             Fb = _rows(self.F, c0, c1)
@@ -360,43 +417,19 @@ class _Likelihood:
 
 
 def kalman_forward(
-    F: np.ndarray | StepTable,
-    Qa: np.ndarray | StepTable,
-    qscale: np.ndarray,
-    H: np.ndarray,
-    z: np.ndarray | Columns,
-    R: np.ndarray | Columns,
-    valid: np.ndarray | Columns,
-    x0: np.ndarray,
-    P0: np.ndarray,
+    problem: KalmanProblem,
     *,
-    Qc: np.ndarray | StepTable | None = None,
     store: bool = True,
     n_diffuse: int = 0,
     store_innovations: bool = False,
-    qscale_t: np.ndarray | None = None,
     n_diffuse_alt: int | None = None,
 ) -> ForwardPass:
-    """Run ``B`` scalar-measurement Kalman filters over ``N`` steps.
+    """Run the ``B`` scalar-measurement Kalman filters of ``problem`` over its ``N`` steps.
 
     Parameters
     ----------
-    F, Qa : ndarray or StepTable, shape (N, n, n) or (N, B, n, n)
-        Transitions and unit process noise (``F[0]``, ``Qa[0]`` unused); shared by all
-        problems, or one per problem (a batch of different models on one time grid, so
-        that scoring ``B`` candidate models costs one pass).
-    qscale : ndarray, shape (B,)
-        Process-noise scale per problem.
-    H : ndarray, shape (N, n) or (n,)
-        Measurement row per step.
-    z, R : ndarray or Columns, shape (N, B)
-        Measurements and their variances.
-    valid : ndarray of bool or Columns, shape (N, B)
-        Whether ``z[k, b]`` is used.
-    x0, P0 : ndarray, shapes (B, n), (B, n, n)
-        Prior at step 0.
-    Qc : ndarray or StepTable, shape (N, n, n), optional
-        Additional process noise not scaled by ``qscale``.
+    problem : KalmanProblem
+        Models, measurements and priors.
     store : bool
         Keep predicted and filtered moments (needed by :func:`rts_backward`; memory
         grows with ``N``: :func:`kalman_smooth` does without).
@@ -404,18 +437,14 @@ def kalman_forward(
         Number of first measurements per problem excluded from the likelihood.
     store_innovations : bool
         Keep innovations ``nu`` and their variances ``S`` ``(N, B)`` (NaN when unused).
-    qscale_t : ndarray, shape (N, B), optional
-        Per-step factor on ``qscale`` (a time-varying process-noise level: step ``k``
-        predicts with ``qscale * qscale_t[k] * Qa[k]``).
     n_diffuse_alt : int, optional
         Also the likelihood sums after that many first measurements (:attr:`ForwardPass.alt`).
     """
-    N, B = z.shape
-    n = x0.shape[1]
-    flt = _Filter(F, Qa, qscale, H, z, R, valid, Qc=Qc, qscale_t=qscale_t)
+    N, B = problem.shape
+    n = problem.n_states
+    flt = _Filter(problem)
     lik = _Likelihood(N, B, n_diffuse, store_innovations, n_diffuse_alt)
-    x = np.array(x0, dtype=float)
-    P = np.array(P0, dtype=float)
+    x, P = problem.prior()
     if store:
         xp = np.empty((N, B, n))
         Pp = np.empty((N, B, n, n))
@@ -441,7 +470,7 @@ def _gains(F, Pf: np.ndarray, Pp_next: np.ndarray, b0: int, b1: int):
 
 def _gain_blocks(N: int) -> list[tuple[int, int]]:
     """The smoother's blocks ``(b0, b1)``, last first: gains of steps ``b0 .. b1 - 1``."""
-    return [(max(0, b1 - _BLOCK_STEPS), b1) for b1 in range(N - 1, 0, -_BLOCK_STEPS)]
+    return [(max(0, b1 - BLOCK_STEPS), b1) for b1 in range(N - 1, 0, -BLOCK_STEPS)]
 
 
 def rts_backward(F: np.ndarray | StepTable, fp: ForwardPass) -> tuple[np.ndarray, np.ndarray]:
@@ -469,30 +498,20 @@ def rts_backward(F: np.ndarray | StepTable, fp: ForwardPass) -> tuple[np.ndarray
 
 
 def kalman_smooth(
-    F: np.ndarray | StepTable,
-    Qa: np.ndarray | StepTable,
-    qscale: np.ndarray,
-    H: np.ndarray,
-    z: np.ndarray | Columns,
-    R: np.ndarray | Columns,
-    valid: np.ndarray | Columns,
-    x0: np.ndarray,
-    P0: np.ndarray,
+    problem: KalmanProblem,
     *,
-    Qc: np.ndarray | StepTable | None = None,
     n_diffuse: int = 0,
-    qscale_t: np.ndarray | None = None,
     smoothed: bool = True,
     states: int | None = None,
 ) -> tuple[ForwardPass, np.ndarray, np.ndarray]:
     """Forward filter and RTS smoother in memory that does not grow with ``N`` (but for
     the outputs): the same numbers as :func:`rts_backward` of :func:`kalman_forward`.
 
-    Parameters as :func:`kalman_forward`; ``smoothed=False`` gives the filter's moments,
-    ``states`` keeps the first that many states (default: all).
+    ``n_diffuse`` as in :func:`kalman_forward`; ``smoothed=False`` gives the filter's
+    moments, ``states`` keeps the first that many states (default: all).
 
     The forward pass keeps only its state at the start of each smoother block
-    (:data:`_BLOCK_STEPS` steps); the backward pass re-runs each block from there (the
+    (:data:`BLOCK_STEPS` steps); the backward pass re-runs each block from there (the
     last block is kept from the forward pass), then runs the RTS recursion over it.
 
     Returns
@@ -504,59 +523,38 @@ def kalman_smooth(
     Ps : ndarray, shape (N, B, states)
         The diagonals of their covariances.
     """
-    N, B = z.shape
     if not smoothed:
-        n = x0.shape[1]
-        ns = n if states is None else int(states)
-        flt = _Filter(F, Qa, qscale, H, z, R, valid, Qc=Qc, qscale_t=qscale_t)
+        N, B = problem.shape
+        ns = problem.n_states if states is None else int(states)
         lik = _Likelihood(N, B, n_diffuse, False)
         xs = np.empty((N, B, ns))
         Pd = np.empty((N, B, ns))
-        x = np.array(x0, dtype=float)
-        P = np.array(P0, dtype=float)
-        flt.run(0, N, x, P, sink=(None, None, xs, None, Pd), lik=lik)
+        _Filter(problem).run(0, N, *problem.prior(), sink=(None, None, xs, None, Pd), lik=lik)
         return lik.result(), xs, Pd
-    ck = kalman_checkpoints(
-        F, Qa, qscale, H, z, R, valid, x0, P0, Qc=Qc, n_diffuse=n_diffuse, qscale_t=qscale_t
-    )
+    ck = kalman_checkpoints(problem, n_diffuse=n_diffuse)
     return (ck.fp, *ck.smooth(states=states))
 
 
-_KEEP_LAST_BYTES = 64 << 20  # checkpointed pass: keep its last block's moments up to this
+KEEP_LAST_BYTES = 64 << 20  # checkpointed pass: keep its last block's moments up to this
 
 
-def kalman_checkpoints(
-    F: np.ndarray | StepTable,
-    Qa: np.ndarray | StepTable,
-    qscale: np.ndarray,
-    H: np.ndarray,
-    z: np.ndarray | Columns,
-    R: np.ndarray | Columns,
-    valid: np.ndarray | Columns,
-    x0: np.ndarray,
-    P0: np.ndarray,
-    *,
-    Qc: np.ndarray | StepTable | None = None,
-    n_diffuse: int = 0,
-    qscale_t: np.ndarray | None = None,
-) -> Checkpoints:
+def kalman_checkpoints(problem: KalmanProblem, *, n_diffuse: int = 0) -> Checkpoints:
     """The forward pass of :func:`kalman_smooth`: likelihood sums and checkpoints, from
     which :meth:`Checkpoints.smooth` smooths all problems or some of them (candidates
     scored in one pass, the chosen ones smoothed without filtering them again)."""
-    N, B = z.shape
-    n = x0.shape[1]
-    flt = _Filter(F, Qa, qscale, H, z, R, valid, Qc=Qc, qscale_t=qscale_t)
+    N, B = problem.shape
+    n = problem.n_states
+    flt = _Filter(problem)
     lik = _Likelihood(N, B, n_diffuse, False)
-    x = np.array(x0, dtype=float)
-    P = np.array(P0, dtype=float)
+    x, P = problem.prior()
     blocks = _gain_blocks(N)
     b_last = blocks[0][0] if blocks else 0
-    L = min(N, _BLOCK_STEPS + 1)
+    L = min(N, BLOCK_STEPS + 1)
     ckpt: dict[int, tuple[np.ndarray, np.ndarray] | None] = {b0: None for b0, _ in blocks}
     ckpt[b_last] = None
     x, P = flt.run(0, b_last, x, P, lik=lik, ckpt=ckpt)
     buf = None
-    if L * B * (2 * n + 2 * n * n) * 8 <= _KEEP_LAST_BYTES:
+    if L * B * (2 * n + 2 * n * n) * 8 <= KEEP_LAST_BYTES:
         buf = _buffers(L, B, n)
         flt.run(b_last, N, x, P, sink=(*buf, None), off=b_last, lik=lik)
     else:  # the last block is re-run as the others
@@ -601,7 +599,7 @@ class Checkpoints:
         N, B, n = flt.N, flt.B, flt.n
         ns = n if states is None else int(states)
         b_last = blocks[0][0] if blocks else 0
-        L = min(N, _BLOCK_STEPS + 1)
+        L = min(N, BLOCK_STEPS + 1)
         if buf is None:
             buf = _buffers(L, B, n)
             xc, Pc = ckpt[b_last]

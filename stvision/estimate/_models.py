@@ -38,6 +38,7 @@ __all__ = [
     "singer_matrices",
     "model_matrices",
     "fusion_matrices",
+    "fusion_steps",
     "van_loan",
     "car_polynomial",
     "car_system",
@@ -281,3 +282,24 @@ def fusion_matrices(
     Qb = np.zeros((n, k + 1, k + 1))
     Qb[:, k, k] = np.asarray(dt_s, dtype=float).reshape(-1)
     return F, Qa, Qb
+
+
+def fusion_steps(
+    model: str, dt_s: np.ndarray, tau_s: float, bias_psd: float
+) -> tuple[StepTable, StepTable, StepTable]:
+    """:func:`fusion_matrices` as :class:`StepTable` s (the same matrices, each computed
+    once per distinct step; the bias noise times ``bias_psd``): ``F, Qa, Qc``.
+    """
+    F3, Q3 = model_steps(model, dt_s, tau_s=tau_s)
+    t, k = F3.table.shape[0], F3.table.shape[1]
+    F = np.zeros((t, k + 1, k + 1))
+    F[:, :k, :k] = F3.table
+    F[:, k, k] = 1.0
+    Qa = np.zeros((t, k + 1, k + 1))
+    Qa[:, :k, :k] = Q3.table
+    # the bias noise is the step itself: a table of exact steps (singer's groups steps
+    # that agree to 1 ns)
+    u, inv = np.unique(np.asarray(dt_s, dtype=float).reshape(-1), return_inverse=True)
+    Qc = np.zeros((u.size, k + 1, k + 1))
+    Qc[:, k, k] = u
+    return StepTable(F, F3.index), StepTable(Qa, Q3.index), StepTable(bias_psd * Qc, inv)

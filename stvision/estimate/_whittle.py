@@ -1,6 +1,6 @@
 """The ``car`` model's spectrum and its Whittle (frequency-domain) maximum-likelihood fit.
 
-Used by :mod:`stvision.estimate.offline` to choose the ``car`` model's parameters: the
+Used by :mod:`stvision.estimate._car` to choose the ``car`` model's parameters: the
 periodogram of the Hann-tapered second difference of an axis on a regular grid, fitted by
 batched Fisher scoring with the analytic gradient from several starts; the local optima are
 then ranked by the exact likelihood there.
@@ -8,13 +8,26 @@ then ranked by the exact likelihood there.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from stvision.estimate.offline import _Prepared
+from stvision.estimate._types import Prepared
+
+__all__ = [
+    "CAR_F_MIN_HZ",
+    "WhittleAxis",
+    "car_gain2",
+    "car_psd",
+    "car_whittle_multi",
+    "regular_axis",
+    "regular_grid",
+    "whittle_fit_group",
+    "whittle_nll",
+    "whittle_nll_grad",
+    "whittle_setup",
+]
 
 CAR_F_MIN_HZ = 0.05
 CAR_SHARP_MAX = 0.4  # factors above this fraction of Nyquist ...
@@ -35,11 +48,11 @@ def car_psd(
         k = np.arange(-aliases, aliases + 1) * (2.0 * np.pi / dt_s)
         w = w[None, :] + k[:, None]
     return (
-        q * np.sum(_car_gain2(params, w), axis=0) if dt_s is not None else q * _car_gain2(params, w)
+        q * np.sum(car_gain2(params, w), axis=0) if dt_s is not None else q * car_gain2(params, w)
     )
 
 
-def _car_gain2(params: np.ndarray, w: np.ndarray) -> np.ndarray:
+def car_gain2(params: np.ndarray, w: np.ndarray) -> np.ndarray:
     """``1 / |a(i w)|^2`` for ``a(s) = s^2 (s^2 + 2 z1 w1 s + w1^2)(s^2 + 2 z2 w2 s + w2^2)``."""
     f1, z1, f2, z2 = np.asarray(params, dtype=float).reshape(4)
     w1, w2 = 2.0 * np.pi * f1, 2.0 * np.pi * f2
@@ -50,15 +63,15 @@ def _car_gain2(params: np.ndarray, w: np.ndarray) -> np.ndarray:
         return 1.0 / (ww * ww * d1 * d2)
 
 
-def _regular(p: _Prepared, d: int) -> np.ndarray | None:
+def regular_axis(rec: Prepared, d: int) -> np.ndarray | None:
     """The axis' measurements on a regular grid of the median step (for the Whittle fit).
 
     Linear interpolation between measurements; grid samples farther than half a step
     from any measurement (inside gaps) are NaN: the periodogram leaves them out.
     """
-    if np.count_nonzero(p.meas[:, d]) < 32:
+    if np.count_nonzero(rec.measured[:, d]) < 32:
         return None
-    _, zg, real = _regular_real(p, d)
+    _, zg, real = regular_grid(rec, d)
     return np.where(real, zg, np.nan)
 
 
@@ -100,8 +113,8 @@ def _car_periodogram(zg: np.ndarray, T: float):
 
 
 @dataclass
-class _Whittle:
-    """Data of one axis' Whittle fit (:func:`_whittle_setup`)."""
+class WhittleAxis:
+    """Data of one axis' Whittle fit (:func:`whittle_setup`)."""
 
     T: float
     per: np.ndarray  # (nf,) periodogram
@@ -116,7 +129,7 @@ class _Whittle:
     hi: np.ndarray | None = None
 
 
-def _whittle_shape(s: _Whittle, U: np.ndarray, fz: np.ndarray | None = None) -> np.ndarray:
+def _whittle_shape(s: WhittleAxis, U: np.ndarray, fz: np.ndarray | None = None) -> np.ndarray:
     """(M, nf) sampled position spectrum / T per parameter row of ``U`` (M, >= 4).
 
     ``fz`` is ``exp(U[:, :4])`` when already at hand.
@@ -142,7 +155,7 @@ def _whittle_shape(s: _Whittle, U: np.ndarray, fz: np.ndarray | None = None) -> 
         return d1.sum(axis=1) / T
 
 
-def _whittle_nll(s: _Whittle, U: np.ndarray, per: np.ndarray, r) -> np.ndarray:
+def whittle_nll(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r) -> np.ndarray:
     """Whittle negative log-likelihood per row of ``U``.
 
     ``per`` is the periodogram ``(nf,)`` or one per row ``(M, nf)``; ``r`` the noise
@@ -186,10 +199,10 @@ def _whittle_nll(s: _Whittle, U: np.ndarray, per: np.ndarray, r) -> np.ndarray:
     return out
 
 
-def _whittle_nll_grad(s: _Whittle, U: np.ndarray, per: np.ndarray, r):
+def whittle_nll_grad(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r):
     """Whittle negative log-likelihood, its gradient and Fisher information per row of ``U``.
 
-    As :func:`_whittle_nll` (same value), plus the analytic gradient ``(M, n)`` and the
+    As :func:`whittle_nll` (same value), plus the analytic gradient ``(M, n)`` and the
     expected Hessian ``sum_k wt_k dlogS_k dlogS_k^T`` ``(M, n, n)`` (the Fisher
     information of the Whittle likelihood, positive semi-definite: a Gauss-Newton
     matrix for Fisher scoring). Rows outside the model's domain get ``1e300``.
@@ -344,7 +357,7 @@ def _whittle_project(T: float):
     return project
 
 
-def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittle:
+def whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> WhittleAxis:
     """Periodogram, starting points and bounds of one axis' Whittle fit."""
     w, per, wt = _car_periodogram(zg, T)
     Dw = (2.0 - 2.0 * np.cos(w * T)) ** 2
@@ -353,15 +366,13 @@ def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittl
     hi = np.log([f_hi, CAR_ZETA[1], f_hi, CAR_ZETA[1]])
     walias = w[None, :] + (2.0 * np.pi / T) * np.arange(-3, 4)[:, None]
     ww = walias * walias  # parameter-free terms of the model's gain, cached
-    s = _Whittle(T, per, wt, Dw, ww, ww * ww, r, not r_known)
+    s = WhittleAxis(T, per, wt, Dw, ww, ww * ww, r, not r_known)
 
     def best_q(U4, rr):
         g = _whittle_shape(s, U4)
         # the level whose model meets the data where the signal dominates the noise
         ratio = (per / Dw - rr) / g
         with np.errstate(all="ignore"):
-            import warnings
-
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: NaN
                 med = np.nanmedian(np.where(ratio > 0, ratio, np.nan), axis=1)
@@ -381,7 +392,7 @@ def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittl
     lq = np.concatenate([best_q(U4[i : i + SETUP_ROWS], r) for i in range(0, len(U4), SETUP_ROWS)])
     U0 = np.c_[U4, lq, np.full(len(U4), np.log(r))] if free_r else np.c_[U4, lq]
     f0 = np.concatenate(
-        [_whittle_nll(s, U0[i : i + SETUP_ROWS], per, r) for i in range(0, len(U0), SETUP_ROWS)]
+        [whittle_nll(s, U0[i : i + SETUP_ROWS], per, r) for i in range(0, len(U0), SETUP_ROWS)]
     )
     order = np.argsort(f0, kind="stable")
     lo_all = np.r_[lo, -np.inf]
@@ -392,7 +403,7 @@ def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittl
     # starts: the best grid points, plus the best one whose factors both stay below an
     # eighth of the sampling rate (the fit otherwise tends to settle on a weakly damped
     # factor near Nyquist that mimics the noise; the exact likelihood decides, see
-    # _estimate_car)
+    # the car model's selection of candidates)
     sel = list(order[:4])
     low = [i for i in order if np.all(np.exp(U0[i, [0, 2]]) < 0.125 / T)]
     if low and low[0] not in sel:
@@ -401,12 +412,12 @@ def _whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> _Whittl
     return s
 
 
-def _whittle_fit_group(group: list[_Whittle]) -> list[tuple[np.ndarray, np.ndarray]]:
+def whittle_fit_group(group: list[WhittleAxis]) -> list[tuple[np.ndarray, np.ndarray]]:
     """Fisher scoring of several axes' fits (same parameter count) in one lock-step batch.
 
     Returns per axis the optima of its starts and their values ``(X, fX)``. Each start
     follows the same sequence of points as when fitted alone (:func:`_scoring_batch`
-    with the analytic gradient and Fisher information of :func:`_whittle_nll_grad`).
+    with the analytic gradient and Fisher information of :func:`whittle_nll_grad`).
     """
     s0 = group[0]
     owner = np.concatenate([np.full(len(s.starts), a) for a, s in enumerate(group)])
@@ -425,7 +436,7 @@ def _whittle_fit_group(group: list[_Whittle]) -> list[tuple[np.ndarray, np.ndarr
 
         def f(X, which):
             o = owner[which]
-            return _whittle_nll_grad(s0, X, PER[o], RR[o])
+            return whittle_nll_grad(s0, X, PER[o], RR[o])
 
     else:
         n = starts.shape[1]
@@ -437,7 +448,7 @@ def _whittle_fit_group(group: list[_Whittle]) -> list[tuple[np.ndarray, np.ndarr
             for a, s in enumerate(group):
                 m = o == a
                 if np.any(m):
-                    for dst, src in zip(out, _whittle_nll_grad(s, X[m], s.per, s.r), strict=True):
+                    for dst, src in zip(out, whittle_nll_grad(s, X[m], s.per, s.r), strict=True):
                         dst[m] = src
             return out
 
@@ -445,7 +456,7 @@ def _whittle_fit_group(group: list[_Whittle]) -> list[tuple[np.ndarray, np.ndarr
     return [(X[owner == a], fX[owner == a]) for a in range(len(group))]
 
 
-def _whittle_candidates(s: _Whittle, X: np.ndarray, fX: np.ndarray):
+def _whittle_candidates(s: WhittleAxis, X: np.ndarray, fX: np.ndarray):
     out = []
     for j in np.argsort(fX, kind="stable"):
         u = X[j]
@@ -457,7 +468,7 @@ def _whittle_candidates(s: _Whittle, X: np.ndarray, fX: np.ndarray):
     return out
 
 
-def _car_whittle_multi(T: float, axes: list[tuple[np.ndarray, float, bool]]):
+def car_whittle_multi(T: float, axes: list[tuple[np.ndarray, float, bool]]):
     """Whittle (frequency-domain) ML fits of the ``car`` model to regularly sampled axes
     ``[(zg, r, r_known), ...]``: per axis the local optima found from several starts,
     ``[(params, q, r, whittle_nll), ...]`` (best first).
@@ -469,29 +480,29 @@ def _car_whittle_multi(T: float, axes: list[tuple[np.ndarray, float, bool]]):
     analytic gradient (:func:`_scoring_batch`): the cost is set by the iterations of the
     slowest start.
     """
-    setups = [_whittle_setup(zg, T, r, rk) for zg, r, rk in axes]
+    setups = [whittle_setup(zg, T, r, rk) for zg, r, rk in axes]
     res: list = [None] * len(setups)
     for free in (True, False):
         ids = [i for i, s in enumerate(setups) if s.free_r == free]
         if not ids:
             continue
-        fits = _whittle_fit_group([setups[i] for i in ids])
+        fits = whittle_fit_group([setups[i] for i in ids])
         for i, (X, fX) in zip(ids, fits, strict=True):
             res[i] = _whittle_candidates(setups[i], X, fX)
     return res
 
 
-def _regular_real(p: _Prepared, d: int):
+def regular_grid(rec: Prepared, d: int):
     """The axis' measurements linearly interpolated on a regular grid of the median step:
     ``(t_grid, z_grid, real)``, ``real`` False for grid samples inside a gap (between
     measurements more than 1.5 steps apart, and farther than half a step from both).
     Needs two distinct measurement times."""
-    m = p.meas[:, d]
-    tm, zm = p.t[m], p.z[m, d]
+    m = rec.measured[:, d]
+    tm, zm = rec.t_s[m], rec.z_mm[m, d]
     keep = np.r_[True, np.diff(tm) > 0]
     tm, zm = tm[keep], zm[keep]
-    tg = np.arange(tm[0], tm[-1] + 0.5 * p.T, p.T)
+    tg = np.arange(tm[0], tm[-1] + 0.5 * rec.step_s, rec.step_s)
     i = np.clip(np.searchsorted(tm, tg), 1, tm.size - 1)
     near = np.minimum(np.abs(tg - tm[i - 1]), np.abs(tm[i] - tg))
     span = tm[i] - tm[i - 1]
-    return tg, np.interp(tg, tm, zm), (span <= 1.5 * p.T) | (near <= 0.5 * p.T)
+    return tg, np.interp(tg, tm, zm), (span <= 1.5 * rec.step_s) | (near <= 0.5 * rec.step_s)

@@ -18,13 +18,23 @@ measurements ``z_vision = p + e_v`` at the camera's times and
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
-from stvision.estimate._kalman import Columns, StepTable, kalman_forward, kalman_smooth
-from stvision.estimate._models import model_steps
-from stvision.estimate.offline import Q_UNITS, EstimateResult, smooth
+from stvision.estimate._kalman import (
+    Columns,
+    ForwardPass,
+    KalmanProblem,
+    StepTable,
+    kalman_forward,
+    kalman_smooth,
+)
+from stvision.estimate._models import fusion_steps
+from stvision.estimate._tune import refine_peak
+from stvision.estimate._types import Q_UNITS, EstimateResult
+from stvision.estimate.offline import smooth
 
 __all__ = ["fuse", "estimate_clock_offset", "accel_noise_std"]
 
@@ -173,25 +183,9 @@ def fuse(
         Arrays ``(M,)`` at the output times; ``bias_mm_s2`` and ``clock_offset_s`` set,
         ``q_psd`` the process-noise PSD used, ``sigma_mm`` the vision std per vision sample.
     """
-    if len(vision) == 2:
-        tv, zv = vision  # type: ignore[misc]
-        sv = None
-    else:
-        tv, zv, sv = vision  # type: ignore[misc]
-    tv = np.asarray(tv, dtype=float)
-    zv = np.asarray(zv, dtype=float)
-    ta = np.asarray(accel[0], dtype=float)
-    aa = np.asarray(accel[1], dtype=float)
-    if ta.shape != aa.shape or ta.ndim != 1:
-        raise ValueError("accel must be (t_s, a_mm_s2) arrays of the same 1-D shape")
-    if tv.shape != zv.shape or tv.ndim != 1:
-        raise ValueError("vision must be 1-D arrays of one shape (one axis)")
+    ta, aa = _accel_arrays(accel)
+    tv, zv, sv = _vision_arrays(vision)
     okv = np.isfinite(zv)
-    oka = np.isfinite(aa) & np.isfinite(ta)
-    ta, aa = ta[oka], aa[oka]
-    if np.any(np.diff(ta) < 0):
-        raise ValueError("accelerometer times must be non-decreasing")
-
     # 1. vision alone: its noise level (if unknown) and acceleration for the clock offset
     vis = smooth(tv, zv, sv, model=model, tau_s=tau_s)
     sig_v = vis.sigma_mm
@@ -206,122 +200,18 @@ def fuse(
     else:
         off = float(clock_offset_s)
     tac = ta - off
-    # 4. merged event stream: kind 0 vision, 1 accel, 2 output only
-    if t_out_s is None:
-        tout = tac
-        out_kind = 1
-        tv_i = tv[okv]
-        times = np.concatenate([tv_i, tac])
-        kind = np.concatenate([np.zeros(tv_i.size, np.int8), np.ones(tac.size, np.int8)])
-        val = np.concatenate([zv[okv], aa])
-        var = np.concatenate([sig_v[okv] ** 2, np.full(tac.size, sa**2)])
-    else:
-        tout = np.asarray(t_out_s, dtype=float).reshape(-1)
-        out_kind = 2
-        tv_i = tv[okv]
-        times = np.concatenate([tv_i, tac, tout])
-        kind = np.concatenate(
-            [
-                np.zeros(tv_i.size, np.int8),
-                np.ones(tac.size, np.int8),
-                np.full(tout.size, 2, np.int8),
-            ]
-        )
-        val = np.concatenate([zv[okv], aa, np.zeros(tout.size)])
-        var = np.concatenate([sig_v[okv] ** 2, np.full(tac.size, sa**2), np.ones(tout.size)])
-    order = np.lexsort((kind, times))
-    times, kind, val, var = times[order], kind[order], val[order], var[order]
-    del order
-    # transitions and process noise once per distinct step (StepTables)
-    dt = np.diff(times, prepend=times[0])
-    F, Qa, Qc = _fusion_steps(model, dt, tau_s, bias_rw_mm_s2_rt_s**2)
-    del dt
-    n = F.shape[-1]
-    h_vision = np.zeros(n)
-    h_vision[0] = 1.0
-    h_accel = np.zeros(n)
-    h_accel[2] = h_accel[n - 1] = 1.0
-    H = np.where((kind == 0)[:, None], h_vision, h_accel)
-    meas = kind < 2
-
-    # prior
-    iv = int(np.flatnonzero(kind == 0)[0])
-    ia = int(np.flatnonzero(kind == 1)[0])
-    x0 = np.zeros(n)
-    x0[0], x0[2] = val[iv], val[ia]
-    vstd = max(5.0 * float(np.nanmax(np.abs(vis.v_mm_s))), 10.0)
-    astd = max(5.0 * float(np.nanmax(np.abs(vis.a_mm_s2))), 1000.0)
-    # position: diffuse (x0[0] only centres it): a prior of the first sample's variance
-    # would count that sample twice and pull the record's start towards its noise
-    pstd = max(float(np.ptp(val[kind == 0])), 1.0) + vstd * (times[iv] - times[0])
-    stds = [pstd, vstd, astd]
-    if n == 5:
-        stds.append(astd * 2.0 * np.pi * 50.0)  # jerk: up to ~50 Hz content
-    stds.append(bias_prior_std_mm_s2)
-    P0 = np.diag(np.square(stds))
-
-    # one column per input, viewed (not copied) by each of the B problems
-    val_c, var_c, meas_c = val[:, None], var[:, None], meas[:, None]
-
-    def per_problem(B: int) -> tuple:
-        """``z, R, valid, x0, P0`` of ``B`` problems measured alike."""
-        cols = np.zeros(B, dtype=np.intp)
-        return (
-            Columns(val_c, cols),
-            Columns(var_c, cols),
-            Columns(meas_c, cols),
-            np.repeat(x0[None], B, axis=0),
-            np.repeat(P0[None], B, axis=0),
-        )
-
-    def run(qs: np.ndarray):
-        args = per_problem(qs.size)
-        return kalman_forward(F, Qa, qs, H, *args, Qc=Qc, store=False, n_diffuse=N_DIFFUSE)
-
+    # 4. merged event stream, one state-space model over it
+    ev = _Events.merge(tv[okv], zv[okv], sig_v[okv] ** 2, tac, aa, sa**2, t_out_s)
+    fm = _FusionModel.build(ev, vis, model, tau_s, bias_rw_mm_s2_rt_s, bias_prior_std_mm_s2)
+    # 5. process noise, then the final pass
     dta = float(np.median(np.diff(tac))) if tac.size > 1 else 1e-3
-    ex = 2 * (n - 1 - 2)  # the acceleration's spectrum falls as q / w**ex
+    ex = 2 * (fm.n_states - 1 - 2)  # the acceleration's spectrum falls as q / w**ex
     if q is None or (isinstance(q, str) and q == "auto"):
-        # crossover of the acceleration spectrum q / w^ex with the accelerometer's noise
-        # floor sa^2 dta: q = (2 pi f)^ex sa^2 dta; search f by maximum likelihood.
-        def q_of(logf):
-            return (2 * np.pi * np.exp(logf)) ** ex * sa**2 * dta
-
-        coarse = np.linspace(np.log(0.5), np.log(0.5 / dta), 16)
-        ll = run(q_of(coarse)).loglik()
-        i = int(np.argmax(ll))
-        fine = np.linspace(coarse[max(i - 1, 0)], coarse[min(i + 1, coarse.size - 1)], 7)
-        llf = run(q_of(fine)).loglik()
-        j = int(np.argmax(llf))
-        th = fine[j]
-        if 0 < j < fine.size - 1:
-            y0, y1, y2 = llf[j - 1 : j + 2]
-            den = y0 - 2 * y1 + y2
-            if den < 0:
-                th += 0.5 * (fine[1] - fine[0]) * (y0 - y2) / den
-        if i in (0, coarse.size - 1):
-            log.warning("fusion: ML jerk level at the edge of its search range")
-        q_used = float(q_of(th))
+        q_used = _search_q(fm, sa, dta, ex)
     else:
         q_used = float(q)
-    # final pass: the checkpointed smoother (no stored forward pass: its memory beyond
-    # its outputs is a few blocks of moments, however long the record)
-    args = per_problem(1)
-    fp, xs, Pd = kalman_smooth(
-        F, Qa, np.array([q_used]), H, *args, Qc=Qc, n_diffuse=N_DIFFUSE, smoothed=smoothed
-    )
-    sel = kind == out_kind  # accel outputs keep their order (times are non-decreasing)
-    xo = xs[sel, 0]
-    del xs
-    std = np.sqrt(np.maximum(Pd[sel, 0], 0.0))
-    del Pd
-    to = times[sel]
-    if out_kind == 2:
-        back = np.argsort(np.argsort(tout, kind="stable"), kind="stable")
-        xo, std, to = xo[back], std[back], to[back]
-    valid = _near(to, tv[okv], coast_s) & _near(to, tac, coast_s)
-    bias = xo[:, n - 1]
-    bias_std = std[:, n - 1]
-    nis = fp.sum_nis[0] / max(fp.m[0], 1)
+    out = _Outputs.smooth(fm, q_used, smoothed=smoothed)
+    valid = _near(out.t_s, tv[okv], coast_s) & _near(out.t_s, tac, coast_s)
     bw = float((q_used / (sa**2 * dta)) ** (1.0 / ex) / (2 * np.pi))
     log.info(
         "fusion: q %.4g %s (bandwidth %.3g Hz), accel sigma %.4g mm/s^2, offset %.6f s, "
@@ -331,51 +221,230 @@ def fuse(
         bw,
         sa,
         off,
-        float(np.median(bias)),
-        nis,
+        float(np.median(out.bias)),
+        out.nis,
     )
     return EstimateResult(
-        t_s=to,
-        x_mm=xo[:, 0],
-        v_mm_s=xo[:, 1],
-        a_mm_s2=xo[:, 2],
-        x_std_mm=std[:, 0],
-        v_std_mm_s=std[:, 1],
-        a_std_mm_s2=std[:, 2],
+        t_s=out.t_s,
+        x_mm=out.x[:, 0],
+        v_mm_s=out.x[:, 1],
+        a_mm_s2=out.x[:, 2],
+        x_std_mm=out.std[:, 0],
+        v_std_mm_s=out.std[:, 1],
+        a_std_mm_s2=out.std[:, 2],
         valid=valid,
         model=f"{model}+bias",
         q_psd=q_used,
         sigma_mm=sig_v,
         bandwidth_hz=bw,
-        loglik=float(fp.loglik()[0]),
-        nis_mean=float(nis),
+        loglik=float(out.fp.loglik()[0]),
+        nis_mean=float(out.nis),
         smoothed=smoothed,
-        bias_mm_s2=bias,
-        bias_std_mm_s2=bias_std,
+        bias_mm_s2=out.bias,
+        bias_std_mm_s2=out.bias_std,
         clock_offset_s=off,
     )
 
 
-def _fusion_steps(
-    model: str, dt_s: np.ndarray, tau_s: float, bias_psd: float
-) -> tuple[StepTable, StepTable, StepTable]:
-    """:func:`~stvision.estimate._models.fusion_matrices` as
-    :class:`~stvision.estimate._kalman.StepTable` s (the same matrices, each computed
-    once per distinct step; the bias noise times ``bias_psd``): ``F, Qa, Qc``.
+def _vision_arrays(vision) -> tuple[np.ndarray, np.ndarray, np.ndarray | float | None]:
+    """``(t_s, z_mm, sigma_mm or None)`` of ``fuse``'s ``vision`` (one axis)."""
+    if len(vision) == 2:
+        tv, zv = vision
+        sv = None
+    else:
+        tv, zv, sv = vision
+    tv = np.asarray(tv, dtype=float)
+    zv = np.asarray(zv, dtype=float)
+    if tv.shape != zv.shape or tv.ndim != 1:
+        raise ValueError("vision must be 1-D arrays of one shape (one axis)")
+    return tv, zv, sv
+
+
+def _accel_arrays(accel) -> tuple[np.ndarray, np.ndarray]:
+    """The finite samples ``(t_s, a_mm_s2)`` of ``fuse``'s ``accel``."""
+    ta = np.asarray(accel[0], dtype=float)
+    aa = np.asarray(accel[1], dtype=float)
+    if ta.shape != aa.shape or ta.ndim != 1:
+        raise ValueError("accel must be (t_s, a_mm_s2) arrays of the same 1-D shape")
+    oka = np.isfinite(aa) & np.isfinite(ta)
+    ta, aa = ta[oka], aa[oka]
+    if np.any(np.diff(ta) < 0):
+        raise ValueError("accelerometer times must be non-decreasing")
+    return ta, aa
+
+
+VISION, ACCEL, OUTPUT = 0, 1, 2
+"""Kinds of events: a vision measurement, an accelerometer measurement, an output time."""
+
+
+@dataclass(frozen=True)
+class _Events:
+    """The merged event stream on the camera clock, in time order (vision first among
+    events at one time)."""
+
+    times_s: np.ndarray
+    kind: np.ndarray  # VISION, ACCEL or OUTPUT (int8)
+    value: np.ndarray  # mm (vision), mm/s^2 (accel), 0 (output)
+    var: np.ndarray  # their variances
+    out_kind: int  # the kind whose times are the output: ACCEL, or OUTPUT when given
+    t_out_s: np.ndarray  # the output times as requested (accel: its times)
+
+    @classmethod
+    def merge(cls, tv, zv, var_v, tac, aa, var_a: float, t_out_s) -> _Events:
+        times = [tv, tac]
+        kind = [np.zeros(tv.size, np.int8), np.ones(tac.size, np.int8)]
+        value = [zv, aa]
+        var = [var_v, np.full(tac.size, var_a)]
+        if t_out_s is None:
+            tout, out_kind = tac, ACCEL
+        else:
+            tout, out_kind = np.asarray(t_out_s, dtype=float).reshape(-1), OUTPUT
+            times.append(tout)
+            kind.append(np.full(tout.size, OUTPUT, np.int8))
+            value.append(np.zeros(tout.size))
+            var.append(np.ones(tout.size))
+        times, kind = np.concatenate(times), np.concatenate(kind)
+        value, var = np.concatenate(value), np.concatenate(var)
+        order = np.lexsort((kind, times))
+        return cls(times[order], kind[order], value[order], var[order], out_kind, tout)
+
+
+@dataclass(frozen=True)
+class _FusionModel:
+    """The state-space model over the events: steps, measurement rows and prior."""
+
+    F: StepTable
+    Qa: StepTable
+    Qc: StepTable
+    H: np.ndarray  # (N, n): position for vision, acceleration + bias for accel
+    measured: np.ndarray  # (N,) bool
+    x0: np.ndarray
+    P0: np.ndarray
+    ev: _Events
+
+    @property
+    def n_states(self) -> int:
+        return self.F.shape[-1]
+
+    @classmethod
+    def build(cls, ev: _Events, vis: EstimateResult, model, tau_s, bias_rw, bias_prior_std):
+        # transitions and process noise once per distinct step (StepTables)
+        dt = np.diff(ev.times_s, prepend=ev.times_s[0])
+        F, Qa, Qc = fusion_steps(model, dt, tau_s, bias_rw**2)
+        n = F.shape[-1]
+        h_vision = np.zeros(n)
+        h_vision[0] = 1.0
+        h_accel = np.zeros(n)
+        h_accel[2] = h_accel[n - 1] = 1.0
+        H = np.where((ev.kind == VISION)[:, None], h_vision, h_accel)
+        x0, P0 = _fusion_prior(ev, vis, n, bias_prior_std)
+        return cls(F, Qa, Qc, H, ev.kind < OUTPUT, x0, P0, ev)
+
+    def problem(self, qs: np.ndarray) -> KalmanProblem:
+        """``B = qs.size`` problems measured alike, with process-noise scales ``qs``: one
+        column per input, viewed (not copied) by each of them."""
+        B = qs.size
+        cols = np.zeros(B, dtype=np.intp)
+        return KalmanProblem(
+            self.F,
+            self.Qa,
+            qs,
+            self.H,
+            Columns(self.ev.value[:, None], cols),
+            Columns(self.ev.var[:, None], cols),
+            Columns(self.measured[:, None], cols),
+            np.repeat(self.x0[None], B, axis=0),
+            np.repeat(self.P0[None], B, axis=0),
+            Qc=self.Qc,
+        )
+
+    def loglik(self, qs: np.ndarray) -> np.ndarray:
+        fp: ForwardPass = kalman_forward(self.problem(qs), store=False, n_diffuse=N_DIFFUSE)
+        return fp.loglik()
+
+
+def _fusion_prior(ev: _Events, vis: EstimateResult, n: int, bias_prior_std: float):
+    """The prior ``(x0 (n,), P0 (n, n))`` from the first measurements and the vision-only
+    estimate's largest velocity and acceleration."""
+    kind, val, times = ev.kind, ev.value, ev.times_s
+    iv = int(np.flatnonzero(kind == VISION)[0])
+    ia = int(np.flatnonzero(kind == ACCEL)[0])
+    x0 = np.zeros(n)
+    x0[0], x0[2] = val[iv], val[ia]
+    vstd = max(5.0 * float(np.nanmax(np.abs(vis.v_mm_s))), 10.0)
+    astd = max(5.0 * float(np.nanmax(np.abs(vis.a_mm_s2))), 1000.0)
+    # position: diffuse (x0[0] only centres it): a prior of the first sample's variance
+    # would count that sample twice and pull the record's start towards its noise
+    pstd = max(float(np.ptp(val[kind == VISION])), 1.0) + vstd * (times[iv] - times[0])
+    stds = [pstd, vstd, astd]
+    if n == 5:
+        stds.append(astd * 2.0 * np.pi * 50.0)  # jerk: up to ~50 Hz content
+    stds.append(bias_prior_std)
+    return x0, np.diag(np.square(stds))
+
+
+def _search_q(fm: _FusionModel, sa: float, dta: float, ex: int) -> float:
+    """The process noise by maximum likelihood over the joint innovations.
+
+    Searched as the crossover ``f`` of the acceleration spectrum ``q / w^ex`` with the
+    accelerometer's noise floor ``sa^2 dta``: ``q = (2 pi f)^ex sa^2 dta``; a coarse
+    grid from 0.5 Hz to the accelerometer's Nyquist frequency, a fine one, a parabola.
     """
-    F3, Q3 = model_steps(model, dt_s, tau_s=tau_s)
-    t, k = F3.table.shape[0], F3.table.shape[1]
-    F = np.zeros((t, k + 1, k + 1))
-    F[:, :k, :k] = F3.table
-    F[:, k, k] = 1.0
-    Qa = np.zeros((t, k + 1, k + 1))
-    Qa[:, :k, :k] = Q3.table
-    # the bias noise is the step itself: a table of exact steps (singer's groups steps
-    # that agree to 1 ns)
-    u, inv = np.unique(np.asarray(dt_s, dtype=float).reshape(-1), return_inverse=True)
-    Qc = np.zeros((u.size, k + 1, k + 1))
-    Qc[:, k, k] = u
-    return StepTable(F, F3.index), StepTable(Qa, Q3.index), StepTable(bias_psd * Qc, inv)
+
+    def q_of(logf):
+        return (2 * np.pi * np.exp(logf)) ** ex * sa**2 * dta
+
+    coarse = np.linspace(np.log(0.5), np.log(0.5 / dta), 16)
+    ll = fm.loglik(q_of(coarse))
+    i = int(np.argmax(ll))
+    fine = np.linspace(coarse[max(i - 1, 0)], coarse[min(i + 1, coarse.size - 1)], 7)
+    llf = fm.loglik(q_of(fine))
+    th = refine_peak(fine, llf, int(np.argmax(llf)))
+    if i in (0, coarse.size - 1):
+        log.warning("fusion: ML jerk level at the edge of its search range")
+    return float(q_of(th))
+
+
+@dataclass(frozen=True)
+class _Outputs:
+    """The final pass at the output times (in their requested order): states ``(M, n)``
+    and their standard deviations, and the pass' likelihood sums."""
+
+    fp: ForwardPass
+    t_s: np.ndarray
+    x: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def smooth(cls, fm: _FusionModel, q_used: float, *, smoothed: bool) -> _Outputs:
+        # the checkpointed smoother (no stored forward pass: its memory beyond its
+        # outputs is a few blocks of moments, however long the record)
+        problem = fm.problem(np.array([q_used]))
+        fp, xs, Pd = kalman_smooth(problem, n_diffuse=N_DIFFUSE, smoothed=smoothed)
+        ev = fm.ev
+        sel = ev.kind == ev.out_kind  # accel outputs keep their order (times non-decreasing)
+        xo = xs[sel, 0]
+        del xs
+        std = np.sqrt(np.maximum(Pd[sel, 0], 0.0))
+        del Pd
+        to = ev.times_s[sel]
+        if ev.out_kind == OUTPUT:
+            back = np.argsort(np.argsort(ev.t_out_s, kind="stable"), kind="stable")
+            xo, std, to = xo[back], std[back], to[back]
+        return cls(fp, to, xo, std)
+
+    @property
+    def bias(self) -> np.ndarray:
+        return self.x[:, -1]
+
+    @property
+    def bias_std(self) -> np.ndarray:
+        return self.std[:, -1]
+
+    @property
+    def nis(self):
+        """Mean normalised innovation squared."""
+        return self.fp.sum_nis[0] / max(self.fp.m[0], 1)
 
 
 def _near(t: np.ndarray, tm: np.ndarray, coast_s: float) -> np.ndarray:

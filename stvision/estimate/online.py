@@ -18,7 +18,7 @@ from math import factorial
 import numpy as np
 
 from stvision.estimate._models import ORDER, car_system, van_loan
-from stvision.estimate.offline import EstimateResult, q_from_bandwidth
+from stvision.estimate._types import EstimateResult, q_from_bandwidth
 from stvision.records import PlanePoint, State, nan_state
 
 __all__ = ["OnlineEstimator", "OnlineBank"]
