@@ -211,7 +211,7 @@ def test_ranking_likelihood_from_the_tuning_pass():
     """cj's likelihood for the car/cj ranking comes from the noise search's last pass: with
     the given sigma trusted it is that of a separate pass; with its scale fitted, that of
     the prior scaled as the noise (the separate pass keeps the prior: nearly the same)."""
-    from stvision.estimate._passes import forward_pass, model_steps_of
+    from stvision.estimate._passes import forward_pass, kalman_problem, model_steps_of
     from stvision.estimate._tune import tune, tune_ranked
     from stvision.estimate._types import N_DIFFUSE_CAR, prepare
 
@@ -224,7 +224,8 @@ def test_ranking_likelihood_from_the_tuning_pass():
         F, Q1 = model_steps_of(rec, "cj", 0.1)
         choice, ll = tune_ranked(rec, F, Q1, "auto", None, rank_diffuse=N_DIFFUSE_CAR)
         np.testing.assert_array_equal(choice.q_psd, tune(rec, F, Q1, "auto", None).q_psd)
-        fp = forward_pass(rec, F, Q1, choice.q_psd, choice.r_scale, np.arange(2), n_diffuse=6)
+        problem = kalman_problem(rec, F, Q1, choice.q_psd, choice.r_scale, np.arange(2))
+        fp = forward_pass(problem, n_diffuse=6)
         if exact:
             np.testing.assert_array_equal(ll, fp.loglik())
         else:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stvision.estimate._kalman import StepTable
-from stvision.estimate._passes import forward_pass
+from stvision.estimate._passes import forward_pass, kalman_problem
 from stvision.estimate._result import AdaptiveReport
 from stvision.estimate._types import NoiseChoice, Prepared
 from stvision.estimate._whittle import car_gain2, regular_grid
@@ -240,7 +240,7 @@ def adapt_poly(
         q, r = float(choice.q_psd[d]), float(choice.r_mm2[d])
         cands = candidates(rec, d, gain2, m, q, r, f_lo)
         K = len(cands.levels)
-        fp = forward_pass(
+        problem = kalman_problem(
             rec,
             F,
             Q1,
@@ -249,6 +249,7 @@ def adapt_poly(
             np.full(K, d),
             q_scale_t=np.stack(cands.levels, axis=1),
         )
+        fp = forward_pass(problem)
         best, ll_stat[d] = choose_level(d, cands, np.asarray(fp.loglik(), dtype=float))
         if best:
             rho[:, d], used[d] = cands.levels[best], True

@@ -25,6 +25,9 @@ RTS recursion, so that its memory beyond its outputs is a few blocks of moments
 scored in one pass, the chosen ones then smoothed without filtering them again). All of
 this gives bit-identical results for any block size (the same operations on the same
 numbers; the likelihood sums are accumulated in the order ``numpy.sum`` takes).
+
+One module of about 630 lines: the filter, its likelihood sums and the checkpointed
+smoother share the block bookkeeping, and give the same numbers only together.
 """
 
 from __future__ import annotations

@@ -126,7 +126,9 @@ def kalman_problem(
     *,
     q_scale_t: np.ndarray | None = None,
 ) -> KalmanProblem:
-    """The filter's problem for the axes ``axes`` (the columns are not copied)."""
+    """The filter's problem for the axes ``axes`` (B,): process-noise PSD ``q_scale``
+    (B,) times ``q_scale_t`` (N, B) when given (adaptive process noise), measurement
+    variances ``r_scale`` (B,) times the prepared ones. The columns are not copied."""
     r_scale = np.asarray(r_scale, dtype=float)
     axes = np.asarray(axes, dtype=int)
     x0, P0 = problem_priors(rec, r_scale, axes, F.shape[-1])
@@ -149,46 +151,31 @@ def _n_diffuse(F: StepTable, n_diffuse: int | None) -> int:
 
 
 def forward_pass(
-    rec: Prepared,
-    F: StepTable,
-    Q1: StepTable,
-    q_scale: np.ndarray,
-    r_scale: np.ndarray,
-    axes: np.ndarray,
-    *,
-    n_diffuse: int | None = None,
-    q_scale_t: np.ndarray | None = None,
-    n_diffuse_alt: int | None = None,
+    problem: KalmanProblem, *, n_diffuse: int | None = None, n_diffuse_alt: int | None = None
 ) -> ForwardPass:
-    """Filter the axes ``axes`` (B,) with process scale ``q_scale`` and R = r_scale * var.
+    """The likelihood of a :func:`kalman_problem` (no moments stored).
 
-    ``q_scale_t`` (N, B): per-step factor on ``q_scale`` (adaptive process noise);
-    ``n_diffuse`` measurements left out of the likelihood (default: the model's number
-    of states, at least :data:`~stvision.estimate._types.N_DIFFUSE`); ``n_diffuse_alt``:
-    also the likelihood after that many first measurements. The likelihood only;
+    ``n_diffuse`` measurements are left out of the likelihood (default: the model's
+    number of states, at least :data:`~stvision.estimate._types.N_DIFFUSE`);
+    ``n_diffuse_alt``: also the likelihood after that many first measurements.
     :func:`final_pass` also smooths and returns the moments.
     """
-    problem = kalman_problem(rec, F, Q1, q_scale, r_scale, axes, q_scale_t=q_scale_t)
     return kalman_forward(
-        problem, store=False, n_diffuse=_n_diffuse(F, n_diffuse), n_diffuse_alt=n_diffuse_alt
+        problem,
+        store=False,
+        n_diffuse=_n_diffuse(problem.F, n_diffuse),
+        n_diffuse_alt=n_diffuse_alt,
     )
 
 
 def final_pass(
-    rec: Prepared,
-    F: StepTable,
-    Q1: StepTable,
-    q_scale: np.ndarray,
-    r_scale: np.ndarray,
-    axes: np.ndarray,
-    *,
-    smoothed: bool,
-    q_scale_t: np.ndarray | None = None,
+    problem: KalmanProblem, *, smoothed: bool
 ) -> tuple[ForwardPass, np.ndarray, np.ndarray]:
     """:func:`forward_pass` with the moments: the smoothed (or filtered) means of position,
     velocity and acceleration ``(N, B, 3)`` and their variances ``(N, B, 3)``."""
-    problem = kalman_problem(rec, F, Q1, q_scale, r_scale, axes, q_scale_t=q_scale_t)
-    return kalman_smooth(problem, n_diffuse=_n_diffuse(F, None), smoothed=smoothed, states=3)
+    return kalman_smooth(
+        problem, n_diffuse=_n_diffuse(problem.F, None), smoothed=smoothed, states=3
+    )
 
 
 def filterpy_pass(

@@ -21,7 +21,7 @@ from enum import Enum
 import numpy as np
 
 from stvision.estimate._kalman import LOG2PI, StepTable
-from stvision.estimate._passes import forward_pass
+from stvision.estimate._passes import forward_pass, kalman_problem
 from stvision.estimate._types import NoiseChoice, Prepared, bandwidth_from_q
 
 __all__ = ["COARSE_POINTS", "FINE_POINTS", "TuneMode", "refine_peak", "tune", "tune_ranked"]
@@ -154,9 +154,8 @@ class _Search:
         for d in range(D):
             qs[d], rs[d] = self.levels.scales(d, thetas[d])
         cols = np.repeat(np.arange(D), K)
-        fp = forward_pass(
-            self.rec, self.F, self.Q1, qs.reshape(-1), rs.reshape(-1), cols, n_diffuse_alt=alt
-        )
+        problem = kalman_problem(self.rec, self.F, self.Q1, qs.reshape(-1), rs.reshape(-1), cols)
+        fp = forward_pass(problem, n_diffuse_alt=alt)
         ll_plain = fp.loglik()
         ll_conc, c = fp.concentrated()
         conc = np.repeat(self.levels.concentrated(), K)

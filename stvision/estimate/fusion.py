@@ -28,10 +28,10 @@ from stvision.estimate._kalman import (
     ForwardPass,
     KalmanProblem,
     StepTable,
-    kalman_forward,
     kalman_smooth,
 )
 from stvision.estimate._models import fusion_steps
+from stvision.estimate._passes import forward_pass
 from stvision.estimate._tune import refine_peak
 from stvision.estimate._types import Q_UNITS, EstimateResult
 from stvision.estimate.offline import smooth
@@ -290,11 +290,14 @@ class _Events:
     t_out_s: np.ndarray  # the output times as requested (accel: its times)
 
     @classmethod
-    def merge(cls, tv, zv, var_v, tac, aa, var_a: float, t_out_s) -> _Events:
+    def merge(cls, tv, zv, var_vision_mm2, tac, aa, var_accel: float, t_out_s) -> _Events:
+        """Vision samples ``tv, zv`` (their variances ``var_vision_mm2``), accelerometer
+        samples ``aa`` at camera times ``tac`` (variance ``var_accel``, (mm/s^2)^2), and
+        the output times ``t_out_s`` (None: the accelerometer's)."""
         times = [tv, tac]
         kind = [np.zeros(tv.size, np.int8), np.ones(tac.size, np.int8)]
         value = [zv, aa]
-        var = [var_v, np.full(tac.size, var_a)]
+        var = [var_vision_mm2, np.full(tac.size, var_accel)]
         if t_out_s is None:
             tout, out_kind = tac, ACCEL
         else:
@@ -327,17 +330,25 @@ class _FusionModel:
         return self.F.shape[-1]
 
     @classmethod
-    def build(cls, ev: _Events, vis: EstimateResult, model, tau_s, bias_rw, bias_prior_std):
+    def build(
+        cls,
+        ev: _Events,
+        vis: EstimateResult,
+        model: str,
+        tau_s: float,
+        bias_rw_mm_s2_rt_s: float,
+        bias_prior_std_mm_s2: float,
+    ) -> _FusionModel:
         # transitions and process noise once per distinct step (StepTables)
         dt = np.diff(ev.times_s, prepend=ev.times_s[0])
-        F, Qa, Qc = fusion_steps(model, dt, tau_s, bias_rw**2)
+        F, Qa, Qc = fusion_steps(model, dt, tau_s, bias_rw_mm_s2_rt_s**2)
         n = F.shape[-1]
         h_vision = np.zeros(n)
         h_vision[0] = 1.0
         h_accel = np.zeros(n)
         h_accel[2] = h_accel[n - 1] = 1.0
         H = np.where((ev.kind == VISION)[:, None], h_vision, h_accel)
-        x0, P0 = _fusion_prior(ev, vis, n, bias_prior_std)
+        x0, P0 = _fusion_prior(ev, vis, n, bias_prior_std_mm_s2)
         return cls(F, Qa, Qc, H, ev.kind < OUTPUT, x0, P0, ev)
 
     def problem(self, qs: np.ndarray) -> KalmanProblem:
@@ -359,11 +370,10 @@ class _FusionModel:
         )
 
     def loglik(self, qs: np.ndarray) -> np.ndarray:
-        fp: ForwardPass = kalman_forward(self.problem(qs), store=False, n_diffuse=N_DIFFUSE)
-        return fp.loglik()
+        return forward_pass(self.problem(qs), n_diffuse=N_DIFFUSE).loglik()
 
 
-def _fusion_prior(ev: _Events, vis: EstimateResult, n: int, bias_prior_std: float):
+def _fusion_prior(ev: _Events, vis: EstimateResult, n: int, bias_prior_std_mm_s2: float):
     """The prior ``(x0 (n,), P0 (n, n))`` from the first measurements and the vision-only
     estimate's largest velocity and acceleration."""
     kind, val, times = ev.kind, ev.value, ev.times_s
@@ -379,7 +389,7 @@ def _fusion_prior(ev: _Events, vis: EstimateResult, n: int, bias_prior_std: floa
     stds = [pstd, vstd, astd]
     if n == 5:
         stds.append(astd * 2.0 * np.pi * 50.0)  # jerk: up to ~50 Hz content
-    stds.append(bias_prior_std)
+    stds.append(bias_prior_std_mm_s2)
     return x0, np.diag(np.square(stds))
 
 

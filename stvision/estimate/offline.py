@@ -22,7 +22,7 @@ from stvision.estimate._adaptive import adapt_poly
 from stvision.estimate._car import CAR_EXTRA_PARAMS, car_bandwidth_hz, estimate_car
 from stvision.estimate._kalman import StepTable
 from stvision.estimate._models import MODELS
-from stvision.estimate._passes import filterpy_pass, final_pass, model_steps_of
+from stvision.estimate._passes import filterpy_pass, final_pass, kalman_problem, model_steps_of
 from stvision.estimate._result import build_result, coast_mask, log_fit
 from stvision.estimate._tune import tune, tune_ranked
 from stvision.estimate._types import (
@@ -169,16 +169,7 @@ def smooth(
     EstimateResult
     """
     request = _Request(
-        model=model,
-        q=q,
-        bandwidth_hz=bandwidth_hz,
-        tau_s=tau_s,
-        coast_s=coast_s,
-        backend=backend,
-        smoothed=True,
-        model_params=model_params,
-        sigma_scale=sigma_scale,
-        adaptive=adaptive,
+        model, q, bandwidth_hz, tau_s, coast_s, backend, True, model_params, sigma_scale, adaptive
     )
     return _estimate(t_s, z_mm, sigma_mm, valid, request, report=report)
 
@@ -433,9 +424,8 @@ def _finish(
         rho = None
         if adaptive:
             rho, report = adapt_poly(rec, F, Q1, choice, model, request.tau_s)
-        fp, means, variances = final_pass(
-            rec, F, Q1, choice.q_psd, choice.r_scale, axes, smoothed=smoothed, q_scale_t=rho
-        )
+        problem = kalman_problem(rec, F, Q1, choice.q_psd, choice.r_scale, axes, q_scale_t=rho)
+        fp, means, variances = final_pass(problem, smoothed=smoothed)
         ll = fp.loglik()
         nis = fp.sum_nis / np.maximum(fp.m, 1)
     elif request.backend == "filterpy":

@@ -306,7 +306,6 @@ class OnlineEstimator:
             kwargs.setdefault("model_params", np.asarray(result.model_params, dtype=float))
         return cls(target, q=(float(q[0]), float(q[1])), **kwargs)
 
-    # ------------------------------------------------------------------ properties
     @property
     def t_s(self) -> float:
         """Time of the current estimate (NaN before initialisation)."""
@@ -346,7 +345,6 @@ class OnlineEstimator:
         t, fr = h[0][0], h[0][1]
         return self._state(fr, t, xs, 0.5 * (Ps + Ps.transpose(0, 2, 1)))
 
-    # ------------------------------------------------------------------ steps
     def _init(self, t: float, z: np.ndarray, r: np.ndarray, frame: int) -> None:
         n = self._disc.n
         self._x = np.zeros((2, n))
@@ -413,26 +411,7 @@ class OnlineEstimator:
             return self._out(point.frame, t, None, None, None)
         if not self.initialised:
             return nan_state(point.frame, t, self.target)
-        dt = t - self._t
-        F = None
-        key = None
-        if dt > 0:
-            key = round(dt * 1e9)
-            if key == self._key:
-                F, Q, FT = self._FQ
-            else:
-                F, Q, FT = self._FQ = self._disc(dt)
-                self._key = key
-                self._ss = None
-            self._x = _apply(self._x, FT)
-            ss = self._ss
-            if ss is not None and meas is not None and ss[0] == meas[1][0] and ss[1] == meas[1][1]:
-                # steady state (same step and measurement variances, converged
-                # covariance): the Riccati recursion is at its fixed point
-                self._P = ss[2]
-            else:
-                self._P = F @ self._P @ FT + self._qcol * Q
-            self._t = t
+        F, key = self._advance(t, meas)
         self._frame = point.frame
         xp, Pp = self._x, self._P
         if meas is not None:
@@ -469,6 +448,30 @@ class OnlineEstimator:
             self._ss = None
             self._Pf_prev = None
         return self._out(point.frame, t, xp, Pp, F) if output or self.lag_frames else None
+
+    def _advance(self, t: float, meas) -> tuple[np.ndarray | None, int | None]:
+        """Predict the state to ``t`` (no change when ``t`` is not later). Returns the
+        step's transition ``F`` and the step in ns (None, None without a step)."""
+        dt = t - self._t
+        if not dt > 0:
+            return None, None
+        key = round(dt * 1e9)
+        if key == self._key:
+            F, Q, FT = self._FQ
+        else:
+            F, Q, FT = self._FQ = self._disc(dt)
+            self._key = key
+            self._ss = None
+        self._x = _apply(self._x, FT)
+        ss = self._ss
+        if ss is not None and meas is not None and ss[0] == meas[1][0] and ss[1] == meas[1][1]:
+            # steady state (same step and measurement variances, converged
+            # covariance): the Riccati recursion is at its fixed point
+            self._P = ss[2]
+        else:
+            self._P = F @ self._P @ FT + self._qcol * Q
+        self._t = t
+        return F, key
 
     def _track_convergence(self, key: int, r: np.ndarray, Pp, K, S) -> None:
         """Enter the fixed-gain steady state once the filtered covariance stops changing
