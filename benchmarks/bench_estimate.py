@@ -1,4 +1,4 @@
-"""State-estimation benchmark (issue 5) on the renderer's motion model.
+"""State-estimation benchmark on the renderer's motion model.
 
 Truth: the default synthetic scene (:class:`stvision.synth.scene.SceneSpec`, its motion
 built by :func:`stvision.synth.render.build_motion`: the seeded table record and the
@@ -34,11 +34,12 @@ Compared, by NRMSE of eq. (17) (RMS(ref - meas) / max|ref|, %):
 - fusion: :func:`stvision.estimate.fuse` with a simulated 1 kHz accelerometer
   (100 ug/sqrt(Hz), 0.02 g bias, 0.5 mm/s^2/sqrt(s) drift, 7.3 ms clock offset estimated).
 
-The 120 fps accuracy rows (the targets of issue 5) are evaluated over several noise seeds
-(:func:`seed_rows`: 8 quick, 10 full; each figure the RMS over the seeds of the per-seed
-NRMSE, ``k/N seeds`` in the target text = on how many seeds ours <= anchor/2; ``pass`` =
-RMS ours <= RMS anchor / 2): one draw moves a figure by several percent, enough to flip a
-verdict near the target. The other rows use one draw and say so ("seed 1").
+The 120 fps accuracy rows (the targets: ours at most half the anchor's NRMSE) are
+evaluated over several noise seeds (:func:`seed_rows`: 8 quick, 10 full; each figure the
+RMS over the seeds of the per-seed NRMSE, ``k/N seeds`` in the target text = on how many
+seeds ours <= anchor/2; ``pass`` = RMS ours <= RMS anchor / 2): one draw moves a figure
+by several percent, enough to flip a verdict near the target. The other rows use one
+draw and say so ("seed 1").
 
 ``python -m benchmarks.bench_estimate [--quick] [--seeds N]`` prints the table.
 """

@@ -94,8 +94,8 @@ def _car_prior(P0: np.ndarray, params, qs) -> np.ndarray:
     P0 = P0.copy()
     P0[:, 2:, :] = 0.0
     P0[:, :, 2:] = 0.0
-    for b, (pd, qd) in enumerate(zip(params, qs, strict=True)):
-        P0[b, 2:, 2:] = car_stationary_cov(pd, float(qd))
+    for b, (params_b, q_b) in enumerate(zip(params, qs, strict=True)):
+        P0[b, 2:, 2:] = car_stationary_cov(params_b, float(q_b))
     return P0
 
 
@@ -197,13 +197,14 @@ def _select_axes(
     for d, cands, r_nom in zip(axes, all_cands, r_noms, strict=True):
         scored = []
         seen: list[np.ndarray] = []
-        for pd, qd, rd, _ in cands:
-            key = np.log(np.r_[pd, qd, rd])
+        for params, q_psd, r_mm2, _ in cands:
+            key = np.log(np.r_[params, q_psd, r_mm2])
             if any(np.max(np.abs(key - k_)) < 1e-9 for k_ in seen):
                 continue  # the same optimum from another start: same score
             seen.append(key)
-            model = CarModel.on(rec, d, pd, qd, rd, rd / float(r_nom))
-            scored.append(_Scored(model, car_bandwidth_hz(pd, qd, rd, rec.step_s)))
+            model = CarModel.on(rec, d, params, q_psd, r_mm2, r_mm2 / float(r_nom))
+            bw_hz = car_bandwidth_hz(params, q_psd, r_mm2, rec.step_s)
+            scored.append(_Scored(model, bw_hz))
         per_axis.append(scored)
     # the exact likelihood of every distinct candidate of every axis: one filter pass
     lls = iter(_car_forward(rec, [s.model for scored in per_axis for s in scored], None).loglik())
@@ -256,17 +257,17 @@ def _car_models(
     models = []
     for d in range(D):
         if params is None and d in quiet:
-            pd, qd = _quiet_model(rec, d, quiet[d])
-            rd = quiet[d]
+            params_d, q_d = _quiet_model(rec, d, quiet[d])
+            r_d = quiet[d]
         elif params is None:
             models.append(fitted[d])
             continue
         else:
             pp = np.asarray(params, dtype=float)
-            pd = pp.reshape(-1, 4)[d if pp.size > 4 else 0]
-            qd = float(np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,))[d])
-            rd = float(r_nom[d])
-        models.append(CarModel.on(rec, d, pd, qd, rd, rd / r_nom[d]))
+            params_d = pp.reshape(-1, 4)[d if pp.size > 4 else 0]
+            q_d = float(np.broadcast_to(np.asarray(q, dtype=float).reshape(-1), (D,))[d])
+            r_d = float(r_nom[d])
+        models.append(CarModel.on(rec, d, params_d, q_d, r_d, r_d / r_nom[d]))
     return models
 
 
@@ -285,9 +286,9 @@ def _adapt_car(
     moving = [d for d in range(D) if d not in quiet]
     cand: dict[int, Candidates] = {}
     for d in moving:
-        pd = models[d].params
-        gain2 = car_gain2_of(pd)
-        f_lo = float(min(pd[0], pd[2]))
+        params = models[d].params
+        gain2 = car_gain2_of(params)
+        f_lo = float(min(params[0], params[2]))  # the lower factor's frequency
         cand[d] = candidates(rec, d, gain2, 2, models[d].q_psd, models[d].r_mm2, f_lo)
     owner = [d for d in moving for _ in cand[d].levels]
     rhos = [c for d in moving for c in cand[d].levels]

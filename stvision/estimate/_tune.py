@@ -149,25 +149,29 @@ class _Search:
         """Scores of ``thetas (D, K)``; with ``alt``, also the likelihood after ``alt``
         first measurements at the scale ``c``."""
         D, K = thetas.shape
-        qs = np.empty((D, K))
-        rs = np.empty((D, K))
+        q_psd = np.empty((D, K))
+        r_scale = np.empty((D, K))
         for d in range(D):
-            qs[d], rs[d] = self.levels.scales(d, thetas[d])
-        cols = np.repeat(np.arange(D), K)
-        problem = kalman_problem(self.rec, self.F, self.Q1, qs.reshape(-1), rs.reshape(-1), cols)
+            q_psd[d], r_scale[d] = self.levels.scales(d, thetas[d])
+        axes = np.repeat(np.arange(D), K)
+        problem = kalman_problem(
+            self.rec, self.F, self.Q1, q_psd.reshape(-1), r_scale.reshape(-1), axes
+        )
         fp = forward_pass(problem, n_diffuse_alt=alt)
         ll_plain = fp.loglik()
         ll_conc, c = fp.concentrated()
         conc = np.repeat(self.levels.concentrated(), K)
         ll = np.where(conc, ll_conc, ll_plain).reshape(D, K)
-        cc = np.where(conc, c, 1.0).reshape(D, K)
+        scale = np.where(conc, c, 1.0).reshape(D, K)
         if alt is None:
-            return _Scores(ll, cc)
+            return _Scores(ll, scale)
         a = fp.alt
         # R, Q and P0 all scaled by c: S by c, the innovations unchanged
-        ll_alt = -0.5 * (a.sum_logS + a.m * np.log(cc.reshape(-1)) + a.sum_nis / cc.reshape(-1))
+        ll_alt = -0.5 * (
+            a.sum_logS + a.m * np.log(scale.reshape(-1)) + a.sum_nis / scale.reshape(-1)
+        )
         ll_alt = np.where(conc, ll_alt - 0.5 * a.m * LOG2PI, a.loglik())
-        return _Scores(ll, cc, ll_alt.reshape(D, K))
+        return _Scores(ll, scale, ll_alt.reshape(D, K))
 
 
 def _coarse_grid(levels: _Levels) -> np.ndarray:
@@ -247,29 +251,29 @@ def _tune(
     edge = np.full(D, "", dtype=object)
     if np.any(searched):
         theta, edge = _maximise(search, searched, theta)
-    q_out = np.empty(D)
-    rs_out = np.ones(D)
+    q_psd = np.empty(D)
+    r_scale = np.ones(D)
     for d in range(D):
         if modes[d] in (TuneMode.Q, TuneMode.Q_AND_R):
-            qs, _ = levels.scales(d, np.array([theta[d]]))
-            q_out[d] = qs[0]
+            q_d, _ = levels.scales(d, np.array([theta[d]]))
+            q_psd[d] = q_d[0]
         elif modes[d] is TuneMode.R:
-            q_out[d] = levels.q_given[d]
-            rs_out[d] = float(np.exp(theta[d]) / levels.r_nom_mm2[d])
+            q_psd[d] = levels.q_given[d]
+            r_scale[d] = float(np.exp(theta[d]) / levels.r_nom_mm2[d])
         else:
-            q_out[d] = levels.q_fixed[d]
+            q_psd[d] = levels.q_fixed[d]
     final = search.evaluate(theta[:, None], rank_diffuse)
     conc = levels.concentrated()
     for d in range(D):
         if conc[d]:
-            q_out[d] *= final.scale[d, 0]
-            rs_out[d] *= final.scale[d, 0]
+            q_psd[d] *= final.scale[d, 0]
+            r_scale[d] *= final.scale[d, 0]
     method = ", ".join(sorted({m.value for m in modes}))
-    r_used = levels.r_nom_mm2 * rs_out
-    bw = np.array(
-        [bandwidth_from_q(q_out[d], np.sqrt(r_used[d]), rec.step_s, order) for d in range(D)]
+    r_mm2 = levels.r_nom_mm2 * r_scale
+    bw_hz = np.array(
+        [bandwidth_from_q(q_psd[d], np.sqrt(r_mm2[d]), rec.step_s, order) for d in range(D)]
     )
-    choice = NoiseChoice(q_out, rs_out, r_used, bw, final.loglik[:, 0], method, edge)
+    choice = NoiseChoice(q_psd, r_scale, r_mm2, bw_hz, final.loglik[:, 0], method, edge)
     return choice, None if final.loglik_alt is None else final.loglik_alt[:, 0]
 
 
