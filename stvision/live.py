@@ -3,20 +3,17 @@
 The per-frame stages are :class:`stvision.pipeline.LivePipeline` (tracking, plane
 mapping, displacement); this module adds what a live sensor needs around it:
 
-- :class:`PredictingStage`: the online estimator as a ``LivePipeline`` stage that
-  *predicts every state to the moment its datagram is sent* (``t_s`` of the frame plus
-  the time already spent since capture plus a small, measured send allowance), and
-  bounds coasting: a target not measured for more than ``coast_s`` is published invalid.
-  Uses :class:`stvision.estimate.OnlineEstimator` when present; without it positions
-  are the measured displacement (velocity and acceleration NaN).
-- Sources for live use: :func:`paced` (release frames at their time stamps, as a camera
-  would: ``--realtime`` for files, always for the synthetic camera), :func:`stamped`
-  (stamp ``t_capture_ns`` when the source has none), :func:`synthetic_camera` (the
-  renderer as a 240 frames/s live camera: a seamless periodic clip rendered once and
-  replayed).
+- :class:`PredictingStage`: the online estimator (:class:`stvision.estimate.OnlineEstimator`
+  by default) as a ``LivePipeline`` stage that *predicts every state to the moment its
+  datagram is sent* (``t_s`` of the frame plus the time already spent since capture plus
+  a small, measured send allowance), and bounds coasting: a target not measured for more
+  than ``coast_s`` is published invalid.
 - :func:`run_live`: wires it all, handles faults (the source ends or fails: final
   datagrams flagged end-of-stream, sinks closed, data kept) and returns a
   :class:`LiveReport` with frame counts, drops and latency.
+
+The frame sources for live use (pacing a file at its frame rate, the synthetic camera)
+are in :mod:`stvision.sources`.
 """
 
 from __future__ import annotations
@@ -25,37 +22,25 @@ import gc
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from stvision.records import Frame, PlanePoint, State, nan_state
+from stvision.estimate.online import OnlineEstimator
+from stvision.pipeline.live import LivePipeline
+from stvision.recording import mcap_metadata
+from stvision.records import Feedback, Frame, PlanePoint, State, nan_state
+from stvision.sinks.mcap import McapSink
+from stvision.sinks.udp import UdpSink
 from stvision.stats import summary_ms
 
-__all__ = [
-    "PredictingStage",
-    "LiveReport",
-    "paced",
-    "stamped",
-    "periodic_synthetic_clip",
-    "synthetic_camera",
-    "run_live",
-]
+__all__ = ["PredictingStage", "LiveReport", "run_live"]
 
 log = logging.getLogger(__name__)
 
 _FREEZE_AFTER_FRAMES = 60  # the pipeline is set up by then (pose, templates, filters)
-
-
-# ---------------------------------------------------------------------------- estimator
-def _online_estimator_class() -> Any:
-    try:
-        from stvision.estimate import OnlineEstimator  # type: ignore[attr-defined]
-    except ImportError:
-        return None
-    return OnlineEstimator
 
 
 class PredictingStage:
@@ -73,12 +58,12 @@ class PredictingStage:
     capture_offset_s : float
         Known delay from mid-exposure to the frame's ``t_capture_ns`` (camera latency).
     estimator_factory : callable, optional
-        ``name -> estimator`` with the online estimator's interface; default
-        :class:`stvision.estimate.OnlineEstimator` when available.
+        ``name -> estimator`` with the online estimator's interface (``update(point)``,
+        ``predict(t_s, frame)``); default :class:`stvision.estimate.OnlineEstimator`.
     clock_ns : callable
         Monotonic clock.
     **estimator_kwargs
-        Passed to :class:`~stvision.estimate.OnlineEstimator` (``model``, ``rate_hz``,
+        Passed to the default :class:`~stvision.estimate.OnlineEstimator` (``model``, ``rate_hz``,
         ``bandwidth_hz``...).
     """
 
@@ -102,12 +87,10 @@ class PredictingStage:
         # prediction is published); other factories' estimators are called plainly
         self._quiet_update = estimator_factory is None
         if estimator_factory is None:
-            cls = _online_estimator_class()
-            if cls is not None:
-                kw = {"coast_s": self.coast_s, **estimator_kwargs}
+            kw = {"coast_s": self.coast_s, **estimator_kwargs}
 
-                def estimator_factory(name: str) -> Any:
-                    return cls(name, **kw)
+            def estimator_factory(name: str) -> Any:
+                return OnlineEstimator(name, **kw)
 
         self._factory = estimator_factory
         self._est: dict[str, Any] = {}
@@ -117,11 +100,6 @@ class PredictingStage:
         self.horizon_s = 0.0  # last prediction horizon used
         self.age_ms: dict[str, float] = {}
         self.measured: set[str] = set()
-
-    @property
-    def estimating(self) -> bool:
-        """True when velocity/acceleration come from an online estimator."""
-        return self._factory is not None
 
     def _target_time(self, t_s: float) -> float:
         if not self.predict or not self.capture_ns:
@@ -147,14 +125,6 @@ class PredictingStage:
             last = self._last_meas.get(name)
             age = math.inf if last is None else t_s - last
             self.age_ms[name] = age * 1e3 if math.isfinite(age) else math.nan
-            if self._factory is None:
-                if ok:
-                    std = np.full(6, np.nan)
-                    std[0:2] = np.sqrt(np.clip(np.diag(p.cov_mm2), 0, None))
-                    out[name] = State(frame, t_s, name, p.x_mm, p.y_mm, std=std)
-                else:
-                    out[name] = nan_state(frame, t_s, name)
-                continue
             est = self._est.get(name)
             if est is None:
                 if not ok:
@@ -201,159 +171,6 @@ def _as_state(st: Any, frame: int, t_s: float, name: str) -> State:
     return State(frame, t_s, name, *x[:6], valid=bool(np.all(np.isfinite(x[:2]))))
 
 
-# ---------------------------------------------------------------------------- sources
-def stamped(frames: Iterable[Frame], clock_ns: Callable[[], int] = time.monotonic_ns):
-    """Frames with ``t_capture_ns`` set to the time they became available if unset."""
-    for fr in frames:
-        if fr.t_capture_ns:
-            yield fr
-        else:
-            yield Frame(fr.index, fr.t_s, fr.image, clock_ns())
-
-
-def paced(
-    frames: Iterable[Frame],
-    clock_ns: Callable[[], int] = time.monotonic_ns,
-    *,
-    spin_s: float = 0.0008,
-    drop_late: bool = False,
-    buffer_frames: int = 1,
-) -> Iterator[Frame]:
-    """Release frames at their time stamps (sleep, then a short spin for precision).
-
-    ``t_capture_ns`` of each frame is its due time (when a camera would have delivered
-    it), so time a slow consumer keeps a frame waiting counts as latency. A consumer slower than
-    the frame rate does not make the source wait: late frames are released at once
-    (the lag shows as latency) or, with ``drop_late``, dropped as a camera with
-    ``buffer_frames`` frame buffers drops them: a frame is lost once ``buffer_frames``
-    newer frames are due (overwritten); :func:`run_live` counts the skipped frames from
-    the gaps in frame indices. (OpenCV's V4L2 capture, for one, queues 4 buffers.)
-    """
-    from collections import deque
-
-    depth = max(1, int(buffer_frames))
-    t0_ns: int | None = None
-    t0_s = 0.0
-    it = iter(frames)
-    ahead: deque[Frame] = deque()  # frames after the current one, read ahead
-
-    def fill(k: int) -> None:
-        while len(ahead) < k:
-            f = next(it, None)
-            if f is None:
-                return
-            ahead.append(f)
-
-    def due_ns(f: Frame) -> int:
-        return t0_ns + int(round((f.t_s - t0_s) * 1e9))  # type: ignore[operator]
-
-    fill(1)
-    while ahead:
-        fr = ahead.popleft()
-        if t0_ns is None:
-            t0_ns, t0_s = clock_ns(), fr.t_s
-        if drop_late:
-            # the buffers hold the newest `depth` due frames: older ones were overwritten
-            fill(depth)
-            while len(ahead) >= depth and due_ns(ahead[depth - 1]) <= clock_ns():
-                fr = ahead.popleft()
-                fill(depth)
-        due = due_ns(fr)
-        now = clock_ns()
-        if due - now > spin_s * 1e9:
-            time.sleep((due - now) / 1e9 - spin_s)
-        while clock_ns() < due:
-            pass
-        fill(1)
-        # available at its due time (a late consumer's wait counts as latency)
-        yield Frame(fr.index, fr.t_s, fr.image, due)
-
-
-def periodic_synthetic_clip(
-    *,
-    fps: float = 240.0,
-    cycle_frames: int = 120,
-    width: int = 1280,
-    height: int = 720,
-    amplitude_mm: float = 20.0,
-    seed: int = 0,
-    tmp_dir: str | None = None,
-    **spec_changes: Any,
-) -> tuple[list[np.ndarray], Any, Any, Any]:
-    """Render a seamless periodic clip of the default four-tag scene.
-
-    The table and floors move rigidly along x by one sine period over ``cycle_frames``
-    frames, so replaying the clip in a loop is a continuous motion.
-
-    Returns
-    -------
-    images, camera, targets, truth : list of ndarray, CameraModel, TargetsConfig, list
-        ``truth[i][name]``: the renderer's truth row (``x_mm, vx_mm_s, ax_mm_s2``...) of
-        clip frame ``i`` (frame ``k`` of a replay shows clip frame ``k % cycle_frames``).
-    """
-    import tempfile
-    from pathlib import Path
-
-    from stvision.synth.render import SynthSource
-    from stvision.synth.scene import MotionSpec, SceneSpec
-
-    period = cycle_frames / fps
-    with tempfile.TemporaryDirectory(dir=tmp_dir) as d:
-        csv = Path(d) / "motion.csv"
-        t = np.arange(0, 3 * period + 1.0 / fps, 1.0 / (4 * fps))
-        x = amplitude_mm * np.sin(2 * np.pi * t / period)
-        csv.write_text(
-            "time_s,disp_mm\n" + "\n".join(f"{a:.9f},{b:.9f}" for a, b in zip(t, x, strict=True))
-        )
-        spec = SceneSpec(
-            width=width,
-            height=height,
-            fps=fps,
-            duration_s=(cycle_frames + 1) / fps,
-            seed=seed,
-            motion=MotionSpec(csv=str(csv), rigid=True),
-            **spec_changes,
-        )
-        src = SynthSource(spec)
-        images, truth = [], []
-        for i in range(cycle_frames):
-            fr, rows = src.frame(i)
-            images.append(fr.image)
-            truth.append({r.target: r for r in rows})
-        targets = src.scene.targets_config()
-    return images, spec.camera(), targets, truth
-
-
-def synthetic_camera(
-    images: Sequence[np.ndarray],
-    fps: float,
-    *,
-    n_frames: int | None = None,
-    realtime: bool = True,
-    drop_late: bool = True,
-    buffer_frames: int = 4,
-    clock_ns: Callable[[], int] = time.monotonic_ns,
-) -> Iterator[Frame]:
-    """Replay ``images`` in a loop as a live camera at ``fps`` (``n_frames`` or forever).
-
-    Like a camera, it drops frames a slow consumer did not take in time (``drop_late``):
-    those overwritten in its ``buffer_frames`` buffers (4, as OpenCV's V4L2 capture
-    queues; 1: only the newest frame is kept).
-    """
-
-    def gen() -> Iterator[Frame]:
-        i = 0
-        n = len(images)
-        while n_frames is None or i < n_frames:
-            yield Frame(i, i / fps, images[i % n], 0)
-            i += 1
-
-    if not realtime:
-        return stamped(gen(), clock_ns)
-    return paced(gen(), clock_ns, drop_late=drop_late, buffer_frames=buffer_frames)
-
-
-# ---------------------------------------------------------------------------- runner
 @dataclass
 class LiveReport:
     """What a live run did."""
@@ -390,6 +207,9 @@ class LiveReport:
 class _LatencyProbe:
     """A sink placed after the UDP sink: records capture -> sent from its stamp."""
 
+    #: Reads the UDP sink's send time only.
+    wants_observations = False
+
     def __init__(self, udp: Any, stage: PredictingStage | None) -> None:
         self.udp = udp
         self.stage = stage
@@ -408,6 +228,122 @@ class _LatencyProbe:
 
     def close(self) -> None:
         return None
+
+
+@dataclass
+class _LiveSinks:
+    """The sinks of a live run: UDP (through the stage-aware adapter), the latency probe
+    right after it, the MCAP recording and the caller's extra sinks, in that order."""
+
+    udp: UdpSink
+    probe: _LatencyProbe
+    mcap: McapSink | None
+    sinks: list[Any]
+
+    @classmethod
+    def open(
+        cls,
+        config: Any,
+        camera: Any,
+        names: Sequence[str],
+        stage: PredictingStage,
+        *,
+        publish: str,
+        bind: str | None,
+        predict: bool,
+        record: str | None,
+        extra_sinks: Sequence[Any],
+    ) -> _LiveSinks:
+        ref = config.reference
+        udp = UdpSink(
+            publish,
+            names,
+            reference=ref.name if ref is not None else None,
+            bind=bind,
+            predicted=predict,
+        )
+        probe = _LatencyProbe(udp, stage)
+        sinks: list[Any] = [_AgeAwareUdp(udp, stage), probe]
+        mcap = None
+        try:
+            if record:
+                mcap = McapSink(record, names, metadata=mcap_metadata(config, camera))
+                sinks.append(mcap)
+            sinks.extend(extra_sinks)
+        except BaseException:
+            udp.close()
+            raise
+        return cls(udp, probe, mcap, sinks)
+
+    def report(self, rep: LiveReport) -> None:
+        """Fill the report's datagram, recording and latency figures."""
+        rep.datagrams_sent = self.udp.stats.sent
+        rep.datagrams_dropped = self.udp.stats.dropped
+        rep.mcap_messages = self.mcap.message_count if self.mcap is not None else 0
+        rep.latency_ms = summary_ms(self.probe.lat_ms)
+        rep.process_ms = summary_ms(self.probe.proc_ms)
+
+
+def _frame_loop(
+    pipe: LivePipeline,
+    stage: PredictingStage,
+    probe: _LatencyProbe,
+    frames: Iterable[Frame],
+    rep: LiveReport,
+    t0: float,
+    *,
+    duration_s: float | None,
+    max_frames: int | None,
+    on_frame: Callable[[Any], None] | None,
+) -> None:
+    """Process frames until the source ends, ``duration_s`` or ``max_frames`` (sets
+    ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep``."""
+    last_index: int | None = None
+    it = iter(frames)
+    while True:
+        if max_frames is not None and rep.frames >= max_frames:
+            rep.ended_by = "max frames"
+            return
+        if duration_s is not None and time.monotonic() - t0 >= duration_s:
+            rep.ended_by = "duration"
+            return
+        try:
+            frame = next(it)
+        except StopIteration:
+            rep.ended_by = "source end"
+            return
+        if last_index is not None and frame.index > last_index + 1:
+            if probe.steady:
+                rep.dropped_frames += frame.index - last_index - 1
+            else:
+                rep.startup_dropped += frame.index - last_index - 1
+        last_index = frame.index
+        stage.capture_ns = frame.t_capture_ns
+        a = time.perf_counter_ns()
+        fb = pipe.process(frame)
+        if probe.steady:
+            probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
+        elif pipe.ready and any(st.valid for st in fb.states.values()):
+            # the first valid feedback ends the start-up (first detections, the
+            # reference pose): latency and drops are counted from the next frame
+            probe.steady = True
+            rep.startup_frames = rep.frames + 1
+            rep.startup_s = time.monotonic() - t0
+        rep.frames += 1
+        if rep.frames == _FREEZE_AFTER_FRAMES:
+            gc.collect()
+            gc.freeze()
+        if on_frame is not None:
+            on_frame(fb)
+
+
+def _close_source(source: Any) -> None:
+    close = getattr(source, "close", None)
+    if callable(close):
+        try:
+            close()
+        except Exception:  # pragma: no cover - the run's outcome is already decided
+            pass
 
 
 def run_live(
@@ -437,9 +373,6 @@ def run_live(
     ``FLAG_SOURCE_ERROR``, every sink is closed (the MCAP file is complete), and the
     exception propagates after that (``ended_by`` in the report says which).
     """
-    from stvision.pipeline import LivePipeline
-    from stvision.sinks.udp import UdpSink
-
     ref = config.reference
     names = [
         t.name for t in config.targets if include_reference or ref is None or t.name != ref.name
@@ -452,45 +385,29 @@ def run_live(
         estimator_factory=estimator_factory,
         **dict(estimator_kwargs or {}),
     )
-    udp = UdpSink(
-        publish,
+    out = _LiveSinks.open(
+        config,
+        camera,
         names,
-        reference=ref.name if ref is not None else None,
+        stage,
+        publish=publish,
         bind=bind,
-        predicted=predict and stage.estimating,
+        predict=predict,
+        record=record,
+        extra_sinks=extra_sinks,
     )
-    sinks: list[Any] = [_AgeAwareUdp(udp, stage)]
-    probe = _LatencyProbe(udp, stage)
-    sinks.append(probe)
-    mcap = None
-    try:
-        if record:
-            from stvision.recording import camera_metadata, targets_metadata
-            from stvision.sinks.mcap import McapSink
-
-            meta = {"targets": targets_metadata(config)}
-            if camera is not None:
-                meta["camera"] = camera_metadata(camera)
-            mcap = McapSink(record, names, metadata=meta)
-            sinks.append(mcap)
-        sinks.extend(extra_sinks)
-    except BaseException:
-        udp.close()
-        raise
     pipe = LivePipeline(
         tracker,
         config,
         camera,
-        sinks,
+        out.sinks,
         estimator=stage,
         pose_frames=pose_frames,
         include_reference=include_reference,
     )
     rep = LiveReport()
     t0 = time.monotonic()
-    last_index: int | None = None
     error: BaseException | None = None
-    it = iter(source)
     # the garbage collector's full passes scan every object alive (~59 000 after importing
     # OpenCV, SciPy and the renderer: 39 ms measured, ten dropped frames at 240 frames/s).
     # Objects alive at start-up (and once the pipeline is set up) are moved out of its
@@ -499,41 +416,17 @@ def run_live(
     gc.collect()
     gc.freeze()
     try:
-        while True:
-            if max_frames is not None and rep.frames >= max_frames:
-                rep.ended_by = "max frames"
-                break
-            if duration_s is not None and time.monotonic() - t0 >= duration_s:
-                rep.ended_by = "duration"
-                break
-            try:
-                frame = next(it)
-            except StopIteration:
-                rep.ended_by = "source end"
-                break
-            if last_index is not None and frame.index > last_index + 1:
-                if probe.steady:
-                    rep.dropped_frames += frame.index - last_index - 1
-                else:
-                    rep.startup_dropped += frame.index - last_index - 1
-            last_index = frame.index
-            stage.capture_ns = frame.t_capture_ns
-            a = time.perf_counter_ns()
-            fb = pipe.process(frame)
-            if probe.steady:
-                probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
-            elif pipe.ready and any(st.valid for st in fb.states.values()):
-                # the first valid feedback ends the start-up (first detections, the
-                # reference pose): latency and drops are counted from the next frame
-                probe.steady = True
-                rep.startup_frames = rep.frames + 1
-                rep.startup_s = time.monotonic() - t0
-            rep.frames += 1
-            if rep.frames == _FREEZE_AFTER_FRAMES:
-                gc.collect()
-                gc.freeze()
-            if on_frame is not None:
-                on_frame(fb)
+        _frame_loop(
+            pipe,
+            stage,
+            out.probe,
+            source,
+            rep,
+            t0,
+            duration_s=duration_s,
+            max_frames=max_frames,
+            on_frame=on_frame,
+        )
     except KeyboardInterrupt:
         rep.ended_by = "interrupt"
     except Exception as exc:
@@ -544,19 +437,10 @@ def run_live(
         gc.unfreeze()
         rep.duration_s = time.monotonic() - t0
         if error is not None or not rep.ended_by:
-            udp.end(error=True)
+            out.udp.end(error=True)
         pipe.close()  # closes every sink; the UDP sink sends end-of-stream datagrams
-        close = getattr(source, "close", None)
-        if callable(close):
-            try:
-                close()
-            except Exception:  # pragma: no cover
-                pass
-    rep.datagrams_sent = udp.stats.sent
-    rep.datagrams_dropped = udp.stats.dropped
-    rep.mcap_messages = mcap.message_count if mcap is not None else 0
-    rep.latency_ms = summary_ms(probe.lat_ms)
-    rep.process_ms = summary_ms(probe.proc_ms)
+        _close_source(source)
+    out.report(rep)
     if error is not None:
         raise error
     return rep
@@ -565,13 +449,14 @@ def run_live(
 class _AgeAwareUdp:
     """UDP sink adapter: passes the stage's measured set and coasting ages, predicted t_s."""
 
+    #: Passed on to the UDP sink.
+    wants_observations = True
+
     def __init__(self, udp: Any, stage: PredictingStage) -> None:
         self.udp = udp
         self.stage = stage
 
     def write(self, feedback: Any, observations: Any = None) -> None:
-        from stvision.records import Feedback
-
         ts = [s.t_s for s in feedback.states.values() if s.valid and math.isfinite(s.t_s)]
         if ts and max(ts) != feedback.t_s:
             feedback = Feedback(

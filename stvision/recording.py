@@ -20,13 +20,15 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mcap.decoder import DecoderFactory
+
 from stvision.errors import InputError
-from stvision.records import RESULT_COLUMNS as _RESULT_COLUMNS
+from stvision.records import RESULT_COLUMNS
 
 __all__ = [
     "JsonDecoderFactory",
@@ -39,22 +41,14 @@ __all__ = [
     "recover",
     "camera_metadata",
     "targets_metadata",
+    "mcap_metadata",
     "RESULT_COLUMNS",
 ]
 
 log = logging.getLogger(__name__)
 
-#: Result CSV columns (CONTRACTS.md), in order.
-RESULT_COLUMNS = _RESULT_COLUMNS
 
-
-def _decoder_factory_base() -> type:
-    from mcap.decoder import DecoderFactory
-
-    return DecoderFactory
-
-
-class JsonDecoderFactory(_decoder_factory_base()):  # type: ignore[misc]
+class JsonDecoderFactory(DecoderFactory):  # type: ignore[misc]
     """mcap ``DecoderFactory`` for JSON-encoded messages (mcap has none built in).
 
     Use with any mcap reader::
@@ -311,3 +305,17 @@ def targets_metadata(config: Any) -> dict[str, str]:
         out[t.name] = json.dumps(d)
     out["names"] = ",".join(t.name for t in config.targets)
     return out
+
+
+def mcap_metadata(
+    config: Any, camera: Any = None, geometry: Mapping[str, Any] | None = None
+) -> dict[str, dict[str, str]]:
+    """The metadata records a recording of this measurement carries (for
+    :class:`~stvision.sinks.mcap.McapSink`): ``targets``, ``camera`` when there is one,
+    and ``geometry`` (the plane mapping's description) when given."""
+    meta: dict[str, dict[str, str]] = {"targets": targets_metadata(config)}
+    if camera is not None:
+        meta["camera"] = camera_metadata(camera)
+    if geometry is not None:
+        meta["geometry"] = {k: str(v) for k, v in geometry.items()}
+    return meta

@@ -15,9 +15,10 @@ import pytest
 from stvision import protocol as P
 from stvision.cli import main
 from stvision.feedback_client import FeedbackReceiver
-from stvision.live import paced, periodic_synthetic_clip, run_live, synthetic_camera
+from stvision.live import run_live
 from stvision.recording import read_messages, read_metadata, read_recording
 from stvision.records import Frame
+from stvision.sources import paced, periodic_synthetic_clip, synthetic_camera
 
 FPS = 240.0
 CYCLE = 48

@@ -373,20 +373,20 @@ def test_segments_in_parallel_match_the_serial_run(tmp_path):
 
 
 def test_parallel_smoothing_is_capped_by_available_memory(caplog):
-    from stvision.pipeline import (
+    from stvision.estimate.pool import (
         SMOOTH_BYTES_FIXED,
         SMOOTH_BYTES_PER_SAMPLE,
-        _workers_fitting_memory,
+        workers_fitting_memory,
     )
 
     n = 432_000  # an hour at 120 frames/s
     need = SMOOTH_BYTES_FIXED + n * SMOOTH_BYTES_PER_SAMPLE
-    assert _workers_fitting_memory(n, available=int(4 * need / 0.75) + 1) == 4
-    assert _workers_fitting_memory(n, available=int(1.5 * need / 0.75)) == 1
-    with caplog.at_level("WARNING", logger="stvision.pipeline"):
-        assert _workers_fitting_memory(n, available=int(need / 2)) == 1
+    assert workers_fitting_memory(n, available=int(4 * need / 0.75) + 1) == 4
+    assert workers_fitting_memory(n, available=int(1.5 * need / 0.75)) == 1
+    with caplog.at_level("WARNING", logger="stvision.estimate.pool"):
+        assert workers_fitting_memory(n, available=int(need / 2)) == 1
     assert "may swap" in caplog.text
-    assert _workers_fitting_memory(1000) >= 1  # this machine's own figure
+    assert workers_fitting_memory(1000) >= 1  # this machine's own figure
 
 
 def test_estimator_edge_warnings_are_reported_once_for_all_targets(caplog):
@@ -404,8 +404,9 @@ def test_estimator_edge_warnings_are_reported_once_for_all_targets(caplog):
     with caplog.at_level("WARNING"):
         st, done = estimate_arrays(t, z, cov, valid, names=names, workers=1, trust_sigma=True)
     assert done
-    est = [r for r in caplog.records if r.name.startswith("stvision.estimate")]
-    pipe = [r for r in caplog.records if r.name == "stvision.pipeline"]
+    pool = "stvision.estimate.pool"
+    est = [r for r in caplog.records if r.name.startswith("stvision.estimate") and r.name != pool]
+    pipe = [r for r in caplog.records if r.name == pool]
     assert not est
     assert len(pipe) == 1 and "top of its search range" in pipe[0].getMessage()
     assert "dot0.x" in pipe[0].getMessage() and "of 10 target axes" in pipe[0].getMessage()
@@ -426,9 +427,9 @@ def test_smoothing_workers_run_one_blas_thread():
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from stvision.pipeline import _one_blas_thread
+    from stvision.estimate.pool import one_blas_thread
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(1, mp_context=ctx, initializer=_one_blas_thread) as pool:
+    with ProcessPoolExecutor(1, mp_context=ctx, initializer=one_blas_thread) as pool:
         threads = pool.submit(_blas_threads).result()
     assert len(threads) >= 1 and all(n == 1 for n in threads)

@@ -160,11 +160,9 @@ def test_camera_source_on_a_stream(tmp_path):
 
 
 def test_grey_video_decoded_grey_directly_and_identically(tmp_path):
-    from stvision.sources import _codec_is_grey
-
     p = write_video(tmp_path / "g.mkv", n=6)
     with VideoSource(p, grey=True) as src:
-        assert _codec_is_grey(src._cap)
+        assert src.decodes_grey
         direct = [f.image for f in src]
     with VideoSource(p) as src:  # the BGR expansion, converted here
         via_bgr = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in src]
@@ -177,5 +175,5 @@ def test_grey_video_decoded_grey_directly_and_identically(tmp_path):
         w.write(np.full((48, 64, 3), 40 * i, np.uint8))
     w.release()
     with VideoSource(q, grey=True) as src:
-        assert not _codec_is_grey(src._cap)
+        assert not src.decodes_grey
         assert all(f.image.ndim == 2 for f in src)

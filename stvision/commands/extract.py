@@ -139,16 +139,10 @@ def _check_writable(path: Path) -> None:
 
 
 def _mcap_sink(path: Path, result: Any, camera: Any, config: Any) -> Any:
-    try:
-        from stvision.sinks.mcap import McapSink
-    except ImportError:
-        raise UserError("--mcap is not available in this version (stvision.sinks.mcap)") from None
-    from stvision.recording import camera_metadata, targets_metadata
+    from stvision.recording import mcap_metadata
+    from stvision.sinks.mcap import McapSink
 
-    meta: dict[str, dict[str, str]] = {"targets": targets_metadata(config)}
-    if camera is not None:
-        meta["camera"] = camera_metadata(camera)
-    meta["geometry"] = {k: str(v) for k, v in result.metadata.items()}
+    meta = mcap_metadata(config, camera, geometry=result.metadata)
     return McapSink(path, result.names, metadata=meta)
 
 
@@ -195,10 +189,7 @@ def extract_one(
     for p in outputs.values():
         if p is not None:
             _check_writable(p)
-    try:
-        from stvision.track import make_tracker
-    except ImportError:
-        raise UserError("the trackers (stvision.track.make_tracker) are not available") from None
+    from stvision.track import make_tracker
 
     opts = ExtractOptions(
         rest=rest,

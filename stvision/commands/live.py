@@ -117,7 +117,7 @@ def _open(args: argparse.Namespace):
     from stvision.errors import InputError
 
     if args.source == "synthetic":
-        from stvision.live import periodic_synthetic_clip, synthetic_camera
+        from stvision.sources import periodic_synthetic_clip, synthetic_camera
 
         fps = args.fps or 240.0
         if args.synthetic_frames < 8:
@@ -141,8 +141,7 @@ def _open(args: argparse.Namespace):
     if args.targets is None:
         raise InputError("--targets is required (except with --source synthetic)")
     from stvision.camera import CameraModel
-    from stvision.live import paced, stamped
-    from stvision.sources import open_source
+    from stvision.sources import open_source, paced, stamped
     from stvision.targets import load_targets
 
     targets = load_targets(args.targets)

@@ -4,6 +4,10 @@ A sink receives one :class:`~stvision.records.Feedback` per frame, optionally wi
 raw pixel observations of that frame, and must make what it has received durable on
 ``close()`` (also on Ctrl-C: the pipeline calls ``close`` in a ``finally``). Sinks never
 block the pipeline for long (a live UDP sink drops rather than waits).
+
+A sink that uses the observations says so with ``wants_observations = True``: an offline
+extraction rebuilds them from its arrays only when some sink wants them (the MCAP
+recording stores them; the CSV and the plot do not).
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ __all__ = ["Sink"]
 @runtime_checkable
 class Sink(Protocol):
     """Protocol of a sink (see module docstring)."""
+
+    #: Whether :meth:`write` uses the ``observations`` argument.
+    wants_observations: bool
 
     def write(
         self, feedback: Feedback, observations: Mapping[str, Observation] | None = None

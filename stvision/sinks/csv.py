@@ -1,6 +1,6 @@
 """Result CSV sink (``stvision extract -o``): one row per frame and target.
 
-Columns (CONTRACTS.md)::
+Columns (:data:`stvision.records.RESULT_COLUMNS`)::
 
     frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid
 
@@ -51,6 +51,9 @@ class CsvSink:
     flush_every : int
         Flush to the OS every this many frames.
     """
+
+    #: The result CSV holds states only.
+    wants_observations = False
 
     def __init__(
         self,

@@ -191,6 +191,9 @@ class McapSink:
     ...     sink.write(feedback, observations)
     """
 
+    #: Each message carries the target's raw observation.
+    wants_observations = True
+
     #: a chunk older than this (s) is closed and written even if it is not full
     max_chunk_age_s: float = 1.0
 
@@ -209,12 +212,9 @@ class McapSink:
         self.path = Path(path)
         self._stream = _WriteThrough(self.path)
         try:
-            compression = CompressionType.ZSTD
-            try:
-                import zstandard  # noqa: F401
-            except ImportError:  # pragma: no cover - mcap depends on it
-                compression = CompressionType.NONE
-            self._writer = Writer(self._stream, chunk_size=int(chunk_size), compression=compression)
+            self._writer = Writer(
+                self._stream, chunk_size=int(chunk_size), compression=CompressionType.ZSTD
+            )
             self._writer.start(profile="", library=f"stvision {__version__}")
             self._schema_id = self._writer.register_schema(
                 SCHEMA_NAME, "jsonschema", json.dumps(STATE_SCHEMA).encode()

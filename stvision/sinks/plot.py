@@ -59,6 +59,9 @@ class PlotSink:
         Figure title.
     """
 
+    #: The plot shows states only.
+    wants_observations = False
+
     def __init__(
         self,
         path: str | os.PathLike[str],

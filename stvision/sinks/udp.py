@@ -84,6 +84,9 @@ class UdpSink:
         ``SO_SNDBUF`` size in bytes (default: the system's).
     """
 
+    #: A target whose observation is invalid is sent as not measured.
+    wants_observations = True
+
     def __init__(
         self,
         url: str = DEFAULT_URL,
