@@ -1,4 +1,4 @@
-"""Offline extraction benchmark (issue 4): ``stvision extract`` against the anchor script.
+"""Offline extraction benchmark: ``stvision extract`` against the anchor script.
 
 Scenes (rendered by :mod:`stvision.synth` into a cache folder, ``$STVISION_BENCH_DIR`` or
 a temporary one): 1280x720, 120 fps, the default oblique distorted camera, a reference tag
@@ -256,6 +256,97 @@ def errors(scene: Path, r: dict[str, Any]) -> dict[str, float]:
     }
 
 
+def _row(benchmark: str, metric: str, ours: Any, anchor: Any, target: str, passed: Any) -> dict:
+    """One row of the benchmark table."""
+    return {
+        "benchmark": benchmark,
+        "metric": metric,
+        "ours": ours,
+        "anchor": anchor,
+        "target": target,
+        "pass": passed,
+    }
+
+
+def _scene_rows(
+    name: str,
+    a: dict[str, Any],
+    o: dict[str, Any],
+    o2: dict[str, Any],
+    dec: float,
+    ea: dict[str, float],
+    eo: dict[str, float],
+) -> list[dict]:
+    """The rows of one scene: anchor ``a``, ours serial ``o`` and with 2 jobs ``o2``, the
+    decode rate alone, the anchor's and our errors."""
+    anchor_fps = a["detect_fps"]  # full-frame detection only, excluding decode
+    clean = name == "clean"
+    b = f"extract/{name}"
+    return [
+        _row(
+            b,
+            "displacement RMS error (mm)",
+            eo["rms_mm"],
+            ea["rms_mm"],
+            "<= anchor",
+            eo["rms_mm"] <= ea["rms_mm"],
+        ),
+        _row(
+            b,
+            "displacement RMS error (px-equivalent)",
+            eo["rms_px"],
+            ea["rms_px"],
+            "<= 0.01 and <= anchor" if clean else "<= anchor",
+            eo["rms_px"] <= ea["rms_px"] and (not clean or eo["rms_px"] <= 0.01),
+        ),
+        _row(b, "min share of frames valid", eo["valid_share"], ea["valid_share"], "", None),
+        _row(
+            b,
+            "frames valid inside occlusion",
+            eo["false_valid"],
+            ea["false_valid"],
+            "0",
+            eo["false_valid"] == 0,
+        ),
+        _row(
+            b,
+            "wall time (s)",
+            o["wall_s"],
+            a["wall_s"],
+            "<= anchor / 3",
+            o["wall_s"] <= a["wall_s"] / 3,
+        ),
+        _row(
+            b,
+            "wall time (s), --jobs 2 (segments in 2 processes)",
+            o2["wall_s"],
+            a["wall_s"],
+            "<= anchor / 3",
+            o2["wall_s"] <= a["wall_s"] / 3,
+        ),
+        # the whole run's tracking, its start-up included (first detections, the reference
+        # tag's model fits over 30 frames: ~0.4 s of a 480-frame clip); the steady-state
+        # rate and its target: `python -m benchmarks --only track`
+        _row(
+            b,
+            "tracking rate excl. decode, start-up included (frames/s; anchor: detection)",
+            o["track_fps"],
+            anchor_fps,
+            "report (steady state: bench_track)",
+            True,
+        ),
+        _row(b, "decode rate alone (frames/s)", dec, None, "", None),
+        _row(
+            b,
+            "decode time alone (s) against the anchor's wall time",
+            a["frames"] / dec,
+            a["wall_s"],
+            "info (> anchor / 3: decode-bound)",
+            None,
+        ),
+    ]
+
+
 def run(quick: bool = False) -> list[dict]:
     """Run the benchmark; one row per scene and metric."""
     root = Path(
@@ -270,89 +361,8 @@ def run(quick: bool = False) -> list[dict]:
         a = anchor(scene)
         o = ours(scene, scene / "ours.csv")
         o2 = ours(scene, scene / "ours-jobs2.csv", jobs=2)
-        ea, eo = errors(scene, a), errors(scene, o)
         dec = decode_rate(scene)
-        anchor_fps = a["detect_fps"]  # full-frame detection only, excluding decode
-        clean = name == "clean"
-        b = f"extract/{name}"
-        rows += [
-            {
-                "benchmark": b,
-                "metric": "displacement RMS error (mm)",
-                "ours": eo["rms_mm"],
-                "anchor": ea["rms_mm"],
-                "target": "<= anchor",
-                "pass": eo["rms_mm"] <= ea["rms_mm"],
-            },
-            {
-                "benchmark": b,
-                "metric": "displacement RMS error (px-equivalent)",
-                "ours": eo["rms_px"],
-                "anchor": ea["rms_px"],
-                "target": "<= 0.01 and <= anchor" if clean else "<= anchor",
-                "pass": eo["rms_px"] <= ea["rms_px"] and (not clean or eo["rms_px"] <= 0.01),
-            },
-            {
-                "benchmark": b,
-                "metric": "min share of frames valid",
-                "ours": eo["valid_share"],
-                "anchor": ea["valid_share"],
-                "target": "",
-                "pass": None,
-            },
-            {
-                "benchmark": b,
-                "metric": "frames valid inside occlusion",
-                "ours": eo["false_valid"],
-                "anchor": ea["false_valid"],
-                "target": "0",
-                "pass": eo["false_valid"] == 0,
-            },
-            {
-                "benchmark": b,
-                "metric": "wall time (s)",
-                "ours": o["wall_s"],
-                "anchor": a["wall_s"],
-                "target": "<= anchor / 3",
-                "pass": o["wall_s"] <= a["wall_s"] / 3,
-            },
-            {
-                "benchmark": b,
-                "metric": "wall time (s), --jobs 2 (segments in 2 processes)",
-                "ours": o2["wall_s"],
-                "anchor": a["wall_s"],
-                "target": "<= anchor / 3",
-                "pass": o2["wall_s"] <= a["wall_s"] / 3,
-            },
-            {
-                "benchmark": b,
-                # the whole run's tracking, its start-up included (first detections, the
-                # reference tag's model fits over 30 frames: ~0.4 s of a 480-frame clip);
-                # the steady-state rate and its target: `python -m benchmarks --only track`
-                "metric": "tracking rate excl. decode, start-up included (frames/s; "
-                "anchor: detection)",
-                "ours": o["track_fps"],
-                "anchor": anchor_fps,
-                "target": "report (steady state: bench_track)",
-                "pass": True,
-            },
-            {
-                "benchmark": b,
-                "metric": "decode rate alone (frames/s)",
-                "ours": dec,
-                "anchor": None,
-                "target": "",
-                "pass": None,
-            },
-            {
-                "benchmark": b,
-                "metric": "decode time alone (s) against the anchor's wall time",
-                "ours": a["frames"] / dec,
-                "anchor": a["wall_s"],
-                "target": "info (> anchor / 3: decode-bound)",
-                "pass": None,
-            },
-        ]
+        rows += _scene_rows(name, a, o, o2, dec, errors(scene, a), errors(scene, o))
     return rows
 
 

@@ -1,4 +1,4 @@
-"""Live feedback latency and throughput (issue 7).
+"""Live feedback latency and throughput.
 
 Scene: the default synthetic shake-table scene (four AprilTags: the ground reference,
 table, floor1, floor2) at 1280x720, rendered once as a seamless periodic clip and replayed

@@ -366,12 +366,16 @@ def run_live(
     estimator_factory: Callable[[str], Any] | None = None,
     estimator_kwargs: Mapping[str, Any] | None = None,
     on_frame: Callable[[Any], None] | None = None,
+    clock_ns: Callable[[], int] = time.monotonic_ns,
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
 
     Faults: if the source raises, the end-of-stream datagrams carry
     ``FLAG_SOURCE_ERROR``, every sink is closed (the MCAP file is complete), and the
     exception propagates after that (``ended_by`` in the report says which).
+
+    ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
+    spent since a frame's ``t_capture_ns``; for tests).
     """
     ref = config.reference
     names = [
@@ -383,6 +387,7 @@ def run_live(
         predict=predict,
         capture_offset_s=capture_offset_s,
         estimator_factory=estimator_factory,
+        clock_ns=clock_ns,
         **dict(estimator_kwargs or {}),
     )
     out = _LiveSinks.open(

@@ -189,7 +189,7 @@ def test_sigkill_loses_at_most_one_chunk(tmp_path: Path) -> None:
     )
     last = -1
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 300  # a safety net: 1500 frames take ~1 s
         for line in proc.stdout:
             last = int(line)
             if last >= 1500 or time.monotonic() > deadline:

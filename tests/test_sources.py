@@ -139,9 +139,8 @@ def test_synthetic_source_pacing():
     assert time.monotonic() - t0 >= 0.045
     assert all(f.image.ndim == 2 for f in out)
     caps = np.array([f.t_capture_ns for f in out])
-    assert np.all(np.diff(caps) > 0)
-    # pacing: capture times follow the stamps (10 ms apart) within scheduling slack
-    assert abs((caps[-1] - caps[0]) / 1e9 - 0.05) < 0.03
+    # paced: each frame's capture time is its due time, the stamps' 10 ms apart
+    np.testing.assert_allclose(np.diff(caps), 10_000_000, atol=1)
     fast = list(SyntheticSource(frames=[(0.5, imgs[0]), (0.6, imgs[1])]))
     assert [f.t_s for f in fast] == [0.5, 0.6] and fast[1].t_capture_ns == 0
 

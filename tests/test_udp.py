@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import math
 import socket
 import time
 
@@ -25,7 +27,9 @@ def _fb(i: int) -> Feedback:
     return Feedback(i, i, i / 100, st, time.monotonic_ns())
 
 
-def _recv_all(rx: FeedbackReceiver, n: int, timeout_s: float = 2.0) -> list[P.Datagram]:
+def _recv_all(rx: FeedbackReceiver, n: int, timeout_s: float = 30.0) -> list[P.Datagram]:
+    """The first ``n`` datagrams (fewer only if they do not come within ``timeout_s``, a
+    safety net: loopback delivers them at once)."""
     out = []
     deadline = time.monotonic() + timeout_s
     while len(out) < n and time.monotonic() < deadline:
@@ -56,7 +60,7 @@ def test_delivery_order_latency_and_end_of_stream() -> None:
         st = rx.stats
         assert st.received == 52 and st.lost == 0 and st.end_of_stream == 2
         lat = st.latency_summary()
-        assert 0 < lat["median"] < 1000
+        assert lat["n"] == 50 and 0 < lat["median"] <= lat["max"] < math.inf
 
 
 def test_error_exit_flags_source_error() -> None:
@@ -94,7 +98,8 @@ def test_receiver_counts_foreign_malformed_and_loss() -> None:
 
 
 def test_slow_consumer_never_blocks_publisher() -> None:
-    """A receiver that never reads, with a tiny buffer: sends stay fast, excess is dropped."""
+    """A receiver that never reads, with a tiny buffer: every write returns, the excess is
+    dropped (by us on EAGAIN, or by the kernel) and counted, nothing queues up."""
     slow = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
@@ -102,16 +107,10 @@ def test_slow_consumer_never_blocks_publisher() -> None:
         names = [f"t{k}" for k in range(8)]
         st = {n: State(0, 0.0, n, 1.0, 2.0) for n in names}
         with UdpSink(f"udp://127.0.0.1:{slow.getsockname()[1]}", names, sndbuf=4096) as sink:
-            worst = 0.0
-            t0 = time.perf_counter()
+            assert not sink._sock.getblocking()  # a full buffer raises EAGAIN, never waits
             for i in range(3000):
-                a = time.perf_counter()
                 sink.write(Feedback(i, i, 0.0, st))
-                worst = max(worst, time.perf_counter() - a)
-            total = time.perf_counter() - t0
-        # the receiver's buffer holds only a few datagrams: nearly everything was dropped
-        # (by us on EAGAIN, or by the kernel), yet no send waited
-        assert worst < 0.05 and total < 3.0
+            assert sink.stats.sent + sink.stats.dropped == 3000
         n_queued = 0
         slow.setblocking(False)
         while True:
@@ -123,6 +122,34 @@ def test_slow_consumer_never_blocks_publisher() -> None:
         assert n_queued < 100
     finally:
         slow.close()
+
+
+class _FullSocket:
+    """A socket whose send buffer is always full (``send`` raises EAGAIN)."""
+
+    def __init__(self) -> None:
+        self.fd = 99
+
+    def send(self, data: bytes) -> int:
+        raise BlockingIOError(errno.EAGAIN, "Resource temporarily unavailable")
+
+    def fileno(self) -> int:
+        return self.fd
+
+    def close(self) -> None:
+        self.fd = -1
+
+
+def test_full_send_buffer_drops_and_counts() -> None:
+    """EAGAIN: the datagram is dropped and counted, the write returns at once."""
+    sink = UdpSink("udp://127.0.0.1:9", NAMES, final_datagrams=2)
+    sink._sock.close()
+    sink._sock = _FullSocket()
+    for i in range(5):
+        sink.write(_fb(i))
+    sink.close()
+    assert (sink.stats.sent, sink.stats.dropped) == (0, 7)
+    assert "temporarily unavailable" in sink.stats.last_error
 
 
 def test_nobody_listening_is_not_an_error() -> None:

@@ -19,8 +19,12 @@ __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from stvision.sinks.udp import DEFAULT_URL
+    _source_arguments(parser)
+    _output_arguments(parser)
+    _estimator_arguments(parser)
 
+
+def _source_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--source",
         required=True,
@@ -36,6 +40,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="targets file (required unless --source synthetic)",
     )
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace a video file at its frame rate, as a camera would",
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="stop after S seconds"
+    )
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N")
+    parser.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="frame rate (synthetic camera: default 240; files: override)",
+    )
+    parser.add_argument(
+        "--refine",
+        action="store_true",
+        help="edge-fit tag corner refinement (more accurate, ~2 ms/tag slower)",
+    )
+    parser.add_argument(
+        "--synthetic-frames",
+        type=int,
+        default=120,
+        metavar="N",
+        help="length of the rendered loop of the synthetic camera",
+    )
+    parser.add_argument(
+        "--synthetic-size", default="1280x720", metavar="WxH", help="synthetic camera image size"
+    )
+
+
+def _output_arguments(parser: argparse.ArgumentParser) -> None:
+    from stvision.sinks.udp import DEFAULT_URL
+
     parser.add_argument(
         "--publish",
         default=DEFAULT_URL,
@@ -55,21 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="RUN.mcap",
         help="also record to MCAP (crash-tolerant; see 'stvision recover')",
     )
-    parser.add_argument(
-        "--realtime",
-        action="store_true",
-        help="pace a video file at its frame rate, as a camera would",
-    )
-    parser.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="stop after S seconds"
-    )
-    parser.add_argument("--max-frames", type=int, default=None, metavar="N")
-    parser.add_argument(
-        "--fps",
-        type=float,
-        default=None,
-        help="frame rate (synthetic camera: default 240; files: override)",
-    )
+
+
+def _estimator_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--coast",
         type=float,
@@ -88,21 +115,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         metavar="S",
         help="known camera delay from mid-exposure to frame arrival",
-    )
-    parser.add_argument(
-        "--refine",
-        action="store_true",
-        help="edge-fit tag corner refinement (more accurate, ~2 ms/tag slower)",
-    )
-    parser.add_argument(
-        "--synthetic-frames",
-        type=int,
-        default=120,
-        metavar="N",
-        help="length of the rendered loop of the synthetic camera",
-    )
-    parser.add_argument(
-        "--synthetic-size", default="1280x720", metavar="WxH", help="synthetic camera image size"
     )
     parser.add_argument(
         "--bandwidth",

@@ -40,12 +40,13 @@ def paced(
     """Release frames at their time stamps (sleep, then a short spin for precision).
 
     ``t_capture_ns`` of each frame is its due time (when a camera would have delivered
-    it), so time a slow consumer keeps a frame waiting counts as latency. A consumer slower than
-    the frame rate does not make the source wait: late frames are released at once
+    it), so time a slow consumer keeps a frame waiting counts as latency. A consumer slower
+    than the frame rate does not make the source wait: late frames are released at once
     (the lag shows as latency) or, with ``drop_late``, dropped as a camera with
     ``buffer_frames`` frame buffers drops them: a frame is lost once ``buffer_frames``
-    newer frames are due (overwritten); :func:`run_live` counts the skipped frames from
-    the gaps in frame indices. (OpenCV's V4L2 capture, for one, queues 4 buffers.)
+    newer frames are due (overwritten); :func:`stvision.live.run_live` counts the skipped
+    frames from the gaps in frame indices. (OpenCV's V4L2 capture, for one, queues 4
+    buffers.)
     """
     depth = max(1, int(buffer_frames))
     t0_ns: int | None = None
