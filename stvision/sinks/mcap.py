@@ -14,8 +14,8 @@ Layout of a file written by :class:`McapSink`
 - ``log_time`` = the frame's capture time (``CLOCK_MONOTONIC`` ns) when known, else
   ``t_s`` in ns; ``publish_time`` = the publication time when known, else ``log_time``.
 - Metadata records: ``stvision`` (version, target names, topic prefix) and every entry of
-  the ``metadata`` argument (the pipeline passes ``camera`` and ``targets``, see
-  :func:`stvision.recording.camera_metadata` / :func:`~stvision.recording.targets_metadata`).
+  the ``metadata`` argument (``stvision extract`` and ``stvision live`` pass ``targets``,
+  ``camera`` and, offline, ``geometry``: :func:`stvision.recording.mcap_metadata`).
 
 Crash tolerance: messages are collected in small chunks (32 KiB by default) and each
 chunk is handed to the operating system (unbuffered write) as soon as it is complete; a
