@@ -24,8 +24,8 @@ KEYS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 
 def _views(quick: bool):
     from calib.boards import Checkerboard
-    from calib.render import random_poses, render_view
     from stvision.camera import CameraModel
+    from stvision.synth.calibration import random_poses, render_view
 
     cam = CameraModel(1280, 720, TRUTH_K, TRUTH_D)
     board = Checkerboard((9, 6), 30.0)

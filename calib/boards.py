@@ -1,6 +1,6 @@
 """Calibration boards: YAML definitions, object points and exact printable rendering.
 
-Three kinds (``CONTRACTS.md``)::
+Three kinds::
 
     {kind: checkerboard, inner_corners: [9, 6], square_mm: 30}
     {kind: charuco, squares: [cols, rows], square_mm: 40, marker_mm: 30, dictionary: DICT_5X5_100}
@@ -22,8 +22,11 @@ Frames
     every gap crossing; the origin is the top-left corner of the top-left tag. Point id
     ``4 * tag_id + k``, ``k`` = bottom-left, bottom-right, top-right, top-left corner of the
     tag's black square as printed (the order the ``apriltag`` binding reports). Tags are printed
-    in the canonical AprilTag orientation (OpenCV's ``generateImageMarker`` output rotated
-    180 degrees, see ``PITFALLS.md``), as Kalibr prints them.
+    in the canonical AprilTag orientation (``canonical=True`` of :mod:`stvision.tags`: OpenCV's
+    ``generateImageMarker`` output rotated 180 degrees), as Kalibr prints them, so that the
+    binding's corner order names the printed corners. Only families whose black border is the
+    tag's outer edge fit the grid (the black squares at the gap crossings touch the tags'
+    corners): ``tag36h11``, ``tag36h10``, ``tag25h9``, ``tag16h5``.
 
 Rendering is exact: each board is a list of axis-aligned black/white rectangles in the print
 frame, rasterised by exact pixel-area coverage (no staircase, any resolution), so a printed
@@ -39,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from stvision import tags
 from stvision.errors import ConfigError, InputError
 
 __all__ = [
@@ -46,22 +50,18 @@ __all__ = [
     "Checkerboard",
     "CharucoBoard",
     "AprilGrid",
-    "APRILTAG_FAMILIES",
+    "APRILGRID_FAMILIES",
     "load_board",
     "parse_board",
     "rasterize",
-    "apriltag_bits",
+    "cells_rects",
+    "tag_rects",
 ]
 
 log = logging.getLogger(__name__)
 
-#: apriltag family name -> OpenCV aruco dictionary name
-APRILTAG_FAMILIES = {
-    "tag16h5": "DICT_APRILTAG_16h5",
-    "tag25h9": "DICT_APRILTAG_25h9",
-    "tag36h10": "DICT_APRILTAG_36h10",
-    "tag36h11": "DICT_APRILTAG_36h11",
-}
+#: AprilTag families an :class:`AprilGrid` can use (black border = the tag's outer edge).
+APRILGRID_FAMILIES = tuple(f for f in tags.FAMILIES if tags.family(f).outer_border)
 
 # (x0, y0, x1, y1, value) in print-frame mm; value 0 = black, 255 = white
 Rect = tuple[float, float, float, float, float]
@@ -129,33 +129,38 @@ def rasterize(
     return (Wy @ cells @ Wx.T).astype(np.float32)
 
 
-def apriltag_bits(family: str, tag_id: int, canonical: bool = True) -> np.ndarray:
-    """Bits (1 = white) of an AprilTag inside its black border, ``(n + 2, n + 2)`` uint8.
+def cells_rects(cells: np.ndarray, x0: float, y0: float, size: float) -> list[Rect]:
+    """A black square of edge ``size`` (top-left at ``(x0, y0)``) with the white ``cells``.
 
-    ``canonical=True`` rotates OpenCV's marker 180 degrees to the AprilTag library's orientation.
+    ``cells`` is ``(n, n)``, 1 = white (a marker's pattern incl. its border).
     """
-    import cv2
-
-    if family not in APRILTAG_FAMILIES:
-        raise ConfigError(f"unknown AprilTag family {family!r} ({', '.join(APRILTAG_FAMILIES)})")
-    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, APRILTAG_FAMILIES[family]))
-    n = d.markerSize + 2
-    ntags = d.bytesList.shape[0]
-    if not 0 <= tag_id < ntags:
-        raise ConfigError(f"tag id {tag_id} out of range for {family} (0..{ntags - 1})")
-    img = cv2.aruco.generateImageMarker(d, int(tag_id), n, borderBits=1)
-    bits = (img > 127).astype(np.uint8)
-    return bits[::-1, ::-1].copy() if canonical else bits
-
-
-def _bits_rects(bits: np.ndarray, x0: float, y0: float, size: float) -> list[Rect]:
-    """Black square of ``size`` with white bits, top-left at (x0, y0)."""
-    n = bits.shape[0]
+    n = cells.shape[0]
     b = size / n
     rects: list[Rect] = [(x0, y0, x0 + size, y0 + size, 0.0)]
-    for i, j in zip(*np.nonzero(bits), strict=True):
+    for i, j in zip(*np.nonzero(cells), strict=True):
         rects.append((x0 + j * b, y0 + i * b, x0 + (j + 1) * b, y0 + (i + 1) * b, 255.0))
     return rects
+
+
+def tag_rects(
+    family: str, tag_id: int, x0: float, y0: float, size_mm: float, *, canonical: bool = False
+) -> list[Rect]:
+    """Rectangles printing an AprilTag whose border square (edge ``size_mm``) is at ``(x0, y0)``.
+
+    The pattern of :func:`stvision.tags.tag_cells`; for families with data bits outside the
+    border square it extends :attr:`~stvision.tags.TagFamily.offset_cells` cells beyond it.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown family or an ID out of range.
+    """
+    fam = tags.family(family)
+    cells = fam.cells(tag_id, canonical=canonical)
+    if fam.outer_border:
+        return cells_rects(cells, x0, y0, size_mm)
+    ext = fam.offset_cells * size_mm / fam.border_cells
+    return cells_rects(cells, x0 - ext, y0 - ext, size_mm + 2 * ext)
 
 
 @dataclass(frozen=True)
@@ -172,7 +177,7 @@ class Board:
 
     kind = "board"
 
-    # -- to implement
+    # each kind implements these
     @property
     def pattern_size_mm(self) -> tuple[float, float]:
         """``(width, height)`` of the pattern without margin."""
@@ -200,7 +205,6 @@ class Board:
         """Fewest points a usable (partial) view must have."""
         return 8
 
-    # -- common
     @property
     def margin(self) -> float:
         """Effective margin in mm (default: one pattern unit, at least 5 mm)."""
@@ -385,7 +389,7 @@ class CharucoBoard(Board):
         for mid, p in zip(b.getIds().ravel(), marker_pts, strict=True):
             img = cv2.aruco.generateImageMarker(d, int(mid), n, borderBits=1)
             x0, y0 = p[:, 0].min(), p[:, 1].min()
-            rects += _bits_rects((img > 127).astype(np.uint8), x0, y0, self.marker_mm)
+            rects += cells_rects((img > 127).astype(np.uint8), x0, y0, self.marker_mm)
         return rects
 
     def object_points(self) -> tuple[np.ndarray, np.ndarray]:
@@ -431,11 +435,11 @@ class AprilGrid(Board):
             raise ConfigError(f"aprilgrid needs at least 2 tags, got {c}x{r}")
         if self.tag_mm <= 0 or not 0 < self.spacing < 2:
             raise ConfigError("aprilgrid needs tag_mm > 0 and 0 < spacing < 2")
-        if self.family not in APRILTAG_FAMILIES:
+        if self.family not in APRILGRID_FAMILIES:
             raise ConfigError(
-                f"unknown AprilTag family {self.family!r} ({', '.join(APRILTAG_FAMILIES)})"
+                f"aprilgrid family {self.family!r} is not one of {', '.join(APRILGRID_FAMILIES)}"
             )
-        apriltag_bits(self.family, c * r - 1)  # raises if too many tags
+        tags.family(self.family).check_id(c * r - 1)  # raises if too many tags
 
     @property
     def gap_mm(self) -> float:
@@ -473,7 +477,7 @@ class AprilGrid(Board):
                 rects.append((i * p, j * p, i * p + g, j * p + g, 0.0))
         for tid in range(c * r):
             x, y = self.tag_top_left_mm(tid)
-            rects += _bits_rects(apriltag_bits(self.family, tid), x + g, y + g, self.tag_mm)
+            rects += tag_rects(self.family, tid, x + g, y + g, self.tag_mm, canonical=True)
         return rects
 
     def object_points(self) -> tuple[np.ndarray, np.ndarray]:

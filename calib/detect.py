@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.boards import APRILTAG_FAMILIES, AprilGrid, Board, CharucoBoard, Checkerboard
+from calib.boards import AprilGrid, Board, CharucoBoard, Checkerboard
 from stvision.imaging import to_grey
 
 __all__ = ["Detection", "Detector", "estimate_blur_px"]
@@ -228,7 +228,6 @@ class Detector:
         self._april: Any = None
         self._april_decimate: float | None = None
 
-    # ------------------------------------------------------------------ public
     def detect(self, image: np.ndarray, name: str = "image") -> Detection:
         """Detect the board in one image (grey or BGR) and judge the view."""
 
@@ -267,7 +266,6 @@ class Detector:
             det.reason = f"corners collinear ({ids.size} in a line)"
         return det
 
-    # ------------------------------------------------------------------ kinds
     def _checkerboard(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import cv2
 
@@ -341,7 +339,6 @@ class Detector:
                 refine_edges=True,
             )
             self._april_decimate = decimate
-            assert board.family in APRILTAG_FAMILIES
         # Kalibr's corner squares touch every tag corner, which merges the tag's black border
         # with them and makes the quad fit fail on many views: also detect on a copy whose
         # black regions are eroded by one pixel (3x3 max filter), then refine each corner -
@@ -358,7 +355,7 @@ class Detector:
         for tid, raw in sorted(found.items()):
             c0 = raw - 0.5  # apriltag's pixel-corner origin -> OpenCV's pixel centres
             side = float(np.mean(np.linalg.norm(c0 - np.roll(c0, 1, axis=0), axis=1)))
-            # clear of the tag's first data bits (side / 8) and of the gap
+            # clear of the tag's first data bits (one border cell, >= side / 8) and of the gap
             w = int(np.clip(round(0.1 * min(side, side * board.spacing * 8 / 2.5)), 2, 20))
             c = cv2.cornerSubPix(
                 gray,

@@ -10,7 +10,9 @@ Format (YAML)::
       - {name: f1_left, template: {center_px: [148, 1904], size_px: 48}, kind: dot}
     scale_mm_per_px: 0.5     # only for scenes without a reference tag
 
-``size_mm`` is the edge of the tag's outer black border (AprilTag's convention).
+``size_mm`` is the edge of the tag's border square, the square whose corners the detector
+reports (the outer black border of the classic families; see :mod:`stvision.tags`).
+``family`` is one of :data:`stvision.tags.FAMILIES`.
 Template targets name a patch of ``size_px`` pixels around ``center_px`` (OpenCV
 convention, pixel centres at integers) in the first frame; ``kind: dot`` marks a dark
 dot to be located by a sub-pixel blob fit instead of correlation.
@@ -24,11 +26,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stvision import tags
 from stvision.errors import ConfigError
+from stvision.tags import FAMILIES
 
 __all__ = ["Target", "TargetsConfig", "load_targets", "parse_targets", "FAMILIES"]
-
-FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagStandard41h12")
 
 _TARGET_KEYS = {"name", "tag_id", "size_mm", "role", "template", "kind"}
 _TOP_KEYS = {"family", "targets", "scale_mm_per_px", "units", "description"}
@@ -47,7 +49,7 @@ class Target:
     tag_id : int or None
         AprilTag ID (``kind == "tag"``).
     size_mm : float or None
-        Tag outer black border edge in mm.
+        Edge of the tag's border square in mm.
     role : {"target", "reference"}
         The reference defines the world plane and stays fixed.
     center_px : tuple of float or None
@@ -188,50 +190,15 @@ def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
         if name in names:
             raise ConfigError(f"{src}: duplicate target name {name!r}")
         names.add(name)
-        where = f"target {name!r}"
         role = item.get("role", "target")
         if role not in ("target", "reference"):
-            raise ConfigError(f"{src}: {where}: role must be 'reference' or absent, got {role!r}")
+            raise ConfigError(
+                f"{src}: target {name!r}: role must be 'reference' or absent, got {role!r}"
+            )
         if "template" in item:
-            if "tag_id" in item:
-                raise ConfigError(f"{src}: {where} has both 'tag_id' and 'template'")
-            tpl = item["template"]
-            if not isinstance(tpl, dict) or "center_px" not in tpl:
-                raise ConfigError(f"{src}: {where}: template needs center_px: [x, y]")
-            c = tpl["center_px"]
-            if not (isinstance(c, (list, tuple)) and len(c) == 2):
-                raise ConfigError(f"{src}: {where}: template.center_px must be [x, y]")
-            cx = _num(src, f"{where}: template.center_px", c[0], positive=False)
-            cy = _num(src, f"{where}: template.center_px", c[1], positive=False)
-            size_px = tpl.get("size_px", 48)
-            size_px = _num(src, f"{where}: template.size_px", size_px)
-            if size_px < 8 or size_px != int(size_px):
-                raise ConfigError(f"{src}: {where}: template.size_px must be an integer >= 8")
-            kind = item.get("kind", "template")
-            if kind not in ("template", "dot"):
-                raise ConfigError(f"{src}: {where}: kind must be 'template' or 'dot', got {kind!r}")
-            size_mm = item.get("size_mm")
-            if size_mm is not None:
-                size_mm = _num(src, f"{where}: size_mm", size_mm)
-            targets.append(Target(name, kind, None, size_mm, role, (cx, cy), int(size_px)))
+            targets.append(_template_target(src, item, name, role))
         else:
-            if "tag_id" not in item:
-                raise ConfigError(f"{src}: {where} needs 'tag_id' (or a 'template')")
-            tag_id = item["tag_id"]
-            if isinstance(tag_id, bool) or not isinstance(tag_id, int) or tag_id < 0:
-                raise ConfigError(f"{src}: {where}: tag_id must be an integer >= 0, got {tag_id!r}")
-            if tag_id in ids:
-                raise ConfigError(
-                    f"{src}: duplicate tag_id {tag_id} (targets {ids[tag_id]!r} and {name!r})"
-                )
-            ids[tag_id] = name
-            if "size_mm" not in item:
-                raise ConfigError(f"{src}: {where} needs 'size_mm' (tag border edge in mm)")
-            size_mm = _num(src, f"{where}: size_mm", item["size_mm"])
-            kind = item.get("kind", "tag")
-            if kind != "tag":
-                raise ConfigError(f"{src}: {where}: a tag target cannot have kind {kind!r}")
-            targets.append(Target(name, "tag", tag_id, size_mm, role))
+            targets.append(_tag_target(src, item, name, role, family, ids))
     refs = [t.name for t in targets if t.is_reference]
     if len(refs) > 1:
         raise ConfigError(f"{src}: more than one reference target ({', '.join(refs)})")
@@ -242,6 +209,59 @@ def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
     if not any(not t.is_reference for t in targets):
         raise ConfigError(f"{src}: no target to measure besides the reference")
     return TargetsConfig(tuple(targets), family, scale, src)
+
+
+def _template_target(src: str, item: dict, name: str, role: str) -> Target:
+    """A template or dot target from its mapping (``template: {center_px, size_px}``)."""
+    where = f"target {name!r}"
+    if "tag_id" in item:
+        raise ConfigError(f"{src}: {where} has both 'tag_id' and 'template'")
+    tpl = item["template"]
+    if not isinstance(tpl, dict) or "center_px" not in tpl:
+        raise ConfigError(f"{src}: {where}: template needs center_px: [x, y]")
+    c = tpl["center_px"]
+    if not (isinstance(c, (list, tuple)) and len(c) == 2):
+        raise ConfigError(f"{src}: {where}: template.center_px must be [x, y]")
+    cx = _num(src, f"{where}: template.center_px", c[0], positive=False)
+    cy = _num(src, f"{where}: template.center_px", c[1], positive=False)
+    size_px = tpl.get("size_px", 48)
+    size_px = _num(src, f"{where}: template.size_px", size_px)
+    if size_px < 8 or size_px != int(size_px):
+        raise ConfigError(f"{src}: {where}: template.size_px must be an integer >= 8")
+    kind = item.get("kind", "template")
+    if kind not in ("template", "dot"):
+        raise ConfigError(f"{src}: {where}: kind must be 'template' or 'dot', got {kind!r}")
+    size_mm = item.get("size_mm")
+    if size_mm is not None:
+        size_mm = _num(src, f"{where}: size_mm", size_mm)
+    return Target(name, kind, None, size_mm, role, (cx, cy), int(size_px))
+
+
+def _tag_target(
+    src: str, item: dict, name: str, role: str, family: str, ids: dict[int, str]
+) -> Target:
+    """A tag target from its mapping; records its ID in ``ids`` (ID -> target name)."""
+    where = f"target {name!r}"
+    if "tag_id" not in item:
+        raise ConfigError(f"{src}: {where} needs 'tag_id' (or a 'template')")
+    tag_id = item["tag_id"]
+    if isinstance(tag_id, bool) or not isinstance(tag_id, int) or tag_id < 0:
+        raise ConfigError(f"{src}: {where}: tag_id must be an integer >= 0, got {tag_id!r}")
+    n_ids = tags.family(family).n_ids
+    if tag_id >= n_ids:
+        raise ConfigError(f"{src}: {where}: {family} has tag IDs 0..{n_ids - 1}, got {tag_id}")
+    if tag_id in ids:
+        raise ConfigError(
+            f"{src}: duplicate tag_id {tag_id} (targets {ids[tag_id]!r} and {name!r})"
+        )
+    ids[tag_id] = name
+    if "size_mm" not in item:
+        raise ConfigError(f"{src}: {where} needs 'size_mm' (tag border edge in mm)")
+    size_mm = _num(src, f"{where}: size_mm", item["size_mm"])
+    kind = item.get("kind", "tag")
+    if kind != "tag":
+        raise ConfigError(f"{src}: {where}: a tag target cannot have kind {kind!r}")
+    return Target(name, "tag", tag_id, size_mm, role)
 
 
 def load_targets(path: str | Path) -> TargetsConfig:

@@ -10,12 +10,12 @@ import pytest
 
 from calib.boards import AprilGrid, CharucoBoard, Checkerboard, load_board, parse_board
 from calib.detect import Detector, estimate_blur_px
-from calib.render import random_poses, render_view
 from calib.report import coverage_grid, format_report, warnings
 from calib.solve import calibrate
 from stvision.camera import CameraModel
 from stvision.cli import main
 from stvision.errors import ConfigError, InputError
+from stvision.synth.calibration import random_poses, render_view
 
 CAM = CameraModel(
     480, 360, [[420.0, 0, 243.0], [0, 421.0, 178.0], [0, 0, 1]], [-0.22, 0.06, 0.0008, -0.0005, 0.0]

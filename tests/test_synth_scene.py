@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from stvision.errors import ConfigError, UserError
-from stvision.synth.scene import Scene, SceneSpec, tag_cells
+from stvision.synth.scene import Scene, SceneSpec
+from stvision.tags import tag_cells
 
 SMALL = {
     "table": (-3.0, 3.0, -3.0, 3.0),
@@ -30,7 +31,7 @@ def truth_centroid(scene: Scene, name: str, disp_mm) -> np.ndarray:
     """Image centroid of the darkness of a tag's black cells (independent quadrature)."""
     spec = scene.spec
     tag_id = dict(spec.targets)[name]
-    cells = tag_cells(tag_id)
+    cells = tag_cells(spec.family, tag_id)
     s = spec.tag_mm
     cell = s / 8
     c = scene.target_center_mm(name, disp_mm)

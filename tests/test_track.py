@@ -7,10 +7,10 @@ import pytest
 
 from stvision.errors import ConfigError
 from stvision.records import Frame
+from stvision.synth.tagscene import SceneTarget, TagScene, default_camera, dot_texture, roi_for
 from stvision.targets import parse_targets
 from stvision.track import make_tracker
 from stvision.track.apriltag_tracker import corners_from_detection, sort_corners_image_order
-from stvision.track.testing import SceneTarget, TagScene, _roi_for, default_camera, dot_texture
 
 
 def _crisp_tag(tag_id: int, px: int, x0: int, y0: int, shape=(240, 320)) -> np.ndarray:
@@ -197,7 +197,7 @@ def _dot_scene(n=5):
     centres = [(-400.0 + 200.0 * i, 0.0) for i in range(n)]
     for i, c in enumerate(centres):
         tex = dot_texture(26.0, 58.0, c)
-        targets.append(SceneTarget(f"row_d{i}", tex, c, _roi_for(cam, rvec, tvec, c, 40, 160)))
+        targets.append(SceneTarget(f"row_d{i}", tex, c, roi_for(cam, rvec, tvec, c, 40, 160)))
     sc = TagScene(cam, rvec, tvec, targets, S=2)
     tgts = []
     for t in targets:

@@ -45,12 +45,12 @@ def _radial(c: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def test_code_cells():
-    from stvision.synth.scene import tag_cells
+    from stvision.tags import tag_cells
 
     c = tag_code_cells("tag36h11", 7)
     assert c.shape == (8, 8)
     assert np.all(c[0] == 0) and np.all(c[:, -1] == 0)  # black border
-    np.testing.assert_array_equal(c, tag_cells(7))
+    np.testing.assert_array_equal(c, tag_cells("tag36h11", 7))
     assert tag_code_cells("tag25h9", 3).shape == (7, 7)
     assert tag_code_cells("tagCircle21h7", 0) is None
     assert tag_code_cells("tag36h11", 100000) is None

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 
+from stvision.tags import FAMILIES
+
 HELP = "write printable AprilTag targets with IDs and a scale bar"
 DESCRIPTION = (
-    "Lay out AprilTags (black square of exactly --size-mm, white quiet zone around) with their "
-    "family and ID printed under each and a 100 mm scale bar (or shorter, to fit), at the "
-    "exact physical size for --dpi. Print at 100 percent scale and check the bar."
+    "Lay out AprilTags (the square the detector finds - the black border of the classic "
+    "families - of exactly --size-mm, white quiet zone around) with their family and ID "
+    "printed under each and a 100 mm scale bar (or shorter, to fit), at the exact physical "
+    "size for --dpi. Print at 100 percent scale and check the bar."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_ids", "render_tags"]
@@ -19,13 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ids", required=True, metavar="LIST", help="tag IDs, e.g. '0-3' or '0,2,5-7'"
     )
     parser.add_argument(
-        "--size-mm", type=float, required=True, help="side of each tag's black square, mm"
+        "--size-mm",
+        type=float,
+        required=True,
+        help="side of each tag's border square (the corners the detector reports), mm",
     )
     parser.add_argument("-o", "--output", required=True, metavar="tags.png", help="image to write")
     parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
-    parser.add_argument(
-        "--family", default="tag36h11", help="tag family (tag36h11, tag25h9, tag16h5, tag36h10)"
-    )
+    parser.add_argument("--family", default="tag36h11", help=f"tag family ({', '.join(FAMILIES)})")
     parser.add_argument("--columns", type=int, default=None, help="tags per row (default: auto)")
 
 
@@ -61,26 +65,35 @@ def render_tags(
     family: str = "tag36h11",
     columns: int | None = None,
 ) -> tuple[object, dict[int, tuple[float, float]]]:
-    """Render the sheet; returns ``(uint8 image, {id: top-left of its black square in mm})``.
+    """Render the sheet; returns ``(uint8 image, {id: top-left of its border square in mm})``.
 
-    Tags are OpenCV's ``generateImageMarker`` images of the family's dictionary (the
-    orientation does not matter to the tracker, which defines axes from the image).
+    Each tag is :func:`stvision.tags.tag_cells` of the family (default orientation), the
+    pattern the trackers' model fit expects (the orientation does not matter to the tracker,
+    which defines axes from the image).
+
+    Raises
+    ------
+    ConfigError
+        For an unknown family or an ID out of the family's range.
     """
     import math
 
     import cv2
     import numpy as np
 
-    from calib.boards import _bits_rects, apriltag_bits, rasterize
+    from calib.boards import rasterize, tag_rects
+    from stvision.tags import family as tag_family
 
+    fam = tag_family(family)
     n = len(ids)
     cols = columns or max(1, min(n, math.ceil(math.sqrt(n))))
     rows = math.ceil(n / cols)
-    bit = size_mm / 8.0 if family != "tag16h5" else size_mm / 6.0
+    bit = size_mm / fam.border_cells
     quiet = max(2 * bit, 5.0)  # white border around each tag
+    ext = fam.offset_cells * bit  # pattern beyond the border square (reversed-border families)
     label_h = max(0.12 * size_mm, 6.0)  # room for the text under each tag
-    cell_w = size_mm + 2 * quiet
-    cell_h = size_mm + 2 * quiet + label_h
+    cell_w = size_mm + 2 * (quiet + ext)
+    cell_h = size_mm + 2 * (quiet + ext) + label_h
     bar_mm = 100.0 if cols * cell_w >= 110 else 10.0 * math.floor(cols * cell_w / 12.0) or 10.0
     bar_h = 4.0
     bar_area = bar_h + 14.0
@@ -90,10 +103,10 @@ def render_tags(
     pos: dict[int, tuple[float, float]] = {}
     for k, tid in enumerate(ids):
         r, c = divmod(k, cols)
-        x0 = c * cell_w + quiet
-        y0 = r * cell_h + quiet
+        x0 = c * cell_w + (quiet + ext)
+        y0 = r * cell_h + (quiet + ext)
         pos[tid] = (x0, y0)
-        rects += _bits_rects(apriltag_bits(family, tid, canonical=False), x0, y0, size_mm)
+        rects += tag_rects(family, tid, x0, y0, size_mm)
     # scale bar: alternating 10 mm black/white blocks, outlined
     bx, by = (width - bar_mm) / 2.0, rows * cell_h + 4.0
     line = 0.3
@@ -113,7 +126,7 @@ def render_tags(
         (tw, th), _ = cv2.getTextSize(txt, font, scale, thick)
         org = (
             int(round((x0 + size_mm / 2) * s - tw / 2)),
-            int(round((y0 + size_mm + quiet * 0.5) * s + th)),
+            int(round((y0 + size_mm + ext + quiet * 0.5) * s + th)),
         )
         cv2.putText(img, txt, org, font, scale, 0, thick, cv2.LINE_AA)
     txt = f"{bar_mm:g} mm (10 mm blocks) - print at 100 percent, {dpi:g} dpi"
@@ -130,19 +143,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.size_mm > 0 or not args.dpi > 0:
         raise InputError("--size-mm and --dpi must be positive")
-    from calib.boards import APRILTAG_FAMILIES
-
-    if args.family not in APRILTAG_FAMILIES:
-        raise InputError(f"unknown --family {args.family!r} ({', '.join(APRILTAG_FAMILIES)})")
     ids = parse_ids(args.ids)
-    try:
-        img, _ = render_tags(ids, args.size_mm, args.dpi, args.family, args.columns)
-    except Exception as exc:
-        from stvision.errors import ConfigError
-
-        if isinstance(exc, ConfigError):
-            raise InputError(str(exc)) from None
-        raise
+    img, _ = render_tags(ids, args.size_mm, args.dpi, args.family, args.columns)  # ConfigError
     write_png_dpi(args.output, img, args.dpi)
     print(
         f"wrote {args.output}: {len(ids)} {args.family} tag(s) of {args.size_mm:g} mm, "

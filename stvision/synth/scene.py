@@ -1,21 +1,19 @@
-"""Synthetic shake-table scene: camera, plane, tags and patches, and a frame renderer.
-
-The scene is a plane (the specimen's facade and the ground reference around it) seen by
-a distorted pinhole camera. Plane coordinates ``(X, Y)`` in mm coincide with the world
-frame of ``ARCHITECTURE.md``: X along the reference tag's edge nearest the image
-horizontal, positive toward image-right; Y toward image-up (checked when a scene is built).
+"""The synthetic scene's renderer: a :class:`~stvision.synth.spec.SceneSpec` made into frames.
 
 Image formation (see :mod:`stvision.synth.optics`): every pixel integrates ``S x S`` rays
-traced through the exact distorted camera model to the plane. Textures are pre-filtered
-by the lens point-spread function (a Gaussian of ``psf_px`` pixels, expressed in mm on the
-plane), which also band-limits them so that the ``S x S`` box integration has no
-staircase: a sub-pixel shift of a target changes the image continuously. Motion blur
-averages several sub-exposure samples of each moving target within the exposure.
+traced through the exact distorted camera model to the plane. Textures
+(:mod:`stvision.synth.textures`) are pre-filtered by the lens point-spread function, which
+also band-limits them so that the ``S x S`` box integration has no staircase: a sub-pixel
+shift of a target changes the image continuously. Motion blur averages several
+sub-exposure samples of each moving target within the exposure.
 
 Cost control: the static background (and the fixed reference tag) is rendered once; each
 moving target gets a region of interest covering its motion range, whose rays are traced
 once, so a frame costs a few texture look-ups (``cv2.remap``) per target and sub-exposure
 sample, plus gain, noise and quantisation of the full frame.
+
+The scene's description (:class:`SceneSpec`, :class:`Patch`, :class:`MotionSpec`) is
+re-exported here.
 """
 
 from __future__ import annotations
@@ -23,379 +21,28 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from stvision.camera import CameraModel
-from stvision.errors import ConfigError, UserError
+from stvision import tags
+from stvision.errors import ConfigError
 from stvision.synth.optics import plane_rays
+from stvision.synth.spec import DEFAULT_TARGETS, MotionSpec, Patch, SceneSpec
+from stvision.synth.textures import (
+    PlaneTexture,
+    background_texture,
+    occluder_texture,
+    patch_texture,
+    remap2,
+    tag_texture,
+)
 from stvision.targets import Target, TargetsConfig
 
-__all__ = [
-    "SceneSpec",
-    "MotionSpec",
-    "Patch",
-    "Scene",
-    "tag_cells",
-    "DEFAULT_TARGETS",
-]
+__all__ = ["SceneSpec", "MotionSpec", "Patch", "Scene", "DEFAULT_TARGETS"]
 
 log = logging.getLogger(__name__)
-
-#: (name, tag id) of the default tags; the first is the fixed reference on the ground.
-DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (
-    ("ground", 0),
-    ("table", 1),
-    ("floor1", 2),
-    ("floor2", 3),
-)
-
-
-@dataclass(frozen=True)
-class Patch:
-    """A template patch or dark dot fixed to a moving target (for template trackers).
-
-    Attributes
-    ----------
-    name : str
-        Target name in the targets file.
-    host : str
-        Name of the tag target it moves with (``table``, ``floor1``...).
-    offset_mm : (float, float)
-        Centre of the patch relative to the host tag's centre, in plane mm.
-    size_mm : float
-        Edge of the square patch (the dot's diameter is half of it).
-    kind : {"template", "dot"}
-        Random speckle texture, or a dark disc on white.
-    """
-
-    name: str
-    host: str
-    offset_mm: tuple[float, float]
-    size_mm: float = 50.0
-    kind: str = "template"
-
-
-@dataclass(frozen=True)
-class MotionSpec:
-    """How the scene moves (used by :func:`stvision.synth.render.render_scene`).
-
-    Attributes
-    ----------
-    peak_mm : float
-        Peak table displacement of the synthetic record, mm.
-    band_hz : (float, float)
-        Band of the synthetic record, Hz.
-    csv : str or None
-        ``time_s,disp_mm`` file to use instead of the synthetic record.
-    f1_hz, zeta : float
-        First-mode frequency (Hz) and modal damping ratio of the two-storey shear frame
-        (used when ``stiffness_n_mm`` is None).
-    mass_kg : (float, float)
-        Floor masses.
-    stiffness_n_mm, damping_n_s_mm : (float, float) or None
-        Storey stiffnesses and damping coefficients (override ``f1_hz``/``zeta``).
-    vertical_peak_mm : float
-        Peak of an optional small vertical table motion (0: none).
-    rigid : bool
-        Floors move rigidly with the table (no shear frame).
-    """
-
-    peak_mm: float = 30.0
-    band_hz: tuple[float, float] = (0.3, 8.0)
-    csv: str | None = None
-    f1_hz: float = 3.0
-    zeta: float = 0.03
-    mass_kg: tuple[float, float] = (20.0, 20.0)
-    stiffness_n_mm: tuple[float, float] | None = None
-    damping_n_s_mm: tuple[float, float] | None = None
-    vertical_peak_mm: float = 0.0
-    rigid: bool = False
-
-
-@dataclass(frozen=True)
-class SceneSpec:
-    """Everything that defines a synthetic scene (a plain, JSON-able description).
-
-    Attributes
-    ----------
-    width, height : int
-        Image size in px.
-    fps : float
-        Frame rate (frames/s).
-    duration_s : float
-        Length of a rendered video in s.
-    seed : int
-        Seed of the motion record, background texture, patches and noise.
-    focal_px : float or None
-        Focal length in px (None: ``0.8 * width``, a ~77 deg horizontal field of view).
-    principal_offset_px : (float, float)
-        Principal point relative to the image centre, px.
-    dist : (k1, k2, p1, p2, k3)
-        OpenCV distortion coefficients (mild barrel by default).
-    distance_mm : float
-        Distance from the camera centre to the plane along the line of sight to ``look_at_mm``.
-    look_at_mm : (float, float)
-        Plane point on the optical axis.
-    tilt_deg, pan_deg, roll_deg : float
-        Camera rotation relative to a fronto-parallel view: tilt about the image x axis
-        (camera looking up at the facade), pan about the image y axis, roll about the axis.
-    tag_mm : float
-        Edge of each tag's outer black border, mm (AprilTag convention).
-    targets : tuple of (name, tag_id)
-        Tags; the first is the fixed reference (``ground``) and the next ones are the table
-        and the floors, stacked vertically above each other in the plane.
-    storey_mm : float or None
-        Vertical spacing of the stacked tags (None: ``2.8 * tag_mm``, at least 1.6 plates).
-    ground_offset_mm : (float, float) or None
-        Position of the reference tag relative to the table tag (None: to its left).
-    quiet_cells : int
-        White margin around each tag's black border, in tag cells (>= 1).
-    patches : tuple of Patch
-        Optional template/dot targets.
-    black, white : float
-        Grey levels of the tags' ink and paper (before gain).
-    background_mean, background_contrast : float
-        Grey level and standard deviation of the random background texture.
-    noise_sigma : float
-        Standard deviation of additive Gaussian sensor noise, grey levels.
-    exposure : float
-        Exposure as a fraction of the frame interval (0 < exposure <= 1).
-    psf_px : float
-        Lens blur (Gaussian sigma) in px.
-    gain_drift : float
-        Relative amplitude of a slow sinusoidal lighting/gain drift.
-    gain_period_s : float
-        Period of the drift, s.
-    vignetting : float
-        Relative darkening at the image corners (cos^4-like falloff).
-    occlusions : tuple of (name, t0_s, t1_s)
-        The named target is hidden by an occluder during each window.
-    samples_per_px : int
-        ``S``: rays per pixel along each axis in target regions.
-    texels_per_px : float
-        Texture resolution relative to the pixel footprint (>= 4).
-    blur_step_px : float
-        Largest motion between motion-blur sub-exposure samples, px.
-    max_blur_samples : int
-        Cap on sub-exposure samples per frame.
-    travel_margin_mm : float
-        Extra margin of target regions beyond the motion range.
-    motion : MotionSpec
-        How the table and floors move.
-    """
-
-    width: int = 1280
-    height: int = 720
-    fps: float = 120.0
-    duration_s: float = 5.0
-    seed: int = 0
-    focal_px: float | None = None
-    principal_offset_px: tuple[float, float] = (3.7, -2.4)
-    dist: tuple[float, float, float, float, float] = (-0.10, 0.04, 0.0006, -0.0004, 0.0)
-    distance_mm: float = 2100.0
-    look_at_mm: tuple[float, float] = (-150.0, 0.0)
-    tilt_deg: float = 10.0
-    pan_deg: float = -6.0
-    roll_deg: float = 1.0
-    tag_mm: float = 150.0
-    targets: tuple[tuple[str, int], ...] = DEFAULT_TARGETS
-    storey_mm: float | None = None
-    ground_offset_mm: tuple[float, float] | None = None
-    quiet_cells: int = 2
-    patches: tuple[Patch, ...] = ()
-    black: float = 30.0
-    white: float = 215.0
-    background_mean: float = 115.0
-    background_contrast: float = 35.0
-    noise_sigma: float = 2.0
-    exposure: float = 0.5
-    psf_px: float = 0.6
-    gain_drift: float = 0.03
-    gain_period_s: float = 7.0
-    vignetting: float = 0.08
-    occlusions: tuple[tuple[str, float, float], ...] = ()
-    samples_per_px: int = 3
-    texels_per_px: float = 4.0
-    blur_step_px: float = 0.5
-    max_blur_samples: int = 12
-    travel_margin_mm: float = 3.0
-    motion: MotionSpec = field(default_factory=MotionSpec)
-
-    def __post_init__(self) -> None:
-        if self.width < 64 or self.height < 64:
-            raise UserError(f"resolution {self.width}x{self.height} is too small (min 64x64)")
-        if not self.fps > 0:
-            raise UserError(f"fps must be > 0, got {self.fps}")
-        if not self.duration_s > 0:
-            raise UserError(f"duration must be > 0 s, got {self.duration_s}")
-        if not 0 < self.exposure <= 1:
-            raise UserError(
-                f"exposure must be in (0, 1] (fraction of the frame interval), got {self.exposure}"
-            )
-        if self.noise_sigma < 0:
-            raise UserError(f"noise sigma must be >= 0 grey levels, got {self.noise_sigma}")
-        if not self.tag_mm > 0:
-            raise UserError(f"tag size must be > 0 mm, got {self.tag_mm}")
-        if self.samples_per_px < 1 or self.texels_per_px < 1:
-            raise UserError("samples_per_px and texels_per_px must be >= 1")
-        if self.quiet_cells < 1:
-            raise UserError("quiet_cells must be >= 1")
-        if len(self.targets) < 2:
-            raise UserError("a scene needs a reference tag and at least one moving tag")
-        names = [n for n, _ in self.targets] + [p.name for p in self.patches]
-        if len(set(names)) != len(names):
-            raise UserError(f"duplicate target names in {names}")
-        for name, t0, t1 in self.occlusions:
-            if name not in names:
-                raise UserError(
-                    f"occlusion of unknown target {name!r} (targets: {', '.join(names)})"
-                )
-            if not t1 > t0:
-                raise UserError(f"occlusion window of {name!r} must have T1 > T0, got {t0}:{t1}")
-
-    # ------------------------------------------------------------------ derived
-    @property
-    def frame_count(self) -> int:
-        """Number of frames of a video of ``duration_s``."""
-        return max(1, int(math.floor(self.duration_s * self.fps + 1e-9)))
-
-    @property
-    def exposure_s(self) -> float:
-        return self.exposure / self.fps
-
-    def frame_start_s(self, index: int) -> float:
-        """Start of frame ``index``'s exposure, s."""
-        return index / self.fps
-
-    def frame_time_s(self, index: int | np.ndarray) -> float | np.ndarray:
-        """Mid-exposure time of frame ``index``: ``i / fps + exposure / (2 fps)``."""
-        return np.asarray(index) / self.fps + 0.5 * self.exposure / self.fps
-
-    def camera(self) -> CameraModel:
-        """The true camera model."""
-        f = self.focal_px if self.focal_px is not None else 0.8 * self.width
-        cx = (self.width - 1) / 2 + self.principal_offset_px[0]
-        cy = (self.height - 1) / 2 + self.principal_offset_px[1]
-        K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-        return CameraModel(self.width, self.height, K, np.asarray(self.dist, dtype=np.float64))
-
-    def pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """World(plane)-to-camera pose ``(rvec, tvec)``, tvec in mm."""
-        import cv2
-
-        # fronto-parallel: plane X -> camera x (right), plane Y -> camera -y (up), plane
-        # normal Z (toward the camera) -> camera -z
-        R0 = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-
-        def rot(axis: int, deg: float) -> np.ndarray:
-            v = np.zeros(3)
-            v[axis] = np.deg2rad(deg)
-            return cv2.Rodrigues(v)[0]
-
-        # camera rotation in its own frame: tilt up (about x, negative = look up), pan, roll
-        Rc = rot(2, self.roll_deg) @ rot(0, -self.tilt_deg) @ rot(1, self.pan_deg)
-        R = Rc @ R0
-        # camera centre: on the optical axis through look_at, at distance_mm
-        p = np.array([self.look_at_mm[0], self.look_at_mm[1], 0.0])
-        axis_world = R.T @ np.array([0.0, 0.0, 1.0])  # optical axis in world
-        C = p - self.distance_mm * axis_world
-        if C[2] <= 0:
-            raise ConfigError("camera pose puts the camera behind the plane")
-        tvec = -R @ C
-        rvec = cv2.Rodrigues(R)[0].ravel()
-        return rvec, tvec
-
-    def layout_mm(self) -> dict[str, tuple[float, float]]:
-        """Rest position (plane mm) of every target's centre (tags and patches)."""
-        storey = self.storey_mm
-        plate = self.tag_mm * (8 + 2 * self.quiet_cells) / 8
-        if storey is None:
-            storey = max(2.8 * self.tag_mm, 1.6 * plate)
-        moving = self.targets[1:]
-        n = len(moving)
-        y0 = -(n - 1) * storey / 2
-        pos: dict[str, tuple[float, float]] = {}
-        for i, (name, _) in enumerate(moving):
-            pos[name] = (0.0, y0 + i * storey)
-        first = pos[moving[0][0]]
-        g = self.ground_offset_mm or (-3.8 * self.tag_mm, 0.0)
-        pos[self.targets[0][0]] = (first[0] + g[0], first[1] + g[1])
-        for p in self.patches:
-            if p.host not in pos:
-                raise UserError(f"patch {p.name!r}: unknown host target {p.host!r}")
-            h = pos[p.host]
-            pos[p.name] = (h[0] + p.offset_mm[0], h[1] + p.offset_mm[1])
-        return pos
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-able description of the spec."""
-        import dataclasses
-
-        return dataclasses.asdict(self)
-
-    def with_(self, **changes: Any) -> SceneSpec:
-        """A copy with some fields changed (``motion`` fields via ``motion=MotionSpec(...)``)."""
-        return replace(self, **changes)
-
-
-def tag_cells(tag_id: int) -> np.ndarray:
-    """The 8x8 cells (1 = white) of a tag36h11 tag incl. its black border, as OpenCV draws it."""
-    import cv2
-
-    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    if not 0 <= tag_id < d.bytesList.shape[0]:
-        raise UserError(f"tag36h11 has ids 0..{d.bytesList.shape[0] - 1}, got {tag_id}")
-    img = cv2.aruco.generateImageMarker(d, int(tag_id), 8, borderBits=1)
-    return (img > 127).astype(np.float32)
-
-
-# ---------------------------------------------------------------------- textures
-@dataclass
-class _Tex:
-    """A pre-filtered, premultiplied 2-channel texture (value*alpha, alpha) in the plane.
-
-    Texel (i, j) centre at ``X = x0 + j p``, ``Y = y0 - i p`` for the target at rest.
-    """
-
-    data: np.ndarray  # (h, w, 2) float32
-    x0_mm: float
-    y0_mm: float
-    pitch_mm: float
-    half_mm: tuple[float, float]  # half extent of the opaque footprint (+ blur) about centre
-
-
-def _gauss_blur(img: np.ndarray, sigma_tex: float) -> np.ndarray:
-    import cv2
-
-    if sigma_tex <= 0.05:
-        return img
-    k = int(2 * math.ceil(4 * sigma_tex) + 1)
-    return cv2.GaussianBlur(
-        img, (k, k), sigma_tex, sigmaY=sigma_tex, borderType=cv2.BORDER_CONSTANT
-    )
-
-
-def _make_tex(
-    value: np.ndarray,
-    alpha: np.ndarray,
-    center_mm: tuple[float, float],
-    pitch_mm: float,
-    psf_mm: float,
-) -> _Tex:
-    """Pad, blur by the PSF and premultiply a texture whose centre sits at ``center_mm``."""
-    sig = psf_mm / pitch_mm
-    pad = int(math.ceil(4 * sig)) + 2
-    v = np.pad(value * alpha, pad).astype(np.float32)
-    a = np.pad(alpha, pad).astype(np.float32)
-    data = np.dstack([_gauss_blur(v, sig), _gauss_blur(a, sig)])
-    h, w = a.shape
-    x0 = center_mm[0] - (w - 1) / 2 * pitch_mm
-    y0 = center_mm[1] + (h - 1) / 2 * pitch_mm
-    half = ((w / 2) * pitch_mm, (h / 2) * pitch_mm)
-    return _Tex(np.ascontiguousarray(data), x0, y0, pitch_mm, half)
 
 
 @dataclass
@@ -405,8 +52,8 @@ class _Object:
     name: str
     kind: str  # tag, template, dot
     center_mm: tuple[float, float]
-    tex: _Tex
-    occluder: _Tex
+    tex: PlaneTexture
+    occluder: PlaneTexture
     static: bool
     tag_id: int | None = None
     size_mm: float | None = None
@@ -473,7 +120,6 @@ class Scene:
         gain_rng = np.random.default_rng([spec.seed, 0xA11])
         self._gain_phase = float(gain_rng.uniform(0, 2 * np.pi))
 
-    # ------------------------------------------------------------------ geometry
     def footprint_mm_per_px(self, point_mm: tuple[float, float]) -> float:
         """Plane mm covered by one pixel around a plane point (geometric mean of both axes)."""
         p = np.array(point_mm, dtype=np.float64)
@@ -545,10 +191,10 @@ class Scene:
                         size_px,
                     )
                 )
-        return TargetsConfig(tuple(out), "tag36h11")
+        return TargetsConfig(tuple(out), self.spec.family)
 
     def _check_axes(self) -> None:
-        """Assert that the plane axes are the world frame of ARCHITECTURE.md."""
+        """Check that the plane axes are the world frame's (see :mod:`stvision.synth.spec`)."""
         uv = self.tag_corners_px(self.reference)
         ex = uv[1] - uv[0]  # along +X (top edge, left to right)
         ey = uv[0] - uv[3]  # along +Y (left edge, bottom to top)
@@ -558,15 +204,13 @@ class Scene:
                 "tag edge nearest the image horizontal, toward image-right; y toward image-up)"
             )
 
-    # ------------------------------------------------------------------ build
     def _check_fit(self) -> None:
         """Every target (tag plate or patch) must be in front of the camera and in view."""
         import cv2
 
         spec = self.spec
         R = cv2.Rodrigues(np.asarray(self.rvec, dtype=np.float64))[0]
-        plate = spec.tag_mm * (8 + 2 * spec.quiet_cells) / 8
-        sizes = {n: plate for n, _ in spec.targets}
+        sizes = {n: spec.plate_mm for n, _ in spec.targets}
         sizes.update({p.name: p.size_mm for p in spec.patches})
         for name, size in sizes.items():
             c = np.array(self.layout[name])
@@ -586,25 +230,15 @@ class Scene:
 
     def _build_objects(self) -> None:
         spec = self.spec
-        psf = spec.psf_px
         self._check_fit()
+        fam = tags.family(spec.family)
+        cell = spec.tag_mm / fam.border_cells
+        plate_cells = fam.pattern_cells + 2 * spec.quiet_cells
         for i, (name, tag_id) in enumerate(spec.targets):
             c = self.layout[name]
             mmpp = self.footprint_mm_per_px(c)
-            cell = spec.tag_mm / 8
-            per_cell = max(1, math.ceil(cell / (mmpp / spec.texels_per_px)))
-            if per_cell * (8 + 2 * spec.quiet_cells) > 8192:
-                raise ConfigError(f"tag {name!r} would need a texture over 8192 texels wide")
-            pitch = cell / per_cell
-            q = spec.quiet_cells
-            cells = np.pad(tag_cells(tag_id), q, constant_values=1.0)
-            white, black = spec.white, spec.black
-            value = black + (white - black) * np.kron(
-                cells, np.ones((per_cell, per_cell), np.float32)
-            )
-            alpha = np.ones_like(value)
-            tex = _make_tex(value, alpha, c, pitch, psf * mmpp)
-            occ = self._occluder_tex(name, c, (8 + 2 * q) * cell * 1.15, mmpp)
+            tex = tag_texture(spec, tag_id, c, mmpp)
+            occ = occluder_texture(spec, name, c, plate_cells * cell * 1.15, mmpp)
             self._objects[name] = _Object(
                 name,
                 "tag",
@@ -619,45 +253,11 @@ class Scene:
         for k, p in enumerate(spec.patches):
             c = self.layout[p.name]
             mmpp = self.footprint_mm_per_px(c)
-            n = max(8, math.ceil(p.size_mm / (mmpp / spec.texels_per_px)))
-            pitch = p.size_mm / n
-            rng = np.random.default_rng([spec.seed, 0xBA7C, k])
-            if p.kind == "dot":
-                yy, xx = (np.mgrid[0:n, 0:n] + 0.5 - n / 2) * pitch
-                # anti-aliased disc of diameter size/2 (coverage by 4x4 supersampling)
-                sub = (np.arange(4) + 0.5) / 4 - 0.5
-                cov = np.zeros((n, n), np.float32)
-                for a in sub:
-                    for b in sub:
-                        r = np.hypot(xx + a * pitch, yy + b * pitch)
-                        cov += (r <= p.size_mm / 4).astype(np.float32)
-                cov /= 16
-                value = spec.white + (spec.black - spec.white) * cov
-            elif p.kind == "template":
-                import cv2
-
-                coarse = rng.uniform(0, 1, (12, 12)).astype(np.float32)
-                sm = cv2.resize(coarse, (n, n), interpolation=cv2.INTER_CUBIC)
-                sm = (sm - sm.min()) / max(float(np.ptp(sm)), 1e-6)
-                value = spec.black + (spec.white - spec.black) * sm
-            else:
-                raise UserError(f"patch {p.name!r}: kind must be 'template' or 'dot'")
-            value = value.astype(np.float32)
-            tex = _make_tex(value, np.ones_like(value), c, pitch, psf * mmpp)
-            occ = self._occluder_tex(p.name, c, p.size_mm * 1.3, mmpp)
+            tex = patch_texture(spec, p, k, c, mmpp)
+            occ = occluder_texture(spec, p.name, c, p.size_mm * 1.3, mmpp)
             self._objects[p.name] = _Object(
                 p.name, p.kind, c, tex, occ, static=False, size_mm=p.size_mm, mm_per_px=mmpp
             )
-
-    def _occluder_tex(self, name: str, c: tuple[float, float], size_mm: float, mmpp: float) -> _Tex:
-        import cv2
-
-        pitch = mmpp / 2
-        n = max(8, math.ceil(size_mm / pitch))
-        rng = np.random.default_rng([self.spec.seed, 0x0CC, sum(map(ord, name))])
-        coarse = rng.uniform(50, 110, (6, 6)).astype(np.float32)
-        value = cv2.resize(coarse, (n, n), interpolation=cv2.INTER_CUBIC)
-        return _make_tex(value, np.ones_like(value), c, pitch, self.spec.psf_px * mmpp)
 
     def _build_background(self) -> None:
         """Static frame: random background texture (S=1) plus static objects (full S)."""
@@ -670,21 +270,7 @@ class Scene:
         if not ok.all():
             raise ConfigError("camera sees beyond the plane's horizon; reduce the tilt")
         mmpp = self.footprint_mm_per_px(self.layout[self.reference])
-        pitch = mmpp
-        xmin, xmax = float(X.min()) - 20 * pitch, float(X.max()) + 20 * pitch
-        ymin, ymax = float(Y.min()) - 20 * pitch, float(Y.max()) + 20 * pitch
-        w = int(math.ceil((xmax - xmin) / pitch)) + 1
-        h = int(math.ceil((ymax - ymin) / pitch)) + 1
-        rng = np.random.default_rng([spec.seed, 0xB6])
-        tex = np.zeros((h, w), np.float32)
-        for scale, weight in ((64, 1.0), (16, 0.6), (5, 0.35)):
-            ch, cw = max(2, h // scale + 2), max(2, w // scale + 2)
-            coarse = rng.standard_normal((ch, cw)).astype(np.float32)
-            tex += weight * cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
-        tex = _gauss_blur(tex, max(0.6, spec.psf_px))  # smooth at the pixel scale: S=1 suffices
-        tex = (tex - tex.mean()) / max(float(tex.std()), 1e-6)
-        tex = spec.background_mean + spec.background_contrast * tex
-        self._bg_tex = (np.ascontiguousarray(tex.astype(np.float32)), xmin, ymax, pitch)
+        self._bg_tex = background_texture(spec, X, Y, mmpp)
         self._static = self._sample_bg(X, Y)
         self._static_objects = [n for n, o in self._objects.items() if o.static]
         for name, obj in self._objects.items():
@@ -753,16 +339,10 @@ class Scene:
         bg = self._sample_bg(rays.X_mm, rays.Y_mm)
         for name in [n for n, o in self._objects.items() if o.static]:
             tex = self._objects[name].tex
-            mx, my = self._tex_maps(tex, rays.X_mm, rays.Y_mm)
-            v = _remap2(tex.data, mx, my)
+            mx, my = tex.maps(rays.X_mm, rays.Y_mm)
+            v = remap2(tex.data, mx, my)
             bg = bg * (1.0 - v[..., 1]) + v[..., 0]
         return bg.astype(np.float32)
-
-    @staticmethod
-    def _tex_maps(tex: _Tex, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        mx = ((X - tex.x0_mm) / tex.pitch_mm).astype(np.float32)
-        my = ((tex.y0_mm - Y) / tex.pitch_mm).astype(np.float32)
-        return mx, my
 
     def _build_regions(self) -> None:
         boxes: list[tuple[list[str], tuple[int, int, int, int]]] = []
@@ -801,8 +381,8 @@ class Scene:
             maps = {}
             for n in names:
                 obj = self._objects[n]
-                maps[(n, "tex")] = self._tex_maps(obj.tex, rays.X_mm, rays.Y_mm)
-                maps[(n, "occ")] = self._tex_maps(obj.occluder, rays.X_mm, rays.Y_mm)
+                maps[(n, "tex")] = obj.tex.maps(rays.X_mm, rays.Y_mm)
+                maps[(n, "occ")] = obj.occluder.maps(rays.X_mm, rays.Y_mm)
             self._regions.append(_Region(*roi, bg, maps, names))
 
     def _vignetting(self) -> np.ndarray | None:
@@ -816,7 +396,6 @@ class Scene:
         r2max = float(r2.max())
         return (1.0 - v * r2 / r2max).astype(np.float32)
 
-    # ------------------------------------------------------------------ time
     def sub_exposure_times(self, t_start_s: float, n: int) -> np.ndarray:
         """Times of ``n`` motion-blur samples (midpoints of equal slices of the exposure)."""
         return t_start_s + self.spec.exposure_s * (np.arange(n) + 0.5) / n
@@ -853,7 +432,6 @@ class Scene:
                 out |= (t >= t0) & (t <= t1)
         return out
 
-    # ------------------------------------------------------------------ render
     def render_float(
         self, t_start_s: float, positions: Mapping[str, Any], apply_gain: bool = True
     ) -> np.ndarray:
@@ -919,7 +497,7 @@ class Scene:
                     mx = mx0[r0:r1, c0:c1] - np.float32(d[k, 0] / tex.pitch_mm)
                     my = my0[r0:r1, c0:c1] + np.float32(d[k, 1] / tex.pitch_mm)
                     sub = acc[r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
-                    cv2.add(sub, _remap2(tex.data, mx, my), dst=sub)
+                    cv2.add(sub, remap2(tex.data, mx, my), dst=sub)
                 if n > 1:
                     acc *= np.float32(1.0 / n)
                 view = buf[R0:R1, C0:C1]
@@ -932,7 +510,7 @@ class Scene:
             frame[reg.y : reg.y + reg.h, reg.x : reg.x + reg.w] = out
 
     def _window(
-        self, reg: _Region, obj: _Object, tex: _Tex, d: np.ndarray
+        self, reg: _Region, obj: _Object, tex: PlaneTexture, d: np.ndarray
     ) -> tuple[int, int, int, int] | None:
         """Sample window (rows r0:r1, cols c0:c1) of a region covered by a texture at ``d``."""
         hx, hy = tex.half_mm
@@ -1022,17 +600,3 @@ class Scene:
             d["center_u_px"], d["center_v_px"] = round(float(c[0]), 3), round(float(c[1]), 3)
             out[name] = d
         return out
-
-
-def _remap2(data: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
-    """Bilinear look-up of a 2-channel texture (zero outside)."""
-    import cv2
-
-    return cv2.remap(
-        data,
-        mx,
-        my,
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=(0.0, 0.0, 0.0, 0.0),
-    )

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stvision import tags
 from stvision.camera import CameraModel
 from stvision.imaging import to_grey
 from stvision.records import Frame, Observation
@@ -52,7 +53,7 @@ from stvision.track.align import (
     warp_from_corners,
 )
 from stvision.track.model_fit import fit_tag_model
-from stvision.track.refine import border_cells, refine_tag
+from stvision.track.refine import refine_tag
 
 __all__ = ["AprilTagTracker", "corners_from_detection", "sort_corners_image_order"]
 
@@ -241,9 +242,9 @@ class AprilTagTracker:
         self._pool = None
 
         self.family = family
+        self.tag_family = tags.family(family)
         self.camera = camera
         self.refine = refine
-        self.cells = border_cells(family) if refine else None
         self.roi_margin = roi_margin
         self.min_roi_margin_px = min_roi_margin_px
         self.reacquire_every = max(1, int(reacquire_every))
@@ -335,8 +336,8 @@ class AprilTagTracker:
         if self.refine:
             # model fit of the whole tag (unbiased on small tags); edge fits as fallback
             res = fit_tag_model(gray, corners, st.target.tag_id, self.family, self.camera)
-            if res is None and self.cells is not None:
-                res = refine_tag(gray, corners, self.cells, self.camera)
+            if res is None and self.tag_family.outer_border:
+                res = refine_tag(gray, corners, self.tag_family.border_cells, self.camera)
         if res is not None:
             corners_out, centre, cov = res.corners_px, res.center_px, res.cov_px2
             # floor: model error of the fits (blur-shape mismatch, interpolation)
@@ -349,8 +350,14 @@ class AprilTagTracker:
         st.lost = False
         st.predictor.update(frame.index, centre)
         if self.mode == "ecc" and st.template is None:
+            fam = self.tag_family
             tpl = make_template(
-                gray, corners_out, centre, cells=self.cells or 8, gauss_size=self.ecc_blur
+                gray,
+                corners_out,
+                centre,
+                cells=fam.border_cells,
+                margin_cells=fam.offset_cells + 1.0,
+                gauss_size=self.ecc_blur,
             )
             if tpl is not None:
                 # the reference centre's own error is common to every later frame

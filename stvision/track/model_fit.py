@@ -34,9 +34,11 @@ Speed: ``M`` and its derivatives (``dM/du``, ``dM/dv``, ``dM/dsigma``) are tabul
 grid in tag space with four small matrix products (separability) and sampled at the pixels by
 ``cv2.remap`` (bicubic), so an iteration costs O(pixels) with a small constant.
 
-The pattern's rotation is chosen from the image (the 4 rotations of the code are correlated
-with the image sampled at the cell centres), so the corner order of the caller is kept
-whatever the generator's convention (OpenCV's tags are the canonical ones rotated 180 deg).
+The pattern is :func:`stvision.tags.tag_cells`, the one the tag sheets print. Its rotation
+is chosen from the image (the 4 rotations of the code are correlated with the image sampled
+at the cell centres), so the corner order of the caller is kept however the tag is mounted.
+Families whose black border is not the tag's outer edge (``tagCircle21h7``,
+``tagStandard41h12``) are not modelled: :func:`fit_tag_model` returns None for them.
 
 Public API: :func:`tag_code_cells`, :func:`fit_tag_model` (returns a
 :class:`~stvision.track.refine.RefineResult`, or None when the fit is not trustworthy).
@@ -49,6 +51,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from stvision import tags
 from stvision.camera import CameraModel
 from stvision.track.refine import RefineResult, undistorted_to_image
 
@@ -56,14 +59,8 @@ __all__ = ["ModelFitInfo", "tag_code_cells", "fit_tag_model", "SUPPORTED_FAMILIE
 
 log = logging.getLogger(__name__)
 
-#: apriltag family -> OpenCV aruco dictionary name (same codes; OpenCV draws them rotated).
-_ARUCO = {
-    "tag16h5": "DICT_APRILTAG_16h5",
-    "tag25h9": "DICT_APRILTAG_25h9",
-    "tag36h10": "DICT_APRILTAG_36h10",
-    "tag36h11": "DICT_APRILTAG_36h11",
-}
-SUPPORTED_FAMILIES = tuple(_ARUCO)
+#: Families the model fit handles (black border = the tag's outer edge).
+SUPPORTED_FAMILIES = tuple(f for f in tags.FAMILIES if tags.family(f).outer_border)
 
 _SQRT2 = np.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
@@ -71,26 +68,21 @@ _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 
 @lru_cache(maxsize=256)
 def _cells_cached(family: str, tag_id: int) -> np.ndarray | None:
-    import cv2
-
-    name = _ARUCO.get(family)
-    if name is None:
+    if family not in SUPPORTED_FAMILIES:
         return None
-    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
-    if not 0 <= tag_id < d.bytesList.shape[0]:
+    fam = tags.family(family)
+    if not 0 <= tag_id < fam.n_ids:
         return None
-    n = int(d.markerSize) + 2
-    img = cv2.aruco.generateImageMarker(d, int(tag_id), n, borderBits=1)
-    out = (img > 127).astype(np.float64)
+    out = fam.cells(tag_id).astype(np.float64)
     out.setflags(write=False)
     return out
 
 
 def tag_code_cells(family: str, tag_id: int) -> np.ndarray | None:
-    """The ``(n, n)`` cells (1 = white) of a tag including its black border.
+    """The ``(n, n)`` cells (1 = white) of a tag including its black border, as fitted.
 
-    As OpenCV's ``generateImageMarker`` draws it (rows top to bottom); None for an unknown
-    family or ID. Families: ``tag16h5``, ``tag25h9``, ``tag36h10``, ``tag36h11``.
+    :func:`stvision.tags.tag_cells` (rows top to bottom) as float; None for an ID out of
+    range or a family not in :data:`SUPPORTED_FAMILIES`.
     """
     c = _cells_cached(str(family), int(tag_id))
     return None if c is None else c.copy()
@@ -295,7 +287,7 @@ def fit_tag_model(
     tag_id : int
         The tag's ID in ``family``.
     family : str
-        AprilTag family (``tag36h11``, ``tag25h9``, ``tag16h5``, ``tag36h10``).
+        AprilTag family, one of :data:`SUPPORTED_FAMILIES`.
     camera : CameraModel, optional
         With a camera, the fit runs in undistorted pixels (the tag's image is then exactly a
         homography); the corners returned are distorted image coordinates.

@@ -21,9 +21,9 @@ For each of the four edges of the tag's outer black border (white outside, black
    centre), distorted back to image coordinates. Its covariance is propagated from the
    line fits (each line's offset and slope variances from its residual scatter).
 
-Only the classic families with a one-cell black border and a white surround are
-supported (``tag36h11``, ``tag25h9``, ``tag16h5``); :func:`border_cells` returns None for
-others (callers then keep the detector's corners).
+Only families whose one-cell black border is the tag's outer edge, with white paper around
+(:attr:`stvision.tags.TagFamily.outer_border`), have such edges; callers keep the detector's
+corners for the others.
 """
 
 from __future__ import annotations
@@ -34,17 +34,9 @@ import numpy as np
 
 from stvision.camera import CameraModel
 
-__all__ = ["RefineResult", "border_cells", "refine_tag", "undistorted_to_image"]
-
-#: Cells across the outer black border (data bits + 2 border cells) per family.
-_BORDER_CELLS = {"tag36h11": 8, "tag25h9": 7, "tag16h5": 6}
+__all__ = ["RefineResult", "refine_tag", "undistorted_to_image"]
 
 _STEP_PX = 0.5
-
-
-def border_cells(family: str) -> int | None:
-    """Number of cells across the black border for ``family`` (None: unsupported)."""
-    return _BORDER_CELLS.get(family)
 
 
 @dataclass(frozen=True)

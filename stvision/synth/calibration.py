@@ -1,4 +1,8 @@
-"""Synthetic views of calibration boards with known truth (tests and benchmarks).
+"""Synthetic views of calibration boards with known truth: the renderer of calibration views.
+
+Public API: :func:`render_view` (one view of a board at a pose, with its truth),
+:func:`random_poses` (varied poses covering the image), :func:`truth_points`,
+:func:`board_texture` and :class:`RenderedView`.
 
 Uses the planar image-formation core :mod:`stvision.synth.optics`: every pixel integrates
 ``S x S`` rays traced through the *exact* distorted camera onto the board plane, then a Gaussian

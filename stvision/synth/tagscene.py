@@ -1,11 +1,16 @@
-"""Synthetic images with known truth for the trackers' tests and benchmarks.
+"""A small tag scene with known truth, for testing and benchmarking trackers.
 
 A planar scene (tags and dark dots on a plane facing the camera, exact lens distortion and
 pixel-area integration from :mod:`stvision.synth.optics`) whose targets translate in the
 plane by known amounts. Rays are traced once per target window, so each frame costs only a
 texture resampling per target. Degradations: Gaussian optical blur, motion blur (sub-frame
-averaging), additive noise, lighting gain drift, an occluder, and JPEG/mp4v-like loss is
-left to callers (encode the frames).
+averaging), additive noise, lighting gain, an occluder; lossy compression is left to callers
+(encode the frames).
+
+Public API: :class:`TagScene` (``TagScene.with_tags(...)``, ``render``, ``truth_px``),
+:class:`SceneTarget`, :func:`tag_texture`, :func:`dot_texture`, :func:`default_camera` and
+:func:`roi_for` (the image window a target needs over its travel). For whole shake-table
+videos see :mod:`stvision.synth.scene`.
 """
 
 from __future__ import annotations
@@ -16,8 +21,9 @@ import numpy as np
 
 from stvision.camera import CameraModel
 from stvision.synth.optics import Texture, box_reduce, plane_rays, sample_texture
+from stvision.tags import family as tag_family
 
-__all__ = ["SceneTarget", "TagScene", "tag_texture", "dot_texture", "default_camera"]
+__all__ = ["SceneTarget", "TagScene", "tag_texture", "dot_texture", "default_camera", "roi_for"]
 
 
 def default_camera(width: int = 1280, height: int = 720, k1: float = -0.12) -> CameraModel:
@@ -36,18 +42,21 @@ def tag_texture(
     margin_cells: float = 1.5,
     black: float = 25.0,
     white: float = 225.0,
+    family: str = "tag36h11",
 ) -> Texture:
-    """A tag36h11 tag (outer black border edge ``size_mm``) with a white margin."""
-    import cv2
+    """A tag (border square of edge ``size_mm``) with a white margin around its pattern.
 
-    dic = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    n = 8 * texels_per_cell
-    m = cv2.aruco.generateImageMarker(dic, int(tag_id), n)
+    The pattern is :func:`stvision.tags.tag_cells` of ``family``, ``texels_per_cell`` texels
+    per cell; the margin is ``margin_cells`` cells wide.
+    """
+    fam = tag_family(family)
+    n = fam.pattern_cells * texels_per_cell
+    m = np.kron(fam.cells(tag_id), np.full((texels_per_cell, texels_per_cell), 255, np.uint8))
     pad = int(round(margin_cells * texels_per_cell))
     img = np.full((n + 2 * pad, n + 2 * pad), 255, np.uint8)
     img[pad : pad + n, pad : pad + n] = m
     val = (black + (white - black) * (img.astype(np.float32) / 255.0)).astype(np.float32)
-    p = size_mm / n
+    p = size_mm / (fam.border_cells * texels_per_cell)
     N = img.shape[0]
     return Texture(val, None, center_mm[0] - (N - 1) / 2 * p, center_mm[1] + (N - 1) / 2 * p, p)
 
@@ -136,10 +145,13 @@ class TagScene:
         rvec: tuple[float, float, float] = (0.05, -0.08, 0.02),
         S: int = 4,
         seed: int = 0,
+        family: str = "tag36h11",
     ) -> TagScene:
-        """Tags ``(name, id, (X, Y) mm)`` on a plane at ``distance_mm`` (slightly tilted).
+        """Tags ``(name, id, (X, Y) mm)`` of ``family`` on a plane at ``distance_mm``.
 
-        ``+Y`` of the plane appears toward image-up, ``+X`` toward image-right.
+        The plane is slightly tilted (``rvec``); ``+Y`` of the plane appears toward
+        image-up, ``+X`` toward image-right. ``size_mm`` is the edge of each tag's border
+        square; each target's window covers ``travel_mm`` of motion.
         """
         import cv2
 
@@ -148,11 +160,13 @@ class TagScene:
         flip = np.diag([1.0, -1.0, -1.0])
         rv = cv2.Rodrigues(R_small @ flip)[0].ravel()
         tv = np.array([0.0, 0.0, distance_mm])
+        fam = tag_family(family)
+        extent_mm = size_mm + 2 * fam.offset_cells * size_mm / fam.border_cells  # the pattern
         targets = []
         for name, tid, c in tags:
-            tex = tag_texture(tid, size_mm, c)
+            tex = tag_texture(tid, size_mm, c, family=family)
             targets.append(
-                SceneTarget(name, tex, c, _roi_for(camera, rv, tv, c, size_mm, travel_mm))
+                SceneTarget(name, tex, c, roi_for(camera, rv, tv, c, extent_mm, travel_mm))
             )
         return cls(camera, rv, tv, targets, S, seed=seed)
 
@@ -223,7 +237,19 @@ class TagScene:
         return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def _roi_for(camera, rvec, tvec, c, size_mm, travel_mm) -> tuple[int, int, int, int]:
+def roi_for(
+    camera: CameraModel,
+    rvec: np.ndarray,
+    tvec: np.ndarray,
+    c: tuple[float, float],
+    size_mm: float,
+    travel_mm: float,
+) -> tuple[int, int, int, int]:
+    """Image window ``(x, y, w, h)`` of a target of ``size_mm`` centred at plane ``c`` (mm).
+
+    The window covers 1.5 times the target and ``travel_mm`` of motion in every direction,
+    plus a few pixels, clipped to the image.
+    """
     half = 0.5 * size_mm * 1.5 + travel_mm
     P = np.array([[c[0] + sx * half, c[1] + sy * half, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
     uv = camera.project_world(P, rvec, tvec)
