@@ -6,6 +6,7 @@ import argparse
 import re
 
 from stvision.errors import UserError
+from stvision.tags import FAMILIES
 
 HELP = "render a synthetic shake-table video with exact ground truth"
 DESCRIPTION = (
@@ -47,6 +48,12 @@ def parse_occlusion(text: str) -> tuple[str, float, float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_video_options(parser)
+    _add_scene_options(parser)
+    _add_output_options(parser)
+
+
+def _add_video_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", "-o", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
         "--duration", type=float, default=5.0, metavar="S", help="video length in seconds"
@@ -78,12 +85,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="F",
         help="exposure time as a fraction of the frame interval (0 < F <= 1)",
     )
+
+
+def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--tag-mm",
         type=float,
         default=150.0,
         metavar="MM",
-        help="edge of each tag's outer black border in mm (~75 px at 720p; <= ~200 fit)",
+        help="edge of each tag's border square in mm (the outer black border of the classic "
+        "families; ~75 px at 720p; <= ~200 fit)",
+    )
+    parser.add_argument(
+        "--family", default="tag36h11", help=f"AprilTag family ({', '.join(FAMILIES)})"
     )
     parser.add_argument(
         "--peak-mm",
@@ -123,6 +137,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="NAME:T0:T1",
         help="hide target NAME from T0 to T1 seconds (repeatable)",
     )
+
+
+def _add_output_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--codec",
         choices=("ffv1", "mp4v", "raw"),
@@ -159,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
         noise_sigma=args.noise,
         exposure=args.exposure,
         tag_mm=args.tag_mm,
+        family=args.family,
         occlusions=occl,
         motion=motion,
     )
