@@ -134,7 +134,6 @@ class Calibration:
         return out
 
 
-# ---------------------------------------------------------------------- solvers
 def _flags(model: str) -> int:
     import cv2
 
@@ -328,7 +327,6 @@ def _fisheye_std(
     return np.sqrt(np.clip(np.diag(cov), 0, None))
 
 
-# ---------------------------------------------------------------------- main
 def calibrate(
     detections: list[Detection],
     image_size: tuple[int, int],

@@ -16,7 +16,7 @@ Two modes:
     ``x_mm = s * u``, ``y_mm = -s * v`` with ``(u, v)`` undistorted pixels (raw pixels
     when no camera is given; distortion is then ignored).
 
-World axes (ARCHITECTURE.md): origin at the reference tag's centre; x along whichever edge
+World axes: origin at the reference tag's centre; x along whichever edge
 of the reference tag is closest to the image horizontal, positive toward image-right; y in
 the plane, perpendicular to x, positive toward image-up; z = x cross y (toward the camera).
 The choice uses only the image geometry, never the tag's internal orientation (generators
@@ -69,21 +69,36 @@ def tag_object_points(size_mm: float) -> np.ndarray:
 
 
 def order_corners(corners: np.ndarray) -> np.ndarray:
-    """Put four image corners in clockwise-on-screen order starting at the top-left.
+    """Put four image corners in the order TL, TR, BR, BL as seen in the image (v downward).
 
-    ``corners`` is ``(4, 2)`` (or ``(..., 4, 2)``) in any cyclic or non-cyclic order;
-    the result is ``TL, TR, BR, BL`` as seen in the image (v downward).
+    The corners are sorted by their angle about the centroid (clockwise on screen: the
+    cyclic order of a convex quadrilateral, whatever the input order), and the cycle starts
+    at the corner from which the edge pointing most nearly toward image-right leaves: the
+    top edge, the one nearest the image horizontal (exact ties: the first corner in angle
+    order). The start follows the edges, not the corners' directions from the centroid,
+    which shear and perspective turn away from the edges' directions.
+
+    Parameters
+    ----------
+    corners : ndarray
+        ``(4, 2)`` or ``(..., 4, 2)`` corners in any order.
+
+    Returns
+    -------
+    ndarray
+        Same shape, float64: TL, TR, BR, BL (each group of four reordered).
     """
     c = np.asarray(corners, dtype=np.float64)
     if c.ndim > 2:
         return np.stack([order_corners(x) for x in c.reshape(-1, 4, 2)]).reshape(c.shape)
+    c = c.reshape(4, 2)
     centre = c.mean(axis=0)
     ang = np.arctan2(c[:, 1] - centre[1], c[:, 0] - centre[0])  # increasing = clockwise
-    idx = np.argsort(ang)
-    c = c[idx]
-    ang = ang[idx]
-    start = int(np.argmin(np.abs(np.angle(np.exp(1j * (ang + 0.75 * np.pi))))))
-    return np.roll(c, -start, axis=0)
+    c = c[np.argsort(ang)]
+    d = np.roll(c, -1, axis=0) - c
+    cosx = d[:, 0] / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+    k = int(np.argmax(cosx + 1e-9 * np.arange(4)[::-1]))  # near ties: the first corner wins
+    return np.roll(c, -k, axis=0)
 
 
 @dataclass(frozen=True)
@@ -255,7 +270,6 @@ class PlaneMapper:
     def mode(self) -> str:
         return "reference" if self.pose is not None else "scale"
 
-    # ------------------------------------------------------------ construction
     @classmethod
     def from_reference(
         cls,
@@ -308,7 +322,6 @@ class PlaneMapper:
         }
         return cls(camera, None, float(scale_mm_per_px), meta)
 
-    # ------------------------------------------------------------ mapping
     def map_px(self, uv_px: np.ndarray) -> np.ndarray:
         """Map ``(N, 2)`` distorted pixels to ``(N, 2)`` plane coordinates (mm).
 

@@ -100,6 +100,19 @@ def test_corner_order_does_not_matter():
     assert oc[0, 0] < oc[1, 0] and oc[0, 1] < oc[3, 1]  # TL left of TR, above BL
 
 
+def test_order_corners_follows_the_top_edge_not_the_centroid_directions():
+    """A sheared quadrilateral: the top edge is 16 deg from the horizontal, the left edge
+    (BL -> TL) 35 deg. Its top-left corner starts the top edge, although another corner
+    lies nearer the up-left direction from the centroid (where sorting by the corners'
+    angles alone would start)."""
+    tl, tr, br, bl = [207.4, 165.1], [262.1, 181.0], [180.3, 269.4], [153.6, 202.2]
+    expect = np.array([tl, tr, br, bl])
+    for perm in ([0, 1, 2, 3], [2, 3, 0, 1], [3, 2, 1, 0], [1, 3, 0, 2]):
+        np.testing.assert_array_equal(order_corners(expect[perm]), expect)
+    batch = np.stack([expect[[1, 2, 3, 0]], expect[[3, 0, 2, 1]]])
+    np.testing.assert_array_equal(order_corners(batch), np.stack([expect, expect]))
+
+
 def test_pose_averaging_and_outlier_rejection():
     """Many noisy frames beat one; a wild frame is rejected."""
     R = FLIP @ rot(25, -20, 4)

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from stvision.errors import ConfigError
+from stvision.geometry import order_corners
 from stvision.records import Frame
 from stvision.synth.tagscene import SceneTarget, TagScene, default_camera, dot_texture, roi_for
 from stvision.targets import parse_targets
 from stvision.track import make_tracker
-from stvision.track.apriltag_tracker import corners_from_detection, sort_corners_image_order
+from stvision.track.apriltag_tracker import corners_from_detection
 
 
 def _crisp_tag(tag_id: int, px: int, x0: int, y0: int, shape=(240, 320)) -> np.ndarray:
@@ -43,11 +44,11 @@ def test_apriltag_boundary_pixel_convention_and_image_order(rot):
     assert raw.shape == (4, 2)
 
 
-def test_sort_corners_any_cyclic_order():
+def test_order_corners_any_cyclic_order():
     sq = np.array([[10.0, 20.0], [50.0, 21.0], [49.0, 60.0], [9.0, 59.0]])  # TL TR BR BL
     for k in range(4):
         for arr in (np.roll(sq, k, axis=0), np.roll(sq[::-1], k, axis=0)):
-            np.testing.assert_array_equal(sort_corners_image_order(arr), sq)
+            np.testing.assert_array_equal(order_corners(arr), sq)
 
 
 def _tag_scene(size_mm=100.0, seed=0):
@@ -102,7 +103,7 @@ def test_tag_tracking_subpixel_vs_truth_and_detector(tag_scene):
             err.append(e)
             z.append(e / np.sqrt(np.diag(o.cov_px2)))
             # corners are in image order TL, TR, BR, BL
-            np.testing.assert_array_equal(sort_corners_image_order(o.corners_px), o.corners_px)
+            np.testing.assert_array_equal(order_corners(o.corners_px), o.corners_px)
             err_det.append(corners_from_detection(dets[tid]).mean(axis=0) - tr)
     rms = float(np.sqrt(np.mean(np.square(err))))
     rms_det = float(np.sqrt(np.mean(np.square(np.array(err_det) - np.mean(err_det, axis=0)))))

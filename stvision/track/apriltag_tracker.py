@@ -15,7 +15,7 @@
   runs in the tag's window as an identity check (a detection of the tag's ID elsewhere
   re-initialises the warp).
 - ``mode="detect"``: every frame detects each tag in a small window around its prediction
-  and refines it by edge fits (the former method; slower and noisier).
+  and refines it by edge fits (slower and noisier).
 - Both keep the per-frame cost independent of the image size.
 - Identity and geometry checks: the tag ID must match, a second detection of the same ID
   is disambiguated by distance to the prediction, and a detection whose size differs by
@@ -24,7 +24,8 @@
 Boundary with the ``apriltag`` binding (apriltag-python 3.4.5), converted once in
 :func:`corners_from_detection`: its corners have the pixel *corner* as origin (subtract
 0.5 px for OpenCV's convention) and their order does not follow its key name
-(``lb-rb-rt-lt``); we sort them by image geometry into TL, TR, BR, BL as seen. Also, with
+(``lb-rb-rt-lt``); :func:`stvision.geometry.order_corners` sorts them by image geometry into
+TL, TR, BR, BL as seen. Also, with
 ``decimate=1`` and ``blur != 0`` the binding blurs the caller's array *in place*: we always
 pass it a private copy in that case.
 """
@@ -38,6 +39,7 @@ import numpy as np
 
 from stvision import tags
 from stvision.camera import CameraModel
+from stvision.geometry import order_corners
 from stvision.imaging import to_grey
 from stvision.records import Frame, Observation
 from stvision.targets import Target
@@ -55,42 +57,15 @@ from stvision.track.align import (
 from stvision.track.model_fit import fit_tag_model
 from stvision.track.refine import refine_tag
 
-__all__ = ["AprilTagTracker", "corners_from_detection", "sort_corners_image_order"]
+__all__ = ["AprilTagTracker", "corners_from_detection"]
 
 log = logging.getLogger(__name__)
 
-#: Corner standard deviation assumed for unrefined detector corners (px), see PITFALLS.md.
+#: Corner standard deviation assumed for unrefined detector corners (px).
 DETECTOR_CORNER_SIGMA_PX = 0.05
 #: Absolute accuracy floor of an edge-refined reference centre (px; measured ~0.01 per axis
 #: on 75 px renders). Displacements do not carry it (it is common to all frames).
 REF_FLOOR_PX = 0.01
-
-
-def sort_corners_image_order(corners: np.ndarray) -> np.ndarray:
-    """Order four quadrilateral corners TL, TR, BR, BL as seen in the image.
-
-    The cycle is made clockwise on screen (image y down) and started at the corner from
-    which the edge that points most nearly toward image-right leaves (the top edge).
-
-    Parameters
-    ----------
-    corners : ndarray
-        ``(4, 2)`` corners in cyclic order (either direction).
-
-    Returns
-    -------
-    ndarray
-        ``(4, 2)`` corners TL, TR, BR, BL.
-    """
-    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    x, y = c[:, 0], c[:, 1]
-    area2 = np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)  # > 0: clockwise on screen
-    if area2 < 0:
-        c = c[::-1]
-    d = np.roll(c, -1, axis=0) - c
-    cosx = d[:, 0] / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
-    k = int(np.argmax(cosx + 1e-9 * np.arange(4)[::-1]))  # ties: first corner wins
-    return np.roll(c, -k, axis=0)
 
 
 def corners_from_detection(det: dict, offset_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
@@ -110,7 +85,7 @@ def corners_from_detection(det: dict, offset_xy: tuple[float, float] = (0.0, 0.0
     """
     raw = np.asarray(det["lb-rb-rt-lt"], dtype=np.float64).reshape(4, 2)
     c = raw - 0.5 + np.asarray(offset_xy, dtype=np.float64)
-    return sort_corners_image_order(c)
+    return order_corners(c)
 
 
 def _edge_px(corners: np.ndarray) -> float:
@@ -271,7 +246,6 @@ class AprilTagTracker:
         self.n_roi_detect = 0  # ROI detections run (diagnostics)
         self.n_ecc_fail = 0  # steady-state alignments rejected (diagnostics)
 
-    # ------------------------------------------------------------------ detection
     def _detect(self, det, img: np.ndarray, decimate: float) -> list[dict]:
         if decimate == 1.0 and self.blur != 0.0:
             img = img.copy()  # the binding blurs its input in place in this configuration
@@ -328,7 +302,6 @@ class AprilTagTracker:
                 best = (dist, c, d)
         return None if best is None else (best[1], best[2])
 
-    # ------------------------------------------------------------------ observation
     def _observe(self, gray, frame: Frame, st: _TagState, corners, det) -> Observation:
         """Observation from detector corners (refined when enabled)."""
         quality = float(det.get("margin", np.nan))
@@ -378,7 +351,6 @@ class AprilTagTracker:
             True,
         )
 
-    # ------------------------------------------------------------------ ECC tracking
     def _accept(self, st: _TagState, rho: float) -> bool:
         if not rho >= self.ecc_min_corr:
             return False
@@ -565,7 +537,6 @@ class AprilTagTracker:
             return list(self._pool.map(fn, items))
         return [fn(x) for x in items]
 
-    # ------------------------------------------------------------------ per frame
     def track_gray(self, gray: np.ndarray, frame: Frame) -> list[Observation]:
         """Track on an already converted grey image (see :meth:`track`)."""
         n = len(self.states)

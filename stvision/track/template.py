@@ -249,7 +249,6 @@ class PatchTracker:
         self.n_group_search = 0  # diagnostics
         self._started = False
 
-    # ------------------------------------------------------------------ set-up
     def _init(self, gray: np.ndarray) -> None:
         import cv2
 
@@ -277,7 +276,6 @@ class PatchTracker:
             st.p0 = c.copy()
         self._started = True
 
-    # ------------------------------------------------------------------ measurement
     def _measure(self, gray, st: _PatchState, guess: np.ndarray, radius: int):
         """Refine one target near ``guess``: (pos, cov, quality) or None when invalid."""
         assert st.template is not None
