@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stvision.track.model_fit import _model, _model_dense, fit_tag_model, tag_code_cells
+from stvision.track.model_fit import blurred_pattern, fit_tag_model, tag_code_cells
 
 SMALL = {"table": (-3.0, 3.0, -3.0, 3.0)}
 
@@ -56,21 +56,51 @@ def test_code_cells():
     assert tag_code_cells("tag36h11", 100000) is None
 
 
+def _dense_pattern(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndarray:
+    """Reference for :func:`blurred_pattern`: the same sums over every cell."""
+    from scipy.special import ndtr
+
+    n = B.shape[0]
+
+    def funcs(x):
+        t = (x[:, None] - np.arange(n + 1)[None, :]) / sigma
+        P = ndtr(t)
+        D = np.exp(-0.5 * t * t) / np.sqrt(2.0 * np.pi)
+        tD = t * D
+        return (
+            P[:, :-1] - P[:, 1:],
+            (D[:, :-1] - D[:, 1:]) / sigma,
+            (tD[:, 1:] - tD[:, :-1]) / sigma,
+        )
+
+    fu, du, su = funcs(u)
+    fv, dv, sv = funcs(v)
+    return np.stack(
+        [
+            1.0 - np.sum((fv @ B) * fu, axis=1),
+            -np.sum((fv @ B) * du, axis=1),
+            -np.sum((dv @ B) * fu, axis=1),
+            -np.sum((sv @ B) * fu + (fv @ B) * su, axis=1),
+        ]
+    )
+
+
 def test_model_matches_dense_and_finite_differences():
     B = 1.0 - tag_code_cells("tag36h11", 5)
     rng = np.random.default_rng(0)
     u = rng.uniform(-0.8, 8.8, 3000)
     v = rng.uniform(-0.8, 8.8, 3000)
     for sigma in (0.05, 0.2, 0.5):
-        S = _model(B, u, v, sigma)
-        dense = _model_dense(B, u, v, sigma)
+        S = blurred_pattern(B, u, v, sigma)
+        dense = _dense_pattern(B, u, v, sigma)
         np.testing.assert_allclose(S[0], dense[0], atol=1e-5)  # 4.5-sigma window cut-off
         np.testing.assert_allclose(S[1:], dense[1:], atol=1e-4 / sigma)
         e = 1e-6
+        M = blurred_pattern
         fd = [
-            (_model(B, u + e, v, sigma)[0] - _model(B, u - e, v, sigma)[0]) / (2 * e),
-            (_model(B, u, v + e, sigma)[0] - _model(B, u, v - e, sigma)[0]) / (2 * e),
-            (_model(B, u, v, sigma + e)[0] - _model(B, u, v, sigma - e)[0]) / (2 * e),
+            (M(B, u + e, v, sigma)[0] - M(B, u - e, v, sigma)[0]) / (2 * e),
+            (M(B, u, v + e, sigma)[0] - M(B, u, v - e, sigma)[0]) / (2 * e),
+            (M(B, u, v, sigma + e)[0] - M(B, u, v, sigma - e)[0]) / (2 * e),
         ]
         for k in range(3):
             np.testing.assert_allclose(S[k + 1], fd[k], atol=2e-4 / sigma)

@@ -40,13 +40,15 @@ at the cell centres), so the corner order of the caller is kept however the tag 
 Families whose black border is not the tag's outer edge (``tagCircle21h7``,
 ``tagStandard41h12``) are not modelled: :func:`fit_tag_model` returns None for them.
 
-Public API: :func:`tag_code_cells`, :func:`fit_tag_model` (returns a
+Public API: :func:`tag_code_cells`, :func:`blurred_pattern`, :func:`fit_tag_model` (returns a
 :class:`~stvision.track.refine.RefineResult`, or None when the fit is not trustworthy).
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -55,7 +57,13 @@ from stvision import tags
 from stvision.camera import CameraModel
 from stvision.track.refine import RefineResult, undistorted_to_image
 
-__all__ = ["ModelFitInfo", "tag_code_cells", "fit_tag_model", "SUPPORTED_FAMILIES"]
+__all__ = [
+    "ModelFitInfo",
+    "tag_code_cells",
+    "fit_tag_model",
+    "blurred_pattern",
+    "SUPPORTED_FAMILIES",
+]
 
 log = logging.getLogger(__name__)
 
@@ -142,10 +150,13 @@ def _window_funcs(x: np.ndarray, sigma: float, w: int) -> tuple[np.ndarray, np.n
     return out, kf.astype(np.intp)
 
 
-def _model(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndarray:
-    """``(4, N)``: M, dM/du, dM/dv, dM/dsigma at tag coordinates ``(u, v)``.
+def blurred_pattern(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndarray:
+    """The blurred tag pattern and its derivatives at tag coordinates ``(u, v)`` (cells).
 
-    ``M = 1 - sum_rc B[r, c] phi_r(v) phi_c(u)``, evaluated on the few cells near each point.
+    ``(4, N)``: M, dM/du, dM/dv, dM/dsigma, where
+    ``M = 1 - sum_rc B[r, c] phi_r(v) phi_c(u)`` (see the module docstring) for the black-cell
+    indicator ``B`` (rows v) and the blur ``sigma`` (cells), evaluated on the few cells near
+    each point.
     """
     n = B.shape[0]
     N = u.size
@@ -171,33 +182,6 @@ def _model(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndar
     out[2] = -np.einsum("cn,cn->n", Pv[1], Fu[0])
     out[3] = -(np.einsum("cn,cn->n", Pv[2], Fu[0]) + np.einsum("cn,cn->n", Pv[0], Fu[2]))
     return out
-
-
-def _model_dense(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndarray:
-    """Reference implementation of :func:`_model` over all cells (tests)."""
-    n = B.shape[0]
-
-    def funcs(x):
-        t = (x[:, None] - np.arange(n + 1)[None, :]) / sigma
-        P = _ndtr(t)
-        D = np.exp(-0.5 * t * t) * _INV_SQRT_2PI
-        tD = t * D
-        return (
-            P[:, :-1] - P[:, 1:],
-            (D[:, :-1] - D[:, 1:]) / sigma,
-            (tD[:, 1:] - tD[:, :-1]) / sigma,
-        )
-
-    fu, du, su = funcs(u)
-    fv, dv, sv = funcs(v)
-    return np.stack(
-        [
-            1.0 - np.sum((fv @ B) * fu, axis=1),
-            -np.sum((fv @ B) * du, axis=1),
-            -np.sum((dv @ B) * fu, axis=1),
-            -np.sum((sv @ B) * fu + (fv @ B) * su, axis=1),
-        ]
-    )
 
 
 def _apply_h(G: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -320,7 +304,6 @@ def fit_tag_model(
     ``RefineResult.residual_px`` holds the RMS *intensity* residual of the fit (grey levels)
     and ``n_points`` the number of pixels fitted.
     """
-    import cv2
 
     def done(res, info=None):
         return (res, info) if return_info else res
@@ -334,7 +317,6 @@ def fit_tag_model(
     if L < 2.0 * n:
         return done(None)
     cell_px = L / n
-    img_h, img_w = gray.shape[:2]
     dist = camera is not None and camera.dist.size > 0 and bool(np.any(camera.dist))
 
     def to_u(p: np.ndarray) -> np.ndarray:
@@ -343,8 +325,64 @@ def fit_tag_model(
     def to_img(p: np.ndarray) -> np.ndarray:
         return undistorted_to_image(camera, p) if dist else p
 
+    px = _tag_pixels(gray, c0, n, L, float(margin_cells), max_pixels, to_u)
+    if px is None:
+        return done(None)
+    xh, yh, I, ctr, sc, G = px
+    B, rot = _pattern_in_image(gray, cells0, G, sc, ctr, to_img)
+    if B is None:
+        return done(None)
+    fit = _PatternFit(B, xh, yh, I, n, sc)
+    st = fit.initial_state(G.ravel()[:8].copy(), max(float(sigma0_px) / cell_px, 0.03))
+    if not st.b > min_contrast:
+        return done(None)
+    solved = fit.solve(st, max_iterations, tol_px)
+    if solved is None:
+        return done(None)
+    st, JTJ, it = solved
+    corners = to_img(st.corners_n * sc + ctr)
+    if not np.all(np.isfinite(corners)) or np.max(np.abs(corners - c0)) > max(0.35 * cell_px, 1.5):
+        return done(None)
+    model = st.gain * (st.a + st.b * st.S[0])
+    mc = model - model.mean()
+    ic = I - I.mean()
+    corr = float(mc @ ic / max(np.linalg.norm(mc) * np.linalg.norm(ic), 1e-12))
+    info = ModelFitInfo(st.sigma * cell_px, st.b, corr, it, rot, fit.N)
+    if st.b < min_contrast or corr < min_correlation:
+        log.debug("tag %s: model fit rejected (%r)", tag_id, info)
+        return done(None, info)
+    # covariance of the geometry from the final normal equations (Cramer-Rao bound)
+    sig2 = st.cost / max(fit.N - 13, 1)
+    try:
+        cov_g = sig2 * np.linalg.inv(JTJ)[:8, :8]
+    except np.linalg.LinAlgError:
+        return done(None, info)
+    cen_img, cov = _centre_and_covariance(st.g, n, sc, ctr, cov_g, to_img, dist)
+    res = RefineResult(corners, cen_img, cov, float(np.sqrt(sig2)), int(fit.N))
+    return done(res, info)
+
+
+def _tag_pixels(
+    gray: np.ndarray,
+    c0: np.ndarray,
+    n: int,
+    L: float,
+    m: float,
+    max_pixels: int,
+    to_u: Callable[[np.ndarray], np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray] | None:
+    """Pixels fitted: the tag and ``m`` cells of quiet zone around it (None: too few, or
+    the tag leaves the image).
+
+    Returns ``(xh, yh, I, ctr, sc, G)``: undistorted pixel offsets from the corners' centre
+    ``ctr`` in half-edge units ``sc``, their grey levels, and the initial homography ``G``
+    from those coordinates to tag cells.
+    """
+    import cv2
+
+    cell_px = L / n
+    img_h, img_w = gray.shape[:2]
     tag_c = np.float32([[0, 0], [n, 0], [n, n], [0, n]])
-    m = float(margin_cells)
     # candidate pixels from the homography of the distorted corners (slightly wider band),
     # then the exact selection in undistorted coordinates
     Gd = np.asarray(cv2.getPerspectiveTransform(c0.astype(np.float32), tag_c), np.float64)
@@ -357,7 +395,7 @@ def fit_tag_model(
     x1 = int(np.ceil(ext_img[:, 0].max())) + pad + 1
     y1 = int(np.ceil(ext_img[:, 1].max())) + pad + 1
     if x0 < 0 or y0 < 0 or x1 > img_w or y1 > img_h:
-        return done(None)
+        return None
     yy, xx = np.mgrid[y0:y1, x0:x1]
     xx = xx.ravel().astype(np.float64)
     yy = yy.ravel().astype(np.float64)
@@ -373,7 +411,7 @@ def fit_tag_model(
         cv2.getPerspectiveTransform(((cu0 - ctr) / sc).astype(np.float32), tag_c), np.float64
     )
     if not np.all(np.isfinite(G)) or abs(G[2, 2]) < 1e-12:
-        return done(None)
+        return None
     G /= G[2, 2]
     xh = (pu[:, 0] - ctr[0]) / sc
     yh = (pu[:, 1] - ctr[1]) / sc
@@ -384,12 +422,23 @@ def fit_tag_model(
         sel = np.zeros_like(sel)
         sel[idx[:: int(np.ceil(idx.size / max_pixels))]] = True
     xh, yh, I = xh[sel], yh[sel], I[sel]
-    N = I.size
-    if N < 4 * n * n:
-        return done(None)
+    if I.size < 4 * n * n:
+        return None
+    return xh, yh, I, ctr, sc, G
+
+
+def _pattern_in_image(
+    gray: np.ndarray,
+    cells0: np.ndarray,
+    G: np.ndarray,
+    sc: float,
+    ctr: np.ndarray,
+    to_img: Callable[[np.ndarray], np.ndarray],
+) -> tuple[np.ndarray | None, int]:
+    """Black-cell indicator ``B`` (rows v, columns u) in the rotation the image shows, and
+    that rotation (``(None, rotation)`` when no rotation clearly matches)."""
     Hi = np.linalg.inv(G)
 
-    # pattern rotation matching the caller's corner order
     def tag_to_img(uu: np.ndarray, vv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w = Hi[2, 0] * uu + Hi[2, 1] * vv + Hi[2, 2]
         px_ = (Hi[0, 0] * uu + Hi[0, 1] * vv + Hi[0, 2]) / w * sc + ctr[0]
@@ -399,121 +448,171 @@ def fit_tag_model(
 
     rot, best, second = _choose_rotation(gray, cells0, tag_to_img)
     if best < 0.5 or best - second < 0.2:
-        return done(None)
-    B = np.ascontiguousarray(1.0 - np.rot90(cells0, rot))  # black cells, rows v, columns u
+        return None, rot
+    return np.ascontiguousarray(1.0 - np.rot90(cells0, rot)), rot
 
-    # parameters: g (8 homography entries), sigma (cells), a, b (levels), c1, c2 (gradient)
-    g = G.ravel()[:8].copy()
-    sigma = max(float(sigma0_px) / cell_px, 0.03)
 
-    def evaluate(g, sigma):
-        uu, vv, ww = _apply_h(_g_to_mat(g), xh, yh)
-        return _model(B, uu, vv, sigma), uu, vv, ww
+@dataclass(frozen=True)
+class _State:
+    """Parameters of the image model and what they predict.
 
-    S, uu, vv, ww = evaluate(g, sigma)
-    a, b = np.linalg.lstsq(np.stack([np.ones(N), S[0]], axis=1), I, rcond=None)[0]
-    if not b > min_contrast:
-        return done(None)
-    c1 = c2 = 0.0
+    ``g``: 8 homography entries, ``sigma``: blur (cells), ``a, b``: black level and
+    contrast, ``c1, c2``: lighting gradient; ``S``: :func:`blurred_pattern` at the pixels,
+    ``ww``: the homography's denominator, ``r``: residual, ``corners_n``: the tag corners.
+    """
 
-    def residual(S, a, b, c1, c2):
-        gain = 1.0 + c1 * xh + c2 * yh
-        return I - gain * (a + b * S[0]), gain
+    g: np.ndarray
+    sigma: float
+    a: float
+    b: float
+    c1: float
+    c2: float
+    S: np.ndarray
+    uu: np.ndarray
+    vv: np.ndarray
+    ww: np.ndarray
+    r: np.ndarray
+    gain: np.ndarray
+    cost: float
+    corners_n: np.ndarray
 
-    r, gain = residual(S, a, b, c1, c2)
-    cost = float(r @ r)
-    lam = 1e-4
-    corners_n = _corners_from_g(g, n)
-    it = 0
-    converged = False
-    JTJ = None
-    J = np.empty((13, N))
-    move = np.inf
-    for it in range(1, max_iterations + 1):  # noqa: B007
-        k = gain * b
-        du = k * S[1]
-        dv = k * S[2]
-        iw = 1.0 / ww
-        xw = xh * iw
-        yw = yh * iw
+
+class _PatternFit:
+    """Damped Gauss-Newton (Levenberg-Marquardt) fit of the image model to the pixels."""
+
+    def __init__(self, B, xh, yh, I, n: int, sc: float) -> None:
+        self.B, self.xh, self.yh, self.I, self.n, self.sc = B, xh, yh, I, n, sc
+        self.N = I.size
+
+    def evaluate(self, g: np.ndarray, sigma: float) -> tuple[np.ndarray, ...]:
+        uu, vv, ww = _apply_h(_g_to_mat(g), self.xh, self.yh)
+        return blurred_pattern(self.B, uu, vv, sigma), uu, vv, ww
+
+    def residual(self, S, a, b, c1, c2) -> tuple[np.ndarray, np.ndarray]:
+        gain = 1.0 + c1 * self.xh + c2 * self.yh
+        return self.I - gain * (a + b * S[0]), gain
+
+    def state(self, g, sigma, a, b, c1, c2, S, uu, vv, ww, corners_n) -> _State:
+        r, gain = self.residual(S, a, b, c1, c2)
+        return _State(g, sigma, a, b, c1, c2, S, uu, vv, ww, r, gain, float(r @ r), corners_n)
+
+    def initial_state(self, g: np.ndarray, sigma: float) -> _State:
+        """Geometry ``g`` and blur ``sigma``; levels by linear least squares, no gradient."""
+        S, uu, vv, ww = self.evaluate(g, sigma)
+        A = np.stack([np.ones(self.N), S[0]], axis=1)
+        a, b = np.linalg.lstsq(A, self.I, rcond=None)[0]
+        return self.state(g, sigma, a, b, 0.0, 0.0, S, uu, vv, ww, _corners_from_g(g, self.n))
+
+    def jacobian(self, J: np.ndarray, st: _State) -> None:
+        """Fill ``J`` (13, N): d model / d (g, sigma, a, b, c1, c2)."""
+        k = st.gain * st.b
+        du = k * st.S[1]
+        dv = k * st.S[2]
+        iw = 1.0 / st.ww
+        xw = self.xh * iw
+        yw = self.yh * iw
         np.multiply(du, xw, out=J[0])
         np.multiply(du, yw, out=J[1])
         np.multiply(du, iw, out=J[2])
         np.multiply(dv, xw, out=J[3])
         np.multiply(dv, yw, out=J[4])
         np.multiply(dv, iw, out=J[5])
-        t6 = -(du * uu + dv * vv)
+        t6 = -(du * st.uu + dv * st.vv)
         np.multiply(t6, xw, out=J[6])
         np.multiply(t6, yw, out=J[7])
-        np.multiply(k, S[3], out=J[8])
-        J[9] = gain
-        np.multiply(gain, S[0], out=J[10])
-        base = a + b * S[0]
-        np.multiply(xh, base, out=J[11])
-        np.multiply(yh, base, out=J[12])
-        JTJ = J @ J.T
-        JTr = J @ r
+        np.multiply(k, st.S[3], out=J[8])
+        J[9] = st.gain
+        np.multiply(st.gain, st.S[0], out=J[10])
+        base = st.a + st.b * st.S[0]
+        np.multiply(self.xh, base, out=J[11])
+        np.multiply(self.yh, base, out=J[12])
+
+    def damped_step(self, st: _State, JTJ, JTr, lam: float, move: float, tol_px: float):
+        """Up to 6 damped steps from ``st``, raising the damping after each rejection.
+
+        Returns ``(outcome, new_state, move, lam)``: outcome ``"fail"`` (singular or
+        non-finite step), ``"converged"`` (the step is negligible: at the optimum),
+        ``"accepted"`` (``new_state`` lowers the cost) or ``"rejected"``; ``move`` is the
+        largest corner motion of the last step tried (px), kept from the caller if no step
+        got that far.
+        """
         dg2 = np.maximum(np.diag(JTJ), 1e-30)
-        accepted = False
         for _try in range(6):
             try:
                 delta = np.linalg.solve(JTJ + np.diag(lam * dg2), JTr)
             except np.linalg.LinAlgError:
-                return done(None)
+                return "fail", None, move, lam
             if not np.all(np.isfinite(delta)):
-                return done(None)
-            g_new = g + delta[:8]
-            sig_new = sigma + delta[8]
+                return "fail", None, move, lam
+            g_new = st.g + delta[:8]
+            sig_new = st.sigma + delta[8]
             try:
-                new_corners = _corners_from_g(g_new, n)
+                new_corners = _corners_from_g(g_new, self.n)
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
-            move = float(np.max(np.abs(new_corners - corners_n))) * sc
-            if move < tol_px and abs(delta[8]) < 1e-2 * sigma:
-                converged = True  # the step is negligible: at the optimum
-                break
+            move = float(np.max(np.abs(new_corners - st.corners_n))) * self.sc
+            if move < tol_px and abs(delta[8]) < 1e-2 * st.sigma:
+                return "converged", None, move, lam
             if not (0.02 < sig_new < 2.0):
                 lam *= 10.0
                 continue
-            S_new, uu_n, vv_n, ww_n = evaluate(g_new, sig_new)
-            a_n, b_n = a + delta[9], b + delta[10]
-            c1_n, c2_n = c1 + delta[11], c2 + delta[12]
-            r_new, gain_new = residual(S_new, a_n, b_n, c1_n, c2_n)
-            cost_new = float(r_new @ r_new)
-            if cost_new <= cost:
-                accepted = True
-                break
+            S_new, uu_n, vv_n, ww_n = self.evaluate(g_new, sig_new)
+            a_n, b_n = st.a + delta[9], st.b + delta[10]
+            c1_n, c2_n = st.c1 + delta[11], st.c2 + delta[12]
+            new = self.state(
+                g_new, sig_new, a_n, b_n, c1_n, c2_n, S_new, uu_n, vv_n, ww_n, new_corners
+            )
+            if new.cost <= st.cost:
+                return "accepted", new, move, lam
             lam *= 10.0
-        if converged or not accepted:
-            converged = converged or move < 10 * tol_px
-            break
-        g, sigma, a, b, c1, c2 = g_new, sig_new, a_n, b_n, c1_n, c2_n
-        S, uu, vv, ww, r, gain, cost = S_new, uu_n, vv_n, ww_n, r_new, gain_new, cost_new
-        corners_n = new_corners
-        lam = max(lam * 0.1, 1e-7)
-        if move < tol_px:
-            converged = True
-            break
-    if not converged or JTJ is None:
-        return done(None)
-    corners = to_img(corners_n * sc + ctr)
-    if not np.all(np.isfinite(corners)) or np.max(np.abs(corners - c0)) > max(0.35 * cell_px, 1.5):
-        return done(None)
-    model = gain * (a + b * S[0])
-    mc = model - model.mean()
-    ic = I - I.mean()
-    corr = float(mc @ ic / max(np.linalg.norm(mc) * np.linalg.norm(ic), 1e-12))
-    info = ModelFitInfo(sigma * cell_px, b, corr, it, rot, N)
-    if b < min_contrast or corr < min_correlation:
-        log.debug("tag %s: model fit rejected (%r)", tag_id, info)
-        return done(None, info)
-    # covariance of the geometry from the final normal equations (Cramer-Rao bound)
-    sig2 = cost / max(N - 13, 1)
-    try:
-        cov_g = sig2 * np.linalg.inv(JTJ)[:8, :8]
-    except np.linalg.LinAlgError:
-        return done(None, info)
+        return "rejected", None, move, lam
+
+    def solve(
+        self, st: _State, max_iterations: int, tol_px: float
+    ) -> tuple[_State, np.ndarray, int] | None:
+        """Iterate from ``st`` until no corner moves more than ``tol_px``.
+
+        Returns ``(state, JTJ, iterations)`` (``JTJ``: the last normal matrix), or None
+        when the fit fails or does not converge.
+        """
+        lam = 1e-4
+        it = 0
+        converged = False
+        JTJ = None
+        J = np.empty((13, self.N))
+        move = np.inf
+        for it in range(1, max_iterations + 1):  # noqa: B007
+            self.jacobian(J, st)
+            JTJ = J @ J.T
+            JTr = J @ st.r
+            outcome, new, move, lam = self.damped_step(st, JTJ, JTr, lam, move, tol_px)
+            if outcome == "fail":
+                return None
+            if outcome != "accepted":
+                converged = outcome == "converged" or move < 10 * tol_px
+                break
+            st = new
+            lam = max(lam * 0.1, 1e-7)
+            if move < tol_px:
+                converged = True
+                break
+        if not converged or JTJ is None:
+            return None
+        return st, JTJ, it
+
+
+def _centre_and_covariance(
+    g: np.ndarray,
+    n: int,
+    sc: float,
+    ctr: np.ndarray,
+    cov_g: np.ndarray,
+    to_img: Callable[[np.ndarray], np.ndarray],
+    dist: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Image of the tag centre and its covariance, propagated from the geometry's ``cov_g``
+    (finite-difference Jacobians of the centre and, with distortion, of the lens)."""
     cen_n = _centre_from_g(g, n)
     Jc = np.empty((2, 8))
     for j in range(8):
@@ -530,6 +629,4 @@ def fit_tag_model(
             e[j] = 1e-3
             Dd[:, j] = (to_img((cen_u + e)[None])[0] - cen_img) / 1e-3
         Jc = Dd @ Jc
-    cov = Jc @ cov_g @ Jc.T
-    res = RefineResult(corners, cen_img, cov, float(np.sqrt(sig2)), int(N))
-    return done(res, info)
+    return cen_img, Jc @ cov_g @ Jc.T
