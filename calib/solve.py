@@ -376,76 +376,121 @@ def calibrate(
         raise InputError(
             f"only {len(dets)} usable view(s); the {model} model needs at least {need}"
         )
-    names = [d.name for d in dets]
-    obj = [d.object_mm.astype(np.float64) for d in dets]
-    img = [d.image_px.astype(np.float64) for d in dets]
-    ids = [d.ids.copy() for d in dets]
-    rejected_ids: dict[str, list[int]] = {n: [] for n in names}
-    rejected_views: list[tuple[str, str]] = []
-
+    views = _Views(
+        [d.name for d in dets],
+        [d.object_mm.astype(np.float64) for d in dets],
+        [d.image_px.astype(np.float64) for d in dets],
+        [d.ids.copy() for d in dets],
+    )
     guess = None
     iterations = 0
     sigma = float("nan")
     while True:
-        K, D, rv, tv, _ = _solve(model, obj, img, image_size, guess)
+        K, D, rv, tv, _ = _solve(model, views.obj, views.img, image_size, guess)
         iterations += 1
         guess = (K, D)
-        res = [img[i] - _project(model, K, D, obj[i], rv[i], tv[i]) for i in range(len(obj))]
-        comp = np.concatenate([r.ravel() for r in res])
-        sigma = max(1.4826 * float(np.median(np.abs(comp))), 0.01)
-        thr = point_k * sigma
-        res = [
-            _robust_residuals(model, K, D, obj[i], img[i], rv[i], tv[i], thr)
-            for i in range(len(obj))
-        ]
-        norms = [np.linalg.norm(r, axis=1) for r in res]
-        # a view's RMS over its inlier points: gross single-point outliers are handled below,
-        # point by point, without discarding the whole view
-        view_rms = np.array(
-            [np.sqrt(np.mean(n[n <= thr] ** 2)) if np.any(n <= thr) else np.inf for n in norms]
-        )
-        out_frac = np.array([np.mean(n > thr) for n in norms])
-        med = float(np.median(view_rms))
+        sigma, thr, norms, view_rms, out_frac = _residual_stats(model, views, K, D, rv, tv, point_k)
         if iterations > max_iterations:
             log.warning("outlier rejection stopped after %d rounds", max_iterations)
             break
-        bad_view = None
+        med = float(np.median(view_rms))
         score = np.maximum(view_rms / max(view_factor * med, 0.1), out_frac / 0.3)
         worst = int(np.argmax(score))
-        if score[worst] > 1.0 and len(obj) > need:
-            bad_view = worst
+        if score[worst] > 1.0 and len(views.obj) > need:
             why = (
                 f"view RMS {view_rms[worst]:.3f} px vs median {med:.3f} px"
                 if view_rms[worst] > max(view_factor * med, 0.1)
                 else f"{out_frac[worst]:.0%} of its points are outliers"
             )
-        if bad_view is not None:
-            rejected_views.append((names[bad_view], why))
-            log.info("rejected view %s: %s", names[bad_view], why)
-            for lst in (names, obj, img, ids):
-                del lst[bad_view]
+            log.info("rejected view %s: %s", views.names[worst], why)
+            views.drop(worst, why)
             continue
-        changed = False
-        for i in range(len(obj) - 1, -1, -1):
-            keep = norms[i] <= thr
-            if np.all(keep):
-                continue
-            changed = True
-            rejected_ids[names[i]] += ids[i][~keep].tolist()
-            obj[i], img[i], ids[i] = obj[i][keep], img[i][keep], ids[i][keep]
-            if keep.sum() < min_points:
-                rejected_views.append((names[i], f"only {int(keep.sum())} points left"))
-                for lst in (names, obj, img, ids):
-                    del lst[i]
-        if len(obj) < need:
+        changed = views.drop_points(norms, thr, min_points)
+        if len(views.obj) < need:
             raise InputError(
-                f"only {len(obj)} view(s) left after outlier rejection; the {model} model "
+                f"only {len(views.obj)} view(s) left after outlier rejection; the {model} model "
                 f"needs at least {need}"
             )
         if not changed:
             break
+    return _final_fit(model, views, image_size, guess, iterations, sigma)
 
-    # final solve with standard deviations
+
+@dataclass
+class _Views:
+    """The views still in the calibration (parallel lists) and what was rejected."""
+
+    names: list[str]
+    obj: list[np.ndarray]
+    img: list[np.ndarray]
+    ids: list[np.ndarray]
+    rejected_ids: dict[str, list[int]] = field(init=False)
+    rejected_views: list[tuple[str, str]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.rejected_ids = {n: [] for n in self.names}
+
+    def drop(self, i: int, why: str) -> None:
+        """Reject view ``i``."""
+        self.rejected_views.append((self.names[i], why))
+        for lst in (self.names, self.obj, self.img, self.ids):
+            del lst[i]
+
+    def drop_points(self, norms: list[np.ndarray], thr: float, min_points: int) -> bool:
+        """Reject the points whose residual norm exceeds ``thr``, and the views left with
+        fewer than ``min_points``; whether anything was rejected."""
+        changed = False
+        for i in range(len(self.obj) - 1, -1, -1):
+            keep = norms[i] <= thr
+            if np.all(keep):
+                continue
+            changed = True
+            self.rejected_ids[self.names[i]] += self.ids[i][~keep].tolist()
+            self.obj[i], self.img[i], self.ids[i] = (
+                self.obj[i][keep],
+                self.img[i][keep],
+                self.ids[i][keep],
+            )
+            if keep.sum() < min_points:
+                self.rejected_views.append((self.names[i], f"only {int(keep.sum())} points left"))
+                for lst in (self.names, self.obj, self.img, self.ids):
+                    del lst[i]
+        return changed
+
+
+def _residual_stats(
+    model: str, views: _Views, K, D, rv, tv, point_k: float
+) -> tuple[float, float, list[np.ndarray], np.ndarray, np.ndarray]:
+    """Robust residual scale ``sigma`` (px), the point threshold ``point_k * sigma``, each
+    view's residual norms, inlier RMS and outlier fraction."""
+    obj, img = views.obj, views.img
+    res = [img[i] - _project(model, K, D, obj[i], rv[i], tv[i]) for i in range(len(obj))]
+    comp = np.concatenate([r.ravel() for r in res])
+    sigma = max(1.4826 * float(np.median(np.abs(comp))), 0.01)
+    thr = point_k * sigma
+    res = [
+        _robust_residuals(model, K, D, obj[i], img[i], rv[i], tv[i], thr) for i in range(len(obj))
+    ]
+    norms = [np.linalg.norm(r, axis=1) for r in res]
+    # a view's RMS over its inlier points: gross single-point outliers are handled point by
+    # point, without discarding the whole view
+    view_rms = np.array(
+        [np.sqrt(np.mean(n[n <= thr] ** 2)) if np.any(n <= thr) else np.inf for n in norms]
+    )
+    out_frac = np.array([np.mean(n > thr) for n in norms])
+    return sigma, thr, norms, view_rms, out_frac
+
+
+def _final_fit(
+    model: str,
+    views: _Views,
+    image_size: tuple[int, int],
+    guess: tuple[np.ndarray, np.ndarray] | None,
+    iterations: int,
+    sigma: float,
+) -> Calibration:
+    """The final solve on the kept views, with the parameters' standard deviations."""
+    names, obj, img, ids = views.names, views.obj, views.img, views.ids
     if model == "fisheye":
         K, D, rv, tv, _ = _solve(model, obj, img, image_size, guess)
         std_v = _fisheye_std(K, D, obj, img, rv, tv)
@@ -461,10 +506,10 @@ def calibrate(
         std = {k: float(s) for k, s in zip(keys, std_v, strict=True)}
     else:
         std = {k: float(std_v[i]) for i, k in enumerate(keys)}
-    views: list[ViewFit] = []
+    fits: list[ViewFit] = []
     for i in range(len(obj)):
         r = img[i] - _project(model, K, dist, obj[i], rv[i], tv[i])
-        views.append(
+        fits.append(
             ViewFit(
                 names[i],
                 ids[i],
@@ -473,10 +518,10 @@ def calibrate(
                 r,
                 np.ravel(rv[i]),
                 np.ravel(tv[i]),
-                rejected_ids[names[i]],
+                views.rejected_ids[names[i]],
             )
         )
-    all_r = np.vstack([v.residual_px for v in views])
+    all_r = np.vstack([v.residual_px for v in fits])
     rms = float(np.sqrt(np.mean(np.sum(all_r**2, axis=1))))
     camera = CameraModel(int(image_size[0]), int(image_size[1]), K, dist, cam_model, rms, std)
-    return Calibration(camera, model, views, rejected_views, std, iterations, sigma)
+    return Calibration(camera, model, fits, views.rejected_views, std, iterations, sigma)
