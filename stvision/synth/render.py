@@ -32,8 +32,7 @@ from typing import Any
 import numpy as np
 
 from stvision.errors import InputError, UserError
-from stvision.records import TRUTH_COLUMNS as _TRUTH_COLUMNS
-from stvision.records import Frame
+from stvision.records import TRUTH_COLUMNS, Frame
 from stvision.synth.motion import (
     BaseMotion,
     ShearFrame,
@@ -45,6 +44,7 @@ from stvision.synth.scene import Scene, SceneSpec
 
 __all__ = [
     "TRUTH_COLUMNS",
+    "VIDEO_NAMES",
     "TruthRow",
     "SynthSource",
     "build_motion",
@@ -53,8 +53,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-TRUTH_COLUMNS = _TRUTH_COLUMNS
 
 
 @dataclass(frozen=True, slots=True)
@@ -244,7 +242,9 @@ def iter_frames(
         yield src.frame(i)
 
 
-_VIDEO_NAMES = {"ffv1": "video.mkv", "mp4v": "video.mp4", "raw": "video.avi"}
+#: Video file name per codec of :func:`render_scene`.
+VIDEO_NAMES = {"ffv1": "video.mkv", "mp4v": "video.mp4", "raw": "video.avi"}
+_VIDEO_NAMES = VIDEO_NAMES  # benchmarks/bench_extract.py imports this name (to be removed)
 
 
 def _video_writer(path: Path, codec: str, fps: float, size: tuple[int, int]) -> Any:
@@ -296,10 +296,8 @@ def render_scene(
     dict
         ``{"video", "truth", "camera", "targets", "scene"}`` -> paths.
     """
-    import cv2
-
-    if codec not in _VIDEO_NAMES:
-        raise UserError(f"codec must be one of {', '.join(_VIDEO_NAMES)}, got {codec!r}")
+    if codec not in VIDEO_NAMES:
+        raise UserError(f"codec must be one of {', '.join(VIDEO_NAMES)}, got {codec!r}")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -310,7 +308,7 @@ def render_scene(
     t_prep = time.perf_counter() - t_prep
     sc = src.scene
     paths = {
-        "video": out / _VIDEO_NAMES[codec],
+        "video": out / VIDEO_NAMES[codec],
         "truth": out / "truth.csv",
         "camera": out / "camera.yaml",
         "targets": out / "targets.yaml",
@@ -326,17 +324,32 @@ def render_scene(
     )
     sc.targets_config().save(paths["targets"])
     writer, color = _video_writer(paths["video"], codec, spec.fps, (spec.width, spec.height))
-    n = len(src)
     if progress is None:
         progress = sys.stderr.isatty()
+    t_render = time.perf_counter()
+    _write_frames(src, writer, color, paths["truth"], progress)
+    t_render = time.perf_counter() - t_render
+    timing_s = {"prepare": round(t_prep, 3), "render": round(t_render, 3)}
+    info = _scene_info(spec, src, codec, timing_s)
+    paths["scene"].write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
+    n = len(src)
+    log.info("rendered %d frames in %.1f s (%.1f frames/s)", n, t_render, n / max(t_render, 1e-9))
+    return paths
+
+
+def _write_frames(src: SynthSource, writer: Any, color: bool, truth: Path, progress: bool) -> None:
+    """Render every frame of ``src`` into the video ``writer`` and its truth rows into
+    ``truth`` (the writer is released at the end)."""
+    import cv2
+
+    n = len(src)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="frame", desc="synth", file=sys.stderr)
-    t_render = time.perf_counter()
     try:
-        with paths["truth"].open("w", newline="") as fh:
+        with truth.open("w", newline="") as fh:
             wr = csv.writer(fh)
             wr.writerow(TRUTH_COLUMNS)
             for i in range(n):
@@ -351,10 +364,17 @@ def render_scene(
         writer.release()
         if bar is not None:
             bar.close()
-    t_render = time.perf_counter() - t_render
-    info = {
+
+
+def _scene_info(
+    spec: SceneSpec, src: SynthSource, codec: str, timing_s: dict[str, float]
+) -> dict[str, Any]:
+    """The content of ``scene.json``: conventions, camera pose, layout, footprint, spec."""
+    sc = src.scene
+    rvec, tvec = sc.rvec, sc.tvec
+    return {
         "generator": "stvision synth",
-        "frames": n,
+        "frames": len(src),
         "fps": spec.fps,
         "exposure": spec.exposure,
         "time_convention": "time_s = frame / fps + exposure / (2 fps) (mid-exposure)",
@@ -375,12 +395,9 @@ def render_scene(
             if src.motion.frame is None
             else [float(f) for f in src.motion.frame.frequencies_hz]
         ),
-        "timing_s": {"prepare": round(t_prep, 3), "render": round(t_render, 3)},
+        "timing_s": timing_s,
         "spec": spec.to_dict(),
     }
-    paths["scene"].write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
-    log.info("rendered %d frames in %.1f s (%.1f frames/s)", n, t_render, n / max(t_render, 1e-9))
-    return paths
 
 
 def _json_default(o: Any) -> Any:
