@@ -54,7 +54,7 @@ def run(quick: bool = False) -> list[dict]:
             "benchmark": "synth 1280x720",
             "metric": "frames/s (render only)",
             "ours": round(rate, 1),
-            "anchor": "issue 2",
+            "anchor": "-",
             "target": ">= 20",
             "pass": rate >= 20,
         }
@@ -88,7 +88,7 @@ def run(quick: bool = False) -> list[dict]:
             "benchmark": "centroid vs quadrature",
             "metric": "max error px",
             "ours": round(worst, 5),
-            "anchor": "issue 2",
+            "anchor": "-",
             "target": "<= 0.01",
             "pass": worst <= 0.01,
         }
@@ -104,7 +104,7 @@ def run(quick: bool = False) -> list[dict]:
                 "benchmark": f"apriltag corners ({label})",
                 "metric": "RMS px",
                 "ours": round(rms, 4),
-                "anchor": "PITFALLS 0.03-0.05",
+                "anchor": "expected 0.03-0.05",
                 "target": "<= 0.05" if label == "clean" else "<= 0.08",
                 "pass": rms <= (0.05 if label == "clean" else 0.08),
             }

@@ -14,15 +14,15 @@ Metric: displacement RMS error in pixels (position minus its frame-0 value, agai
 same for the truth projected through the true camera), over frames where the method
 reports the tag (both methods' coverage reported).
 
-Recorded video (``../shared/datasets/building-model-4storey``): share of the 28 dots valid in
-every frame, and floor consistency: per floor, each dot's x (and y) displacement fitted to
-the mean displacement of the other six with its own gain and offset; RMS of the residuals
-(the issue's metric), and, as diagnostics, with the floor's mean x, y displacement and
-in-plane rotation as regressors (rotation during the pull is not a linear gain), per dot
-for the worst floor, and the same metric on independent positions (darkness-weighted dot
-centroids, :func:`dark_centroids`): where those reach the same figure, the excess over a
-linear gain is in the scene (the floor twisting, the hand on the right-hand column), not
-in the tracker.
+Recorded video (the ``building-model-4storey`` dataset, in a ``shared/datasets/`` folder
+beside the checkout; skipped when absent): share of the 28 dots valid in every frame, and
+floor consistency: per floor, each dot's x (and y) displacement fitted to the mean
+displacement of the other six with its own gain and offset; RMS of the residuals, and, as
+diagnostics, with the floor's mean x, y displacement and in-plane rotation as regressors
+(rotation during the pull is not a linear gain), per dot for the worst floor, and the same
+metric on independent positions (darkness-weighted dot centroids, :func:`dark_centroids`):
+where those reach the same figure, the excess over a linear gain is in the scene (the floor
+twisting, the hand on the right-hand column), not in the tracker.
 """
 
 from __future__ import annotations
@@ -162,9 +162,12 @@ def _row(bench, metric, ours, anchor, target, passed, **extra):
 
 
 def _scenes(quick: bool) -> list[dict]:
-    import tempfile
-
     n = 90 if quick else 240
+    return _clean_rows(n) + _hard_rows(n)
+
+
+def _clean_rows(n: int) -> list[dict]:
+    """The clean scene: accuracy, speed and start-up against the anchor, other modes."""
     rows = []
     cam, cfg, frames, truth = _render(False, n)
     start: dict = {}
@@ -218,6 +221,14 @@ def _scenes(quick: bool) -> list[dict]:
                 fps=round(fpo, 1),
             )
         )
+    return rows
+
+
+def _hard_rows(n: int) -> list[dict]:
+    """The hard scene, as rendered and through mp4v: accuracy against the anchor."""
+    import tempfile
+
+    rows = []
     cam, cfg, frames, truth = _render(True, n)
     P, fps = _run_ours(cam, cfg, frames)
     A, fps_a = _run_anchor(frames, cfg)
@@ -356,7 +367,7 @@ def track_video(n: int | None = None) -> tuple[np.ndarray, float, float]:
 
 def _video(quick: bool) -> list[dict]:
     if not VIDEO.is_dir():
-        return [_row("recorded video", "skipped (no ../shared)", None, None, "-", True)]
+        return [_row("recorded video", "skipped (no shared/datasets)", None, None, "-", True)]
     P, fps, dfps = track_video(200 if quick else None)
     valid = np.isfinite(P[..., 0])
     cons = floor_consistency(P, P[0, :, 0])
@@ -364,21 +375,38 @@ def _video(quick: bool) -> list[dict]:
     Q = dark_centroids(files, P)
     cons_q = floor_consistency(Q, Q[0, :, 0])
     d = (P - P[0]) - (Q - Q[0])
-    worst = int(np.argmax(cons["gain_x"]))
-    right = 7 * worst + 6  # the floor's rightmost dot, on the column the hand touches
     pull = floor_consistency(P, P[0, :, 0], exclude=slice(50, 87))
-    n = P.shape[0]
+    label = f"recorded ({P.shape[0]} frames)"
     rows = [
         _row(
-            f"recorded ({n} frames)",
+            label,
             "targets valid in every frame",
             int(valid.all(axis=0).sum()),
             None,
             "28",
             bool(valid.all()),
         ),
+        *_consistency_rows(label, P, Q, cons, cons_q, pull, d),
         _row(
-            f"recorded ({n} frames)",
+            label,
+            "tracking fps (28 dots, 1300x2046)",
+            round(fps, 1),
+            None,
+            "report",
+            True,
+            decode_fps=round(dfps, 1),
+        ),
+    ]
+    return rows
+
+
+def _consistency_rows(label, P, Q, cons, cons_q, pull, d) -> list[dict]:
+    """Floor-consistency rows of the recorded video (tracker ``P``, dark centroids ``Q``)."""
+    worst = int(np.argmax(cons["gain_x"]))
+    right = 7 * worst + 6  # the floor's rightmost dot, on the column the hand touches
+    return [
+        _row(
+            label,
             "worst floor x RMS px (own gain)",
             round(float(cons["gain_x"].max()), 3),
             None,
@@ -387,7 +415,7 @@ def _video(quick: bool) -> list[dict]:
             per_floor=np.round(cons["gain_x"], 3).tolist(),
         ),
         _row(
-            f"recorded ({n} frames)",
+            label,
             "worst floor y RMS px (own gain)",
             round(float(cons["gain_y"].max()), 3),
             None,
@@ -396,7 +424,7 @@ def _video(quick: bool) -> list[dict]:
             per_floor=np.round(cons["gain_y"], 3).tolist(),
         ),
         _row(
-            f"recorded ({n} frames)",
+            label,
             "worst floor x/y RMS px (gain + floor rotation)",
             round(float(max(cons["rot_x"].max(), cons["rot_y"].max())), 3),
             None,
@@ -406,7 +434,7 @@ def _video(quick: bool) -> list[dict]:
             per_floor_y=np.round(cons["rot_y"], 3).tolist(),
         ),
         _row(
-            f"recorded ({n} frames)",
+            label,
             "cross-check: worst floor x RMS px (own gain) of independent dark centroids",
             round(float(cons_q["gain_x"].max()), 3),
             None,
@@ -416,7 +444,7 @@ def _video(quick: bool) -> list[dict]:
             tracker_minus_centroid_rms_px=round(float(np.sqrt(np.nanmean(d**2))), 3),
         ),
         _row(
-            f"recorded ({n} frames)",
+            label,
             "worst floor: x RMS px (own gain) per dot, left to right",
             round(float(cons["gain_x"].max()), 3),
             None,
@@ -428,7 +456,7 @@ def _video(quick: bool) -> list[dict]:
             rightmost_dot=right,
         ),
         _row(
-            f"recorded ({n} frames)",
+            label,
             "floor x RMS px (own gain) w/o the pull, frames 50-86",
             round(float(pull["gain_x"].max()), 3),
             None,
@@ -436,17 +464,7 @@ def _video(quick: bool) -> list[dict]:
             True,
             per_floor=np.round(pull["gain_x"], 3).tolist(),
         ),
-        _row(
-            f"recorded ({n} frames)",
-            "tracking fps (28 dots, 1300x2046)",
-            round(fps, 1),
-            None,
-            "report",
-            True,
-            decode_fps=round(dfps, 1),
-        ),
     ]
-    return rows
 
 
 def run(quick: bool = False) -> list[dict]:
