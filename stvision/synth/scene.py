@@ -1,6 +1,7 @@
-"""The synthetic scene's renderer: a :class:`~stvision.synth.spec.SceneSpec` made into frames.
+"""The synthetic scene's renderer: a :class:`SceneSpec` made into frames.
 
-Image formation (see :mod:`stvision.synth.optics`): every pixel integrates ``S x S`` rays
+The scene's description (:class:`SceneSpec`, :class:`Patch`, :class:`MotionSpec`, from
+:mod:`stvision.synth.spec`) is re-exported here. Image formation (see :mod:`stvision.synth.optics`): every pixel integrates ``S x S`` rays
 traced through the exact distorted camera model to the plane. Textures
 (:mod:`stvision.synth.textures`) are pre-filtered by the lens point-spread function, which
 also band-limits them so that the ``S x S`` box integration has no staircase: a sub-pixel
@@ -11,9 +12,6 @@ Cost control: the static background (and the fixed reference tag) is rendered on
 moving target gets a region of interest covering its motion range, whose rays are traced
 once, so a frame costs a few texture look-ups (``cv2.remap``) per target and sub-exposure
 sample, plus gain, noise and quantisation of the full frame.
-
-The scene's description (:class:`SceneSpec`, :class:`Patch`, :class:`MotionSpec`) is
-re-exported here.
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ Public API::
     observations = tracker.track(frame)             # one per target, targets-file order
     tracker.reset()
 
-Tag targets: :mod:`stvision.track.apriltag_tracker` (full-frame acquisition, ROI tracking)
-with edge-fit refinement (:mod:`stvision.track.refine`). Template and dot targets:
+Tag targets: :mod:`stvision.track.apriltag_tracker` (full-frame acquisition, template
+alignment) with sub-pixel corners from a fit of the tag's pattern
+(:mod:`stvision.track.model_fit`) or edge fits (:mod:`stvision.track.refine`). Template and dot targets:
 :mod:`stvision.track.template` (ZNCC + ECC, dark-dot fits, group consensus search).
 """
 

@@ -25,9 +25,12 @@ Boundary with the ``apriltag`` binding (apriltag-python 3.4.5), converted once i
 :func:`corners_from_detection`: its corners have the pixel *corner* as origin (subtract
 0.5 px for OpenCV's convention) and their order does not follow its key name
 (``lb-rb-rt-lt``); :func:`stvision.geometry.order_corners` sorts them by image geometry into
-TL, TR, BR, BL as seen. Also, with
-``decimate=1`` and ``blur != 0`` the binding blurs the caller's array *in place*: we always
-pass it a private copy in that case.
+TL, TR, BR, BL as seen. Also, with ``decimate=1`` and ``blur != 0`` the binding blurs the
+caller's array *in place*: we always pass it a private copy in that case.
+
+The module is longer than most (~630 lines) on purpose: :class:`AprilTagTracker` is one
+state machine (acquire, align, check identity, re-acquire) whose steps share the per-tag
+state; splitting it would scatter that state over modules.
 """
 
 from __future__ import annotations

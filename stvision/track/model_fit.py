@@ -42,6 +42,10 @@ Families whose black border is not the tag's outer edge (``tagCircle21h7``,
 
 Public API: :func:`tag_code_cells`, :func:`blurred_pattern`, :func:`fit_tag_model` (returns a
 :class:`~stvision.track.refine.RefineResult`, or None when the fit is not trustworthy).
+
+The module is longer than most (~630 lines) on purpose: the pattern model, its fit and the
+covariance of the result are one algorithm sharing one parametrisation (homography entries,
+blur, levels, lighting gradient).
 """
 
 from __future__ import annotations
