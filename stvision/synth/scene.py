@@ -1,12 +1,12 @@
 """The synthetic scene's renderer: a :class:`SceneSpec` made into frames.
 
 The scene's description (:class:`SceneSpec`, :class:`Patch`, :class:`MotionSpec`, from
-:mod:`stvision.synth.spec`) is re-exported here. Image formation (see :mod:`stvision.synth.optics`): every pixel integrates ``S x S`` rays
-traced through the exact distorted camera model to the plane. Textures
-(:mod:`stvision.synth.textures`) are pre-filtered by the lens point-spread function, which
-also band-limits them so that the ``S x S`` box integration has no staircase: a sub-pixel
-shift of a target changes the image continuously. Motion blur averages several
-sub-exposure samples of each moving target within the exposure.
+:mod:`stvision.synth.spec`) is re-exported here. Image formation (see
+:mod:`stvision.synth.optics`): every pixel integrates ``S x S`` rays traced through the exact
+distorted camera model to the plane. Textures (:mod:`stvision.synth.textures`) are
+pre-filtered by the lens point-spread function, which also band-limits them so that the
+``S x S`` box integration has no staircase: a sub-pixel shift of a target changes the image
+continuously. Motion blur averages several sub-exposure samples of each moving target.
 
 Cost control: the static background (and the fixed reference tag) is rendered once; each
 moving target gets a region of interest covering its motion range, whose rays are traced

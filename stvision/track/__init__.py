@@ -9,8 +9,9 @@ Public API::
 
 Tag targets: :mod:`stvision.track.apriltag_tracker` (full-frame acquisition, template
 alignment) with sub-pixel corners from a fit of the tag's pattern
-(:mod:`stvision.track.model_fit`) or edge fits (:mod:`stvision.track.refine`). Template and dot targets:
-:mod:`stvision.track.template` (ZNCC + ECC, dark-dot fits, group consensus search).
+(:mod:`stvision.track.model_fit`) or edge fits (:mod:`stvision.track.refine`). Template and
+dot targets: :mod:`stvision.track.template` (ZNCC + ECC, dark-dot fits, group consensus
+search).
 """
 
 from __future__ import annotations
