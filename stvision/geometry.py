@@ -45,6 +45,7 @@ __all__ = [
     "PlaneMapper",
     "estimate_plane_pose",
     "order_corners",
+    "choose_axes",
     "tag_object_points",
     "rest_positions",
     "check_resolution",
@@ -145,8 +146,13 @@ class PlanePose:
         return cv2.Rodrigues(self.R)[0].ravel()
 
 
-def _choose_axes(R_tag: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Rotation from world axes to the tag's axes (see module docstring)."""
+def choose_axes(R_tag: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Rotation ``A`` from world axes to the axes of a tag at pose ``(R_tag, t)``.
+
+    The world axes of the module docstring, chosen from the image geometry only: x the
+    tag's in-plane axis pointing most nearly toward image-right, y perpendicular to it in the
+    plane toward image-up, z = x cross y. The plane's rotation is ``R_tag @ A``.
+    """
     cands = [np.array(v, float) for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))]
     c0 = t / t[2]
     step = 1e-3 * np.linalg.norm(t)
@@ -164,6 +170,9 @@ def _choose_axes(R_tag: np.ndarray, t: np.ndarray) -> np.ndarray:
         y_axis = -y_axis
     z_axis = np.cross(x_axis, y_axis)
     return np.stack([x_axis, y_axis, z_axis], axis=1)
+
+
+_choose_axes = choose_axes  # benchmarks/bench_extract.py imports this name (to be removed)
 
 
 def estimate_plane_pose(
@@ -237,7 +246,7 @@ def estimate_plane_pose(
     R_tag = cv2.Rodrigues(rv)[0]
     if tv[2] <= 0:
         raise InputError("reference tag pose: the tag is behind the camera")
-    A = _choose_axes(R_tag, tv)
+    A = choose_axes(R_tag, tv)
     R = R_tag @ A
     return PlanePose(R, tv.copy(), err, int(np.count_nonzero(keep)), scatter, float(alt))
 

@@ -164,20 +164,26 @@ class _FamilyStruct(ctypes.Structure):
 
 @lru_cache(maxsize=1)
 def _library() -> ctypes.CDLL:
-    """The apriltag C library of the installed ``apriltag`` binding."""
+    """The apriltag C library of the installed ``apriltag`` binding.
+
+    Its shared library next to the binding (or, linked statically, the binding itself), else
+    a system ``libapriltag``: the first that defines the families' constructors.
+    """
     import apriltag
 
     here = Path(apriltag.__file__).parent
-    candidates = sorted(p for p in here.glob("*apriltag*") if "cpython" not in p.name)
-    candidates = [
-        p for p in candidates if p.suffix in (".so", ".dylib", ".dll") or ".so." in p.name
+    files = sorted(p for p in here.iterdir() if "apriltag" in p.name and p.is_file())
+    libs = [p for p in files if p.name.startswith("lib")] + [
+        p for p in files if not p.name.startswith("lib") and p.suffix in (".so", ".pyd", ".dylib")
     ]
-    found = ctypes.util.find_library("apriltag")
-    for path in [*map(str, candidates), *([found] if found else [])]:
+    system = ctypes.util.find_library("apriltag")
+    for path in [*map(str, libs), *([system] if system else [])]:
         try:
-            return ctypes.CDLL(path)
+            lib = ctypes.CDLL(path)
         except OSError:
             continue
+        if hasattr(lib, "tag36h11_create"):
+            return lib
     raise ConfigError(f"cannot load the apriltag C library (looked in {here})")
 
 

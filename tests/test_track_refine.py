@@ -129,7 +129,7 @@ def test_corner_bias_against_render_truth(px, blur, noise):
             assert np.linalg.norm(res.center_px - cen) < 0.03
             assert np.all(np.linalg.eigvalsh(res.cov_px2) > 0)
     rms = float(np.sqrt(np.mean(np.sum(np.square(err), axis=-1))))
-    assert abs(np.mean(rad)) < 0.01, np.mean(rad)  # the old edge fits: 0.1-0.6 px outward
+    assert abs(np.mean(rad)) < 0.01, np.mean(rad)  # edge fits of the border: 0.1-0.6 px outward
     assert rms < 0.04, rms
 
 
@@ -162,7 +162,7 @@ def test_rejections():
 
 
 def test_extract_scale_error_small_tags(tmp_path, capsys):
-    """End to end on ~28 px tags: the displacement's scale error in mm (was -2.8 to -3.3 %)."""
+    """End to end on ~28 px tags: the displacement's scale error in mm (edge fits: about -3 %)."""
     from stvision.cli import main
     from stvision.sinks.csv import read_result_csv
     from stvision.synth.render import render_scene
