@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stvision.track.model_fit import _model, _model_dense, fit_tag_model, tag_code_cells
+from stvision.track.model_fit import blurred_pattern, fit_tag_model, tag_code_cells
 
 SMALL = {"table": (-3.0, 3.0, -3.0, 3.0)}
 
@@ -45,15 +45,44 @@ def _radial(c: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def test_code_cells():
-    from stvision.synth.scene import tag_cells
+    from stvision.tags import tag_cells
 
     c = tag_code_cells("tag36h11", 7)
     assert c.shape == (8, 8)
     assert np.all(c[0] == 0) and np.all(c[:, -1] == 0)  # black border
-    np.testing.assert_array_equal(c, tag_cells(7))
+    np.testing.assert_array_equal(c, tag_cells("tag36h11", 7))
     assert tag_code_cells("tag25h9", 3).shape == (7, 7)
     assert tag_code_cells("tagCircle21h7", 0) is None
     assert tag_code_cells("tag36h11", 100000) is None
+
+
+def _dense_pattern(B: np.ndarray, u: np.ndarray, v: np.ndarray, sigma: float) -> np.ndarray:
+    """Reference for :func:`blurred_pattern`: the same sums over every cell."""
+    from scipy.special import ndtr
+
+    n = B.shape[0]
+
+    def funcs(x):
+        t = (x[:, None] - np.arange(n + 1)[None, :]) / sigma
+        P = ndtr(t)
+        D = np.exp(-0.5 * t * t) / np.sqrt(2.0 * np.pi)
+        tD = t * D
+        return (
+            P[:, :-1] - P[:, 1:],
+            (D[:, :-1] - D[:, 1:]) / sigma,
+            (tD[:, 1:] - tD[:, :-1]) / sigma,
+        )
+
+    fu, du, su = funcs(u)
+    fv, dv, sv = funcs(v)
+    return np.stack(
+        [
+            1.0 - np.sum((fv @ B) * fu, axis=1),
+            -np.sum((fv @ B) * du, axis=1),
+            -np.sum((dv @ B) * fu, axis=1),
+            -np.sum((sv @ B) * fu + (fv @ B) * su, axis=1),
+        ]
+    )
 
 
 def test_model_matches_dense_and_finite_differences():
@@ -62,15 +91,16 @@ def test_model_matches_dense_and_finite_differences():
     u = rng.uniform(-0.8, 8.8, 3000)
     v = rng.uniform(-0.8, 8.8, 3000)
     for sigma in (0.05, 0.2, 0.5):
-        S = _model(B, u, v, sigma)
-        dense = _model_dense(B, u, v, sigma)
+        S = blurred_pattern(B, u, v, sigma)
+        dense = _dense_pattern(B, u, v, sigma)
         np.testing.assert_allclose(S[0], dense[0], atol=1e-5)  # 4.5-sigma window cut-off
         np.testing.assert_allclose(S[1:], dense[1:], atol=1e-4 / sigma)
         e = 1e-6
+        M = blurred_pattern
         fd = [
-            (_model(B, u + e, v, sigma)[0] - _model(B, u - e, v, sigma)[0]) / (2 * e),
-            (_model(B, u, v + e, sigma)[0] - _model(B, u, v - e, sigma)[0]) / (2 * e),
-            (_model(B, u, v, sigma + e)[0] - _model(B, u, v, sigma - e)[0]) / (2 * e),
+            (M(B, u + e, v, sigma)[0] - M(B, u - e, v, sigma)[0]) / (2 * e),
+            (M(B, u, v + e, sigma)[0] - M(B, u, v - e, sigma)[0]) / (2 * e),
+            (M(B, u, v, sigma + e)[0] - M(B, u, v, sigma - e)[0]) / (2 * e),
         ]
         for k in range(3):
             np.testing.assert_allclose(S[k + 1], fd[k], atol=2e-4 / sigma)
@@ -99,7 +129,7 @@ def test_corner_bias_against_render_truth(px, blur, noise):
             assert np.linalg.norm(res.center_px - cen) < 0.03
             assert np.all(np.linalg.eigvalsh(res.cov_px2) > 0)
     rms = float(np.sqrt(np.mean(np.sum(np.square(err), axis=-1))))
-    assert abs(np.mean(rad)) < 0.01, np.mean(rad)  # the old edge fits: 0.1-0.6 px outward
+    assert abs(np.mean(rad)) < 0.01, np.mean(rad)  # edge fits of the border: 0.1-0.6 px outward
     assert rms < 0.04, rms
 
 
@@ -132,7 +162,7 @@ def test_rejections():
 
 
 def test_extract_scale_error_small_tags(tmp_path, capsys):
-    """End to end on ~28 px tags: the displacement's scale error in mm (was -2.8 to -3.3 %)."""
+    """End to end on ~28 px tags: the displacement's scale error in mm (edge fits: about -3 %)."""
     from stvision.cli import main
     from stvision.sinks.csv import read_result_csv
     from stvision.synth.render import render_scene

@@ -15,7 +15,7 @@
   runs in the tag's window as an identity check (a detection of the tag's ID elsewhere
   re-initialises the warp).
 - ``mode="detect"``: every frame detects each tag in a small window around its prediction
-  and refines it by edge fits (the former method; slower and noisier).
+  and refines it by edge fits (slower and noisier).
 - Both keep the per-frame cost independent of the image size.
 - Identity and geometry checks: the tag ID must match, a second detection of the same ID
   is disambiguated by distance to the prediction, and a detection whose size differs by
@@ -24,9 +24,13 @@
 Boundary with the ``apriltag`` binding (apriltag-python 3.4.5), converted once in
 :func:`corners_from_detection`: its corners have the pixel *corner* as origin (subtract
 0.5 px for OpenCV's convention) and their order does not follow its key name
-(``lb-rb-rt-lt``); we sort them by image geometry into TL, TR, BR, BL as seen. Also, with
-``decimate=1`` and ``blur != 0`` the binding blurs the caller's array *in place*: we always
-pass it a private copy in that case.
+(``lb-rb-rt-lt``); :func:`stvision.geometry.order_corners` sorts them by image geometry into
+TL, TR, BR, BL as seen. Also, with ``decimate=1`` and ``blur != 0`` the binding blurs the
+caller's array *in place*: we always pass it a private copy in that case.
+
+The module is longer than most (~630 lines) on purpose: :class:`AprilTagTracker` is one
+state machine (acquire, align, check identity, re-acquire) whose steps share the per-tag
+state; splitting it would scatter that state over modules.
 """
 
 from __future__ import annotations
@@ -36,7 +40,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stvision import tags
 from stvision.camera import CameraModel
+from stvision.geometry import order_corners
 from stvision.imaging import to_grey
 from stvision.records import Frame, Observation
 from stvision.targets import Target
@@ -52,44 +58,17 @@ from stvision.track.align import (
     warp_from_corners,
 )
 from stvision.track.model_fit import fit_tag_model
-from stvision.track.refine import border_cells, refine_tag
+from stvision.track.refine import refine_tag
 
-__all__ = ["AprilTagTracker", "corners_from_detection", "sort_corners_image_order"]
+__all__ = ["AprilTagTracker", "corners_from_detection"]
 
 log = logging.getLogger(__name__)
 
-#: Corner standard deviation assumed for unrefined detector corners (px), see PITFALLS.md.
+#: Corner standard deviation assumed for unrefined detector corners (px).
 DETECTOR_CORNER_SIGMA_PX = 0.05
 #: Absolute accuracy floor of an edge-refined reference centre (px; measured ~0.01 per axis
 #: on 75 px renders). Displacements do not carry it (it is common to all frames).
 REF_FLOOR_PX = 0.01
-
-
-def sort_corners_image_order(corners: np.ndarray) -> np.ndarray:
-    """Order four quadrilateral corners TL, TR, BR, BL as seen in the image.
-
-    The cycle is made clockwise on screen (image y down) and started at the corner from
-    which the edge that points most nearly toward image-right leaves (the top edge).
-
-    Parameters
-    ----------
-    corners : ndarray
-        ``(4, 2)`` corners in cyclic order (either direction).
-
-    Returns
-    -------
-    ndarray
-        ``(4, 2)`` corners TL, TR, BR, BL.
-    """
-    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    x, y = c[:, 0], c[:, 1]
-    area2 = np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)  # > 0: clockwise on screen
-    if area2 < 0:
-        c = c[::-1]
-    d = np.roll(c, -1, axis=0) - c
-    cosx = d[:, 0] / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
-    k = int(np.argmax(cosx + 1e-9 * np.arange(4)[::-1]))  # ties: first corner wins
-    return np.roll(c, -k, axis=0)
 
 
 def corners_from_detection(det: dict, offset_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
@@ -109,7 +88,7 @@ def corners_from_detection(det: dict, offset_xy: tuple[float, float] = (0.0, 0.0
     """
     raw = np.asarray(det["lb-rb-rt-lt"], dtype=np.float64).reshape(4, 2)
     c = raw - 0.5 + np.asarray(offset_xy, dtype=np.float64)
-    return sort_corners_image_order(c)
+    return order_corners(c)
 
 
 def _edge_px(corners: np.ndarray) -> float:
@@ -241,9 +220,9 @@ class AprilTagTracker:
         self._pool = None
 
         self.family = family
+        self.tag_family = tags.family(family)
         self.camera = camera
         self.refine = refine
-        self.cells = border_cells(family) if refine else None
         self.roi_margin = roi_margin
         self.min_roi_margin_px = min_roi_margin_px
         self.reacquire_every = max(1, int(reacquire_every))
@@ -270,7 +249,6 @@ class AprilTagTracker:
         self.n_roi_detect = 0  # ROI detections run (diagnostics)
         self.n_ecc_fail = 0  # steady-state alignments rejected (diagnostics)
 
-    # ------------------------------------------------------------------ detection
     def _detect(self, det, img: np.ndarray, decimate: float) -> list[dict]:
         if decimate == 1.0 and self.blur != 0.0:
             img = img.copy()  # the binding blurs its input in place in this configuration
@@ -327,7 +305,6 @@ class AprilTagTracker:
                 best = (dist, c, d)
         return None if best is None else (best[1], best[2])
 
-    # ------------------------------------------------------------------ observation
     def _observe(self, gray, frame: Frame, st: _TagState, corners, det) -> Observation:
         """Observation from detector corners (refined when enabled)."""
         quality = float(det.get("margin", np.nan))
@@ -335,8 +312,8 @@ class AprilTagTracker:
         if self.refine:
             # model fit of the whole tag (unbiased on small tags); edge fits as fallback
             res = fit_tag_model(gray, corners, st.target.tag_id, self.family, self.camera)
-            if res is None and self.cells is not None:
-                res = refine_tag(gray, corners, self.cells, self.camera)
+            if res is None and self.tag_family.outer_border:
+                res = refine_tag(gray, corners, self.tag_family.border_cells, self.camera)
         if res is not None:
             corners_out, centre, cov = res.corners_px, res.center_px, res.cov_px2
             # floor: model error of the fits (blur-shape mismatch, interpolation)
@@ -349,8 +326,14 @@ class AprilTagTracker:
         st.lost = False
         st.predictor.update(frame.index, centre)
         if self.mode == "ecc" and st.template is None:
+            fam = self.tag_family
             tpl = make_template(
-                gray, corners_out, centre, cells=self.cells or 8, gauss_size=self.ecc_blur
+                gray,
+                corners_out,
+                centre,
+                cells=fam.border_cells,
+                margin_cells=fam.offset_cells + 1.0,
+                gauss_size=self.ecc_blur,
             )
             if tpl is not None:
                 # the reference centre's own error is common to every later frame
@@ -371,7 +354,6 @@ class AprilTagTracker:
             True,
         )
 
-    # ------------------------------------------------------------------ ECC tracking
     def _accept(self, st: _TagState, rho: float) -> bool:
         if not rho >= self.ecc_min_corr:
             return False
@@ -558,7 +540,6 @@ class AprilTagTracker:
             return list(self._pool.map(fn, items))
         return [fn(x) for x in items]
 
-    # ------------------------------------------------------------------ per frame
     def track_gray(self, gray: np.ndarray, frame: Frame) -> list[Observation]:
         """Track on an already converted grey image (see :meth:`track`)."""
         n = len(self.states)
