@@ -77,12 +77,12 @@ def _spec(name: str, duration_s: float):
 
 def render(name: str, root: Path, duration_s: float) -> Path:
     """Render scene ``name`` into ``root/<name>-<duration>`` once (cached)."""
-    from stvision.synth.render import _VIDEO_NAMES, render_scene
+    from stvision.synth.render import VIDEO_NAMES, render_scene
 
     base = name.split("-")[0]
     codec = _CODECS[name]
     d = root / f"{name}-{duration_s:g}s"
-    if not (d / _VIDEO_NAMES[codec]).exists():
+    if not (d / VIDEO_NAMES[codec]).exists():
         render_scene(_spec(base, duration_s), d, codec=codec, progress=False)
     return d
 
@@ -97,7 +97,7 @@ def anchor(scene: Path) -> dict[str, Any]:
     from stvision.geometry import (
         PlaneMapper,
         PlanePose,
-        _choose_axes,
+        choose_axes,
         order_corners,
         tag_object_points,
     )
@@ -134,7 +134,7 @@ def anchor(scene: Path) -> dict[str, Any]:
             if okp:
                 R_tag = cv2.Rodrigues(rv)[0]
                 tv = tv.ravel()
-                pose = PlanePose(R_tag @ _choose_axes(R_tag, tv), tv)
+                pose = PlanePose(R_tag @ choose_axes(R_tag, tv), tv)
                 m = PlaneMapper(cam, pose)
                 for j, n in enumerate(names):
                     if n in found:

@@ -172,7 +172,6 @@ def choose_axes(R_tag: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.stack([x_axis, y_axis, z_axis], axis=1)
 
 
-_choose_axes = choose_axes  # benchmarks/bench_extract.py imports this name (to be removed)
 
 
 def estimate_plane_pose(

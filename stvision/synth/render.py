@@ -244,7 +244,6 @@ def iter_frames(
 
 #: Video file name per codec of :func:`render_scene`.
 VIDEO_NAMES = {"ffv1": "video.mkv", "mp4v": "video.mp4", "raw": "video.avi"}
-_VIDEO_NAMES = VIDEO_NAMES  # benchmarks/bench_extract.py imports this name (to be removed)
 
 
 def _video_writer(path: Path, codec: str, fps: float, size: tuple[int, int]) -> Any:
