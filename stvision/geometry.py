@@ -172,8 +172,6 @@ def choose_axes(R_tag: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.stack([x_axis, y_axis, z_axis], axis=1)
 
 
-
-
 def estimate_plane_pose(
     camera: CameraModel,
     corners_px: np.ndarray,
