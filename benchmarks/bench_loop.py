@@ -4,7 +4,7 @@ Case: RSN1006 UCL090 from ``../shared/motions/`` (a seeded synthetic record when
 the first 20 s (plus the 0.5 s rests of :func:`controller.motions.prepare`), scaled to
 40 mm peak, two-storey specimen, nominal masses and valve gain, 1 kHz control.
 
-- ``vision``: :class:`controller.vision_feedback.VisionFeedback` at 240 frames/s, no added
+- ``vision``: :class:`loop.vision_feedback.VisionFeedback` at 240 frames/s, no added
   latency: floor accelerations from rendered frames through tracker -> geometry -> online
   estimator (predicted to the control instant), the table from its LVDT/accelerometer.
 - ``ideal``: the same run with perfect sensors (:meth:`SensorModel.perfect`).
@@ -53,7 +53,7 @@ def _motion(duration_s: float):
 
 def _run_vision(motion, fps: float, lat_ms: float, **options):
     from controller import simulate as sim
-    from controller.vision_feedback import make_vision_feedback
+    from loop.vision_feedback import make_vision_feedback
 
     fb = make_vision_feedback(fps, lat_ms, **options)
     t0 = time.perf_counter()

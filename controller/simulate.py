@@ -2,9 +2,10 @@
 
 The controller never sees the plant: it sees :class:`stvision.records.Feedback` records with
 one :class:`stvision.records.State` per target (``table``, ``floor1``, ``floor2``), produced
-by a *feedback provider*. :class:`IdealSensorFeedback` samples the plant's true kinematics
-through a :class:`SensorModel` (sample rate, delay, white noise); a vision provider
-(issue 8) implements the same two methods and renders/tracks frames instead.
+by a *feedback provider* (:class:`~controller.closed_loop.FeedbackProvider`).
+:class:`IdealSensorFeedback` samples the plant's true kinematics through a
+:class:`SensorModel` (sample rate, delay, white noise); the vision provider of the ``loop``
+package implements the same three methods and renders and tracks camera frames instead.
 
 Usage from Python::
 
@@ -19,20 +20,21 @@ import logging
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from controller import api
-from controller.api import Controller, Reference
-from controller.metrics import nrmse_pct, peak
+from controller.api import Controller
+from controller.closed_loop import ClosedLoop, FeedbackProvider, LoopDiverged
 from controller.motions import Motion
 from controller.plant import Plant, PlantOutputs, make_plant
-from stvision.errors import UserError
+from controller.results import OUTPUT_NAMES, SimResult
 from stvision.records import Feedback, State
 
 __all__ = [
+    "OUTPUT_NAMES",
     "FeedbackProvider",
     "IdealSensorFeedback",
     "LoopDiverged",
@@ -44,32 +46,12 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TARGETS = ("table", "floor1", "floor2")
-
-
-#: Plant outputs logged by the runners, in column order (table, floor 1, floor 2).
-OUTPUT_NAMES = (
-    "d_mm",
-    "v_mm_s",
-    "a_mm_s2",
-    "d1_mm",
-    "v1_mm_s",
-    "a1_mm_s2",
-    "d2_mm",
-    "v2_mm_s",
-    "a2_mm_s2",
-)
-
-
-class LoopDiverged(UserError):
-    """The closed loop left the stroke or produced non-finite values; the run was stopped."""
-
 
 @dataclass(frozen=True, slots=True)
 class SensorModel:
     """Sampling, latency and white noise between the plant and the controller.
 
-    The defaults (:meth:`vision`) stand for an online vision estimate (issue 5): position
+    The defaults (:meth:`vision`) stand for an online vision estimate: position
     noise 0.02 mm, velocity 1 mm/s, acceleration 100 mm/s^2 (about 0.01 g) RMS, 2 ms of
     latency, resampled at 1 kHz. Use :meth:`perfect` for a noiseless, delay-free sensor.
     """
@@ -88,19 +70,6 @@ class SensorModel:
     @classmethod
     def perfect(cls) -> SensorModel:
         return cls(rate_hz=1e9, delay_s=0.0, noise_d_mm=0.0, noise_v_mm_s=0.0, noise_a_mm_s2=0.0)
-
-
-class FeedbackProvider(Protocol):
-    """Turns the plant's true motion into the feedback a controller receives."""
-
-    def reset(self, dt_s: float) -> None:
-        """Start a run with simulation period ``dt_s``."""
-
-    def observe(self, t_s: float, truth: PlantOutputs) -> None:
-        """The plant's true outputs at time ``t_s`` (called once per simulation step)."""
-
-    def latest(self, t_s: float) -> Feedback:
-        """The newest feedback available to the controller at ``t_s``."""
 
 
 _NAN6 = np.full(6, np.nan)
@@ -196,53 +165,6 @@ class IdealSensorFeedback:
         return self._fb
 
 
-@dataclass
-class SimResult:
-    """Outcome of a closed-loop run. Arrays are sampled at the control period."""
-
-    controller: str
-    specimen: str
-    motion: str
-    dt_s: float
-    t_s: np.ndarray
-    ref: dict[str, np.ndarray]
-    out: dict[str, np.ndarray]
-    u_V: np.ndarray
-    d_cmd_mm: np.ndarray
-    diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
-    wall_s: float = 0.0
-    info: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def nrmse_pct(self) -> dict[str, float]:
-        """NRMSE of eq. (17) in percent, reference vs achieved (true plant outputs)."""
-        return {
-            "displacement": nrmse_pct(self.ref["d_mm"], self.out["d_mm"]),
-            "velocity": nrmse_pct(self.ref["v_mm_s"], self.out["v_mm_s"]),
-            "acceleration": nrmse_pct(self.ref["a_mm_s2"], self.out["a_mm_s2"]),
-        }
-
-    @property
-    def peaks(self) -> dict[str, float]:
-        p = {f"ref_{k}": peak(v) for k, v in self.ref.items()}
-        p.update({k: peak(v) for k, v in self.out.items() if np.all(np.isfinite(v))})
-        p["u_V"] = peak(self.u_V)
-        return p
-
-    def metrics(self) -> dict[str, Any]:
-        """The ``metrics.json`` document (see CONTRACTS.md)."""
-        return {
-            "controller": self.controller,
-            "specimen": self.specimen,
-            "motion": self.motion,
-            "nrmse_pct": self.nrmse_pct,
-            "peak": self.peaks,
-            "dt_s": self.dt_s,
-            "wall_s": self.wall_s,
-            **self.info,
-        }
-
-
 def run(
     controller: Controller,
     plant: Plant,
@@ -258,60 +180,12 @@ def run(
     LoopDiverged
         If the table leaves ``stroke_mm`` or a signal becomes non-finite.
     """
-    dt = motion.dt_s
-    if abs(plant.dt_s - dt) > 1e-12:
-        raise ValueError(f"plant period {plant.dt_s} != motion period {dt}")
     fbp = feedback or IdealSensorFeedback(has_frame=plant.has_frame)
-    n = motion.d_mm.size
-    plant.reset()
-    fbp.reset(dt)
-    controller.reset(dt)
-    prep = getattr(controller, "prepare", None)
-    if prep is not None:
-        prep(motion.d_mm)  # preview of the drive record (known before a test)
-    rd, rv, ra = motion.d_mm, motion.v_mm_s, motion.a_mm_s2
-    out = np.full((n, 9), np.nan)
-    u_log = np.zeros(n)
-    c_log = np.zeros(n)
-    diag_keys = list(controller.diagnostics().keys())
-    diag = np.full((n, len(diag_keys)), np.nan)
+    loop = ClosedLoop(controller, plant, motion, fbp, stroke_mm=stroke_mm)
     t0 = time.perf_counter()
-    for k in range(n):
-        t = k * dt
-        y = plant.outputs()
-        out[k] = y.kinematics()
-        if not (abs(y.d_mm) <= stroke_mm):  # also catches NaN
-            raise LoopDiverged(
-                f"{controller.name}: table displacement {y.d_mm:.1f} mm beyond the stroke "
-                f"(+-{stroke_mm:g} mm) at t = {t:.3f} s; the loop was stopped"
-            )
-        fbp.observe(t, y)
-        fb = fbp.latest(t)
-        cmd = controller.step(t, Reference(t, rd[k], rv[k], ra[k]), fb)
-        u = cmd.u_V
-        if not math.isfinite(u) or not math.isfinite(cmd.d_cmd_mm):
-            raise LoopDiverged(f"{controller.name}: non-finite command at t = {t:.3f} s; stopped")
-        u_log[k] = u
-        c_log[k] = cmd.d_cmd_mm
-        if diag_keys:
-            dg = controller.diagnostics()
-            diag[k] = [dg[key] for key in diag_keys]
-        plant.step(u)
-    wall = time.perf_counter() - t0
-    names = OUTPUT_NAMES
-    return SimResult(
-        controller=controller.name,
-        specimen=specimen,
-        motion=motion.name,
-        dt_s=dt,
-        t_s=np.arange(n) * dt,
-        ref={"d_mm": rd, "v_mm_s": rv, "a_mm_s2": ra},
-        out={nm: out[:, i] for i, nm in enumerate(names)},
-        u_V=u_log,
-        d_cmd_mm=c_log,
-        diagnostics={key: diag[:, i] for i, key in enumerate(diag_keys)},
-        wall_s=wall,
-    )
+    for _ in range(loop.n):
+        loop.step()
+    return loop.result(specimen, wall_s=time.perf_counter() - t0)
 
 
 def run_case(

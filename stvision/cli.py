@@ -1,8 +1,17 @@
 """The ``stvision`` command line: a thin layer that parses arguments and wires stages.
 
-Each subcommand lives in its own module under :mod:`stvision.commands` and provides
-``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. Heavy modules
-(cv2, scipy) are imported inside ``run`` so that ``stvision --help`` stays fast.
+Each subcommand is a module registered in the entry-point group ``stvision.commands``
+(:data:`GROUP`; the measurement commands live in :mod:`stvision.commands`, ``simulate`` and
+``control`` in :mod:`loop.commands`) that provides ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``, optionally ``DESCRIPTION``. A lab's own
+package adds a subcommand the same way::
+
+    [project.entry-points."stvision.commands"]
+    mylab = "mylab.cli_command"
+
+``stvision --help`` lists the built-in commands in the order of :data:`ORDER`, then any
+others sorted by name. Heavy modules (cv2, scipy) are imported inside ``run`` so that
+``stvision --help`` stays fast.
 
 Exit status: 0 on success, 2 on bad usage or input (a one-line message on stderr, no
 traceback unless ``--debug``), 1 on an unexpected internal error, 130 on Ctrl-C.
@@ -11,28 +20,37 @@ traceback unless ``--debug``), 1 on an unexpected internal error, 130 on Ctrl-C.
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from importlib.metadata import EntryPoint, entry_points
 
 from stvision import __version__
 
-# name -> module under stvision.commands (kept in the order shown by --help)
-COMMANDS: dict[str, str] = {
-    "demo": "demo",
-    "synth": "synth",
-    "calibrate": "calibrate",
-    "board": "board",
-    "tags": "tags",
-    "extract": "extract",
-    "live": "live",
-    "listen": "listen",
-    "control": "control",
-    "simulate": "simulate",
-    "recover": "recover",
-    "bench": "bench",
-}
+#: Entry-point group of the subcommands.
+GROUP = "stvision.commands"
+#: The built-in subcommands, in the order shown by ``--help``.
+ORDER = (
+    "demo",
+    "synth",
+    "calibrate",
+    "board",
+    "tags",
+    "extract",
+    "live",
+    "listen",
+    "control",
+    "simulate",
+    "recover",
+    "bench",
+)
+
+
+def commands() -> dict[str, EntryPoint]:
+    """The registered subcommands, name -> entry point, in ``--help`` order."""
+    eps = {ep.name: ep for ep in entry_points(group=GROUP)}
+    names = [n for n in ORDER if n in eps] + sorted(n for n in eps if n not in ORDER)
+    return {n: eps[n] for n in names}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,8 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress (INFO level)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name, modname in COMMANDS.items():
-        mod = importlib.import_module(f"stvision.commands.{modname}")
+    for name, ep in commands().items():
+        mod = ep.load()
         p = sub.add_parser(
             name,
             help=mod.HELP,

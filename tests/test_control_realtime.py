@@ -17,7 +17,7 @@ from controller import api
 from controller import simulate as sim
 from controller.motions import prepare, synthetic_record
 from controller.plant import make_plant
-from controller.realtime import RealtimeConfig, run_realtime
+from loop.realtime import RealtimeConfig, run_realtime
 from stvision.cli import main
 from stvision.feedback_client import FeedbackReceiver
 from stvision.protocol import Encoder

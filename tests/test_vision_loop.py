@@ -1,4 +1,4 @@
-"""Vision in the loop (issue 8): controller/vision_feedback.py.
+"""Vision in the loop: loop/vision_feedback.py.
 
 Truth is independent of the pipeline: the plant's own outputs (closed loop) and a
 prescribed step motion (open loop). Short runs at 120 frames/s.
@@ -14,7 +14,7 @@ import pytest
 from controller import simulate as sim
 from controller.motions import prepare, synthetic_record
 from controller.plant import PlantOutputs
-from controller.vision_feedback import VisionFeedback, make_vision_feedback
+from loop.vision_feedback import VisionFeedback, make_vision_feedback
 from stvision.errors import UserError
 
 FPS = 120.0

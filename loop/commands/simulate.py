@@ -1,13 +1,12 @@
-"""`stvision simulate`: closed-loop shake-table simulation (controller plug-ins, issue 6)."""
+"""`stvision simulate`: closed-loop shake-table simulation with a controller plug-in."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 
-from stvision.commands._case import add_case_arguments
+from loop.commands._case import add_case_arguments
 from stvision.errors import UserError
 
 HELP = "closed-loop shake-table simulation with a controller plug-in"
@@ -82,55 +81,6 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _write(res, out: Path) -> None:
-    import numpy as np
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(res.metrics(), indent=2, default=float) + "\n")
-    cols = {"time_s": res.t_s}
-    for k, v in res.ref.items():
-        cols[f"ref_{k}"] = v
-    for k, v in res.out.items():
-        cols[k] = v
-    cols["d_cmd_mm"] = res.d_cmd_mm
-    cols["u_V"] = res.u_V
-    cols.update(res.diagnostics)
-    names = list(cols)
-    data = np.column_stack([cols[k] for k in names])
-    np.savetxt(
-        out / "timeseries.csv", data, delimiter=",", header=",".join(names), comments="", fmt="%.6g"
-    )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))
-    for ax, (rk, ok, lab) in zip(
-        axes,
-        (
-            ("d_mm", "d_mm", "displacement [mm]"),
-            ("v_mm_s", "v_mm_s", "velocity [mm/s]"),
-            ("a_mm_s2", "a_mm_s2", "acceleration [mm/s²]"),
-        ),
-        strict=True,
-    ):
-        ax.plot(res.t_s, res.ref[rk], "k-", lw=1.0, label="reference")
-        ax.plot(res.t_s, res.out[ok], "r--", lw=0.8, label="achieved")
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right")
-    n = res.nrmse_pct
-    axes[0].set_title(
-        f"{res.controller}, {res.specimen}, {res.motion}: NRMSE "
-        f"{n['displacement']:.2f} / {n['velocity']:.2f} / {n['acceleration']:.2f} %"
-    )
-    axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(out / "plot.png", dpi=90)
-    plt.close(fig)
-
-
 def run(args: argparse.Namespace) -> int:
     if args.feedback == "vision" and not args.camera_fps > 0:
         raise UserError("--camera-fps must be > 0")
@@ -145,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
     from controller import simulate as sim
     from controller.motions import load_record, prepare, synthetic_record
     from controller.plant import HydraulicParams, bode_overlay
+    from controller.results import write_metrics
 
     names = api.available() if args.compare else [args.controller]
     if not args.compare and args.controller not in names and args.controller not in api.available():
@@ -165,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     for name in names:
         if args.feedback == "vision":
             # the same case twice: feedback from rendered frames, and from ideal sensors
-            from controller.vision_feedback import make_vision_feedback, run_with_ideal
+            from loop.vision_feedback import make_vision_feedback, run_with_ideal
 
             res, res_ideal = run_with_ideal(
                 name,
@@ -211,15 +162,15 @@ def run(args: argparse.Namespace) -> int:
     if args.output:
         out = Path(args.output)
         if len(results) == 1:
-            _write(results[0], out)
+            results[0].write(out)
             if ideal_results:
-                _write(ideal_results[0], out / "ideal-sensors")
+                ideal_results[0].write(out / "ideal-sensors")
         else:
             for res in results:
-                _write(res, out / res.controller)
+                res.write(out / res.controller)
             for res in ideal_results:
-                _write(res, out / res.controller / "ideal-sensors")
-            (out / "compare.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
+                res.write(out / res.controller / "ideal-sensors")
+            write_metrics(out / "compare.json", rows)
         print(f"wrote {out}")
     if args.bode:
         d = bode_overlay(args.bode)

@@ -1,9 +1,9 @@
 """Real-time closed loop: controller + plant simulator paced by the wall clock, fed over UDP.
 
-:func:`run_realtime` runs the same loop as the offline runner (:func:`controller.simulate.run`:
-reference -> controller -> plant -> feedback), but one control period per period of the
-monotonic clock (``CLOCK_MONOTONIC``; e.g. 1 kHz), and with the *vision-dependent* signals
-taken from the live feedback stream (:mod:`stvision.protocol` datagrams, received by a
+:func:`run_realtime` steps the same closed loop as the offline runner
+(:class:`controller.closed_loop.ClosedLoop`: reference -> controller -> plant -> feedback),
+but one control period per period of the monotonic clock (``CLOCK_MONOTONIC``; e.g. 1 kHz),
+and with the *vision-dependent* signals taken from the live feedback stream (:mod:`stvision.protocol` datagrams, received by a
 :class:`stvision.feedback_client.FeedbackReceiver`) instead of from the plant:
 
 - the table's own sensors (LVDT displacement, velocity, accelerometer: target ``table``)
@@ -39,7 +39,7 @@ samples the plant's true floor motion at the camera rate, adds the vision noise 
 datagrams to the listening address, so vision and plant agree and the whole UDP path and
 watchdog are in the loop. It does not render and track images (doing that at 240 frames/s
 next to a 1 kHz loop does not fit two shared cores); the offline vision-in-the-loop runner
-(issue 8) covers the image path.
+(:mod:`loop.vision_feedback`) covers the image path.
 """
 
 from __future__ import annotations
@@ -56,10 +56,12 @@ from typing import Any
 
 import numpy as np
 
-from controller.api import Controller, Reference
+from controller.api import Controller
+from controller.closed_loop import ClosedLoop, LoopDiverged
 from controller.motions import Motion
 from controller.plant import Plant, PlantOutputs
-from controller.simulate import OUTPUT_NAMES, IdealSensorFeedback, SensorModel, SimResult
+from controller.results import SimResult, write_metrics, write_timeseries
+from controller.simulate import IdealSensorFeedback, SensorModel
 from stvision.feedback_client import FeedbackReceiver, VisionWatchdog, WatchdogStatus
 from stvision.protocol import Datagram, name_hash
 from stvision.records import Feedback, State
@@ -216,14 +218,7 @@ class RealtimeResult:
 
     def columns(self) -> dict[str, np.ndarray]:
         """The ``timeseries.csv`` columns (those of ``stvision simulate -o``, then extras)."""
-        s = self.sim
-        cols: dict[str, np.ndarray] = {"time_s": s.t_s}
-        for k, v in s.ref.items():
-            cols[f"ref_{k}"] = v
-        cols.update(s.out)
-        cols["d_cmd_mm"] = s.d_cmd_mm
-        cols["u_V"] = s.u_V
-        cols.update(s.diagnostics)
+        cols = self.sim.columns()
         cols.update(self.vision)
         cols["wall_s"] = self.wall_s
         cols["tick_late_ms"] = self.late_ms
@@ -232,24 +227,10 @@ class RealtimeResult:
 
     def write(self, out: str | Path, *, plot: bool = True) -> None:
         """Write ``metrics.json``, ``timeseries.csv`` (and ``plot.png``) to ``out``."""
-        import json
-
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(
-            json.dumps(self.metrics(), indent=2, default=float) + "\n"
-        )
-        cols = self.columns()
-        names = list(cols)
-        data = np.column_stack([np.asarray(cols[k], float) for k in names])
-        np.savetxt(
-            out / "timeseries.csv",
-            data,
-            delimiter=",",
-            header=",".join(names),
-            comments="",
-            fmt="%.6g",
-        )
+        write_metrics(out / "metrics.json", self.metrics())
+        write_timeseries(out / "timeseries.csv", self.columns())
         if plot:
             self._plot(out / "plot.png")
 
@@ -417,6 +398,304 @@ class _VisionInput:
         return vals, ok
 
 
+class _StreamFeedback:
+    """Feedback provider: the table from its own (simulated) sensors, the floors from
+    :attr:`term` (the watchdog's output, set before every tick).
+
+    Also hands the plant's outputs to the loopback scene, stamped :attr:`now_ns`.
+    """
+
+    def __init__(
+        self, sensor: SensorModel, has_frame: bool, scene: PlantScenePublisher | None
+    ) -> None:
+        self.sensors = IdealSensorFeedback(sensor, has_frame=has_frame)
+        self.scene = scene
+        self.term: np.ndarray = np.zeros(6)
+        self.now_ns = 0
+
+    def reset(self, dt_s: float) -> None:
+        self.sensors.reset(dt_s)
+
+    def observe(self, t_s: float, truth: PlantOutputs) -> None:
+        if self.scene is not None:
+            self.scene.observe(self.now_ns, truth)
+        self.sensors.observe(t_s, truth)
+
+    def latest(self, t_s: float) -> Feedback:
+        fb0 = self.sensors.latest(t_s)
+        v = self.term
+        states = dict(fb0.states)
+        for i, name in enumerate(FLOORS):
+            j = 3 * i
+            states[name] = State(
+                fb0.frame, fb0.t_s, name, v[j], 0.0, v[j + 1], 0.0, v[j + 2], 0.0, _NAN6
+            )
+        return Feedback(fb0.seq, fb0.frame, fb0.t_s, states)
+
+
+class _Stream:
+    """The vision stream: received datagrams into the watchdog, and the events worth saying."""
+
+    def __init__(
+        self,
+        receiver: FeedbackReceiver,
+        watchdog: VisionWatchdog,
+        on_event: Callable[[WatchdogEvent], None] | None,
+    ) -> None:
+        self.receiver = receiver
+        self.wd = watchdog
+        self.vin = _VisionInput()
+        self.events: list[WatchdogEvent] = []
+        self.on_event = on_event
+        self.eos = False
+        self.checked = False
+
+    def event(self, t_s: float, kind: str, msg: str, level: int = logging.INFO) -> None:
+        ev = WatchdogEvent(t_s, kind, msg)
+        self.events.append(ev)
+        log.log(level, "t = %.3f s: %s", t_s, msg)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def take(self, dg: Datagram, t_rx_ns: int, t_s: float) -> None:
+        """One received datagram (``t_rx_ns``: its arrival), at plant time ``t_s``."""
+        vin = self.vin
+        vals, ok = vin.extract(dg)
+        if not self.checked and vin.names_seen is not None:
+            self.checked = True
+            missing = [nm for nm in FLOORS if nm not in vin.names_seen]
+            if missing:
+                self.event(
+                    t_s,
+                    "stream-missing-targets",
+                    f"the stream carries targets {vin.names_seen} but not {missing}: "
+                    "their vision term stays 0 (no floor feedback from vision)",
+                    logging.WARNING,
+                )
+        if dg.end_of_stream:
+            if not self.eos:
+                self.eos = True
+                self.event(t_s, "end-of-stream", "the vision stream ended (end-of-stream datagram)")
+            return
+        if self.eos:
+            self.eos = False
+            self.event(t_s, "stream-restarted", "the vision stream started again", logging.INFO)
+        if ok.any():
+            self.wd.feed(vals, ok, now=t_rx_ns * 1e-9)
+
+    def drain(self, t_s: float) -> None:
+        """Take every datagram waiting on the socket."""
+        for dg, t_rx in self.receiver.poll():
+            self.take(dg, t_rx, t_s)
+
+    def wait_first(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for the first datagram."""
+        got = self.receiver.recv(timeout_s=timeout_s)
+        if got is None:
+            self.event(
+                0.0,
+                "no-stream",
+                f"no datagram within {timeout_s:g} s: starting without vision",
+                logging.WARNING,
+            )
+        else:
+            self.take(got[0], got[1], 0.0)
+
+
+class _RunningNrmse:
+    """NRMSE of eq. (17) of the table's d, v, a over the ticks so far."""
+
+    def __init__(self) -> None:
+        self.sse = np.zeros(3)
+        self.rmax = np.zeros(3)
+
+    def add(self, ref: tuple[float, float, float], y: PlantOutputs) -> None:
+        e = (ref[0] - y.d_mm, ref[1] - y.v_mm_s, ref[2] - y.a_mm_s2)
+        for i in range(3):
+            self.sse[i] += e[i] * e[i]
+        self.rmax = np.maximum(self.rmax, (abs(ref[0]), abs(ref[1]), abs(ref[2])))
+
+    def pct(self, k: int) -> np.ndarray:
+        rms = np.sqrt(self.sse / k)
+        rmax = self.rmax
+        return np.where(rmax > 0, 100.0 * rms / np.where(rmax > 0, rmax, 1.0), np.nan)
+
+
+class _RealtimeRun:
+    """The state of one :func:`run_realtime` call: the loop, the stream, the schedule, logs."""
+
+    def __init__(
+        self,
+        loop: ClosedLoop,
+        fb: _StreamFeedback,
+        stream: _Stream,
+        cfg: RealtimeConfig,
+        clock_ns: Callable[[], int],
+        on_progress: Callable[[Progress], None] | None,
+    ) -> None:
+        self.loop = loop
+        self.fb = fb
+        self.stream = stream
+        self.cfg = cfg
+        self.clock_ns = clock_ns
+        self.on_progress = on_progress
+        n = loop.n
+        dt = loop.dt_s
+        self.dt_ns = int(round(dt * 1e9))
+        self.spin_ns = int(cfg.spin_s * 1e9)
+        self.max_lag_ns = int(cfg.max_lag_s * 1e9)
+        self.prog_every = max(1, int(round(cfg.progress_every_s / dt)))
+        self.term = np.full((n, 6), np.nan)
+        self.rx = np.full((n, 3), np.nan)  # newest received a1, a2, table x
+        self.weight = np.full(n, np.nan)
+        self.wd_state = np.zeros(n)
+        self.wall = np.full(n, np.nan)
+        self.late = np.full(n, np.nan)
+        self.comp = np.full(n, np.nan)
+        self.nrmse = _RunningNrmse()
+        self.overruns = self.slips = 0
+        self.status = stream.wd.status
+        self.t0 = 0
+        self.shift = 0
+
+    def run(self, stop: threading.Event | None) -> str:
+        """Tick until the motion ends; returns ``ended_by``."""
+        loop = self.loop
+        self.t0 = self.clock_ns()
+        try:
+            while loop.k < loop.n:
+                if stop is not None and stop.is_set():
+                    return "stopped"
+                now = self._wait_for_tick(loop.k)
+                try:
+                    self._tick(now)
+                except LoopDiverged as exc:
+                    return f"diverged: {exc.reason}"
+                if loop.k % self.prog_every == 0:
+                    self._progress()
+        except KeyboardInterrupt:
+            return "interrupt"
+        return "motion end"
+
+    def _wait_for_tick(self, k: int) -> int:
+        """Wait for tick ``k``'s due time, taking datagrams as they arrive; returns now."""
+        t = k * self.loop.dt_s
+        due = self.t0 + self.shift + k * self.dt_ns
+        now = self.clock_ns()
+        rx_sock = [self.stream.receiver]
+        while now < due:
+            rem = due - now
+            if rem > self.spin_ns:
+                r, _, _ = select.select(rx_sock, [], [], (rem - self.spin_ns) * 1e-9)
+                if r:
+                    self.stream.drain(t)
+            now = self.clock_ns()
+        lag = now - due
+        if lag > self.dt_ns:
+            self.overruns += 1
+            if lag > self.max_lag_ns:
+                self.slips += 1
+                self.shift += lag
+                log.warning("t = %.3f s: %.1f ms behind schedule: re-anchored", t, lag * 1e-6)
+        self.stream.drain(t)
+        self.wall[k] = (now - self.t0) * 1e-9
+        self.late[k] = lag * 1e-6
+        return now
+
+    def _tick(self, now: int) -> None:
+        """The vision term through the watchdog, then one step of the closed loop."""
+        loop, stream = self.loop, self.stream
+        k = loop.k
+        t = k * loop.dt_s
+        wd = stream.wd
+        v = wd.output(now=now * 1e-9)
+        st = wd.status
+        if st != self.status:
+            stream.event(t, st, _describe(self.status, st, self.cfg, wd.timeouts > 0))
+            self.status = st
+        self.term[k] = v
+        vin = stream.vin
+        self.rx[k] = vin.raw[2], vin.raw[5], vin.table_x_mm
+        w = wd.weight
+        self.weight[k] = min(w[2], w[5])
+        self.wd_state[k] = _STATUS_CODE.get(st, -1)
+        self.fb.term = v
+        self.fb.now_ns = now
+        y = loop.step()
+        m = loop.motion
+        self.nrmse.add((m.d_mm[k], m.v_mm_s[k], m.a_mm_s2[k]), y)
+        self.comp[k] = (self.clock_ns() - now) * 1e-6
+
+    def _progress(self) -> None:
+        k = self.loop.k
+        nr = self.nrmse.pct(k)
+        rs = self.stream.receiver.stats
+        lat = rs.latencies_ms[-200:]
+        p = Progress(
+            t_s=k * self.loop.dt_s,
+            nrmse_pct=dict(
+                zip(("displacement", "velocity", "acceleration"), nr.tolist(), strict=True)
+            ),
+            received=rs.received,
+            lost=rs.lost,
+            ignored=rs.foreign + rs.malformed,
+            latency_ms_median=float(np.median(lat)) if lat else math.nan,
+            watchdog=self.status,
+            overruns=self.overruns,
+            vision_weight=float(self.weight[k - 1]),
+        )
+        log.info(
+            "t = %.1f s: NRMSE d %.2f v %.2f a %.2f %%, %d datagrams, watchdog %s",
+            p.t_s,
+            *nr.tolist(),
+            p.received,
+            self.status,
+        )
+        if self.on_progress is not None:
+            self.on_progress(p)
+
+    def vision_columns(self, k: int) -> dict[str, np.ndarray]:
+        """The per-tick vision columns of :attr:`RealtimeResult.vision` (``k`` ticks)."""
+        vision = {f"term_{nm}": self.term[:k, i] for i, nm in enumerate(TERM_NAMES)}
+        vision["rx_a1_mm_s2"] = self.rx[:k, 0]
+        vision["rx_a2_mm_s2"] = self.rx[:k, 1]
+        vision["rx_table_x_mm"] = self.rx[:k, 2]
+        vision["vision_weight"] = self.weight[:k]
+        vision["watchdog_state"] = self.wd_state[:k]
+        return vision
+
+    def timing(self, k: int, wall_total_s: float) -> dict[str, Any]:
+        """:attr:`RealtimeResult.timing` over the first ``k`` ticks."""
+        done = np.isfinite(self.late[:k])
+        return {
+            "rate_hz": 1.0 / self.loop.dt_s,
+            "t0_monotonic_ns": self.t0,
+            "ticks": int(done.sum()),
+            "overruns": self.overruns,
+            "slips": self.slips,
+            "wall_s": wall_total_s,
+            "late_ms": summary_ms(self.late[:k]),
+            "compute_ms": summary_ms(self.comp[:k]),
+        }
+
+
+def _receive_summary(rs: Any, wall_total_s: float) -> dict[str, Any]:
+    """:attr:`RealtimeResult.receive` from the receiver's statistics."""
+    n = rs.received - rs.end_of_stream
+    return {
+        "datagrams": n,
+        "end_of_stream": rs.end_of_stream,
+        "lost": rs.lost,
+        "loss_pct": rs.loss_pct,
+        "duplicate_or_late": rs.duplicate_or_late,
+        "foreign": rs.foreign,
+        "malformed": rs.malformed,
+        "rate_hz": n / wall_total_s if wall_total_s > 0 else math.nan,
+        "latency_ms": summary_ms(np.asarray(rs.latencies_ms, float)),
+        "latency_note": "receive time (select wake-up) minus the frame's capture time",
+    }
+
+
 def run_realtime(
     controller: Controller,
     plant: Plant,
@@ -461,18 +740,8 @@ def run_realtime(
         interrupted (Ctrl-C: ``"interrupt"``): what was measured is kept.
     """
     cfg = config or RealtimeConfig()
-    dt = motion.dt_s
-    if abs(plant.dt_s - dt) > 1e-12:
-        raise ValueError(f"plant period {plant.dt_s} != motion period {dt}")
-    n = motion.d_mm.size
-    dt_ns = int(round(dt * 1e9))
-    fbp = IdealSensorFeedback(sensor or SensorModel.vision(), has_frame=plant.has_frame)
-    plant.reset()
-    fbp.reset(dt)
-    controller.reset(dt)
-    prep = getattr(controller, "prepare", None)
-    if prep is not None:
-        prep(motion.d_mm)
+    fb = _StreamFeedback(sensor or SensorModel.vision(), plant.has_frame, scene)
+    loop = ClosedLoop(controller, plant, motion, fb, stroke_mm=cfg.stroke_mm)
     wd = VisionWatchdog(
         6,
         timeout_s=cfg.timeout_s,
@@ -480,262 +749,34 @@ def run_realtime(
         clock=lambda: clock_ns() * 1e-9,
         name="vision term (floor states)",
     )
-    vin = _VisionInput()
-    events: list[WatchdogEvent] = []
-
-    def event(t_s: float, kind: str, msg: str, level: int = logging.INFO) -> None:
-        ev = WatchdogEvent(t_s, kind, msg)
-        events.append(ev)
-        log.log(level, "t = %.3f s: %s", t_s, msg)
-        if on_event is not None:
-            on_event(ev)
-
-    rd, rv, ra = motion.d_mm, motion.v_mm_s, motion.a_mm_s2
-    out = np.full((n, 9), np.nan)
-    u_log = np.zeros(n)
-    c_log = np.zeros(n)
-    diag_keys = list(controller.diagnostics().keys())
-    diag = np.full((n, len(diag_keys)), np.nan)
-    term = np.full((n, 6), np.nan)
-    rx_a = np.full((n, 3), np.nan)
-    weight = np.full(n, np.nan)
-    wd_state = np.zeros(n)
-    wall = np.full(n, np.nan)
-    late = np.full(n, np.nan)
-    comp = np.full(n, np.nan)
-    use_lat: list[float] = []  # ms from capture to the tick that first uses a datagram
-    stream_state = {"eos": False, "checked": False, "fresh": False}
-
-    def take(dg: Datagram, t_rx_ns: int, t_s: float) -> None:
-        vals, ok = vin.extract(dg)
-        if not stream_state["checked"] and vin.names_seen is not None:
-            stream_state["checked"] = True
-            missing = [nm for nm in FLOORS if nm not in vin.names_seen]
-            if missing:
-                event(
-                    t_s,
-                    "stream-missing-targets",
-                    f"the stream carries targets {vin.names_seen} but not {missing}: "
-                    "their vision term stays 0 (no floor feedback from vision)",
-                    logging.WARNING,
-                )
-        if dg.end_of_stream:
-            if not stream_state["eos"]:
-                stream_state["eos"] = True
-                event(t_s, "end-of-stream", "the vision stream ended (end-of-stream datagram)")
-            return
-        if stream_state["eos"]:
-            stream_state["eos"] = False
-            event(t_s, "stream-restarted", "the vision stream started again", logging.INFO)
-        if ok.any():
-            wd.feed(vals, ok, now=t_rx_ns * 1e-9)
-            if dg.t_capture_ns:
-                stream_state["fresh"] = True
-                use_lat.append((t_rx_ns - dg.t_capture_ns) * 1e-6)
-
-    rx_sock = [receiver]
-
-    def drain(t_s: float) -> None:
-        for dg, t_rx in receiver.poll():
-            take(dg, t_rx, t_s)
-
+    stream = _Stream(receiver, wd, on_event)
     if cfg.wait_first_s > 0:
-        got = receiver.recv(timeout_s=cfg.wait_first_s)
-        if got is None:
-            event(
-                0.0,
-                "no-stream",
-                f"no datagram within {cfg.wait_first_s:g} s: starting without vision",
-                logging.WARNING,
-            )
-        else:
-            take(got[0], got[1], 0.0)
-
-    spin_ns = int(cfg.spin_s * 1e9)
-    max_lag_ns = int(cfg.max_lag_s * 1e9)
-    prog_every = max(1, int(round(cfg.progress_every_s / dt)))
-    sse = np.zeros(3)
-    rmax = np.zeros(3)
-    overruns = slips = 0
-    status = wd.status
-    ended_by = "motion end"
-    k = 0
+        stream.wait_first(cfg.wait_first_s)
+    rt = _RealtimeRun(loop, fb, stream, cfg, clock_ns, on_progress)
     if on_start is not None:
         on_start()
-    t0 = clock_ns()
-    shift = 0
-    try:
-        while k < n:
-            if stop is not None and stop.is_set():
-                ended_by = "stopped"
-                break
-            t = k * dt
-            due = t0 + shift + k * dt_ns
-            now = clock_ns()
-            while now < due:  # wait for the tick, taking datagrams as they arrive
-                rem = due - now
-                if rem > spin_ns:
-                    r, _, _ = select.select(rx_sock, [], [], (rem - spin_ns) * 1e-9)
-                    if r:
-                        drain(t)
-                now = clock_ns()
-            lag = now - due
-            if lag > dt_ns:
-                overruns += 1
-                if lag > max_lag_ns:
-                    slips += 1
-                    shift += lag
-                    log.warning("t = %.3f s: %.1f ms behind schedule: re-anchored", t, lag * 1e-6)
-            drain(t)
-            wall[k] = (now - t0) * 1e-9
-            late[k] = lag * 1e-6
-            # the vision term, through the watchdog
-            v = wd.output(now=now * 1e-9)
-            st = wd.status
-            if st != status:
-                event(t, st, _describe(status, st, cfg, wd.timeouts > 0))
-                status = st
-            term[k] = v
-            rx_a[k] = vin.raw[2], vin.raw[5], vin.table_x_mm
-            w = wd.weight
-            weight[k] = min(w[2], w[5])
-            wd_state[k] = _STATUS_CODE.get(st, -1)
-            # plant and the table's own sensors
-            y = plant.outputs()
-            out[k] = y.kinematics()
-            if scene is not None:
-                scene.observe(now, y)
-            if not (abs(y.d_mm) <= cfg.stroke_mm):
-                ended_by = (
-                    f"diverged: table displacement {y.d_mm:.1f} mm beyond the stroke "
-                    f"(+-{cfg.stroke_mm:g} mm) at t = {t:.3f} s"
-                )
-                break
-            fbp.observe(t, y)
-            fb0 = fbp.latest(t)
-            states = dict(fb0.states)
-            for i, name in enumerate(FLOORS):
-                j = 3 * i
-                states[name] = State(
-                    fb0.frame, fb0.t_s, name, v[j], 0.0, v[j + 1], 0.0, v[j + 2], 0.0, _NAN6
-                )
-            fb = Feedback(fb0.seq, fb0.frame, fb0.t_s, states)
-            cmd = controller.step(t, Reference(t, rd[k], rv[k], ra[k]), fb)
-            u = cmd.u_V
-            if not math.isfinite(u) or not math.isfinite(cmd.d_cmd_mm):
-                ended_by = f"diverged: non-finite command at t = {t:.3f} s"
-                break
-            u_log[k] = u
-            c_log[k] = cmd.d_cmd_mm
-            if diag_keys:
-                dg = controller.diagnostics()
-                diag[k] = [dg[key] for key in diag_keys]
-            plant.step(u)
-            # running NRMSE (eq. 17)
-            e = (rd[k] - y.d_mm, rv[k] - y.v_mm_s, ra[k] - y.a_mm_s2)
-            for i in range(3):
-                sse[i] += e[i] * e[i]
-            rmax = np.maximum(rmax, (abs(rd[k]), abs(rv[k]), abs(ra[k])))
-            k += 1
-            comp[k - 1] = (clock_ns() - now) * 1e-6
-            if k % prog_every == 0:
-                rms = np.sqrt(sse / k)
-                nr = np.where(rmax > 0, 100.0 * rms / np.where(rmax > 0, rmax, 1.0), np.nan)
-                rs = receiver.stats
-                lat = rs.latencies_ms[-200:]
-                p = Progress(
-                    t_s=k * dt,
-                    nrmse_pct=dict(
-                        zip(("displacement", "velocity", "acceleration"), nr.tolist(), strict=True)
-                    ),
-                    received=rs.received,
-                    lost=rs.lost,
-                    ignored=rs.foreign + rs.malformed,
-                    latency_ms_median=float(np.median(lat)) if lat else math.nan,
-                    watchdog=st,
-                    overruns=overruns,
-                    vision_weight=float(weight[k - 1]),
-                )
-                log.info(
-                    "t = %.1f s: NRMSE d %.2f v %.2f a %.2f %%, %d datagrams, watchdog %s",
-                    p.t_s,
-                    *nr.tolist(),
-                    p.received,
-                    st,
-                )
-                if on_progress is not None:
-                    on_progress(p)
-    except KeyboardInterrupt:
-        ended_by = "interrupt"
-    if k == 0:
-        k = 1  # keep one (initial) sample so that the record is well formed
-        y = plant.outputs()
-        out[0] = y.kinematics()
-    wall_total = (clock_ns() - t0) * 1e-9
-    rs = receiver.stats
-    names = OUTPUT_NAMES
-    sim = SimResult(
-        controller=controller.name,
-        specimen=specimen,
-        motion=motion.name,
-        dt_s=dt,
-        t_s=np.arange(k) * dt,
-        ref={"d_mm": rd[:k], "v_mm_s": rv[:k], "a_mm_s2": ra[:k]},
-        out={nm: out[:k, i] for i, nm in enumerate(names)},
-        u_V=u_log[:k],
-        d_cmd_mm=c_log[:k],
-        diagnostics={key: diag[:k, i] for i, key in enumerate(diag_keys)},
-        wall_s=wall_total,
-    )
-    vision = {f"term_{nm}": term[:k, i] for i, nm in enumerate(TERM_NAMES)}
-    vision["rx_a1_mm_s2"] = rx_a[:k, 0]
-    vision["rx_a2_mm_s2"] = rx_a[:k, 1]
-    vision["rx_table_x_mm"] = rx_a[:k, 2]
-    vision["vision_weight"] = weight[:k]
-    vision["watchdog_state"] = wd_state[:k]
-    lat_all = np.asarray(rs.latencies_ms, float)
-    receive = {
-        "datagrams": rs.received - rs.end_of_stream,
-        "end_of_stream": rs.end_of_stream,
-        "lost": rs.lost,
-        "loss_pct": rs.loss_pct,
-        "duplicate_or_late": rs.duplicate_or_late,
-        "foreign": rs.foreign,
-        "malformed": rs.malformed,
-        "rate_hz": (rs.received - rs.end_of_stream) / wall_total if wall_total > 0 else math.nan,
-        "latency_ms": summary_ms(lat_all),
-        "latency_note": "receive time (select wake-up) minus the frame's capture time",
-    }
-    done = np.isfinite(late[:k])
-    timing = {
-        "rate_hz": 1.0 / dt,
-        "t0_monotonic_ns": t0,
-        "ticks": int(done.sum()),
-        "overruns": overruns,
-        "slips": slips,
-        "wall_s": wall_total,
-        "late_ms": summary_ms(late[:k]),
-        "compute_ms": summary_ms(comp[:k]),
-    }
-    watchdog = {
-        "timeout_s": cfg.timeout_s,
-        "fade_s": cfg.fade_s,
-        "engaged": wd.timeouts,
-        "stale_s": wd.stale_s,
-        "final_status": wd.status,
-    }
+    ended_by = rt.run(stop)
+    wall_total = (clock_ns() - rt.t0) * 1e-9
+    sim = loop.result(specimen, wall_s=wall_total)
+    k = sim.t_s.size
     res = RealtimeResult(
         sim=sim,
-        vision=vision,
-        wall_s=wall[:k],
-        late_ms=late[:k],
-        compute_ms=comp[:k],
-        events=events,
-        receive=receive,
-        timing=timing,
+        vision=rt.vision_columns(k),
+        wall_s=rt.wall[:k],
+        late_ms=rt.late[:k],
+        compute_ms=rt.comp[:k],
+        events=stream.events,
+        receive=_receive_summary(receiver.stats, wall_total),
+        timing=rt.timing(k, wall_total),
         ended_by=ended_by,
-        stream_targets=list(vin.names_seen or []),
-        watchdog=watchdog,
+        stream_targets=list(stream.vin.names_seen or []),
+        watchdog={
+            "timeout_s": cfg.timeout_s,
+            "fade_s": cfg.fade_s,
+            "engaged": wd.timeouts,
+            "stale_s": wd.stale_s,
+            "final_status": wd.status,
+        },
         loopback_scene=scene is not None,
     )
     if res.diverged:

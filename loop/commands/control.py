@@ -9,7 +9,7 @@ import math
 import sys
 from pathlib import Path
 
-from stvision.commands._case import add_case_arguments
+from loop.commands._case import add_case_arguments
 from stvision.errors import UserError
 
 HELP = "run a controller and plant simulator in real time, fed by the live UDP stream"
@@ -118,10 +118,11 @@ def _fmt_lat(d: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     _check(args)
     from controller import api
+    from controller.closed_loop import LoopDiverged
     from controller.motions import load_record, prepare, synthetic_record
     from controller.plant import make_plant
-    from controller.realtime import PlantScenePublisher, RealtimeConfig, run_realtime
-    from controller.simulate import LoopDiverged, SensorModel
+    from controller.simulate import SensorModel
+    from loop.realtime import PlantScenePublisher, RealtimeConfig, run_realtime
     from stvision.feedback_client import FeedbackReceiver
 
     ctrl = api.create(args.controller)  # UserError listing the registered ones

@@ -1,6 +1,6 @@
 """Vision in the loop: the controller's feedback measured from rendered camera frames.
 
-:class:`VisionFeedback` is a :class:`controller.simulate.FeedbackProvider`. At the camera
+:class:`VisionFeedback` is a :class:`controller.closed_loop.FeedbackProvider`. At the camera
 rate ``F`` it renders frames of the synthetic shake-table scene (:mod:`stvision.synth`)
 from the plant's *true* displacements, passes them through the real live pipeline and
 hands the result to the controller only once the camera latency has elapsed. The
@@ -60,40 +60,24 @@ check validity cannot diverge on a NaN. (The MRAC ignores invalid floor states.)
 
 Pipeline and scene
 ------------------
-The scene is the renderer's default (:class:`~stvision.synth.scene.SceneSpec`: 1280x720,
-its camera pose and distortion, the four default tags ``ground``, ``table``, ``floor1``,
-``floor2``) at ``fps = F``, with target regions sized for the plant's travel
-(``travel_mm``: the table over the stroke, the floors over the stroke plus ``drift_mm``).
-The camera model given to the pipeline is the true one (a calibrated camera). The
-pipeline is :class:`stvision.pipeline.LivePipeline` with
-:func:`stvision.track.make_tracker` (full-frame acquisition, ROI tag tracking with edge
-refinement), the reference-tag plane geometry and :class:`stvision.live.PredictingStage`
-wrapping one :class:`stvision.estimate.OnlineEstimator` per target, on a simulated clock.
+The frames come from :class:`stvision.synth.plant_scene.PlantScene` (the renderer's
+default scene at ``fps = F``, target regions sized for the plant's travel: the table over
+the stroke, the floors over the stroke plus ``drift_mm``; rendering mode ``render``, ``"roi"``
+by default for speed, or ``"full"``; ``samples_per_px`` 3, may be lowered to 2 for speed).
+The camera model given to the pipeline is the true one (a calibrated camera). The pipeline
+is :class:`stvision.pipeline.LivePipeline` with :func:`stvision.track.make_tracker`
+(full-frame acquisition, ROI tag tracking with edge refinement), the reference-tag plane
+geometry and :class:`stvision.live.PredictingStage` wrapping one
+:class:`stvision.estimate.OnlineEstimator` per target, on a simulated clock.
 
-Rendering modes (``render``):
-
-``"roi"`` (default, for speed)
-    Full-resolution grey frames in which only the target regions are re-rendered: every
-    frame is the renderer's noise-free radiance (:meth:`Scene.render_float`, with the
-    lighting drift) plus fresh Gaussian sensor noise (``noise_sigma``) inside boxes that
-    cover each tag over its travel with the tracker's ROI margin, and the reference tag;
-    outside the boxes the pixels are those of a full render at rest (frozen noise). The
-    tracker, geometry and estimator are unchanged and see every pixel they look at
-    rendered and noisy as in ``"full"``; only pixels no ROI ever reads are not redrawn.
-``"full"``
-    :meth:`Scene.render` for every frame (noise over the whole frame).
-
-``samples_per_px`` (default 3, the renderer's) may be lowered to 2 for speed.
-
-CLI (wired in ``stvision/commands/simulate.py``)
-------------------------------------------------
-``stvision simulate ... --feedback vision [--camera-fps F] [--latency-ms L]`` is meant to
-run the same case with ``feedback=make_vision_feedback(F, L)`` (default 240 frames/s,
-0 ms added latency) and report its NRMSE beside the same run with ideal sensors
+Command line
+------------
+``stvision simulate ... --feedback vision [--camera-fps F] [--latency-ms L]`` runs the
+case with ``feedback=make_vision_feedback(F, L)`` (default 240 frames/s, 0 ms added
+latency) and reports its NRMSE beside the same run with ideal sensors
 (:func:`run_with_ideal` returns both); ``metrics.json`` gains ``"feedback": "vision"`` and
 the provider's :meth:`VisionFeedback.info` (camera rate, latency, exposure, frames,
-tracking share, wall time of rendering and tracking). ``--feedback ideal`` keeps the
-existing behaviour.
+tracking share, wall time of rendering and tracking).
 """
 
 from __future__ import annotations
@@ -107,10 +91,12 @@ from typing import Any
 
 import numpy as np
 
+from controller.closed_loop import LoopDiverged
 from controller.plant import HydraulicParams, PlantOutputs
-from controller.simulate import IdealSensorFeedback, LoopDiverged, SensorModel
+from controller.simulate import IdealSensorFeedback, SensorModel
 from stvision.errors import UserError
 from stvision.records import Feedback, Frame, State
+from stvision.synth.plant_scene import BeyondTravel, PlantScene
 
 __all__ = [
     "LAB_TABLE_SENSOR",
@@ -126,25 +112,7 @@ LAB_TABLE_SENSOR = SensorModel(
     rate_hz=1e9, delay_s=0.0, noise_d_mm=0.002, noise_v_mm_s=0.5, noise_a_mm_s2=20.0, seed=7
 )
 
-_MOVING = ("table", "floor1", "floor2")
 _EPOCH_S = 1000.0  # simulation time 0 on the pipeline's (positive) nanosecond clock
-_ZERO6 = np.zeros(6)
-_ZERO6.setflags(write=False)
-
-# A prepared scene costs ~2 s; keep the last few (keyed by spec and travel).
-_SCENES: dict[Any, Any] = {}
-
-
-def _scene(spec: Any, travel: dict[str, tuple[float, float, float, float]]) -> Any:
-    from stvision.synth.scene import Scene
-
-    key = (spec, tuple(sorted(travel.items())))
-    sc = _SCENES.get(key)
-    if sc is None:
-        if len(_SCENES) >= 4:
-            _SCENES.pop(next(iter(_SCENES)))
-        sc = _SCENES[key] = Scene(spec, travel_mm=travel)
-    return sc
 
 
 class VisionFeedback:
@@ -172,7 +140,7 @@ class VisionFeedback:
     stroke_mm, drift_mm : float
         Travel the scene supports: the table over ``+-stroke_mm``, the floors over
         ``+-(stroke_mm + drift_mm)`` (beyond it the run stops with
-        :class:`~controller.simulate.LoopDiverged`, a :class:`UserError`).
+        :class:`~controller.closed_loop.LoopDiverged`, a :class:`UserError`).
     bandwidth_hz, sigma_mm, model, coast_s : float, float, str, float
         Online estimator: equivalent bandwidth, nominal measurement std (sets ``q`` with
         the bandwidth), kinematic model and longest coast before a state is invalid.
@@ -253,70 +221,24 @@ class VisionFeedback:
         self.spec_changes = dict(spec_changes or {})
         self.tracker_options = dict(tracker_options or {})
         self.record = bool(record)
-        self.scene: Any = None
+        self.scene: PlantScene | None = None
         self._dt = math.nan
 
-    # ------------------------------------------------------------------ set-up
     def _build_scene(self) -> None:
-        from stvision.synth.scene import SceneSpec
-
-        kw = {"fps": self.camera_fps, "exposure": self.exposure, "seed": self.seed}
-        kw["samples_per_px"] = self.samples_per_px
-        kw.update(self.spec_changes)
-        spec = SceneSpec(**kw)
-        s, f = self.stroke_mm, self.stroke_mm + self.drift_mm
-        travel = {"table": (-s, s, -1.0, 1.0), "floor1": (-f, f, -1.0, 1.0)}
-        travel["floor2"] = travel["floor1"]
-        self.travel_mm = travel
-        self.spec = spec
-        self.scene = _scene(spec, travel)
+        self.scene = PlantScene(
+            self.camera_fps,
+            exposure=self.exposure,
+            seed=self.seed,
+            samples_per_px=self.samples_per_px,
+            stroke_mm=self.stroke_mm,
+            drift_mm=self.drift_mm,
+            render=self.render_mode,
+            spec_changes=self.spec_changes,
+        )
+        self.spec = self.scene.spec
         self.camera = self.scene.camera
-        self.targets = self.scene.targets_config()
-        self._halves = self._box_halves()
-        q = (np.arange(1 << 16) + 0.5) / (1 << 16)
-        from scipy.special import ndtri
-
-        g = ndtri(q)
-        self._ntab = (g / g.std()).astype(np.float32)  # equiprobable N(0, 1) quantiles
-
-    def _box_halves(self) -> dict[str, tuple[float, float, float, float]]:
-        """Per tag: pixel extents of the tracker's region around the tag's centre.
-
-        ``(left, right, up, down)`` distances from the centre (at rest) to the edges of a
-        box that covers the tag's border plus the tracker's ROI margin (``max(0.6 edge,
-        12 px)`` plus half a frame of motion), with slack.
-        """
-        sc = self.scene
-        out = {}
-        for name, _ in self.spec.targets:
-            c = sc.tag_corners_px(name)
-            m = sc.target_center_px(name)
-            edge = float(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1).mean())
-            mg = 0.75 * edge + 16.0
-            out[name] = (
-                m[0] - c[:, 0].min() + mg,
-                c[:, 0].max() - m[0] + mg,
-                m[1] - c[:, 1].min() + mg,
-                c[:, 1].max() - m[1] + mg,
-            )
-        return out
-
-    def _boxes(self, disp: Mapping[str, np.ndarray]) -> list[tuple[int, int, int, int]]:
-        """Pixel boxes (x0, y0, x1, y1) that a tracker ROI may read in this frame."""
-        sc = self.scene
-        w, h = self.spec.width, self.spec.height
-        out = []
-        for name, (left, right, up, down) in self._halves.items():
-            d = disp.get(name)
-            d = (0.0, 0.0) if d is None else (float(d[:, 0].mean()), float(d[:, 1].mean()))
-            m = sc.target_center_px(name, d)
-            x0 = max(0, int(m[0] - left))
-            x1 = min(w, int(math.ceil(m[0] + right)) + 1)
-            y0 = max(0, int(m[1] - up))
-            y1 = min(h, int(math.ceil(m[1] + down)) + 1)
-            if x1 > x0 and y1 > y0:
-                out.append((x0, y0, x1, y1))
-        return out
+        self.targets = self.scene.targets
+        self.travel_mm = self.scene.travel_mm
 
     def reset(self, dt_s: float) -> None:
         """Start a run with simulation period ``dt_s`` (re-creates tracker and estimators)."""
@@ -370,8 +292,7 @@ class VisionFeedback:
         self._t_frame = 0.0
         self._seq = 0
         self._bare = False
-        self._base: np.ndarray | None = None
-        self._noise_rng = np.random.default_rng([self.seed, 0x515])
+        self.scene.reset()
         self.n_frames = 0
         self.n_delivered = 0
         self.n_valid = dict.fromkeys(names, 0)
@@ -383,68 +304,12 @@ class VisionFeedback:
     def _clock_ns(self) -> int:
         return int(round((self._now_s + _EPOCH_S) * 1e9))
 
-    # ------------------------------------------------------------------ frames
-    def _positions(self, ts: np.ndarray) -> dict[str, np.ndarray]:
-        """Displacements (n, 2) of the moving tags at times ``ts`` (Hermite interpolation)."""
-        h = self._hist
-        t = np.array([r[0] for r in h])
-        i = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, len(t) - 2)
-        t0, t1 = t[i], t[i + 1]
-        hh = t1 - t0
-        s = np.clip((ts - t0) / hh, 0.0, 1.0)
-        h00 = (1 + 2 * s) * (1 - s) ** 2
-        h10 = s * (1 - s) ** 2
-        h01 = s * s * (3 - 2 * s)
-        h11 = s * s * (s - 1)
-        rows = np.array([r[1:] for r in h])  # (m, 6): d, v of table, floor1, floor2
-        out = {}
-        for j, name in enumerate(_MOVING):
-            p0, p1 = rows[i, 2 * j], rows[i + 1, 2 * j]
-            v0, v1 = rows[i, 2 * j + 1], rows[i + 1, 2 * j + 1]
-            x = h00 * p0 + h10 * hh * v0 + h01 * p1 + h11 * hh * v1
-            out[name] = np.column_stack([x, np.zeros_like(x)])
-        return out
-
     def _render(self, k: int, at_rest: bool = False) -> np.ndarray:
-        import cv2
-
-        sc = self.scene
         t0 = self.phase_s + k / self.camera_fps
-        t1 = t0 + self.spec.exposure_s
-        if at_rest:
-            pos = {m: np.zeros((1, 2)) for m in _MOVING}
-        else:
-            ends = self._positions(np.array([t0, t1]))
-            n = sc.blur_samples(
-                {m: e[0] for m, e in ends.items()}, {m: e[1] for m, e in ends.items()}
-            )
-            pos = self._positions(sc.sub_exposure_times(t0, n))
-        for name, p in pos.items():
-            tr = self.travel_mm[name]
-            if p[:, 0].min() < tr[0] or p[:, 0].max() > tr[1]:
-                worst = float(p[np.argmax(np.abs(p[:, 0])), 0])
-                raise LoopDiverged(
-                    f"vision feedback: {name} at {worst:.1f} mm at t = {t0:.3f} s is beyond "
-                    f"the travel the camera scene was prepared for ({tr[0]:g}..{tr[1]:g} mm; "
-                    "drift_mm / stroke_mm); the loop was stopped"
-                )
-        rng = np.random.default_rng([self.seed, 0xF8A, k + (1 << 20)])  # k >= -2^20
-        if self.render_mode == "full":
-            return sc.render(t0, pos, rng=rng)
-        if self._base is None:
-            self._base = sc.render(t0, {m: np.zeros((1, 2)) for m in _MOVING}, rng=rng)
-        img = sc.render_float(t0, pos)
-        out = self._base.copy()
-        sigma = float(self.spec.noise_sigma)
-        ntab = self._ntab * np.float32(sigma)
-        for x0, y0, x1, y1 in self._boxes(pos):
-            sub = img[y0:y1, x0:x1]
-            if sigma > 0:
-                noise = np.take(ntab, rng.integers(0, 1 << 16, sub.shape, np.uint16))
-                out[y0:y1, x0:x1] = cv2.add(sub, noise, dtype=cv2.CV_8U)
-            else:
-                out[y0:y1, x0:x1] = cv2.convertScaleAbs(sub)
-        return out
+        try:
+            return self.scene.render(k, t0, None if at_rest else self._hist)
+        except BeyondTravel as exc:
+            raise LoopDiverged(f"vision feedback: {exc}; the loop was stopped") from None
 
     def observe(self, t_s: float, truth: PlantOutputs) -> None:
         """Record the plant's outputs; render every frame whose exposure has ended."""
@@ -495,7 +360,6 @@ class VisionFeedback:
             else:  # still in flight at t = 0: the latency holds for these too
                 self._pending.append((t_avail, fr))
 
-    # ------------------------------------------------------------------ delivery
     def _deliver(self, t_avail: float, frame: Frame) -> None:
         self._now_s = t_avail
         self.stage.capture_ns = frame.t_capture_ns
@@ -586,7 +450,6 @@ class VisionFeedback:
             )
         return Feedback(self._seq, self._last_frame, t_fb, states)
 
-    # ------------------------------------------------------------------ reporting
     def log(self) -> dict[str, np.ndarray]:
         """Per control step (``record=True``): what the controller received.
 
@@ -676,7 +539,7 @@ def run_with_ideal(
 ) -> tuple[Any, Any]:
     """Run ``controller`` with vision feedback and with ideal sensors on the same case.
 
-    Returns ``(vision_result, ideal_result)`` (:class:`controller.simulate.SimResult`);
+    Returns ``(vision_result, ideal_result)`` (:class:`controller.results.SimResult`);
     the vision result's ``info`` holds :meth:`VisionFeedback.info`. ``ideal`` defaults to
     :meth:`SensorModel.perfect` (noise- and delay-free sensors).
     """

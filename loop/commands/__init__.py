@@ -1,0 +1,3 @@
+"""The ``stvision simulate`` and ``stvision control`` subcommands (``HELP``,
+``add_arguments(p)``, ``run(args)``), registered in the entry-point group
+``stvision.commands``."""
