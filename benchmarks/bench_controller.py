@@ -1,12 +1,13 @@
-"""Controller benchmark (issue 6): MRAC vs loop-shaping vs PID under model mismatch.
+"""Controller benchmark: MRAC vs loop-shaping vs PID under model mismatch.
 
-Cases: RSN1006 UCL090 and RSN4013 (36258021) from ``../shared/motions/`` (a seeded synthetic
-record is used instead when they are absent), two-storey specimen, reference scaled to 40 mm
+Cases: the PEER records RSN1006 UCL090 and RSN4013 (36258021) from a ``shared/motions/``
+folder beside the checkout when present (they are not distributed with the repository; a
+seeded synthetic record is used instead), two-storey specimen, reference scaled to 40 mm
 peak, specimen mass x0.5 / x1.0 / x1.5 with valve gain x1.1 / x1.0 / x0.9, all unknown to the
 controllers (designed on the nominal eq. 15), vision-like feedback (white noise 0.02 mm,
 1 mm/s, 100 mm/s^2 RMS, 2 ms delay), 1 kHz control. Also times a 60 s run on one core.
 
-Targets (issue 6): MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration),
+Targets: MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration),
 acceleration NRMSE at least 3x lower than ``pid`` and clearly (we use 2x) lower than
 ``loopshaping`` on the same run; a 60 s record in < 2 s.
 
@@ -70,6 +71,53 @@ def _timing() -> dict:
     return {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
 
 
+def _case_rows(tag: str, res: dict) -> list[dict]:
+    """Rows of one (motion, mass, gain) case: ``res`` maps controller -> raw result."""
+    m, ls, pid = res["mrac"], res["loopshaping"], res["pid"]
+    if "error" in m:
+        return [{"metric": f"mrac NRMSE d/v/a % ({tag})", "ours": m["error"], "pass": False}]
+    n = m["nrmse_pct"]
+    keys = ("displacement", "velocity", "acceleration")
+    ok = all(n[k] <= t for k, t in zip(keys, TARGET, strict=True))
+    rows = [
+        {
+            "metric": f"mrac NRMSE d/v/a % ({tag}); anchor loopshaping",
+            "ours": _fmt3(n),
+            "anchor": _fmt3(ls["nrmse_pct"]) if "nrmse_pct" in ls else "diverged",
+            "target": "<= 0.5/2/5",
+            "pass": bool(ok),
+            "pid": _fmt3(pid["nrmse_pct"]) if "nrmse_pct" in pid else "diverged",
+            "weight_ratio": m.get("weight_ratio"),
+            "gain_hat": m.get("gain_hat"),
+        }
+    ]
+    a = n["acceleration"]
+    for other, name, least in ((pid, "pid", 3.0), (ls, "loopshaping", 2.0)):
+        if "nrmse_pct" in other:
+            ratio = other["nrmse_pct"]["acceleration"] / a
+            rows.append(
+                {
+                    "metric": f"{name} / mrac acceleration NRMSE ({tag})",
+                    "ours": ratio,
+                    "anchor": other["nrmse_pct"]["acceleration"],
+                    "target": f">= {least:g}",
+                    "pass": bool(ratio >= least),
+                }
+            )
+    wr = m.get("weight_ratio")
+    if wr:
+        worst = max(abs(w - 1) for w in wr)
+        rows.append(
+            {
+                "metric": f"adapted floor weights / ideal at end ({tag})",
+                "ours": f"{wr[0]:.3f}/{wr[1]:.3f}",
+                "target": "within 20 %",
+                "pass": bool(worst <= 0.2),
+            }
+        )
+    return rows
+
+
 def run(quick: bool = False) -> list[dict]:
     """Benchmark rows (``benchmark, metric, ours, anchor, target, pass`` + details)."""
     raw = run_cases(quick)
@@ -78,62 +126,7 @@ def run(quick: bool = False) -> list[dict]:
     for r in raw:
         by.setdefault((r["motion"], r["mass_factor"], r["gain_factor"]), {})[r["controller"]] = r
     for (mo, mf, gf), res in by.items():
-        tag = f"{mo.split('_')[0]} m x{mf:g} g x{gf:g}"
-        m, ls, pid = res["mrac"], res["loopshaping"], res["pid"]
-        if "error" in m:
-            rows.append(
-                {"metric": f"mrac NRMSE d/v/a % ({tag})", "ours": m["error"], "pass": False}
-            )
-            continue
-        n = m["nrmse_pct"]
-        keys = ("displacement", "velocity", "acceleration")
-        ok = all(n[k] <= t for k, t in zip(keys, TARGET, strict=True))
-        rows.append(
-            {
-                "metric": f"mrac NRMSE d/v/a % ({tag}); anchor loopshaping",
-                "ours": _fmt3(n),
-                "anchor": _fmt3(ls["nrmse_pct"]) if "nrmse_pct" in ls else "diverged",
-                "target": "<= 0.5/2/5",
-                "pass": bool(ok),
-                "pid": _fmt3(pid["nrmse_pct"]) if "nrmse_pct" in pid else "diverged",
-                "weight_ratio": m.get("weight_ratio"),
-                "gain_hat": m.get("gain_hat"),
-            }
-        )
-        a = n["acceleration"]
-        if "nrmse_pct" in pid:
-            ratio = pid["nrmse_pct"]["acceleration"] / a
-            rows.append(
-                {
-                    "metric": f"pid / mrac acceleration NRMSE ({tag})",
-                    "ours": ratio,
-                    "anchor": pid["nrmse_pct"]["acceleration"],
-                    "target": ">= 3",
-                    "pass": bool(ratio >= 3.0),
-                }
-            )
-        if "nrmse_pct" in ls:
-            ratio = ls["nrmse_pct"]["acceleration"] / a
-            rows.append(
-                {
-                    "metric": f"loopshaping / mrac acceleration NRMSE ({tag})",
-                    "ours": ratio,
-                    "anchor": ls["nrmse_pct"]["acceleration"],
-                    "target": ">= 2",
-                    "pass": bool(ratio >= 2.0),
-                }
-            )
-        wr = m.get("weight_ratio")
-        if wr:
-            worst = max(abs(w - 1) for w in wr)
-            rows.append(
-                {
-                    "metric": f"adapted floor weights / ideal at end ({tag})",
-                    "ours": f"{wr[0]:.3f}/{wr[1]:.3f}",
-                    "target": "within 20 %",
-                    "pass": bool(worst <= 0.2),
-                }
-            )
+        rows += _case_rows(f"{mo.split('_')[0]} m x{mf:g} g x{gf:g}", res)
     tm = _timing()
     rows.append(
         {

@@ -1,6 +1,7 @@
-"""Vision in the loop (issue 8): MRAC with vision feedback against ideal sensors.
+"""Vision in the loop: MRAC with vision feedback against ideal sensors.
 
-Case: RSN1006 UCL090 from ``../shared/motions/`` (a seeded synthetic record when absent),
+Case: the PEER record RSN1006 UCL090 from a ``shared/motions/`` folder beside the checkout
+when present (not distributed with the repository; a seeded synthetic record otherwise),
 the first 20 s (plus the 0.5 s rests of :func:`controller.motions.prepare`), scaled to
 40 mm peak, two-storey specimen, nominal masses and valve gain, 1 kHz control.
 
@@ -64,23 +65,16 @@ def _run_vision(motion, fps: float, lat_ms: float, **options):
     return res, fb, time.perf_counter() - t0, ""
 
 
-def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
-    """Run the benchmark; rows as in ``benchmarks/__main__.py`` plus the sweep's cells."""
-    from controller import simulate as sim
+def _headline_rows(motion, ideal, stand_in, res, fb, wall: float, case: str) -> list[dict]:
+    """The 240 frames/s run against ideal sensors, and its wall time.
 
-    duration = 4.0 if quick else 20.0
-    motion = _motion(duration)
-    name = motion.name
-    rows: list[dict] = []
-    ideal = sim.run_case("mrac", motion, "two-storey", sensor=sim.SensorModel.perfect())
+    ``stand_in``: the same case with the white-noise sensor model of vision
+    (:class:`~controller.simulate.SensorModel` defaults) instead of rendered frames.
+    """
     ni = ideal.nrmse_pct
-    stand_in = sim.run_case("mrac", motion, "two-storey", sensor=sim.SensorModel())
-    res, fb, wall, err = _run_vision(motion, 240.0, 0.0)
-    if res is None:
-        return [{"benchmark": "loop", "metric": "MRAC vision 240 fps", "ours": err, "pass": False}]
     nv = res.nrmse_pct
     info = fb.info()
-    case = f"{name} {motion.duration_s:.1f} s, 40 mm, two-storey"
+    rows: list[dict] = []
     for k in KEYS:
         ratio = nv[k] / ni[k]
         rows.append(
@@ -92,7 +86,7 @@ def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
                 "target": f"<= 1.5x ideal and <= {PAPER[k]} (paper)",
                 "pass": bool(ratio <= 1.5 and nv[k] <= PAPER[k]),
                 "ratio_to_ideal": round(ratio, 3),
-                "issue6_stand_in_pct": round(stand_in.nrmse_pct[k], 4),
+                "sensor_model_pct": round(stand_in.nrmse_pct[k], 4),
                 "case": case,
             }
         )
@@ -122,25 +116,17 @@ def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
             "valid_share": info["valid_share"],
         }
     )
-    if not quick:
-        rv, _, wv, errv = _run_vision(motion, 240.0, 0.0, table_source="vision")
-        for k in KEYS:
-            rows.append(
-                {
-                    "benchmark": "loop",
-                    "metric": f"MRAC NRMSE {k} %, table displacement also from vision, 240 fps",
-                    "ours": round(rv.nrmse_pct[k], 4) if rv is not None else f"diverged: {errv}",
-                    "anchor": round(ni[k], 4),
-                    "target": "(stress case, no target)",
-                    "pass": None,
-                }
-            )
-    # ---- sweep
+    return rows
+
+
+def _sweep(motion, ni: dict, res, wall: float, quick: bool) -> tuple[dict, list[dict]]:
+    """Camera rate x added latency; the 240 frames/s, 0 ms cell is ``res``."""
     if quick:
         cells = [(f, 0.0) for f in RATES] + [(240.0, lat) for lat in LATENCIES[1:]]
     else:
         cells = [(f, lat) for f in RATES for lat in LATENCIES]
     grid: dict[tuple[float, float], dict] = {}
+    rows: list[dict] = []
     for f, lat in cells:
         if (f, lat) == (240.0, 0.0):
             r, w, e = res, wall, ""
@@ -167,6 +153,38 @@ def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
                 **cell,
             }
         )
+    return grid, rows
+
+
+def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
+    """Run the benchmark; rows as in ``benchmarks/__main__.py`` plus the sweep's cells."""
+    from controller import simulate as sim
+
+    duration = 4.0 if quick else 20.0
+    motion = _motion(duration)
+    ideal = sim.run_case("mrac", motion, "two-storey", sensor=sim.SensorModel.perfect())
+    ni = ideal.nrmse_pct
+    stand_in = sim.run_case("mrac", motion, "two-storey", sensor=sim.SensorModel())
+    res, fb, wall, err = _run_vision(motion, 240.0, 0.0)
+    if res is None:
+        return [{"benchmark": "loop", "metric": "MRAC vision 240 fps", "ours": err, "pass": False}]
+    case = f"{motion.name} {motion.duration_s:.1f} s, 40 mm, two-storey"
+    rows = _headline_rows(motion, ideal, stand_in, res, fb, wall, case)
+    if not quick:
+        rv, _, wv, errv = _run_vision(motion, 240.0, 0.0, table_source="vision")
+        for k in KEYS:
+            rows.append(
+                {
+                    "benchmark": "loop",
+                    "metric": f"MRAC NRMSE {k} %, table displacement also from vision, 240 fps",
+                    "ours": round(rv.nrmse_pct[k], 4) if rv is not None else f"diverged: {errv}",
+                    "anchor": round(ni[k], 4),
+                    "target": "(stress case, no target)",
+                    "pass": None,
+                }
+            )
+    grid, sweep_rows = _sweep(motion, ni, res, wall, quick)
+    rows += sweep_rows
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="bench_loop_"))
     out.mkdir(parents=True, exist_ok=True)
     png = out / "loop_sweep.png"

@@ -32,7 +32,7 @@ from controller.filters import Biquad, tustin_biquad
 from controller.plant import eq15_tf
 from stvision.records import Feedback
 
-__all__ = ["LoopShapingDesign", "LoopShaping", "loop_margins"]
+__all__ = ["LoopShapingDesign", "LoopShaping", "freq_response", "loop_margins"]
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +59,8 @@ class LoopShapingDesign:
         return 2 * math.pi * self.crossover_hz / (num[-2] / den[-3])
 
 
-def _freq_response(design: LoopShapingDesign, f_hz: np.ndarray, dt_s: float) -> np.ndarray:
+def freq_response(design: LoopShapingDesign, f_hz: np.ndarray, dt_s: float) -> np.ndarray:
+    """Frequency response (V/mm, complex) of the discrete controller ``design`` at ``f_hz``."""
     ctrl = LoopShaping(design)
     ctrl.reset(dt_s)
     h = ctrl.kp_V_mm * np.ones(f_hz.shape, complex)
@@ -95,7 +96,7 @@ def loop_margins(
     f = np.logspace(-2, np.log10(0.499 / dt_s), 6000)
     num, den = eq15_tf()
     _, g = scipy.signal.freqs(num, den, worN=2 * np.pi * f)
-    lo = _freq_response(design, f, dt_s) * g * np.exp(-2j * np.pi * f * (delay_s + dt_s / 2))
+    lo = freq_response(design, f, dt_s) * g * np.exp(-2j * np.pi * f * (delay_s + dt_s / 2))
     mag = np.abs(lo)
     ph = np.unwrap(np.angle(lo))
     ic = np.where(np.diff(np.sign(mag - 1.0)) != 0)[0]

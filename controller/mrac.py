@@ -99,7 +99,8 @@ import scipy.signal
 
 from controller.api import Command, Reference
 from controller.filters import butter50
-from controller.loopshaping import LoopShaping, LoopShapingDesign, _freq_response
+from controller.linsys import fanout, freq, parallel, series, ss, tf
+from controller.loopshaping import LoopShaping, LoopShapingDesign, freq_response
 from controller.plant import ServoHydraulicTable, eq15_tf
 from stvision.records import Feedback
 
@@ -177,7 +178,7 @@ def inner_loop_model(
     f = np.linspace(0.1, band_hz, 200)
     num, den = eq15_tf()
     _, g = scipy.signal.freqs(num, den, worN=2 * np.pi * f)
-    lo = _freq_response(inner, f, dt_s) * g * np.exp(-2j * np.pi * f * (delay_s + dt_s / 2))
+    lo = freq_response(inner, f, dt_s) * g * np.exp(-2j * np.pi * f * (delay_s + dt_s / 2))
     b50 = butter50(dt_s, filter_hz).freqz(f, dt_s)
     t = lo / (1 + lo) * b50
     s = 2j * np.pi * f
@@ -208,7 +209,7 @@ def nominal_inner_loop_response(
     cv = sysd.cy[0] @ vec
     vb = np.linalg.solve(vec, sysd.bd)
     p = ((cv * vb)[None, :] / (z[:, None] - lam[None, :])).sum(axis=1)
-    k = _freq_response(inner, f_hz, dt_s)
+    k = freq_response(inner, f_hz, dt_s)
     b = butter50(dt_s, filter_hz).freqz(f_hz, dt_s)
     lo = k * p
     return b * lo / (1 + lo * np.exp(-2j * np.pi * f_hz * delay_s))
@@ -234,78 +235,6 @@ def preview_feedforward(
     return u
 
 
-# ---------------------------------------------------------------------------------------------
-# Linear-system helpers (continuous state space as (a, b, c, d) with 2-D arrays)
-
-
-def _ss(a, b, c, d=0.0):
-    a = np.atleast_2d(np.asarray(a, float))
-    b = np.asarray(b, float).reshape(a.shape[0], -1)
-    c = np.asarray(c, float).reshape(-1, a.shape[0])
-    d = np.asarray(d, float).reshape(c.shape[0], b.shape[1])
-    return a, b, c, d
-
-
-def _tf(num, den):
-    return _ss(*scipy.signal.tf2ss(num, den))
-
-
-def _series(s1, s2):
-    """``y = s2(s1(u))`` for single-input single-output blocks."""
-    a1, b1, c1, d1 = s1
-    a2, b2, c2, d2 = s2
-    n1, n2 = a1.shape[0], a2.shape[0]
-    a = np.zeros((n1 + n2, n1 + n2))
-    a[:n1, :n1] = a1
-    a[n1:, :n1] = b2 @ c1
-    a[n1:, n1:] = a2
-    b = np.vstack([b1, b2 @ d1])
-    c = np.hstack([d2 @ c1, c2])
-    return a, b, c, d2 @ d1
-
-
-def _fanout(base, filters):
-    """Single input through ``base``, then each of ``filters`` in parallel (SIMO)."""
-    parts = [_series(base, f) for f in filters]
-    nb = base[0].shape[0]  # the states of ``base`` come first in each series system: shared
-    n = nb + sum(p[0].shape[0] - nb for p in parts)
-    a = np.zeros((n, n))
-    a[:nb, :nb] = parts[0][0][:nb, :nb]
-    b = np.zeros((n, 1))
-    b[:nb] = parts[0][1][:nb]
-    c = np.zeros((len(parts), n))
-    d = np.zeros((len(parts), 1))
-    i = nb
-    for k, p in enumerate(parts):
-        m = p[0].shape[0] - nb
-        a[i : i + m, :nb] = p[0][nb:, :nb]
-        a[i : i + m, i : i + m] = p[0][nb:, nb:]
-        b[i : i + m] = p[1][nb:]
-        c[k, :nb] = p[2][0, :nb]
-        c[k, i : i + m] = p[2][0, nb:]
-        d[k] = p[3][0]
-        i += m
-    return a, b, c, d
-
-
-def _parallel(s1, s2):
-    """Same input into ``s1`` and ``s2``; outputs stacked."""
-    a = scipy.linalg.block_diag(s1[0], s2[0])
-    b = np.vstack([s1[1], s2[1]])
-    c = scipy.linalg.block_diag(s1[2], s2[2])
-    d = np.vstack([s1[3], s2[3]])
-    return a, b, c, d
-
-
-def _freq(sys, f_hz):
-    a, b, c, d = sys
-    out = np.empty(np.size(f_hz), complex)
-    eye = np.eye(a.shape[0])
-    for i, f in enumerate(np.atleast_1d(f_hz)):
-        out[i] = (c @ np.linalg.solve(2j * np.pi * f * eye - a, b) + d)[0, 0]
-    return out
-
-
 class SpecimenModel:
     """What the MRAC knows of the table: the nominal bare servo-hydraulic model.
 
@@ -319,19 +248,19 @@ class SpecimenModel:
     def __init__(self) -> None:
         tab = ServoHydraulicTable(1e-3)
         a, bu, bf, cv = tab.velocity_model()
-        self.vel_u = _ss(a, bu, cv)  # V -> mm/s
-        self.vel_f = _ss(a, bf, cv)  # N (external, +d) -> mm/s
+        self.vel_u = ss(a, bu, cv)  # V -> mm/s
+        self.vel_f = ss(a, bf, cv)  # N (external, +d) -> mm/s
         # a force does not reach the valve states (they do not depend on P, v_t): the force
         # path is exactly the last two states [P, v_t]
         keep = np.arange(a.shape[0] - 2, a.shape[0])
-        self.vel_f_min = _ss(a[np.ix_(keep, keep)], bf[keep], cv[keep])
+        self.vel_f_min = ss(a[np.ix_(keep, keep)], bf[keep], cv[keep])
         f0 = np.array([1e-4])
         # volts per newton that cancel a force at DC (ratio of the two paths)
-        self.v_per_n = float(np.real(_freq(self.vel_f, f0)[0] / _freq(self.vel_u, f0)[0]))
+        self.v_per_n = float(np.real(freq(self.vel_f, f0)[0] / freq(self.vel_u, f0)[0]))
 
     def force_inverse_response(self, f_hz: np.ndarray) -> np.ndarray:
         """``L(jw) = P_n / (G_n v_per_n)``: voltage per newton that cancels a force, DC = 1."""
-        return _freq(self.vel_f, f_hz) / _freq(self.vel_u, f_hz) / self.v_per_n
+        return freq(self.vel_f, f_hz) / freq(self.vel_u, f_hz) / self.v_per_n
 
 
 def _fit_force_inverse(
@@ -354,12 +283,12 @@ def _fit_force_inverse(
     acceleration noise (``noise_V`` volts RMS after the weights) would cause over 15-500 Hz.
     Returns the state-space block and the largest relative error over the band.
     """
-    from controller.plant import EQ16_DEN, EQ16_NUM, _split_eq15
+    from controller.plant import EQ16_DEN, EQ16_NUM, split_eq15
 
     num, _ = eq15_tf()
     z = np.roots(np.trim_zeros(num, "b"))
     wa = float(np.min(np.abs(z[z.real < 0])))
-    _, d_rest, _, _ = _split_eq15()
+    _, d_rest, _, _ = split_eq15()
     p = np.roots(d_rest)
     p32 = p[np.argmin(np.abs(p))]
     w32 = abs(p32)
@@ -386,8 +315,8 @@ def _fit_force_inverse(
     (b1, b2), *_ = np.linalg.lstsq(
         np.concatenate([aa.real, aa.imag]), np.concatenate([rr.real, rr.imag]), rcond=None
     )
-    sys = _tf(np.polymul(nn, [b2, b1, 1.0]), dpoly)
-    err = float(np.max(np.abs(_freq(sys, f) / target - 1)))
+    sys = tf(np.polymul(nn, [b2, b1, 1.0]), dpoly)
+    err = float(np.max(np.abs(freq(sys, f) / target - 1)))
     return sys, err
 
 
@@ -411,10 +340,18 @@ class MRAC:
         }
         self._model: SpecimenModel | None = None
 
-    # -- design ------------------------------------------------------------------------------
     def reset(self, dt_s: float) -> None:
+        """Design for control period ``dt_s`` and clear every state (weights to their start)."""
+        self._design_outer_loop(dt_s)
+        if self._model is None:
+            self._model = SpecimenModel()
+        self._design_filter_bank(float(dt_s))
+        self._reset_adaptation()
+
+    def _design_outer_loop(self, dt_s: float) -> None:
+        """Inner loop, 50 Hz filter, inner-loop model, LQR gains and the reference model."""
         d = self.design
-        self.dt = dt = float(dt_s)
+        self.dt = float(dt_s)
         self.inner = LoopShaping(self.inner_design)
         self.inner.reset(dt_s)
         self.filt = butter50(dt_s, d.filter_hz)
@@ -436,16 +373,17 @@ class MRAC:
         self._uff = None
         self.x_i = 0.0
         self.xr = None
-        # adaptive part
-        if self._model is None:
-            self._model = SpecimenModel()
+
+    def _design_filter_bank(self, dt: float) -> None:
+        """The identifier filters, the force-inverse fit and the discrete filter bank."""
+        d = self.design
         mdl = self._model
         self.v_per_n = mdl.v_per_n
         wh = 2 * math.pi * d.id_highpass_hz
         wl = 2 * math.pi * d.id_lowpass_hz
-        lp = _tf([wl**2], [1.0, math.sqrt(2) * wl, wl**2])
-        f2 = _series(_tf([1.0], [1.0, wh]), lp)  # F(s) = s F2(s) applied to velocities
-        fz = _series(_tf([1.0, 0.0], [1.0, wh]), lp)  # F(s) on the measured displacement
+        lp = tf([wl**2], [1.0, math.sqrt(2) * wl, wl**2])
+        f2 = series(tf([1.0], [1.0, wh]), lp)  # F(s) = s F2(s) applied to velocities
+        fz = series(tf([1.0, 0.0], [1.0, wh]), lp)  # F(s) on the measured displacement
         lead = d.design_delay_s + 1.5 * dt
         self.comp_sys, self.comp_fit_err = _fit_force_inverse(
             mdl, lead, d.comp_fit_hz, d.comp_rolloff_hz, d.comp_noise_weight
@@ -457,15 +395,15 @@ class MRAC:
         # continuous ones (first-order hold).
         self._obs = d.observer_hz is not None
         wo = 2 * math.pi * (d.observer_hz or 1.0)
-        obs_lo = _tf([wo**2], [1.0, math.sqrt(2) * wo, wo**2])  # F_o
-        obs_hi = _tf([1.0, math.sqrt(2) * wo], [1.0, math.sqrt(2) * wo, wo**2])  # (1 - F_o)/s
+        obs_lo = tf([wo**2], [1.0, math.sqrt(2) * wo, wo**2])  # F_o
+        obs_hi = tf([1.0, math.sqrt(2) * wo], [1.0, math.sqrt(2) * wo, wo**2])  # (1 - F_o)/s
         af, bf, cf, df = mdl.vel_f_min
         vel_floor = (af, -1e-3 * bf, cf, df)  # per kg: F_ext = -F_b = -m a 1e-3 (a in mm/s^2)
         chans = [
-            (_fanout(mdl.vel_u, [f2, obs_hi]), "zoh"),
-            (_parallel(_fanout(vel_floor, [f2, obs_hi]), self.comp_sys), "foh"),
-            (_parallel(_fanout(vel_floor, [f2, obs_hi]), self.comp_sys), "foh"),
-            (_parallel(fz, obs_lo), "foh"),
+            (fanout(mdl.vel_u, [f2, obs_hi]), "zoh"),
+            (parallel(fanout(vel_floor, [f2, obs_hi]), self.comp_sys), "foh"),
+            (parallel(fanout(vel_floor, [f2, obs_hi]), self.comp_sys), "foh"),
+            (parallel(fz, obs_lo), "foh"),
         ]
         dsys = []
         for src, ((a_, b_, c_, d_), method) in enumerate(chans):
@@ -485,6 +423,12 @@ class MRAC:
         self._nx = nx
         self._ny = cd.shape[0]
         self._bank_in = np.zeros(nx + 4)
+
+    def _reset_adaptation(self) -> None:
+        """Adapted weights to their start, least-squares covariance, and the design log line."""
+        d = self.design
+        dt = self.dt
+        wm, zm = self.wm, self.zm
         self._u_hist: deque = deque([0.0] * 64, maxlen=64)
         ms = d.mass_scale_kg
         self.theta = [1.0, d.initial_masses_kg[0] / ms, d.initial_masses_kg[1] / ms]
@@ -568,7 +512,6 @@ class MRAC:
             th[i] += proj(th[i], step, b[i], d.proj_eps, c[i])
             th[i] = min(max(th[i], c[i] - b[i]), c[i] + b[i])
 
-    # -- one control period ------------------------------------------------------------------
     def step(self, t_s: float, ref: Reference, feedback: Feedback) -> Command:
         d = self.design
         dt = self.dt

@@ -69,6 +69,7 @@ __all__ = [
     "StrokeExceeded",
     "eq15_tf",
     "make_plant",
+    "split_eq15",
     "zoh",
     "bode_overlay",
 ]
@@ -140,7 +141,7 @@ class PlantOutputs:
 
     def kinematics(self) -> tuple[float, ...]:
         """Table, floor 1 and floor 2 displacement, velocity and acceleration, in the order
-        of :data:`controller.simulate.OUTPUT_NAMES`."""
+        of :data:`controller.results.OUTPUT_NAMES`."""
         return (
             self.d_mm,
             self.v_mm_s,
@@ -294,8 +295,12 @@ class FrameParams:
         return np.sqrt(w2) / (2 * np.pi)
 
 
-def _split_eq15():
-    """Factor eq. (15): oil-column pair (21 Hz), the rest of the denominator, N4."""
+def split_eq15() -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Factor eq. (15): ``(N4, rest of the denominator, w_oc rad/s, zeta_oc)``.
+
+    ``w_oc`` and ``zeta_oc`` are the natural frequency and damping of the oil-column pair
+    (the 21 Hz pair, the lowest of eq. 15).
+    """
     num, den = eq15_tf()
     n4 = num[:-1]
     d6 = den[:-2]
@@ -337,7 +342,7 @@ class ServoHydraulicTable:
         self.frame = frame.scaled(mass_factor) if frame is not None else None
         self.has_frame = frame is not None
         self.dt_s = float(dt_s)
-        n4, d_rest, w_oc, z_oc = _split_eq15()
+        n4, d_rest, w_oc, z_oc = split_eq15()
         m, area, ct = hp.m_t_kg, hp.area_m2, hp.c_t_N_s_m
         # oil column: C m s^2 + (C c_t + K_ce m) s + A^2 + K_ce c_t  ==  C m (s^2 + 2 z w s + w^2)
         c_h = area**2 / (w_oc**2 * m - ct * (2 * z_oc * w_oc * m - ct) / m)

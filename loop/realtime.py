@@ -3,7 +3,8 @@
 :func:`run_realtime` steps the same closed loop as the offline runner
 (:class:`controller.closed_loop.ClosedLoop`: reference -> controller -> plant -> feedback),
 but one control period per period of the monotonic clock (``CLOCK_MONOTONIC``; e.g. 1 kHz),
-and with the *vision-dependent* signals taken from the live feedback stream (:mod:`stvision.protocol` datagrams, received by a
+and with the *vision-dependent* signals taken from the live feedback stream
+(:mod:`stvision.protocol` datagrams, received by a
 :class:`stvision.feedback_client.FeedbackReceiver`) instead of from the plant:
 
 - the table's own sensors (LVDT displacement, velocity, accelerometer: target ``table``)
@@ -33,8 +34,8 @@ motion in the stream is whatever the live source shows (e.g. the synthetic camer
 *not* this plant's response, so the MRAC's specimen-force compensation is fed a signal that
 is physically unrelated to the simulated frame; the NRMSE is then that of a controller with a
 disturbance on its feed-forward, not a measure of the method. For a physically consistent
-loop use :class:`PlantScenePublisher` (``--loopback-scene``): a thread in the same process
-samples the plant's true floor motion at the camera rate, adds the vision noise of
+loop use :class:`~loop.loopback.PlantScenePublisher` (``--loopback-scene``): a thread in
+the same process samples the plant's true floor motion at the camera rate, adds the vision noise of
 :class:`~controller.simulate.SensorModel` and a processing delay, and publishes it as
 datagrams to the listening address, so vision and plant agree and the whole UDP path and
 watchdog are in the loop. It does not render and track images (doing that at 240 frames/s
@@ -50,8 +51,7 @@ import select
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -60,8 +60,16 @@ from controller.api import Controller
 from controller.closed_loop import ClosedLoop, LoopDiverged
 from controller.motions import Motion
 from controller.plant import Plant, PlantOutputs
-from controller.results import SimResult, write_metrics, write_timeseries
 from controller.simulate import IdealSensorFeedback, SensorModel
+from loop.loopback import PlantScenePublisher
+from loop.realtime_result import (
+    FLOORS,
+    TABLE,
+    TERM_NAMES,
+    Progress,
+    RealtimeResult,
+    WatchdogEvent,
+)
 from stvision.feedback_client import FeedbackReceiver, VisionWatchdog, WatchdogStatus
 from stvision.protocol import Datagram, name_hash
 from stvision.records import Feedback, State
@@ -80,10 +88,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TABLE = "table"
-FLOORS = ("floor1", "floor2")
-#: order of the watchdog's elements: x, vx, ax of floor1, then of floor2
-TERM_NAMES = ("x1_mm", "v1_mm_s", "a1_mm_s2", "x2_mm", "v2_mm_s", "a2_mm_s2")
 #: names recognised in the stream (``ground``: the default scene's reference, for reports)
 _HASHES = {name_hash(n): n for n in (TABLE, *FLOORS, "ground")}
 _STATUS_CODE = {
@@ -125,245 +129,6 @@ class RealtimeConfig:
     spin_s: float = 0.0
     wait_first_s: float = 0.0
     stroke_mm: float = 75.0
-
-
-@dataclass(frozen=True)
-class Progress:
-    """A periodic status report of the running loop."""
-
-    t_s: float
-    nrmse_pct: dict[str, float]
-    received: int
-    lost: int
-    ignored: int
-    latency_ms_median: float
-    watchdog: str
-    overruns: int
-    vision_weight: float
-
-
-@dataclass(frozen=True)
-class WatchdogEvent:
-    """Something worth saying about the vision feed, at plant time ``t_s``."""
-
-    t_s: float
-    kind: str  # watchdog status name, or "stream-missing-targets", "end-of-stream", ...
-    message: str
-
-
-@dataclass
-class RealtimeResult:
-    """Outcome of a real-time run.
-
-    Attributes
-    ----------
-    sim : SimResult
-        The closed-loop record in the offline runner's format (``metrics()`` gives the
-        ``metrics.json`` contract keys).
-    vision : dict of ndarray
-        Per tick: ``term_<x1_mm|...|a2_mm_s2>`` the watchdog's output given to the
-        controller, ``rx_a1_mm_s2``/``rx_a2_mm_s2`` the newest received value (NaN before
-        any), ``rx_table_x_mm`` the newest vision table displacement (recorded only: the
-        loop uses the table's own sensors), ``vision_weight`` (smallest share of live data
-        over the floor accelerations),
-        ``watchdog_state`` (0 waiting, 1 live, 2 recovering, 3 hold, 4 faded).
-    wall_s, late_ms, compute_ms : ndarray
-        Per tick: monotonic time since the start, lateness of the tick's start, compute time.
-    events : list of WatchdogEvent
-    receive : dict
-        Receiver statistics (datagrams, lost, foreign, malformed, latency summaries).
-    timing : dict
-        ``rate_hz``, ``t0_monotonic_ns`` (``CLOCK_MONOTONIC`` of tick 0's due time),
-        ``ticks``, ``overruns`` (ticks started more than one period late), ``slips``
-        (re-anchored schedules), ``late_ms`` and ``compute_ms`` summaries.
-    ended_by : str
-        ``"motion end"``, ``"stopped"``, ``"interrupt"`` or ``"diverged: ..."``.
-    stream_targets : list of str
-        Target names seen in the stream (unknown ones as ``target<i>``).
-    """
-
-    sim: SimResult
-    vision: dict[str, np.ndarray]
-    wall_s: np.ndarray
-    late_ms: np.ndarray
-    compute_ms: np.ndarray
-    events: list[WatchdogEvent] = field(default_factory=list)
-    receive: dict[str, Any] = field(default_factory=dict)
-    timing: dict[str, Any] = field(default_factory=dict)
-    ended_by: str = ""
-    stream_targets: list[str] = field(default_factory=list)
-    watchdog: dict[str, Any] = field(default_factory=dict)
-    loopback_scene: bool = False
-
-    @property
-    def diverged(self) -> bool:
-        return self.ended_by.startswith("diverged")
-
-    @property
-    def nrmse_pct(self) -> dict[str, float]:
-        return self.sim.nrmse_pct
-
-    def metrics(self) -> dict[str, Any]:
-        """``metrics.json``: the simulate contract plus ``realtime``, ``receive``, ``watchdog``."""
-        m = self.sim.metrics()
-        m["realtime"] = {**self.timing, "ended_by": self.ended_by}
-        m["receive"] = dict(self.receive)
-        m["watchdog"] = {
-            **self.watchdog,
-            "events": [{"t_s": e.t_s, "kind": e.kind, "message": e.message} for e in self.events],
-        }
-        m["vision_source"] = "loopback-scene" if self.loopback_scene else "udp stream"
-        m["stream_targets"] = list(self.stream_targets)
-        return m
-
-    def columns(self) -> dict[str, np.ndarray]:
-        """The ``timeseries.csv`` columns (those of ``stvision simulate -o``, then extras)."""
-        cols = self.sim.columns()
-        cols.update(self.vision)
-        cols["wall_s"] = self.wall_s
-        cols["tick_late_ms"] = self.late_ms
-        cols["compute_ms"] = self.compute_ms
-        return cols
-
-    def write(self, out: str | Path, *, plot: bool = True) -> None:
-        """Write ``metrics.json``, ``timeseries.csv`` (and ``plot.png``) to ``out``."""
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_metrics(out / "metrics.json", self.metrics())
-        write_timeseries(out / "timeseries.csv", self.columns())
-        if plot:
-            self._plot(out / "plot.png")
-
-    def _plot(self, path: Path) -> None:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        s = self.sim
-        t = s.t_s
-        fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9, 9))
-        axes[0].plot(t, s.ref["d_mm"], "k-", lw=1.0, label="reference")
-        axes[0].plot(t, s.out["d_mm"], "r--", lw=0.8, label="achieved")
-        axes[0].set_ylabel("table d [mm]")
-        axes[0].legend(loc="upper right")
-        axes[1].plot(t, s.ref["a_mm_s2"], "k-", lw=1.0)
-        axes[1].plot(t, s.out["a_mm_s2"], "r--", lw=0.8)
-        axes[1].set_ylabel("table a [mm/s²]")
-        for i, c in ((1, "C0"), (2, "C1")):
-            axes[2].plot(t, self.vision[f"rx_a{i}_mm_s2"], c, lw=0.5, alpha=0.5)
-            axes[2].plot(t, self.vision[f"term_a{i}_mm_s2"], c, lw=1.0, label=f"floor{i} term")
-        axes[2].set_ylabel("vision a [mm/s²]")
-        axes[2].legend(loc="upper right")
-        axes[3].plot(t, self.late_ms, "k-", lw=0.5)
-        axes[3].set_ylabel("tick late [ms]")
-        axes[3].set_xlabel("time [s]")
-        for ax in axes:
-            ax.grid(alpha=0.3)
-        n = s.nrmse_pct
-        axes[0].set_title(
-            f"real-time {s.controller}, {s.specimen}, {s.motion}: NRMSE "
-            f"{n['displacement']:.2f} / {n['velocity']:.2f} / {n['acceleration']:.2f} %"
-        )
-        fig.tight_layout()
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
-
-
-class PlantScenePublisher:
-    """Publish the plant's own floor motion as feedback datagrams (the ``--loopback-scene``).
-
-    A daemon thread wakes at ``fps``, takes the newest plant outputs handed over by the
-    control loop (:meth:`observe`), adds :class:`SensorModel` white noise (the camera's
-    measurement noise), waits ``delay_s`` (tracking and estimation time), and sends one
-    datagram with targets ``table``, ``floor1``, ``floor2`` to ``url`` (capture time = when
-    the sample was taken). Closing sends the end-of-stream datagrams.
-
-    Parameters
-    ----------
-    url : str
-        Destination ``udp://HOST:PORT`` (the controller's listening address).
-    fps : float
-        Camera frame rate.
-    sensor : SensorModel
-        Noise levels (``noise_d_mm``, ``noise_v_mm_s``, ``noise_a_mm_s2``) and seed.
-    delay_s : float
-        Processing delay between the sample and the datagram.
-    """
-
-    def __init__(
-        self,
-        url: str,
-        *,
-        fps: float = 240.0,
-        sensor: SensorModel | None = None,
-        delay_s: float = 0.002,
-    ) -> None:
-        from stvision.sinks.udp import UdpSink
-
-        if fps <= 0:
-            raise ValueError("fps must be positive")
-        self.fps = float(fps)
-        self.sensor = sensor or SensorModel.vision()
-        self.delay_s = max(0.0, float(delay_s))
-        self._udp = UdpSink(url, (TABLE, *FLOORS))
-        self._latest: tuple[int, PlantOutputs] | None = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="loopback-scene", daemon=True)
-        self.frames = 0
-
-    def observe(self, t_ns: int, truth: PlantOutputs) -> None:
-        """Hand over the plant's outputs at monotonic time ``t_ns`` (called by the loop)."""
-        self._latest = (t_ns, truth)
-
-    def start(self) -> PlantScenePublisher:
-        self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        s = self.sensor
-        rng = np.random.default_rng(s.seed + 1)
-        sig = np.array([s.noise_d_mm, s.noise_v_mm_s, s.noise_a_mm_s2] * 3)
-        period = 1.0 / self.fps
-        t_next = time.monotonic()
-        seq = 0
-        while not self._stop.is_set():
-            t_next += period
-            wait = t_next - time.monotonic()
-            if wait > 0:
-                if self._stop.wait(wait):
-                    break
-            else:
-                t_next = time.monotonic()  # late: no burst of catch-up frames
-            snap = self._latest
-            if snap is None:
-                continue
-            t_ns, y = snap
-            v = np.array(y.kinematics()) + rng.standard_normal(9) * sig
-            if self.delay_s and self._stop.wait(self.delay_s):
-                break
-            t_s = t_ns * 1e-9
-            states = {
-                name: State(seq, t_s, name, v[3 * i], 0.0, v[3 * i + 1], 0.0, v[3 * i + 2], 0.0)
-                for i, name in enumerate((TABLE, *FLOORS))
-                if math.isfinite(v[3 * i])
-            }
-            self._udp.write(Feedback(seq, seq, t_s, states, t_ns))
-            seq += 1
-            self.frames = seq
-
-    def close(self) -> None:
-        """Stop the thread and send the end-of-stream datagrams; idempotent."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=1.0)
-        self._udp.close()
-
-    def __enter__(self) -> PlantScenePublisher:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class _VisionInput:

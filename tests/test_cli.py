@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from stvision.cli import COMMANDS, main
+from stvision.cli import ORDER, commands, main
 
 
 def test_top_level_help(capsys) -> None:
@@ -15,11 +15,16 @@ def test_top_level_help(capsys) -> None:
         main(["--help"])
     assert e.value.code == 0
     out = capsys.readouterr().out
-    for name in COMMANDS:
+    for name in commands():
         assert name in out
 
 
-@pytest.mark.parametrize("name", list(COMMANDS))
+def test_builtin_commands_are_registered_in_help_order() -> None:
+    names = list(commands())
+    assert names[: len(ORDER)] == list(ORDER)
+
+
+@pytest.mark.parametrize("name", ORDER)
 def test_every_subcommand_has_help(name: str, capsys) -> None:
     with pytest.raises(SystemExit) as e:
         main([name, "--help"])

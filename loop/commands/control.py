@@ -8,6 +8,7 @@ import logging
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 from loop.commands._case import add_case_arguments
 from stvision.errors import UserError
@@ -115,104 +116,63 @@ def _fmt_lat(d: dict) -> str:
     return f"median {d['median']:.2f} ms, p99 {d['p99']:.2f} ms, max {d['max']:.2f} ms"
 
 
-def run(args: argparse.Namespace) -> int:
-    _check(args)
-    from controller import api
-    from controller.closed_loop import LoopDiverged
+def _motion(args: argparse.Namespace, stroke_mm: float) -> Any:
+    """The reference: the record's first ``--duration - 1`` s, prepared, cut to ``--duration``."""
     from controller.motions import load_record, prepare, synthetic_record
-    from controller.plant import make_plant
-    from controller.simulate import SensorModel
-    from loop.realtime import PlantScenePublisher, RealtimeConfig, run_realtime
-    from stvision.feedback_client import FeedbackReceiver
 
-    ctrl = api.create(args.controller)  # UserError listing the registered ones
-    plant = make_plant(
-        args.specimen,
-        1.0 / args.rate_hz,
-        mass_factor=args.mass_factor,
-        gain_factor=args.gain_factor,
-    )
-    stroke = plant.hydraulic.stroke_mm
     rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
     motion = prepare(
         rec,
         1.0 / args.rate_hz,
         peak_disp_mm=args.peak_disp_mm,
         duration_s=None if args.duration is None else max(args.duration - 1.0, 0.25),
-        stroke_mm=stroke,
+        stroke_mm=stroke_mm,
     )
     if args.duration is not None:
         n = min(motion.d_mm.size, int(round(args.duration * args.rate_hz)))
         motion = dataclasses.replace(
             motion, d_mm=motion.d_mm[:n], v_mm_s=motion.v_mm_s[:n], a_mm_s2=motion.a_mm_s2[:n]
         )
-    sensor = SensorModel() if args.noise == "vision" else SensorModel.perfect()
-    cfg = RealtimeConfig(
-        timeout_s=args.timeout_ms * 1e-3,
-        fade_s=args.fade_ms * 1e-3,
-        progress_every_s=args.progress,
-        spin_s=args.spin_us * 1e-6,
-        wait_first_s=args.wait,
-        stroke_mm=stroke,
+    return motion
+
+
+def _progress(p: Any) -> None:
+    n_ = p.nrmse_pct
+    print(
+        f"t = {p.t_s:6.1f} s  NRMSE d {n_['displacement']:6.2f} v {n_['velocity']:6.2f} "
+        f"a {n_['acceleration']:6.2f} %  | rx {p.received} lost {p.lost} ignored {p.ignored}"
+        f" latency {p.latency_ms_median:.2f} ms | watchdog {p.watchdog} | overruns "
+        f"{p.overruns}",
+        file=sys.stderr,
+        flush=True,
     )
-    if not logging.getLogger().isEnabledFor(logging.INFO):
-        # the events are printed below with their time; avoid saying each one twice
-        logging.getLogger("stvision.feedback_client").setLevel(logging.ERROR)
 
-    def progress(p) -> None:
-        n_ = p.nrmse_pct
+
+def _on_event(ev: Any) -> None:
+    print(f"t = {ev.t_s:6.3f} s  {ev.message}", file=sys.stderr, flush=True)
+
+
+def _print_header(args: argparse.Namespace, ctrl: Any, motion: Any, url: str) -> None:
+    print(
+        f"control: {ctrl.name} on {args.specimen}, motion {motion.name} "
+        f"({motion.d_mm.size / args.rate_hz:.1f} s, peak {args.peak_disp_mm:g} mm) at "
+        f"{args.rate_hz:g} Hz; vision term (floor1, floor2) from {url}"
+        + (" (loopback scene)" if args.loopback_scene else "")
+        + f"; watchdog {args.timeout_ms:g} ms / fade {args.fade_ms:g} ms",
+        file=sys.stderr,
+        flush=True,
+    )
+    if not args.loopback_scene:
         print(
-            f"t = {p.t_s:6.1f} s  NRMSE d {n_['displacement']:6.2f} v {n_['velocity']:6.2f} "
-            f"a {n_['acceleration']:6.2f} %  | rx {p.received} lost {p.lost} ignored {p.ignored}"
-            f" latency {p.latency_ms_median:.2f} ms | watchdog {p.watchdog} | overruns "
-            f"{p.overruns}",
+            "note: the stream's motion comes from the live source, not from this plant: "
+            "this run shows the real-time plumbing, latency and watchdog "
+            "(--loopback-scene: vision and plant agree)",
             file=sys.stderr,
             flush=True,
         )
 
-    def on_event(ev) -> None:
-        print(f"t = {ev.t_s:6.3f} s  {ev.message}", file=sys.stderr, flush=True)
 
-    with FeedbackReceiver(args.listen) as rx:
-        host, port = rx.address
-        url = f"udp://{host}:{port}"
-        print(
-            f"control: {ctrl.name} on {args.specimen}, motion {motion.name} "
-            f"({motion.d_mm.size / args.rate_hz:.1f} s, peak {args.peak_disp_mm:g} mm) at "
-            f"{args.rate_hz:g} Hz; vision term (floor1, floor2) from {url}"
-            + (" (loopback scene)" if args.loopback_scene else "")
-            + f"; watchdog {args.timeout_ms:g} ms / fade {args.fade_ms:g} ms",
-            file=sys.stderr,
-            flush=True,
-        )
-        if not args.loopback_scene:
-            print(
-                "note: the stream's motion comes from the live source, not from this plant: "
-                "this run shows the real-time plumbing, latency and watchdog "
-                "(--loopback-scene: vision and plant agree)",
-                file=sys.stderr,
-                flush=True,
-            )
-        scene = None
-        if args.loopback_scene:
-            dest = f"udp://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
-            scene = PlantScenePublisher(dest, fps=args.loopback_fps, sensor=SensorModel()).start()
-        try:
-            res = run_realtime(
-                ctrl,
-                plant,
-                motion,
-                rx,
-                sensor=sensor,
-                specimen=args.specimen,
-                config=cfg,
-                scene=scene,
-                on_progress=progress,
-                on_event=on_event,
-            )
-        finally:
-            if scene is not None:
-                scene.close()
+def _print_summary(res: Any) -> None:
     nr = res.nrmse_pct
     rv, tm, wd = res.receive, res.timing, res.watchdog
     print(
@@ -235,6 +195,62 @@ def run(args: argparse.Namespace) -> int:
         f"final state {wd['final_status']}"
         + ("" if res.stream_targets else "; no vision datagram was received")
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    _check(args)
+    from controller import api
+    from controller.closed_loop import LoopDiverged
+    from controller.plant import make_plant
+    from controller.simulate import SensorModel
+    from loop.realtime import PlantScenePublisher, RealtimeConfig, run_realtime
+    from stvision.feedback_client import FeedbackReceiver
+
+    ctrl = api.create(args.controller)  # UserError listing the registered ones
+    plant = make_plant(
+        args.specimen,
+        1.0 / args.rate_hz,
+        mass_factor=args.mass_factor,
+        gain_factor=args.gain_factor,
+    )
+    stroke = plant.hydraulic.stroke_mm
+    motion = _motion(args, stroke)
+    sensor = SensorModel() if args.noise == "vision" else SensorModel.perfect()
+    cfg = RealtimeConfig(
+        timeout_s=args.timeout_ms * 1e-3,
+        fade_s=args.fade_ms * 1e-3,
+        progress_every_s=args.progress,
+        spin_s=args.spin_us * 1e-6,
+        wait_first_s=args.wait,
+        stroke_mm=stroke,
+    )
+    if not logging.getLogger().isEnabledFor(logging.INFO):
+        # the events are printed below with their time; avoid saying each one twice
+        logging.getLogger("stvision.feedback_client").setLevel(logging.ERROR)
+    with FeedbackReceiver(args.listen) as rx:
+        host, port = rx.address
+        _print_header(args, ctrl, motion, f"udp://{host}:{port}")
+        scene = None
+        if args.loopback_scene:
+            dest = f"udp://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
+            scene = PlantScenePublisher(dest, fps=args.loopback_fps, sensor=SensorModel()).start()
+        try:
+            res = run_realtime(
+                ctrl,
+                plant,
+                motion,
+                rx,
+                sensor=sensor,
+                specimen=args.specimen,
+                config=cfg,
+                scene=scene,
+                on_progress=_progress,
+                on_event=_on_event,
+            )
+        finally:
+            if scene is not None:
+                scene.close()
+    _print_summary(res)
     if args.output:
         out = Path(args.output)
         res.write(out, plot=not args.no_plot)

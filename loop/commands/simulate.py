@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import Any
 
 from loop.commands._case import add_case_arguments
 from stvision.errors import UserError
@@ -81,7 +82,7 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> int:
+def _check(args: argparse.Namespace) -> None:
     if args.feedback == "vision" and not args.camera_fps > 0:
         raise UserError("--camera-fps must be > 0")
     if args.feedback == "vision" and args.latency_ms < 0:
@@ -91,28 +92,29 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--{name.replace('_', '-')} must be positive")
     if args.rate_hz <= 100:
         raise UserError("--rate-hz must be above 100 Hz")
-    from controller import api
-    from controller import simulate as sim
-    from controller.motions import load_record, prepare, synthetic_record
-    from controller.plant import HydraulicParams, bode_overlay
-    from controller.results import write_metrics
 
-    names = api.available() if args.compare else [args.controller]
-    if not args.compare and args.controller not in names and args.controller not in api.available():
-        api.create(args.controller)  # raises the UserError listing the registered ones
+
+def _motion(args: argparse.Namespace) -> Any:
+    from controller.motions import load_record, prepare, synthetic_record
+    from controller.plant import HydraulicParams
+
     rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
-    stroke = HydraulicParams().stroke_mm
-    motion = prepare(
+    return prepare(
         rec,
         1.0 / args.rate_hz,
         peak_disp_mm=args.peak_disp_mm,
         time_scale=args.time_scale,
         duration_s=args.duration,
-        stroke_mm=stroke,
+        stroke_mm=HydraulicParams().stroke_mm,
     )
+
+
+def _run_cases(args: argparse.Namespace, names: list[str], motion: Any) -> tuple[list, list]:
+    """Per controller: the result, and (``--feedback vision``) the ideal-sensor result."""
+    from controller import simulate as sim
+
     sensor = sim.SensorModel() if args.noise == "vision" else sim.SensorModel.perfect()
-    rows, results = [], []
-    ideal_results = []
+    results, ideal_results = [], []
     for name in names:
         if args.feedback == "vision":
             # the same case twice: feedback from rendered frames, and from ideal sensors
@@ -138,7 +140,10 @@ def run(args: argparse.Namespace) -> int:
                 sensor=sensor,
             )
         results.append(res)
-        rows.append(res.metrics())
+    return results, ideal_results
+
+
+def _print_table(args: argparse.Namespace, motion: Any, rows: list[dict], ideal_rows: list) -> None:
     fb_text = (
         f"vision feedback at {args.camera_fps:g} frames/s, +{args.latency_ms:g} ms"
         if args.feedback == "vision"
@@ -149,9 +154,9 @@ def run(args: argparse.Namespace) -> int:
         f"specimen {args.specimen}, mass x{args.mass_factor:g}, gain x{args.gain_factor:g}, "
         f"{fb_text}"
     )
-    if ideal_results:
+    if ideal_rows:
         both = []
-        for rv, ri in zip(rows, (r.metrics() for r in ideal_results), strict=True):
+        for rv, ri in zip(rows, ideal_rows, strict=True):
             both += [
                 {**rv, "controller": f"{rv['controller']} vision"},
                 {**ri, "controller": f"{ri['controller']} ideal"},
@@ -159,19 +164,38 @@ def run(args: argparse.Namespace) -> int:
         print(_table(both))
     else:
         print(_table(rows))
+
+
+def _write(out: Path, results: list, ideal_results: list, rows: list[dict]) -> None:
+    from controller.results import write_metrics
+
+    if len(results) == 1:
+        results[0].write(out)
+        if ideal_results:
+            ideal_results[0].write(out / "ideal-sensors")
+    else:
+        for res in results:
+            res.write(out / res.controller)
+        for res in ideal_results:
+            res.write(out / res.controller / "ideal-sensors")
+        write_metrics(out / "compare.json", rows)
+    print(f"wrote {out}")
+
+
+def run(args: argparse.Namespace) -> int:
+    _check(args)
+    from controller import api
+    from controller.plant import bode_overlay
+
+    names = api.available() if args.compare else [args.controller]
+    if not args.compare and args.controller not in api.available():
+        api.create(args.controller)  # raises the UserError listing the registered ones
+    motion = _motion(args)
+    results, ideal_results = _run_cases(args, names, motion)
+    rows = [res.metrics() for res in results]
+    _print_table(args, motion, rows, [r.metrics() for r in ideal_results])
     if args.output:
-        out = Path(args.output)
-        if len(results) == 1:
-            results[0].write(out)
-            if ideal_results:
-                ideal_results[0].write(out / "ideal-sensors")
-        else:
-            for res in results:
-                res.write(out / res.controller)
-            for res in ideal_results:
-                res.write(out / res.controller / "ideal-sensors")
-            write_metrics(out / "compare.json", rows)
-        print(f"wrote {out}")
+        _write(Path(args.output), results, ideal_results, rows)
     if args.bode:
         d = bode_overlay(args.bode)
         print(

@@ -1,4 +1,9 @@
-"""`stvision bench`: run every benchmark of the project and print one table."""
+"""`stvision bench`: run every benchmark of the project and print one table.
+
+The benchmarks are not part of the installed package: they are the ``benchmarks/`` folder
+of the source checkout the package is installed from (``pip install -e .``), found next to
+the ``stvision`` package directory.
+"""
 
 from __future__ import annotations
 
@@ -21,16 +26,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _find_benchmarks() -> Path:
-    here = Path(__file__).resolve()
-    for root in (Path.cwd(), *here.parents):
-        if (root / "benchmarks" / "__main__.py").is_file():
-            return root
-    raise UserError("the benchmarks/ folder was not found: run from a checkout of stvision")
+def find_benchmarks() -> Path:
+    """The source checkout holding ``benchmarks/`` (the parent of the package directory)."""
+    import stvision
+
+    root = Path(stvision.__file__).resolve().parents[1]
+    if not (root / "benchmarks" / "__main__.py").is_file():
+        raise UserError(
+            f"the benchmarks need a source checkout of stvision: no benchmarks/ folder in "
+            f"{root} (clone the repository and install it with 'pip install -e .')"
+        )
+    return root
 
 
 def run(args: argparse.Namespace) -> int:
-    root = _find_benchmarks()
+    root = find_benchmarks()
     sys.path.insert(0, str(root))
     from benchmarks.__main__ import main as bench_main
 

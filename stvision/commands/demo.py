@@ -61,19 +61,9 @@ def _fmt(v: float, nd: int = 4) -> str:
     return "-" if v != v else f"{v:.{nd}g}"
 
 
-def run(args: argparse.Namespace) -> int:
-    from stvision.evaluate import compare_to_truth
-
-    duration = 2.0 if args.quick else args.duration
-    sim_duration = 8.0 if args.quick else args.sim_duration
-    if duration <= 0 or sim_duration <= 0 or args.fps <= 0:
-        raise UserError("--duration, --sim-duration and --fps must be > 0")
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+def _extract(args: argparse.Namespace, out: Path, duration: float) -> Path:
+    """Steps 1 and 2: render the scene into ``out/scene``, extract it; returns result.csv."""
     scene = out / "scene"
-    t_all = time.perf_counter()
-    print(f"stvision demo: writing into {out.resolve()}")
-
     _step(
         "1. render a synthetic shake-table video with exact ground truth",
         [
@@ -110,6 +100,12 @@ def run(args: argparse.Namespace) -> int:
             str(out / "result.mcap"),
         ],
     )
+    return result
+
+
+def _print_accuracy(result: Path, scene: Path) -> None:
+    from stvision.evaluate import compare_to_truth
+
     mm_per_px = {}
     scene_json = scene / "scene.json"
     if scene_json.exists():
@@ -125,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
             f"{_fmt(r.nrmse_vel_pct):<6}  {_fmt(r.nrmse_acc_pct)}"
         )
 
+
+def _simulate(out: Path, sim_duration: float, quick: bool) -> None:
+    """Steps 3 and 4: every controller with ideal sensors, then the MRAC through the camera."""
     _step(
         "3. closed-loop simulation: two-storey specimen, every controller, ideal sensors",
         [
@@ -138,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
             str(out / "simulation"),
         ],
     )
-    vision_s = min(sim_duration, 3.0 if args.quick else 6.0)
+    vision_s = min(sim_duration, 3.0 if quick else 6.0)
     _step(
         "4. vision in the loop: the MRAC fed by the camera pipeline (rendered frames, 240 "
         "frames/s), beside the same run with ideal sensors",
@@ -154,5 +153,19 @@ def run(args: argparse.Namespace) -> int:
             str(out / "vision-in-the-loop"),
         ],
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    duration = 2.0 if args.quick else args.duration
+    sim_duration = 8.0 if args.quick else args.sim_duration
+    if duration <= 0 or sim_duration <= 0 or args.fps <= 0:
+        raise UserError("--duration, --sim-duration and --fps must be > 0")
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    print(f"stvision demo: writing into {out.resolve()}")
+    result = _extract(args, out, duration)
+    _print_accuracy(result, out / "scene")
+    _simulate(out, sim_duration, args.quick)
     print(f"\nstvision demo: done in {time.perf_counter() - t_all:.0f} s; files in {out}")
     return 0
