@@ -11,6 +11,12 @@ Targets: MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration),
 acceleration NRMSE at least 3x lower than ``pid`` and clearly (we use 2x) lower than
 ``loopshaping`` on the same run; a 60 s record in < 2 s.
 
+Real time (``stvision control --loopback-scene``, 1 kHz, floors at 240 frames/s over UDP
+loopback; 3 s, 10 s in the full run): median tick lateness < 1 ms, median receive latency
+< 20 ms, at least half the frames received, and NRMSE like the same case offline with the
+same sensor arrangement (table sensors at 1 kHz, floors sampled at 240 Hz with 3.3 ms
+delay): displacement within +-50 %, acceleration within 3x.
+
 ``python -m benchmarks.bench_controller [--quick]`` prints the table.
 """
 
@@ -118,6 +124,110 @@ def _case_rows(tag: str, res: dict) -> list[dict]:
     return rows
 
 
+class SplitSensors:
+    """Offline feedback: the table from 1 kHz sensors, the floors from another sensor model."""
+
+    def __init__(self, floors) -> None:
+        from controller import simulate as sim
+
+        self.table = sim.IdealSensorFeedback(sim.SensorModel())
+        self.floors = sim.IdealSensorFeedback(floors)
+
+    def reset(self, dt_s: float) -> None:
+        self.table.reset(dt_s)
+        self.floors.reset(dt_s)
+
+    def observe(self, t_s: float, truth) -> None:
+        self.table.observe(t_s, truth)
+        self.floors.observe(t_s, truth)
+
+    def latest(self, t_s: float):
+        from stvision.records import Feedback
+
+        a, b = self.table.latest(t_s), self.floors.latest(t_s)
+        states = {**a.states, "floor1": b.states["floor1"], "floor2": b.states["floor2"]}
+        return Feedback(a.seq, a.frame, a.t_s, states)
+
+
+def _realtime(duration_s: float, fps: float = 240.0):
+    """The MRAC in real time with the loopback scene; returns (result, offline NRMSE)."""
+    from controller import api
+    from controller import simulate as sim
+    from controller.motions import prepare, synthetic_record
+    from controller.plant import make_plant
+    from loop.realtime import PlantScenePublisher, RealtimeConfig, run_realtime
+    from stvision.feedback_client import FeedbackReceiver
+
+    dt = 1e-3
+    motion = prepare(synthetic_record(seed=0), dt, peak_disp_mm=20.0, duration_s=duration_s - 1.0)
+    plant = make_plant("two-storey", dt)
+    with FeedbackReceiver("udp://127.0.0.1:0") as rx:
+        host, port = rx.address
+        url = f"udp://{host}:{port}"
+        with PlantScenePublisher(url, fps=fps, sensor=sim.SensorModel()) as scene:
+            res = run_realtime(
+                api.create("mrac"),
+                plant,
+                motion,
+                rx,
+                sensor=sim.SensorModel(),
+                specimen="two-storey",
+                config=RealtimeConfig(stroke_mm=plant.hydraulic.stroke_mm),
+                scene=scene,
+            )
+    floors = sim.SensorModel(rate_hz=fps, delay_s=0.0033)
+    offline = sim.run_case("mrac", motion, feedback=SplitSensors(floors)).nrmse_pct
+    return res, offline
+
+
+def _realtime_rows(quick: bool) -> list[dict]:
+    duration = 3.0 if quick else 10.0
+    res, offline = _realtime(duration)
+    tm, rv, n = res.timing, res.receive, res.nrmse_pct
+    case = f"{duration:g} s, mrac, loopback scene 240 fps"
+    r_d = n["displacement"] / offline["displacement"]
+    r_a = n["acceleration"] / offline["acceleration"]
+    return [
+        {
+            "metric": f"real time: median / p99 tick lateness, ms ({case})",
+            "ours": round(tm["late_ms"]["median"], 3),
+            "anchor": round(tm["late_ms"]["p99"], 3),
+            "target": "median < 1",
+            "pass": tm["late_ms"]["median"] < 1.0,
+            "overruns": tm["overruns"],
+            "slips": tm["slips"],
+        },
+        {
+            "metric": "real time: median receive latency, ms (p99 in anchor)",
+            "ours": round(rv["latency_ms"]["median"], 3),
+            "anchor": round(rv["latency_ms"]["p99"], 3),
+            "target": "< 20",
+            "pass": 0 < rv["latency_ms"]["median"] < 20,
+        },
+        {
+            "metric": "real time: datagrams received per s",
+            "ours": round(rv["rate_hz"], 1),
+            "anchor": 240.0,
+            "target": ">= 120",
+            "pass": rv["rate_hz"] >= 120.0,
+        },
+        {
+            "metric": "real time / offline NRMSE, displacement (offline % in anchor)",
+            "ours": round(r_d, 3),
+            "anchor": round(offline["displacement"], 4),
+            "target": "0.5 .. 1.5",
+            "pass": 0.5 <= r_d <= 1.5,
+        },
+        {
+            "metric": "real time / offline NRMSE, acceleration (offline % in anchor)",
+            "ours": round(r_a, 3),
+            "anchor": round(offline["acceleration"], 4),
+            "target": "0.33 .. 3",
+            "pass": 0.33 <= r_a <= 3.0,
+        },
+    ]
+
+
 def run(quick: bool = False) -> list[dict]:
     """Benchmark rows (``benchmark, metric, ours, anchor, target, pass`` + details)."""
     raw = run_cases(quick)
@@ -137,6 +247,7 @@ def run(quick: bool = False) -> list[dict]:
             "pass": tm["wall_s"] < 2.0,
         }
     )
+    rows += _realtime_rows(quick)
     for r in rows:
         r.setdefault("benchmark", "controller")
     return rows

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -19,7 +17,6 @@ from controller.motions import (
 )
 from stvision.errors import InputError
 
-MOTIONS = Path("/work/shared/motions")
 HEAD = "PEER NGA STRONG MOTION DATABASE RECORD\nEvent\nACCELERATION TIME SERIES IN UNITS OF G\n"
 
 
@@ -84,12 +81,13 @@ def test_integrate_exact_for_linear_acceleration():
 
 
 @pytest.mark.parametrize("stem", ["RSN1006_NORTHR_UCL090", "RSN4013_SANSIMEO_36258021"])
-def test_integration_matches_peer_vt2_dt2(stem):
-    if not (MOTIONS / f"{stem}.AT2").exists():
+def test_integration_matches_peer_vt2_dt2(stem, shared_dir):
+    motions = shared_dir / "motions"
+    if not (motions / f"{stem}.AT2").exists():
         pytest.skip("shared motions not available")
-    a = read_peer(MOTIONS / f"{stem}.AT2")
-    vt = read_peer(MOTIONS / f"{stem}.VT2")
-    dt = read_peer(MOTIONS / f"{stem}.DT2")
+    a = read_peer(motions / f"{stem}.AT2")
+    vt = read_peer(motions / f"{stem}.VT2")
+    dt = read_peer(motions / f"{stem}.DT2")
     assert vt.unit == "cm/s" and dt.unit == "cm"
     v, d = integrate(a.values * G_MM_S2 / 10.0, a.dt_s)  # cm/s^2 -> cm/s, cm
     assert nrmse_pct(vt.values, v) < 0.1
