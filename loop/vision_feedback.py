@@ -222,7 +222,6 @@ class VisionFeedback:
         self.tracker_options = dict(tracker_options or {})
         self.record = bool(record)
         self.scene: PlantScene | None = None
-        self._dt = math.nan
 
     def _build_scene(self) -> None:
         self.scene = PlantScene(
@@ -247,7 +246,6 @@ class VisionFeedback:
         from stvision.pipeline import LivePipeline
         from stvision.track import make_tracker
 
-        self._dt = float(dt_s)
         if self.scene is None:
             self._build_scene()
         self._now_s = 0.0

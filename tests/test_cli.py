@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from importlib.metadata import EntryPoint
+from pathlib import Path
 
 import pytest
 
+from stvision import cli
 from stvision.cli import ORDER, commands, main
+from stvision.commands.bench import find_benchmarks
 
 
 def test_top_level_help(capsys) -> None:
@@ -22,6 +26,23 @@ def test_top_level_help(capsys) -> None:
 def test_builtin_commands_are_registered_in_help_order() -> None:
     names = list(commands())
     assert names[: len(ORDER)] == list(ORDER)
+
+
+def test_other_commands_come_after_the_builtins_sorted(monkeypatch) -> None:
+    eps = [
+        EntryPoint(name, f"pkg.{name}", cli.GROUP) for name in ("zeta", "simulate", "alpha", "demo")
+    ]
+    monkeypatch.setattr(cli, "entry_points", lambda group: [e for e in eps if e.group == group])
+    assert list(commands()) == ["demo", "simulate", "alpha", "zeta"]
+
+
+def test_bench_finds_the_checkout_not_the_working_directory(tmp_path, monkeypatch) -> None:
+    (tmp_path / "benchmarks").mkdir()
+    (tmp_path / "benchmarks" / "__main__.py").write_text("raise SystemExit('wrong one')\n")
+    monkeypatch.chdir(tmp_path)
+    root = find_benchmarks()
+    assert root == Path(cli.__file__).resolve().parents[1] != tmp_path.resolve()
+    assert (root / "benchmarks" / "__main__.py").is_file()
 
 
 @pytest.mark.parametrize("name", ORDER)

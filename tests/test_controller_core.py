@@ -16,6 +16,13 @@ from controller.metrics import nrmse_pct
 from controller.motions import prepare, synthetic_record
 from controller.mrac import MRAC, proj
 from controller.pid import PID, PIDGains, pid_margins
+from controller.results import (
+    COMMAND_NAMES,
+    OUTPUT_NAMES,
+    TIMESERIES_LEADING,
+    read_timeseries,
+    write_timeseries,
+)
 from stvision.cli import main
 from stvision.errors import UserError
 
@@ -126,9 +133,20 @@ def test_cli_simulate_writes_outputs(tmp_path, capsys):
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["controller"] == "loopshaping" and m["specimen"] == "two-storey"
     assert set(m["nrmse_pct"]) == {"displacement", "velocity", "acceleration"}
-    head = (tmp_path / "timeseries.csv").read_text().splitlines()[0]
-    assert head.startswith("time_s,ref_d_mm") and (tmp_path / "plot.png").exists()
+    ts = read_timeseries(tmp_path / "timeseries.csv")
+    names = [*TIMESERIES_LEADING, *OUTPUT_NAMES, *COMMAND_NAMES]
+    assert list(ts)[: len(names)] == names and (tmp_path / "plot.png").exists()
+    assert ts["time_s"][1] == pytest.approx(m["dt_s"])
+    assert len({v.size for v in ts.values()}) == 1
     assert "loopshaping" in capsys.readouterr().out
+
+
+def test_timeseries_round_trip(tmp_path):
+    cols = {"time_s": np.arange(4) * 1e-3, "d_mm": np.array([0.0, 1.5, -2.25, 1e-7])}
+    write_timeseries(tmp_path / "t.csv", cols)
+    back = read_timeseries(tmp_path / "t.csv")
+    assert list(back) == ["time_s", "d_mm"]
+    np.testing.assert_allclose(back["d_mm"], cols["d_mm"], rtol=1e-6)
 
 
 def test_cli_simulate_errors(tmp_path, capsys):
