@@ -201,14 +201,8 @@ def nominal_inner_loop_response(
     """
     from controller.plant import TransferFunctionTable
 
-    tab = TransferFunctionTable(dt_s)
-    sysd = tab._sys
     f_hz = np.maximum(np.asarray(f_hz, float), 1e-4)  # the integrator: T(DC) = 1
-    z = np.exp(2j * np.pi * f_hz * dt_s)
-    lam, vec = np.linalg.eig(sysd.ad)
-    cv = sysd.cy[0] @ vec
-    vb = np.linalg.solve(vec, sysd.bd)
-    p = ((cv * vb)[None, :] / (z[:, None] - lam[None, :])).sum(axis=1)
+    p = TransferFunctionTable(dt_s).displacement_response(f_hz)
     k = freq_response(inner, f_hz, dt_s)
     b = butter50(dt_s, filter_hz).freqz(f_hz, dt_s)
     lo = k * p

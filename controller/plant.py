@@ -250,6 +250,19 @@ class TransferFunctionTable:
         y = self._sys.y
         return PlantOutputs(float(y[0]), float(y[1]), float(y[2]))
 
+    def displacement_response(self, f_hz: np.ndarray) -> np.ndarray:
+        """Frequency response of the sampled table, valve voltage -> displacement (mm/V).
+
+        The zero-order-hold discretisation evaluated on the unit circle at ``f_hz``
+        (no saturation), complex.
+        """
+        sysd = self._sys
+        z = np.exp(2j * np.pi * f_hz * self.dt_s)
+        lam, vec = np.linalg.eig(sysd.ad)
+        cv = sysd.cy[0] @ vec
+        vb = np.linalg.solve(vec, sysd.bd)
+        return ((cv * vb)[None, :] / (z[:, None] - lam[None, :])).sum(axis=1)
+
 
 @dataclass(frozen=True, slots=True)
 class HydraulicParams:
