@@ -35,12 +35,12 @@ motion in the stream is whatever the live source shows (e.g. the synthetic camer
 is physically unrelated to the simulated frame; the NRMSE is then that of a controller with a
 disturbance on its feed-forward, not a measure of the method. For a physically consistent
 loop use :class:`~loop.loopback.PlantScenePublisher` (``--loopback-scene``): a thread in
-the same process samples the plant's true floor motion at the camera rate, adds the vision noise of
-:class:`~controller.simulate.SensorModel` and a processing delay, and publishes it as
-datagrams to the listening address, so vision and plant agree and the whole UDP path and
-watchdog are in the loop. It does not render and track images (doing that at 240 frames/s
-next to a 1 kHz loop does not fit two shared cores); the offline vision-in-the-loop runner
-(:mod:`loop.vision_feedback`) covers the image path.
+the same process samples the plant's true floor motion at the camera rate, adds the vision
+noise of :class:`~controller.simulate.SensorModel` and a processing delay, and publishes it
+as datagrams to the listening address, so vision and plant agree and the whole UDP path
+and watchdog are in the loop. It does not render and track images (doing that at 240
+frames/s next to a 1 kHz loop does not fit two shared cores); the offline
+vision-in-the-loop runner (:mod:`loop.vision_feedback`) covers the image path.
 """
 
 from __future__ import annotations
@@ -343,7 +343,8 @@ class _RealtimeRun:
         return "motion end"
 
     def _wait_for_tick(self, k: int) -> int:
-        """Wait for tick ``k``'s due time, taking datagrams as they arrive; returns now."""
+        """Wait for tick ``k``'s due time, taking datagrams as they arrive; returns the
+        wake-up time (ns)."""
         t = k * self.loop.dt_s
         due = self.t0 + self.shift + k * self.dt_ns
         now = self.clock_ns()
@@ -362,16 +363,19 @@ class _RealtimeRun:
                 self.slips += 1
                 self.shift += lag
                 log.warning("t = %.3f s: %.1f ms behind schedule: re-anchored", t, lag * 1e-6)
-        self.stream.drain(t)
-        self.wall[k] = (now - self.t0) * 1e-9
         self.late[k] = lag * 1e-6
         return now
 
-    def _tick(self, now: int) -> None:
-        """The vision term through the watchdog, then one step of the closed loop."""
+    def _tick(self, wake_ns: int) -> None:
+        """The newest datagrams, the vision term through the watchdog, then one step of the
+        closed loop (the term and the loopback scene are stamped after the datagrams are
+        taken, so that no datagram is newer than the tick that uses it)."""
         loop, stream = self.loop, self.stream
         k = loop.k
         t = k * loop.dt_s
+        stream.drain(t)
+        now = self.clock_ns()
+        self.wall[k] = (now - self.t0) * 1e-9
         wd = stream.wd
         v = wd.output(now=now * 1e-9)
         st = wd.status
@@ -389,7 +393,7 @@ class _RealtimeRun:
         y = loop.step()
         m = loop.motion
         self.nrmse.add((m.d_mm[k], m.v_mm_s[k], m.a_mm_s2[k]), y)
-        self.comp[k] = (self.clock_ns() - now) * 1e-6
+        self.comp[k] = (self.clock_ns() - wake_ns) * 1e-6
 
     def _progress(self) -> None:
         k = self.loop.k

@@ -71,7 +71,9 @@ class RealtimeResult:
         over the floor accelerations),
         ``watchdog_state`` (0 waiting, 1 live, 2 recovering, 3 hold, 4 faded).
     wall_s, late_ms, compute_ms : ndarray
-        Per tick: monotonic time since the start, lateness of the tick's start, compute time.
+        Per tick: monotonic time since the start at which the tick took its data (the
+        watchdog's time of its output), lateness of the tick's wake-up, and the time from
+        the wake-up to the end of the tick.
     events : list of WatchdogEvent
     receive : dict
         Receiver statistics (datagrams, lost, foreign, malformed, latency summaries).

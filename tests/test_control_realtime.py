@@ -230,8 +230,8 @@ def test_pause_engages_watchdog_fades_without_jump_and_recovers() -> None:
     assert np.all(res.vision["term_a2_mm_s2"][faded] == 0.0)
     after = faded[faded > k_pause]
     assert after.size > 0 and t_wall[after[0]] >= last_sent + timeout + fade - 1e-6
-    assert state[-1] == 1
-    assert res.vision["term_a2_mm_s2"][-1] == a2
+    k_live = round(res.events[i + 3].t_s / DT)
+    assert state[k_live] == 1 and res.vision["term_a2_mm_s2"][k_live] == a2
     # never a jump: per tick, at most the fade rate x elapsed time plus the change of the
     # newest received value itself
     dt_wall = np.diff(res.wall_s)
