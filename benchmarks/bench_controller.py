@@ -1,14 +1,21 @@
-"""Controller benchmark (issue 6): MRAC vs loop-shaping vs PID under model mismatch.
+"""Controller benchmark: MRAC vs loop-shaping vs PID under model mismatch.
 
-Cases: RSN1006 UCL090 and RSN4013 (36258021) from ``../shared/motions/`` (a seeded synthetic
-record is used instead when they are absent), two-storey specimen, reference scaled to 40 mm
+Cases: the PEER records RSN1006 UCL090 and RSN4013 (36258021) from a ``shared/motions/``
+folder beside the checkout when present (they are not distributed with the repository; a
+seeded synthetic record is used instead), two-storey specimen, reference scaled to 40 mm
 peak, specimen mass x0.5 / x1.0 / x1.5 with valve gain x1.1 / x1.0 / x0.9, all unknown to the
 controllers (designed on the nominal eq. 15), vision-like feedback (white noise 0.02 mm,
 1 mm/s, 100 mm/s^2 RMS, 2 ms delay), 1 kHz control. Also times a 60 s run on one core.
 
-Targets (issue 6): MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration),
+Targets: MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration),
 acceleration NRMSE at least 3x lower than ``pid`` and clearly (we use 2x) lower than
 ``loopshaping`` on the same run; a 60 s record in < 2 s.
+
+Real time (``stvision control --loopback-scene``, 1 kHz, floors at 240 frames/s over UDP
+loopback; 3 s, 10 s in the full run): median tick lateness < 1 ms, median receive latency
+< 20 ms, at least half the frames received, and NRMSE like the same case offline with the
+same sensor arrangement (table sensors at 1 kHz, floors sampled at 240 Hz with 3.3 ms
+delay): displacement within +-50 %, acceleration within 3x.
 
 ``python -m benchmarks.bench_controller [--quick]`` prints the table.
 """
@@ -70,6 +77,157 @@ def _timing() -> dict:
     return {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
 
 
+def _case_rows(tag: str, res: dict) -> list[dict]:
+    """Rows of one (motion, mass, gain) case: ``res`` maps controller -> raw result."""
+    m, ls, pid = res["mrac"], res["loopshaping"], res["pid"]
+    if "error" in m:
+        return [{"metric": f"mrac NRMSE d/v/a % ({tag})", "ours": m["error"], "pass": False}]
+    n = m["nrmse_pct"]
+    keys = ("displacement", "velocity", "acceleration")
+    ok = all(n[k] <= t for k, t in zip(keys, TARGET, strict=True))
+    rows = [
+        {
+            "metric": f"mrac NRMSE d/v/a % ({tag}); anchor loopshaping",
+            "ours": _fmt3(n),
+            "anchor": _fmt3(ls["nrmse_pct"]) if "nrmse_pct" in ls else "diverged",
+            "target": "<= 0.5/2/5",
+            "pass": bool(ok),
+            "pid": _fmt3(pid["nrmse_pct"]) if "nrmse_pct" in pid else "diverged",
+            "weight_ratio": m.get("weight_ratio"),
+            "gain_hat": m.get("gain_hat"),
+        }
+    ]
+    a = n["acceleration"]
+    for other, name, least in ((pid, "pid", 3.0), (ls, "loopshaping", 2.0)):
+        if "nrmse_pct" in other:
+            ratio = other["nrmse_pct"]["acceleration"] / a
+            rows.append(
+                {
+                    "metric": f"{name} / mrac acceleration NRMSE ({tag})",
+                    "ours": ratio,
+                    "anchor": other["nrmse_pct"]["acceleration"],
+                    "target": f">= {least:g}",
+                    "pass": bool(ratio >= least),
+                }
+            )
+    wr = m.get("weight_ratio")
+    if wr:
+        worst = max(abs(w - 1) for w in wr)
+        rows.append(
+            {
+                "metric": f"adapted floor weights / ideal at end ({tag})",
+                "ours": f"{wr[0]:.3f}/{wr[1]:.3f}",
+                "target": "within 20 %",
+                "pass": bool(worst <= 0.2),
+            }
+        )
+    return rows
+
+
+class SplitSensors:
+    """Offline feedback: the table from 1 kHz sensors, the floors from another sensor model."""
+
+    def __init__(self, floors) -> None:
+        from controller import simulate as sim
+
+        self.table = sim.IdealSensorFeedback(sim.SensorModel())
+        self.floors = sim.IdealSensorFeedback(floors)
+
+    def reset(self, dt_s: float) -> None:
+        self.table.reset(dt_s)
+        self.floors.reset(dt_s)
+
+    def observe(self, t_s: float, truth) -> None:
+        self.table.observe(t_s, truth)
+        self.floors.observe(t_s, truth)
+
+    def latest(self, t_s: float):
+        from stvision.records import Feedback
+
+        a, b = self.table.latest(t_s), self.floors.latest(t_s)
+        states = {**a.states, "floor1": b.states["floor1"], "floor2": b.states["floor2"]}
+        return Feedback(a.seq, a.frame, a.t_s, states)
+
+
+def _realtime(duration_s: float, fps: float = 240.0):
+    """The MRAC in real time with the loopback scene; returns (result, offline NRMSE)."""
+    from controller import api
+    from controller import simulate as sim
+    from controller.motions import prepare, synthetic_record
+    from controller.plant import make_plant
+    from loop.realtime import PlantScenePublisher, RealtimeConfig, run_realtime
+    from stvision.feedback_client import FeedbackReceiver
+
+    dt = 1e-3
+    motion = prepare(synthetic_record(seed=0), dt, peak_disp_mm=20.0, duration_s=duration_s - 1.0)
+    plant = make_plant("two-storey", dt)
+    with FeedbackReceiver("udp://127.0.0.1:0") as rx:
+        host, port = rx.address
+        url = f"udp://{host}:{port}"
+        with PlantScenePublisher(url, fps=fps, sensor=sim.SensorModel()) as scene:
+            res = run_realtime(
+                api.create("mrac"),
+                plant,
+                motion,
+                rx,
+                sensor=sim.SensorModel(),
+                specimen="two-storey",
+                config=RealtimeConfig(stroke_mm=plant.hydraulic.stroke_mm),
+                scene=scene,
+            )
+    floors = sim.SensorModel(rate_hz=fps, delay_s=0.0033)
+    offline = sim.run_case("mrac", motion, feedback=SplitSensors(floors)).nrmse_pct
+    return res, offline
+
+
+def _realtime_rows(quick: bool) -> list[dict]:
+    duration = 3.0 if quick else 10.0
+    res, offline = _realtime(duration)
+    tm, rv, n = res.timing, res.receive, res.nrmse_pct
+    case = f"{duration:g} s, mrac, loopback scene 240 fps"
+    r_d = n["displacement"] / offline["displacement"]
+    r_a = n["acceleration"] / offline["acceleration"]
+    return [
+        {
+            "metric": f"real time: median / p99 tick lateness, ms ({case})",
+            "ours": round(tm["late_ms"]["median"], 3),
+            "anchor": round(tm["late_ms"]["p99"], 3),
+            "target": "median < 1",
+            "pass": tm["late_ms"]["median"] < 1.0,
+            "overruns": tm["overruns"],
+            "slips": tm["slips"],
+        },
+        {
+            "metric": "real time: median receive latency, ms (p99 in anchor)",
+            "ours": round(rv["latency_ms"]["median"], 3),
+            "anchor": round(rv["latency_ms"]["p99"], 3),
+            "target": "< 20",
+            "pass": 0 < rv["latency_ms"]["median"] < 20,
+        },
+        {
+            "metric": "real time: datagrams received per s",
+            "ours": round(rv["rate_hz"], 1),
+            "anchor": 240.0,
+            "target": ">= 120",
+            "pass": rv["rate_hz"] >= 120.0,
+        },
+        {
+            "metric": "real time / offline NRMSE, displacement (offline % in anchor)",
+            "ours": round(r_d, 3),
+            "anchor": round(offline["displacement"], 4),
+            "target": "0.5 .. 1.5",
+            "pass": 0.5 <= r_d <= 1.5,
+        },
+        {
+            "metric": "real time / offline NRMSE, acceleration (offline % in anchor)",
+            "ours": round(r_a, 3),
+            "anchor": round(offline["acceleration"], 4),
+            "target": "0.33 .. 3",
+            "pass": 0.33 <= r_a <= 3.0,
+        },
+    ]
+
+
 def run(quick: bool = False) -> list[dict]:
     """Benchmark rows (``benchmark, metric, ours, anchor, target, pass`` + details)."""
     raw = run_cases(quick)
@@ -78,62 +236,7 @@ def run(quick: bool = False) -> list[dict]:
     for r in raw:
         by.setdefault((r["motion"], r["mass_factor"], r["gain_factor"]), {})[r["controller"]] = r
     for (mo, mf, gf), res in by.items():
-        tag = f"{mo.split('_')[0]} m x{mf:g} g x{gf:g}"
-        m, ls, pid = res["mrac"], res["loopshaping"], res["pid"]
-        if "error" in m:
-            rows.append(
-                {"metric": f"mrac NRMSE d/v/a % ({tag})", "ours": m["error"], "pass": False}
-            )
-            continue
-        n = m["nrmse_pct"]
-        keys = ("displacement", "velocity", "acceleration")
-        ok = all(n[k] <= t for k, t in zip(keys, TARGET, strict=True))
-        rows.append(
-            {
-                "metric": f"mrac NRMSE d/v/a % ({tag}); anchor loopshaping",
-                "ours": _fmt3(n),
-                "anchor": _fmt3(ls["nrmse_pct"]) if "nrmse_pct" in ls else "diverged",
-                "target": "<= 0.5/2/5",
-                "pass": bool(ok),
-                "pid": _fmt3(pid["nrmse_pct"]) if "nrmse_pct" in pid else "diverged",
-                "weight_ratio": m.get("weight_ratio"),
-                "gain_hat": m.get("gain_hat"),
-            }
-        )
-        a = n["acceleration"]
-        if "nrmse_pct" in pid:
-            ratio = pid["nrmse_pct"]["acceleration"] / a
-            rows.append(
-                {
-                    "metric": f"pid / mrac acceleration NRMSE ({tag})",
-                    "ours": ratio,
-                    "anchor": pid["nrmse_pct"]["acceleration"],
-                    "target": ">= 3",
-                    "pass": bool(ratio >= 3.0),
-                }
-            )
-        if "nrmse_pct" in ls:
-            ratio = ls["nrmse_pct"]["acceleration"] / a
-            rows.append(
-                {
-                    "metric": f"loopshaping / mrac acceleration NRMSE ({tag})",
-                    "ours": ratio,
-                    "anchor": ls["nrmse_pct"]["acceleration"],
-                    "target": ">= 2",
-                    "pass": bool(ratio >= 2.0),
-                }
-            )
-        wr = m.get("weight_ratio")
-        if wr:
-            worst = max(abs(w - 1) for w in wr)
-            rows.append(
-                {
-                    "metric": f"adapted floor weights / ideal at end ({tag})",
-                    "ours": f"{wr[0]:.3f}/{wr[1]:.3f}",
-                    "target": "within 20 %",
-                    "pass": bool(worst <= 0.2),
-                }
-            )
+        rows += _case_rows(f"{mo.split('_')[0]} m x{mf:g} g x{gf:g}", res)
     tm = _timing()
     rows.append(
         {
@@ -144,6 +247,7 @@ def run(quick: bool = False) -> list[dict]:
             "pass": tm["wall_s"] < 2.0,
         }
     )
+    rows += _realtime_rows(quick)
     for r in rows:
         r.setdefault("benchmark", "controller")
     return rows
