@@ -70,7 +70,7 @@ def _sink_costs(names: list[str]) -> tuple[float, float]:
 def _session(images, cam, cfg, duration: float) -> dict:
     """One live run against a ``stvision listen`` process; latency, drops, end to end."""
     from stvision.live import run_live
-    from stvision.sources import synthetic_camera
+    from stvision.synth.sources import synthetic_camera
     from stvision.track import make_tracker
 
     port = _free_port()
@@ -199,7 +199,7 @@ def _session_rows(bench: str, s: dict, expected: int) -> list[dict]:
 
 def run(quick: bool = False) -> list[dict]:
     """One live run (720p, 4 tags, 240 fps) and the sinks' own costs."""
-    from stvision.sources import periodic_synthetic_clip
+    from stvision.synth.sources import periodic_synthetic_clip
 
     cycle = 48 if quick else 120
     duration = 3.0 if quick else 10.0

@@ -1,4 +1,4 @@
-# Targets for ../shared/datasets/building-model-4storey/ (582 frames, 1300 x 2046 px).
+# Targets for the recorded four-storey building-model video (582 frames, 1300 x 2046 px; see datasets/README.md).
 # 28 dark-dot targets, seven per floor, floor1 = lowest (y ~ 1905) to floor4 = top (y ~ 455);
 # d1..d7 from left to right. Centres: the tracker's dark-dot fit (darkness-weighted centroid,
 # stvision.track.dot.fit_dot, 85 px window) on frame IMG00001.jpg, started at the README's

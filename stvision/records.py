@@ -9,7 +9,7 @@ Data flows one way::
 Every record is a frozen dataclass. Units are in the field names: ``_px`` pixels in
 OpenCV's convention (pixel centres at integer coordinates, x = column to the right,
 y = row downward), ``_mm`` millimetres in the reference plane (x toward image-right,
-y toward image-up, see ``ARCHITECTURE.md``), ``_s`` seconds.
+y toward image-up; see ``docs/architecture.md``), ``_s`` seconds.
 
 Times (``t_s``) are the mid-exposure time of the frame a record refers to, in seconds
 on the source's clock (container timestamps for files, the capture clock for cameras).
@@ -179,7 +179,8 @@ class Feedback:
     t_publish_ns: int = 0
 
 
-# Column contracts of the long-format CSV files (CONTRACTS.md); one row per frame and target.
+# Column contracts of the long-format CSV files (the README's "Files" table); one row per
+# frame and target. Users' scripts read these names: extend them, never rename them.
 #: ``truth.csv`` of a synthetic scene.
 TRUTH_COLUMNS: tuple[str, ...] = (
     "frame",

@@ -19,7 +19,8 @@ from stvision.feedback_client import FeedbackReceiver
 from stvision.live import run_live
 from stvision.recording import read_messages, read_metadata, read_recording
 from stvision.records import Frame
-from stvision.sources import paced, periodic_synthetic_clip, synthetic_camera
+from stvision.sources import paced
+from stvision.synth.sources import periodic_synthetic_clip, synthetic_camera
 
 FPS = 240.0
 CYCLE = 48

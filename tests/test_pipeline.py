@@ -327,8 +327,8 @@ def test_live_pipeline_with_online_estimator():
 
 
 def test_synthetic_source_over_renderer():
-    from stvision.sources import SyntheticSource
     from stvision.synth.scene import SceneSpec
+    from stvision.synth.sources import SyntheticSource
 
     spec = SceneSpec(width=320, height=240, fps=30, duration_s=0.1, samples_per_px=1)
     with SyntheticSource(spec, grey=True) as src:

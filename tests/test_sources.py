@@ -14,11 +14,11 @@ from stvision.records import Frame
 from stvision.sources import (
     CameraSource,
     ImageSequenceSource,
-    SyntheticSource,
     VideoSource,
     natural_key,
     open_source,
 )
+from stvision.synth.sources import SyntheticSource
 
 
 def write_video(path, n=30, fps=25.0, size=(64, 48), codec="FFV1"):

@@ -129,7 +129,7 @@ def _open(args: argparse.Namespace):
     from stvision.errors import InputError
 
     if args.source == "synthetic":
-        from stvision.sources import periodic_synthetic_clip, synthetic_camera
+        from stvision.synth.sources import periodic_synthetic_clip, synthetic_camera
 
         fps = args.fps or 240.0
         if args.synthetic_frames < 8:

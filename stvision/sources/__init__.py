@@ -12,8 +12,9 @@ source's module says where its stamps come from:
   ``index / fps``; corrupt and truncated files.
 - :mod:`~stvision.sources.images` (:class:`ImageSequenceSource`): ``t0_s + index / fps``.
 - :mod:`~stvision.sources.device` (:class:`CameraSource`): the monotonic grab time.
-- :mod:`~stvision.sources.synthetic` (:class:`SyntheticSource`, :func:`synthetic_camera`,
-  :func:`periodic_synthetic_clip`): the renderer's exact mid-exposure time.
+- :mod:`stvision.synth.sources` (:class:`~stvision.synth.sources.SyntheticSource`,
+  ``synthetic_camera``, ``periodic_synthetic_clip``): the renderer's exact mid-exposure time
+  (in the renderer's package, so that the measurement path never imports the renderer).
 - :mod:`~stvision.sources.pacing` (:func:`paced`, :func:`stamped`): release frames at
   their stamps as a camera would, stamp capture times.
 - :mod:`~stvision.sources.prefetch` (:class:`Prefetch`): decode ahead in a thread.
@@ -31,7 +32,6 @@ from stvision.sources.device import CameraSource
 from stvision.sources.images import IMAGE_SUFFIXES, ImageSequenceSource, natural_key
 from stvision.sources.pacing import paced, stamped
 from stvision.sources.prefetch import Prefetch
-from stvision.sources.synthetic import SyntheticSource, periodic_synthetic_clip, synthetic_camera
 from stvision.sources.video import VIDEO_SUFFIXES, VideoSource
 
 __all__ = [
@@ -39,14 +39,11 @@ __all__ = [
     "VideoSource",
     "ImageSequenceSource",
     "CameraSource",
-    "SyntheticSource",
     "Prefetch",
     "open_source",
     "natural_key",
     "paced",
     "stamped",
-    "periodic_synthetic_clip",
-    "synthetic_camera",
     "VIDEO_SUFFIXES",
     "IMAGE_SUFFIXES",
 ]

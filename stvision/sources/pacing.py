@@ -2,7 +2,7 @@
 
 - :func:`paced`: release each frame at its time stamp on the monotonic clock, as a camera
   would deliver it (``stvision live --realtime`` for files, the synthetic camera, and
-  :class:`~stvision.sources.SyntheticSource` with ``realtime=True``).
+  :class:`~stvision.synth.sources.SyntheticSource` with ``realtime=True``).
 - :func:`stamped`: set ``t_capture_ns`` to the time a frame became available when the
   source has none.
 """
