@@ -118,6 +118,7 @@ def test_object_points_match_printed_image(board):
 
 
 # ------------------------------------------------------------------ detection
+@pytest.mark.slow
 def test_checkerboard_detection_accuracy(views):
     det = Detector(BOARD)
     errs = []
@@ -136,6 +137,7 @@ def test_checkerboard_detection_accuracy(views):
 @pytest.mark.parametrize(
     "board", [CharucoBoard((8, 6), 30.0, 22.0, "DICT_5X5_100"), AprilGrid((6, 4), 30.0, 0.3)]
 )
+@pytest.mark.slow
 def test_partial_view_detection(board):
     """A view with part of the board outside the image: found corners match the truth."""
     cam = CameraModel(

@@ -65,6 +65,7 @@ def test_no_command_exits_2(capsys) -> None:
     assert main([]) == 2
 
 
+@pytest.mark.slow
 def test_user_error_is_one_line_without_traceback() -> None:
     """A UserError from a subcommand: one line on stderr, exit 2, no traceback."""
     r = subprocess.run(

@@ -178,6 +178,7 @@ def _live_terms_were_sent(res, pub) -> None:
         assert np.all(d < 1e-9), col
 
 
+@pytest.mark.slow
 def test_stable_run_from_a_240hz_stream() -> None:
     res, pub, motion = _run({"accel": _sine}, RealtimeConfig(timeout_s=0.06, fade_s=0.1))
     _assert_stable(res, motion)
@@ -194,6 +195,7 @@ def test_stable_run_from_a_240hz_stream() -> None:
     assert tm["wall_s"] >= res.wall_s[-1] >= (motion.d_mm.size - 1) * DT
 
 
+@pytest.mark.slow
 def test_pause_engages_watchdog_fades_without_jump_and_recovers() -> None:
     a1, a2 = 400.0, -600.0
     timeout, fade = 0.06, 0.1
@@ -242,6 +244,7 @@ def test_pause_engages_watchdog_fades_without_jump_and_recovers() -> None:
         assert np.all(dv <= bound), (i_floor, float(np.max(dv - bound)))
 
 
+@pytest.mark.slow
 def test_malformed_and_foreign_datagrams_are_ignored_and_counted() -> None:
     res, pub, motion = _run(
         {"accel": _sine, "n_frames": 192, "garbage_every": 6},
@@ -259,6 +262,7 @@ def test_malformed_and_foreign_datagrams_are_ignored_and_counted() -> None:
     assert res.vision["term_a1_mm_s2"][-1] == 0.0
 
 
+@pytest.mark.slow
 def test_stream_without_floor_targets_is_reported() -> None:
     res, _, motion = _run(
         {"accel": _sine, "names": ("ground", "tableX")},
@@ -293,6 +297,7 @@ def test_loopback_scene_publishes_the_plant_outputs() -> None:
         assert r.valid and (r.x_mm, r.vx_mm_s, r.ax_mm_s2) == y.kinematics()[3 * i : 3 * i + 3]
 
 
+@pytest.mark.slow
 def test_cli_loopback_scene_runs_and_writes_contract(tmp_path, capsys) -> None:
     out = tmp_path / "rt"
     argv = ["control", "--listen", f"udp://127.0.0.1:{_free_port()}", "--loopback-scene"]

@@ -113,6 +113,7 @@ def test_interaction_degrades_loopshaping(motion):
     assert fr.nrmse_pct["displacement"] > 1.1 * bare.nrmse_pct["displacement"]
 
 
+@pytest.mark.slow
 def test_mrac_better_than_loopshaping_on_bare_table(motion):
     m = sim.run_case("mrac", motion, specimen="bare")
     ls = sim.run_case("loopshaping", motion, specimen="bare")
@@ -127,6 +128,7 @@ def test_diverging_loop_is_stopped(motion):
         sim.run_case(wild, motion, specimen="bare")
 
 
+@pytest.mark.slow
 def test_cli_simulate_writes_outputs(tmp_path, capsys):
     rc = main(["simulate", "--controller", "loopshaping", "--duration", "3", "-o", str(tmp_path)])
     assert rc == 0

@@ -29,6 +29,7 @@ def test_specimen_model_matches_plant_force_balance():
     assert abs(lr[0] - 1) < 1e-3 and abs(lr[1]) < 0.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("mass_factor", "gain_factor"), [(1.4, 0.92), (0.6, 1.08)])
 def test_weights_converge_to_ideal(motion, mass_factor, gain_factor):
     res = sim.run_case(
@@ -43,6 +44,7 @@ def test_weights_converge_to_ideal(motion, mass_factor, gain_factor):
     assert res.diagnostics["w_floor1"][0] == 0.0
 
 
+@pytest.mark.slow
 def test_weights_converge_with_vision_noise_and_delay(motion):
     res = sim.run_case("mrac", motion, "two-storey", 1.3, 0.95, sim.SensorModel())
     ideal = res.info["ideal_floor_weights_V_per_mm_s2"]
@@ -56,6 +58,7 @@ def test_weights_converge_with_vision_noise_and_delay(motion):
     assert all(math.isfinite(v) for v in res.nrmse_pct.values())
 
 
+@pytest.mark.slow
 def test_adaptation_on_beats_off_with_mass_mismatch(motion):
     on = sim.run_case("mrac", motion, "two-storey", 1.5, 0.9, sim.SensorModel())
     off = sim.run_case(
@@ -68,6 +71,7 @@ def test_adaptation_on_beats_off_with_mass_mismatch(motion):
     assert np.all(off.diagnostics["w_floor1"] == 0.0)
 
 
+@pytest.mark.slow
 def test_projection_keeps_estimates_in_their_sets(motion):
     # absurdly fast adaptation with the gradient law: the projection must hold the bounds
     des = MRACDesign(law="gradient", gamma=(1e4, 1e4, 1e4), gain_bounds=(0.8, 1.25))

@@ -487,6 +487,7 @@ def test_car_stationary_cov_matches_spectrum():
     assert np.allclose(P, P.T) and np.all(np.linalg.eigvalsh(P) > 0)
 
 
+@pytest.mark.slow
 def test_car_record_edges_are_time_symmetric():
     """A stationary path's first and last accelerations are equally well determined.
 
@@ -550,6 +551,7 @@ def enveloped_car_paths(t: np.ndarray, runs: int, seed: int):
     return x, env
 
 
+@pytest.mark.slow
 def test_adaptive_q_on_enveloped_record():
     rng = np.random.default_rng(4)
     T = 1 / 120
@@ -592,6 +594,7 @@ def test_adaptive_q_on_enveloped_record():
     assert kalman_filter(t, z[:, :1], sigma).adaptive is None  # causal: off by default
 
 
+@pytest.mark.slow
 def test_adaptive_q_leaves_stationary_data_alone(car_runs):
     t, x, z, q, sigma = car_runs
     ad = smooth(t, z[:, :10], sigma)

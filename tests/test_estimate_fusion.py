@@ -42,6 +42,7 @@ def scene():
     return tv, zv, ta, am
 
 
+@pytest.mark.slow
 def test_fusion_recovers_bias_offset_and_beats_vision(scene):
     tv, zv, ta, am = scene
     r = fuse((tv, zv, 0.02), (ta, am), clock_offset_s="auto")
@@ -88,6 +89,7 @@ def modes_acc(t):
     return sum(-amp * (2 * np.pi * f) ** 2 * np.sin(2 * np.pi * f * t + ph) for f, amp, ph in MODES)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_fused_displacement_beats_vision_alone_multimode(seed):
     """Fused displacement (bias, drift, clock offset all estimated) vs the vision smoother.
@@ -167,6 +169,7 @@ RESULT_ARRAYS = (
 )
 
 
+@pytest.mark.slow
 def test_fusion_step_tables_are_the_dense_matrices():
     """The per-distinct-step tables of the fusion model are fusion_matrices' dense ones."""
     from stvision.estimate._models import fusion_matrices, fusion_steps
@@ -184,6 +187,7 @@ def test_fusion_step_tables_are_the_dense_matrices():
         np.testing.assert_array_equal(Qc.dense(), 2.5 * Qbd)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("model", "smoothed"), [("cj", True), ("singer", True), ("ca", False)])
 def test_fusion_does_not_depend_on_blocks(monkeypatch, model, smoothed):
     """The fused result (noise search and final pass) with small blocks, each re-filtered
@@ -209,6 +213,7 @@ def test_fusion_does_not_depend_on_blocks(monkeypatch, model, smoothed):
     assert np.median(one.bias_mm_s2) == pytest.approx(80.0, abs=10.0)
 
 
+@pytest.mark.slow
 def test_fusion_memory_does_not_double_with_the_record(monkeypatch):
     """Peak traced memory of fuse beyond its result, with blocks of 128 steps: twice the
     record (8 -> 17 blocks), about the same memory; the growth per sample is well below

@@ -60,6 +60,7 @@ def test_step_tables_are_the_dense_matrices():
     np.testing.assert_array_equal(car_steps(dt, CAR)[0].dense(), F)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("N", "steps"), [(20_000, 500), (4000, 7)])
 def test_checkpointed_smoother_equals_stored_pass(monkeypatch, N, steps):
     """The smoother with small blocks re-run from checkpoints gives the same numbers as
@@ -112,6 +113,7 @@ def test_columns_and_one_problem_sums(monkeypatch):
     np.testing.assert_array_equal(got1.xf, ref1.xf)
 
 
+@pytest.mark.slow
 def test_smooth_and_filter_do_not_depend_on_blocks(monkeypatch):
     """The whole estimate (noise search, car candidates, adaptive level, final pass) is
     the same with small blocks as with one."""
@@ -151,6 +153,7 @@ def _extra_peak(fn, *args, **kw) -> tuple[float, int]:
     return peak - kept, kept
 
 
+@pytest.mark.slow
 def test_smoother_memory_does_not_grow_with_the_record(monkeypatch):
     """Beyond its outputs, the checkpointed smoother's peak memory is set by its blocks:
     twice the record, about the same peak (a stored forward pass would double it)."""
@@ -165,6 +168,7 @@ def test_smoother_memory_does_not_grow_with_the_record(monkeypatch):
     assert peaks[1] < 0.3 * 3000 * 2 * 2 * (6 + 36) * 8
 
 
+@pytest.mark.slow
 def test_checkpoints_smooth_chosen_problems(monkeypatch):
     """Candidates scored in one checkpointed pass, the chosen ones smoothed from its
     checkpoints: the same numbers as the whole pass's smoother gives them, and (axes

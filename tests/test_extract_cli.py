@@ -49,6 +49,7 @@ def one_line_error(capsys, code, match):
     return err
 
 
+@pytest.mark.slow
 def test_end_to_end_against_truth(scene, tmp_path, capsys):
     from stvision.recording import read_recording
 
@@ -75,6 +76,7 @@ def test_end_to_end_against_truth(scene, tmp_path, capsys):
     assert "camera" in rec.metadata and "targets" in rec.metadata
 
 
+@pytest.mark.slow
 def test_out_dir_parallel_jobs(scene, tmp_path, capsys):
     vids = []
     for n in ("a", "b"):

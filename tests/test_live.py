@@ -64,6 +64,7 @@ def _drain(rx: FeedbackReceiver, timeout_s: float = 1.0) -> list[P.Datagram]:
         timeout_s = 0.2
 
 
+@pytest.mark.slow
 def test_end_to_end_accuracy_eos_and_recording(clip, tmp_path: Path) -> None:
     images, cam, cfg, truth = clip
     n = 150
@@ -254,6 +255,7 @@ def _free_port() -> int:
     return port
 
 
+@pytest.mark.slow
 def test_live_and_listen_cli(tmp_path: Path, capsys) -> None:
     port = _free_port()
     out = tmp_path / "received.csv"

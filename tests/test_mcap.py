@@ -58,6 +58,7 @@ def _feedback(i: int, capture: bool = True) -> tuple[Feedback, dict[str, Observa
     return Feedback(i, i, t, states, cap, cap + 1000 if capture else 0), obs
 
 
+@pytest.mark.slow
 def test_roundtrip_fields_schema_metadata(tmp_path: Path) -> None:
     from jsonschema import validate
     from mcap.reader import make_reader
@@ -182,6 +183,7 @@ _CHILD = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sigkill_loses_at_most_one_chunk(tmp_path: Path) -> None:
     p = tmp_path / "killed.mcap"
     proc = subprocess.Popen(

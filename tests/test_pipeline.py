@@ -146,6 +146,7 @@ def truth(name, t_s):
     return m - m[0]
 
 
+@pytest.mark.slow
 def test_offline_measured_displacement_is_exact(tmp_path):
     cfg = config()
     res = run_offline(
@@ -337,6 +338,7 @@ def test_synthetic_source_over_renderer():
     assert out[1].t_s > out[0].t_s
 
 
+@pytest.mark.slow
 def test_segments_in_parallel_match_the_serial_run(tmp_path):
     """One video split into two segments tracked in two processes gives the serial result:
     the same frames and times, positions equal within the tracking noise."""
@@ -389,6 +391,7 @@ def test_parallel_smoothing_is_capped_by_available_memory(caplog):
     assert workers_fitting_memory(1000) >= 1  # this machine's own figure
 
 
+@pytest.mark.slow
 def test_estimator_edge_warnings_are_reported_once_for_all_targets(caplog):
     """Motion unresolved by the frame rate (white steps far above the noise): one WARNING
     naming the target axes, not one per axis from the estimator."""

@@ -48,6 +48,7 @@ def test_base_motion_derivatives_are_exact_derivatives():
     assert np.allclose(m.position(t), m.disp_mm)  # interpolates its samples
 
 
+@pytest.mark.slow
 def test_shear_frame_first_mode_and_steady_state_matches_transfer_function():
     fr = ShearFrame.from_frequencies(3.0, zeta=0.2)
     assert fr.frequencies_hz[0] == pytest.approx(3.0, rel=1e-9)

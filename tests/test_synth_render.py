@@ -45,6 +45,7 @@ def rendered(tmp_path_factory):
     return spec, src, paths
 
 
+@pytest.mark.slow
 def test_files_and_contracts(rendered):
     spec, src, paths = rendered
     for key in ("video", "truth", "camera", "targets", "scene"):
@@ -78,6 +79,7 @@ def test_files_and_contracts(rendered):
     assert 60 < info["pixel_footprint"]["table"]["tag_edge_px"] < 90
 
 
+@pytest.mark.slow
 def test_video_is_lossless_and_detector_agrees_with_truth_through_files(rendered):
     """Truth + camera.yaml + scene.json reproduce the tags the detector finds in video.mkv."""
     import cv2
@@ -129,6 +131,7 @@ def test_video_is_lossless_and_detector_agrees_with_truth_through_files(rendered
     assert not seen[(12, "floor1")] and seen[(0, "floor1")] and seen[(21, "floor1")]
 
 
+@pytest.mark.slow
 def test_detector_accuracy_on_clean_renders():
     spec = SceneSpec(duration_s=1.5, noise_sigma=0.0, gain_drift=0.0, seed=2)
     src = SynthSource(spec)
@@ -147,6 +150,7 @@ def test_detector_accuracy_on_clean_renders():
     assert rms < 0.06
 
 
+@pytest.mark.slow
 def test_iter_frames_and_determinism():
     spec = SceneSpec(width=640, height=360, duration_s=0.1, fps=50.0, seed=3)
     a = list(iter_frames(spec))
@@ -160,6 +164,7 @@ def test_iter_frames_and_determinism():
     assert c[0].index == 2 and not np.array_equal(c[0].image, a[2][0].image)
 
 
+@pytest.mark.slow
 def test_cli_synth(tmp_path, capsys):
     motion = tmp_path / "m.csv"
     t = np.arange(0, 1.0, 0.005)

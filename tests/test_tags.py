@@ -124,6 +124,7 @@ def test_tag_sheet_prints_what_the_tracker_fits(family):
             assert tag_code_cells(family, tid) is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", FAMILIES)
 def test_every_family_synthetic_scene_and_tag_scene(family):
     from stvision.synth.scene import Scene, SceneSpec

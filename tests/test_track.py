@@ -80,6 +80,7 @@ def tag_scene():
     return _tag_scene()
 
 
+@pytest.mark.slow
 def test_tag_tracking_subpixel_vs_truth_and_detector(tag_scene):
     import apriltag
 
@@ -114,6 +115,7 @@ def test_tag_tracking_subpixel_vs_truth_and_detector(tag_scene):
     assert trk.tag_tracker.n_full == 1  # ROI tracking after the first frame
 
 
+@pytest.mark.slow
 def test_tag_occlusion_invalid_then_reacquired_others_undisturbed(tag_scene):
     cam, sc, cfg = tag_scene
     trk = make_tracker(cfg, camera=cam)
@@ -157,6 +159,7 @@ def test_tag_occlusion_invalid_then_reacquired_others_undisturbed(tag_scene):
     "opts",
     [{"warp": "affine"}, {"warp": "homography"}, {"mode": "detect"}, {"refine": False}],
 )
+@pytest.mark.slow
 def test_tag_modes_displacement_vs_truth_under_gain_drift(tag_scene, opts):
     """Every mode tracks displacement to < 0.012 px RMS; lighting drifts by 30 % meanwhile."""
     cam, sc, cfg = tag_scene
@@ -214,6 +217,7 @@ def _dot_scene(n=5):
     return sc, cfg
 
 
+@pytest.mark.slow
 def test_dots_large_jumps_group_search_and_occlusion():
     sc, cfg = _dot_scene()
     trk = make_tracker(cfg)

@@ -161,6 +161,7 @@ def test_rejections():
     assert fit_tag_model(occ, c0, 0, camera=sc.camera) is None
 
 
+@pytest.mark.slow
 def test_extract_scale_error_small_tags(tmp_path, capsys):
     """End to end on ~28 px tags: the displacement's scale error in mm (edge fits: about -3 %)."""
     from stvision.cli import main

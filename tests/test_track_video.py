@@ -17,6 +17,7 @@ VIDEO = REPO.parent / "shared" / "datasets" / "building-model-4storey"
 TARGETS = REPO / "datasets" / "building-model-4storey.targets.yaml"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not VIDEO.is_dir(), reason="../shared dataset not available")
 def test_recorded_video_all_dots_tracked_and_floors_consistent():
     import cv2

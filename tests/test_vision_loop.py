@@ -32,6 +32,7 @@ def loop_runs():
     return fb, res_v, res_i
 
 
+@pytest.mark.slow
 def test_floor_accelerations_agree_with_truth_within_reported_std(loop_runs):
     fb, res, _ = loop_runs
     lg = fb.log()
@@ -61,6 +62,7 @@ def test_floor_accelerations_agree_with_truth_within_reported_std(loop_runs):
         assert np.sqrt(np.mean(e_x**2)) < 0.1
 
 
+@pytest.mark.slow
 def test_closed_loop_with_vision_is_stable_and_tracks_like_ideal(loop_runs):
     fb, res_v, res_i = loop_runs
     info = fb.info()
@@ -87,6 +89,7 @@ def _step_run(latency_ms: float, predict: str = "none", t_step_s: float = 0.5):
     return fb
 
 
+@pytest.mark.slow
 def test_latency_is_honoured_exactly():
     lat_ms = 10.0
     f0, fl = _step_run(0.0).log(), _step_run(lat_ms).log()
@@ -128,6 +131,7 @@ def test_bad_options_are_user_errors():
     assert fb.camera_fps == 120.0 and fb.latency_s == pytest.approx(5e-3)
 
 
+@pytest.mark.slow
 def test_cli_simulate_with_vision_feedback(tmp_path, capsys):
     """`stvision simulate --feedback vision` runs the loop through the rendered frames and
     writes the simulation contract."""
