@@ -14,7 +14,9 @@ others sorted by name. Heavy modules (cv2, scipy) are imported inside ``run`` so
 ``stvision --help`` stays fast.
 
 Exit status: 0 on success, 2 on bad usage or input (a one-line message on stderr, no
-traceback unless ``--debug``), 1 on an unexpected internal error, 130 on Ctrl-C.
+traceback unless ``--debug``; also an output that is refused or cannot be written), 1 on an
+unexpected internal error, 130 on Ctrl-C, 143 on SIGTERM and 129 on SIGHUP (which behave
+like Ctrl-C: what was measured is written).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import threading
 from collections.abc import Sequence
 from importlib.metadata import EntryPoint, entry_points
 
@@ -101,9 +104,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     from stvision.errors import UserError
+    from stvision.outputs import last_signal, restore_signals, terminate_like_interrupt
 
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM/SIGHUP behave like Ctrl-C: what was measured is kept
+        handlers = terminate_like_interrupt()
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sig = last_signal()
+        return 128 + sig if code == 130 and sig is not None else code
     except UserError as exc:
         if args.debug:
             raise
@@ -111,7 +121,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"stvision {args.command}: interrupted", file=sys.stderr)
-        return 130
+        sig = last_signal()
+        return 130 if sig is None else 128 + sig
     except BrokenPipeError:
         return 1
     except Exception as exc:  # an internal error: one line, unless --debug
@@ -123,6 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+    finally:
+        restore_signals(handlers)
 
 
 if __name__ == "__main__":

@@ -200,6 +200,9 @@ def test_sigkill_loses_at_most_one_chunk(tmp_path: Path) -> None:
         proc.wait(timeout=10)
         proc.stdout.close()
     assert last >= 1500
+    # the recording in progress is NAME.part; NAME appears only when it is complete
+    assert not p.exists()
+    p = p.with_name(p.name + ".part")
     # mcap's own non-seeking reader reads the complete chunks
     from mcap.reader import NonSeekingReader
 

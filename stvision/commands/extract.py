@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
-from stvision.errors import InputError, UserError
+from stvision.errors import UserError
+from stvision.outputs import OutputError, add_force_argument
 
 HELP = "extract per-target displacement (mm) time histories from videos"
 DESCRIPTION = """\
@@ -20,7 +20,10 @@ frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid.
 Displacement is relative to each target's first valid position, or to its mean over --rest.
 The reference target is included (its displacement is a camera-stability check) unless
 --no-reference. Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
-Ctrl-C writes what was measured so far and exits with status 130."""
+Ctrl-C, SIGTERM and SIGHUP write what was measured so far (exit status 130, 143, 129).
+Outputs: an output that is an input, or two outputs naming one file, is refused; an
+existing output needs --force; every file is written to a temporary name and renamed into
+place only when complete (a failed write leaves no partial file and an earlier one intact)."""
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_rest", "extract_one"]
 
@@ -100,6 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="skip the estimator (velocity and acceleration left empty)",
     )
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    add_force_argument(parser)
     parser.add_argument(
         "--check-seconds",
         type=float,
@@ -130,12 +134,29 @@ def _outputs(video: str, args: Any, multi: bool) -> dict[str, Path | None]:
     }
 
 
-def _check_writable(path: Path) -> None:
-    parent = path.parent if str(path.parent) else Path(".")
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise InputError(f"cannot write {path}: folder not writable")
-    if path.exists() and path.is_dir():
-        raise InputError(f"cannot write {path}: it is a folder")
+def check_extract_outputs(
+    videos: list[str],
+    outputs: dict[str, Path | None],
+    *,
+    targets: str | None,
+    camera: str | None,
+    force: bool,
+) -> None:
+    """Refuse, before any work, outputs that are inputs, name one file twice, exist
+    without ``--force`` or cannot be written (:func:`stvision.outputs.check_outputs`).
+
+    Raises
+    ------
+    OutputError
+        Naming the option and the file.
+    """
+    from stvision.outputs import check_outputs
+    from stvision.sinks.plot import check_format
+
+    if outputs.get("plot") is not None:
+        check_format(outputs["plot"])
+    opts = {"-o": outputs.get("csv"), "--mcap": outputs.get("mcap"), "--plot": outputs.get("plot")}
+    check_outputs(opts, inputs=[*videos, targets, camera], force=force)
 
 
 def _mcap_sink(path: Path, result: Any, camera: Any, config: Any) -> Any:
@@ -161,8 +182,12 @@ def extract_one(
     check_seconds: float = 2.0,
     progress: bool = False,
     jobs: int = 1,
+    force: bool = False,
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
+
+    Outputs are checked before any work (``force``: existing ones may be replaced) and
+    written under temporary names renamed into place once complete (:mod:`stvision.outputs`).
 
     Raises
     ------
@@ -186,9 +211,7 @@ def extract_one(
     # without --camera, stvision.geometry warns that distortion is ignored
     if cam is not None and config.reference is None:
         log.info("no reference tag: using scale_mm_per_px on undistorted pixels")
-    for p in outputs.values():
-        if p is not None:
-            _check_writable(p)
+    check_extract_outputs([video], outputs, targets=targets, camera=camera, force=force)
     from stvision.track import make_tracker
 
     opts = ExtractOptions(
@@ -201,11 +224,17 @@ def extract_one(
     )
 
     def make_sinks(result: Any) -> list[Any]:
-        sinks: list[Any] = [CsvSink(outputs["csv"], result.names)]
-        if outputs.get("mcap") is not None:
-            sinks.append(_mcap_sink(outputs["mcap"], result, cam, config))
-        if outputs.get("plot") is not None:
-            sinks.append(PlotSink(outputs["plot"], result.names, title=Path(video).name))
+        sinks: list[Any] = []
+        try:
+            sinks.append(CsvSink(outputs["csv"], result.names))
+            if outputs.get("mcap") is not None:
+                sinks.append(_mcap_sink(outputs["mcap"], result, cam, config))
+            if outputs.get("plot") is not None:
+                sinks.append(PlotSink(outputs["plot"], result.names, title=Path(video).name))
+        except BaseException:
+            for s in sinks:
+                s.abort()
+            raise
         return sinks
 
     if jobs > 1 and Path(video).is_file():
@@ -318,7 +347,14 @@ def run(args: argparse.Namespace) -> int:
             raise UserError("-o and --out-dir exclude each other")
         if args.mcap or args.plot:
             raise UserError("with --out-dir, --mcap and --plot are switches (no file name)")
-        Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+        if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
+            raise OutputError(f"--out-dir {args.out_dir}: exists and is not a folder")
+        try:
+            Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(
+                f"--out-dir {args.out_dir}: cannot create it ({exc.strerror})"
+            ) from None  # noqa: E501
         stems = [Path(v.rstrip("/")).stem for v in videos]
         dup = {s for s in stems if stems.count(s) > 1}
         if dup:
@@ -337,7 +373,17 @@ def run(args: argparse.Namespace) -> int:
         estimate=not args.no_estimate,
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
+        force=args.force,
     )
+    # every output of every video is checked before the first one starts
+    for v in videos:
+        check_extract_outputs(
+            videos,
+            _outputs(v, args, multi),
+            targets=args.targets,
+            camera=args.camera,
+            force=args.force,
+        )
     tty = sys.stderr.isatty()
     if not multi or (args.jobs == 1 and len(videos) == 1):
         outs = _outputs(videos[0], args, multi)

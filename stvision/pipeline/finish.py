@@ -296,9 +296,13 @@ def _metadata(
 def write_to_sinks(result: ExtractResult, sinks: SinkFactory | Sequence[Any]) -> None:
     """Write every frame's :class:`Feedback` to the sinks, then close them (always).
 
-    The raw observations are passed only when a sink's ``wants_observations`` is true.
+    The raw observations are passed only when a sink's ``wants_observations`` is true. When
+    a write fails, every sink with an ``abort`` method is aborted instead of closed (no
+    partial output is renamed into place) and the error propagates; a failure to close is
+    raised after every sink was closed.
     """
     sink_list = list(sinks(result) if callable(sinks) else sinks)
+    complete = False
     try:
         want_obs = any(getattr(s, "wants_observations", False) for s in sink_list)
         if sink_list:
@@ -307,12 +311,27 @@ def write_to_sinks(result: ExtractResult, sinks: SinkFactory | Sequence[Any]) ->
                 obs = result.observations(i) if want_obs else None
                 for s in sink_list:
                     s.write(fb, obs)
+        complete = True
     finally:
-        for s in sink_list:
-            try:
+        _close_sinks(sink_list, complete)
+
+
+def _close_sinks(sink_list: Sequence[Any], complete: bool) -> None:
+    """Close every sink (``complete``) or abort them (a write failed: no partial file is
+    renamed into place); the first failure to close is raised after all were tried."""
+    first: BaseException | None = None
+    for s in sink_list:
+        abort = getattr(s, "abort", None)
+        try:
+            if complete or not callable(abort):
                 s.close()
-            except Exception as exc:  # pragma: no cover - keep closing the others
-                log.error("closing %s failed: %s", type(s).__name__, exc)
+            else:
+                abort()
+        except Exception as exc:  # keep closing the others, then raise
+            log.error("closing %s failed: %s", type(s).__name__, exc)
+            first = first or exc
+    if first is not None and complete:
+        raise first
 
 
 def finish(

@@ -14,12 +14,12 @@ Columns (:data:`stvision.records.RESULT_COLUMNS`)::
   by default (like ``truth.csv``): its displacement should stay near 0 and so checks the
   camera's stability; the pipeline can leave it out.
 
-Rows are written as they arrive and flushed every ``flush_every`` frames and on close.
+Rows are written as they arrive (to a temporary file in the same folder) and flushed every
+``flush_every`` frames; ``close`` fsyncs and renames it into place (:mod:`stvision.outputs`).
 """
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stvision.outputs import AtomicFile
 from stvision.records import RESULT_COLUMNS, Feedback, Observation
 
 __all__ = ["CsvSink", "COLUMNS", "read_result_csv"]
@@ -45,7 +46,9 @@ class CsvSink:
     Parameters
     ----------
     path : str or Path
-        Output CSV (created or truncated; parent folders are created).
+        Output CSV (parent folders are created). Written to a temporary name in the same
+        folder and renamed over ``path`` by :meth:`close`; :meth:`abort` (or a failed
+        write) removes it and leaves an earlier file untouched.
     target_names : sequence of str, optional
         Targets to write, in this order; None: every state of each feedback, in its order.
     flush_every : int
@@ -63,9 +66,8 @@ class CsvSink:
         flush_every: int = 100,
     ) -> None:
         self.path = Path(path)
-        if self.path.parent and not self.path.parent.exists():
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: io.TextIOWrapper | None = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115
+        # written under a temporary name, renamed into place by close() (stvision.outputs)
+        self._f: AtomicFile | None = AtomicFile(self.path, "w", newline="", encoding="utf-8")
         self._f.write(",".join(COLUMNS) + "\n")
         self.names = list(target_names) if target_names is not None else None
         self.flush_every = max(1, int(flush_every))
@@ -101,17 +103,31 @@ class CsvSink:
             self._f.flush()
 
     def close(self) -> None:
-        """Flush and close; idempotent."""
+        """Flush, fsync and rename the file into place; idempotent.
+
+        Raises
+        ------
+        OutputError
+            It could not be written whole (the temporary is removed, an earlier file kept).
+        """
         if self._f is not None:
-            self._f.flush()
-            self._f.close()
-            self._f = None
+            f, self._f = self._f, None
+            f.commit()
+
+    def abort(self) -> None:
+        """Discard what was written (an earlier file at ``path`` is untouched)."""
+        if self._f is not None:
+            f, self._f = self._f, None
+            f.abort()
 
     def __enter__(self) -> CsvSink:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 def read_result_csv(path: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:

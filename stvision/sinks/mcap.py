@@ -17,16 +17,22 @@ Layout of a file written by :class:`McapSink`
   the ``metadata`` argument (``stvision extract`` and ``stvision live`` pass ``targets``,
   ``camera`` and, offline, ``geometry``: :func:`stvision.recording.mcap_metadata`).
 
+Safe writing: the file is written as ``NAME.part`` and renamed to ``NAME`` by
+:meth:`McapSink.close` once the summary and footer are written and fsynced; a failed
+write raises :class:`~stvision.outputs.OutputError` (the sink that failed never leaves a
+half file under the real name).
+
 Crash tolerance: messages are collected in small chunks (32 KiB by default) and each
 chunk is handed to the operating system (unbuffered write) as soon as it is complete; a
 chunk is also closed after :attr:`McapSink.max_chunk_age_s` seconds so slow streams are
-not held back. After a SIGKILL, mcap's ``NonSeekingReader`` (and
-:func:`stvision.recording.read_messages`) reads every complete chunk;
-``stvision recover`` rewrites such a file into a complete, indexed one.
+not held back. After a SIGKILL, ``NAME.part`` is left: mcap's ``NonSeekingReader`` (and
+:func:`stvision.recording.read_messages`) reads every complete chunk of it;
+``stvision recover NAME.part -o NAME`` rewrites it into a complete, indexed file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -37,6 +43,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from stvision.outputs import is_special, output_error
 from stvision.records import Feedback, Observation, State
 
 __all__ = [
@@ -138,20 +145,54 @@ def state_message(
 
 
 class _WriteThrough:
-    """Minimal binary stream for ``mcap.Writer``: unbuffered ``os.write`` and a position."""
+    """Minimal binary stream for ``mcap.Writer``: unbuffered ``os.write`` and a position,
+    into ``NAME.part`` (or straight into a special file such as ``/dev/null``)."""
 
     def __init__(self, path: Path) -> None:
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.path = path
+        self._existed = path.exists()
+        self.direct = is_special(path)
+        try:
+            if self.direct:
+                self.tmp = path
+                self._fd = os.open(path, os.O_WRONLY)
+            else:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                self.tmp = path.with_name(path.name + ".part")
+                self._fd = os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as exc:
+            raise output_error(path, exc, self._existed) from None
         self._pos = 0
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
         view = memoryview(data)
         n = len(view)
         while view:
-            k = os.write(self._fd, view)
+            try:
+                k = os.write(self._fd, view)
+            except OSError as exc:
+                raise output_error(self.path, exc, self._existed) from None
             view = view[k:]
         self._pos += n
         return n
+
+    def commit(self) -> None:
+        """fsync, close and rename ``NAME.part`` to ``NAME``."""
+        try:
+            if not self.direct:
+                os.fsync(self._fd)
+            self.close()
+            if not self.direct:
+                os.replace(self.tmp, self.path)
+        except OSError as exc:
+            raise output_error(self.path, exc, self._existed) from None
+
+    def discard(self) -> None:
+        """Close and remove ``NAME.part``."""
+        self.close()
+        if not self.direct:
+            with contextlib.suppress(OSError):
+                os.unlink(self.tmp)
 
     def tell(self) -> int:
         return self._pos
@@ -174,7 +215,7 @@ class McapSink:
     Parameters
     ----------
     path : str or Path
-        Output file (created or truncated).
+        Output file, written as ``path.part`` until :meth:`close`.
     target_names : sequence of str
         Names of the targets; one channel each (``/stvision/<name>``), in this order.
         States for names not listed get a channel on first sight.
@@ -235,7 +276,7 @@ class McapSink:
             for name in names:
                 self._channel(name)
         except BaseException:
-            self._stream.close()
+            self._stream.discard()
             raise
         self._closed = False
         self._count = 0
@@ -297,15 +338,43 @@ class McapSink:
         self._chunk_t0 = time.monotonic()
 
     def close(self) -> None:
-        """Write the last chunk, the indexes and the summary; idempotent."""
+        """Write the last chunk, the indexes and the summary, fsync and rename
+        ``NAME.part`` to ``NAME``; idempotent.
+
+        Raises
+        ------
+        OutputError
+            The file could not be completed (``NAME.part`` is removed, an earlier ``NAME``
+            is untouched).
+        """
         if getattr(self, "_closed", True):
             return
         self._closed = True
         try:
             self._writer.finish()
-        finally:
-            self._stream.close()
+            self._stream.commit()
+        except BaseException as exc:
+            self._stream.discard()
+            if isinstance(exc, OSError):
+                raise output_error(self.path, exc) from None
+            raise
         log.info("MCAP %s: %d messages", self.path, self._count)
+
+    def abort(self, *, keep_part: bool = False) -> None:
+        """Stop writing without completing the file: ``NAME.part`` is removed, or kept
+        with ``keep_part`` (its complete chunks are readable: ``stvision recover``)."""
+        if getattr(self, "_closed", True):
+            return
+        self._closed = True
+        if keep_part:
+            self._stream.close()
+        else:
+            self._stream.discard()
+
+    @property
+    def part_path(self) -> Path:
+        """Where the recording is written until :meth:`close` renames it."""
+        return self._stream.tmp
 
     def __enter__(self) -> McapSink:
         return self
@@ -316,10 +385,13 @@ class McapSink:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        self.close()
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+            self.close()  # Ctrl-C / SIGTERM: what was recorded is kept
+        else:
+            self.abort()
 
-    def __del__(self) -> None:  # best effort: a forgotten sink still ends up readable
+    def __del__(self) -> None:  # a forgotten sink keeps its NAME.part (recoverable)
         try:
-            self.close()
+            self.abort(keep_part=True)
         except Exception:  # pragma: no cover
             pass

@@ -2,7 +2,8 @@
 
 One panel per target (x and y displacement in mm against time), spans where the target
 was not valid shaded grey. Drawn with matplotlib's Agg backend on :meth:`PlotSink.close`
-(the sink only keeps a few floats per frame and target).
+(the sink only keeps a few floats per frame and target) to a temporary file renamed into
+place once complete (:mod:`stvision.outputs`).
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from stvision.outputs import OutputError, atomic_path
 from stvision.records import Feedback, Observation
 
-__all__ = ["PlotSink", "invalid_spans"]
+__all__ = ["PlotSink", "invalid_spans", "check_format"]
 
 
 def invalid_spans(t_s: np.ndarray, valid: np.ndarray) -> list[tuple[float, float]]:
@@ -119,12 +121,40 @@ class PlotSink:
         axes[-1].set_xlabel("time (s)")
         if self.title:
             fig.suptitle(self.title)
-        if self.path.parent and not self.path.parent.exists():
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(self.path, dpi=100)
+        fmt = check_format(self.path)
+        with atomic_path(self.path) as tmp:  # renamed into place once complete
+            fig.savefig(tmp, dpi=100, format=fmt)
+
+    def abort(self) -> None:
+        """Draw nothing (an earlier file at ``path`` is untouched)."""
+        self._closed = True
 
     def __enter__(self) -> PlotSink:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def check_format(path: str | os.PathLike[str]) -> str:
+    """The matplotlib format of an image path (by suffix; ``png`` without one).
+
+    Raises
+    ------
+    OutputError
+        The suffix is not an image format matplotlib writes.
+    """
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    p = Path(path)
+    fmt = p.suffix.lower().lstrip(".") or "png"
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in formats:
+        raise OutputError(
+            f"cannot write the plot {p}: {fmt!r} is not an image format (use "
+            f"{', '.join('.' + k for k in sorted(formats))})"
+        )
+    return fmt
