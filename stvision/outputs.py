@@ -288,8 +288,8 @@ class AtomicFile:
         newline: str | None = "",
     ) -> None:
         self.path = Path(path)
-        self._existed = self.path.exists()
         self.direct = is_special(self.path)
+        self._existed = self.path.exists() and not self.direct
         try:
             if self.direct:
                 fd = os.open(self.path, os.O_WRONLY | getattr(os, "O_CLOEXEC", 0))
@@ -388,13 +388,13 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     ...     fig.savefig(tmp)
     """
     final = Path(path)
-    existed = final.exists()
     if is_special(final):
         try:
             yield final
         except OSError as exc:
-            raise output_error(final, exc, existed) from None
+            raise output_error(final, exc) from None
         return
+    existed = final.exists()
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = _mkstemp(final)

@@ -31,6 +31,7 @@ from stvision.errors import InputError
 from stvision.records import RESULT_COLUMNS
 
 __all__ = [
+    "Damage",
     "JsonDecoderFactory",
     "RecordingContents",
     "RecoverReport",
@@ -63,22 +64,54 @@ class JsonDecoderFactory(DecoderFactory):  # type: ignore[misc]
         return lambda data: json.loads(data)
 
 
+@dataclass(frozen=True)
+class Damage:
+    """A damaged stretch of a recording that reading skipped.
+
+    Attributes
+    ----------
+    offset : int
+        Byte offset where the damage was found.
+    skipped_bytes : int
+        Bytes skipped to the next valid record.
+    chunk : int or None
+        1-based number of the damaged chunk (when the damage is a chunk whose record
+        framing held), else None.
+    messages_lost : int or None
+        Messages of the damaged chunk, counted from the message indexes written after it
+        (None when they are not readable).
+    reason : str
+    """
+
+    offset: int
+    skipped_bytes: int
+    chunk: int | None
+    messages_lost: int | None
+    reason: str
+
+
 @dataclass
 class RecordingContents:
-    """Everything readable from a (possibly truncated) recording, in file order.
+    """Everything readable from a (possibly truncated or damaged) recording, in file order.
 
     Attributes
     ----------
     header_profile, header_library : str
     schemas, channels : dict
-        mcap ``Schema`` / ``Channel`` records by id.
+        mcap ``Schema`` / ``Channel`` records by id (from the chunks and the summary).
     messages : list
         mcap ``Message`` records (raw bytes), in file order.
     metadata : dict[str, dict[str, str]]
     complete : bool
         True when the file ended with a footer and magic (it was closed properly).
     error : str
-        Why reading stopped early ("" when complete).
+        Why reading stopped early ("" when it read to the footer).
+    damage : list of Damage
+        Damaged stretches skipped (reading resynchronises on the next valid chunk).
+    chunks : int
+        Chunks in the file: the summary's count when readable, else those seen.
+    expected_messages : int or None
+        Message count of the summary's statistics (None without a readable summary).
     """
 
     header_profile: str = ""
@@ -90,35 +123,83 @@ class RecordingContents:
     attachments: list[Any] = field(default_factory=list)
     complete: bool = False
     error: str = ""
+    damage: list[Damage] = field(default_factory=list)
+    chunks: int = 0
+    expected_messages: int | None = None
 
 
-def _iter_records(path: Path) -> Iterator[Any]:
-    """Records of an MCAP file, stopping quietly (with a final ``Exception`` item) at damage."""
-    from mcap.stream_reader import StreamReader
-
-    with open(path, "rb") as f:
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30)
-        it = iter(reader.records)
-        while True:
-            try:
-                rec = next(it)
-            except StopIteration:
-                return
-            except Exception as exc:  # truncated or damaged tail
-                yield exc
-                return
-            yield rec
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_CHUNK, _OP_MESSAGE_INDEX, _OP_FOOTER = 0x06, 0x07, 0x02
+_KNOWN_OPS = frozenset(range(0x01, 0x10))
 
 
-def read_recording(path: str | os.PathLike[str]) -> RecordingContents:
-    """Read every complete record of ``path`` (see :class:`RecordingContents`).
+def _parse(op: int, body: bytes) -> Any:
+    """One top-level record from its body (a chunk: ``(chunk, its records)``, CRC checked)."""
+    from io import BytesIO
 
-    Raises
-    ------
-    InputError
-        The file is missing or is not an MCAP file at all.
-    """
-    from mcap.exceptions import InvalidMagic
+    from mcap import records as r
+    from mcap.data_stream import ReadDataStream
+    from mcap.stream_reader import breakup_chunk
+
+    classes = {
+        0x01: r.Header, 0x02: r.Footer, 0x03: r.Schema, 0x04: r.Channel, 0x06: r.Chunk,
+        0x07: r.MessageIndex, 0x08: r.ChunkIndex, 0x09: r.Attachment, 0x0A: r.AttachmentIndex,
+        0x0B: r.Statistics, 0x0C: r.Metadata, 0x0D: r.MetadataIndex, 0x0E: r.SummaryOffset,
+        0x0F: r.DataEnd,
+    }  # fmt: skip
+    stream = ReadDataStream(BytesIO(body))
+    if op == 0x05:
+        return r.Message.read(stream, len(body))
+    rec = classes[op].read(stream)
+    if op == _OP_CHUNK:
+        if rec.uncompressed_crc == 0:
+            raise ValueError("chunk without CRC")
+        return rec, breakup_chunk(rec, validate_crc=True)
+    return rec
+
+
+def _resync(data: Any, start: int) -> int | None:
+    """Offset of the next valid chunk (CRC checked) or data-end record (followed by a known
+    record) at or after ``start``; None when there is none."""
+    n = len(data)
+    q = start
+    while q < n - 9:
+        cands = [i for i in (data.find(b"\x06", q), data.find(b"\x0f", q)) if i >= 0]
+        if not cands:
+            return None
+        q = min(cands)
+        length = int.from_bytes(data[q + 1 : q + 9], "little")
+        end = q + 9 + length
+        if end <= n:
+            if data[q] == _OP_CHUNK:
+                try:
+                    _parse(_OP_CHUNK, bytes(data[q + 9 : end]))
+                    return q
+                except Exception:  # noqa: BLE001 - not a chunk here: keep looking
+                    pass
+            elif length == 4 and end < n and data[end] in _KNOWN_OPS:
+                return q
+        q += 1
+    return None
+
+
+def _count_index(data: Any, pos: int) -> int | None:
+    """Messages listed by the message-index records at ``pos`` (those written right after
+    a chunk); None when there are none."""
+    n, total, found = len(data), 0, False
+    while pos + 9 <= n and data[pos] == _OP_MESSAGE_INDEX:
+        end = pos + 9 + int.from_bytes(data[pos + 1 : pos + 9], "little")
+        if end > n:
+            break
+        try:
+            total += len(_parse(_OP_MESSAGE_INDEX, bytes(data[pos + 9 : end])).records)
+        except Exception:  # noqa: BLE001 - a damaged index: stop counting
+            break
+        found, pos = True, end
+    return total if found else None
+
+
+def _add(out: RecordingContents, rec: Any) -> None:
     from mcap.records import (
         Attachment,
         Channel,
@@ -127,36 +208,112 @@ def read_recording(path: str | os.PathLike[str]) -> RecordingContents:
         Message,
         Metadata,
         Schema,
+        Statistics,
     )
+
+    if isinstance(rec, Message):
+        out.messages.append(rec)
+    elif isinstance(rec, Schema):
+        out.schemas[rec.id] = rec
+    elif isinstance(rec, Channel):
+        out.channels[rec.id] = rec
+    elif isinstance(rec, Metadata):
+        out.metadata[rec.name] = dict(rec.metadata)
+    elif isinstance(rec, Header):
+        out.header_profile, out.header_library = rec.profile, rec.library
+    elif isinstance(rec, Attachment):
+        out.attachments.append(rec)
+    elif isinstance(rec, Statistics):
+        out.expected_messages = int(rec.message_count)
+        out.chunks = max(out.chunks, int(rec.chunk_count))
+    elif isinstance(rec, Footer):
+        out.complete = True
+
+
+def _walk(data: Any, out: RecordingContents) -> None:
+    """Read every record of ``data`` (after the magic) into ``out``, skipping damage."""
+    n, pos, seen_chunks = len(data), len(_MAGIC), 0
+    while pos < n:
+        if n - pos < 9:
+            out.error = f"truncated record at byte {pos} (the file was cut short)"
+            break
+        op = data[pos]
+        end = pos + 9 + int.from_bytes(data[pos + 1 : pos + 9], "little")
+        rec, reason = None, ""
+        if op in _KNOWN_OPS and end <= n:
+            try:
+                rec = _parse(op, bytes(data[pos + 9 : end]))
+            except Exception as exc:  # noqa: BLE001 - any parse failure is damage
+                reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        if rec is not None:
+            if op == _OP_CHUNK:
+                seen_chunks += 1
+                for r in rec[1]:
+                    _add(out, r)
+            else:
+                _add(out, rec)
+            pos = end
+            if op == _OP_FOOTER:
+                if bytes(data[pos : pos + 8]) != _MAGIC:
+                    out.error = "no closing magic after the footer"
+                break
+            continue
+        nxt = _resync(data, pos + 1)
+        if nxt is None:  # nothing valid after it: a cut (killed writer) or a damaged tail
+            cut = op in _KNOWN_OPS and end > n
+            out.error = (
+                f"truncated record at byte {pos} (the file was cut short)"
+                if cut
+                else f"damaged record at byte {pos} ({reason or 'bad record framing'}); "
+                "nothing valid after it"
+            )
+            break
+        chunk_no, lost = None, None
+        if op == _OP_CHUNK and end <= n:
+            seen_chunks += 1
+            chunk_no, lost = seen_chunks, _count_index(data, end)
+        out.damage.append(Damage(pos, nxt - pos, chunk_no, lost, reason or "bad record framing"))
+        log.info("damage at byte %d (%s): skipped %d bytes", pos, reason, nxt - pos)
+        pos = nxt
+    out.chunks = max(out.chunks, seen_chunks)
+
+
+def read_recording(path: str | os.PathLike[str]) -> RecordingContents:
+    """Read every complete record of ``path`` (see :class:`RecordingContents`).
+
+    Reading is sequential, so a file cut short (a killed writer) reads up to its last
+    complete record; a damaged record in the middle (a flipped byte in a chunk) is skipped
+    and reading resynchronises on the next valid chunk (CRC checked), recorded in
+    :attr:`RecordingContents.damage`.
+
+    Raises
+    ------
+    InputError
+        The file is missing, empty or is not an MCAP file at all.
+    """
+    import mmap
 
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such recording")
+    size = p.stat().st_size
+    if size == 0:
+        raise InputError(f"{p}: empty file (0 bytes): not an MCAP recording")
     out = RecordingContents()
-    for rec in _iter_records(p):
-        if isinstance(rec, Exception):
-            if isinstance(rec, InvalidMagic) and not out.header_library and not out.messages:
-                raise InputError(f"{p}: not an MCAP file")
-            out.error = f"{type(rec).__name__}: {rec}" if str(rec) else type(rec).__name__
-            break
-        if isinstance(rec, Message):
-            out.messages.append(rec)
-        elif isinstance(rec, Schema):
-            out.schemas[rec.id] = rec
-        elif isinstance(rec, Channel):
-            out.channels[rec.id] = rec
-        elif isinstance(rec, Metadata):
-            out.metadata[rec.name] = dict(rec.metadata)
-        elif isinstance(rec, Header):
-            out.header_profile, out.header_library = rec.profile, rec.library
-        elif isinstance(rec, Attachment):
-            out.attachments.append(rec)
-        elif isinstance(rec, Footer):
-            out.complete = True
+    with open(p, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        if size < len(_MAGIC) or bytes(data[: len(_MAGIC)]) != _MAGIC:
+            raise InputError(f"{p}: not an MCAP file (no MCAP magic at its start)")
+        _walk(data, out)
     if not out.complete and not out.error:
         out.error = "no footer"
-    if out.error and not out.complete:
-        log.info("%s: read up to damage (%s): %d messages", p, out.error, len(out.messages))
+    if out.error or out.damage:
+        log.info(
+            "%s: %s, %d damaged stretches: %d messages read",
+            p,
+            out.error or "complete",
+            len(out.damage),
+            len(out.messages),
+        )
     return out
 
 
@@ -219,31 +376,69 @@ class RecoverReport:
     metadata: int
     was_complete: bool
     stopped_because: str
+    damage: tuple[Damage, ...] = ()
+    chunks: int = 0
+    #: messages known to be lost (damaged chunks' indexes, or the summary's count minus the
+    #: messages recovered); None when the file says nothing about it
+    messages_lost: int | None = None
+    #: messages whose channel record was lost (not written)
+    orphans: int = 0
+
+    def text(self) -> str:
+        """One line per damaged stretch, then the totals (e.g. ``chunk 4 of 67 corrupt: 41
+        messages lost; 2,660 recovered``)."""
+        lines = []
+        for d in self.damage:
+            lost = (
+                "messages lost unknown"
+                if d.messages_lost is None
+                else (f"{d.messages_lost:,} messages lost")
+            )
+            where = (
+                f"chunk {d.chunk} of {self.chunks} corrupt"
+                if d.chunk is not None
+                else f"damaged records at byte {d.offset:,} ({d.skipped_bytes:,} bytes skipped)"
+            )
+            lines.append(f"{where}: {lost}; {d.reason}")
+        total = f"{self.messages:,} recovered"
+        if self.messages_lost:
+            total = f"{self.messages_lost:,} messages lost in all; " + total
+        if self.orphans:
+            total += f" ({self.orphans:,} more without a channel record, not written)"
+        lines.append(total)
+        return "\n".join(lines)
 
 
 def recover(
     src: str | os.PathLike[str], dst: str | os.PathLike[str], *, chunk_size: int = 1 << 20
 ) -> RecoverReport:
-    """Rewrite a (possibly interrupted) recording into a complete, indexed MCAP file.
+    """Rewrite a (possibly interrupted or damaged) recording into a complete, indexed MCAP file.
 
-    Every record readable in ``src`` (up to its last complete chunk) is copied to ``dst``
-    with the same schemas, channels, metadata, attachments and message times; messages
-    keep their file order. ``src`` is never modified.
+    Every record readable in ``src`` is copied to ``dst`` with the same schemas, channels,
+    metadata, attachments and message times; messages keep their file order. Damaged
+    chunks are skipped (reading resynchronises on the next valid chunk) and reported.
+    ``dst`` is written as ``dst.part`` and renamed once complete; ``src`` is never modified.
 
     Raises
     ------
     InputError
-        ``src`` is missing or not an MCAP file, or ``dst`` is ``src``.
+        ``src`` is missing, empty or not an MCAP file, or ``dst`` is ``src``.
+    OutputError
+        ``dst`` could not be written (no partial file is left).
     """
     from mcap.writer import Writer
+
+    from stvision.outputs import AtomicFile
 
     s, d = Path(src), Path(dst)
     if d.exists() and s.exists() and os.path.samefile(s, d):
         raise InputError(f"{d}: output must differ from the input")
+    if d.is_dir():
+        raise InputError(f"{d}: is a folder; give the recovered file's name")
     rec = read_recording(s)
-    tmp = d.with_name(d.name + ".part")
-    with open(tmp, "wb") as f:
-        w = Writer(f, chunk_size=chunk_size)
+    n = orphans = 0
+    with AtomicFile(d, "wb", part=True) as out:
+        w = Writer(out.file, chunk_size=chunk_size)
         w.start(profile=rec.header_profile, library=rec.header_library or "stvision recover")
         schema_map: dict[int, int] = {}
         for sid, sc in rec.schemas.items():
@@ -257,21 +452,34 @@ def recover(
             w.add_metadata(name, md)
         for a in rec.attachments:
             w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        n = 0
         for m in rec.messages:
             cid = chan_map.get(m.channel_id)
             if cid is None:
+                orphans += 1
                 continue
             w.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
             n += 1
-        w.finish()
-    os.replace(tmp, d)
+        try:
+            w.finish()
+        except OSError as exc:
+            from stvision.outputs import output_error
+
+            raise output_error(d, exc) from None
+    lost: int | None = None
+    if rec.expected_messages is not None:
+        lost = max(0, rec.expected_messages - len(rec.messages))
+    elif rec.damage and all(x.messages_lost is not None for x in rec.damage):
+        lost = sum(x.messages_lost or 0 for x in rec.damage)
     return RecoverReport(
         messages=n,
         channels=len(chan_map),
         metadata=len(rec.metadata),
         was_complete=rec.complete,
         stopped_because="" if rec.complete else rec.error,
+        damage=tuple(rec.damage),
+        chunks=rec.chunks,
+        messages_lost=lost,
+        orphans=orphans,
     )
 
 

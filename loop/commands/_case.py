@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import argparse
 
+from stvision.outputs import add_force_argument
+
 __all__ = ["add_case_arguments"]
 
 
 def add_case_arguments(parser: argparse.ArgumentParser) -> None:
     """``--motion --controller --specimen --mass-factor --gain-factor --peak-disp-mm --seed
-    --rate-hz -o``."""
+    --rate-hz -o --force``."""
     parser.add_argument(
         "--motion",
         metavar="FILE",
@@ -41,3 +43,4 @@ def add_case_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic record")
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="control rate, Hz")
     parser.add_argument("-o", "--output", metavar="DIR", help="write results to DIR")
+    add_force_argument(parser)

@@ -108,8 +108,10 @@ def _check(args: argparse.Namespace) -> None:
         raise UserError("--wait and --spin-us must not be negative")
     if args.loopback_fps <= 0:
         raise UserError("--loopback-fps must be positive")
-    if args.output and Path(args.output).exists() and not Path(args.output).is_dir():
-        raise UserError(f"-o {args.output}: exists and is not a directory")
+    if args.output:
+        from stvision.outputs import check_output_dir
+
+        check_output_dir(args.output, inputs=[args.motion], force=args.force)
 
 
 def _fmt_lat(d: dict) -> str:
@@ -252,8 +254,11 @@ def run(args: argparse.Namespace) -> int:
                 scene.close()
     _print_summary(res)
     if args.output:
+        from stvision.outputs import StagedDir
+
         out = Path(args.output)
-        res.write(out, plot=not args.no_plot)
+        with StagedDir(out) as stage:  # moved into OUT once every file is complete
+            res.write(stage.staging, plot=not args.no_plot)
         print(f"wrote {out}")
     if res.diverged:
         raise LoopDiverged(f"{res.sim.controller}: {res.ended_by}; the loop was stopped")

@@ -14,7 +14,8 @@ HELP = "closed-loop shake-table simulation with a controller plug-in"
 DESCRIPTION = (
     "Simulate the table (eq. 15 servo-hydraulic model, optional two-storey frame) under a "
     "controller following a ground motion; print NRMSE (eq. 17) and optionally write "
-    "metrics.json, timeseries.csv and plot.png."
+    "metrics.json, timeseries.csv and plot.png (-o DIR: an existing, non-empty DIR needs "
+    "--force; the files are moved in only once all are complete)."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
@@ -168,22 +169,42 @@ def _print_table(args: argparse.Namespace, motion: Any, rows: list[dict], ideal_
 
 def _write(out: Path, results: list, ideal_results: list, rows: list[dict]) -> None:
     from controller.results import write_metrics
+    from stvision.outputs import StagedDir
 
-    if len(results) == 1:
-        results[0].write(out)
-        if ideal_results:
-            ideal_results[0].write(out / "ideal-sensors")
-    else:
-        for res in results:
-            res.write(out / res.controller)
-        for res in ideal_results:
-            res.write(out / res.controller / "ideal-sensors")
-        write_metrics(out / "compare.json", rows)
+    # written into a staging folder, moved into OUT once every file is complete
+    with StagedDir(out) as stage:
+        d = stage.staging
+        if len(results) == 1:
+            results[0].write(d)
+            if ideal_results:
+                ideal_results[0].write(d / "ideal-sensors")
+        else:
+            for res in results:
+                res.write(d / res.controller)
+            for res in ideal_results:
+                res.write(d / res.controller / "ideal-sensors")
+            write_metrics(d / "compare.json", rows)
     print(f"wrote {out}")
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse unsafe outputs before the simulation runs (:mod:`stvision.outputs`)."""
+    from stvision.outputs import check_output_dir, check_outputs
+
+    if args.output:
+        check_output_dir(args.output, inputs=[args.motion], force=args.force)
+    if args.bode:
+        from stvision.sinks.plot import check_format
+
+        check_format(args.bode)
+        check_outputs({"--bode": args.bode}, inputs=[args.motion], force=args.force)
+        if args.output and Path(args.bode).resolve().is_relative_to(Path(args.output).resolve()):
+            raise UserError("--bode must not be inside the -o folder")
 
 
 def run(args: argparse.Namespace) -> int:
     _check(args)
+    _check_outputs(args)
     from controller import api
     from controller.plant import bode_overlay
 
@@ -197,7 +218,10 @@ def run(args: argparse.Namespace) -> int:
     if args.output:
         _write(Path(args.output), results, ideal_results, rows)
     if args.bode:
-        d = bode_overlay(args.bode)
+        from stvision.outputs import atomic_path
+
+        with atomic_path(args.bode) as tmp:
+            d = bode_overlay(str(tmp))
         print(
             f"wrote {args.bode} (bare model vs eq. 15, 0.5-20 Hz: "
             f"{d['max_mag_diff_db']:.2g} dB, {d['max_phase_diff_deg']:.2g} deg)"

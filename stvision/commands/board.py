@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from stvision.outputs import add_force_argument
 
 HELP = "write a printable calibration board at its exact physical size"
 DESCRIPTION = (
     "Render the board of a BOARD.yaml (checkerboard, charuco or aprilgrid) as an image whose "
     "pixels are exactly 25.4/DPI mm (the DPI is stored in the PNG); print it at 100 percent scale "
-    "and measure a square to check."
+    "and measure a square to check. An existing output needs --force (it is replaced only once "
+    "the new image is complete)."
 )
 
-__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "write_png_dpi"]
+__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "write_png_dpi", "check_image_output"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,20 +28,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="image to write (PNG recommended)",
     )
     parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
+    add_force_argument(parser)
 
 
 def write_png_dpi(path: str, img: object, dpi: float) -> None:
     """Write an image; PNGs get a ``pHYs`` chunk so printing programs know its size."""
     import struct
     import zlib
-    from pathlib import Path
 
     import cv2
 
     from stvision.errors import InputError
+    from stvision.outputs import AtomicFile
 
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     ext = p.suffix.lower() or ".png"
     ok, buf = cv2.imencode(ext, img)
     if not ok:
@@ -49,10 +53,21 @@ def write_png_dpi(path: str, img: object, dpi: float) -> None:
         chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
         end_ihdr = 8 + 8 + 13 + 4  # signature + IHDR length/type + data + crc
         data = data[:end_ihdr] + chunk + data[end_ihdr:]
-    try:
-        p.write_bytes(data)
-    except OSError as exc:
-        raise InputError(f"cannot write {p}: {exc.strerror}") from None
+    with AtomicFile(p, "wb") as f:  # renamed into place once complete
+        f.write(data)
+
+
+def check_image_output(path: str, *, inputs: list[str], force: bool) -> None:
+    """Refuse, before rendering, an image output that is an input, exists without
+    ``--force``, cannot be written or has a suffix OpenCV does not encode."""
+    import cv2
+
+    from stvision.outputs import OutputError, check_outputs
+
+    check_outputs({"-o": path}, inputs=inputs, force=force)
+    ext = Path(path).suffix.lower() or ".png"
+    if not cv2.haveImageWriter("x" + ext):
+        raise OutputError(f"cannot write {path}: {ext!r} is not an image format (use .png)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.dpi > 0:
         raise InputError("--dpi must be positive")
+    check_image_output(args.output, inputs=[args.board], force=args.force)
     board = load_board(args.board)
     img = board.render(args.dpi)
     write_png_dpi(args.output, img, args.dpi)

@@ -8,12 +8,16 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+from stvision.outputs import add_force_argument
+
 HELP = "calibrate a camera from board images or videos"
 DESCRIPTION = (
     "Detect the board's corners (sub-pixel) in every image or video frame, reject outlier "
     "views and points, solve the intrinsics and distortion and write an OpenCV FileStorage "
     "camera file (or ROS camera_info with --ros). Prints a report: RMS, per-view RMS, "
-    "image coverage, standard deviation of every parameter and warnings."
+    "image coverage, standard deviation of every parameter and warnings. The output may not be "
+    "one of the inputs; an existing one needs --force and is replaced only once the new file "
+    "is complete."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "iter_frames"]
@@ -63,6 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="fewest usable views accepted (None: what the model needs)",
     )
+    add_force_argument(parser)
     parser.add_argument(
         "--point-sigma",
         type=float,
@@ -122,10 +127,12 @@ def run(args: argparse.Namespace) -> int:
     from calib.report import format_report
     from calib.solve import calibrate
     from stvision.errors import InputError
+    from stvision.outputs import atomic_path, check_outputs
 
+    out = Path(args.output)
+    check_outputs({"-o": out}, inputs=[args.board, *_input_files(args.inputs)], force=args.force)
     board = load_board(args.board)
     detector = Detector(board, max_blur_px=args.max_blur_px)
-    out = Path(args.output)
     detections = []
     skipped: list[tuple[str, str]] = []
     size: tuple[int, int] | None = None
@@ -167,16 +174,47 @@ def run(args: argparse.Namespace) -> int:
         detections, size, model=args.model, min_views=args.min_views, point_k=args.point_sigma
     )
     print(format_report(cal, skipped=skipped))
-    if args.ros:
-        cal.camera.save_ros(out, camera_name=out.stem)
-    else:
-        cal.camera.save(
-            out,
-            board=board.to_dict(),
-            model_name=args.model,
-            views_used=len(cal.views),
-            views_rejected=len(cal.rejected_views),
-            points_rejected=cal.n_rejected_points,
-        )
+    with atomic_path(out) as tmp:  # renamed into place once written and read back
+        if args.ros:
+            cal.camera.save_ros(tmp, camera_name=out.stem)
+        else:
+            cal.camera.save(
+                tmp,
+                board=board.to_dict(),
+                model_name=args.model,
+                views_used=len(cal.views),
+                views_rejected=len(cal.rejected_views),
+                points_rejected=cal.n_rejected_points,
+            )
+        _read_back(tmp, out, cal.camera)
     print(f"wrote {out}")
     return 0
+
+
+def _input_files(inputs: list[str]) -> list[Path]:
+    """The files among the inputs, folders' images and videos included."""
+    files: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            files += [f for f in p.iterdir() if f.suffix.lower() in IMAGE_EXTS | VIDEO_EXTS]
+        elif p.exists():
+            files.append(p)
+    return files
+
+
+def _read_back(tmp: Path, out: Path, camera: object) -> None:
+    """Check the written camera file reads back as the camera solved (a writer that failed
+    silently, e.g. on a full disk, leaves a short file)."""
+    import numpy as np
+
+    from stvision.camera import CameraModel
+    from stvision.outputs import OutputError
+
+    try:
+        back = CameraModel.load(tmp)
+        ok = np.allclose(back.K, camera.K, rtol=1e-9, atol=1e-9)  # type: ignore[attr-defined]
+    except Exception as exc:  # noqa: BLE001 - any failure to read back is a failed write
+        raise OutputError(f"cannot write {out}: it does not read back ({exc})") from None
+    if not ok:
+        raise OutputError(f"cannot write {out}: it reads back differently")

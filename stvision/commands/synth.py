@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import re
+from pathlib import Path
 
 from stvision.errors import UserError
+from stvision.outputs import add_force_argument
 from stvision.tags import FAMILIES
 
 HELP = "render a synthetic shake-table video with exact ground truth"
@@ -16,7 +18,9 @@ DESCRIPTION = (
     "(lossless FFV1; .mp4 with --codec mp4v, uncompressed .avi with --codec raw), "
     "DIR/truth.csv (frame,time_s,target,x_mm,y_mm,"
     "vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2; time at mid-exposure; x toward image-right, y up, "
-    "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json."
+    "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json. A DIR that "
+    "exists and is not empty needs --force; the files are rendered in a staging folder and "
+    "moved into DIR only when all are complete."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_occlusion", "parse_resolution"]
@@ -148,9 +152,11 @@ def _add_output_options(parser: argparse.ArgumentParser) -> None:
         "video.avi (fast to decode, 0.9 MB per 720p frame)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_force_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    from stvision.outputs import StagedDir, check_output_dir
     from stvision.synth.render import render_scene
     from stvision.synth.scene import MotionSpec, SceneSpec
 
@@ -180,10 +186,34 @@ def run(args: argparse.Namespace) -> int:
         occlusions=occl,
         motion=motion,
     )
-    paths = render_scene(
-        spec, args.out, codec=args.codec, progress=None if not args.no_progress else False
-    )
+    check_output_dir(args.out, inputs=[args.motion], force=args.force)
+    out = Path(args.out)
+    # rendered into a staging folder; the files are moved into --out once all are complete
+    with StagedDir(out) as stage:
+        paths = render_scene(
+            spec, stage.staging, codec=args.codec, progress=None if not args.no_progress else False
+        )
+        _check_video(paths["video"], spec.frame_count, out / paths["video"].name)
+    paths = {k: out / Path(v).name for k, v in paths.items()}
     print(f"wrote {spec.frame_count} frames to {paths['video']}")
     for key in ("truth", "camera", "targets", "scene"):
         print(f"  {key}: {paths[key]}")
     return 0
+
+
+def _check_video(path: Path, frames: int, final: Path) -> None:
+    """The video writer reports no error (a full disk leaves a short file): count frames."""
+    import cv2
+
+    from stvision.outputs import OutputError
+
+    cap = cv2.VideoCapture(str(path))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    if n != frames:
+        raise OutputError(
+            f"cannot write {final}: the video holds {n} of {frames} frames (disk full?); "
+            "nothing was written"
+        )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from stvision.outputs import add_force_argument
 from stvision.tags import FAMILIES
 
 HELP = "write printable AprilTag targets with IDs and a scale bar"
@@ -11,7 +12,8 @@ DESCRIPTION = (
     "Lay out AprilTags (the square the detector finds - the black border of the classic "
     "families - of exactly --size-mm, white quiet zone around) with their family and ID "
     "printed under each and a 100 mm scale bar (or shorter, to fit), at the exact physical "
-    "size for --dpi. Print at 100 percent scale and check the bar."
+    "size for --dpi. Print at 100 percent scale and check the bar. An existing output needs "
+    "--force (it is replaced only once the new image is complete)."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_ids", "render_tags"]
@@ -31,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
     parser.add_argument("--family", default="tag36h11", help=f"tag family ({', '.join(FAMILIES)})")
     parser.add_argument("--columns", type=int, default=None, help="tags per row (default: auto)")
+    add_force_argument(parser)
 
 
 def parse_ids(text: str) -> list[int]:
@@ -138,11 +141,12 @@ def render_tags(
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvision.commands.board import write_png_dpi
+    from stvision.commands.board import check_image_output, write_png_dpi
     from stvision.errors import InputError
 
     if not args.size_mm > 0 or not args.dpi > 0:
         raise InputError("--size-mm and --dpi must be positive")
+    check_image_output(args.output, inputs=[], force=args.force)
     ids = parse_ids(args.ids)
     img, _ = render_tags(ids, args.size_mm, args.dpi, args.family, args.columns)  # ConfigError
     write_png_dpi(args.output, img, args.dpi)

@@ -150,8 +150,8 @@ class _WriteThrough:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._existed = path.exists()
         self.direct = is_special(path)
+        self._existed = path.exists() and not self.direct
         try:
             if self.direct:
                 self.tmp = path
