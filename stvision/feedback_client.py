@@ -1,8 +1,10 @@
 """The consumer side of the feedback stream: a receiver and a watchdog for controllers.
 
 :class:`FeedbackReceiver` binds one UDP address (loopback by default), decodes datagrams
-(:mod:`stvision.protocol`), ignores and counts foreign or malformed ones, and tracks
-loss from sequence gaps and latency from the capture time.
+(:mod:`stvision.protocol`), ignores and counts foreign or malformed ones, passes the rest
+through a :class:`~stvision.stream_guard.StreamGuard` (one sender, one session at a time,
+increasing sequence numbers, CRC required, optional HMAC, plausible values only), and
+tracks loss from sequence gaps and latency from the capture time.
 
 :class:`VisionWatchdog` protects a controller from a stalled stream: the controller feeds
 it every fresh vision-dependent term (e.g. the specimen accelerations that form the MRAC
@@ -29,7 +31,7 @@ import logging
 import select
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
 
@@ -44,10 +46,14 @@ from stvision.protocol import (
     Datagram,
     ForeignDatagram,
     ProtocolError,
+    address_warning,
+    check_key,
     decode,
+    parse_sender,
     parse_udp_url,
 )
 from stvision.stats import summary_ms
+from stvision.stream_guard import DEFAULT_LIMITS, Limits, StreamGuard
 
 __all__ = ["FeedbackReceiver", "ReceiverStats", "VisionWatchdog", "WatchdogStatus"]
 
@@ -56,13 +62,22 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class ReceiverStats:
-    """Counters of a :class:`FeedbackReceiver`."""
+    """Counters of a :class:`FeedbackReceiver`.
 
-    received: int = 0  # well-formed stvision datagrams
+    ``received`` counts the datagrams accepted (passed to the consumer); every other
+    datagram is counted under the reason it was ignored.
+    """
+
+    received: int = 0  # accepted stvision datagrams (end-of-stream ones included)
     foreign: int = 0  # other protocols (wrong magic)
-    malformed: int = 0  # right magic, bad length/version/CRC
-    lost: int = 0  # sequence numbers skipped
-    duplicate_or_late: int = 0  # sequence number not above the last one
+    malformed: int = 0  # right magic, bad length/version/CRC, or no CRC when one is required
+    unauthenticated: int = 0  # HMAC mode: missing or wrong tag
+    wrong_sender: int = 0  # not from the configured (or pinned) sender
+    wrong_session: int = 0  # another session while the current one is live, or an old one
+    lost: int = 0  # sequence numbers skipped within the sessions
+    duplicate_or_late: int = 0  # rejected: sequence number not above the last one (replays)
+    implausible: int = 0  # target values passed on as invalid (not finite, over a limit)
+    sessions: int = 0  # sessions accepted (a restarted publisher is a new one)
     end_of_stream: int = 0
     first_seq: int | None = None
     last_seq: int | None = None
@@ -70,11 +85,25 @@ class ReceiverStats:
 
     @property
     def loss_pct(self) -> float:
-        """Lost datagrams as a percentage of those expected (first..last sequence number)."""
-        if self.first_seq is None or self.last_seq is None:
-            return 0.0
-        expected = self.last_seq - self.first_seq + 1
+        """Lost datagrams as a percentage of those expected (accepted + lost)."""
+        expected = self.received + self.lost
         return 100.0 * self.lost / expected if expected > 0 else 0.0
+
+    @property
+    def rejected(self) -> int:
+        """Well-formed stvision datagrams that were not accepted (sender, session, replay,
+        authentication)."""
+        return (
+            self.unauthenticated + self.wrong_sender + self.wrong_session + self.duplicate_or_late
+        )
+
+    def rejected_text(self) -> str:
+        """The rejections by reason, for a summary line."""
+        return (
+            f"rejected {self.wrong_sender} from another sender, {self.wrong_session} of "
+            f"another session, {self.duplicate_or_late} replayed/late, {self.unauthenticated}"
+            f" unauthenticated; {self.implausible} implausible values passed on as invalid"
+        )
 
     def latency_summary(self) -> dict[str, float]:
         """Latency in ms: see :func:`stvision.stats.summary_ms` (NaN statistics when none)."""
@@ -95,6 +124,24 @@ class FeedbackReceiver:
         Receive clock (``time.monotonic_ns``), for latency = receive - capture time.
     keep_latencies : bool
         Keep every latency in :attr:`stats` (for the end-of-run statistics).
+    sender : str or None
+        ``HOST[:PORT]``: accept datagrams only from there (no port: any port of HOST).
+        None: pin the first sender (:class:`~stvision.stream_guard.StreamGuard`).
+    require_crc : bool
+        Ignore datagrams without a CRC (default; publishers always send one).
+    key : bytes or None
+        Shared key of the HMAC mode: only datagrams with a valid tag are accepted.
+    limits : Limits or None
+        Plausibility limits of every target (default
+        :data:`~stvision.stream_guard.DEFAULT_LIMITS`; None: only non-finite values).
+    per_target : mapping of str to Limits, optional
+        Limits of named targets.
+    session_timeout_s : float
+        Silence after which a new session (a restarted publisher) may take over.
+
+    Only datagrams that pass the guard are returned by :meth:`recv` and :meth:`poll`; the
+    others are counted in :attr:`stats` by reason (see the module docstring of
+    :mod:`stvision.stream_guard`).
     """
 
     def __init__(
@@ -104,8 +151,31 @@ class FeedbackReceiver:
         rcvbuf: int | None = 1 << 20,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         keep_latencies: bool = True,
+        sender: str | None = None,
+        require_crc: bool = True,
+        key: bytes | None = None,
+        limits: Limits | None = DEFAULT_LIMITS,
+        per_target: Mapping[str, Limits] | None = None,
+        session_timeout_s: float = 1.0,
     ) -> None:
         host, port = parse_udp_url(url)
+        warning = address_warning(host, role="listen")
+        self.warnings = [warning] if warning else []
+        for w in self.warnings:
+            logging.getLogger("stvision.stream_guard").warning("%s", w)
+        pinned = None
+        if sender is not None:
+            s_host, s_port = parse_sender(sender)
+            try:
+                s_host = socket.getaddrinfo(s_host, None, type=socket.SOCK_DGRAM)[0][4][0]
+            except socket.gaierror as exc:
+                raise UserError(f"--from {sender!r}: cannot resolve ({exc.strerror})") from None
+            pinned = (s_host, s_port)
+        self.guard = StreamGuard(
+            pinned, limits=limits, per_target=per_target, session_timeout_s=session_timeout_s
+        )
+        self._require_crc = bool(require_crc)
+        self._key = check_key(key) if key is not None else None
         try:
             family, _, _, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
         except socket.gaierror as exc:
@@ -132,29 +202,44 @@ class FeedbackReceiver:
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def _accept(self, data: bytes, t_rx_ns: int) -> tuple[Datagram, int] | None:
+    def _accept(
+        self, data: bytes, addr: tuple[str, int], t_rx_ns: int
+    ) -> tuple[Datagram, int] | None:
         st = self.stats
         try:
-            dg = decode(data)
+            dg = decode(data, require_crc=self._require_crc, key=self._key)
         except ForeignDatagram:
             st.foreign += 1
             return None
         except ProtocolError as exc:
-            st.malformed += 1
-            log.debug("malformed datagram ignored: %s", exc)
+            if self._key is not None and "authentic" in str(exc):
+                st.unauthenticated += 1
+            else:
+                st.malformed += 1
+            log.debug("datagram ignored: %s", exc)
             return None
+        g = self.guard
+        prev_session, prev_seq = g.session, g.last_seq
+        why = g.check(dg, addr, t_rx_ns * 1e-9)
+        if why:
+            if why == "sender":
+                st.wrong_sender += 1
+            elif why == "session":
+                st.wrong_session += 1
+            else:
+                st.duplicate_or_late += 1
+            return None
+        if g.session == prev_session and prev_seq is not None:
+            st.lost += dg.seq - prev_seq - 1
+        st.sessions = g.stats.sessions
+        dg = g.screen(dg)
+        st.implausible = g.stats.implausible
         st.received += 1
+        if st.first_seq is None:
+            st.first_seq = dg.seq
+        st.last_seq = dg.seq
         if dg.end_of_stream:
             st.end_of_stream += 1
-        if st.last_seq is None:
-            st.first_seq = st.last_seq = dg.seq
-        elif dg.seq > st.last_seq:
-            st.lost += dg.seq - st.last_seq - 1
-            st.last_seq = dg.seq
-        else:
-            st.duplicate_or_late += 1
-            if st.lost > 0:
-                st.lost -= 1  # a late arrival is not lost after all
         if self._keep and dg.t_capture_ns and not dg.end_of_stream:
             st.latencies_ms.append((t_rx_ns - dg.t_capture_ns) * 1e-6)
         return dg, t_rx_ns
@@ -162,13 +247,13 @@ class FeedbackReceiver:
     def recv(self, timeout_s: float | None = 0.0) -> tuple[Datagram, int] | None:
         """Wait up to ``timeout_s`` (None: forever) for one well-formed datagram.
 
-        Returns ``(datagram, receive_time_ns)`` or None on timeout. Foreign or
-        malformed datagrams are counted and skipped.
+        Returns ``(datagram, receive_time_ns)`` or None on timeout. Foreign, malformed
+        and rejected datagrams are counted and skipped.
         """
         deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
         while True:
             try:
-                data = self._sock.recv(self._bufsize)
+                data, addr = self._sock.recvfrom(self._bufsize)
             except BlockingIOError:
                 if deadline is None:
                     wait = None
@@ -178,7 +263,7 @@ class FeedbackReceiver:
                         return None
                 select.select([self._sock], [], [], wait)
                 continue
-            got = self._accept(data, self._clock())
+            got = self._accept(data, addr, self._clock())
             if got is not None:
                 return got
 
@@ -186,10 +271,10 @@ class FeedbackReceiver:
         """Every datagram waiting now, without blocking."""
         while True:
             try:
-                data = self._sock.recv(self._bufsize)
+                data, addr = self._sock.recvfrom(self._bufsize)
             except BlockingIOError:
                 return
-            got = self._accept(data, self._clock())
+            got = self._accept(data, addr, self._clock())
             if got is not None:
                 yield got
 

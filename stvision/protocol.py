@@ -1,4 +1,4 @@
-"""The live feedback datagram: a fixed, little-endian UDP layout (version 1).
+"""The live feedback datagram: a fixed, little-endian UDP layout (version 1, revision 2).
 
 One datagram per published frame. All integers and IEEE-754 floats are
 **little-endian**; there is no padding other than the fields listed. The same layout is
@@ -22,7 +22,16 @@ Header (``HEADER_SIZE`` = 72 bytes)::
                                          (= mid-exposure time + prediction horizon)
         64    4 uint32   crc32           CRC-32 (zlib/IEEE 802.3) of the whole datagram
                                          computed with this field set to 0; 0 = not computed
-        68    4 uint32   reserved        0
+        68    4 uint32   session         random id of this publisher run (0: a publisher
+                                         older than sessions; the field was "reserved, 0")
+
+Authentication extension (only with ``FLAG_AUTHENTICATED``; ``header_size`` = 96, so the
+targets start at 96 and a receiver that does not know the extension skips it)::
+
+        72    4 char[4]  auth_magic      b"HMAC"
+        76    4 uint32   key_id          chosen by the user (tells which key; not secret)
+        80   16 uint8    tag             HMAC-SHA256(key, datagram with crc32 and tag set
+                                         to 0), first 16 bytes (RFC 2104, FIPS 180-4)
 
 Target record ``i`` at offset ``72 + 112 * i``::
 
@@ -41,11 +50,23 @@ Target record ``i`` at offset ``72 + 112 * i``::
         64   48 float64[6] std           standard deviations of x, y, vx, vy, ax, ay
 
 Flags (header): ``FLAG_END_OF_STREAM`` (1) the source ended or the publisher stops: this
-and any later datagram carries no valid target; ``FLAG_SOURCE_ERROR`` (2) it ended on an
-error (camera disconnected); ``FLAG_PREDICTED`` (4) states are predicted to ``t_s`` later
-than the frame's mid-exposure time. Target status: ``TS_VALID`` (1) use the values;
+and any later datagram of the session carries no valid target; ``FLAG_SOURCE_ERROR`` (2)
+it ended on an error (camera disconnected); ``FLAG_PREDICTED`` (4) states are predicted
+to ``t_s`` later than the frame's mid-exposure time; ``FLAG_AUTHENTICATED`` (8) the
+authentication extension follows the header. Target status: ``TS_VALID`` (1) use the values;
 ``TS_MEASURED`` (2) measured in this frame (not coasting); ``TS_REFERENCE`` (4) the
 reference target. A target without ``TS_VALID`` has NaN values: never use them.
+
+Compatibility: the layout is still version 1. A receiver written for the first revision
+sees the session id as its "reserved" field (it ignores it) and, since it starts the targets
+at ``header_size``, skips the authentication extension; it cannot verify the tag. A
+receiver of this revision accepts a publisher of the first revision (session 0) but
+requires a CRC unless told otherwise (the first revision always sent one).
+
+Sessions: each publisher run draws a random non-zero session id; ``seq`` starts at 0 and
+increases by one per datagram within it. Receivers (:mod:`stvision.feedback_client`) accept
+only increasing sequence numbers within the current session, and a new session only once
+the current one ended (end-of-stream) or fell silent.
 
 Clocks: ``t_capture_ns`` and ``t_publish_ns`` are ``CLOCK_MONOTONIC`` of the publishing
 host, so ``receive_time - t_capture_ns`` is the end-to-end latency when the receiver runs
@@ -55,7 +76,11 @@ hosts use ``t_wall_ns`` with synchronised clocks (PTP/NTP).
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import ipaddress
 import math
+import secrets
 import struct
 import time
 import zlib
@@ -79,6 +104,11 @@ __all__ = [
     "FLAG_END_OF_STREAM",
     "FLAG_SOURCE_ERROR",
     "FLAG_PREDICTED",
+    "FLAG_AUTHENTICATED",
+    "AUTH_MAGIC",
+    "AUTH_HEADER_SIZE",
+    "AUTH_TAG_SIZE",
+    "MIN_KEY_BYTES",
     "TS_VALID",
     "TS_MEASURED",
     "TS_REFERENCE",
@@ -93,6 +123,12 @@ __all__ = [
     "decode",
     "Encoder",
     "parse_udp_url",
+    "parse_sender",
+    "address_warning",
+    "new_session_id",
+    "check_key",
+    "load_key",
+    "auth_tag",
     "c_header_path",
 ]
 
@@ -111,6 +147,16 @@ _CRC_OFFSET = 64
 FLAG_END_OF_STREAM = 1
 FLAG_SOURCE_ERROR = 2
 FLAG_PREDICTED = 4
+FLAG_AUTHENTICATED = 8
+
+AUTH_MAGIC = b"HMAC"
+#: ``struct`` format of the authentication extension (magic, key id, 16-byte tag)
+AUTH = struct.Struct("<4sI16s")
+AUTH_HEADER_SIZE = HEADER_SIZE + AUTH.size
+AUTH_TAG_SIZE = 16
+#: shortest key accepted for the HMAC mode, bytes
+MIN_KEY_BYTES = 16
+_SESSION_OFFSET = 68
 
 TS_VALID = 1
 TS_MEASURED = 2
@@ -119,8 +165,8 @@ TS_REFERENCE = 4
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 9870
 
-assert HEADER_SIZE == 72 and TARGET_SIZE == 112  # the documented layout
-assert HEADER_SIZE + MAX_TARGETS * TARGET_SIZE <= 65507
+assert HEADER_SIZE == 72 and TARGET_SIZE == 112 and AUTH_HEADER_SIZE == 96  # documented
+assert AUTH_HEADER_SIZE + MAX_TARGETS * TARGET_SIZE <= 65507
 
 
 class ProtocolError(ValueError):
@@ -177,6 +223,11 @@ class Datagram:
     t_wall_ns: int
     t_s: float
     targets: tuple[TargetRecord, ...] = field(default_factory=tuple)
+    session: int = 0
+    #: the HMAC tag was present and verified with the receiver's key
+    authenticated: bool = False
+    #: the datagram carried a CRC (checked)
+    has_crc: bool = False
 
     @property
     def end_of_stream(self) -> bool:
@@ -225,10 +276,24 @@ class Encoder:
         Name of the reference target (``TS_REFERENCE`` bit).
     crc : bool
         Fill the CRC-32 field (about 1 µs per datagram).
+    session : int or None
+        Session id (``uint32``); None draws a random non-zero one (:func:`new_session_id`).
+    key : bytes or None
+        Shared key of the HMAC mode (at least :data:`MIN_KEY_BYTES` bytes): every datagram
+        carries the authentication extension.
+    key_id : int
+        Written beside the tag (lets receivers tell keys apart; not secret).
     """
 
     def __init__(
-        self, target_names: Sequence[str], *, reference: str | None = None, crc: bool = True
+        self,
+        target_names: Sequence[str],
+        *,
+        reference: str | None = None,
+        crc: bool = True,
+        session: int | None = None,
+        key: bytes | None = None,
+        key_id: int = 0,
     ) -> None:
         names = list(target_names)
         if len(names) > MAX_TARGETS:
@@ -240,7 +305,11 @@ class Encoder:
         self._hash = [name_hash(n) for n in names]
         self._ref = reference
         self._crc = crc
-        self._buf = bytearray(HEADER_SIZE + TARGET_SIZE * len(names))
+        self.session = new_session_id() if session is None else int(session) & 0xFFFFFFFF
+        self._key = check_key(key) if key is not None else None
+        self._key_id = int(key_id) & 0xFFFFFFFF
+        self._hsize = AUTH_HEADER_SIZE if self._key is not None else HEADER_SIZE
+        self._buf = bytearray(self._hsize + TARGET_SIZE * len(names))
 
     def encode(
         self,
@@ -274,12 +343,16 @@ class Encoder:
         if t_wall_ns is None:
             t_wall_ns = time.time_ns()
         buf = self._buf
+        if self._key is not None:
+            flags |= FLAG_AUTHENTICATED
+        else:
+            flags &= ~FLAG_AUTHENTICATED
         HEADER.pack_into(
             buf,
             0,
             MAGIC,
             PROTOCOL_VERSION,
-            HEADER_SIZE,
+            self._hsize,
             len(self.names),
             TARGET_SIZE,
             flags & 0xFFFFFFFF,
@@ -290,12 +363,14 @@ class Encoder:
             int(t_wall_ns),
             float(feedback.t_s),
             0,
-            0,
+            self.session,
         )
+        if self._key is not None:
+            AUTH.pack_into(buf, HEADER_SIZE, AUTH_MAGIC, self._key_id, bytes(AUTH_TAG_SIZE))
         meas = None if measured is None else set(measured)
         eos = bool(flags & FLAG_END_OF_STREAM)
         states = feedback.states
-        off = HEADER_SIZE
+        off = self._hsize
         for i, name in enumerate(self.names):
             st = states.get(name)
             status = TS_REFERENCE if name == self._ref else 0
@@ -315,6 +390,8 @@ class Encoder:
                 age = default_age if age_ms is None else float(age_ms.get(name, default_age))
             TARGET.pack_into(buf, off, i, self._hash[i], status, 0, age, *vals, *std)
             off += TARGET_SIZE
+        if self._key is not None:  # tag over the datagram with crc32 and tag zero
+            buf[HEADER_SIZE + 8 : AUTH_HEADER_SIZE] = auth_tag(self._key, buf)
         if self._crc:
             struct.pack_into("<I", buf, _CRC_OFFSET, zlib.crc32(buf))
         return bytes(buf)
@@ -333,22 +410,83 @@ def encode(
     return Encoder(names).encode(feedback, **kwargs)  # type: ignore[arg-type]
 
 
-def decode(data: bytes | bytearray | memoryview, *, check_crc: bool = True) -> Datagram:
+def new_session_id() -> int:
+    """A random non-zero 32-bit session id."""
+    return secrets.randbelow(0xFFFFFFFF) + 1
+
+
+def check_key(key: bytes) -> bytes:
+    """The key of the HMAC mode, checked (:data:`MIN_KEY_BYTES` bytes or more).
+
+    Raises
+    ------
+    UserError
+        A key that is too short.
+    """
+    key = bytes(key)
+    if len(key) < MIN_KEY_BYTES:
+        raise UserError(f"the shared key must have at least {MIN_KEY_BYTES} bytes, got {len(key)}")
+    return key
+
+
+def load_key(path: str | Path) -> bytes:
+    """Read a shared key file: its bytes, surrounding whitespace (a final newline) removed.
+
+    Raises
+    ------
+    UserError
+        Missing, unreadable or too short.
+    """
+    try:
+        key = Path(path).read_bytes().strip()
+    except OSError as exc:
+        raise UserError(f"--key-file {path}: cannot read it ({exc.strerror})") from None
+    try:
+        return check_key(key)
+    except UserError as exc:
+        raise UserError(f"--key-file {path}: {exc}") from None
+
+
+def auth_tag(key: bytes, datagram: bytes | bytearray | memoryview) -> bytes:
+    """HMAC-SHA256 of ``datagram`` with its crc32 and tag fields taken as 0, first 16 bytes."""
+    buf = bytearray(datagram)
+    buf[_CRC_OFFSET : _CRC_OFFSET + 4] = bytes(4)
+    buf[HEADER_SIZE + 8 : AUTH_HEADER_SIZE] = bytes(AUTH_TAG_SIZE)
+    return hmac.new(key, bytes(buf), hashlib.sha256).digest()[:AUTH_TAG_SIZE]
+
+
+def decode(
+    data: bytes | bytearray | memoryview,
+    *,
+    check_crc: bool = True,
+    require_crc: bool = False,
+    key: bytes | None = None,
+) -> Datagram:
     """Decode one datagram.
+
+    Parameters
+    ----------
+    check_crc : bool
+        Verify a CRC when one is present.
+    require_crc : bool
+        A datagram without a CRC (field 0) is an error.
+    key : bytes, optional
+        Shared key: the datagram must carry a valid authentication tag.
 
     Raises
     ------
     ForeignDatagram
         Wrong magic (another protocol).
     ProtocolError
-        Right magic but unsupported version, inconsistent sizes or a bad CRC.
+        Right magic but unsupported version, inconsistent sizes, a bad or missing CRC, or
+        (with ``key``) a missing or wrong authentication tag.
     """
     n = len(data)
     if n < 4 or bytes(data[:4]) != MAGIC:
         raise ForeignDatagram("not an stvision datagram (bad magic)")
     if n < HEADER_SIZE:
         raise ProtocolError(f"short datagram: {n} bytes < header {HEADER_SIZE}")
-    (_m, ver, hsize, count, tsize, flags, seq, frame, t_cap, t_pub, t_wall, t_s, crc, _r) = (
+    (_m, ver, hsize, count, tsize, flags, seq, frame, t_cap, t_pub, t_wall, t_s, crc, session) = (
         HEADER.unpack_from(data, 0)
     )
     if ver != PROTOCOL_VERSION:
@@ -357,16 +495,39 @@ def decode(data: bytes | bytearray | memoryview, *, check_crc: bool = True) -> D
         raise ProtocolError("bad header sizes")
     if n != hsize + count * tsize:
         raise ProtocolError(f"length {n} != {hsize} + {count} x {tsize}")
+    if require_crc and not crc:
+        raise ProtocolError("no CRC (the publisher did not compute one)")
     if check_crc and crc:
         buf = bytearray(data)
         struct.pack_into("<I", buf, _CRC_OFFSET, 0)
         if zlib.crc32(buf) != crc:
             raise ProtocolError("CRC mismatch")
+    authenticated = False
+    if key is not None:
+        if not flags & FLAG_AUTHENTICATED or hsize < AUTH_HEADER_SIZE:
+            raise ProtocolError("not authenticated (no HMAC tag) but a key is required")
+        magic, _key_id, tag = AUTH.unpack_from(data, HEADER_SIZE)
+        if magic != AUTH_MAGIC or not hmac.compare_digest(tag, auth_tag(key, data)):
+            raise ProtocolError("authentication failed (wrong HMAC tag: forged or another key)")
+        authenticated = True
     targets = []
     for i in range(count):
         r = TARGET.unpack_from(data, hsize + i * tsize)
         targets.append(TargetRecord(r[0], r[1], r[2], r[4], *r[5:11], tuple(r[11:17])))
-    return Datagram(ver, flags, seq, frame, t_cap, t_pub, t_wall, t_s, tuple(targets))
+    return Datagram(
+        ver,
+        flags,
+        seq,
+        frame,
+        t_cap,
+        t_pub,
+        t_wall,
+        t_s,
+        tuple(targets),
+        session,
+        authenticated,
+        bool(crc),
+    )
 
 
 def parse_udp_url(url: str, *, default_host: str = DEFAULT_HOST) -> tuple[str, int]:
@@ -400,6 +561,66 @@ def parse_udp_url(url: str, *, default_host: str = DEFAULT_HOST) -> tuple[str, i
     if not 0 <= port <= 65535:
         raise UserError(f"{url!r}: port out of range")
     return host, port
+
+
+def parse_sender(text: str) -> tuple[str, int | None]:
+    """``HOST[:PORT]`` (``[::1]:PORT`` for IPv6) of a ``--from`` option -> (host, port or None).
+
+    Raises
+    ------
+    UserError
+        Malformed.
+    """
+    s = text.strip()
+    if "://" in s:
+        s = s.split("://", 1)[1]
+    if s.startswith("["):
+        host, _, rest = s[1:].partition("]")
+        port_s = rest[1:] if rest.startswith(":") else ""
+    elif s.count(":") == 1:
+        host, port_s = s.split(":")
+    else:
+        host, port_s = s, ""
+    if not host:
+        raise UserError(f"--from {text!r}: give a host, e.g. 127.0.0.1 or 127.0.0.1:9871")
+    if not port_s:
+        return host, None
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise UserError(f"--from {text!r}: bad port {port_s!r}") from None
+    if not 1 <= port <= 65535:
+        raise UserError(f"--from {text!r}: port out of range")
+    return host, port
+
+
+def address_warning(host: str, *, role: str) -> str | None:
+    """A warning for a wildcard, broadcast or multicast address, found by parsing it
+    (never by sending): ``role`` is ``"listen"`` (an address bound) or ``"publish"`` (a
+    destination). None for an ordinary unicast address or a host name."""
+    try:
+        ip = ipaddress.ip_address(host.strip("[]").split("%")[0])
+    except ValueError:
+        return None
+    if role == "listen" and ip.is_unspecified:
+        return (
+            f"listening on {host}, every interface: any host that reaches this port can send "
+            "datagrams; give --from HOST[:PORT] (and a --key-file on untrusted networks)"
+        )
+    if ip.is_multicast:
+        return (
+            f"{host} is a multicast group: every member receives the stream and any host can "
+            "send to it; use a unicast address, or --key-file on both sides"
+        )
+    if ip.version == 4 and (str(ip) == "255.255.255.255" or str(ip).endswith(".255")):
+        return (
+            f"{host} looks like a broadcast address: every host on the segment receives the "
+            "stream (and can send forged datagrams to receivers); use a unicast address, or "
+            "--key-file on both sides"
+        )
+    if role == "publish" and ip.is_unspecified:
+        return f"{host} is not a destination (the unspecified address)"
+    return None
 
 
 def c_header_path() -> Path:

@@ -89,12 +89,13 @@ def test_receiver_counts_foreign_malformed_and_loss() -> None:
                     tx.sendto(bytes(bad), rx.address)
         finally:
             tx.close()
-        got = _recv_all(rx, len(seqs))
-        assert [d.seq for d in got] == seqs
+        # the late datagram (4) is rejected: a consumer never sees a sequence number go back
+        got = _recv_all(rx, len(seqs) - 1)
+        assert [d.seq for d in got] == [0, 1, 2, 5, 6, 9]
         st = rx.stats
-        assert (st.foreign, st.malformed, st.received) == (1, 2, len(seqs))
-        assert st.lost == 3 and st.duplicate_or_late == 1
-        assert st.loss_pct == pytest.approx(30.0)
+        assert (st.foreign, st.malformed, st.received) == (1, 2, len(seqs) - 1)
+        assert st.lost == 4 and st.duplicate_or_late == 1  # 3, 4, 7, 8 never used
+        assert st.loss_pct == pytest.approx(40.0)
 
 
 def test_slow_consumer_never_blocks_publisher() -> None:
