@@ -35,6 +35,8 @@ class PlantScenePublisher:
         Noise levels (``noise_d_mm``, ``noise_v_mm_s``, ``noise_a_mm_s2``) and seed.
     delay_s : float
         Processing delay between the sample and the datagram.
+    key : bytes or None
+        Shared key: sign the datagrams (HMAC-SHA256), as ``stvision live --key-file``.
     """
 
     def __init__(
@@ -44,6 +46,7 @@ class PlantScenePublisher:
         fps: float = 240.0,
         sensor: SensorModel | None = None,
         delay_s: float = 0.002,
+        key: bytes | None = None,
     ) -> None:
         from stvision.sinks.udp import UdpSink
 
@@ -52,7 +55,7 @@ class PlantScenePublisher:
         self.fps = float(fps)
         self.sensor = sensor or SensorModel.vision()
         self.delay_s = max(0.0, float(delay_s))
-        self._udp = UdpSink(url, (TABLE, *FLOORS))
+        self._udp = UdpSink(url, (TABLE, *FLOORS), key=key)
         self._latest: tuple[int, PlantOutputs] | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="loopback-scene", daemon=True)

@@ -36,7 +36,7 @@ from stvision.sinks.mcap import McapSink
 from stvision.sinks.udp import UdpSink
 from stvision.stats import summary_ms
 
-__all__ = ["PredictingStage", "LiveReport", "run_live"]
+__all__ = ["PredictingStage", "LiveReport", "SecondarySink", "run_live"]
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +187,9 @@ class LiveReport:
     ended_by: str = ""  # "source end", "duration", "interrupt", "source error: ..."
     latency_ms: dict[str, float] = field(default_factory=dict)  # capture -> sent, steady
     process_ms: dict[str, float] = field(default_factory=dict)  # per-frame processing, steady
+    #: failures of secondary sinks (the recording): each disabled that sink, never the feed
+    sink_errors: list[str] = field(default_factory=list)
+    session: int = 0  # the UDP stream's session id
 
     def text(self) -> str:
         lat = self.latency_ms
@@ -201,6 +204,7 @@ class LiveReport:
             f"p99 {lat.get('p99', float('nan')):.3f} ms, max {lat.get('max', float('nan')):.3f}"
             f" ms; ended by {self.ended_by}"
             + (f"; {self.mcap_messages} MCAP messages" if self.mcap_messages else "")
+            + "".join(f"; FAILED: {e}" for e in self.sink_errors)
         )
 
 
@@ -253,6 +257,7 @@ class _LiveSinks:
         predict: bool,
         record: str | None,
         extra_sinks: Sequence[Any],
+        key: bytes | None = None,
     ) -> _LiveSinks:
         ref = config.reference
         udp = UdpSink(
@@ -261,6 +266,7 @@ class _LiveSinks:
             reference=ref.name if ref is not None else None,
             bind=bind,
             predicted=predict,
+            key=key,
         )
         probe = _LatencyProbe(udp, stage)
         sinks: list[Any] = [_AgeAwareUdp(udp, stage), probe]
@@ -268,8 +274,8 @@ class _LiveSinks:
         try:
             if record:
                 mcap = McapSink(record, names, metadata=mcap_metadata(config, camera))
-                sinks.append(mcap)
-            sinks.extend(extra_sinks)
+                sinks.append(SecondarySink(mcap, "the MCAP recording"))
+            sinks.extend(SecondarySink(x, type(x).__name__) for x in extra_sinks)
         except BaseException:
             udp.close()
             raise
@@ -280,6 +286,8 @@ class _LiveSinks:
         rep.datagrams_sent = self.udp.stats.sent
         rep.datagrams_dropped = self.udp.stats.dropped
         rep.mcap_messages = self.mcap.message_count if self.mcap is not None else 0
+        rep.sink_errors = [s.error for s in self.sinks if getattr(s, "error", "")]
+        rep.session = self.udp.encoder.session
         rep.latency_ms = summary_ms(self.probe.lat_ms)
         rep.process_ms = summary_ms(self.probe.proc_ms)
 
@@ -367,12 +375,18 @@ def run_live(
     estimator_kwargs: Mapping[str, Any] | None = None,
     on_frame: Callable[[Any], None] | None = None,
     clock_ns: Callable[[], int] = time.monotonic_ns,
+    key: bytes | None = None,
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
 
     Faults: if the source raises, the end-of-stream datagrams carry
     ``FLAG_SOURCE_ERROR``, every sink is closed (the MCAP file is complete), and the
     exception propagates after that (``ended_by`` in the report says which).
+
+    The recording and ``extra_sinks`` are secondary (:class:`SecondarySink`): a failure
+    there (a full disk) is logged once, disables that sink and is listed in
+    ``LiveReport.sink_errors``; the UDP feed goes on. ``key`` adds an HMAC-SHA256 tag to
+    every datagram.
 
     ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
     spent since a frame's ``t_capture_ns``; for tests).
@@ -400,6 +414,7 @@ def run_live(
         predict=predict,
         record=record,
         extra_sinks=extra_sinks,
+        key=key,
     )
     pipe = LivePipeline(
         tracker,
@@ -449,6 +464,52 @@ def run_live(
     if error is not None:
         raise error
     return rep
+
+
+class SecondarySink:
+    """A sink whose failure must never stop the feed (the recording, extra sinks).
+
+    The first exception of its ``write`` or ``close`` is logged once, the sink is disabled
+    (a recording keeps its ``NAME.part``, whose complete chunks ``stvision recover`` reads)
+    and :attr:`error` says what happened; the UDP stream goes on.
+    """
+
+    def __init__(self, sink: Any, label: str) -> None:
+        self.sink = sink
+        self.label = label
+        self.error = ""
+        self.wants_observations = bool(getattr(sink, "wants_observations", False))
+
+    def _fail(self, exc: BaseException) -> None:
+        part = getattr(self.sink, "part_path", None)
+        keep = f" ({part} keeps what was written)" if part is not None else ""
+        self.error = f"{self.label} stopped: {exc}{keep}; the feed went on"
+        log.error("%s", self.error)
+        abort = getattr(self.sink, "abort", None)
+        try:
+            if callable(abort):
+                try:
+                    abort(keep_part=True)
+                except TypeError:
+                    abort()
+        except Exception:  # noqa: BLE001 - already failed; nothing more to do
+            pass
+
+    def write(self, feedback: Any, observations: Any = None) -> None:
+        if self.error:
+            return
+        try:
+            self.sink.write(feedback, observations)
+        except Exception as exc:  # noqa: BLE001 - any failure disables this sink only
+            self._fail(exc)
+
+    def close(self) -> None:
+        if self.error:
+            return
+        try:
+            self.sink.close()
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
 
 
 class _AgeAwareUdp:

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from loop.commands._case import add_case_arguments
+from stvision.commands.listen import add_receiver_arguments, receiver_options
 from stvision.errors import UserError
 
 HELP = "run a controller and plant simulator in real time, fed by the live UDP stream"
@@ -90,6 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="busy-wait this long before each tick (less jitter, more CPU)",
     )
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png")
+    add_receiver_arguments(parser)
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -229,13 +231,16 @@ def run(args: argparse.Namespace) -> int:
     if not logging.getLogger().isEnabledFor(logging.INFO):
         # the events are printed below with their time; avoid saying each one twice
         logging.getLogger("stvision.feedback_client").setLevel(logging.ERROR)
-    with FeedbackReceiver(args.listen) as rx:
+    rx_kw = receiver_options(args)  # sender, sessions, CRC, HMAC, plausibility limits
+    with FeedbackReceiver(args.listen, **rx_kw) as rx:
         host, port = rx.address
         _print_header(args, ctrl, motion, f"udp://{host}:{port}")
         scene = None
         if args.loopback_scene:
             dest = f"udp://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
-            scene = PlantScenePublisher(dest, fps=args.loopback_fps, sensor=SensorModel()).start()
+            scene = PlantScenePublisher(
+                dest, fps=args.loopback_fps, sensor=SensorModel(), key=rx_kw["key"]
+            ).start()
         try:
             res = run_realtime(
                 ctrl,
@@ -253,6 +258,7 @@ def run(args: argparse.Namespace) -> int:
             if scene is not None:
                 scene.close()
     _print_summary(res)
+    print(f"stream: {rx.stats.sessions} session(s); {rx.stats.rejected_text()}")
     if args.output:
         from stvision.outputs import StagedDir
 

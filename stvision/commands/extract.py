@@ -153,10 +153,10 @@ def check_extract_outputs(
     from stvision.outputs import check_outputs
     from stvision.sinks.plot import check_format
 
-    if outputs.get("plot") is not None:
-        check_format(outputs["plot"])
     opts = {"-o": outputs.get("csv"), "--mcap": outputs.get("mcap"), "--plot": outputs.get("plot")}
     check_outputs(opts, inputs=[*videos, targets, camera], force=force)
+    if outputs.get("plot") is not None:
+        check_format(outputs["plot"])
 
 
 def _mcap_sink(path: Path, result: Any, camera: Any, config: Any) -> Any:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from stvision.outputs import add_force_argument
+
 HELP = "live camera to UDP feedback stream (and an MCAP recording)"
 DESCRIPTION = (
     "Track every target in every frame as it arrives, estimate its state online, predict "
@@ -12,7 +14,9 @@ DESCRIPTION = (
     "stvision/stvision_feedback.h) to --publish (loopback by default). SRC: a camera index "
     "or device path, a stream URL, a video file (--realtime paces it at its frame rate), "
     "or 'synthetic' (the renderer as a live camera). Stops when the source ends, after "
-    "--duration, or on Ctrl-C; the last datagrams are flagged end-of-stream."
+    "--duration, or on Ctrl-C, SIGTERM or SIGHUP; the last datagrams are flagged end-of-stream "
+    "and the recording is finalised. Each run is a new session (a random id in the header). "
+    "An existing --record file needs --force."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
@@ -92,8 +96,19 @@ def _output_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="RUN.mcap",
-        help="also record to MCAP (crash-tolerant; see 'stvision recover')",
+        help="also record to MCAP (written as RUN.mcap.part, renamed when complete; after a "
+        "crash 'stvision recover RUN.mcap.part -o RUN.mcap'); a failing recording (disk full) "
+        "is disabled and reported, the feed goes on",
     )
+    parser.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        metavar="KEY",
+        help="shared key file: sign every datagram with HMAC-SHA256 (receivers given the same "
+        "--key-file accept nothing else)",
+    )
+    add_force_argument(parser)
 
 
 def _estimator_arguments(parser: argparse.ArgumentParser) -> None:
@@ -188,6 +203,18 @@ def run(args: argparse.Namespace) -> int:
     parse_udp_url(args.publish)  # fail early on a bad address
     if args.duration is not None and args.duration <= 0:
         raise InputError("--duration must be positive")
+    key = None
+    if args.key_file is not None:
+        from stvision.protocol import load_key
+
+        key = load_key(args.key_file)
+    if args.record is not None:
+        from stvision.outputs import check_outputs
+
+        ins = [args.camera, args.targets, args.key_file]
+        if args.source != "synthetic":
+            ins.append(args.source)
+        check_outputs({"--record": args.record}, inputs=ins, force=args.force)
     source, camera, targets, name, fps = _open(args)
     tracker = make_tracker(targets, camera=camera, refine=bool(args.refine))
     print(
@@ -215,8 +242,13 @@ def run(args: argparse.Namespace) -> int:
             capture_offset_s=args.latency_offset,
             bind=args.bind,
             estimator_kwargs=est,
+            key=key,
         )
     except (OSError, RuntimeError) as exc:
         raise InputError(f"the source failed: {exc} (what was measured is kept)") from None
     print(rep.text())
+    if rep.sink_errors:
+        from stvision.outputs import OutputError
+
+        raise OutputError("; ".join(rep.sink_errors))
     return 130 if rep.ended_by == "interrupt" else 0

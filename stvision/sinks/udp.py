@@ -11,6 +11,9 @@
 - :meth:`UdpSink.close` (and :meth:`UdpSink.end`) sends ``final_datagrams`` datagrams
   with ``FLAG_END_OF_STREAM`` and every target invalid, so the consumer knows the
   stream stopped on purpose (``FLAG_SOURCE_ERROR`` too when ``end(error=True)``).
+- Every sink is one session (a random id in the header): receivers accept a new session
+  only after the previous one ended or fell silent. ``key=`` adds an HMAC-SHA256 tag.
+- A wildcard, broadcast or multicast destination is warned about (by parsing the address).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from stvision.protocol import (
     FLAG_PREDICTED,
     FLAG_SOURCE_ERROR,
     Encoder,
+    address_warning,
     parse_udp_url,
 )
 from stvision.records import Feedback, Observation
@@ -82,6 +86,10 @@ class UdpSink:
         End-of-stream datagrams sent by :meth:`close`.
     sndbuf : int or None
         ``SO_SNDBUF`` size in bytes (default: the system's).
+    key : bytes or None
+        Shared key: every datagram carries an HMAC-SHA256 tag (:mod:`stvision.protocol`).
+    session : int or None
+        Session id (default: a random one per sink, i.e. per publisher run).
     """
 
     #: A target whose observation is invalid is sent as not measured.
@@ -97,17 +105,23 @@ class UdpSink:
         predicted: bool = False,
         final_datagrams: int = 3,
         sndbuf: int | None = None,
+        key: bytes | None = None,
+        session: int | None = None,
     ) -> None:
         host, port = parse_udp_url(url)
         if port == 0:
             raise UserError(f"{url!r}: give a destination port")
+        warning = address_warning(host, role="publish")
+        if warning:  # found by parsing the address, before anything is sent
+            log.warning("%s", warning)
+        self.warnings = [warning] if warning else []
         try:
             infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
         except socket.gaierror as exc:
             raise UserError(f"{url!r}: cannot resolve {host!r} ({exc.strerror})") from None
         family, _, _, _, addr = infos[0]
         self.address = addr
-        self.encoder = Encoder(target_names, reference=reference)
+        self.encoder = Encoder(target_names, reference=reference, key=key, session=session)
         self.stats = UdpStats()
         self._flags = FLAG_PREDICTED if predicted else 0
         self._final = int(final_datagrams)
@@ -129,7 +143,13 @@ class UdpSink:
         except OSError as exc:
             self._sock.close()
             raise UserError(f"{url!r}: cannot send there ({exc.strerror or exc})") from None
-        log.info("publishing to %s:%d from %s", addr[0], addr[1], self._sock.getsockname())
+        log.info(
+            "publishing session %#010x to %s:%d from %s",
+            self.encoder.session,
+            addr[0],
+            addr[1],
+            self._sock.getsockname(),
+        )
 
     @property
     def local_address(self) -> tuple[str, int]:
