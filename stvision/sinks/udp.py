@@ -196,8 +196,8 @@ class UdpSink:
             measured=measured,
             age_ms=dict(age_ms) if age_ms is not None else None,
         )
+        self._last = feedback  # before sending: end() numbers past it even if interrupted
         self.send_bytes(data)
-        self._last = feedback
 
     def end(self, *, error: bool = False) -> None:
         """Send the end-of-stream datagrams (all targets invalid); idempotent."""
