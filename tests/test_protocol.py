@@ -201,3 +201,90 @@ def test_c_decoder_agrees_with_python(c_reader: Path, tmp_path: Path) -> None:
                 assert (math.isnan(a) and math.isnan(b)) or a == b
     # the C FNV-1a hash agrees too (name hashes of the names above were compared)
     assert {t[1] for g in got if g[0] == "D" for t in g[9]} <= {P.name_hash(n) for n in names}
+
+
+_C_AUTH = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "stvision_feedback.h"
+/* argv: KEYFILE DATAGRAM... -> per datagram: "<verify> <hex HMAC-SHA256 of the raw bytes>"
+   then the session filter's verdicts over the datagrams in order: "S <rc>" */
+int main(int argc, char **argv)
+{
+    static uint8_t key[256], buf[STVF_MAX_DATAGRAM];
+    FILE *f = fopen(argv[1], "rb");
+    size_t kn = fread(key, 1, sizeof key, f);
+    fclose(f);
+    stvf_stream st;
+    stvf_stream_init(&st, 1.0);
+    for (int a = 2; a < argc; ++a) {
+        f = fopen(argv[a], "rb");
+        size_t n = fread(buf, 1, sizeof buf, f);
+        fclose(f);
+        uint8_t mac[32];
+        stvf_hmac_sha256(key, kn, buf, n, 0, 0, mac);
+        printf("%d ", stvf_verify_hmac(buf, n, key, kn));
+        for (int i = 0; i < 32; ++i) printf("%02x", mac[i]);
+        stvf_header h;
+        stvf_target t[1];
+        int rc = stvf_parse(buf, n, &h, t, 0);
+        printf(" S %d\n", rc < 0 ? rc : stvf_stream_accept(&st, &h, 0.001 * a));
+    }
+    return 0;
+}
+"""
+
+
+def test_c_hmac_and_session_filter_agree_with_python(tmp_path: Path) -> None:
+    """The header's SHA-256/HMAC (written from FIPS 180-4 and RFC 2104) against Python's
+    hmac module, and its session filter against stvision.stream_guard, on the same bytes."""
+    import hashlib
+    import hmac
+
+    from stvision.stream_guard import StreamGuard
+
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    if gcc is None:
+        pytest.skip("no C compiler")
+    src = tmp_path / "auth.c"
+    src.write_text(_C_AUTH)
+    exe = tmp_path / "auth"
+    cmd = [gcc, "-O1", "-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+    subprocess.run(
+        [*cmd, "-I", str(P.c_header_path().parent), str(src), "-o", str(exe)],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    rng = np.random.default_rng(5)
+    key = bytes(rng.integers(0, 256, 70, dtype=np.uint8))  # longer than a block: hashed
+    (tmp_path / "key").write_bytes(key)
+    good, other = P.Encoder(["a", "b"], key=key, session=11), P.Encoder(["a"], session=12)
+    wrong = P.Encoder(["a", "b"], key=b"another key, 16+ bytes", session=11)
+    seq = [(good, 0), (good, 1), (other, 0), (good, 1), (good, 2), (wrong, 3), (good, 9)]
+    datagrams, files = [], []
+    for k, (enc, s) in enumerate(seq):
+        fb = _random_feedback(rng, list(enc.names), s)
+        d = enc.encode(fb)
+        datagrams.append(d)
+        files.append(tmp_path / f"{k}.bin")
+        files[-1].write_bytes(d)
+    out = subprocess.run(
+        [str(exe), str(tmp_path / "key"), *map(str, files)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+    ).stdout.split("\n")
+    guard = StreamGuard(limits=None)
+    for line, d in zip(out, datagrams, strict=False):
+        verify, mac, _, s_rc = line.split()
+        assert mac == hmac.new(key, d, hashlib.sha256).hexdigest()
+        try:
+            P.decode(d, key=key)
+            py_ok = True
+        except P.ProtocolError:
+            py_ok = False
+        assert (verify == "0") == py_ok
+        why = guard.check(P.decode(d), ("127.0.0.1", 1), 0.0)
+        assert {"": "0", "stale": "-8", "session": "-9"}[why] == s_rc
