@@ -504,8 +504,10 @@ class StagedDir:
     ) -> None:
         if exc_type is None:
             self.commit()
-        else:
-            self.abort()
+            return
+        self.abort()
+        if isinstance(exc, OSError):  # a writer failed (disk full): a clear error
+            raise output_error(self.path, exc) from None
 
 
 _last_signal: int | None = None
