@@ -70,7 +70,9 @@ class Publisher(threading.Thread):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.stop_ev = threading.Event()
         self.sent_values: list[tuple[float, float]] = []
-        self.sent_ns: list[int] = []  # monotonic time of each valid datagram's send
+        # monotonic time just before each valid datagram's send: a lower bound of its arrival
+        # (a stamp taken after sendto can be late by a descheduling on a loaded machine)
+        self.sent_ns: list[int] = []
         self.pause_ns: tuple[int, int] | None = None
         self.n_valid = self.n_foreign = self.n_malformed = 0
 
@@ -118,8 +120,8 @@ class Publisher(threading.Thread):
             if "floor2" in states:
                 states["floor2"] = State(k, t_s, "floor2", 2.0, 0.0, 20.0, 0.0, a2, 0.0)
             good = self.enc.encode(Feedback(k, k, t_s, states, time.monotonic_ns()))
-            self.sock.sendto(good, self.addr)
             self.sent_ns.append(time.monotonic_ns())
+            self.sock.sendto(good, self.addr)
             self.sent_values.append((a1, a2))
             self.n_valid += 1
             if self.garbage_every and k % self.garbage_every == 0:
