@@ -1,8 +1,11 @@
 """Board corner detection with sub-pixel refinement, and view quality checks.
 
 - checkerboard: ``cv2.findChessboardCorners`` (fallback ``findChessboardCornersSB``), then
-  ``cv2.cornerSubPix`` with a window scaled to the corner spacing in the image (a fixed small
-  window leaves ~0.08 px of error on blurred renders; the scaled one ~0.03 px);
+  ``cv2.cornerSubPix`` with a window per corner scaled to the corner spacing in the image (a
+  fixed small window leaves ~0.08 px of error on blurred renders; the scaled one ~0.03 px) and
+  bounded by the board's outer edge as measured in the image (outer squares cut short), see
+  :mod:`calib.corners`; a corner the refinement moved too far is re-done with half the window,
+  or dropped, and counted;
 - charuco: ``cv2.aruco.CharucoDetector`` (partial views), corners re-refined like the
   checkerboard's;
 - aprilgrid: the ``apriltag`` binding (partial views; corners shifted by -0.5 px to OpenCV's
@@ -22,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from calib import corners
 from calib.boards import AprilGrid, Board, CharucoBoard, Checkerboard
 from stvision.imaging import to_grey
 
@@ -31,6 +35,8 @@ log = logging.getLogger(__name__)
 
 # blur of a perfectly sharp, pixel-integrated edge as seen by the estimator (Sobel + sampling)
 _BLUR_FLOOR_PX = 0.77
+#: a view whose refinement dropped more than this fraction of its corners is not used
+MAX_DROPPED_FRACTION = 0.2
 
 
 @dataclass
@@ -52,6 +58,15 @@ class Detection:
         Estimated edge blur sigma.
     reason : str or None
         Why the view is not usable (None = usable).
+    dropped_ids : ndarray
+        Ids of corners found by the detector but dropped by the refinement (it moved them too
+        far twice: another feature in the window).
+    dropped_px : ndarray
+        ``(M, 2)`` their detected positions.
+    n_redone : int
+        Corners whose refinement was re-done with half the window (and then kept).
+    window_px : ndarray or None
+        ``(N,)`` refinement half-window of each kept corner (px).
     """
 
     name: str
@@ -62,6 +77,10 @@ class Detection:
     blur_px: float | None = None
     reason: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    dropped_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    dropped_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    n_redone: int = 0
+    window_px: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -115,96 +134,6 @@ def estimate_blur_px(gray: np.ndarray, roi: tuple[int, int, int, int] | None = N
     return float(np.sqrt(max(s * s - _BLUR_FLOOR_PX**2, 0.0)))
 
 
-def _subpix_window(pts: np.ndarray, fraction: float = 0.4) -> int:
-    """Half-window for cornerSubPix: ``fraction`` of the smallest corner spacing, 2..20 px."""
-    if pts.shape[0] < 2:
-        return 3
-    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
-    np.fill_diagonal(d, np.inf)
-    dmin = float(np.min(d))
-    return int(np.clip(round(fraction * dmin), 2, 20))
-
-
-def _windows_px(
-    obj_xy: np.ndarray, pts: np.ndarray, keepouts: list[tuple[float, float, float]]
-) -> np.ndarray:
-    """Largest cornerSubPix half-window per point that keeps other features out.
-
-    ``keepouts`` are board-frame offsets ``(dx_mm, dy_mm, factor)`` of features near each corner
-    (neighbour corners, marker corners); each is mapped to the image through the local Jacobian
-    of the board-to-image homography and the (square) window must stay within ``factor`` of its
-    Chebyshev distance. Falls back to 0.4 of the nearest-neighbour distance.
-    """
-    import cv2
-
-    n = pts.shape[0]
-    if n >= 2:
-        d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
-        np.fill_diagonal(d, np.inf)
-        fallback = np.full(n, 0.4 * float(np.min(d)))
-    else:
-        fallback = np.full(n, 3.0)
-    if n < 4:
-        return fallback
-    H, _ = cv2.findHomography(obj_xy.astype(np.float64), pts.astype(np.float64), 0)
-    if H is None:
-        return fallback
-    q = np.column_stack([obj_xy, np.ones(n)]) @ H.T
-    w = q[:, 2:3]
-    uv = q[:, :2] / w
-    # Jacobian of the homography at each point: (H[:2, :2] - uv H[2, :2]) / w
-    J = (H[None, :2, :2] - uv[:, :, None] * H[None, 2:3, :2]) / w[:, :, None]
-    win = np.full(n, np.inf)
-    for dx, dy, factor in keepouts:
-        off = J @ np.array([dx, dy])
-        win = np.minimum(win, factor * np.max(np.abs(off), axis=1))
-    return np.where(np.isfinite(win) & (win > 0), np.minimum(win, 4 * fallback), fallback)
-
-
-def _grid_keepouts(step_mm: float, factor: float = 0.45) -> list[tuple[float, float, float]]:
-    return [
-        (step_mm * i, step_mm * j, factor)
-        for i in (-1, 0, 1)
-        for j in (-1, 0, 1)
-        if (i, j) != (0, 0)
-    ]
-
-
-def _refine(gray: np.ndarray, pts: np.ndarray, win_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cornerSubPix with a per-point half-window (clipped to 2..20 px).
-
-    Returns the refined points and a mask of the points that stayed within half a window of
-    their start (the others converged to another feature).
-    """
-    import cv2
-
-    win = np.clip(np.floor(win_px), 2, 20).astype(int)
-    # a corner may be anywhere in its window (the detectors' guesses near the image border
-    # were seen ~11 px off); beyond it, it converged to another feature
-    allowed = np.maximum(2.0, win.astype(np.float64))
-    # the window must fit inside the image (a clipped window biases the corner)
-    h, w_img = gray.shape[:2]
-    border = (
-        np.floor(
-            np.min(
-                np.column_stack([pts[:, 0], pts[:, 1], w_img - 1 - pts[:, 0], h - 1 - pts[:, 1]]),
-                axis=1,
-            )
-        )
-        - 1
-    )
-    inside = border >= 2
-    win = np.where(inside, np.minimum(win, np.maximum(border, 2)), 2).astype(int)
-    out = np.empty_like(pts, dtype=np.float64)
-    for w in np.unique(win):
-        sel = win == w
-        c = np.ascontiguousarray(pts[sel].reshape(-1, 1, 2), dtype=np.float32)
-        c = cv2.cornerSubPix(gray, c, (int(w), int(w)), (-1, -1), (3, 100, 1e-4))
-        out[sel] = c.reshape(-1, 2)
-    moved = np.linalg.norm(out - pts, axis=1)
-    return out, (moved <= allowed) & inside
-
-
 class Detector:
     """Detects one board's corners in images.
 
@@ -233,15 +162,24 @@ class Detector:
 
         gray = to_grey(image)
         size = (int(gray.shape[1]), int(gray.shape[0]))
+        refined: corners.Refined | None = None
         if isinstance(self.board, Checkerboard):
-            ids, pts = self._checkerboard(gray)
+            ids, pts, refined = self._checkerboard(gray)
         elif isinstance(self.board, CharucoBoard):
-            ids, pts = self._charuco_detect(gray)
+            ids, pts, refined = self._charuco_detect(gray)
         elif isinstance(self.board, AprilGrid):
             ids, pts = self._aprilgrid(gray)
         else:  # pragma: no cover - all kinds handled
             raise TypeError(f"unsupported board {type(self.board).__name__}")
-        det = Detection(name, ids, pts, self._obj_all[ids] if ids.size else np.zeros((0, 3)), size)
+        n_found = int(ids.size)
+        det = Detection(name, ids, pts, np.zeros((0, 3)), size)
+        if refined is not None:
+            good = refined.good
+            det.dropped_ids, det.dropped_px = ids[~good], refined.start_px[~good]
+            det.n_redone = refined.n_redone
+            det.ids, det.image_px, det.window_px = ids[good], pts[good], refined.window_px[good]
+            ids, pts = det.ids, det.image_px
+        det.object_mm = self._obj_all[ids] if ids.size else np.zeros((0, 3))
         if ids.size == 0:
             blur = estimate_blur_px(gray)
             det.blur_px = blur
@@ -256,8 +194,13 @@ class Detector:
         det.blur_px = estimate_blur_px(gray, (x0, y0, x1 - x0 + 1, y1 - y0 + 1))
         if det.blur_px > self.max_blur_px:
             det.reason = f"blurred (edge sigma {det.blur_px:.1f} px > {self.max_blur_px:g})"
-        elif ids.size < self.min_corners:
+        elif n_found < self.min_corners or ids.size < 4:
             det.reason = f"too few corners ({ids.size} < {self.min_corners})"
+        elif det.dropped_ids.size > MAX_DROPPED_FRACTION * n_found:
+            det.reason = (
+                f"corner refinement dropped {det.dropped_ids.size} of {n_found} corners "
+                "(another feature in their windows: a bad detection or a cluttered board)"
+            )
         elif isinstance(
             self.board, CharucoBoard
         ) and self.board.cv_board().checkCharucoCornersCollinear(
@@ -266,7 +209,9 @@ class Detector:
             det.reason = f"corners collinear ({ids.size} in a line)"
         return det
 
-    def _checkerboard(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _checkerboard(
+        self, gray: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, corners.Refined | None]:
         import cv2
 
         board = self.board
@@ -279,24 +224,29 @@ class Detector:
             scale = 1600.0 / max(gray.shape)
             small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-        ok, corners = cv2.findChessboardCorners(small, pattern, flags=flags)
+        ok, found = cv2.findChessboardCorners(small, pattern, flags=flags)
         if not ok:
-            ok, corners = cv2.findChessboardCornersSB(
+            ok, found = cv2.findChessboardCornersSB(
                 small, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE
             )
-        if not ok or corners is None:
-            return np.zeros(0, dtype=int), np.zeros((0, 2))
-        pts = corners.reshape(-1, 2).astype(np.float64)
+        if not ok or found is None:
+            return np.zeros(0, dtype=int), np.zeros((0, 2)), None
+        pts = found.reshape(-1, 2).astype(np.float64)
         if scale != 1.0:
             pts = (pts + 0.5) / scale - 0.5
-        win = _windows_px(self._obj_all[:, :2], pts, _grid_keepouts(board.square_mm))
-        pts, good = _refine(gray, pts, win)
-        if not np.all(good):
-            # a full grid is needed: a corner that ran away means a bad detection
-            return np.zeros(0, dtype=int), np.zeros((0, 2))
-        return self._ids_all.copy(), pts
+        win = corners.keepout_windows(
+            self._obj_all[:, :2], pts, corners.grid_keepouts(board.square_mm)
+        )
+        extent = corners.outer_extent(gray, pts, pattern)
+        win = np.minimum(win, corners.edge_windows(pts, pattern, extent))
+        if extent:
+            log.debug("outer squares reach %s squares past the outer corners", extent)
+        refined = corners.refine(gray, pts, win, self._obj_all[:, :2], board.square_mm)
+        return self._ids_all.copy(), refined.image_px, refined
 
-    def _charuco_detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _charuco_detect(
+        self, gray: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, corners.Refined | None]:
         import cv2
 
         board = self.board
@@ -307,7 +257,7 @@ class Detector:
             self._charuco = cv2.aruco.CharucoDetector(board.cv_board(), params)
         cc, ci, _, _ = self._charuco.detectBoard(gray)
         if ci is None or len(ci) == 0:
-            return np.zeros(0, dtype=int), np.zeros((0, 2))
+            return np.zeros(0, dtype=int), np.zeros((0, 2)), None
         ids = ci.ravel().astype(int)
         pts = cc.reshape(-1, 2).astype(np.float64)
         order = np.argsort(ids)
@@ -315,12 +265,12 @@ class Detector:
         # the window must stay clear of the markers' corners, (square - marker) / 2 diagonally
         # from each chessboard corner, and of the neighbouring corners
         g = 0.5 * (board.square_mm - board.marker_mm)
-        keep = _grid_keepouts(board.square_mm) + [
+        keep = corners.grid_keepouts(board.square_mm) + [
             (sx * g, sy * g, 0.85) for sx in (-1, 1) for sy in (-1, 1)
         ]
-        win = _windows_px(self._obj_all[ids, :2], pts, keep)
-        pts, good = _refine(gray, pts, win)
-        return ids[good], pts[good]
+        win = corners.keepout_windows(self._obj_all[ids, :2], pts, keep)
+        refined = corners.refine(gray, pts, win, self._obj_all[ids, :2], board.square_mm)
+        return ids, refined.image_px, refined
 
     def _aprilgrid(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import apriltag

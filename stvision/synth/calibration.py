@@ -2,7 +2,8 @@
 
 Public API: :func:`render_view` (one view of a board at a pose, with its truth),
 :func:`random_poses` (varied poses covering the image), :func:`truth_points`,
-:func:`board_texture` and :class:`RenderedView`.
+:func:`board_texture` (optionally with a chessboard's outer squares cut short, as on many real
+boards) and :class:`RenderedView`.
 
 Uses the planar image-formation core :mod:`stvision.synth.optics`: every pixel integrates
 ``S x S`` rays traced through the *exact* distorted camera onto the board plane, then a Gaussian
@@ -20,11 +21,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib.boards import Board, rasterize
+from calib.boards import Board, Checkerboard, Rect, rasterize
 from stvision.camera import CameraModel
 from stvision.synth.optics import Texture, box_reduce, plane_rays, sample_texture
 
-__all__ = ["board_texture", "render_view", "truth_points", "random_poses", "RenderedView"]
+__all__ = [
+    "board_texture",
+    "truncated_rects",
+    "render_view",
+    "truth_points",
+    "random_poses",
+    "RenderedView",
+]
 
 _FLIP = np.diag([1.0, -1.0, -1.0])  # board frame (y down, z into board) -> plane (Y up)
 
@@ -40,14 +48,45 @@ class RenderedView:
     points_px: np.ndarray  # (N, 2) truth projections (OpenCV pixel convention)
 
 
-def board_texture(board: Board, mm_per_texel: float) -> Texture:
+def truncated_rects(board: Checkerboard, outer_fraction: float) -> list[Rect]:
+    """A chessboard's print-frame rectangles with its outer squares cut short.
+
+    The squares of the outer ring (between the outer inner corners and the pattern's edge)
+    keep only ``outer_fraction`` of a square next to the inner corners; the rest is paper, as
+    on OpenCV's sample board and many printed boards (the object points do not change).
+    """
+    c, r = board.inner_corners
+    s = board.square_mm
+    m = board.margin
+    cut = (1.0 - float(outer_fraction)) * s
+    lo_x, lo_y = m + cut, m + cut  # the pattern's edge moves inward by ``cut``
+    hi_x, hi_y = m + (c + 1) * s - cut, m + (r + 1) * s - cut
+    out: list[Rect] = []
+    for x0, y0, x1, y1, v in board.rects():
+        x0, x1 = max(x0, lo_x), min(x1, hi_x)
+        y0, y1 = max(y0, lo_y), min(y1, hi_y)
+        if x1 > x0 and y1 > y0:
+            out.append((x0, y0, x1, y1, v))
+    return out
+
+
+def board_texture(
+    board: Board, mm_per_texel: float, outer_fraction: float | None = None
+) -> Texture:
     """The board's print (margin included) as a :class:`Texture` in board-frame coordinates.
 
     Texel ``(i, j)`` covers print-frame ``[j, j + 1] * p`` horizontally: its centre is at
     board ``x = (j + 0.5) p - ox``, ``y = (i + 0.5) p - oy``, i.e. plane ``Y = -y``.
+    ``outer_fraction`` (chessboards only) cuts the outer squares short, see
+    :func:`truncated_rects`.
     """
     w, h = board.size_mm
-    value = rasterize(board.rects(), w, h, 1.0 / mm_per_texel)
+    rects = board.rects()
+    if outer_fraction is not None:
+        if not isinstance(board, Checkerboard):
+            raise TypeError("outer_fraction applies to chessboards only")
+        rects = truncated_rects(board, outer_fraction)
+    value = rasterize(rects, w, h, 1.0 / mm_per_texel)
     ox, oy = board.origin_mm
     return Texture(
         value,
