@@ -350,12 +350,15 @@ def refine(
 ) -> Refined:
     """cornerSubPix with a per-point half-window, re-done or dropped where it went wrong.
 
-    Two checks: a corner the refinement moved more than :data:`MAX_MOVE_FRACTION` of its
-    window is re-done with half the window from its detected position; and (with ``obj_xy``
-    and ``step_mm``) a corner that disagrees with the position its neighbours predict
-    (:func:`neighbour_predictions`; the detector's own guess can be far off, e.g. the SB
-    detector's on a board whose outer squares are cut short) is re-done from that prediction.
-    A corner that fails again is dropped.
+    Two checks flag a corner: its refinement moved it more than :data:`MAX_MOVE_FRACTION` of
+    its window (it converged to, or was pulled by, another feature; or the detector's guess
+    was far off), or (with ``obj_xy`` and ``step_mm``) it disagrees with the position its
+    neighbours predict (:func:`neighbour_predictions`; the SB detector's guess was seen 15 px
+    off on a board whose outer squares are cut short). A flagged corner is re-done from its
+    neighbours' prediction (full and half window) and from its detected position (half
+    window); the candidate that moved least from its start and agrees with the neighbours is
+    kept (:data:`REDONE`), else the corner is :data:`DROPPED`. Without neighbours, only the
+    half window from the detected position is tried.
 
     Parameters
     ----------
@@ -389,58 +392,76 @@ def refine(
     live = status == OK
     if np.any(live):
         out[live] = _subpix(gray, pts[live], win[live])
-    moved = np.linalg.norm(out - pts, axis=1)
-    redo = live & (moved > _allowed_move(win))
-    if np.any(redo):
-        win2 = np.maximum(win[redo] // 2, MIN_WINDOW_PX)
-        again = _subpix(gray, pts[redo], win2)
-        ok2 = np.linalg.norm(again - pts[redo], axis=1) <= _allowed_move(win2)
-        idx = np.flatnonzero(redo)
-        out[idx] = np.where(ok2[:, None], again, pts[idx])
-        win[idx] = win2
-        status[idx] = np.where(ok2, REDONE, DROPPED)
-        log.debug("corner refinement: %d re-done, %d dropped", ok2.sum(), (~ok2).sum())
+    flagged = live & (np.linalg.norm(out - pts, axis=1) > _allowed_move(win))
+    pred = None
+    thr = np.full(pts.shape[0], np.inf)
     if obj_xy is not None and step_mm is not None and pts.shape[0] >= 7:
-        _neighbour_check(gray, out, win, status, np.asarray(obj_xy, np.float64), step_mm)
+        obj_xy = np.asarray(obj_xy, np.float64)
+        flagged, thr = _neighbour_outliers(out, obj_xy, step_mm, flagged, status == DROPPED)
+        pred = neighbour_predictions(obj_xy, out, step_mm, exclude=flagged | (status == DROPPED))
+    for i in np.flatnonzero(flagged):
+        _redo(gray, i, pts, out, win, status, pred, thr)
+    if np.any(flagged):
+        log.debug(
+            "corner refinement: %d re-done, %d dropped",
+            np.sum(status[flagged] == REDONE),
+            np.sum(status[flagged] == DROPPED),
+        )
     return Refined(out, pts, win.astype(np.float64), status)
 
 
-def _neighbour_check(
+def _redo(
     gray: np.ndarray,
+    i: int,
+    pts: np.ndarray,
     out: np.ndarray,
     win: np.ndarray,
     status: np.ndarray,
-    obj_xy: np.ndarray,
-    step_mm: float,
+    pred: np.ndarray | None,
+    thr: np.ndarray,
 ) -> None:
-    """Re-do (from their neighbours' prediction) or drop the corners that disagree with their
-    neighbours; updates ``out``, ``win`` and ``status`` in place."""
-    suspect = status == DROPPED
+    """Re-do corner ``i`` (see :func:`refine`); updates ``out``, ``win``, ``status``."""
+    half = max(int(win[i]) // 2, MIN_WINDOW_PX)
+    has_pred = pred is not None and np.all(np.isfinite(pred[i]))
+    # (start, window, whether the move from the start must pass the move rule)
+    starts = [(pts[i], half, True)]
+    if has_pred:
+        assert pred is not None
+        starts = [(pred[i], int(win[i]), False), (pred[i], half, False)] + starts
+    best, best_dev, best_w = None, np.inf, int(win[i])
+    for start, w, move_rule in starts:
+        c = _subpix(gray, start[None, :], np.array([w]))[0]
+        if move_rule and np.linalg.norm(c - start) > _allowed_move(np.array([w]))[0]:
+            continue
+        dev = float(np.linalg.norm(c - (pred[i] if has_pred else start)))  # type: ignore[index]
+        if dev < best_dev:
+            best, best_dev, best_w = c, dev, w
+    if best is not None and best_dev <= thr[i]:
+        out[i], win[i], status[i] = best, best_w, REDONE
+    else:
+        out[i], status[i] = pts[i], DROPPED
+
+
+def _neighbour_outliers(
+    out: np.ndarray, obj_xy: np.ndarray, step_mm: float, flagged: np.ndarray, dropped: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Add to ``flagged`` the corners that disagree with their neighbours, worst first (each
+    left out of the others' predictions); returns the flags and each corner's threshold."""
+    flagged = flagged.copy()
     spacing = _nn_spacing(out)
     most = max(1, out.shape[0] // 4)
-    while suspect.sum() < most:
-        pred = neighbour_predictions(obj_xy, out, step_mm, exclude=suspect)
+    thr = np.maximum(NEIGHBOUR_MIN_PX, 0.1 * spacing)
+    while (flagged | dropped).sum() < most:
+        pred = neighbour_predictions(obj_xy, out, step_mm, exclude=flagged | dropped)
         dev = np.linalg.norm(pred - out, axis=1)
-        dev[~np.isfinite(dev) | suspect] = -1.0
+        dev[~np.isfinite(dev) | flagged | dropped] = -1.0
         typical = float(np.median(dev[dev >= 0])) if np.any(dev >= 0) else 0.0
         thr = np.maximum(np.maximum(NEIGHBOUR_MIN_PX, 0.1 * spacing), 5 * typical)
         worst = int(np.argmax(dev - thr))
         if dev[worst] <= thr[worst]:
             break
-        suspect[worst] = True
-    todo = np.flatnonzero(suspect & (status != DROPPED))
-    if todo.size == 0:
-        return
-    pred = neighbour_predictions(obj_xy, out, step_mm, exclude=suspect)
-    for i in todo:
-        if not np.all(np.isfinite(pred[i])):
-            status[i] = DROPPED
-            continue
-        again = _subpix(gray, pred[i : i + 1], win[i : i + 1])[0]
-        ok = np.linalg.norm(again - pred[i]) <= max(NEIGHBOUR_MIN_PX, 0.1 * spacing[i])
-        out[i] = again if ok else out[i]
-        status[i] = REDONE if ok else DROPPED
-    log.debug("neighbour check: %d corners re-done or dropped", todo.size)
+        flagged[worst] = True
+    return flagged, thr
 
 
 def _nn_spacing(pts: np.ndarray) -> np.ndarray:

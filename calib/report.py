@@ -1,4 +1,10 @@
-"""Calibration report: RMS, per-view RMS, image coverage, parameter uncertainty, warnings."""
+"""Calibration report: RMS, per-view RMS, image coverage, parameter uncertainty, warnings.
+
+The uncertainty table gives, for every parameter, the formal (Gauss-Newton) standard deviation,
+the linearised and the re-solved leave-one-view-out ones (:mod:`calib.uncertainty`) and the
+3-sigma interval from the larger of the last two; a parameter whose two leave-one-view-out
+estimates differ by more than :data:`MAX_STD_RATIO` is named in a warning.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +12,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.detect import Detection
 from calib.solve import Calibration
 
-__all__ = ["Thresholds", "coverage_grid", "warnings", "format_report"]
+__all__ = [
+    "Thresholds",
+    "coverage_grid",
+    "warnings",
+    "format_report",
+    "refinement_line",
+    "MAX_STD_RATIO",
+]
+
+#: the two leave-one-view-out standard deviations must agree within this factor
+MAX_STD_RATIO = 1.5
 
 
 @dataclass(frozen=True)
@@ -145,6 +162,19 @@ def warnings(cal: Calibration, thresholds: Thresholds | None = None) -> list[str
     for k in ("cx", "cy"):
         if s[k] > t.max_c_std_px:
             out.append(f"{k} poorly determined: std {s[k]:.2f} px")
+    bad = {k: r for k, r in cal.std_ratio().items() if not 1 / MAX_STD_RATIO <= r <= MAX_STD_RATIO}
+    if bad:
+        out.append(
+            "linearised and re-solved leave-one-view-out std disagree by more than "
+            f"{MAX_STD_RATIO:g}x for {', '.join(f'{k} ({r:.2f}x)' for k, r in bad.items())}: "
+            "poorly determined (nonlinear); the larger is used, add views or use a simpler "
+            "--model"
+        )
+    elif cal.std_jackknife is None:
+        out.append(
+            "too few views to leave one out: the standard deviations are the linearised "
+            "estimate alone"
+        )
     for k, e in distortion_effect_std_px(cal).items():
         if e > t.max_dist_effect_px:
             out.append(
@@ -165,33 +195,87 @@ def _grid_text(grid: np.ndarray) -> list[str]:
     return lines
 
 
+def _uncertainty_lines(cal: Calibration) -> list[str]:
+    lines = [
+        "parameter        value        std      3-sigma interval"
+        "              formal  LOO-lin   LOO",
+    ]
+    jack = cal.std_jackknife or {}
+    for k, v in cal.params.items():
+        s = cal.std.get(k, float("nan"))
+        fmt = "{:12.4f}" if k in ("fx", "fy", "cx", "cy") else "{:12.6f}"
+        interval = "[" + fmt.format(v - 3 * s).strip() + ", " + fmt.format(v + 3 * s).strip() + "]"
+        lines.append(
+            f"  {k:<6}"
+            + fmt.format(v)
+            + f"  {s:10.3g}   {interval:<28}"
+            + f"{cal.std_formal.get(k, float('nan')):8.3g} "
+            + f"{cal.std_linearised.get(k, float('nan')):8.3g} "
+            + f"{jack.get(k, float('nan')):8.3g}"
+        )
+    ratio = cal.std_ratio()
+    under = [s / cal.std_formal[k] for k, s in cal.std.items() if cal.std_formal.get(k, 0) > 0]
+    lines.append(
+        "std = the larger of LOO-lin (linearised leave-one-view-out) and LOO (re-solved"
+        + (f", {len(cal.views)} solves)" if jack else ": not available)")
+    )
+    if ratio:
+        lines.append(
+            f"  LOO-lin / LOO: {min(ratio.values()):.2f} to {max(ratio.values()):.2f} "
+            f"(agree within {MAX_STD_RATIO:g}x: "
+            + (
+                "yes"
+                if all(1 / MAX_STD_RATIO <= r <= MAX_STD_RATIO for r in ratio.values())
+                else "NO"
+            )
+            + ")"
+        )
+    if under:
+        lines.append(
+            f"  the formal (Gauss-Newton) std is {min(under):.2f} to {max(under):.2f}x smaller "
+            "(it assumes independent corner errors; >1: errors correlated within views)"
+        )
+    return lines
+
+
+def refinement_line(detections: list[Detection]) -> str:
+    """One line: corners found, re-done and dropped by the refinement over ``detections``."""
+    found = sum(d.n + d.dropped_ids.size for d in detections)
+    redone = sum(d.n_redone for d in detections)
+    dropped = sum(d.dropped_ids.size for d in detections)
+    return (
+        f"corner refinement: {found} corners found in {len(detections)} views, "
+        f"{redone} re-done (moved too far, or off their neighbours' grid), {dropped} dropped"
+    )
+
+
 def format_report(
     cal: Calibration,
     thresholds: Thresholds | None = None,
     skipped: list[tuple[str, str]] | None = None,
+    detections: list[Detection] | None = None,
 ) -> str:
-    """Human-readable report (several lines)."""
+    """Human-readable report (several lines).
+
+    Parameters
+    ----------
+    cal : Calibration
+    thresholds : Thresholds, optional
+    skipped : list of (name, reason), optional
+        Views not used, with the reason.
+    detections : list of Detection, optional
+        The detections, for the corner-refinement counts.
+    """
     cam = cal.camera
     lines = [
         f"camera {cam.width}x{cam.height}, model {cal.model}: {len(cal.views)} views, "
         f"{cal.n_points} points",
         f"RMS reprojection error {cal.rms_px:.4f} px (robust sigma {cal.sigma_px:.4f} px per "
         "coordinate)",
-        "",
-        "parameter        value        std      3-sigma interval",
     ]
-    for k, v in cal.params.items():
-        s = cal.std.get(k, float("nan"))
-        fmt = "{:12.4f}" if k in ("fx", "fy", "cx", "cy") else "{:12.6f}"
-        lines.append(
-            f"  {k:<6}"
-            + fmt.format(v)
-            + f"  {s:10.3g}   ["
-            + fmt.format(v - 3 * s).strip()
-            + ", "
-            + fmt.format(v + 3 * s).strip()
-            + "]"
-        )
+    if detections:
+        lines.append(refinement_line(detections))
+    lines += [""] + _uncertainty_lines(cal)
     lines += ["", "per-view RMS (px):"]
     for v in cal.views:
         flag = f"  ({len(v.rejected_ids)} outlier points rejected)" if v.rejected_ids else ""

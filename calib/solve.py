@@ -11,9 +11,12 @@ Procedure (:func:`calibrate`)
    goes past 5 sigma with probability ~4e-6). Residuals of a view with outliers come from a
    pose refitted without them. Views left with too few points are dropped.
 4. Re-solve from the previous solution and repeat until nothing is rejected.
-5. Final solve with ``cv2.calibrateCameraExtended``: standard deviations of the intrinsics from the
-   Gauss-Newton covariance scaled by the residual variance (for fisheye, the same computation
-   done here with a numerical Jacobian).
+5. Final solve; standard deviations of the intrinsics three ways (:mod:`calib.uncertainty`):
+   formal (Gauss-Newton covariance scaled by the residual variance, what
+   ``cv2.calibrateCameraExtended`` reports), linearised leave-one-view-out (each view's
+   residuals one draw, whatever their correlation) and the leave-one-view-out jackknife
+   re-solved. :attr:`Calibration.std` is the larger of the last two: the formal one is
+   1.3-3.8x too small on real views.
 
 Models: ``pinhole`` (OpenCV's 5 coefficients ``k1 k2 p1 p2 k3``), ``pinhole4`` (k3 fixed at 0),
 ``rational`` (8: ``k1 k2 p1 p2 k3 k4 k5 k6``), ``fisheye`` (equidistant ``k1..k4``).
@@ -27,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.detect import Detection
+from calib.uncertainty import jackknife_std, linearised_std
 from stvision.camera import CameraModel
 from stvision.errors import InputError, UserError
 
@@ -96,11 +100,19 @@ class Calibration:
     rejected_views : list of (name, reason)
         Views removed as outliers.
     std : dict
-        Standard deviation of each intrinsic parameter.
+        Standard deviation of each intrinsic parameter: the larger of :attr:`std_linearised`
+        and :attr:`std_jackknife` (the one the 3-sigma statements use).
     iterations : int
         Solves performed during outlier rejection.
     sigma_px : float
         Robust per-coordinate noise scale of the final residuals.
+    std_formal : dict
+        Gauss-Newton standard deviations (independent residuals assumed).
+    std_linearised : dict
+        Linearised leave-one-view-out (one-step jackknife) standard deviations.
+    std_jackknife : dict or None
+        Leave-one-view-out jackknife standard deviations (None: too few views to leave one
+        out).
     """
 
     camera: CameraModel
@@ -110,6 +122,20 @@ class Calibration:
     std: dict[str, float]
     iterations: int
     sigma_px: float
+    std_formal: dict[str, float] = field(default_factory=dict)
+    std_linearised: dict[str, float] = field(default_factory=dict)
+    std_jackknife: dict[str, float] | None = None
+
+    def std_ratio(self) -> dict[str, float]:
+        """Linearised over re-solved leave-one-view-out standard deviation of each parameter
+        (empty without a jackknife)."""
+        if not self.std_jackknife:
+            return {}
+        return {
+            k: self.std_linearised[k] / self.std_jackknife[k]
+            for k in self.std_linearised
+            if self.std_jackknife.get(k, 0) > 0
+        }
 
     @property
     def rms_px(self) -> float:
@@ -181,7 +207,9 @@ def _solve(
         K = np.eye(3)
         D = np.zeros(ndist)
         if guess is not None:
-            K, D = guess[0].copy(), np.resize(guess[1], ndist).astype(np.float64)
+            K = guess[0].copy()
+            g = np.ravel(guess[1])[:ndist]
+            D = np.concatenate([g, np.zeros(ndist - g.size)]).astype(np.float64)
             flags |= cv2.CALIB_USE_INTRINSIC_GUESS
         o32 = [o.astype(np.float32).reshape(-1, 1, 3) for o in obj]
         i32 = [i.astype(np.float32).reshape(-1, 1, 2) for i in img]
@@ -284,49 +312,6 @@ def _robust_residuals(
     return r
 
 
-def _fisheye_std(
-    K: np.ndarray,
-    D: np.ndarray,
-    obj: list[np.ndarray],
-    img: list[np.ndarray],
-    rvecs: list[np.ndarray],
-    tvecs: list[np.ndarray],
-) -> np.ndarray:
-    """Std of ``fx fy cx cy k1..k4`` from a numerical Jacobian (Schur complement of the poses)."""
-
-    def proj(p: np.ndarray, i: int, pose: np.ndarray) -> np.ndarray:
-        Kp = np.array([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1.0]])
-        return _project("fisheye", Kp, p[4:8], obj[i], pose[:3], pose[3:]).ravel()
-
-    p0 = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *np.ravel(D)[:4]])
-    A = np.zeros((8, 8))
-    ssr, nres = 0.0, 0
-    for i in range(len(obj)):
-        pose = np.concatenate([np.ravel(rvecs[i]), np.ravel(tvecs[i])])
-        r0 = proj(p0, i, pose)
-        ssr += float(np.sum((img[i].ravel() - r0) ** 2))
-        nres += r0.size
-        Ji = np.zeros((r0.size, 8))
-        for k in range(8):
-            h = 1e-6 * max(abs(p0[k]), 1.0)
-            dp = p0.copy()
-            dp[k] += h
-            Ji[:, k] = (proj(dp, i, pose) - r0) / h
-        Je = np.zeros((r0.size, 6))
-        for k in range(6):
-            h = 1e-6 * max(abs(pose[k]), 1e-3)
-            dq = pose.copy()
-            dq[k] += h
-            Je[:, k] = (proj(p0, i, dq) - r0) / h
-        Uii = Ji.T @ Ji
-        W = Ji.T @ Je
-        V = Je.T @ Je
-        A += Uii - W @ np.linalg.solve(V, W.T)
-    dof = max(nres - 8 - 6 * len(obj), 1)
-    cov = np.linalg.pinv(A) * (ssr / dof)
-    return np.sqrt(np.clip(np.diag(cov), 0, None))
-
-
 def calibrate(
     detections: list[Detection],
     image_size: tuple[int, int],
@@ -413,7 +398,7 @@ def calibrate(
             )
         if not changed:
             break
-    return _final_fit(model, views, image_size, guess, iterations, sigma)
+    return _final_fit(model, views, image_size, guess, iterations, sigma, need)
 
 
 @dataclass
@@ -488,27 +473,22 @@ def _final_fit(
     guess: tuple[np.ndarray, np.ndarray] | None,
     iterations: int,
     sigma: float,
+    min_views: int = 3,
 ) -> Calibration:
     """The final solve on the kept views, with the parameters' standard deviations."""
     names, obj, img, ids = views.names, views.obj, views.img, views.ids
-    if model == "fisheye":
-        K, D, rv, tv, _ = _solve(model, obj, img, image_size, guess)
-        std_v = _fisheye_std(K, D, obj, img, rv, tv)
-    else:
-        K, D, rv, tv, std_v = _solve(model, obj, img, image_size, guess, extended=True)
-        assert std_v is not None
+    K, D, rv, tv, _ = _solve(model, obj, img, image_size, guess)
     cam_model, dnames = MODELS[model]
     dist = np.asarray(D, dtype=np.float64).ravel()[: len(dnames)]
-    if model == "pinhole4":
-        dist = dist[:4]
     keys = ("fx", "fy", "cx", "cy") + dnames
-    if model == "fisheye":
-        std = {k: float(s) for k, s in zip(keys, std_v, strict=True)}
-    else:
-        std = {k: float(std_v[i]) for i, k in enumerate(keys)}
+    formal, linearised, jack = _stds(model, K, dist, views, rv, tv, image_size, min_views)
+    std = {
+        k: float(max(linearised[i], jack[i] if jack is not None else 0.0))
+        for i, k in enumerate(keys)
+    }
     fits: list[ViewFit] = []
     for i in range(len(obj)):
-        r = img[i] - _project(model, K, dist, obj[i], rv[i], tv[i])
+        r = img[i] - _project(model, K, _full_dist(model, dist), obj[i], rv[i], tv[i])
         fits.append(
             ViewFit(
                 names[i],
@@ -524,4 +504,63 @@ def _final_fit(
     all_r = np.vstack([v.residual_px for v in fits])
     rms = float(np.sqrt(np.mean(np.sum(all_r**2, axis=1))))
     camera = CameraModel(int(image_size[0]), int(image_size[1]), K, dist, cam_model, rms, std)
-    return Calibration(camera, model, fits, views.rejected_views, std, iterations, sigma)
+    return Calibration(
+        camera,
+        model,
+        fits,
+        views.rejected_views,
+        std,
+        iterations,
+        sigma,
+        dict(zip(keys, map(float, formal), strict=True)),
+        dict(zip(keys, map(float, linearised), strict=True)),
+        None if jack is None else dict(zip(keys, map(float, jack), strict=True)),
+    )
+
+
+def _full_dist(model: str, dist: np.ndarray) -> np.ndarray:
+    """The coefficients the projection takes (``pinhole4``: k3 = 0 appended)."""
+    return np.append(dist, 0.0) if model == "pinhole4" else dist
+
+
+def _param_vector(K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *np.ravel(dist)], dtype=np.float64)
+
+
+def _stds(
+    model: str,
+    K: np.ndarray,
+    dist: np.ndarray,
+    views: _Views,
+    rv: list[np.ndarray],
+    tv: list[np.ndarray],
+    image_size: tuple[int, int],
+    min_views: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Formal, linearised and re-solved leave-one-view-out std of ``fx fy cx cy dist...``."""
+    obj, img = views.obj, views.img
+
+    def project(p: np.ndarray, i: int, pose: np.ndarray) -> np.ndarray:
+        Kp = np.array([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1.0]])
+        return _project(model, Kp, _full_dist(model, p[4:]), obj[i], pose[:3], pose[3:]).ravel()
+
+    poses = [np.concatenate([np.ravel(r), np.ravel(t)]) for r, t in zip(rv, tv, strict=True)]
+    formal, linearised = linearised_std(project, _param_vector(K, dist), img, poses)
+    nd = dist.size
+
+    def solve(keep: list[int]) -> np.ndarray:
+        Kj, Dj, _, _, _ = _solve(
+            model,
+            [obj[i] for i in keep],
+            [img[i] for i in keep],
+            image_size,
+            (K, _full_dist(model, dist)),
+        )
+        return _param_vector(Kj, np.ravel(Dj)[:nd])
+
+    try:
+        jack = jackknife_std(solve, len(obj), min_views)
+    except UserError:  # a subset did not converge: no jackknife
+        log.warning("a leave-one-view-out solve did not converge: no jackknife uncertainty")
+        jack = None
+    return formal, linearised, jack

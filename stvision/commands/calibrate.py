@@ -13,7 +13,9 @@ DESCRIPTION = (
     "Detect the board's corners (sub-pixel) in every image or video frame, reject outlier "
     "views and points, solve the intrinsics and distortion and write an OpenCV FileStorage "
     "camera file (or ROS camera_info with --ros). Prints a report: RMS, per-view RMS, "
-    "image coverage, standard deviation of every parameter and warnings."
+    "image coverage, standard deviation of every parameter (formal, and leave-one-view-out "
+    "linearised and re-solved) and warnings. --corners writes every corner found and whether "
+    "it was used; --overlay draws them on each view."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "iter_frames"]
@@ -68,6 +70,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=5.0,
         help="reject points beyond this many robust sigmas",
+    )
+    parser.add_argument(
+        "--corners",
+        metavar="CSV",
+        default=None,
+        help="write every detected corner: image,corner,u_px,v_px,used (1 = in the solution)",
+    )
+    parser.add_argument(
+        "--overlay",
+        metavar="DIR",
+        default=None,
+        help="draw the corners on each view into DIR (green used, red outlier, orange "
+        "dropped by the refinement; squares: refinement windows)",
     )
 
 
@@ -127,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
     detector = Detector(board, max_blur_px=args.max_blur_px)
     out = Path(args.output)
     detections = []
+    found = []  # every detection with corners, usable or not (for --corners / --overlay)
     skipped: list[tuple[str, str]] = []
     size: tuple[int, int] | None = None
     first_name = ""
@@ -149,6 +165,8 @@ def run(args: argparse.Namespace) -> int:
                 f"{size[0]}x{size[1]}; calibrate one camera setting at a time"
             )
         det = detector.detect(img, name)
+        if det.n or det.dropped_ids.size:
+            found.append(det)
         if det.ok:
             detections.append(det)
             log.info("%s: %d corners", name, det.n)
@@ -166,7 +184,14 @@ def run(args: argparse.Namespace) -> int:
     cal = calibrate(
         detections, size, model=args.model, min_views=args.min_views, point_k=args.point_sigma
     )
-    print(format_report(cal, skipped=skipped))
+    print(format_report(cal, skipped=skipped, detections=detections))
+    if args.corners:
+        from calib.export import write_corners_csv
+
+        print(f"wrote {write_corners_csv(args.corners, found, cal)}")
+    if args.overlay:
+        n = _write_overlays(Path(args.overlay), args.inputs, args.every, found, cal, skipped)
+        print(f"wrote {n} overlays to {args.overlay}")
     if args.ros:
         cal.camera.save_ros(out, camera_name=out.stem)
     else:
@@ -180,3 +205,33 @@ def run(args: argparse.Namespace) -> int:
         )
     print(f"wrote {out}")
     return 0
+
+
+def _write_overlays(
+    folder: Path,
+    inputs: list[str],
+    every: int,
+    found: list,
+    cal: object,
+    skipped: list[tuple[str, str]],
+) -> int:
+    """Draw every view that had corners (second pass over the inputs); how many were written."""
+    import cv2
+
+    from calib.export import draw_overlay, overlay_name
+
+    folder.mkdir(parents=True, exist_ok=True)
+    by_name = {d.name: d for d in found}
+    why = dict(skipped)
+    n = 0
+    for name, img in iter_frames(inputs, every):
+        det = by_name.get(name)
+        if det is None or img is None:
+            continue
+        status = f"skipped: {why[name]}" if name in why else ""
+        rejected = dict(getattr(cal, "rejected_views", []))
+        if name in rejected:
+            status = f"rejected: {rejected[name]}"
+        cv2.imwrite(str(folder / overlay_name(name)), draw_overlay(img, det, cal, status))
+        n += 1
+    return n
