@@ -7,6 +7,14 @@ distortion, 16 samples per pixel, blur 0.7 px, noise sigma 2 grey levels) throug
 ``cv2.findChessboardCorners`` + ``cv2.calibrateCamera`` (its standard deviations from
 ``cv2.calibrateCameraExtended`` on the same corners, same 5-coefficient model).
 
+Real views (when a ``shared/datasets/real`` folder sits beside the checkout): OpenCV's 13
+``left*.jpg`` (9x6 inner corners, the outer squares cut short by the board's edge). *Ours*: the
+same pipeline; *anchor*: OpenCV's own published result (``left_intrinsics.yml``, RMS 0.393 px)
+and, measured in this run, the OpenCV tutorial recipe (``findChessboardCorners`` + an 11x11
+``cornerSubPix`` + ``calibrateCameraExtended``). Rows: corners used, RMS, and the std's agreement
+with the leave-one-view-out spread (ours: linearised / re-solved; anchor: the formal std /
+re-solved leave-one-view-out spread of the anchor's own corners).
+
 Run: ``python -m benchmarks.bench_calib [--quick]``.
 """
 
@@ -14,8 +22,11 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "real"
 
 TRUTH_K = [[1000.0, 0.0, 645.0], [0.0, 1002.0, 355.0], [0.0, 0.0, 1.0]]
 TRUTH_D = [-0.28, 0.10, 0.0005, -0.0003, 0.0]
@@ -135,6 +146,119 @@ def run(quick: bool = False) -> list[dict]:
         f"render {t_render:.0f}",
         True,
     )
+    r = cal.std_ratio()
+    row(
+        "std LOO-lin / LOO (min..max)",
+        f"{min(r.values()):.2f}..{max(r.values()):.2f}",
+        "-",
+        "1/1.5..1.5",
+        all(1 / 1.5 <= x <= 1.5 for x in r.values()),
+    )
+    for x in rows:
+        x["metric"] = "synthetic: " + x["metric"]
+    rows += real_rows()
+    return rows
+
+
+def _tutorial(files: list[Path], pattern: tuple[int, int], square: float):
+    """The OpenCV tutorial recipe on the real views: corners, its calibration and formal std."""
+    import cv2
+
+    obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    obj[:, :2] = np.mgrid[0 : pattern[0], 0 : pattern[1]].T.reshape(-1, 2) * square
+    O, I = [], []
+    for f in files:
+        g = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        ok, c = cv2.findChessboardCorners(g, pattern)
+        if ok:
+            crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
+            O.append(obj)
+            I.append(cv2.cornerSubPix(g, c, (11, 11), (-1, -1), crit))
+    rms, K, D, _, _, std, _, _ = cv2.calibrateCameraExtended(O, I, (640, 480), None, None)
+    n = len(O)
+    loo = []
+    for i in range(n):
+        keep = [j for j in range(n) if j != i]
+        _, Ki, Di, _, _ = cv2.calibrateCamera(
+            [O[j] for j in keep], [I[j] for j in keep], (640, 480), None, None
+        )
+        loo.append([Ki[0, 0], Ki[1, 1], Ki[0, 2], Ki[1, 2], *Di.ravel()[:5]])
+    L = np.array(loo)
+    jack = np.sqrt((n - 1) / n * np.sum((L - L.mean(axis=0)) ** 2, axis=0))
+    return float(rms), n * obj.shape[0], np.ravel(std)[:9] / jack
+
+
+def real_rows() -> list[dict]:
+    """OpenCV's real sample views: ours beside OpenCV's published result and its tutorial."""
+    import cv2
+
+    from calib.boards import Checkerboard
+    from calib.detect import Detector
+    from calib.solve import calibrate
+
+    folder = REAL / "opencv-chessboard-left"
+    files = sorted(folder.glob("left*.jpg"))
+    rows: list[dict] = []
+
+    def row(metric, o, a, target, ok):
+        rows.append(
+            {
+                "benchmark": "calib",
+                "metric": "OpenCV sample: " + metric,
+                "ours": o,
+                "anchor": a,
+                "target": target,
+                "pass": ok,
+            }
+        )
+
+    if not files:
+        row("skipped (no shared/datasets/real)", "-", "-", "-", None)
+        return rows
+    fs = cv2.FileStorage(str(folder / "left_intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    published = fs.getNode("avg_reprojection_error").real()
+    fs.release()
+    det = Detector(Checkerboard((9, 6), 25.0))
+    dets = [det.detect(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), f.name) for f in files]
+    cal = calibrate(dets, (640, 480), "pinhole")
+    found = sum(d.n + d.dropped_ids.size for d in dets)
+    t_rms, t_n, t_ratio = _tutorial(files, (9, 6), 25.0)
+    frac = cal.n_points / found
+    row(
+        "corners used",
+        f"{cal.n_points}/{found} ({frac:.1%})",
+        f"{t_n}/{t_n} (tutorial)",
+        ">= 98 %",
+        frac >= 0.98,
+    )
+    row(
+        "RMS reprojection px",
+        round(cal.rms_px, 3),
+        f"{published:.3f} published, {t_rms:.3f} tutorial",
+        "<= 0.22",
+        cal.rms_px <= 0.22,
+    )
+    r = cal.std_ratio()
+    row(
+        "std / leave-one-view-out (min..max over 9)",
+        f"{min(r.values()):.2f}..{max(r.values()):.2f} (LOO-lin / LOO)",
+        f"{t_ratio.min():.2f}..{t_ratio.max():.2f} (formal / LOO)",
+        "1/1.5..1.5",
+        all(1 / 1.5 <= x <= 1.5 for x in r.values()),
+    )
+    formal = (
+        [cal.std_formal[k] / cal.std_jackknife[k] for k in cal.std_formal]
+        if cal.std_jackknife
+        else []
+    )
+    if formal:
+        row(
+            "our formal std / LOO (min..max)",
+            f"{min(formal):.2f}..{max(formal):.2f}",
+            "-",
+            "(why the formal one is not used)",
+            None,
+        )
     return rows
 
 
