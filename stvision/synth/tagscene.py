@@ -186,6 +186,7 @@ class TagScene:
         motion_mm: dict[str, tuple[float, float]] | None = None,
         occlude: dict[str, float] | None = None,
         rng: np.random.Generator | None = None,
+        rot_deg: dict[str, float] | None = None,
     ) -> np.ndarray:
         """Render one ``uint8`` grey frame.
 
@@ -204,6 +205,9 @@ class TagScene:
         occlude : dict
             Per target fraction (0..1) of its window's width covered by a flat grey occluder
             from the left.
+        rot_deg : dict
+            Per target in-plane rotation (degrees, counter-clockwise in the plane) about its
+            displaced centre (the window must still hold the rotated target).
         """
         import cv2
 
@@ -219,7 +223,15 @@ class TagScene:
             acc = None
             for k in range(nsub):
                 f = 0.0 if nsub == 1 else (k / (nsub - 1) - 0.5)
-                v, a = sample_texture(t.texture, t.rays.X_mm, t.rays.Y_mm, dx + f * mx, dy + f * my)
+                X, Y = _rotated(
+                    t,
+                    t.rays.X_mm,
+                    t.rays.Y_mm,
+                    (rot_deg or {}).get(t.name, 0.0),
+                    dx + f * mx,
+                    dy + f * my,
+                )
+                v, a = sample_texture(t.texture, X, Y, dx + f * mx, dy + f * my)
                 a_px = box_reduce(a, self.S)
                 v_px = box_reduce(v * a, self.S)
                 comp = v_px + (1 - a_px) * img[y : y + h, x : x + w]
@@ -235,6 +247,20 @@ class TagScene:
         if noise > 0:
             img = img + rng.normal(0, noise, size=img.shape).astype(np.float32)
         return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _rotated(
+    t: SceneTarget, X: np.ndarray, Y: np.ndarray, deg: float, dx: float, dy: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Plane sample points mapped so that the texture appears rotated by ``deg`` about the
+    target's displaced centre (the inverse rotation applied to the samples)."""
+    if deg == 0.0:
+        return X, Y
+    a = np.deg2rad(deg)
+    cx, cy = t.center_mm[0] + dx, t.center_mm[1] + dy
+    ca, sa = np.cos(a), np.sin(a)
+    u, v = X - cx, Y - cy
+    return cx + ca * u + sa * v, cy - sa * u + ca * v
 
 
 def roi_for(

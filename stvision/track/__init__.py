@@ -67,13 +67,14 @@ def make_tracker(
         2.0), ``blur`` (0.8), ``roi_margin`` (0.6 of the tag edge), ``min_roi_margin_px``
         (12), ``reacquire_every`` (4: full-frame detection while lost), ``lost_margin``
         (1.5 tag edges: the window searched in between), ``threads`` (1), ``mode``
-        (``"ecc"``: align the tag's frame-0 image in steady state; ``"detect"``: ROI
-        detection + edge fits every frame), ``warp`` (``"translation"``, ``"affine"`` or
-        ``"homography"``),
-        ``ecc_blur`` (ECC pre-filter size, 9), ``ecc_min_corr`` (0.9), ``check_every``
-        (identity check by ROI detection every N frames per tag, 30; 0: never),
-        ``defer_checks`` (run those checks after the frame is published, live; False),
-        ``workers`` (threads aligning tags in parallel, 1). Template/dot options:
+        (``"ecc"``: align the tag's reference image in steady state, re-initialised at a new
+        appearance when a lost tag comes back looking different; ``"detect"``: ROI
+        detection + edge fits every frame; ``"full"``: full-frame detection every frame, no
+        tracking), ``warp`` (``"translation"``, ``"affine"`` or ``"homography"``),
+        ``ecc_blur`` (ECC pre-filter size; default by tag size, 3/5/9), ``ecc_min_corr``
+        (0.9), ``check_every`` (identity check by ROI detection every N frames per tag, 30;
+        0: never), ``defer_checks`` (run those checks after the frame is published, live;
+        False), ``workers`` (threads aligning tags in parallel, 1). Template/dot options:
         ``search_px`` (search half-width, default 2x the patch), ``min_corr`` (0.6),
         ``groups`` (``"prefix"``: targets whose names share the part before the last
         ``_`` form a rigid group searched together; None to disable; or a list of lists of

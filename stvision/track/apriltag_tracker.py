@@ -1,25 +1,36 @@
 """AprilTag targets: full-frame detection to acquire, template alignment to track.
 
 - The first frame, and any frame where a tag is lost, runs one full-frame detection
-  (``decimate`` 2 and a light blur by default). The first detection of a tag is refined by
-  fitting the tag's own blurred bit pattern (:mod:`stvision.track.model_fit`; edge fits of
-  the outer border, :mod:`stvision.track.refine`, as fallback) and its image patch becomes
-  the tag's reference template (:mod:`stvision.track.align`).
-- ``mode="ecc"`` (default): every later frame aligns that frame-0 template to a small window
-  around the constant-velocity prediction (ECC, translation warp by default), without the
-  detector: the corners are the warp applied to the reference corners. The correlation is
-  the quality; below ``ecc_min_corr`` (or far worse than the tag's usual correlation) a
-  coarse ZNCC search is tried once, then the tag is invalid for that frame and re-acquired
-  by detection (initial warp from the detected corners, then aligned to the *same*
-  reference, so a re-acquired tag does not jump). Every ``check_every`` frames the detector
-  runs in the tag's window as an identity check (a detection of the tag's ID elsewhere
-  re-initialises the warp).
+  (``decimate`` 2 and a light blur by default); tags it misses get a second pass with the
+  detector's own defaults at full resolution (decimate 1, no blur: the most sensitive on
+  small tags), so acquisition finds at least what the plain detector finds. The first
+  detection of a tag is refined by fitting the tag's own blurred bit pattern
+  (:mod:`stvision.track.model_fit`, from a full-resolution detection where a small tag's
+  first corners are too far off; edge fits of the outer border,
+  :mod:`stvision.track.refine`, as fallback) and its image patch becomes the tag's
+  reference template (:mod:`stvision.track.align`).
+- ``mode="ecc"`` (default): every later frame aligns that template to a small window
+  around the constant-velocity prediction (ECC, translation warp by default, pre-filter
+  scaled to the tag), without the detector: the corners are the warp applied to the
+  reference corners. The correlation is the quality; below ``ecc_min_corr`` (or far worse
+  than the tag's usual correlation) a coarse ZNCC search is tried once (on a small tag,
+  whose template also matches its neighbours, the detector must confirm the jump), then
+  the tag is invalid for that frame and re-acquired by detection. A re-detected tag is
+  first aligned to its reference (so a re-acquired tag does not jump); when it no longer
+  matches it (it came back turned, scaled, in another perspective or light) the track is
+  *re-initialised* at its new appearance (model fit, new reference template): a detected
+  tag is never rejected for good. Every ``check_every`` frames the detector runs in the
+  tag's window as an identity check (a detection of the tag's ID elsewhere re-initialises
+  the warp), and two tags aligned onto nearly the same place must both be confirmed by it.
 - ``mode="detect"``: every frame detects each tag in a small window around its prediction
   and refines it by edge fits (slower and noisier).
-- Both keep the per-frame cost independent of the image size.
+- ``mode="full"``: every frame detects every tag in the whole frame (both passes) and
+  refines it by the model fit; no prediction, no template (footage where tracking cannot
+  help: large jumps between frames, sparse frames).
+- All but ``full`` keep the per-frame cost independent of the image size.
 - Identity and geometry checks: the tag ID must match, a second detection of the same ID
   is disambiguated by distance to the prediction, and a detection whose size differs by
-  more than a factor 1.6 from the tag's previous size is rejected.
+  more than a factor 1.6 from the tag's previous size is rejected (while tracked).
 
 Boundary with the ``apriltag`` binding (apriltag-python 3.4.5), converted once in
 :func:`corners_from_detection`: its corners have the pixel *corner* as origin (subtract
@@ -28,7 +39,7 @@ Boundary with the ``apriltag`` binding (apriltag-python 3.4.5), converted once i
 TL, TR, BR, BL as seen. Also, with ``decimate=1`` and ``blur != 0`` the binding blurs the
 caller's array *in place*: we always pass it a private copy in that case.
 
-The module is longer than most (~630 lines) on purpose: :class:`AprilTagTracker` is one
+The module is longer than most (~800 lines) on purpose: :class:`AprilTagTracker` is one
 state machine (acquire, align, check identity, re-acquire) whose steps share the per-tag
 state; splitting it would scatter that state over modules.
 """
@@ -64,6 +75,14 @@ __all__ = ["AprilTagTracker", "corners_from_detection"]
 
 log = logging.getLogger(__name__)
 
+#: Tracking modes: template alignment, detection in a window around the prediction, or
+#: full-frame detection in every frame (no tracking: footage where tracking cannot help).
+MODES = ("ecc", "detect", "full")
+#: The detector's own defaults (apriltag-python): the second acquisition pass uses them.
+DEFAULT_DECIMATE, DEFAULT_BLUR = 1.0, 0.0
+#: Tags smaller than this (edge, px) are searched in their window at full resolution and
+#: without blur (the defaults: most sensitive on small tags).
+SMALL_TAG_PX = 40.0
 #: Corner standard deviation assumed for unrefined detector corners (px).
 DETECTOR_CORNER_SIGMA_PX = 0.05
 #: Absolute accuracy floor of an edge-refined reference centre (px; measured ~0.01 per axis
@@ -152,8 +171,10 @@ class AprilTagTracker:
         Steady-state tracking: template alignment (default) or ROI detection + refinement.
     warp : "translation", "affine" or "homography"
         ECC warp model.
-    ecc_blur : int
-        ECC Gaussian pre-filter size (odd; ``gaussFiltSize``), see :mod:`~stvision.track.align`.
+    ecc_blur : int, optional
+        ECC Gaussian pre-filter size (odd; ``gaussFiltSize``), see :mod:`~stvision.track.align`;
+        default: per tag, 3 below 18 px, 5 below 26 px, else 9 (measured on rendered tags:
+        displacement RMS at 16 px 0.050 px with 9, 0.026 with 3).
     ecc_min_corr : float
         Minimum ECC correlation of a valid observation.
     check_every : int
@@ -190,7 +211,7 @@ class AprilTagTracker:
         threads: int = 1,
         mode: str = "ecc",
         warp: str = "translation",
-        ecc_blur: int = 9,
+        ecc_blur: int | None = None,
         ecc_min_corr: float = 0.9,
         check_every: int = 30,
         defer_checks: bool = False,
@@ -201,15 +222,17 @@ class AprilTagTracker:
 
         from stvision.errors import ConfigError
 
-        if mode not in ("ecc", "detect"):
-            raise ConfigError(f"tracker option mode must be 'ecc' or 'detect', got {mode!r}")
+        if mode not in MODES:
+            raise ConfigError(
+                f"tracker option mode must be one of {', '.join(MODES)}, got {mode!r}"
+            )
         if warp not in WARPS:
             raise ConfigError(f"tracker option warp must be one of {', '.join(WARPS)}: {warp!r}")
-        if int(ecc_blur) < 1 or int(ecc_blur) % 2 == 0:
+        if ecc_blur is not None and (int(ecc_blur) < 1 or int(ecc_blur) % 2 == 0):
             raise ConfigError(f"tracker option ecc_blur must be an odd integer >= 1: {ecc_blur}")
         self.mode = mode
         self.warp_model = warp
-        self.ecc_blur = int(ecc_blur)
+        self.ecc_blur = None if ecc_blur is None else int(ecc_blur)
         self.ecc_min_corr = float(ecc_min_corr)
         self.check_every = max(0, int(check_every))
         self.defer_checks = bool(defer_checks)
@@ -232,13 +255,22 @@ class AprilTagTracker:
             family, threads=threads, maxhamming=1, decimate=decimate, blur=blur, refine_edges=True
         )
         self._full_decimate = decimate
+        # second full-frame pass for tags the first missed: the detector's own defaults
+        self._full2 = None
+        if (float(decimate), float(blur)) != (DEFAULT_DECIMATE, DEFAULT_BLUR):
+            self._full2 = apriltag.apriltag(
+                family,
+                threads=threads,
+                maxhamming=1,
+                decimate=DEFAULT_DECIMATE,
+                blur=DEFAULT_BLUR,
+                refine_edges=True,
+            )
         self._roi_det = {
-            1.0: apriltag.apriltag(
-                family, threads=1, maxhamming=1, decimate=1.0, blur=blur, refine_edges=True
-            ),
-            2.0: apriltag.apriltag(
-                family, threads=1, maxhamming=1, decimate=2.0, blur=blur, refine_edges=True
-            ),
+            (dec, b): apriltag.apriltag(
+                family, threads=1, maxhamming=1, decimate=dec, blur=b, refine_edges=True
+            )
+            for dec, b in {(1.0, blur), (2.0, blur), (DEFAULT_DECIMATE, DEFAULT_BLUR)}
         }
         self.states = [_TagState(t) for t in targets]
         for i, st in enumerate(self.states):
@@ -246,22 +278,38 @@ class AprilTagTracker:
         self._by_id = {t.tag_id: i for i, t in enumerate(targets)}
         self._since_full = 10**9
         self.n_full = 0  # full-frame detections run (diagnostics)
+        self.n_full2 = 0  # second full-frame passes (detector defaults) run
+        self.n_reinit = {t.name: 0 for t in targets}  # re-acquired at a new appearance
         self.n_roi_detect = 0  # ROI detections run (diagnostics)
         self.n_ecc_fail = 0  # steady-state alignments rejected (diagnostics)
 
-    def _detect(self, det, img: np.ndarray, decimate: float) -> list[dict]:
-        if decimate == 1.0 and self.blur != 0.0:
+    def _detect(self, det, img: np.ndarray, decimate: float, blur: float | None = None) -> list:
+        blur = self.blur if blur is None else blur
+        if decimate == 1.0 and blur != 0.0:
             img = img.copy()  # the binding blurs its input in place in this configuration
         else:
             img = np.ascontiguousarray(img)
         return list(det.detect(img))
 
-    def _full_frame(self, gray: np.ndarray) -> dict[int, list[np.ndarray | dict]]:
+    def _full_frame(
+        self, gray: np.ndarray, want: set[int] | None = None
+    ) -> dict[int, list[np.ndarray | dict]]:
+        """Full-frame detection of the targets' tags: the configured pass, then, for tags in
+        ``want`` (default: all) it missed, a pass with the detector's own defaults (decimate
+        1, no blur: the most sensitive on small tags), so acquisition finds at least what
+        the plain detector finds."""
         self.n_full += 1
         found: dict[int, list] = {}
         for d in self._detect(self._full, gray, self._full_decimate):
             if d["id"] in self._by_id:
                 found.setdefault(int(d["id"]), []).append(d)
+        want = set(self._by_id) if want is None else want
+        if self._full2 is not None and want - set(found):
+            self.n_full2 += 1
+            for d in self._detect(self._full2, gray, DEFAULT_DECIMATE, DEFAULT_BLUR):
+                tid = int(d["id"])
+                if tid in want and tid in self._by_id and tid not in found:
+                    found.setdefault(tid, []).append(d)
         return found
 
     def _roi_detect(
@@ -281,13 +329,36 @@ class AprilTagTracker:
         y1 = int(min(h, np.ceil(pred[:, 1].max() + m) + 1))
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
-        dec = 2.0 if L >= 60 else 1.0
+        dec, blur = (2.0 if L >= 60 else 1.0), self.blur
+        if L < SMALL_TAG_PX:
+            dec, blur = DEFAULT_DECIMATE, DEFAULT_BLUR
         dets = [
             d
-            for d in self._detect(self._roi_det[dec], gray[y0:y1, x0:x1], dec)
+            for d in self._detect(self._roi_det[(dec, blur)], gray[y0:y1, x0:x1], dec, blur)
             if d["id"] == st.target.tag_id
         ]
         return self._choose(dets, st, frame, (x0, y0))
+
+    def _fine_corners(self, gray: np.ndarray, corners: np.ndarray, tag_id: int):
+        """The tag's corners from a detection at full resolution without blur (the detector's
+        most accurate setting) in a window around ``corners``; None if not found there."""
+        L = _edge_px(corners)
+        h, w = gray.shape
+        x0, y0 = np.floor(corners.min(axis=0) - 0.75 * L - 2).astype(int)
+        x1, y1 = np.ceil(corners.max(axis=0) + 0.75 * L + 3).astype(int)
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        det = self._roi_det[(DEFAULT_DECIMATE, DEFAULT_BLUR)]
+        best = None
+        for d in self._detect(det, gray[y0:y1, x0:x1], DEFAULT_DECIMATE, DEFAULT_BLUR):
+            if int(d["id"]) != int(tag_id):
+                continue
+            c = corners_from_detection(d, (x0, y0))
+            dist = float(np.linalg.norm(c.mean(axis=0) - corners.mean(axis=0)))
+            if dist < 0.5 * L and (best is None or dist < best[0]):
+                best = (dist, c)
+        return None if best is None else best[1]
 
     def _choose(self, dets: list[dict], st: _TagState, frame: int, off=(0.0, 0.0)) -> tuple | None:
         best = None
@@ -312,6 +383,13 @@ class AprilTagTracker:
         if self.refine:
             # model fit of the whole tag (unbiased on small tags); edge fits as fallback
             res = fit_tag_model(gray, corners, st.target.tag_id, self.family, self.camera)
+            if res is None and _edge_px(corners) < SMALL_TAG_PX:
+                # a small tag's corners from a decimated or blurred detection can be too far
+                # off for the fit: start again from a full-resolution detection
+                fine = self._fine_corners(gray, corners, st.target.tag_id)
+                if fine is not None:
+                    corners = fine
+                    res = fit_tag_model(gray, corners, st.target.tag_id, self.family, self.camera)
             if res is None and self.tag_family.outer_border:
                 res = refine_tag(gray, corners, self.tag_family.border_cells, self.camera)
         if res is not None:
@@ -333,7 +411,7 @@ class AprilTagTracker:
                 centre,
                 cells=fam.border_cells,
                 margin_cells=fam.offset_cells + 1.0,
-                gauss_size=self.ecc_blur,
+                gauss_size=self._gauss(corners_out),
             )
             if tpl is not None:
                 # the reference centre's own error is common to every later frame
@@ -354,6 +432,14 @@ class AprilTagTracker:
             True,
         )
 
+    def _gauss(self, corners: np.ndarray) -> int:
+        """ECC pre-filter size: the option, else scaled to the tag (a 9 px filter wipes out
+        the cells of a small tag: 3 below 18 px, 5 below 26 px, else 9)."""
+        if self.ecc_blur is not None:
+            return self.ecc_blur
+        e = _edge_px(corners)
+        return 3 if e < 18 else 5 if e < 26 else 9
+
     def _accept(self, st: _TagState, rho: float) -> bool:
         if not rho >= self.ecc_min_corr:
             return False
@@ -367,7 +453,8 @@ class AprilTagTracker:
         if self.warp_model == "translation":
             r = align_translation(gray, tpl, W0, pad_px=pad)
         else:
-            r = align(gray, tpl, W0, model=self.warp_model, pad_px=pad, gauss_size=self.ecc_blur)
+            g = int(tpl.fast["gauss"]) if tpl.fast else self._gauss(tpl.corners)
+            r = align(gray, tpl, W0, model=self.warp_model, pad_px=pad, gauss_size=g)
             if r is not None:
                 # Cramer-Rao bound of the translation (noise in frame and template)
                 r = (r[0], r[1], 2.0 * tpl.sigma_n**2 * tpl.hessian_inv)
@@ -409,6 +496,10 @@ class AprilTagTracker:
             W1 = self._coarse(gray, st, W0, radius)
             if W1 is not None:
                 r = self._align(gray, st, W1, 6)
+                if r is not None and st.template.edge_px < SMALL_TAG_PX:
+                    # a small tag's template also matches its neighbours: a jump found by
+                    # the coarse search must be confirmed by the detector
+                    r = self._id_check(gray, st, frame, r, strict=True)
         if r is None:
             self.n_ecc_fail += 1
             return None
@@ -444,14 +535,21 @@ class AprilTagTracker:
                 st.predictor.update(frame, apply_warp(r[0], st.template.center[None])[0])
         return n
 
-    def _id_check(self, gray, st: _TagState, frame: int, r: tuple) -> tuple | None:
-        """Detector in the tag's window: re-initialise if it sees the tag elsewhere."""
+    def _id_check(
+        self, gray, st: _TagState, frame: int, r: tuple, strict: bool = False
+    ) -> tuple | None:
+        """Detector in the tag's window: re-initialise if it sees the tag elsewhere.
+
+        ``strict``: a tag the detector does not see is rejected (None) instead of kept.
+        """
         assert st.template is not None
         self.n_roi_detect += 1
         st.corners = apply_warp(r[0], st.template.corners)
         found = self._roi_detect(gray, st, frame)
         if found is None:
-            return r  # blur or low contrast can defeat the detector: the correlation decides
+            # blur or low contrast can defeat the detector: the correlation decides, unless
+            # the match itself is in doubt
+            return None if strict else r
         c_det = found[0]
         c_ecc = st.corners
         tol = max(1.5, 0.05 * st.template.edge_px)
@@ -519,11 +617,22 @@ class AprilTagTracker:
             tpl.corners = np.mean(st.ref_fits, axis=0)
         return res.corners_px
 
-    def _reacquired(self, gray, st: _TagState, r: tuple) -> tuple | None:
-        """Result entry of a re-detected tag ``r = (corners, detection)`` (None: rejected)."""
+    def _reacquired(self, gray, st: _TagState, r: tuple) -> tuple:
+        """Result entry of a re-detected tag ``r = (corners, detection)``.
+
+        Aligned to its reference template when it still looks the same; otherwise (turned,
+        scaled, seen in another perspective or light) the track is re-initialised at its
+        new appearance: model fit of the detected tag, new reference template. A detected
+        tag is never rejected for not matching its old look.
+        """
         if self.mode == "ecc" and st.template is not None:
             a = self._reacquire(gray, st, r[0])
-            return None if a is None else ("ecc", a[0], a[1], a[2])
+            if a is not None:
+                return ("ecc", a[0], a[1], a[2])
+            self.n_reinit[st.target.name] += 1
+            log.info("tag %s re-acquired at a new appearance: track re-initialised", st.target.name)
+            st.template, st.warp, st.ref_fits = None, None, []
+            st.one_minus_rho = float("nan")
         return ("det", r[0], r[1])
 
     def _reacquire(self, gray, st: _TagState, corners: np.ndarray) -> tuple | None:
@@ -540,8 +649,50 @@ class AprilTagTracker:
             return list(self._pool.map(fn, items))
         return [fn(x) for x in items]
 
+    def _unique(self, gray, frame: int, idx: list[int], results: list) -> bool:
+        """Two tags aligned to nearly the same place (a template that matched a neighbour):
+        each must be confirmed by the detector, else it is lost. Whether any was lost."""
+        cen = {}
+        for i in idx:
+            r, st = results[i], self.states[i]
+            if r is not None and st.template is not None:
+                cen[i] = apply_warp(r[1], st.template.center[None])[0]
+        doubt: set[int] = set()
+        keys = sorted(cen)
+        for a, i in enumerate(keys):
+            for j in keys[a + 1 :]:
+                e = min(self.states[i].template.edge_px, self.states[j].template.edge_px)
+                if np.linalg.norm(cen[i] - cen[j]) < 0.5 * e:
+                    doubt |= {i, j}
+        lost = False
+        for i in sorted(doubt):
+            st, r = self.states[i], results[i]
+            checked = self._id_check(gray, st, frame, (r[1], r[2], r[3]), strict=True)
+            if checked is None:
+                results[i], st.lost, lost = None, True, True
+                log.debug("tag %s: aligned onto another tag's place, dropped", st.target.name)
+            else:
+                results[i] = ("ecc", checked[0], checked[1], checked[2])
+        return lost
+
+    def _track_full(self, gray: np.ndarray, frame: Frame) -> list[Observation]:
+        """``mode="full"``: every tag detected in the whole frame, each detection refined by
+        the model fit; no prediction, no template."""
+        found = self._full_frame(gray)
+        out = []
+        for st in self.states:
+            st.lost = True  # no size check against the previous frame: pure detection
+            r = self._choose(found.get(st.target.tag_id, []), st, frame.index)
+            if r is None:
+                out.append(invalid_observation(frame.index, frame.t_s, st.target.name))
+            else:
+                out.append(self._observe(gray, frame, st, r[0], r[1]))
+        return out
+
     def track_gray(self, gray: np.ndarray, frame: Frame) -> list[Observation]:
         """Track on an already converted grey image (see :meth:`track`)."""
+        if self.mode == "full":
+            return self._track_full(gray, frame)
         n = len(self.states)
         results: list[tuple | None] = [None] * n  # ("det", corners, det) or ("ecc", W, rho)
         need_full = False
@@ -569,6 +720,8 @@ class AprilTagTracker:
                     need_full = fresh_loss = True
                 else:
                     results[i] = ("ecc", r[0], r[1], r[2])
+            if self._unique(gray, frame.index, steady, results):
+                need_full = fresh_loss = True
         # tags lost in earlier frames: detection in a wide window around their last place
         # (an occluded target reappears near it), the full frame only every few frames
         for i in searching:
@@ -581,7 +734,10 @@ class AprilTagTracker:
         self._since_full += 1
         if need_full and (fresh_loss or self._since_full >= self.reacquire_every):
             self._since_full = 0
-            found = self._full_frame(gray)
+            want = {
+                st.target.tag_id for st, r in zip(self.states, results, strict=True) if r is None
+            }
+            found = self._full_frame(gray, want)
             for i, st in enumerate(self.states):
                 if results[i] is None and st.target.tag_id in found:
                     r = self._choose(found[st.target.tag_id], st, frame.index)

@@ -74,6 +74,9 @@ log = logging.getLogger(__name__)
 #: Families the model fit handles (black border = the tag's outer edge).
 SUPPORTED_FAMILIES = tuple(f for f in tags.FAMILIES if tags.family(f).outer_border)
 
+#: Smallest cell (px) fitted: 14 px across the border of a tag36h11 (8 cells)
+MIN_CELL_PX = 1.75
+
 _SQRT2 = np.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 
@@ -318,7 +321,7 @@ def fit_tag_model(
         return done(None)
     n = cells0.shape[0]
     L = float(np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1).mean())
-    if L < 2.0 * n:
+    if L < MIN_CELL_PX * n:
         return done(None)
     cell_px = L / n
     dist = camera is not None and camera.dist.size > 0 and bool(np.any(camera.dist))
