@@ -8,6 +8,7 @@ Format (YAML)::
       - {name: table,  tag_id: 1, size_mm: 120}
       - {name: floor1, tag_id: 2, size_mm: 120}
       - {name: f1_left, template: {center_px: [148, 1904], size_px: 48}, kind: dot}
+      - {name: beam_p1, template: {center_px: [300, 20], size_px: 24}, axes: [y]}
     scale_mm_per_px: 0.5     # only for scenes without a reference tag
 
 ``size_mm`` is the edge of the tag's border square, the square whose corners the detector
@@ -15,24 +16,42 @@ reports (the outer black border of the classic families; see :mod:`stvision.tags
 ``family`` is one of :data:`stvision.tags.FAMILIES`.
 Template targets name a patch of ``size_px`` pixels around ``center_px`` (OpenCV
 convention, pixel centres at integers) in the first frame; ``kind: dot`` marks a dark
-dot to be located by a sub-pixel blob fit instead of correlation.
+dot to be located by a sub-pixel blob fit instead of correlation. A template whose patch
+varies in one direction only (an edge, a band) fixes only the position across it; the tracker
+refuses it unless ``axes`` says which image axis alone to track (``[y]`` or ``[x]``): that
+coordinate is then tracked and reported, the other left empty.
 
 Validation errors name the file and the bad key or value.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from stvision import tags
 from stvision.errors import ConfigError
 from stvision.tags import FAMILIES
 
-__all__ = ["Target", "TargetsConfig", "load_targets", "parse_targets", "FAMILIES"]
+__all__ = [
+    "AXES",
+    "Target",
+    "TargetsConfig",
+    "load_targets",
+    "parse_targets",
+    "FAMILIES",
+    "tracked_axes",
+    "blank_untracked_axes",
+    "blank_untracked_state",
+]
 
-_TARGET_KEYS = {"name", "tag_id", "size_mm", "role", "template", "kind"}
+_TARGET_KEYS = {"name", "tag_id", "size_mm", "role", "template", "kind", "axes"}
+#: the image axes a target can be tracked along
+AXES = ("x", "y")
 _TOP_KEYS = {"family", "targets", "scale_mm_per_px", "units", "description"}
 
 
@@ -56,6 +75,9 @@ class Target:
         First-frame patch centre (template/dot).
     size_px : int or None
         Patch edge in pixels (template/dot).
+    axes : tuple of str
+        Image axes tracked: ``("x", "y")`` (default), or one of them for a template that
+        constrains one direction only (the other coordinate is left empty).
     """
 
     name: str
@@ -65,6 +87,7 @@ class Target:
     role: str = "target"
     center_px: tuple[float, float] | None = None
     size_px: int | None = None
+    axes: tuple[str, ...] = AXES
 
     @property
     def is_reference(self) -> bool:
@@ -116,6 +139,8 @@ class TargetsConfig:
                 d["template"] = {"center_px": list(t.center_px or ()), "size_px": t.size_px}
                 if t.kind == "dot":
                     d["kind"] = "dot"
+                if tuple(t.axes) != AXES:
+                    d["axes"] = list(t.axes)
             if t.is_reference:
                 d["role"] = "reference"
             out.append(d)
@@ -234,7 +259,20 @@ def _template_target(src: str, item: dict, name: str, role: str) -> Target:
     size_mm = item.get("size_mm")
     if size_mm is not None:
         size_mm = _num(src, f"{where}: size_mm", size_mm)
-    return Target(name, kind, None, size_mm, role, (cx, cy), int(size_px))
+    axes = _axes(src, where, item.get("axes", list(AXES)))
+    if role == "reference" and axes != AXES:
+        raise ConfigError(f"{src}: {where}: the reference must be tracked along both axes")
+    return Target(name, kind, None, size_mm, role, (cx, cy), int(size_px), axes)
+
+
+def _axes(src: str, where: str, value: Any) -> tuple[str, ...]:
+    """``axes: [x]``, ``[y]`` or ``[x, y]`` as a tuple in the order x, y."""
+    if not isinstance(value, (list, tuple)) or not value:
+        raise ConfigError(f"{src}: {where}: axes must be a list, [x], [y] or [x, y]; got {value!r}")
+    bad = [a for a in value if a not in AXES]
+    if bad or len(set(value)) != len(value):
+        raise ConfigError(f"{src}: {where}: axes must be [x], [y] or [x, y], got {value!r}")
+    return tuple(a for a in AXES if a in value)
 
 
 def _tag_target(
@@ -261,6 +299,11 @@ def _tag_target(
     kind = item.get("kind", "tag")
     if kind != "tag":
         raise ConfigError(f"{src}: {where}: a tag target cannot have kind {kind!r}")
+    if "axes" in item:
+        raise ConfigError(
+            f"{src}: {where}: axes applies to template and dot targets (a tag "
+            "constrains both directions)"
+        )
     return Target(name, "tag", tag_id, size_mm, role)
 
 
@@ -286,3 +329,44 @@ def load_targets(path: str | Path) -> TargetsConfig:
         at = f" at line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{path}: not valid YAML{at}") from None
     return parse_targets(data, str(path))
+
+
+def tracked_axes(config: TargetsConfig, names: Sequence[str]) -> np.ndarray:
+    """``(T, 2)`` bool: which of x, y each named target is tracked along."""
+    out = np.ones((len(names), 2), dtype=bool)
+    for j, n in enumerate(names):
+        axes = config.by_name(n).axes
+        out[j] = [a in axes for a in AXES]
+    return out
+
+
+def blank_untracked_axes(config: TargetsConfig, names: Sequence[str], *arrays: np.ndarray) -> None:
+    """Set the untracked coordinate of one-axis targets to NaN, in place.
+
+    Each array is ``(N, T, 2, ...)`` (displacement ``(N, T, 2)``, covariance
+    ``(N, T, 2, 2)``: rows and columns) or a state dict's ``x_mm``-like ``(N, T)`` entries
+    (pass the dict's arrays by name with :func:`blank_untracked_state`).
+    """
+    mask = tracked_axes(config, names)
+    if mask.all():
+        return
+    for a in arrays:
+        for j, k in zip(*np.nonzero(~mask), strict=True):
+            a[:, j, k, ...] = np.nan
+            if a.ndim == 4:
+                a[:, j, :, k] = np.nan
+
+
+def blank_untracked_state(config: TargetsConfig, names: Sequence[str], state: dict) -> None:
+    """Set the state arrays (``x_mm`` ... ``ay_mm_s2`` (N, T), ``std`` (N, T, 6)) of the
+    untracked coordinate of one-axis targets to NaN, in place."""
+    mask = tracked_axes(config, names)
+    if mask.all():
+        return
+    keys = (("x_mm", "vx_mm_s", "ax_mm_s2"), ("y_mm", "vy_mm_s", "ay_mm_s2"))
+    for j, k in zip(*np.nonzero(~mask), strict=True):
+        for key in keys[k]:
+            if key in state:
+                state[key][:, j] = np.nan
+        if "std" in state:
+            state["std"][:, j, k::2] = np.nan

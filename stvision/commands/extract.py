@@ -22,7 +22,18 @@ The reference target is included (its displacement is a camera-stability check) 
 --no-reference. Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
 Ctrl-C writes what was measured so far and exits with status 130."""
 
-__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_rest", "extract_one"]
+__all__ = [
+    "HELP",
+    "DESCRIPTION",
+    "TRACK_MODES",
+    "add_arguments",
+    "run",
+    "parse_rest",
+    "extract_one",
+]
+
+#: ``--track`` choice -> tag tracker mode (:func:`stvision.track.make_tracker`)
+TRACK_MODES = {"ecc": "ecc", "roi": "detect", "detect": "full"}
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +110,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip the estimator (velocity and acceleration left empty)",
     )
+    parser.add_argument(
+        "--track",
+        choices=tuple(TRACK_MODES),
+        default="ecc",
+        help="how tags are followed: ecc (align each tag's image in a window around its "
+        "prediction; default), roi (detect each tag in that window), detect (detect every tag "
+        "in the whole frame, every frame: for footage where tracking cannot help)",
+    )
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     parser.add_argument(
         "--check-seconds",
@@ -161,8 +180,11 @@ def extract_one(
     check_seconds: float = 2.0,
     progress: bool = False,
     jobs: int = 1,
+    track: str = "ecc",
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
+
+    ``track`` is a ``--track`` choice (:data:`TRACK_MODES`).
 
     Raises
     ------
@@ -208,10 +230,13 @@ def extract_one(
             sinks.append(PlotSink(outputs["plot"], result.names, title=Path(video).name))
         return sinks
 
+    topts = {"mode": TRACK_MODES[track]}
     if jobs > 1 and Path(video).is_file():
-        return _extract_segments(video, config, cam, opts, make_sinks, outputs, fps, jobs, progress)
+        return _extract_segments(
+            video, config, cam, opts, make_sinks, outputs, fps, jobs, progress, topts
+        )
     with open_source(video, fps=fps, grey=True) as src:
-        tracker = make_tracker(config, camera=cam)
+        tracker = make_tracker(config, camera=cam, **topts)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -254,6 +279,7 @@ def _extract_segments(
     fps: float | None,
     jobs: int,
     progress: bool,
+    tracker_options: dict[str, Any],
 ) -> tuple[str, int]:
     """One video split into ``jobs`` segments tracked in parallel processes."""
     from stvision.pipeline import run_offline_segments
@@ -276,6 +302,7 @@ def _extract_segments(
             options=opts,
             sinks=make_sinks,
             progress=bar.update if bar is not None else None,
+            tracker_options=tracker_options,
         )
     finally:
         if bar is not None:
@@ -337,6 +364,7 @@ def run(args: argparse.Namespace) -> int:
         estimate=not args.no_estimate,
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
+        track=args.track,
     )
     tty = sys.stderr.isatty()
     if not multi or (args.jobs == 1 and len(videos) == 1):

@@ -29,7 +29,7 @@ from stvision.geometry import PlaneMapper, rest_positions
 from stvision.pipeline.options import ExtractOptions
 from stvision.pipeline.result import ExtractResult
 from stvision.pipeline.store import ObservationStore
-from stvision.targets import TargetsConfig
+from stvision.targets import TargetsConfig, blank_untracked_axes, blank_untracked_state
 
 __all__ = [
     "SinkFactory",
@@ -340,6 +340,9 @@ def finish(
         **opt.estimator_kwargs,
     )
     t_est = time.perf_counter() - te
+    # one-axis targets (axes: [y] or [x]): the untracked coordinate is left empty
+    blank_untracked_axes(config, store.names, plane.disp_mm, plane.cov_mm2)
+    blank_untracked_state(config, store.names, state)
 
     ref = config.reference
     keep = [

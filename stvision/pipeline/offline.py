@@ -37,7 +37,7 @@ from stvision.records import Frame
 from stvision.sources.prefetch import Prefetch
 from stvision.sources.video import VideoSource
 from stvision.targets import TargetsConfig
-from stvision.track import make_tracker
+from stvision.track import make_tracker, tracker_notes
 
 __all__ = ["TrackTiming", "track_frames", "run_offline", "run_offline_segments"]
 
@@ -237,7 +237,7 @@ def run_offline(
         store,
         source_name=source_name,
         interrupted=timing.interrupted,
-        problems=list(getattr(source, "problems", []) or []),
+        problems=list(getattr(source, "problems", []) or []) + tracker_notes(tracker),
         t_wall0_s=t_wall0,
         decode_s=pre.decode_s if pre is not None else timing.decode_s,
         track_s=timing.track_s,
@@ -292,7 +292,7 @@ def _track_segment(
         decode_threads=1,
     ) as src:
         timing = track_frames(iter(src), tracker, store, on_frame=_count_segment_frame)
-        problems = list(src.problems)
+        problems = list(src.problems) + tracker_notes(tracker)
     close = getattr(tracker, "close", None)
     if close is not None:
         close()
@@ -437,7 +437,7 @@ def run_offline_segments(
         store,
         source_name=path.name,
         interrupted=interrupted,
-        problems=[p for s in segments for p in s.problems],
+        problems=list(dict.fromkeys(p for s in segments for p in s.problems)),
         t_wall0_s=t_wall0,
         decode_s=sum(s.timing.decode_s / jobs for s in segments),
         track_s=sum(s.timing.track_s / jobs for s in segments),

@@ -23,7 +23,15 @@ from stvision.errors import ConfigError
 from stvision.targets import TargetsConfig
 from stvision.track.base import Tracker
 
-__all__ = ["Tracker", "make_tracker"]
+__all__ = ["Tracker", "make_tracker", "tracker_notes"]
+
+
+def tracker_notes(tracker: Any) -> list[str]:
+    """The lines a tracker flagged for the summary (its ``notes()``; none if it has no such
+    method)."""
+    notes = getattr(tracker, "notes", None)
+    return list(notes()) if callable(notes) else []
+
 
 _TAG_OPTIONS = {
     "refine",

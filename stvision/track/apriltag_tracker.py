@@ -758,9 +758,19 @@ class AprilTagTracker:
         """One observation per tag target, in the order given at construction."""
         return self.track_gray(to_grey(frame.image), frame)
 
+    def notes(self) -> list[str]:
+        """What the tracking flagged (for the summary): re-initialised tracks."""
+        return [
+            f"tag {name!r} re-acquired at a new appearance {k} time(s): track re-initialised "
+            "(model fit, new reference image)"
+            for name, k in self.n_reinit.items()
+            if k
+        ]
+
     def reset(self) -> None:
         for st in self.states:
             st.reset()
+        self.n_reinit = dict.fromkeys(self.n_reinit, 0)
         self._since_full = 10**9
         self._pending, self._pending_gray = [], None
 

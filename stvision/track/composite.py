@@ -44,7 +44,9 @@ class CompositeTracker:
         if patches:
             from stvision.track.template import PatchTracker
 
-            self.patch_tracker = PatchTracker(patches, camera, **(patch_options or {}))
+            self.patch_tracker = PatchTracker(
+                patches, camera, source=targets.source, **(patch_options or {})
+            )
         self._order = targets.names
 
     def track(self, frame: Frame) -> list[Observation]:
@@ -72,6 +74,15 @@ class CompositeTracker:
     def run_deferred(self) -> int:
         """Run the work deferred from the last frame (tag identity checks)."""
         return self.tag_tracker.run_deferred() if self.tag_tracker is not None else 0
+
+    def notes(self) -> list[str]:
+        """What the trackers flagged on the way (re-initialised tags, edge sliding, targets
+        at the border, one-axis targets), one line each, for the extraction's summary."""
+        out: list[str] = []
+        for t in (self.tag_tracker, self.patch_tracker):
+            if t is not None:
+                out += t.notes()
+        return out
 
     def reset(self) -> None:
         """Forget all state (the next frame is treated as the first)."""

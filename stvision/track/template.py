@@ -26,13 +26,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stvision.camera import CameraModel
+from stvision.errors import ConfigError
 from stvision.imaging import to_grey
 from stvision.records import Frame, Observation
 from stvision.targets import Target
 from stvision.track._common import MotionPredictor, invalid_observation
+from stvision.track.aperture import (
+    MIN_INSIDE,
+    Aperture,
+    aperture,
+    check_axes,
+    peak_flatness,
+    track_axis,
+)
 from stvision.track.dot import fit_dot
 
-__all__ = ["PatchTracker", "zncc_subpixel", "blurred_template"]
+__all__ = ["PatchTracker", "zncc_subpixel", "blurred_template", "blurred_rect"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +58,12 @@ def _parabola(m: np.ndarray, y: int, x: int) -> tuple[float, float]:
 
 #: Gaussian pre-filter size of the template ECC (see :func:`zncc_subpixel`).
 ECC_BLUR = 5
+#: a match whose correlation surface is flatter than this in one direction slides along an
+#: edge (:func:`~stvision.track.aperture.peak_flatness`; the set-up test's threshold)
+MIN_RATIO_SLIDE = 0.05
+#: the part of a template used at the image border keeps this far (px) from it (the ECC
+#: refinement's window is 4 px larger each side)
+_BORDER_MARGIN_PX = 6
 
 
 def blurred_template(gray: np.ndarray, x0: int, y0: int, size: int) -> np.ndarray:
@@ -56,14 +71,19 @@ def blurred_template(gray: np.ndarray, x0: int, y0: int, size: int) -> np.ndarra
 
     Blurred from a padded crop, so the border band is not distorted by a reflected border.
     """
+    return blurred_rect(gray, x0, y0, size, size)
+
+
+def blurred_rect(gray: np.ndarray, x0: int, y0: int, w0: int, h0: int) -> np.ndarray:
+    """:func:`blurred_template` of a ``w0 x h0`` rectangle (inside the image)."""
     import cv2
 
     h, w = gray.shape
     b = ECC_BLUR // 2 + 1
     xa, ya = max(0, x0 - b), max(0, y0 - b)
-    xb, yb = min(w, x0 + size + b), min(h, y0 + size + b)
+    xb, yb = min(w, x0 + w0 + b), min(h, y0 + h0 + b)
     big = cv2.GaussianBlur(gray[ya:yb, xa:xb].astype(np.float32), (ECC_BLUR, ECC_BLUR), 0)
-    return np.ascontiguousarray(big[y0 - ya : y0 - ya + size, x0 - xa : x0 - xa + size])
+    return np.ascontiguousarray(big[y0 - ya : y0 - ya + h0, x0 - xa : x0 - xa + w0])
 
 
 def zncc_subpixel(
@@ -74,10 +94,12 @@ def zncc_subpixel(
     *,
     ecc: bool = True,
     template_blur: np.ndarray | None = None,
-) -> tuple[np.ndarray, float] | None:
+) -> tuple[np.ndarray, float, float] | None:
     """Locate ``template``'s centre near ``guess_xy`` (within ``radius`` px), sub-pixel.
 
-    Returns ``(centre_xy, zncc)`` or None when the window leaves the image.
+    Returns ``(centre_xy, zncc, flatness)`` or None when the window leaves the image;
+    ``flatness`` is :func:`~stvision.track.aperture.peak_flatness` of the correlation surface
+    at its peak (near 0: the match can slide along an edge).
     The template centre is at ``((tw - 1) / 2, (th - 1) / 2)`` of the template.
     ``template_blur`` (from :func:`blurred_template`) enables the pre-filtered ECC.
     """
@@ -97,6 +119,7 @@ def zncc_subpixel(
     m = cv2.matchTemplate(win, template, cv2.TM_CCOEFF_NORMED)
     _, best, _, loc = cv2.minMaxLoc(m)
     bx, by = loc
+    flat = peak_flatness(m, bx, by)
     dx, dy = _parabola(m, by, bx)
     pos = np.array([x0c + bx + dx + hx, y0c + by + dy + hy])
     if ecc and 0 < bx < m.shape[1] - 1 and 0 < by < m.shape[0] - 1:
@@ -131,7 +154,19 @@ def zncc_subpixel(
                     pos = np.array([px0 + pad + ex + hx, py0 + pad + ey + hy])
             except cv2.error:
                 pass
-    return pos, float(best)
+    return pos, float(best), flat
+
+
+def _patch_ratio(gray: np.ndarray, centre_xy: np.ndarray, shape: tuple[int, int]) -> float:
+    """Structure-tensor ratio (:func:`~stvision.track.aperture.aperture`) of the image patch of
+    ``shape`` centred at ``centre_xy`` (1.0 when it leaves the image)."""
+    th, tw = shape
+    x0 = int(round(float(centre_xy[0]) - (tw - 1) / 2))
+    y0 = int(round(float(centre_xy[1]) - (th - 1) / 2))
+    h, w = gray.shape
+    if x0 < 0 or y0 < 0 or x0 + tw > w or y0 + th > h:
+        return 1.0
+    return aperture(gray[y0 : y0 + th, x0 : x0 + tw]).ratio
 
 
 def _peaks(
@@ -180,6 +215,10 @@ class _PatchState:
     dot_area: float = float("nan")
     dot_contrast: float = float("nan")
     valid_last: bool = False
+    aperture: Aperture | None = None  # what the set-up patch constrains
+    n_slide: int = 0  # matches flagged as sliding along an edge
+    n_border: int = 0  # frames with too little of the template inside the image
+    n_partial: int = 0  # frames measured with part of the template (at the border)
 
     def reset(self) -> None:
         self.template = self.template_half = self.p0 = self.last = self.last_group_d = None
@@ -187,6 +226,8 @@ class _PatchState:
         self.template_blur = None
         self.predictor.reset()
         self.valid_last = False
+        self.aperture = None
+        self.n_slide = self.n_border = self.n_partial = 0
 
 
 class PatchTracker:
@@ -210,6 +251,8 @@ class PatchTracker:
         Template sub-pixel refinement.
     rigid_tol_px : float
         Maximum deviation of a member from its group's displacement.
+    source : str
+        The targets file, named in the set-up errors.
     """
 
     def __init__(
@@ -223,7 +266,9 @@ class PatchTracker:
         group_search_px: int = 200,
         subpixel: str = "ecc",
         rigid_tol_px: float = 12.0,
+        source: str = "",
     ) -> None:
+        self.source = source
         self.states = [_PatchState(t) for t in targets]
         self.search_px = search_px
         self.min_corr = min_corr
@@ -250,8 +295,12 @@ class PatchTracker:
         self._started = False
 
     def _init(self, gray: np.ndarray) -> None:
+        """Cut every target's template (the part of its square inside the image), and check
+        what it constrains (:mod:`~stvision.track.aperture`): a one-direction patch is refused
+        unless the targets file says which axis alone to track."""
         import cv2
 
+        H, W = gray.shape
         for st in self.states:
             t = st.target
             c = np.asarray(t.center_px, dtype=np.float64)
@@ -263,53 +312,132 @@ class PatchTracker:
                     st.dot_area, st.dot_contrast = fit.area_px, fit.contrast
             half = (size - 1) / 2
             # integer crop (resampling at a sub-pixel origin would smooth the template unlike
-            # the frames, and biases ECC); the target's offset from the crop centre is kept
-            x0 = int(np.clip(np.round(c[0] - half), 0, gray.shape[1] - size))
-            y0 = int(np.clip(np.round(c[1] - half), 0, gray.shape[0] - size))
-            crop = gray[y0 : y0 + size, x0 : x0 + size]
+            # the frames, and biases ECC), clipped to the image; the target's offset from the
+            # crop centre is kept
+            x0, y0 = int(np.round(c[0] - half)), int(np.round(c[1] - half))
+            xa, ya = max(0, x0), max(0, y0)
+            xb, yb = min(W, x0 + size), min(H, y0 + size)
+            if (xb - xa) * (yb - ya) < MIN_INSIDE * size * size or min(xb - xa, yb - ya) < 8:
+                raise ConfigError(
+                    f"target {t.name!r}: too little of its {size} px window is inside the "
+                    f"{W}x{H} image at {c[0]:.1f}, {c[1]:.1f} (at least {MIN_INSIDE:.0%} and "
+                    "8 px each way are needed)"
+                )
+            crop = gray[ya:yb, xa:xb]
             st.template = crop.astype(np.uint8)
-            st.template_blur = blurred_template(gray, x0, y0, size)
-            st.offset = c - np.array([x0 + half, y0 + half])
+            st.template_blur = blurred_rect(gray, xa, ya, xb - xa, yb - ya)
+            st.offset = c - np.array([xa + (xb - xa - 1) / 2, ya + (yb - ya - 1) / 2])
             st.template_half = cv2.resize(
                 st.template, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA
             )
             st.p0 = c.copy()
+            st.aperture = aperture(crop)
+            check_axes(t.name, t.axes, st.aperture, self.source)
         self._started = True
+
+    def _sub(self, st: _PatchState, guess: np.ndarray, shape: tuple[int, int]):
+        """The part of the template inside the image (with a margin for the refinement)
+        when its centre is at ``guess``: ``(xa, xb, ya, yb)`` template columns/rows, or None
+        when less than :data:`~stvision.track.aperture.MIN_INSIDE` of it remains."""
+        assert st.template is not None
+        th, tw = st.template.shape
+        H, W = shape
+        tl = np.asarray(guess) - st.offset - np.array([(tw - 1) / 2, (th - 1) / 2])
+        m = _BORDER_MARGIN_PX
+        xa, ya = max(0, int(np.ceil(m - tl[0]))), max(0, int(np.ceil(m - tl[1])))
+        xb = min(tw, int(np.floor(W - m - tl[0])))
+        yb = min(th, int(np.floor(H - m - tl[1])))
+        if xb - xa < 8 or yb - ya < 8 or (xb - xa) * (yb - ya) < MIN_INSIDE * tw * th:
+            return None
+        return xa, xb, ya, yb
 
     def _measure(self, gray, st: _PatchState, guess: np.ndarray, radius: int):
         """Refine one target near ``guess``: (pos, cov, quality) or None when invalid."""
-        assert st.template is not None
+        assert st.template is not None and st.template_blur is not None
+        if len(st.target.axes) == 1:
+            return self._measure_axis(gray, st, guess, radius)
+        sub = self._sub(st, guess, gray.shape)
+        if sub is None:
+            st.n_border += 1
+            return None
+        xa, xb, ya, yb = sub
+        th, tw = st.template.shape
+        partial = (xa, xb, ya, yb) != (0, tw, 0, th)
+        st.n_partial += int(partial)
+        # centre of the part used, relative to the whole template's centre
+        delta = np.array([(xa + xb - 1) / 2 - (tw - 1) / 2, (ya + yb - 1) / 2 - (th - 1) / 2])
+        tpl = np.ascontiguousarray(st.template[ya:yb, xa:xb])
+        tpl_b = np.ascontiguousarray(st.template_blur[ya:yb, xa:xb])
+        is_dot = st.target.kind == "dot"
         r = zncc_subpixel(
             gray,
-            st.template,
-            np.asarray(guess) - st.offset,
+            tpl,
+            np.asarray(guess) - st.offset + delta,
             radius,
-            ecc=self.ecc and st.target.kind != "dot",
-            template_blur=st.template_blur,
+            ecc=self.ecc and (not is_dot or partial),
+            template_blur=tpl_b,
         )
         if r is None:
             return None
-        pos, corr = r
-        pos = pos + st.offset
-        if st.target.kind == "dot":
-            size = int(st.target.size_px or 48)
-            fit = fit_dot(gray, pos, size // 2)
-            if fit is None or np.linalg.norm(fit.center_px - pos) > size / 4:
-                return None
-            if np.isfinite(st.dot_area):
-                if not (0.3 * st.dot_area <= fit.area_px <= 4.0 * st.dot_area):
-                    return None
-                if fit.contrast < 0.35 * st.dot_contrast or fit.elongation > 4.0:
-                    return None
-            if corr < 0.5 * self.min_corr:
-                return None
-            cov = fit.cov_px2 + np.eye(2) * 0.01**2
-            return fit.center_px, cov, float(corr)
-        if corr < self.min_corr:
+        pos_sub, corr, flat = r
+        pos = pos_sub - delta + st.offset
+        if not flat >= MIN_RATIO_SLIDE:
+            # the surface's curvature at the peak is unknown at the search's end: judge the
+            # matched patch itself
+            flat = min(flat if flat == flat else 1.0, _patch_ratio(gray, pos_sub, tpl.shape))
+        if flat < MIN_RATIO_SLIDE:
+            # the correlation surface is flat in one direction: the match slides along an
+            # edge and its position along it belongs to no particular point
+            st.n_slide += 1
+            log.debug("target %s: match slides along an edge (flatness %.4f)", st.target.name, flat)
+            return None
+        if is_dot and not partial:
+            return self._dot_fit(gray, st, pos, corr)
+        if corr < (0.5 * self.min_corr if is_dot else self.min_corr):
             return None
         # ZNCC/ECC scatter grows as correlation drops (noise-to-signal ~ sqrt(1 - rho))
         sig = 0.005 + 0.05 * np.sqrt(max(1.0 - corr, 0.0))
         return pos, np.eye(2) * sig**2, float(corr)
+
+    def _dot_fit(self, gray, st: _PatchState, pos: np.ndarray, corr: float):
+        size = int(st.target.size_px or 48)
+        fit = fit_dot(gray, pos, size // 2)
+        if fit is None or np.linalg.norm(fit.center_px - pos) > size / 4:
+            return None
+        if np.isfinite(st.dot_area):
+            if not (0.3 * st.dot_area <= fit.area_px <= 4.0 * st.dot_area):
+                return None
+            if fit.contrast < 0.35 * st.dot_contrast or fit.elongation > 4.0:
+                return None
+        if corr < 0.5 * self.min_corr:
+            return None
+        cov = fit.cov_px2 + np.eye(2) * 0.01**2
+        return fit.center_px, cov, float(corr)
+
+    def _measure_axis(self, gray, st: _PatchState, guess: np.ndarray, radius: int):
+        """A one-axis target: tracked along its axis only; the other coordinate stays at its
+        set-up value (not measured: left empty in the outputs)."""
+        assert st.template_blur is not None and st.p0 is not None
+        (axis,) = st.target.axes
+        k = 1 if axis == "y" else 0
+        th, tw = st.template_blur.shape
+        centre = st.p0.copy()
+        centre[k] = float(np.asarray(guess)[k])
+        tl = centre - st.offset - np.array([(tw - 1) / 2, (th - 1) / 2])
+        tl_i = np.round(tl).astype(int)
+        r = track_axis(gray, st.template_blur, (int(tl_i[0]), int(tl_i[1])), axis, radius)
+        if r is None:
+            st.n_border += 1
+            return None
+        shift, corr, var = r
+        if corr < self.min_corr:
+            return None
+        pos = st.p0.copy()
+        pos[k] = tl_i[k] + shift + (th - 1 if axis == "y" else tw - 1) / 2 + st.offset[k]
+        sig2 = max(var, 0.005**2) + 0.002**2
+        # the untracked coordinate is given the same variance: it is the set-up position,
+        # held fixed (a plane map then treats it as known), and blanked in the outputs
+        return pos, np.eye(2) * sig2, float(corr)
 
     def _predict(self, st: _PatchState, gi: int | None, frame: int) -> np.ndarray | None:
         if st.last is None:
@@ -456,6 +584,31 @@ class PatchTracker:
     def track(self, frame: Frame) -> list[Observation]:
         """One observation per target, in the order given at construction."""
         return self.track_gray(to_grey(frame.image), frame)
+
+    def notes(self) -> list[str]:
+        """What the tracking flagged, one line per target and kind (for the summary)."""
+        out = []
+        for st in self.states:
+            n = st.target.name
+            if len(st.target.axes) == 1:
+                other = "x" if st.target.axes == ("y",) else "y"
+                out.append(f"target {n!r}: tracked along {st.target.axes[0]} only ({other} empty)")
+            if st.n_slide:
+                out.append(
+                    f"target {n!r}: the match slid along an edge in {st.n_slide} frames "
+                    "(correlation flat in one direction): reported invalid there"
+                )
+            if st.n_border:
+                out.append(
+                    f"target {n!r}: less than {MIN_INSIDE:.0%} of its window inside the image in "
+                    f"{st.n_border} frames: reported invalid there"
+                )
+            if st.n_partial:
+                out.append(
+                    f"target {n!r}: measured with the part of its window inside the image in "
+                    f"{st.n_partial} frames (at the border)"
+                )
+        return out
 
     def reset(self) -> None:
         for st in self.states:
