@@ -30,6 +30,7 @@ from stvision.pipeline.options import ExtractOptions
 from stvision.pipeline.result import ExtractResult
 from stvision.pipeline.store import ObservationStore
 from stvision.targets import TargetsConfig, blank_untracked_axes, blank_untracked_state
+from stvision.track.sizes import size_consistency
 
 __all__ = [
     "SinkFactory",
@@ -326,6 +327,8 @@ def finish(
     store = run.store
     tg = time.perf_counter()
     plane = map_to_plane(store, config, camera, opt, run.problems)
+    corners = store.view("corners") if store.has_corners else None
+    run.problems += size_consistency(config, camera, store.names, corners, store.view("valid"))
     t_geom = time.perf_counter() - tg
 
     te = time.perf_counter()
