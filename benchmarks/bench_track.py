@@ -14,6 +14,9 @@ Metric: displacement RMS error in pixels (position minus its frame-0 value, agai
 same for the truth projected through the true camera), over frames where the method
 reports the tag (both methods' coverage reported).
 
+Besides, :mod:`benchmarks.track_real`: the real clipboard photos and beam recording, a
+re-acquisition scene and small tags.
+
 Recorded video (the ``building-model-4storey`` dataset, in a ``shared/datasets/`` folder
 beside the checkout; skipped when absent): share of the 28 dots valid in every frame, and
 floor consistency: per floor, each dot's x (and y) displacement fitted to the mean
@@ -468,8 +471,11 @@ def _consistency_rows(label, P, Q, cons, cons_q, pull, d) -> list[dict]:
 
 
 def run(quick: bool = False) -> list[dict]:
-    """All rows of the tracking benchmark."""
-    return _scenes(quick) + _video(quick)
+    """All rows of the tracking benchmark (the real photos and hard synthetic cases:
+    :mod:`benchmarks.track_real`)."""
+    from benchmarks.track_real import real_rows
+
+    return _scenes(quick) + _video(quick) + real_rows(quick)
 
 
 if __name__ == "__main__":
