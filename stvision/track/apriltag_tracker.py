@@ -32,14 +32,10 @@
   is disambiguated by distance to the prediction, and a detection whose size differs by
   more than a factor 1.6 from the tag's previous size is rejected (while tracked).
 
-Boundary with the ``apriltag`` binding (apriltag-python 3.4.5), converted once in
-:func:`corners_from_detection`: its corners have the pixel *corner* as origin (subtract
-0.5 px for OpenCV's convention) and their order does not follow its key name
-(``lb-rb-rt-lt``); :func:`stvision.geometry.order_corners` sorts them by image geometry into
-TL, TR, BR, BL as seen. Also, with ``decimate=1`` and ``blur != 0`` the binding blurs the
-caller's array *in place*: we always pass it a private copy in that case.
+Detection (two passes, windows, small tags) and the boundary with the ``apriltag`` binding:
+:mod:`stvision.track.acquire`.
 
-The module is longer than most (~800 lines) on purpose: :class:`AprilTagTracker` is one
+The module is longer than most (~710 lines) on purpose: :class:`AprilTagTracker` is one
 state machine (acquire, align, check identity, re-acquire) whose steps share the per-tag
 state; splitting it would scatter that state over modules.
 """
@@ -53,11 +49,11 @@ import numpy as np
 
 from stvision import tags
 from stvision.camera import CameraModel
-from stvision.geometry import order_corners
 from stvision.imaging import to_grey
 from stvision.records import Frame, Observation
 from stvision.targets import Target
 from stvision.track._common import MotionPredictor, invalid_observation
+from stvision.track.acquire import SMALL_TAG_PX, TagDetector, corners_from_detection
 from stvision.track.align import (
     ALIGN_FLOOR_PX,
     WARPS,
@@ -78,36 +74,11 @@ log = logging.getLogger(__name__)
 #: Tracking modes: template alignment, detection in a window around the prediction, or
 #: full-frame detection in every frame (no tracking: footage where tracking cannot help).
 MODES = ("ecc", "detect", "full")
-#: The detector's own defaults (apriltag-python): the second acquisition pass uses them.
-DEFAULT_DECIMATE, DEFAULT_BLUR = 1.0, 0.0
-#: Tags smaller than this (edge, px) are searched in their window at full resolution and
-#: without blur (the defaults: most sensitive on small tags).
-SMALL_TAG_PX = 40.0
 #: Corner standard deviation assumed for unrefined detector corners (px).
 DETECTOR_CORNER_SIGMA_PX = 0.05
 #: Absolute accuracy floor of an edge-refined reference centre (px; measured ~0.01 per axis
 #: on 75 px renders). Displacements do not carry it (it is common to all frames).
 REF_FLOOR_PX = 0.01
-
-
-def corners_from_detection(det: dict, offset_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
-    """Corners of one apriltag-python detection in OpenCV convention and image order.
-
-    Parameters
-    ----------
-    det : dict
-        A detection from ``apriltag.apriltag.detect`` (key ``'lb-rb-rt-lt'``).
-    offset_xy : (float, float)
-        Origin of the detected sub-image in the full image (x, y).
-
-    Returns
-    -------
-    ndarray
-        ``(4, 2)`` corners TL, TR, BR, BL, pixel centres at integers.
-    """
-    raw = np.asarray(det["lb-rb-rt-lt"], dtype=np.float64).reshape(4, 2)
-    c = raw - 0.5 + np.asarray(offset_xy, dtype=np.float64)
-    return order_corners(c)
 
 
 def _edge_px(corners: np.ndarray) -> float:
@@ -218,8 +189,6 @@ class AprilTagTracker:
         workers: int = 1,
         ref_refine_frames: int = 30,
     ) -> None:
-        import apriltag
-
         from stvision.errors import ConfigError
 
         if mode not in MODES:
@@ -251,66 +220,27 @@ class AprilTagTracker:
         self.reacquire_every = max(1, int(reacquire_every))
         self.lost_margin = float(lost_margin)
         self.blur = blur
-        self._full = apriltag.apriltag(
-            family, threads=threads, maxhamming=1, decimate=decimate, blur=blur, refine_edges=True
+        self.detector = TagDetector(
+            family, {t.tag_id for t in targets}, decimate=decimate, blur=blur, threads=threads
         )
-        self._full_decimate = decimate
-        # second full-frame pass for tags the first missed: the detector's own defaults
-        self._full2 = None
-        if (float(decimate), float(blur)) != (DEFAULT_DECIMATE, DEFAULT_BLUR):
-            self._full2 = apriltag.apriltag(
-                family,
-                threads=threads,
-                maxhamming=1,
-                decimate=DEFAULT_DECIMATE,
-                blur=DEFAULT_BLUR,
-                refine_edges=True,
-            )
-        self._roi_det = {
-            (dec, b): apriltag.apriltag(
-                family, threads=1, maxhamming=1, decimate=dec, blur=b, refine_edges=True
-            )
-            for dec, b in {(1.0, blur), (2.0, blur), (DEFAULT_DECIMATE, DEFAULT_BLUR)}
-        }
         self.states = [_TagState(t) for t in targets]
         for i, st in enumerate(self.states):
             st.check_phase = i
         self._by_id = {t.tag_id: i for i, t in enumerate(targets)}
         self._since_full = 10**9
-        self.n_full = 0  # full-frame detections run (diagnostics)
-        self.n_full2 = 0  # second full-frame passes (detector defaults) run
         self.n_reinit = {t.name: 0 for t in targets}  # re-acquired at a new appearance
         self.n_roi_detect = 0  # ROI detections run (diagnostics)
         self.n_ecc_fail = 0  # steady-state alignments rejected (diagnostics)
 
-    def _detect(self, det, img: np.ndarray, decimate: float, blur: float | None = None) -> list:
-        blur = self.blur if blur is None else blur
-        if decimate == 1.0 and blur != 0.0:
-            img = img.copy()  # the binding blurs its input in place in this configuration
-        else:
-            img = np.ascontiguousarray(img)
-        return list(det.detect(img))
+    @property
+    def n_full(self) -> int:
+        """Full-frame detections run (diagnostics)."""
+        return self.detector.n_full
 
-    def _full_frame(
-        self, gray: np.ndarray, want: set[int] | None = None
-    ) -> dict[int, list[np.ndarray | dict]]:
-        """Full-frame detection of the targets' tags: the configured pass, then, for tags in
-        ``want`` (default: all) it missed, a pass with the detector's own defaults (decimate
-        1, no blur: the most sensitive on small tags), so acquisition finds at least what
-        the plain detector finds."""
-        self.n_full += 1
-        found: dict[int, list] = {}
-        for d in self._detect(self._full, gray, self._full_decimate):
-            if d["id"] in self._by_id:
-                found.setdefault(int(d["id"]), []).append(d)
-        want = set(self._by_id) if want is None else want
-        if self._full2 is not None and want - set(found):
-            self.n_full2 += 1
-            for d in self._detect(self._full2, gray, DEFAULT_DECIMATE, DEFAULT_BLUR):
-                tid = int(d["id"])
-                if tid in want and tid in self._by_id and tid not in found:
-                    found.setdefault(tid, []).append(d)
-        return found
+    @property
+    def n_full2(self) -> int:
+        """Second full-frame passes (the detector's defaults) run (diagnostics)."""
+        return self.detector.n_full2
 
     def _roi_detect(
         self, gray: np.ndarray, st: _TagState, frame: int, margin_edges: float | None = None
@@ -329,36 +259,10 @@ class AprilTagTracker:
         y1 = int(min(h, np.ceil(pred[:, 1].max() + m) + 1))
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
-        dec, blur = (2.0 if L >= 60 else 1.0), self.blur
-        if L < SMALL_TAG_PX:
-            dec, blur = DEFAULT_DECIMATE, DEFAULT_BLUR
         dets = [
-            d
-            for d in self._detect(self._roi_det[(dec, blur)], gray[y0:y1, x0:x1], dec, blur)
-            if d["id"] == st.target.tag_id
+            d for d in self.detector.window(gray[y0:y1, x0:x1], L) if d["id"] == st.target.tag_id
         ]
         return self._choose(dets, st, frame, (x0, y0))
-
-    def _fine_corners(self, gray: np.ndarray, corners: np.ndarray, tag_id: int):
-        """The tag's corners from a detection at full resolution without blur (the detector's
-        most accurate setting) in a window around ``corners``; None if not found there."""
-        L = _edge_px(corners)
-        h, w = gray.shape
-        x0, y0 = np.floor(corners.min(axis=0) - 0.75 * L - 2).astype(int)
-        x1, y1 = np.ceil(corners.max(axis=0) + 0.75 * L + 3).astype(int)
-        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-        if x1 - x0 < 8 or y1 - y0 < 8:
-            return None
-        det = self._roi_det[(DEFAULT_DECIMATE, DEFAULT_BLUR)]
-        best = None
-        for d in self._detect(det, gray[y0:y1, x0:x1], DEFAULT_DECIMATE, DEFAULT_BLUR):
-            if int(d["id"]) != int(tag_id):
-                continue
-            c = corners_from_detection(d, (x0, y0))
-            dist = float(np.linalg.norm(c.mean(axis=0) - corners.mean(axis=0)))
-            if dist < 0.5 * L and (best is None or dist < best[0]):
-                best = (dist, c)
-        return None if best is None else best[1]
 
     def _choose(self, dets: list[dict], st: _TagState, frame: int, off=(0.0, 0.0)) -> tuple | None:
         best = None
@@ -386,7 +290,7 @@ class AprilTagTracker:
             if res is None and _edge_px(corners) < SMALL_TAG_PX:
                 # a small tag's corners from a decimated or blurred detection can be too far
                 # off for the fit: start again from a full-resolution detection
-                fine = self._fine_corners(gray, corners, st.target.tag_id)
+                fine = self.detector.fine_corners(gray, corners, st.target.tag_id)
                 if fine is not None:
                     corners = fine
                     res = fit_tag_model(gray, corners, st.target.tag_id, self.family, self.camera)
@@ -678,7 +582,7 @@ class AprilTagTracker:
     def _track_full(self, gray: np.ndarray, frame: Frame) -> list[Observation]:
         """``mode="full"``: every tag detected in the whole frame, each detection refined by
         the model fit; no prediction, no template."""
-        found = self._full_frame(gray)
+        found = self.detector.full_frame(gray)
         out = []
         for st in self.states:
             st.lost = True  # no size check against the previous frame: pure detection
@@ -737,7 +641,7 @@ class AprilTagTracker:
             want = {
                 st.target.tag_id for st, r in zip(self.states, results, strict=True) if r is None
             }
-            found = self._full_frame(gray, want)
+            found = self.detector.full_frame(gray, want)
             for i, st in enumerate(self.states):
                 if results[i] is None and st.target.tag_id in found:
                     r = self._choose(found[st.target.tag_id], st, frame.index)
