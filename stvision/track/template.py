@@ -16,6 +16,18 @@ Per target (``kind: template`` or ``kind: dot``):
   matches the most members (then the highest total correlation) wins, and each member is
   refined at its matched peak. A member far (> ``rigid_tol_px``) from the group's
   displacement is reported invalid instead of at a wrong place.
+- Set-up check (:mod:`stvision.track.aperture`): a patch that constrains one direction only
+  (an edge, a band) is refused unless the target declares ``axes: [y]`` (or ``[x]``); such a
+  target is tracked along that axis alone, its other coordinate held at its set-up value (and
+  left empty in the outputs).
+- During tracking, a match whose correlation surface (or matched patch) is flat in one
+  direction slides along an edge: reported invalid and counted (:meth:`PatchTracker.notes`).
+- At the image border a target is tracked with the part of its template inside the image
+  (at least half of it, 8 px each way; a dot cut by the border by its template's correlation
+  instead of its centroid); with less, it is reported invalid and counted.
+
+The module is a little over 600 lines: one tracker whose steps (set-up, local search, group
+search, border and edge checks) share the per-target state.
 """
 
 from __future__ import annotations
