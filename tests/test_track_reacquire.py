@@ -181,3 +181,41 @@ def test_clipboard_recall_vs_plain_detector_no_false_sightings(shared_dir, mode)
     assert ref == 171
     assert hits >= 0.95 * ref, (hits, ref)
     assert false == 0 and ours >= ref, (false, ours)
+
+
+def test_extract_track_detect_on_the_clipboard(shared_dir, tmp_path, capsys):
+    """`stvision extract --track detect` on the real frames: every tag the plain detector sees
+    in a frame is valid in that frame's rows."""
+    import csv
+
+    import apriltag
+
+    from stvision.cli import main
+
+    folder = shared_dir / "datasets" / "real" / "apriltag-clipboard"
+    lines = ["targets:"] + [f"  - {{name: t{i}, tag_id: {i}, size_mm: 20}}" for i in range(30)]
+    (tmp_path / "t.yaml").write_text("\n".join(lines + ["scale_mm_per_px: 0.5"]) + "\n")
+    out = tmp_path / "r.csv"
+    args = ["extract", str(folder), "--fps", "10", "--targets", str(tmp_path / "t.yaml")]
+    assert main([*args, "-o", str(out), "--track", "detect", "--no-estimate"]) == 0
+    valid = {
+        (int(r["frame"]), r["target"]) for r in csv.DictReader(out.open()) if r["valid"] == "1"
+    }
+    det = apriltag.apriltag("tag36h11")
+    seen = {
+        (k, f"t{d['id']}")
+        for k, img in enumerate(_clipboard(shared_dir))
+        for d in det.detect(img)
+        if d["id"] < 30
+    }
+    assert len(seen) == 171 and seen <= valid, len(seen - valid)
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "stvision", *args, "-o", str(out), "--track", "nonsense"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "--track" in r.stderr and len(r.stderr.strip().splitlines()) == 1
