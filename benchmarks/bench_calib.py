@@ -146,18 +146,23 @@ def run(quick: bool = False) -> list[dict]:
         f"render {t_render:.0f}",
         True,
     )
-    r = cal.std_ratio()
-    row(
-        "std LOO-lin / LOO (min..max)",
-        f"{min(r.values()):.2f}..{max(r.values()):.2f}",
-        "-",
-        "1/1.5..1.5",
-        all(1 / 1.5 <= x <= 1.5 for x in r.values()),
-    )
+    rows.append(_ratio_row(cal))
     for x in rows:
         x["metric"] = "synthetic: " + x["metric"]
-    rows += real_rows()
-    return rows
+    return rows + real_rows()
+
+
+def _ratio_row(cal) -> dict:
+    """The agreement of the linearised and the re-solved leave-one-view-out std."""
+    r = cal.std_ratio()
+    return {
+        "benchmark": "calib",
+        "metric": "std LOO-lin / LOO (min..max)",
+        "ours": f"{min(r.values()):.2f}..{max(r.values()):.2f}",
+        "anchor": "-",
+        "target": "1/1.5..1.5",
+        "pass": all(1 / 1.5 <= x <= 1.5 for x in r.values()),
+    }
 
 
 def _tutorial(files: list[Path], pattern: tuple[int, int], square: float):

@@ -222,14 +222,26 @@ def track_axis(
     d = float(k - radius) + (
         0.0 if abs(den) < 1e-12 else float(np.clip(0.5 * (m[k - 1] - m[k + 1]) / den, -0.5, 0.5))
     )
-    # one-parameter Gauss-Newton on I(y + d) ~ a T(y) + b
+    r = _gauss_newton_1d(win, t, radius + pad, d, iterations)
+    if r is None or not abs(r[0] - (k - radius)) < 1.5:
+        return None
+    return r[0], float(m[k]), r[1]
+
+
+def _gauss_newton_1d(
+    win: np.ndarray, t: np.ndarray, row0: int, d: float, iterations: int
+) -> tuple[float, float] | None:
+    """One-parameter Gauss-Newton on ``win(y + row0 + d) ~ a t(y) + b``: ``(d, variance)``."""
+    import cv2
+
+    th, tw = t.shape
     ys = np.arange(th, dtype=np.float32)[:, None] + np.zeros((1, tw), np.float32)
     xs = np.zeros((th, 1), np.float32) + np.arange(tw, dtype=np.float32)[None, :]
     tv = t.astype(np.float64).ravel()
     A = np.stack([tv, np.ones_like(tv)], axis=1)
     var = float("nan")
     for _ in range(iterations):
-        yy = ys + np.float32(radius + pad + d)
+        yy = ys + np.float32(row0 + d)
         I = cv2.remap(win, xs, yy, cv2.INTER_LINEAR).astype(np.float64).ravel()
         Ip = cv2.remap(win, xs, yy + 0.5, cv2.INTER_LINEAR).astype(np.float64).ravel()
         Im = cv2.remap(win, xs, yy - 0.5, cv2.INTER_LINEAR).astype(np.float64).ravel()
@@ -244,6 +256,4 @@ def track_axis(
         var = float(r @ r) / max(r.size - 3, 1) / gg
         if abs(step) < 1e-5:
             break
-    if not abs(d - (k - radius)) < 1.5:
-        return None
-    return d, float(m[k]), var
+    return d, var
