@@ -47,6 +47,7 @@ __all__ = [
     "tracked_axes",
     "blank_untracked_axes",
     "blank_untracked_state",
+    "blank_untracked_live",
 ]
 
 _TARGET_KEYS = {"name", "tag_id", "size_mm", "role", "template", "kind", "axes"}
@@ -370,3 +371,23 @@ def blank_untracked_state(config: TargetsConfig, names: Sequence[str], state: di
                 state[key][:, j] = np.nan
         if "std" in state:
             state["std"][:, j, k::2] = np.nan
+
+
+def blank_untracked_live(config: TargetsConfig, states: dict) -> dict:
+    """Live states (name -> :class:`~stvision.records.State`) with the untracked coordinate
+    of one-axis targets (position, velocity, acceleration and their std) set to NaN."""
+    import dataclasses
+
+    if all(len(t.axes) == 2 for t in config.targets):
+        return states
+    out = dict(states)
+    for t in config.targets:
+        if len(t.axes) == 2 or t.name not in out:
+            continue
+        st = out[t.name]
+        k = 0 if t.axes == ("y",) else 1
+        names = (("x_mm", "vx_mm_s", "ax_mm_s2"), ("y_mm", "vy_mm_s", "ay_mm_s2"))[k]
+        std = np.array(st.std, dtype=np.float64, copy=True)
+        std[k::2] = np.nan
+        out[t.name] = dataclasses.replace(st, **dict.fromkeys(names, float("nan")), std=std)
+    return out

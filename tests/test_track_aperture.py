@@ -175,3 +175,16 @@ def test_axes_validation():
     # a dot declared as x-only while its patch constrains both: allowed (x tracked alone)
     dot = _cfg([{**base, "axes": ["x"]}])
     assert dot.to_dict()["targets"][0]["axes"] == ["x"]
+
+
+def test_live_pipeline_leaves_the_untracked_axis_empty():
+    from stvision.pipeline import LivePipeline
+
+    cfg = _cfg([{"name": "p", "template": {"center_px": [60, 20], "size_px": 24}, "axes": ["y"]}])
+    live = LivePipeline(make_tracker(cfg), cfg)
+    rng = np.random.default_rng(5)
+    for k in range(5):
+        fb = live.process(Frame(k, k / 50, band_frame(0.2 * k, rng)))
+    st = fb.states["p"]
+    assert np.isnan(st.x_mm) and np.isnan(st.std[0]) and np.isfinite(st.y_mm)
+    assert st.y_mm == pytest.approx(-0.8, abs=0.03)  # 0.8 px down, 1 mm/px, y up

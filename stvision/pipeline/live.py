@@ -20,7 +20,7 @@ from stvision.geometry import PlaneMapper, check_resolution
 from stvision.pipeline.finish import build_mapper
 from stvision.records import Feedback, Frame, Observation, PlanePoint, State, nan_state
 from stvision.stats import summary_ms
-from stvision.targets import TargetsConfig
+from stvision.targets import TargetsConfig, blank_untracked_live
 
 __all__ = ["OnlineStage", "LivePipeline"]
 
@@ -168,10 +168,11 @@ class LivePipeline:
         else:
             by_pt = {p.target: p for p in points}
             states = {n: _measured_state(frame, n, by_pt.get(n)) for n in self.names}
-        return {
+        out = {
             n: states[n] if n in states else nan_state(frame.index, frame.t_s, n)
             for n in self.names
         }
+        return blank_untracked_live(self.config, out)  # one-axis targets: the other empty
 
     def process(self, frame: Frame) -> Feedback:
         """Process one frame; publish and return its :class:`Feedback`."""
