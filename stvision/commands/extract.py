@@ -25,7 +25,18 @@ Outputs: an output that is an input, or two outputs naming one file, is refused;
 existing output needs --force; every file is written to a temporary name and renamed into
 place only when complete (a failed write leaves no partial file and an earlier one intact)."""
 
-__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_rest", "extract_one"]
+__all__ = [
+    "HELP",
+    "DESCRIPTION",
+    "TRACK_MODES",
+    "add_arguments",
+    "run",
+    "parse_rest",
+    "extract_one",
+]
+
+#: ``--track`` choice -> tag tracker mode (:func:`stvision.track.make_tracker`)
+TRACK_MODES = {"ecc": "ecc", "roi": "detect", "detect": "full"}
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +112,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-estimate",
         action="store_true",
         help="skip the estimator (velocity and acceleration left empty)",
+    )
+    parser.add_argument(
+        "--track",
+        choices=tuple(TRACK_MODES),
+        default="ecc",
+        help="how tags are followed: ecc (align each tag's image in a window around its "
+        "prediction; default), roi (detect each tag in that window), detect (detect every tag "
+        "in the whole frame, every frame: for footage where tracking cannot help)",
     )
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     add_force_argument(parser)
@@ -183,11 +202,13 @@ def extract_one(
     progress: bool = False,
     jobs: int = 1,
     force: bool = False,
+    track: str = "ecc",
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
     Outputs are checked before any work (``force``: existing ones may be replaced) and
     written under temporary names renamed into place once complete (:mod:`stvision.outputs`).
+    ``track`` is a ``--track`` choice (:data:`TRACK_MODES`).
 
     Raises
     ------
@@ -237,10 +258,13 @@ def extract_one(
             raise
         return sinks
 
+    topts = {"mode": TRACK_MODES[track]}
     if jobs > 1 and Path(video).is_file():
-        return _extract_segments(video, config, cam, opts, make_sinks, outputs, fps, jobs, progress)
+        return _extract_segments(
+            video, config, cam, opts, make_sinks, outputs, fps, jobs, progress, topts
+        )
     with open_source(video, fps=fps, grey=True) as src:
-        tracker = make_tracker(config, camera=cam)
+        tracker = make_tracker(config, camera=cam, **topts)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -283,6 +307,7 @@ def _extract_segments(
     fps: float | None,
     jobs: int,
     progress: bool,
+    tracker_options: dict[str, Any],
 ) -> tuple[str, int]:
     """One video split into ``jobs`` segments tracked in parallel processes."""
     from stvision.pipeline import run_offline_segments
@@ -305,6 +330,7 @@ def _extract_segments(
             options=opts,
             sinks=make_sinks,
             progress=bar.update if bar is not None else None,
+            tracker_options=tracker_options,
         )
     finally:
         if bar is not None:
@@ -374,6 +400,7 @@ def run(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
         force=args.force,
+        track=args.track,
     )
     # every output of every video is checked before the first one starts
     for v in videos:

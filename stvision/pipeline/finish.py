@@ -29,7 +29,8 @@ from stvision.geometry import PlaneMapper, rest_positions
 from stvision.pipeline.options import ExtractOptions
 from stvision.pipeline.result import ExtractResult
 from stvision.pipeline.store import ObservationStore
-from stvision.targets import TargetsConfig
+from stvision.targets import TargetsConfig, blank_untracked_axes, blank_untracked_state
+from stvision.track.sizes import size_consistency
 
 __all__ = [
     "SinkFactory",
@@ -345,6 +346,8 @@ def finish(
     store = run.store
     tg = time.perf_counter()
     plane = map_to_plane(store, config, camera, opt, run.problems)
+    corners = store.view("corners") if store.has_corners else None
+    run.problems += size_consistency(config, camera, store.names, corners, store.view("valid"))
     t_geom = time.perf_counter() - tg
 
     te = time.perf_counter()
@@ -359,6 +362,9 @@ def finish(
         **opt.estimator_kwargs,
     )
     t_est = time.perf_counter() - te
+    # one-axis targets (axes: [y] or [x]): the untracked coordinate is left empty
+    blank_untracked_axes(config, store.names, plane.disp_mm, plane.cov_mm2)
+    blank_untracked_state(config, store.names, state)
 
     ref = config.reference
     keep = [
