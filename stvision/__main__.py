@@ -2,6 +2,6 @@
 
 import sys
 
-from stvision.cli import main
+from stvision.cli import console_main
 
-sys.exit(main())
+sys.exit(console_main())

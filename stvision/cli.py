@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import threading
 from collections.abc import Sequence
@@ -138,5 +139,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         restore_signals(handlers)
 
 
+def console_main() -> int:
+    """The ``stvision`` console script: :func:`main`, then SIGTERM/SIGHUP ignored while the
+    interpreter shuts down (the run is over and its outputs are complete: a late signal must
+    not turn a finished run into a killed one)."""
+    code = main()
+    if threading.current_thread() is threading.main_thread():
+        for name in ("SIGTERM", "SIGHUP"):
+            sig = getattr(signal, name, None)
+            if sig is not None:
+                signal.signal(sig, signal.SIG_IGN)
+    return code
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())

@@ -304,25 +304,33 @@ def _synth_video(tmp: Path, seconds: float) -> Path:
 
 @pytest.mark.slow
 def test_sigterm_on_extract_writes_what_was_measured(tmp_path: Path) -> None:
-    scene = _synth_video(tmp_path, 20.0)
+    scene = _synth_video(tmp_path, 40.0)
     out = tmp_path / "r.csv"
     p = _stvision(
-        "extract", str(scene / "video.mkv"), "--camera", str(scene / "camera.yaml"),
+        "-v", "extract", str(scene / "video.mkv"), "--camera", str(scene / "camera.yaml"),
         "--targets", str(scene / "targets.yaml"), "-o", str(out),
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
     try:
-        time.sleep(6.0)
+        # the signal is sent once the video is open (its INFO line), so it lands while the
+        # frames are tracked on any machine: 1200 frames take several seconds
+        head = []
+        for line in p.stderr:
+            head.append(line)
+            if "video.mkv:" in line:
+                break
+        time.sleep(0.5)
         p.send_signal(signal.SIGTERM)
         stdout, err = p.communicate(timeout=300)
     finally:
         p.kill()
+    err = "".join(head) + err
     if p.returncode == 0:
         pytest.skip("the extraction finished before the signal")
     assert p.returncode == 143, err
     rows = out.read_text().splitlines()
     frames = {int(r.split(",")[0]) for r in rows[1:]}
-    assert 0 < len(frames) < 600 and frames == set(range(len(frames)))
+    assert 0 < len(frames) < 1200 and frames == set(range(len(frames)))
     assert "INTERRUPTED" in stdout
 
 
