@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from stvision.errors import InputError
+from stvision.validate import finite, integer, show
 
 __all__ = ["CameraModel"]
 
@@ -42,6 +43,19 @@ log = logging.getLogger(__name__)
 _UNDISTORT_CRITERIA = (3, 100, 1e-12)  # COUNT | EPS, max iterations, epsilon
 
 _ROS_MODELS = {"plumb_bob": "pinhole", "rational_polynomial": "pinhole", "equidistant": "fisheye"}
+#: distortion_model names a camera file may give (ROS's and this module's own)
+_MODELS = {**_ROS_MODELS, "pinhole": "pinhole", "fisheye": "fisheye"}
+_MAX_SIZE_PX = 100_000  # image width and height
+_MAX_FOCAL_PX = 1e7
+#: largest |coefficient| read: beyond any lens (rational models reach tens); the lens check
+#: (CameraModel.check_lens) then tells whether the coefficients make a plausible mapping
+_MAX_DIST = 1e4
+#: a lens magnifies the image locally by 1/10 .. 10 of the ideal pinhole (barrel lenses reach
+#: ~0.5, pincushion ~1.5); beyond that the coefficients are not a lens
+_MAX_MAGNIFICATION = 10.0
+_ROUND_TRIP_PX = 0.05
+_PINHOLE_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
+_PINHOLE_NAMES += ("tau_x", "tau_y")
 
 
 @dataclass(frozen=True)
@@ -76,7 +90,10 @@ class CameraModel:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        K = np.asarray(self.K, dtype=np.float64)
+        if K.size != 9:
+            raise InputError(f"camera_matrix must be 3x3, got {K.size} values")
+        K = K.reshape(3, 3)
         dist = np.asarray(self.dist, dtype=np.float64).ravel()
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist)
@@ -88,10 +105,16 @@ class CameraModel:
                 f"{self.model} camera needs {' or '.join(map(str, ok))} distortion "
                 f"coefficients, got {dist.size}"
             )
-        if not (self.width > 0 and self.height > 0):
-            raise InputError(f"bad image size {self.width}x{self.height}")
-        if not (K[0, 0] > 0 and K[1, 1] > 0 and np.all(np.isfinite(K))):
-            raise InputError("camera matrix must have positive focal lengths")
+        integer("image_width", self.width, 1, _MAX_SIZE_PX, unit="px")
+        integer("image_height", self.height, 1, _MAX_SIZE_PX, unit="px")
+        _check_matrix(K, self.width, self.height)
+        names = _dist_names(self.model, dist.size)
+        for name, value in zip(names, dist, strict=True):
+            finite(f"distortion coefficient {name}", value, -_MAX_DIST, _MAX_DIST)
+        if self.rms_px is not None:
+            finite("rms_px", self.rms_px, 0, 1e4, unit="px")
+        for key, value in (self.std_intrinsics or {}).items():
+            finite(f"std_intrinsics.{key}", value, 0)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -219,135 +242,117 @@ class CameraModel:
             axis=1,
         )
 
+    # ------------------------------------------------------------------ checks
+    def check_lens(self) -> None:
+        """Refuse distortion coefficients that are not a plausible lens.
+
+        On an 11 x 11 grid of pixels over the whole image: undistorting and distorting again
+        must come back within 0.05 px (the mapping is one-to-one and invertible), the
+        distortion must not fold the image (positive Jacobian determinant), and (pinhole
+        model) its local linear magnification relative to the ideal pinhole must stay within
+        1/10 .. 10 (``k1 = 1e6`` squeezes a 60 degree view into half a degree: 21x).
+
+        Raises
+        ------
+        InputError
+            Naming the pixel where the check fails and by how much.
+
+        References
+        ----------
+        Brown, D. C. (1966). Decentering distortion of lenses. *Photogrammetric Engineering*
+        32(3), 444-462 (the radial-tangential model: one-to-one within the image for a
+        real lens).
+        """
+        if self.dist.size == 0 or not np.any(self.dist):
+            return
+        w, h = self.size
+        u, v = np.meshgrid(np.linspace(0, w - 1, 11), np.linspace(0, h - 1, 11))
+        grid = np.stack([u.ravel(), v.ravel()], axis=1)
+        xy = self.undistort(grid)
+        ok = np.all(np.isfinite(xy), axis=1)
+        if self.model == "pinhole" and not ok.all():
+            k = int(np.argmin(ok))
+            raise InputError(
+                f"the distortion coefficients are not a lens: pixel {_px(grid[k])} has no "
+                "undistorted position"
+            )
+        grid, xy = grid[ok], xy[ok]
+        if grid.size == 0:
+            return
+        err = np.hypot(*(self.distort(xy) - grid).T)
+        k = int(np.argmax(err))
+        if not err[k] <= _ROUND_TRIP_PX:
+            raise InputError(
+                "the distortion coefficients are not a lens (not one-to-one over the image): "
+                f"pixel {_px(grid[k])} comes back {err[k]:.3g} px away through undistort and "
+                f"distort (at most {_ROUND_TRIP_PX} px)"
+            )
+        e = 1e-6
+        ju = (self.distort(xy + [e, 0]) - self.distort(xy - [e, 0])) / (2 * e)
+        jv = (self.distort(xy + [0, e]) - self.distort(xy - [0, e])) / (2 * e)
+        det = (ju[:, 0] * jv[:, 1] - ju[:, 1] * jv[:, 0]) / (self.fx * self.fy)
+        k = int(np.argmin(det))
+        if not det[k] > 0:
+            raise InputError(
+                f"the distortion coefficients fold the image near pixel {_px(grid[k])} "
+                "(not one-to-one): not a lens"
+            )
+        if self.model == "pinhole":
+            mag = np.sqrt(det)
+            k = int(np.argmax(np.maximum(mag, 1 / mag)))
+            if not 1 / _MAX_MAGNIFICATION <= mag[k] <= _MAX_MAGNIFICATION:
+                raise InputError(
+                    f"the distortion coefficients are not a plausible lens: they magnify the "
+                    f"image {mag[k]:.3g}x at pixel {_px(grid[k])} (an ideal lens: 1x; "
+                    f"accepted {1 / _MAX_MAGNIFICATION:g}x .. {_MAX_MAGNIFICATION:g}x)"
+                )
+
     # ------------------------------------------------------------------ files
     @classmethod
     def load(cls, path: str | Path) -> CameraModel:
         """Read a camera file: OpenCV FileStorage YAML/XML/JSON or ROS ``camera_info`` YAML.
 
+        Every field is checked (numbers finite and in range, a known distortion model, a
+        matrix of the size it says, a plausible lens: :meth:`check_lens`); a file without
+        distortion coefficients is read as an ideal lens, with a warning.
+
         Raises
         ------
         InputError
-            If the file is missing, unreadable or lacks a required key.
+            If the file is missing, unreadable, not text, or has a missing or bad field
+            (the message names the file and the field).
         """
         path = Path(path)
         if not path.is_file():
             raise InputError(f"camera file not found: {path}")
         try:
-            head = path.read_text(errors="replace")[:64].lstrip()
+            raw = path.read_bytes()
         except OSError as exc:
             raise InputError(f"cannot read camera file {path}: {exc.strerror}") from None
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            text = ""
+        if not text.strip() or "\0" in text:
+            why = "empty" if not raw.strip() else "not a text file"
+            raise InputError(f"camera file {path} is {why} (OpenCV or ROS camera YAML expected)")
+        head = text[:64].lstrip()
         if head.startswith(("%YAML", "<?xml", "{")):
-            return cls._load_filestorage(path)
-        return cls._load_ros(path)
-
-    @classmethod
-    def _load_filestorage(cls, path: Path) -> CameraModel:
-        import cv2
-
+            fields = _read_filestorage(path)
+        else:
+            fields = _read_ros(path, text)
         try:
-            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        except cv2.error as exc:
-            raise InputError(f"cannot parse camera file {path}: {exc.err}") from None
-        try:
-            if not fs.isOpened():
-                raise InputError(f"cannot parse camera file {path}")
-
-            def need(key: str) -> Any:
-                node = fs.getNode(key)
-                if node.empty():
-                    raise InputError(f"camera file {path} lacks '{key}'")
-                return node
-
-            width = int(need("image_width").real())
-            height = int(need("image_height").real())
-            K = need("camera_matrix").mat()
-            if K is None or K.shape != (3, 3):
-                raise InputError(f"camera file {path}: 'camera_matrix' must be a 3x3 matrix")
-            dnode = fs.getNode("distortion_coefficients")
-            dist = np.zeros(0) if dnode.empty() else dnode.mat()
-            if dist is None:
-                raise InputError(f"camera file {path}: 'distortion_coefficients' is not a matrix")
-            mnode = fs.getNode("distortion_model")
-            model = "pinhole"
-            if not mnode.empty():
-                model = _ROS_MODELS.get(mnode.string(), mnode.string())
-            rnode = fs.getNode("rms_px")
-            rms = None if rnode.empty() else float(rnode.real())
-            snode = fs.getNode("std_intrinsics")
-            std = None
-            if not snode.empty() and snode.isMap():
-                std = {k: float(snode.getNode(k).real()) for k in snode.keys()}
-            meta: dict[str, Any] = {}
-            root = fs.root()
-            known = {
-                "image_width",
-                "image_height",
-                "camera_matrix",
-                "distortion_coefficients",
-                "distortion_model",
-                "rms_px",
-                "std_intrinsics",
-            }
-            for key in root.keys():
-                if key in known:
-                    continue
-                node = root.getNode(key)
-                if node.isString():
-                    meta[key] = node.string()
-                elif node.isReal() or node.isInt():
-                    meta[key] = node.real()
-        finally:
-            fs.release()
-        return cls(width, height, K, dist.ravel(), model, rms, std, meta)
-
-    @classmethod
-    def _load_ros(cls, path: Path) -> CameraModel:
-        import yaml
-
-        try:
-            data = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise InputError(f"cannot parse camera file {path}: {exc}") from None
-        if not isinstance(data, dict):
-            raise InputError(f"camera file {path} is not a YAML mapping")
-
-        def mat(key: str, shape: tuple[int, ...] | None) -> np.ndarray:
-            if key not in data:
-                raise InputError(f"camera file {path} lacks '{key}'")
-            node = data[key]
-            values = node.get("data") if isinstance(node, dict) else node
-            try:
-                arr = np.asarray(values, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise InputError(f"camera file {path}: '{key}' is not numeric") from None
-            if shape is not None:
-                if arr.size != int(np.prod(shape)):
-                    raise InputError(f"camera file {path}: '{key}' must have {shape} values")
-                arr = arr.reshape(shape)
-            return arr
-
-        for key in ("image_width", "image_height"):
-            if key not in data:
-                raise InputError(f"camera file {path} lacks '{key}'")
-        K = mat("camera_matrix", (3, 3))
-        dist = (
-            mat("distortion_coefficients", None).ravel()
-            if "distortion_coefficients" in data
-            else np.zeros(0)
-        )
-        model = _ROS_MODELS.get(str(data.get("distortion_model", "plumb_bob")), "pinhole")
-        std = data.get("std_intrinsics")
-        rms = data.get("rms_px")
-        return cls(
-            int(data["image_width"]),
-            int(data["image_height"]),
-            K,
-            dist,
-            model,
-            None if rms is None else float(rms),
-            {k: float(v) for k, v in std.items()} if isinstance(std, dict) else None,
-            {"camera_name": data["camera_name"]} if "camera_name" in data else {},
-        )
+            if "dist" not in fields:
+                log.warning(
+                    "camera file %s has no distortion_coefficients: read as an ideal lens "
+                    "(no distortion)",
+                    path,
+                )
+            cam = cls(**fields)
+            cam.check_lens()
+        except InputError as exc:
+            raise InputError(f"camera file {path}: {exc}") from None
+        return cam
 
     def save(self, path: str | Path, **extra: Any) -> Path:
         """Write an OpenCV FileStorage YAML file (readable by ``cv2.FileStorage``).
@@ -446,3 +451,214 @@ def _write_map(fs: Any, name: str, mapping: dict[str, Any]) -> None:
         else:
             fs.write(str(key), str(value))
     fs.endWriteStruct()
+
+
+def _px(uv: np.ndarray) -> str:
+    return f"({uv[0]:.0f}, {uv[1]:.0f})"
+
+
+def _dist_names(model: str, n: int) -> tuple[str, ...]:
+    if model == "fisheye":
+        return ("k1", "k2", "k3", "k4")[:n]
+    return _PINHOLE_NAMES[:n]
+
+
+def _check_matrix(K: np.ndarray, width: int, height: int) -> None:
+    """``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with finite, plausible entries."""
+    for (i, j), name in np.ndenumerate(
+        np.array([["fx", "skew", "cx"], ["K[1,0]", "fy", "cy"], ["K[2,0]", "K[2,1]", "K[2,2]"]])
+    ):
+        if not np.isfinite(K[i, j]):
+            raise InputError(f"camera_matrix {name} is not finite ({K[i, j]})")
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or abs(K[2, 2] - 1) > 1e-9:
+        raise InputError(
+            "camera_matrix must be [[fx, skew, cx], [0, fy, cy], [0, 0, 1]], got "
+            f"{np.array2string(K, separator=', ').replace(chr(10), '')}"
+        )
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise InputError("camera matrix must have positive focal lengths")
+    finite("camera_matrix fx", K[0, 0], 0, _MAX_FOCAL_PX, lo_open=True, unit="px")
+    finite("camera_matrix fy", K[1, 1], 0, _MAX_FOCAL_PX, lo_open=True, unit="px")
+    finite("camera_matrix skew", K[0, 1], -K[0, 0], K[0, 0], unit="px")
+    # the principal point near the image (within one image size of it)
+    finite("camera_matrix cx", K[0, 2], -width, 2 * width, unit="px")
+    finite("camera_matrix cy", K[1, 2], -height, 2 * height, unit="px")
+
+
+def _read_filestorage(path: Path) -> dict[str, Any]:
+    """The fields of an OpenCV FileStorage camera file (keyword arguments of CameraModel)."""
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as exc:
+        msg = getattr(exc, "err", "") or "not OpenCV FileStorage YAML/XML/JSON"
+        raise InputError(f"cannot parse camera file {path}: {msg}") from None
+    try:
+        if not fs.isOpened():
+            raise InputError(f"cannot parse camera file {path}")
+        try:
+            return _filestorage_fields(path, fs)
+        except cv2.error as exc:  # a matrix whose data does not match rows x cols x dt
+            raise InputError(f"camera file {path}: malformed matrix ({exc.err})") from None
+    finally:
+        fs.release()
+
+
+def _fs_number(path: Path, fs: Any, key: str) -> float:
+    node = fs.getNode(key)
+    if node.empty():
+        raise InputError(f"camera file {path} lacks '{key}'")
+    if not (node.isInt() or node.isReal()):
+        raise InputError(f"camera file {path}: '{key}' must be a number")
+    return node.real()
+
+
+def _fs_matrix(path: Path, fs: Any, key: str) -> np.ndarray:
+    node = fs.getNode(key)
+    m = node.mat() if node.isMap() else None
+    if m is None:
+        raise InputError(f"camera file {path}: '{key}' is not a matrix (!!opencv-matrix)")
+    return np.asarray(m, dtype=np.float64)
+
+
+def _filestorage_fields(path: Path, fs: Any) -> dict[str, Any]:
+    width = _fs_number(path, fs, "image_width")
+    height = _fs_number(path, fs, "image_height")
+    if fs.getNode("camera_matrix").empty():
+        raise InputError(f"camera file {path} lacks 'camera_matrix'")
+    K = _fs_matrix(path, fs, "camera_matrix")
+    if K.shape != (3, 3):
+        raise InputError(f"camera file {path}: 'camera_matrix' must be a 3x3 matrix")
+    out: dict[str, Any] = {
+        "width": integer(f"camera file {path}: image_width", width, 1, _MAX_SIZE_PX),
+        "height": integer(f"camera file {path}: image_height", height, 1, _MAX_SIZE_PX),
+        "K": K,
+    }
+    if not fs.getNode("distortion_coefficients").empty():
+        out["dist"] = _fs_matrix(path, fs, "distortion_coefficients").ravel()
+    mnode = fs.getNode("distortion_model")
+    if not mnode.empty():
+        out["model"] = _model(path, mnode.string() if mnode.isString() else mnode.real())
+    if not fs.getNode("rms_px").empty():
+        out["rms_px"] = _fs_number(path, fs, "rms_px")
+    snode = fs.getNode("std_intrinsics")
+    if not snode.empty():
+        if not snode.isMap():
+            raise InputError(f"camera file {path}: 'std_intrinsics' must be a map")
+        out["std_intrinsics"] = {k: _std_value(path, k, snode.getNode(k)) for k in snode.keys()}
+    meta: dict[str, Any] = {}
+    root = fs.root()
+    for key in root.keys():
+        if key in _KNOWN_KEYS:
+            continue
+        node = root.getNode(key)
+        if node.isString():
+            meta[key] = node.string()
+        elif node.isReal() or node.isInt():
+            meta[key] = node.real()
+    out["meta"] = meta
+    return out
+
+
+def _std_value(path: Path, key: str, node: Any) -> float:
+    if not (node.isInt() or node.isReal()):
+        raise InputError(f"camera file {path}: 'std_intrinsics.{key}' must be a number")
+    return node.real()
+
+
+_KNOWN_KEYS = {
+    "image_width",
+    "image_height",
+    "camera_matrix",
+    "distortion_coefficients",
+    "distortion_model",
+    "rms_px",
+    "std_intrinsics",
+}
+
+
+def _model(path: Path, name: Any) -> str:
+    model = _MODELS.get(str(name).strip().lower()) if isinstance(name, str) else None
+    if model is None:
+        raise InputError(
+            f"camera file {path}: unknown distortion_model {show(name)} ({', '.join(_MODELS)})"
+        )
+    return model
+
+
+def _read_ros(path: Path, text: str) -> dict[str, Any]:
+    """The fields of a ROS ``camera_info`` YAML file (keyword arguments of CameraModel)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise InputError(f"cannot parse camera file {path}: not valid YAML{at}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"camera file {path} is not a YAML mapping")
+
+    def num(key: str) -> Any:
+        if key not in data:
+            raise InputError(f"camera file {path} lacks '{key}'")
+        v = data[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise InputError(f"camera file {path}: '{key}' must be a number, got {show(v)}")
+        return v
+
+    out: dict[str, Any] = {
+        "width": integer(f"camera file {path}: image_width", num("image_width"), 1, _MAX_SIZE_PX),
+        "height": integer(
+            f"camera file {path}: image_height", num("image_height"), 1, _MAX_SIZE_PX
+        ),
+        "K": _ros_matrix(path, data, "camera_matrix", (3, 3)),
+    }
+    if "distortion_coefficients" in data:
+        out["dist"] = _ros_matrix(path, data, "distortion_coefficients", None).ravel()
+    if "distortion_model" in data:
+        out["model"] = _model(path, data["distortion_model"])
+    if data.get("rms_px") is not None:
+        out["rms_px"] = num("rms_px")
+    std = data.get("std_intrinsics")
+    if std is not None:
+        if not isinstance(std, dict):
+            raise InputError(f"camera file {path}: 'std_intrinsics' must be a mapping")
+        out["std_intrinsics"] = {}
+        for k, v in std.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise InputError(
+                    f"camera file {path}: 'std_intrinsics.{k}' must be a number, got {show(v)}"
+                )
+            out["std_intrinsics"][str(k)] = float(v)
+    if "camera_name" in data:
+        out["meta"] = {"camera_name": str(data["camera_name"])}
+    return out
+
+
+def _ros_matrix(path: Path, data: dict, key: str, shape: tuple[int, int] | None) -> np.ndarray:
+    if key not in data:
+        raise InputError(f"camera file {path} lacks '{key}'")
+    node = data[key]
+    values = node.get("data") if isinstance(node, dict) else node
+    if not isinstance(values, list) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in values
+    ):
+        raise InputError(f"camera file {path}: '{key}' data must be a list of numbers")
+    arr = np.asarray(values, dtype=np.float64)
+    if isinstance(node, dict) and ("rows" in node or "cols" in node):
+        r, c = node.get("rows"), node.get("cols")
+        if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in (r, c)):
+            raise InputError(f"camera file {path}: '{key}' rows and cols must be integers")
+        if r * c != arr.size:
+            raise InputError(
+                f"camera file {path}: '{key}' has {arr.size} values, rows x cols = {r}x{c}"
+            )
+        if shape is not None and (r, c) != shape:
+            raise InputError(f"camera file {path}: '{key}' must be {shape[0]}x{shape[1]}")
+    if shape is not None:
+        if arr.size != shape[0] * shape[1]:
+            raise InputError(f"camera file {path}: '{key}' must have {shape} values")
+        arr = arr.reshape(shape)
+    return arr
