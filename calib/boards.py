@@ -36,6 +36,7 @@ board at ``dpi`` has its edges exactly where the object points say.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,7 @@ import numpy as np
 
 from stvision import tags
 from stvision.errors import ConfigError, InputError
+from stvision.validate import check_memory, finite, integer
 
 __all__ = [
     "Board",
@@ -65,6 +67,12 @@ APRILGRID_FAMILIES = tuple(f for f in tags.FAMILIES if tags.family(f).outer_bord
 
 # (x0, y0, x1, y1, value) in print-frame mm; value 0 = black, 255 = white
 Rect = tuple[float, float, float, float, float]
+
+_BAND_BYTES = 64 * 2**20  # rasterise in bands of rows of about this size
+#: most squares, tags or corners along one side of a board
+MAX_PER_SIDE = 500
+#: largest square, tag or marker edge and margin, mm
+MAX_MM = 10_000.0
 
 
 def rasterize(
@@ -102,31 +110,51 @@ def rasterize(
     ndarray
         float32 image.
     """
+    if not (math.isfinite(px_per_mm) and px_per_mm > 0):
+        raise ConfigError(f"the resolution must be finite and > 0 px/mm, got {px_per_mm}")
     if shape is None:
-        shape = (int(round(height_mm * px_per_mm)), int(round(width_mm * px_per_mm)))
+        size = (height_mm * px_per_mm, width_mm * px_per_mm)
+        if not all(math.isfinite(v) and 0 < v < 1e12 for v in size):
+            raise ConfigError(
+                f"cannot render {width_mm:g} x {height_mm:g} mm at {px_per_mm:g} px/mm"
+            )
+        shape = (max(1, int(round(size[0]))), max(1, int(round(size[1]))))
     rows, cols = shape
     xs = np.unique(np.array([paper_edge for r in rects for paper_edge in (r[0], r[2])]))
     ys = np.unique(np.array([paper_edge for r in rects for paper_edge in (r[1], r[3])]))
     # paint on the cell grid defined by all rectangle edges (+ paper outside)
     xs = np.concatenate([[-1e9], xs, [1e9]])
     ys = np.concatenate([[-1e9], ys, [1e9]])
+    band = int(min(rows, max(1, _BAND_BYTES // (8 * (cols + ys.size)))))
+    # the float32 image and the 8-bit copy callers make, the weights, one band
+    need = 5.0 * rows * cols + 8.0 * cols * (xs.size + ys.size)
+    need += 8.0 * band * (ys.size + cols) + 8.0 * xs.size * ys.size
+    check_memory(
+        f"rendering a {cols} x {rows} px image",
+        need,
+        hint="use a lower --dpi or a smaller size",
+    )
     cells = np.full((ys.size - 1, xs.size - 1), paper, dtype=np.float64)
     for x0, y0, x1, y1, value in rects:
         c0, c1 = np.searchsorted(xs, [x0, x1])
         r0, r1 = np.searchsorted(ys, [y0, y1])
         cells[r0:r1, c0:c1] = value
 
-    def weights(edges: np.ndarray, n: int, start: float) -> np.ndarray:
+    def weights(edges: np.ndarray, p: np.ndarray, start: float) -> np.ndarray:
         # overlap length (in pixels) of pixel p with cell c
-        p0 = start * px_per_mm + np.arange(n)[:, None]
+        p0 = start * px_per_mm + p[:, None]
         e = edges * px_per_mm
         lo = np.maximum(p0, e[None, :-1])
         hi = np.minimum(p0 + 1.0, e[None, 1:])
         return np.clip(hi - lo, 0.0, None)
 
-    Wx = weights(xs, cols, x0_mm)
-    Wy = weights(ys, rows, y0_mm)
-    return (Wy @ cells @ Wx.T).astype(np.float32)
+    # in bands of rows, so that the memory used is the image's (float32) and one band's
+    cx = cells @ weights(xs, np.arange(cols), x0_mm).T  # (cells rows, cols)
+    out = np.empty((rows, cols), dtype=np.float32)
+    for r0 in range(0, rows, band):
+        r1 = min(rows, r0 + band)
+        out[r0:r1] = weights(ys, np.arange(r0, r1), y0_mm) @ cx
+    return out
 
 
 def cells_rects(cells: np.ndarray, x0: float, y0: float, size: float) -> list[Rect]:
@@ -244,9 +272,12 @@ class Board:
         rows); the image is ``round(size_mm * dpi / 25.4)`` pixels, so its physical size
         matches :attr:`size_mm` to within half a pixel per side.
         """
+        dpi = finite("--dpi", dpi, 0, 10_000, lo_open=True, err=ConfigError)
         w, h = self.size_mm
         img = rasterize(self.rects(), w, h, dpi / 25.4)
-        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        np.rint(img, out=img)
+        np.clip(img, 0, 255, out=img)
+        return img.astype(np.uint8)
 
     def describe(self) -> str:
         """One line: kind, layout and physical size."""
@@ -255,6 +286,27 @@ class Board:
 
     def _layout_text(self) -> str:
         return ""
+
+
+def _check_pair(key: str, value: Any, lo: int) -> tuple[int, int]:
+    """``[cols, rows]``: two integers in ``lo .. MAX_PER_SIDE`` (never truncated)."""
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ConfigError(f"'{key}' must be a list [cols, rows], got {value!r}")
+    return (
+        integer(f"'{key}' cols", value[0], lo, MAX_PER_SIDE, err=ConfigError),
+        integer(f"'{key}' rows", value[1], lo, MAX_PER_SIDE, err=ConfigError),
+    )
+
+
+def _check_mm(key: str, value: Any) -> float:
+    return finite(key, value, 0, MAX_MM, lo_open=True, unit="mm", err=ConfigError)
+
+
+def _check_margin(board: Board) -> None:
+    m = board.margin_mm
+    if not (isinstance(m, (int, float)) and not isinstance(m, bool) and m == -1.0):
+        m = finite("margin_mm", m, 0, MAX_MM, unit="mm", err=ConfigError)  # -1: the default
+    object.__setattr__(board, "margin_mm", float(m))
 
 
 @dataclass(frozen=True)
@@ -267,11 +319,11 @@ class Checkerboard(Board):
     kind = "checkerboard"
 
     def __post_init__(self) -> None:
-        c, r = self.inner_corners
-        if c < 2 or r < 2:
-            raise ConfigError(f"checkerboard inner_corners must be >= 2 each, got {c}x{r}")
-        if self.square_mm <= 0:
-            raise ConfigError("checkerboard square_mm must be positive")
+        object.__setattr__(
+            self, "inner_corners", _check_pair("inner_corners", self.inner_corners, 2)
+        )
+        object.__setattr__(self, "square_mm", _check_mm("square_mm", self.square_mm))
+        _check_margin(self)
 
     def _default_margin(self) -> float:
         return self.square_mm
@@ -334,12 +386,16 @@ class CharucoBoard(Board):
     def __post_init__(self) -> None:
         import cv2
 
-        c, r = self.squares
-        if c < 2 or r < 2:
-            raise ConfigError(f"charuco squares must be >= 2 each, got {c}x{r}")
+        c, r = _check_pair("squares", self.squares, 2)
+        object.__setattr__(self, "squares", (c, r))
+        object.__setattr__(self, "square_mm", _check_mm("square_mm", self.square_mm))
+        object.__setattr__(self, "marker_mm", _check_mm("marker_mm", self.marker_mm))
+        _check_margin(self)
         if not 0 < self.marker_mm < self.square_mm:
             raise ConfigError("charuco needs 0 < marker_mm < square_mm")
-        if not hasattr(cv2.aruco, str(self.dictionary)):
+        if not str(self.dictionary).startswith("DICT_") or not hasattr(
+            cv2.aruco, str(self.dictionary)
+        ):
             raise ConfigError(f"unknown aruco dictionary {self.dictionary!r}")
         nmark = (c * r) // 2
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
@@ -430,9 +486,14 @@ class AprilGrid(Board):
     kind = "aprilgrid"
 
     def __post_init__(self) -> None:
-        c, r = self.tags
-        if c < 1 or r < 1 or c * r < 2:
+        c, r = _check_pair("tags", self.tags, 1)
+        object.__setattr__(self, "tags", (c, r))
+        if c * r < 2:
             raise ConfigError(f"aprilgrid needs at least 2 tags, got {c}x{r}")
+        object.__setattr__(self, "tag_mm", _check_mm("tag_mm", self.tag_mm))
+        spacing = finite("spacing", self.spacing, 0, 2, lo_open=True, hi_open=True, err=ConfigError)
+        object.__setattr__(self, "spacing", spacing)
+        _check_margin(self)
         if self.tag_mm <= 0 or not 0 < self.spacing < 2:
             raise ConfigError("aprilgrid needs tag_mm > 0 and 0 < spacing < 2")
         if self.family not in APRILGRID_FAMILIES:
@@ -517,6 +578,17 @@ _KINDS: dict[str, tuple[type[Board], dict[str, str]]] = {
 }
 
 
+def _yaml_number(source: str, key: str, value: Any) -> Any:
+    """A number; also a string such as ``3e1`` (YAML 1.1, PyYAML's, reads an exponent
+    without a dot as a string)."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            raise ConfigError(f"{source}: '{key}' must be a number, got {value!r}") from None
+    return value
+
+
 def parse_board(data: Any, source: str = "board") -> Board:
     """Build a board from its YAML mapping.
 
@@ -539,25 +611,25 @@ def parse_board(data: Any, source: str = "board") -> Board:
                 continue
             raise ConfigError(f"{source}: {kind} board lacks '{key}'")
         value = data[key]
-        try:
-            if typ == "pair":
-                if not isinstance(value, (list, tuple)) or len(value) != 2:
-                    raise ValueError
-                value = (int(value[0]), int(value[1]))
-            elif typ == "float":
-                value = float(value)
-            else:
-                value = str(value)
-        except (TypeError, ValueError):
-            want = "a list [cols, rows]" if typ == "pair" else f"a {typ}"
-            raise ConfigError(f"{source}: '{key}' must be {want}, got {value!r}") from None
-        kwargs[key] = value
+        if typ == "pair":
+            if not isinstance(value, (list, tuple)) or len(value) != 2:
+                raise ConfigError(f"{source}: '{key}' must be a list [cols, rows], got {value!r}")
+            value = tuple(value)
+        elif typ == "str":
+            if not isinstance(value, str):
+                raise ConfigError(f"{source}: '{key}' must be a string, got {value!r}")
+        else:
+            value = _yaml_number(source, key, value)
+        kwargs[key] = value  # numbers are checked (finite, in range) by the board itself
     if "margin_mm" in data:
-        kwargs["margin_mm"] = float(data["margin_mm"])
+        kwargs["margin_mm"] = _yaml_number(source, "margin_mm", data["margin_mm"])
     unknown = set(data) - set(spec) - {"kind", "margin_mm"}
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {', '.join(sorted(map(str, unknown)))}")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
 
 
 def load_board(path: str | Path) -> Board:
@@ -576,7 +648,13 @@ def load_board(path: str | Path) -> Board:
     if not path.is_file():
         raise InputError(f"board file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise InputError(f"cannot read board file {path}: {exc}") from None
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"cannot read board file {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"board file {path} is not a text file (YAML expected)") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise InputError(f"cannot read board file {path}: not valid YAML{at}") from None
     return parse_board(data, str(path))

@@ -26,6 +26,7 @@ Validation errors name the file and the bad key or value.
 
 from __future__ import annotations
 
+import unicodedata
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +37,7 @@ import numpy as np
 from stvision import tags
 from stvision.errors import ConfigError
 from stvision.tags import FAMILIES
+from stvision.validate import finite, integer, show
 
 __all__ = [
     "AXES",
@@ -167,12 +169,32 @@ class TargetsConfig:
         return path
 
 
+#: largest tag or patch edge accepted, mm (a 10 m target is beyond any specimen)
+_MAX_SIZE_MM = 10_000.0
+#: largest |pixel coordinate| of a template centre (images up to 100 000 px)
+_MAX_PX = 100_000.0
+_MAX_PATCH_PX = 4096
+
+
 def _num(src: str, where: str, value: Any, *, positive: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{src}: {where} must be a number, got {value!r}")
-    if positive and not value > 0:
-        raise ConfigError(f"{src}: {where} must be > 0, got {value!r}")
-    return float(value)
+    """A finite number (``positive``: in (0, 10000], a size in mm or mm/px)."""
+    if positive:
+        return finite(f"{src}: {where}", value, 0, _MAX_SIZE_MM, lo_open=True, err=ConfigError)
+    return finite(f"{src}: {where}", value, -_MAX_PX, _MAX_PX, err=ConfigError)
+
+
+def _check_name(src: str, where: str, name: Any) -> str:
+    """A target name: a non-empty string without control characters (a newline or tab
+    would break the one-line messages and the CSV rows that carry it)."""
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError(f"{src}: {where} needs a 'name' (a non-empty string)")
+    bad = [c for c in name if unicodedata.category(c)[0] == "C"]
+    if bad:
+        raise ConfigError(
+            f"{src}: {where}: name {show(name)} contains a control character "
+            f"({show(bad[0])}): use letters, digits, spaces and punctuation"
+        )
+    return name
 
 
 def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
@@ -210,9 +232,7 @@ def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
             raise ConfigError(
                 f"{src}: {where} has unknown key(s) {', '.join(sorted(map(str, bad)))}"
             )
-        name = item.get("name")
-        if not isinstance(name, str) or not name.strip():
-            raise ConfigError(f"{src}: {where} needs a 'name' (a non-empty string)")
+        name = _check_name(src, where, item.get("name"))
         if name in names:
             raise ConfigError(f"{src}: duplicate target name {name!r}")
         names.add(name)
@@ -250,10 +270,14 @@ def _template_target(src: str, item: dict, name: str, role: str) -> Target:
         raise ConfigError(f"{src}: {where}: template.center_px must be [x, y]")
     cx = _num(src, f"{where}: template.center_px", c[0], positive=False)
     cy = _num(src, f"{where}: template.center_px", c[1], positive=False)
-    size_px = tpl.get("size_px", 48)
-    size_px = _num(src, f"{where}: template.size_px", size_px)
-    if size_px < 8 or size_px != int(size_px):
-        raise ConfigError(f"{src}: {where}: template.size_px must be an integer >= 8")
+    size_px = integer(
+        f"{src}: {where}: template.size_px",
+        tpl.get("size_px", 48),
+        8,
+        _MAX_PATCH_PX,
+        unit="px",
+        err=ConfigError,
+    )
     kind = item.get("kind", "template")
     if kind not in ("template", "dot"):
         raise ConfigError(f"{src}: {where}: kind must be 'template' or 'dot', got {kind!r}")

@@ -63,13 +63,22 @@ def range_text(
     lo: float | None, hi: float | None, *, lo_open: bool = False, hi_open: bool = False
 ) -> str:
     """``"(0, 10000]"``, ``">= 0"``, ``"<= 5"`` or ``""`` for a range."""
+    lo, hi = _num_text(lo), _num_text(hi)
     if lo is not None and hi is not None:
-        return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
     if lo is not None:
-        return f"{'>' if lo_open else '>='} {lo:g}"
+        return f"{'>' if lo_open else '>='} {lo}"
     if hi is not None:
-        return f"{'<' if hi_open else '<='} {hi:g}"
+        return f"{'<' if hi_open else '<='} {hi}"
     return ""
+
+
+def _num_text(x: float | None) -> str | None:
+    if x is None:
+        return None
+    if isinstance(x, int) or (float(x).is_integer() and abs(x) < 1e7):
+        return str(int(x))
+    return f"{x:g}"
 
 
 def _in_range(x: float, lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> bool:

@@ -13,6 +13,7 @@ from typing import Any
 from loop.commands._case import add_case_arguments
 from stvision.commands.listen import add_receiver_arguments, receiver_options
 from stvision.errors import UserError
+from stvision.validate import arg_float
 
 HELP = "run a controller and plant simulator in real time, fed by the live UDP stream"
 DESCRIPTION = (
@@ -44,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--duration",
-        type=float,
+        type=arg_float(1, 1e6, unit="s"),
         default=None,
         metavar="S",
         help="run S seconds (the reference is the record's first S - 1 s, padded and tapered); "
@@ -52,12 +53,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--timeout-ms",
-        type=float,
+        type=arg_float(0, 1e6, lo_open=True, unit="ms"),
         default=25.0,
         help="watchdog: no fresh vision data for this long -> hold and fade",
     )
     parser.add_argument(
-        "--fade-ms", type=float, default=200.0, help="watchdog: fade-out and fade-in duration"
+        "--fade-ms",
+        type=arg_float(0, 1e6, lo_open=True, unit="ms"),
+        default=200.0,
+        help="watchdog: fade-out and fade-in duration",
     )
     parser.add_argument(
         "--noise",
@@ -72,21 +76,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(no 'stvision live' needed; vision and plant agree)",
     )
     parser.add_argument(
-        "--loopback-fps", type=float, default=240.0, help="frame rate of --loopback-scene"
+        "--loopback-fps",
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
+        default=240.0,
+        help="frame rate of --loopback-scene",
     )
     parser.add_argument(
         "--wait",
-        type=float,
+        type=arg_float(0, 1e6, unit="s"),
         default=0.0,
         metavar="S",
         help="wait up to S s for the first datagram before starting (0: start at once)",
     )
     parser.add_argument(
-        "--progress", type=float, default=1.0, metavar="S", help="print NRMSE every S s"
+        "--progress",
+        type=arg_float(0, 1e6, lo_open=True, unit="s"),
+        default=1.0,
+        metavar="S",
+        help="print NRMSE every S s",
     )
     parser.add_argument(
         "--spin-us",
-        type=float,
+        type=arg_float(0, 1e6, unit="us"),
         default=0.0,
         help="busy-wait this long before each tick (less jitter, more CPU)",
     )

@@ -9,6 +9,7 @@ from typing import Any
 
 from loop.commands._case import add_case_arguments
 from stvision.errors import UserError
+from stvision.validate import arg_float
 
 HELP = "closed-loop shake-table simulation with a controller plug-in"
 DESCRIPTION = (
@@ -39,25 +40,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--camera-fps",
-        type=float,
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
         default=240.0,
         help="with --feedback vision: camera frame rate, frames/s",
     )
     parser.add_argument(
         "--latency-ms",
-        type=float,
+        type=arg_float(0, 10_000, unit="ms"),
         default=0.0,
         help="with --feedback vision: added latency from end of exposure to use, ms",
     )
     parser.add_argument(
         "--time-scale",
-        type=float,
+        type=arg_float(0, 1000, lo_open=True),
         default=1.0,
         help="time scaling for scaled models (t -> t * factor)",
     )
     parser.add_argument(
         "--duration",
-        type=float,
+        type=arg_float(0, 1e6, lo_open=True, unit="s"),
         default=None,
         metavar="S",
         help="use only the first S seconds of the record",

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from stvision.outputs import add_force_argument
+from stvision.validate import arg_float
 
 HELP = "write a printable calibration board at its exact physical size"
 DESCRIPTION = (
@@ -27,7 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="board.png",
         help="image to write (PNG recommended)",
     )
-    parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
+    parser.add_argument(
+        "--dpi",
+        type=arg_float(0, 10_000, lo_open=True, unit="dots/inch"),
+        default=300.0,
+        help="printer resolution",
+    )
     add_force_argument(parser)
 
 
@@ -72,10 +78,7 @@ def check_image_output(path: str, *, inputs: list[str], force: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from calib.boards import load_board
-    from stvision.errors import InputError
 
-    if not args.dpi > 0:
-        raise InputError("--dpi must be positive")
     check_image_output(args.output, inputs=[args.board], force=args.force)
     board = load_board(args.board)
     img = board.render(args.dpi)

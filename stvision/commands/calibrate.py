@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from stvision.outputs import add_force_argument
+from stvision.validate import arg_float, arg_int
 
 HELP = "calibrate a camera from board images or videos"
 DESCRIPTION = (
@@ -49,7 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="distortion model: 5 coefficients, 4 (k3 = 0), rational 8, or fisheye (equidistant)",
     )
     parser.add_argument(
-        "--every", type=int, default=10, metavar="N", help="use every N-th frame of videos"
+        "--every",
+        type=arg_int(1, 1_000_000),
+        default=10,
+        metavar="N",
+        help="use every N-th frame of videos",
     )
     parser.add_argument(
         "--ros",
@@ -58,20 +63,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--max-blur-px",
-        type=float,
+        type=arg_float(0, 100, lo_open=True, unit="px"),
         default=2.5,
         help="skip views whose edge blur sigma exceeds this (px)",
     )
     parser.add_argument(
         "--min-views",
-        type=int,
+        type=arg_int(1, 100_000),
         default=None,
         help="fewest usable views accepted (None: what the model needs)",
     )
     add_force_argument(parser)
     parser.add_argument(
         "--point-sigma",
-        type=float,
+        type=arg_float(0, 1000, lo_open=True),
         default=5.0,
         help="reject points beyond this many robust sigmas",
     )

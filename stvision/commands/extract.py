@@ -10,6 +10,7 @@ from typing import Any
 
 from stvision.errors import UserError
 from stvision.outputs import OutputError, add_force_argument
+from stvision.validate import arg_float, arg_int
 
 HELP = "extract per-target displacement (mm) time histories from videos"
 DESCRIPTION = """\
@@ -86,14 +87,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PNG",
         help="also plot the time histories (with --out-dir: a switch, DIR/<video>.png)",
     )
-    parser.add_argument("--fps", type=float, help="frame rate: overrides container time stamps")
+    parser.add_argument(
+        "--fps",
+        type=arg_float(0, 1e7, lo_open=True, unit="frames/s"),
+        help="frame rate: overrides container time stamps",
+    )
     parser.add_argument(
         "--rest", metavar="T0:T1", help="rest window (s): displacement relative to its mean"
     )
     parser.add_argument("--out-dir", metavar="DIR", help="one result per video in DIR")
     parser.add_argument(
         "--jobs",
-        type=int,
+        type=arg_int(1, 256),
         default=1,
         metavar="N",
         help="parallel processes: several videos at once, or one long video split into N "
@@ -121,11 +126,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "prediction; default), roi (detect each tag in that window), detect (detect every tag "
         "in the whole frame, every frame: for footage where tracking cannot help)",
     )
-    parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--max-frames", type=arg_int(1), metavar="N", help="stop after N frames")
     add_force_argument(parser)
     parser.add_argument(
         "--check-seconds",
-        type=float,
+        type=arg_float(0, 1e6, unit="s"),
         default=2.0,
         metavar="S",
         help="a target not seen within the first S seconds is an error",

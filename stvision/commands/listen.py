@@ -9,6 +9,7 @@ from pathlib import Path
 from stvision.outputs import add_force_argument
 from stvision.records import RECEIVED_COLUMNS
 from stvision.stream_guard import DEFAULT_LIMITS
+from stvision.validate import arg_float
 
 HELP = "receive the UDP feedback stream into CSV"
 DESCRIPTION = (
@@ -39,7 +40,13 @@ COLUMNS = RECEIVED_COLUMNS
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("url", help="address to bind, udp://HOST:PORT (e.g. udp://127.0.0.1:9870)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="received CSV")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
+    parser.add_argument(
+        "--duration",
+        type=arg_float(0, 1e7, lo_open=True, unit="s"),
+        default=None,
+        metavar="S",
+        help="stop after S s",
+    )
     parser.add_argument(
         "--targets", type=Path, default=None, help="targets file, to name targets (else target<i>)"
     )
@@ -50,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--idle-timeout",
-        type=float,
+        type=arg_float(0, 1e7, lo_open=True, unit="s"),
         default=None,
         metavar="S",
         help="stop when nothing arrived for S s (after the first datagram)",
@@ -84,15 +91,21 @@ def add_receiver_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--max-x-mm",
-        type=float,
+        type=arg_float(0, 1e9, lo_open=True, unit="mm"),
         default=DEFAULT_LIMITS.x_mm,
         help="plausibility limit of |x|, |y| of every target: beyond it a value is invalid",
     )
     g.add_argument(
-        "--max-v-mm-s", type=float, default=DEFAULT_LIMITS.v_mm_s, help="limit of |vx|, |vy|"
+        "--max-v-mm-s",
+        type=arg_float(0, 1e9, lo_open=True, unit="mm/s"),
+        default=DEFAULT_LIMITS.v_mm_s,
+        help="limit of |vx|, |vy|",
     )
     g.add_argument(
-        "--max-a-mm-s2", type=float, default=DEFAULT_LIMITS.a_mm_s2, help="limit of |ax|, |ay|"
+        "--max-a-mm-s2",
+        type=arg_float(0, 1e12, lo_open=True, unit="mm/s2"),
+        default=DEFAULT_LIMITS.a_mm_s2,
+        help="limit of |ax|, |ay|",
     )
     g.add_argument(
         "--limit",
@@ -135,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
     from stvision.feedback_client import FeedbackReceiver
     from stvision.outputs import AtomicFile, check_outputs
     from stvision.protocol import name_hash
+    from stvision.sinks.csv import csv_field
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise InputError("--duration must be finite and positive")
@@ -176,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
                         continue
                     lat = (t_rx - dg.t_capture_ns) * 1e-6 if dg.t_capture_ns else float("nan")
                     for r in dg.targets:
-                        name = hashes.get(r.name_hash) or f"target{r.index}"
+                        name = csv_field(hashes.get(r.name_hash) or f"target{r.index}")
                         out.write(
                             f"{dg.frame},{_fmt(dg.t_s)},{name},{_fmt(r.x_mm)},{_fmt(r.y_mm)},"
                             f"{_fmt(r.vx_mm_s)},{_fmt(r.vy_mm_s)},{_fmt(r.ax_mm_s2)},"

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from stvision.outputs import add_force_argument
+from stvision.validate import arg_float, arg_int
 
 HELP = "live camera to UDP feedback stream (and an MCAP recording)"
 DESCRIPTION = (
@@ -50,12 +51,16 @@ def _source_arguments(parser: argparse.ArgumentParser) -> None:
         help="pace a video file at its frame rate, as a camera would",
     )
     parser.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="stop after S seconds"
+        "--duration",
+        type=arg_float(0, 1e7, lo_open=True, unit="s"),
+        default=None,
+        metavar="S",
+        help="stop after S seconds",
     )
-    parser.add_argument("--max-frames", type=int, default=None, metavar="N")
+    parser.add_argument("--max-frames", type=arg_int(1), default=None, metavar="N")
     parser.add_argument(
         "--fps",
-        type=float,
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
         default=None,
         help="frame rate (synthetic camera: default 240; files: override)",
     )
@@ -66,7 +71,7 @@ def _source_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--synthetic-frames",
-        type=int,
+        type=arg_int(8, 10_000),
         default=120,
         metavar="N",
         help="length of the rendered loop of the synthetic camera",
@@ -114,7 +119,7 @@ def _output_arguments(parser: argparse.ArgumentParser) -> None:
 def _estimator_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--coast",
-        type=float,
+        type=arg_float(0, 10, unit="s"),
         default=0.05,
         metavar="S",
         help="publish a lost target as valid (predicted) for at most S s",
@@ -126,14 +131,14 @@ def _estimator_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--latency-offset",
-        type=float,
+        type=arg_float(0, 10, unit="s"),
         default=0.0,
         metavar="S",
         help="known camera delay from mid-exposure to frame arrival",
     )
     parser.add_argument(
         "--bandwidth",
-        type=float,
+        type=arg_float(0, 5000, lo_open=True, unit="Hz"),
         default=None,
         metavar="HZ",
         help="online estimator bandwidth (default: frame rate / 6)",

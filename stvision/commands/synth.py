@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import re
 from pathlib import Path
 
 from stvision.errors import UserError
 from stvision.outputs import add_force_argument
 from stvision.tags import FAMILIES
+from stvision.validate import arg_float, arg_seed
 
 HELP = "render a synthetic shake-table video with exact ground truth"
 DESCRIPTION = (
@@ -24,6 +26,9 @@ DESCRIPTION = (
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_occlusion", "parse_resolution"]
+
+
+_MAX_FRAMES = 1_000_000
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -46,6 +51,8 @@ def parse_occlusion(text: str) -> tuple[str, float, float]:
         t0, t1 = float(parts[1]), float(parts[2])
     except ValueError:
         raise UserError(f"--occlude {text!r}: T0 and T1 must be numbers (seconds)") from None
+    if not (math.isfinite(t0) and math.isfinite(t1)):
+        raise UserError(f"--occlude {text!r}: T0 and T1 must be finite (seconds)")
     if not t1 > t0:
         raise UserError(f"--occlude {text!r}: T1 must be greater than T0")
     return parts[0], t0, t1
@@ -60,31 +67,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _add_video_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", "-o", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
-        "--duration", type=float, default=5.0, metavar="S", help="video length in seconds"
+        "--duration",
+        type=arg_float(0, 3600, lo_open=True, unit="s"),
+        default=5.0,
+        metavar="S",
+        help="video length in seconds",
     )
     parser.add_argument(
-        "--fps", type=float, default=120.0, metavar="F", help="frame rate in frames per second"
+        "--fps",
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
+        default=120.0,
+        metavar="F",
+        help="frame rate in frames per second",
     )
     parser.add_argument(
         "--resolution", default="1280x720", metavar="WxH", help="image size in pixels"
     )
     parser.add_argument(
         "--seed",
-        type=int,
+        type=arg_seed,
         default=0,
         metavar="N",
         help="random seed (motion, textures, noise); same seed, same files",
     )
     parser.add_argument(
         "--noise",
-        type=float,
+        type=arg_float(0, 100, unit="grey levels"),
         default=2.0,
         metavar="SIGMA",
         help="sensor noise standard deviation in grey levels (0..255 scale)",
     )
     parser.add_argument(
         "--exposure",
-        type=float,
+        type=arg_float(0, 1, lo_open=True),
         default=0.5,
         metavar="F",
         help="exposure time as a fraction of the frame interval (0 < F <= 1)",
@@ -94,7 +109,7 @@ def _add_video_options(parser: argparse.ArgumentParser) -> None:
 def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--tag-mm",
-        type=float,
+        type=arg_float(0, 2000, lo_open=True, unit="mm"),
         default=150.0,
         metavar="MM",
         help="edge of each tag's border square in mm (the outer black border of the classic "
@@ -105,7 +120,7 @@ def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--peak-mm",
-        type=float,
+        type=arg_float(0, 1000, unit="mm"),
         default=30.0,
         metavar="MM",
         help="peak table displacement of the synthetic record in mm",
@@ -119,17 +134,17 @@ def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--f1-hz",
-        type=float,
+        type=arg_float(0, 100, lo_open=True, unit="Hz"),
         default=3.0,
         metavar="HZ",
         help="first-mode frequency of the two-storey shear frame in Hz",
     )
     parser.add_argument(
-        "--zeta", type=float, default=0.03, help="modal damping ratio of the shear frame"
+        "--zeta", type=arg_float(0, 2), default=0.03, help="modal damping ratio of the shear frame"
     )
     parser.add_argument(
         "--vertical-mm",
-        type=float,
+        type=arg_float(0, 1000, unit="mm"),
         default=0.0,
         metavar="MM",
         help="peak of an optional small vertical table motion in mm",
@@ -166,6 +181,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--peak-mm must be >= 0, got {args.peak_mm}")
     if args.duration > 3600:
         raise UserError(f"--duration {args.duration} s is too long (max 3600 s)")
+    if args.duration * args.fps > _MAX_FRAMES:
+        raise UserError(
+            f"--duration {args.duration:g} s at --fps {args.fps:g} is "
+            f"{args.duration * args.fps:.0f} frames (at most {_MAX_FRAMES})"
+        )
     motion = MotionSpec(
         peak_mm=args.peak_mm,
         csv=args.motion,

@@ -6,6 +6,7 @@ import argparse
 
 from stvision.outputs import add_force_argument
 from stvision.tags import FAMILIES
+from stvision.validate import arg_float, arg_int
 
 HELP = "write printable AprilTag targets with IDs and a scale bar"
 DESCRIPTION = (
@@ -25,15 +26,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--size-mm",
-        type=float,
+        type=arg_float(0, 2000, lo_open=True, unit="mm"),
         required=True,
         help="side of each tag's border square (the corners the detector reports), mm",
     )
     parser.add_argument("-o", "--output", required=True, metavar="tags.png", help="image to write")
-    parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
+    parser.add_argument(
+        "--dpi",
+        type=arg_float(0, 10_000, lo_open=True, unit="dots/inch"),
+        default=300.0,
+        help="printer resolution",
+    )
     parser.add_argument("--family", default="tag36h11", help=f"tag family ({', '.join(FAMILIES)})")
-    parser.add_argument("--columns", type=int, default=None, help="tags per row (default: auto)")
+    parser.add_argument(
+        "--columns", type=arg_int(1, 1000), default=None, help="tags per row (default: auto)"
+    )
     add_force_argument(parser)
+
+
+_MAX_ID = 100_000  # more than any family's IDs (tag52h13: 48 714)
 
 
 def parse_ids(text: str) -> list[int]:
@@ -51,6 +62,8 @@ def parse_ids(text: str) -> list[int]:
                 lo, hi = int(a), int(b)
                 if hi < lo:
                     raise ValueError
+                if hi >= _MAX_ID:  # before building the set: the family check comes later
+                    raise InputError(f"bad --ids {text!r}: IDs above {_MAX_ID - 1}")
                 ids.update(range(lo, hi + 1))
             else:
                 ids.add(int(part))
@@ -119,7 +132,10 @@ def render_tags(
         if i % 2 == 0:
             rects.append((bx + 10.0 * i, by, bx + 10.0 * (i + 1), by + bar_h, 0.0))
     s = dpi / 25.4
-    img = np.clip(np.rint(rasterize(rects, width, height, s)), 0, 255).astype(np.uint8)
+    img = rasterize(rects, width, height, s)
+    np.rint(img, out=img)  # in place: the sheet can be large (memory checked by rasterize)
+    np.clip(img, 0, 255, out=img)
+    img = img.astype(np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
     text_h_px = 0.55 * label_h * s
     scale = text_h_px / 22.0
@@ -142,10 +158,7 @@ def render_tags(
 
 def run(args: argparse.Namespace) -> int:
     from stvision.commands.board import check_image_output, write_png_dpi
-    from stvision.errors import InputError
 
-    if not args.size_mm > 0 or not args.dpi > 0:
-        raise InputError("--size-mm and --dpi must be positive")
     check_image_output(args.output, inputs=[], force=args.force)
     ids = parse_ids(args.ids)
     img, _ = render_tags(ids, args.size_mm, args.dpi, args.family, args.columns)  # ConfigError

@@ -10,6 +10,8 @@ Columns (:data:`stvision.records.RESULT_COLUMNS`)::
   are not estimated (never a made-up number). Every non-finite number is an empty cell.
 - ``valid``: 1 when the state is valid (measured, or bridged by the estimator within its
   coast time), else 0.
+- ``target``: the name from the targets file, quoted (RFC 4180) when it holds a comma or
+  a quote.
 - Rows follow the targets file's order within a frame. The reference target is included
   by default (like ``truth.csv``): its displacement should stay near 0 and so checks the
   camera's stability; the pipeline can leave it out.
@@ -30,9 +32,18 @@ import numpy as np
 from stvision.outputs import AtomicFile
 from stvision.records import RESULT_COLUMNS, Feedback, Observation
 
-__all__ = ["CsvSink", "COLUMNS", "read_result_csv"]
+__all__ = ["CsvSink", "COLUMNS", "read_result_csv", "csv_field"]
 
 COLUMNS = RESULT_COLUMNS
+
+
+def csv_field(text: str) -> str:
+    """``text`` as one CSV field (RFC 4180): quoted, with doubled quotes, when it holds a
+    comma, a quote or a line break; as it is otherwise (so :func:`read_result_csv` and any
+    CSV reader read back the same string)."""
+    if any(c in text for c in ',"\r\n'):
+        return '"' + text.replace('"', '""') + '"'
+    return text
 
 
 def _num(x: float, fmt: str) -> str:
@@ -88,7 +99,7 @@ class CsvSink:
                 continue
             t = s.t_s if math.isfinite(s.t_s) else feedback.t_s
             lines.append(
-                f"{int(s.frame)},{_num(t, '.6f')},{name},{_num(s.x_mm, '.6f')},"
+                f"{int(s.frame)},{_num(t, '.6f')},{csv_field(name)},{_num(s.x_mm, '.6f')},"
                 f"{_num(s.y_mm, '.6f')},{_num(s.vx_mm_s, '.5f')},{_num(s.vy_mm_s, '.5f')},"
                 f"{_num(s.ax_mm_s2, '.4f')},{_num(s.ay_mm_s2, '.4f')},{1 if s.valid else 0}\n"
             )

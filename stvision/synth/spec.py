@@ -219,9 +219,11 @@ class SceneSpec:
             raise UserError(
                 f"exposure must be in (0, 1] (fraction of the frame interval), got {self.exposure}"
             )
-        if self.noise_sigma < 0:
-            raise UserError(f"noise sigma must be >= 0 grey levels, got {self.noise_sigma}")
-        if not self.tag_mm > 0:
+        if not 0 <= self.noise_sigma <= 255:
+            raise UserError(f"noise sigma must be in [0, 255] grey levels, got {self.noise_sigma}")
+        if not (math.isfinite(self.fps) and math.isfinite(self.duration_s)):
+            raise UserError("fps and duration must be finite")
+        if not 0 < self.tag_mm < math.inf:
             raise UserError(f"tag size must be > 0 mm, got {self.tag_mm}")
         if self.samples_per_px < 1 or self.texels_per_px < 1:
             raise UserError("samples_per_px and texels_per_px must be >= 1")
@@ -236,6 +238,11 @@ class SceneSpec:
         if len(set(names)) != len(names):
             raise UserError(f"duplicate target names in {names}")
         for name, t0, t1 in self.occlusions:
+            if name == self.targets[0][0]:
+                raise UserError(
+                    f"occlusion of {name!r}: the reference tag is rendered into the static "
+                    "background and cannot be occluded; occlude a moving target"
+                )
             if name not in names:
                 raise UserError(
                     f"occlusion of unknown target {name!r} (targets: {', '.join(names)})"
