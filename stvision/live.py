@@ -34,6 +34,7 @@ from stvision.recording import mcap_metadata
 from stvision.records import Feedback, Frame, PlanePoint, State, nan_state
 from stvision.sinks.mcap import McapSink
 from stvision.sinks.udp import UdpSink
+from stvision.sources.deadline import Deadline, SourceSilent
 from stvision.stats import summary_ms
 
 __all__ = ["PredictingStage", "LiveReport", "SecondarySink", "run_live"]
@@ -220,9 +221,14 @@ class _LatencyProbe:
         self.lat_ms: list[float] = []
         self.proc_ms: list[float] = []
         self.steady = False  # latency recorded after the start-up (run_live sets it)
+        self._sent = 0  # the UDP sink's sent count at the previous frame
 
     def write(self, feedback: Any, observations: Any = None) -> None:
-        t_sent = self.udp.last_send_ns
+        # only when this frame's datagram went out: a dropped one (nobody listening) leaves
+        # the previous send time, before this frame's capture (a negative "latency")
+        sent = self.udp.stats.sent
+        t_sent = self.udp.last_send_ns if sent > self._sent else 0
+        self._sent = sent
         if self.steady and feedback.t_capture_ns and t_sent:
             self.lat_ms.append((t_sent - feedback.t_capture_ns) * 1e-6)
         if self.stage is not None and feedback.t_publish_ns and t_sent:
@@ -308,41 +314,60 @@ def _frame_loop(
     ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep``."""
     last_index: int | None = None
     it = iter(frames)
-    while True:
-        if max_frames is not None and rep.frames >= max_frames:
-            rep.ended_by = "max frames"
-            return
-        if duration_s is not None and time.monotonic() - t0 >= duration_s:
-            rep.ended_by = "duration"
-            return
-        try:
-            frame = next(it)
-        except StopIteration:
-            rep.ended_by = "source end"
-            return
-        if last_index is not None and frame.index > last_index + 1:
-            if probe.steady:
-                rep.dropped_frames += frame.index - last_index - 1
-            else:
-                rep.startup_dropped += frame.index - last_index - 1
-        last_index = frame.index
-        stage.capture_ns = frame.t_capture_ns
-        a = time.perf_counter_ns()
-        fb = pipe.process(frame)
+    with Deadline(t0, duration_s) as deadline:
+        while True:
+            if max_frames is not None and rep.frames >= max_frames:
+                rep.ended_by = "max frames"
+                return
+            if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                rep.ended_by = "duration"
+                return
+            try:
+                frame = deadline.next(it)
+            except StopIteration:
+                rep.ended_by = "source end"
+                return
+            except SourceSilent:
+                rep.ended_by = f"duration (no frame for the last {deadline.waited_s:.1f} s)"
+                return
+            last_index = _one_frame(pipe, stage, probe, frame, rep, t0, last_index, on_frame)
+
+
+def _one_frame(
+    pipe: LivePipeline,
+    stage: PredictingStage,
+    probe: _LatencyProbe,
+    frame: Frame,
+    rep: LiveReport,
+    t0: float,
+    last_index: int | None,
+    on_frame: Callable[[Any], None] | None,
+) -> int:
+    """Process one frame of :func:`_frame_loop`; returns its index."""
+    if last_index is not None and frame.index > last_index + 1:
         if probe.steady:
-            probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
-        elif pipe.ready and any(st.valid for st in fb.states.values()):
-            # the first valid feedback ends the start-up (first detections, the
-            # reference pose): latency and drops are counted from the next frame
-            probe.steady = True
-            rep.startup_frames = rep.frames + 1
-            rep.startup_s = time.monotonic() - t0
-        rep.frames += 1
-        if rep.frames == _FREEZE_AFTER_FRAMES:
-            gc.collect()
-            gc.freeze()
-        if on_frame is not None:
-            on_frame(fb)
+            rep.dropped_frames += frame.index - last_index - 1
+        else:
+            rep.startup_dropped += frame.index - last_index - 1
+    last_index = frame.index
+    stage.capture_ns = frame.t_capture_ns
+    a = time.perf_counter_ns()
+    fb = pipe.process(frame)
+    if probe.steady:
+        probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
+    elif pipe.ready and any(st.valid for st in fb.states.values()):
+        # the first valid feedback ends the start-up (first detections, the
+        # reference pose): latency and drops are counted from the next frame
+        probe.steady = True
+        rep.startup_frames = rep.frames + 1
+        rep.startup_s = time.monotonic() - t0
+    rep.frames += 1
+    if rep.frames == _FREEZE_AFTER_FRAMES:
+        gc.collect()
+        gc.freeze()
+    if on_frame is not None:
+        on_frame(fb)
+    return last_index
 
 
 def _close_source(source: Any) -> None:

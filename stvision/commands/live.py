@@ -150,16 +150,23 @@ def _open(args: argparse.Namespace):
 
     if args.source == "synthetic":
         from stvision.synth.sources import periodic_synthetic_clip, synthetic_camera
+        from stvision.validate import check_memory
 
-        fps = args.fps or 240.0
+        fps = args.fps if args.fps is not None else 240.0
         if args.synthetic_frames < 8:
             raise InputError("--synthetic-frames must be at least 8")
         try:
             w, h = (int(v) for v in args.synthetic_size.lower().split("x"))
         except ValueError:
             raise InputError(f"--synthetic-size {args.synthetic_size!r}: expected WxH") from None
-        if w < 320 or h < 240:
-            raise InputError("--synthetic-size must be at least 320x240")
+        if w < 320 or h < 240 or w > 8192 or h > 8192:
+            raise InputError("--synthetic-size must be 320x240 .. 8192x8192")
+        # the clip is kept in memory (8-bit grey) and rendered at 4 bytes per pixel
+        check_memory(
+            f"a synthetic camera clip of {args.synthetic_frames} frames of {w}x{h}",
+            (args.synthetic_frames + 4) * w * h * 1.0 + 16.0 * w * h,
+            hint="use fewer --synthetic-frames or a smaller --synthetic-size",
+        )
         images, camera, targets, _ = periodic_synthetic_clip(
             fps=fps, cycle_frames=args.synthetic_frames, width=w, height=h, amplitude_mm=5.0
         )
@@ -184,6 +191,57 @@ def _open(args: argparse.Namespace):
     frames = paced(src) if args.realtime else stamped(src)
     fps = getattr(src, "fps", None) or args.fps
     return _Closing(frames, src), camera, targets, str(args.source), fps
+
+
+def _estimator_options(args: argparse.Namespace, fps: float | None) -> dict[str, float]:
+    """The online estimator's rate and bandwidth; a bandwidth at or above half the frame rate
+    (the Nyquist frequency of the measurements) is refused."""
+    from stvision.errors import InputError
+
+    est: dict[str, float] = {}
+    if fps:
+        est["rate_hz"] = float(fps)
+    if args.bandwidth is not None and fps and not args.bandwidth < fps / 2:
+        raise InputError(
+            f"--bandwidth {args.bandwidth:g} Hz must be below half the frame rate "
+            f"({fps:g} frames/s: {fps / 2:g} Hz)"
+        )
+    if args.bandwidth or fps:
+        est["bandwidth_hz"] = float(args.bandwidth or fps / 6.0)
+    return est
+
+
+class _NothingTracked:
+    """``on_frame`` callback: warns once when no target has been valid for the first
+    ``max(60 frames, 2 s)`` (a source that shows no target: wrong camera, covered lens,
+    noise), and at the end of a run in which none ever was."""
+
+    def __init__(self, fps: float | None) -> None:
+        self.after = max(60, int(2 * fps)) if fps else 60
+        self.frames = 0
+        self.valid_seen = False
+        self.warned = False
+
+    def __call__(self, fb) -> None:
+        self.frames += 1
+        if not self.valid_seen and any(st.valid for st in fb.states.values()):
+            self.valid_seen = True
+        if not self.valid_seen and not self.warned and self.frames >= self.after:
+            self.warned = True
+            _warn(
+                f"no target tracked in the first {self.frames} frames: nothing valid is "
+                "published (is the camera on the targets, is the image lit and sharp?)"
+            )
+
+    def report(self, frames: int) -> None:
+        if frames and not self.valid_seen and not self.warned:
+            _warn(f"no target tracked in any of the {frames} frames: nothing valid was published")
+
+
+def _warn(text: str) -> None:
+    import sys
+
+    print(f"stvision live: warning: {text}", file=sys.stderr, flush=True)
 
 
 class _Closing:
@@ -227,11 +285,8 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    est: dict[str, float] = {}
-    if fps:
-        est["rate_hz"] = float(fps)
-    if args.bandwidth or fps:
-        est["bandwidth_hz"] = float(args.bandwidth or fps / 6.0)
+    est = _estimator_options(args, fps)
+    watch = _NothingTracked(fps)
     try:
         rep = run_live(
             source,
@@ -248,10 +303,12 @@ def run(args: argparse.Namespace) -> int:
             bind=args.bind,
             estimator_kwargs=est,
             key=key,
+            on_frame=watch,
         )
     except (OSError, RuntimeError) as exc:
         raise InputError(f"the source failed: {exc} (what was measured is kept)") from None
     print(rep.text())
+    watch.report(rep.frames)
     if rep.sink_errors:
         from stvision.outputs import OutputError
 
