@@ -20,6 +20,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import scipy.signal
@@ -41,6 +42,13 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 G_MM_S2 = 9806.65
+
+#: sample periods accepted from a file, s
+DT_RANGE_S = (1e-5, 1.0)
+#: most values a record file may declare
+MAX_POINTS = 50_000_000
+#: largest |value| of a record, by unit (100 g, 1 km/s, 1 km: beyond any ground motion)
+MAX_ABS = {"g": 100.0, "cm/s": 1e5, "cm": 1e5, "mm": 1e6}
 
 
 @dataclass(frozen=True)
@@ -137,6 +145,13 @@ def read_peer(path: str | Path) -> Record:
         raise InputError(f"{p}: no 'NPTS=' and 'DT=' found in the header (first 12 lines)")
     if dt <= 0 or npts <= 0:
         raise InputError(f"{p}:{data_start}: NPTS and DT must be positive")
+    if not DT_RANGE_S[0] <= dt <= DT_RANGE_S[1]:
+        raise InputError(
+            f"{p}:{data_start}: DT= {dt:g} s is out of range [{DT_RANGE_S[0]:g}, "
+            f"{DT_RANGE_S[1]:g}] s (recorded motions are sampled at 0.001 .. 0.05 s)"
+        )
+    if npts > MAX_POINTS:
+        raise InputError(f"{p}:{data_start}: NPTS={npts} is more than {MAX_POINTS} points")
     vals: list[float] = []
     for j, line in enumerate(lines[data_start:], start=data_start + 1):
         for tok in line.split():
@@ -147,9 +162,20 @@ def read_peer(path: str | Path) -> Record:
     arr = np.asarray(vals)
     if arr.size != npts:
         raise InputError(f"{p}: header says NPTS={npts} but the file has {arr.size} values")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{p}: non-finite values in the data")
+    _check_values(p, arr, unit)
     return Record(p.stem, dt, arr, unit)
+
+
+def _check_values(p: Path, values: np.ndarray, unit: str, lines: np.ndarray | None = None) -> None:
+    """Every value finite and below :data:`MAX_ABS` of its unit (with its line if known)."""
+    lim = MAX_ABS[unit]
+    bad = ~(np.abs(values) <= lim)  # also NaN
+    if bad.any():
+        k = int(np.argmax(bad))
+        at = f":{int(lines[k])}" if lines is not None else ""
+        raise InputError(
+            f"{p}{at}: value {values[k]:g} {unit} is not finite or beyond +-{lim:g} {unit}"
+        )
 
 
 def _is_float(tok: str) -> bool:
@@ -170,36 +196,55 @@ def read_csv(path: str | Path) -> Record:
     """
     p = Path(path)
     try:
-        fh = p.open(newline="")
+        fh = p.open(newline="", encoding="utf-8", errors="replace")
     except OSError as exc:
         raise InputError(f"cannot read {p}: {exc.strerror or exc}") from None
-    with fh:
-        rows = csv.reader(fh)
+    try:
+        with fh:
+            return _read_csv_rows(p, csv.reader(fh))
+    except csv.Error as exc:  # a NUL byte, an unterminated quote...
+        raise InputError(f"{p}: not a CSV file ({exc})") from None
+
+
+def _read_csv_rows(p: Path, rows: Any) -> Record:
+    """The :class:`Record` of a CSV motion file's rows (see :func:`read_csv`)."""
+    try:
+        header = [h.strip() for h in next(rows)]
+    except StopIteration:
+        raise InputError(f"{p}: empty file") from None
+    if "time_s" not in header or not ({"acc_g", "disp_mm"} & set(header)):
+        raise InputError(f"{p}:1: expected columns 'time_s' and 'acc_g' or 'disp_mm'")
+    col = "acc_g" if "acc_g" in header else "disp_mm"
+    it, iv = header.index("time_s"), header.index(col)
+    t, v, lines = [], [], []
+    for ln, row in enumerate(rows, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
         try:
-            header = [h.strip() for h in next(rows)]
-        except StopIteration:
-            raise InputError(f"{p}: empty file") from None
-        if "time_s" not in header or not ({"acc_g", "disp_mm"} & set(header)):
-            raise InputError(f"{p}:1: expected columns 'time_s' and 'acc_g' or 'disp_mm'")
-        col = "acc_g" if "acc_g" in header else "disp_mm"
-        it, iv = header.index("time_s"), header.index(col)
-        t, v = [], []
-        for ln, row in enumerate(rows, start=2):
-            if not row or all(not c.strip() for c in row):
-                continue
-            try:
-                t.append(float(row[it]))
-                v.append(float(row[iv]))
-            except (ValueError, IndexError):
-                raise InputError(f"{p}:{ln}: bad row {','.join(row)!r}") from None
+            t.append(float(row[it]))
+            v.append(float(row[iv]))
+        except (ValueError, IndexError):
+            raise InputError(f"{p}:{ln}: bad row {','.join(row)[:60]!r}") from None
+        lines.append(ln)
+        if len(t) > MAX_POINTS:
+            raise InputError(f"{p}: more than {MAX_POINTS} samples")
     if len(t) < 3:
         raise InputError(f"{p}: fewer than 3 samples")
     ta = np.asarray(t)
+    unit = "g" if col == "acc_g" else "mm"
+    if not np.all(np.isfinite(ta)):
+        k = int(np.argmax(~np.isfinite(ta)))
+        raise InputError(f"{p}:{lines[k]}: time_s {ta[k]} is not finite")
+    _check_values(p, np.asarray(v), unit, np.asarray(lines))
     dts = np.diff(ta)
     dt = float(np.median(dts))
     if dt <= 0 or np.max(np.abs(dts - dt)) > 1e-3 * dt + 1e-9:
         raise InputError(f"{p}: time_s must be increasing with a uniform step")
-    return Record(p.stem, dt, np.asarray(v), "g" if col == "acc_g" else "mm")
+    if not DT_RANGE_S[0] <= dt <= DT_RANGE_S[1]:
+        raise InputError(
+            f"{p}: the time step {dt:g} s is out of range [{DT_RANGE_S[0]:g}, {DT_RANGE_S[1]:g}] s"
+        )
+    return Record(p.stem, dt, np.asarray(v), unit)
 
 
 def load_record(path: str | Path) -> Record:
@@ -334,6 +379,11 @@ def prepare(
     if t_rec.size < 4:
         raise InputError(f"{rec.name}: record too short")
     t_end = t_rec[-1]
+    if not t_end >= 4 * dt_s:
+        raise InputError(
+            f"{rec.name}: the record lasts {t_end:.3g} s, less than 4 control periods "
+            f"({4 * dt_s:.3g} s)"
+        )
     npad = int(round(pad_s / dt_s))
     t_fine = np.arange(int(math.floor(t_end / dt_s + 1e-9)) + 1) * dt_s
     if rec.unit == "g":

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from loop.commands._case import add_case_arguments
+from loop.commands._case import add_case_arguments, check_case_size
 from stvision.commands.listen import add_receiver_arguments, receiver_options
 from stvision.errors import UserError
 from stvision.validate import arg_float
@@ -136,6 +136,7 @@ def _motion(args: argparse.Namespace, stroke_mm: float) -> Any:
     from controller.motions import load_record, prepare, synthetic_record
 
     rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
+    check_case_size(rec, args.rate_hz, duration_s=args.duration)
     motion = prepare(
         rec,
         1.0 / args.rate_hz,

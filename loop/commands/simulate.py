@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
-from loop.commands._case import add_case_arguments
+from loop.commands._case import add_case_arguments, check_case_size
 from stvision.errors import UserError
 from stvision.validate import arg_float
 
@@ -22,6 +23,9 @@ DESCRIPTION = (
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
 log = logging.getLogger(__name__)
+
+#: a reference peak below 100x the ideal sensors' position noise (0.02 mm RMS)
+_NOISE_PEAK_MM = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -94,13 +98,29 @@ def _check(args: argparse.Namespace) -> None:
             raise UserError(f"--{name.replace('_', '-')} must be positive")
     if args.rate_hz <= 100:
         raise UserError("--rate-hz must be above 100 Hz")
+    if args.noise == "vision" and args.peak_disp_mm < _NOISE_PEAK_MM:
+        print(
+            f"stvision simulate: warning: --peak-disp-mm {args.peak_disp_mm:g} is less than "
+            f"{_NOISE_PEAK_MM:g} mm (100x the sensor noise, 0.02 mm RMS): the NRMSE measures "
+            "mostly noise",
+            file=sys.stderr,
+        )
 
 
 def _motion(args: argparse.Namespace) -> Any:
+    from controller import api
     from controller.motions import load_record, prepare, synthetic_record
     from controller.plant import HydraulicParams
 
     rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
+    n_runs = len(api.available()) if args.compare else 1
+    check_case_size(
+        rec,
+        args.rate_hz,
+        time_scale=args.time_scale,
+        duration_s=args.duration,
+        runs=n_runs * (2 if args.feedback == "vision" else 1),
+    )
     return prepare(
         rec,
         1.0 / args.rate_hz,
