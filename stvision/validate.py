@@ -291,13 +291,13 @@ def check_memory(what: str, need_bytes: float, *, hint: str = "") -> None:
     Raises
     ------
     MemoryLimitError
-        "WHAT would need about 88.2 GB of memory (limit 8.6 GB, STVISION_MEMORY_LIMIT_GB);
-        HINT".
+        "WHAT would need about 88.2 GB of memory (limit 8.6 GB; STVISION_MEMORY_LIMIT_GB
+        changes it); HINT".
     """
     limit = memory_limit_bytes()
     if not need_bytes <= limit:  # also inf / nan
         need = format_bytes(need_bytes) if math.isfinite(need_bytes) else "unbounded"
         raise MemoryLimitError(
-            f"{what} would need about {need} of memory (limit {format_bytes(limit)}, "
-            "set by STVISION_MEMORY_LIMIT_GB)" + (f"; {hint}" if hint else "")
+            f"{what} would need about {need} of memory (limit {format_bytes(limit)}; "
+            "STVISION_MEMORY_LIMIT_GB changes it)" + (f"; {hint}" if hint else "")
         )

@@ -152,10 +152,11 @@ def test_timeseries_round_trip(tmp_path):
 
 
 def test_cli_simulate_errors(tmp_path, capsys):
-    assert main(["simulate", "--feedback", "vision", "--camera-fps", "0", "--duration", "1"]) == 2
-    assert "--camera-fps" in capsys.readouterr().err
-    assert main(["simulate", "--feedback", "vision", "--latency-ms", "-1", "--duration", "1"]) == 2
-    assert "--latency-ms" in capsys.readouterr().err
+    # out-of-range numbers are usage errors of the parser (exit status 2, the option named)
+    for opt, bad in (("--camera-fps", "0"), ("--latency-ms", "-1")):
+        with pytest.raises(SystemExit) as exc:
+            main(["simulate", "--feedback", "vision", opt, bad, "--duration", "1"])
+        assert exc.value.code == 2 and f"argument {opt}" in capsys.readouterr().err
     assert main(["simulate", "--controller", "nope", "--duration", "1"]) == 2
     assert "registered" in capsys.readouterr().err
     bad = tmp_path / "bad.AT2"

@@ -213,7 +213,11 @@ def test_cli_synth(tmp_path, capsys):
         ["--tag-mm", "900"],
     ):
         capsys.readouterr()
-        assert main(["synth", "--out", str(tmp_path / "bad"), *bad]) == 2
+        try:
+            code = main(["synth", "--out", str(tmp_path / "bad"), *bad])
+        except SystemExit as exc:  # a number out of range: a usage error of the parser
+            code = exc.code
+        assert code == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err
 

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from stvision.errors import UserError
+from stvision.validate import arg_float, arg_seed
 
 HELP = "render a synthetic scene, extract it, simulate the control loop; print accuracy vs truth"
 
@@ -32,11 +33,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=Path("stvision-demo"), help="folder for every file written"
     )
-    parser.add_argument("--duration", type=float, default=4.0, help="video length, s")
-    parser.add_argument("--fps", type=float, default=120.0, help="camera frame rate, frames/s")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the scene and its motion")
     parser.add_argument(
-        "--sim-duration", type=float, default=20.0, help="length of the simulated record, s"
+        "--duration",
+        type=arg_float(0, 3600, lo_open=True, unit="s"),
+        default=4.0,
+        help="video length, s",
+    )
+    parser.add_argument(
+        "--fps",
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
+        default=120.0,
+        help="camera frame rate, frames/s",
+    )
+    parser.add_argument("--seed", type=arg_seed, default=0, help="seed of the scene and its motion")
+    parser.add_argument(
+        "--sim-duration",
+        type=arg_float(1, 3600, unit="s"),
+        default=20.0,
+        help="length of the simulated record, s",
     )
     parser.add_argument(
         "--quick",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -56,6 +57,8 @@ def parse_rest(text: str | None) -> tuple[float, float] | None:
         a, b = (float(x) for x in text.split(":"))
     except ValueError:
         raise UserError(f"--rest must be T0:T1 in seconds (e.g. 0:1.5), got {text!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise UserError(f"--rest window must be finite seconds, got {text!r}")
     if not b > a:
         raise UserError(f"--rest window must have T1 > T0, got {text!r}")
     return (a, b)
