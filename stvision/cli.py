@@ -36,10 +36,12 @@ GROUP = "stvision.commands"
 ORDER = (
     "demo",
     "synth",
+    "synth-calib",
     "calibrate",
     "board",
     "tags",
     "extract",
+    "compare",
     "live",
     "listen",
     "control",

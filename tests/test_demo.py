@@ -50,10 +50,19 @@ def test_demo_runs_end_to_end_and_is_accurate(tmp_path, capsys) -> None:
     out = tmp_path / "demo"
     code = main(
         ["demo", "--out", str(out), "--duration", "1.5", "--fps", "60", "--sim-duration", "3"]
+        + ["--calib-views", "6"]
     )
     assert code == 0
     text = capsys.readouterr().out
     assert "accuracy of the extraction" in text and "mrac" in text
+    # the calibration step ran and was checked against the scene's camera
+    assert "calibration against the camera that rendered the views" in text
+    assert "effect of the calibration on displacement" in text
+    assert (out / "camera.yaml").is_file() and len(
+        list((out / "calibration-views").glob("*.png"))
+    ) == 6
+    # the video's place and size are said before it is written
+    assert "the scene's video goes to" in text and "MB" in text
     for f in ("scene/video.mkv", "scene/truth.csv", "result.csv", "result.png", "result.mcap"):
         assert (out / f).is_file(), f
     rows = compare_to_truth(out / "result.csv", out / "scene" / "truth.csv")

@@ -8,24 +8,75 @@ from pathlib import Path
 from stvision.outputs import add_force_argument
 
 HELP = "write a printable calibration board at its exact physical size"
+
+#: Example board files, one per kind (``stvision board --example KIND`` prints one).
+EXAMPLES = {
+    "checkerboard": """\
+# a chessboard of 10 x 7 squares: 9 x 6 inner corners (across, down), 30 mm squares
+kind: checkerboard
+inner_corners: [9, 6]
+square_mm: 30
+# margin_mm: 30        # white border around the pattern (default: one square, >= 5 mm)
+""",
+    "charuco": """\
+# OpenCV ChArUco: 8 x 6 chessboard squares of 40 mm carrying 30 mm ArUco markers;
+# partial views still calibrate (every corner has its id)
+kind: charuco
+squares: [8, 6]
+square_mm: 40
+marker_mm: 30
+dictionary: DICT_5X5_100   # any cv2.aruco DICT_* with enough markers
+""",
+    "aprilgrid": """\
+# Kalibr's AprilGrid: 6 x 4 tag36h11 tags of 60 mm (black border edge), gaps of
+# 0.3 x 60 mm with black squares at the crossings
+kind: aprilgrid
+tags: [6, 4]
+tag_mm: 60
+spacing: 0.3
+family: tag36h11           # tag36h11, tag36h10, tag25h9 or tag16h5
+""",
+}
+
 DESCRIPTION = (
-    "Render the board of a BOARD.yaml (checkerboard, charuco or aprilgrid) as an image whose "
-    "pixels are exactly 25.4/DPI mm (the DPI is stored in the PNG); print it at 100 percent scale "
-    "and measure a square to check. An existing output needs --force (it is replaced only once "
-    "the new image is complete)."
+    "Render the board of a BOARD.yaml as an image whose pixels are exactly 25.4/DPI mm (the "
+    "DPI is stored in the PNG); print it at 100 percent scale and measure a square to check. "
+    "A board file is YAML of one of three kinds (all lengths in mm): "
+    "{kind: checkerboard, inner_corners: [9, 6], square_mm: 30} (inner corners across and "
+    "down: 10 x 7 squares); "
+    "{kind: charuco, squares: [8, 6], square_mm: 40, marker_mm: 30, dictionary: DICT_5X5_100}; "
+    "{kind: aprilgrid, tags: [6, 4], tag_mm: 60, spacing: 0.3, family: tag36h11}; each may add "
+    "margin_mm (the white border). 'stvision board --example checkerboard > board.yaml' writes "
+    "a commented example. The same file goes to 'stvision calibrate --board'. An existing "
+    "output needs --force (it is replaced only once the new image is complete)."
 )
 
-__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "write_png_dpi", "check_image_output"]
+__all__ = [
+    "HELP",
+    "DESCRIPTION",
+    "EXAMPLES",
+    "add_arguments",
+    "run",
+    "write_png_dpi",
+    "check_image_output",
+]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("board", metavar="BOARD.yaml", help="board definition")
+    parser.add_argument(
+        "board", metavar="BOARD.yaml", nargs="?", default=None, help="board definition"
+    )
     parser.add_argument(
         "-o",
         "--output",
-        required=True,
         metavar="board.png",
-        help="image to write (PNG recommended)",
+        help="image to write (PNG recommended; required unless --example)",
+    )
+    parser.add_argument(
+        "--example",
+        choices=sorted(EXAMPLES),
+        default=None,
+        help="print an example board file of this kind and exit",
     )
     parser.add_argument("--dpi", type=float, default=300.0, help="printer resolution")
     add_force_argument(parser)
@@ -74,6 +125,11 @@ def run(args: argparse.Namespace) -> int:
     from calib.boards import load_board
     from stvision.errors import InputError
 
+    if args.example is not None:
+        print(EXAMPLES[args.example], end="")
+        return 0
+    if args.board is None or args.output is None:
+        raise InputError("give BOARD.yaml and -o board.png (or --example KIND)")
     if not args.dpi > 0:
         raise InputError("--dpi must be positive")
     check_image_output(args.output, inputs=[args.board], force=args.force)

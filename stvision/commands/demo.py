@@ -1,11 +1,15 @@
 """`stvision demo`: the whole story on a built-in synthetic scene, checked against truth.
 
 1. render a short shake-table video with exact ground truth (``stvision synth``);
-2. extract every target's displacement, velocity and acceleration from it
-   (``stvision extract``) and print the accuracy against truth;
-3. simulate the closed loop on the two-storey specimen with every registered controller
+2. calibrate the scene's camera from rendered board views (``stvision synth-calib``,
+   ``stvision calibrate``) and print how far the calibration is from the true camera;
+3. extract every target's displacement, velocity and acceleration from the video with the
+   *calibrated* camera (``stvision extract``), print the accuracy against truth
+   (``stvision compare``) and the effect of the calibration error on displacement (the
+   same extraction with the true camera beside it);
+4. simulate the closed loop on the two-storey specimen with every registered controller
    (``stvision simulate --compare``) and print the NRMSE table;
-4. close the loop through the camera: the MRAC's floor feedback measured from frames
+5. close the loop through the camera: the MRAC's floor feedback measured from frames
    rendered from the simulated motion (``stvision simulate --feedback vision``), beside the
    same run with ideal sensors.
 
@@ -16,7 +20,6 @@ equivalent command, so the demo doubles as a tour of the command line.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import time
 from pathlib import Path
@@ -39,9 +42,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sim-duration", type=float, default=20.0, help="length of the simulated record, s"
     )
     parser.add_argument(
+        "--codec",
+        choices=("ffv1", "mp4v", "raw"),
+        default="ffv1",
+        help="video of the scene: ffv1 lossless (~0.45 MB per frame: ~210 MB for the default "
+        "4 s at 120 frames/s), mp4v lossy (~20x smaller, less accurate), raw uncompressed",
+    )
+    parser.add_argument(
+        "--calib-views",
+        type=int,
+        default=10,
+        metavar="N",
+        help="rendered calibration views (0: skip calibration, extract with the true camera)",
+    )
+    parser.add_argument(
         "--quick",
         action="store_true",
-        help="a shorter run (2 s video, 8 s record) for a smoke test",
+        help="a shorter run (2 s video, 6 calibration views, 8 s record) for a smoke test",
     )
 
 
@@ -57,13 +74,30 @@ def _step(title: str, argv: list[str]) -> int:
     return code
 
 
-def _fmt(v: float, nd: int = 4) -> str:
-    return "-" if v != v else f"{v:.{nd}g}"
+#: bytes per pixel of the scene video by codec (measured on the demo scene: sensor noise
+#: makes FFV1 close to incompressible; mp4v at OpenCV's default quality)
+_BYTES_PER_PX = {"ffv1": 0.48, "mp4v": 0.025, "raw": 1.0}
+
+#: The board of the demo's calibration step (a 9 x 6 inner-corner checkerboard).
+DEMO_BOARD = {"kind": "checkerboard", "inner_corners": [9, 6], "square_mm": 30}
 
 
-def _extract(args: argparse.Namespace, out: Path, duration: float) -> Path:
-    """Steps 1 and 2: render the scene into ``out/scene``, extract it; returns result.csv."""
-    scene = out / "scene"
+def _size_text(n_bytes: float) -> str:
+    return f"{n_bytes / 1e6:.0f} MB" if n_bytes >= 1e6 else f"{n_bytes / 1e3:.0f} kB"
+
+
+def _render(args: argparse.Namespace, scene: Path, duration: float) -> Path:
+    """Step 1: render the scene into ``scene``; returns the video's path."""
+    frames = int(round(duration * args.fps))
+    guess = frames * 1280 * 720 * _BYTES_PER_PX[args.codec]
+    name = {"ffv1": "video.mkv", "mp4v": "video.mp4", "raw": "video.avi"}[args.codec]
+    print(
+        f"the scene's video goes to {(scene / name).resolve()}: {frames} frames of 1280x720, "
+        f"about {_size_text(guess)} ({args.codec}"
+        + ("; --codec mp4v writes a ~20x smaller, lossy one" if args.codec == "ffv1" else "")
+        + ")",
+        flush=True,
+    )
     _step(
         "1. render a synthetic shake-table video with exact ground truth",
         [
@@ -76,56 +110,121 @@ def _extract(args: argparse.Namespace, out: Path, duration: float) -> Path:
             f"{args.fps:g}",
             "--seed",
             str(args.seed),
+            "--codec",
+            args.codec,
         ],
     )
-    video = next((p for p in (scene / "video.mkv", scene / "video.mp4") if p.exists()), None)
-    if video is None:
+    video = scene / name
+    if not video.exists():
         raise UserError(f"the renderer wrote no video into {scene}")
+    print(f"  {video}: {_size_text(video.stat().st_size)}")
+    return video
 
-    result = out / "result.csv"
+
+def _calibrate(args: argparse.Namespace, out: Path, scene: Path, n_views: int) -> Path:
+    """Step 2: render board views through the scene's camera, calibrate from them and
+    print the calibration's errors against that camera; returns the calibrated file."""
+    import yaml
+
+    board = out / "board.yaml"
+    board.write_text(yaml.safe_dump(DEMO_BOARD, sort_keys=False))
+    views = out / "calibration-views"
     _step(
-        "2. extract displacement, velocity and acceleration of every target",
+        "2a. render calibration views of a board through the scene's (true) camera",
+        [
+            "synth-calib",
+            "--board",
+            str(board),
+            "--camera",
+            str(scene / "camera.yaml"),
+            "--views",
+            str(n_views),
+            "--seed",
+            str(args.seed),
+            "-o",
+            str(views),
+            "--force",
+        ],
+    )
+    camera = out / "camera.yaml"
+    _step(
+        "2b. calibrate the camera from those views, as from photos of a printed board",
+        [
+            "calibrate",
+            "--board",
+            str(board),
+            "-o",
+            str(camera),
+            "--force",
+            *sorted(str(p) for p in views.glob("view_*.png")),
+        ],
+    )
+    _step(
+        "2c. the calibrated camera against the true one",
+        ["synth-calib", "--check", str(camera), str(views)],
+    )
+    return camera
+
+
+def _extract(video: Path, scene: Path, camera: Path, result: Path, *, title: str) -> Path:
+    """Extract ``video`` with ``camera`` into ``result`` (+ plot and MCAP beside it)."""
+    _step(
+        title,
         [
             "extract",
             str(video),
             "--camera",
-            str(scene / "camera.yaml"),
+            str(camera),
             "--targets",
             str(scene / "targets.yaml"),
             "-o",
             str(result),
             "--plot",
-            str(out / "result.png"),
+            str(result.with_suffix(".png")),
             "--mcap",
-            str(out / "result.mcap"),
+            str(result.with_suffix(".mcap")),
+            "--force",
         ],
     )
     return result
 
 
-def _print_accuracy(result: Path, scene: Path) -> None:
+def _print_accuracy(result: Path, scene: Path, truth_camera_result: Path | None) -> None:
+    from stvision.commands.compare import footprint, format_accuracy, time_offset_s
     from stvision.evaluate import compare_to_truth
 
-    mm_per_px = {}
-    scene_json = scene / "scene.json"
-    if scene_json.exists():
-        fp = json.loads(scene_json.read_text()).get("pixel_footprint", {})
-        mm_per_px = {k: float(v["mm_per_px"]) for k, v in fp.items() if "mm_per_px" in v}
-    rows = compare_to_truth(result, scene / "truth.csv", mm_per_px)
-    print("\naccuracy of the extraction against the renderer's truth")
-    print("target   valid %  disp RMS x mm  y mm     px-equiv  NRMSE d %  v %     a %")
+    print(f"\n$ stvision compare {result} {scene / 'truth.csv'}")
+    rows = compare_to_truth(result, scene / "truth.csv", footprint(scene / "scene.json"))
+    print("accuracy of the extraction against the renderer's truth")
+    print(format_accuracy(rows))
+    dt = time_offset_s(result, scene / "truth.csv")
+    print(f"time_s offset (truth - result): {dt * 1e3:+.3f} ms")
+    if truth_camera_result is None:
+        return
+    ref = compare_to_truth(truth_camera_result, scene / "truth.csv")
+    by = {r.target: r for r in ref}
+    print(
+        "effect of the calibration on displacement (the same video extracted with the true camera)"
+    )
+    print("target   disp RMS x mm: calibrated  true camera  | NRMSE d %: calibrated  true")
     for r in rows:
+        t = by.get(r.target)
+        if t is None:
+            continue
         print(
-            f"{r.target:<8} {100 * r.valid_share:7.1f}  {_fmt(r.rms_x_mm):<13}  "
-            f"{_fmt(r.rms_y_mm):<7}  {_fmt(r.rms_px):<8}  {_fmt(r.nrmse_disp_pct):<9}  "
-            f"{_fmt(r.nrmse_vel_pct):<6}  {_fmt(r.nrmse_acc_pct)}"
+            f"{r.target:<8} {_fmt(r.rms_x_mm):>24}  {_fmt(t.rms_x_mm):>11}  | "
+            f"{_fmt(r.nrmse_disp_pct):>20}  {_fmt(t.nrmse_disp_pct)}"
         )
+
+
+def _fmt(v: float, nd: int = 4) -> str:
+    return "-" if v != v else f"{v:.{nd}g}"
 
 
 def _simulate(out: Path, sim_duration: float, quick: bool) -> None:
     """Steps 3 and 4: every controller with ideal sensors, then the MRAC through the camera."""
     _step(
-        "3. closed-loop simulation: two-storey specimen, every controller, ideal sensors",
+        "4. closed-loop simulation: two-storey specimen, every controller, ideal sensors",
         [
             "simulate",
             "--compare",
@@ -139,7 +238,7 @@ def _simulate(out: Path, sim_duration: float, quick: bool) -> None:
     )
     vision_s = min(sim_duration, 3.0 if quick else 6.0)
     _step(
-        "4. vision in the loop: the MRAC fed by the camera pipeline (rendered frames, 240 "
+        "5. vision in the loop: the MRAC fed by the camera pipeline (rendered frames, 240 "
         "frames/s), beside the same run with ideal sensors",
         [
             "simulate",
@@ -158,14 +257,44 @@ def _simulate(out: Path, sim_duration: float, quick: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     duration = 2.0 if args.quick else args.duration
     sim_duration = 8.0 if args.quick else args.sim_duration
+    n_views = min(args.calib_views, 6) if args.quick else args.calib_views
     if duration <= 0 or sim_duration <= 0 or args.fps <= 0:
         raise UserError("--duration, --sim-duration and --fps must be > 0")
+    if n_views < 0 or 0 < n_views < 4:
+        raise UserError(f"--calib-views must be 0 (no calibration) or at least 4, got {n_views}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     print(f"stvision demo: writing into {out.resolve()}")
-    result = _extract(args, out, duration)
-    _print_accuracy(result, out / "scene")
+    scene = out / "scene"
+    video = _render(args, scene, duration)
+    truth_result = None
+    if n_views:
+        camera = _calibrate(args, out, scene, n_views)
+        result = _extract(
+            video,
+            scene,
+            camera,
+            out / "result.csv",
+            title="3. extract displacement, velocity and acceleration of every target with "
+            "the calibrated camera",
+        )
+        truth_result = _extract(
+            video,
+            scene,
+            scene / "camera.yaml",
+            out / "result-true-camera.csv",
+            title="3b. the same with the true camera (what the calibration error costs)",
+        )
+    else:
+        result = _extract(
+            video,
+            scene,
+            scene / "camera.yaml",
+            out / "result.csv",
+            title="3. extract displacement, velocity and acceleration of every target",
+        )
+    _print_accuracy(result, scene, truth_result)
     _simulate(out, sim_duration, args.quick)
     print(f"\nstvision demo: done in {time.perf_counter() - t_all:.0f} s; files in {out}")
     return 0
