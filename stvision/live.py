@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from stvision.estimate.online import OnlineEstimator
+from stvision.live_timing import BehindSummary, BehindWatch
 from stvision.pipeline.live import LivePipeline
 from stvision.recording import mcap_metadata
 from stvision.records import Feedback, Frame, PlanePoint, State, nan_state
@@ -41,6 +42,7 @@ __all__ = ["PredictingStage", "LiveReport", "SecondarySink", "run_live"]
 log = logging.getLogger(__name__)
 
 _FREEZE_AFTER_FRAMES = 60  # the pipeline is set up by then (pose, templates, filters)
+_MAX_ALL_LATENCIES = 200_000  # latencies kept for the fallback figures (~1.6 MB)
 
 
 class PredictingStage:
@@ -190,20 +192,50 @@ class LiveReport:
     #: failures of secondary sinks (the recording): each disabled that sink, never the feed
     sink_errors: list[str] = field(default_factory=list)
     session: int = 0  # the UDP stream's session id
+    #: what the latency figures cover: "steady" (after the first valid feedback) or
+    #: "all frames" (no valid feedback was ever sent: every datagram is counted)
+    latency_scope: str = "steady"
+    #: timing of the run: late and stale frames, rates, decode vs processing time
+    timing: BehindSummary = field(default_factory=BehindSummary)
+    #: datagrams the receiver's host refused (nobody listening: ICMP port unreachable)
+    datagrams_refused: int = 0
 
     def text(self) -> str:
         lat = self.latency_ms
-        rate = self.frames / self.duration_s if self.duration_s > 0 else float("nan")
+        nan = float("nan")
+        rate = self.frames / self.duration_s if self.duration_s > 0 else nan
+        tm = self.timing
+        scope = "" if self.latency_scope == "steady" else f" ({self.latency_scope})"
+        refused = (
+            f" ({self.datagrams_refused} refused: nobody listening)"
+            if self.datagrams_refused
+            else ""
+        )
         return (
-            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s); "
-            f"start-up {self.startup_frames} frames, {self.startup_s:.3f} s "
+            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s"
+            + (f" of the source's {tm.source_fps:.1f}" if math.isfinite(tm.source_fps) else "")
+            + f"); start-up {self.startup_frames} frames, {self.startup_s:.3f} s "
             f"({self.startup_dropped} dropped by the source); then "
             f"{self.dropped_frames} dropped by the source; "
-            f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped; "
-            f"capture->sent latency median {lat.get('median', float('nan')):.3f} ms, "
-            f"p99 {lat.get('p99', float('nan')):.3f} ms, max {lat.get('max', float('nan')):.3f}"
-            f" ms; ended by {self.ended_by}"
+            f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped{refused}; "
+            f"capture->sent latency{scope} median {lat.get('median', nan):.3f} ms, "
+            f"p99 {lat.get('p99', nan):.3f} ms, max {lat.get('max', nan):.3f} ms; "
+            f"{tm.stale_frames} stale frames (measured but published invalid: handled more "
+            f"than the coasting limit after capture), {tm.late_frames} late after the first second"
+            + (
+                f" (up to {tm.max_lag_ms:.0f} ms)"
+                if tm.late_frames and math.isfinite(tm.max_lag_ms)
+                else ""
+            )
+            + f"; per frame: source {tm.decode_ms:.2f} ms, processing {tm.process_ms:.2f} ms"
+            f"; ended by {self.ended_by}"
             + (f"; {self.mcap_messages} MCAP messages" if self.mcap_messages else "")
+            + (
+                f"; FELL BEHIND ({tm.bound}: {tm.achieved_fps:.1f} of {tm.source_fps:.1f} "
+                "frames/s; see the warning)"
+                if tm.warning
+                else ""
+            )
             + "".join(f"; FAILED: {e}" for e in self.sink_errors)
         )
 
@@ -218,13 +250,23 @@ class _LatencyProbe:
         self.udp = udp
         self.stage = stage
         self.lat_ms: list[float] = []
+        #: every datagram's latency, start-up included (bounded: the report falls back to
+        #: it when no valid feedback was ever sent, so the figures are never empty)
+        self.all_lat_ms: list[float] = []
         self.proc_ms: list[float] = []
         self.steady = False  # latency recorded after the start-up (run_live sets it)
+        self._sent = 0
 
     def write(self, feedback: Any, observations: Any = None) -> None:
         t_sent = self.udp.last_send_ns
-        if self.steady and feedback.t_capture_ns and t_sent:
-            self.lat_ms.append((t_sent - feedback.t_capture_ns) * 1e-6)
+        sent = self.udp.stats.sent
+        fresh, self._sent = sent > self._sent, sent  # this frame's datagram went out
+        if fresh and feedback.t_capture_ns and t_sent:
+            lat = (t_sent - feedback.t_capture_ns) * 1e-6
+            if self.steady:
+                self.lat_ms.append(lat)
+            if len(self.all_lat_ms) < _MAX_ALL_LATENCIES:
+                self.all_lat_ms.append(lat)
         if self.stage is not None and feedback.t_publish_ns and t_sent:
             # learn how long pipeline-publish -> sendto takes, to predict to the send time
             d = max(0.0, (t_sent - feedback.t_publish_ns) * 1e-9)
@@ -288,7 +330,13 @@ class _LiveSinks:
         rep.mcap_messages = self.mcap.message_count if self.mcap is not None else 0
         rep.sink_errors = [s.error for s in self.sinks if getattr(s, "error", "")]
         rep.session = self.udp.encoder.session
-        rep.latency_ms = summary_ms(self.probe.lat_ms)
+        rep.datagrams_refused = self.udp.stats.refused
+        if self.probe.lat_ms or not self.probe.all_lat_ms:
+            rep.latency_ms = summary_ms(self.probe.lat_ms)
+            rep.latency_scope = "steady"
+        else:  # no valid feedback was ever sent: the latency of every datagram sent
+            rep.latency_ms = summary_ms(self.probe.all_lat_ms)
+            rep.latency_scope = "all frames: no valid feedback was sent"
         rep.process_ms = summary_ms(self.probe.proc_ms)
 
 
@@ -303,9 +351,11 @@ def _frame_loop(
     duration_s: float | None,
     max_frames: int | None,
     on_frame: Callable[[Any], None] | None,
+    watch: BehindWatch,
 ) -> None:
     """Process frames until the source ends, ``duration_s`` or ``max_frames`` (sets
-    ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep``."""
+    ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep`` and
+    each frame's timing in ``watch``."""
     last_index: int | None = None
     it = iter(frames)
     while True:
@@ -315,6 +365,7 @@ def _frame_loop(
         if duration_s is not None and time.monotonic() - t0 >= duration_s:
             rep.ended_by = "duration"
             return
+        t_next = time.perf_counter_ns()
         try:
             frame = next(it)
         except StopIteration:
@@ -328,9 +379,23 @@ def _frame_loop(
         last_index = frame.index
         stage.capture_ns = frame.t_capture_ns
         a = time.perf_counter_ns()
+        lag_s = (
+            (time.monotonic_ns() - frame.t_capture_ns) * 1e-9 if frame.t_capture_ns else math.nan
+        )
         fb = pipe.process(frame)
+        b = time.perf_counter_ns()
+        stale = bool(stage.measured) and not any(st.valid for st in fb.states.values())
+        watch.frame(
+            frame.index,
+            frame.t_s,
+            wall_s=a * 1e-9,
+            lag_s=lag_s,
+            t_next_s=(a - t_next) * 1e-9,
+            t_process_s=(b - a) * 1e-9,
+            stale=stale,
+        )
         if probe.steady:
-            probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
+            probe.proc_ms.append((b - a) * 1e-6)
         elif pipe.ready and any(st.valid for st in fb.states.values()):
             # the first valid feedback ends the start-up (first detections, the
             # reference pose): latency and drops are counted from the next frame
@@ -390,6 +455,12 @@ def run_live(
 
     ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
     spent since a frame's ``t_capture_ns``; for tests).
+
+    Falling behind (fewer frames handled per second than the source makes) is logged once
+    as a warning naming the cause (decode-bound, CPU-bound: :mod:`stvision.live_timing`);
+    a ``source`` with a ``pacing`` attribute (:class:`stvision.sources.PacingStats`) has
+    its decoding time told apart from its pacing waits. ``LiveReport.timing`` counts late
+    and stale frames.
     """
     ref = config.reference
     names = [
@@ -426,6 +497,7 @@ def run_live(
         include_reference=include_reference,
     )
     rep = LiveReport()
+    watch = BehindWatch(coast_s, pacing=getattr(source, "pacing", None))
     t0 = time.monotonic()
     error: BaseException | None = None
     # the garbage collector's full passes scan every object alive (~59 000 after importing
@@ -446,6 +518,7 @@ def run_live(
             duration_s=duration_s,
             max_frames=max_frames,
             on_frame=on_frame,
+            watch=watch,
         )
     except KeyboardInterrupt:
         rep.ended_by = "interrupt"
@@ -461,6 +534,7 @@ def run_live(
         pipe.close()  # closes every sink; the UDP sink sends end-of-stream datagrams
         _close_source(source)
     out.report(rep)
+    rep.timing = watch.finish()
     if error is not None:
         raise error
     return rep

@@ -168,7 +168,7 @@ def _open(args: argparse.Namespace):
     if args.targets is None:
         raise InputError("--targets is required (except with --source synthetic)")
     from stvision.camera import CameraModel
-    from stvision.sources import open_source, paced, stamped
+    from stvision.sources import PacingStats, open_source, paced, stamped
     from stvision.targets import load_targets
 
     targets = load_targets(args.targets)
@@ -176,14 +176,19 @@ def _open(args: argparse.Namespace):
     if camera is None and targets.reference is not None:
         raise InputError("--camera is required with a reference tag in the targets file")
     src = open_source(args.source, fps=args.fps, grey=True)
-    frames = paced(src) if args.realtime else stamped(src)
+    pacing = PacingStats() if args.realtime else None
+    frames = paced(src, stats=pacing) if args.realtime else stamped(src)
     fps = getattr(src, "fps", None) or args.fps
-    return _Closing(frames, src), camera, targets, str(args.source), fps
+    return _Closing(frames, src, pacing), camera, targets, str(args.source), fps
 
 
 class _Closing:
-    def __init__(self, it, src) -> None:
+    """The frames of a source, closing it; ``pacing`` tells run_live decoding apart from
+    pacing waits."""
+
+    def __init__(self, it, src, pacing=None) -> None:
         self._it, self._src = it, src
+        self.pacing = pacing
 
     def __iter__(self):
         return iter(self._it)

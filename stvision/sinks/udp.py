@@ -65,6 +65,9 @@ class UdpStats:
     sent: int = 0
     dropped: int = 0
     last_error: str = ""
+    #: of the dropped: refused by the receiving host (ICMP port unreachable: nobody is
+    #: listening there, e.g. the receiver stopped first); logged once at INFO level
+    refused: int = 0
 
 
 class UdpSink:
@@ -164,6 +167,18 @@ class UdpSink:
             if exc.errno not in _DROP_ERRNOS:
                 raise
             self.stats.dropped += 1
+            if exc.errno == errno.ECONNREFUSED:
+                # not a fault of the sender: the destination has no socket bound (yet, or
+                # any more); the stream goes on and a receiver may come (back)
+                if not self.stats.refused:
+                    log.info(
+                        "nobody is listening at %s:%d (the host answers 'port unreachable'): "
+                        "datagrams are refused until a receiver binds there; counting them",
+                        self.address[0],
+                        self.address[1],
+                    )
+                self.stats.refused += 1
+                return False
             if self.stats.last_error != exc.strerror:
                 log.warning("UDP datagram dropped: %s (counting further drops)", exc.strerror)
             self.stats.last_error = exc.strerror or str(exc)
@@ -221,7 +236,12 @@ class UdpSink:
             self.end()
         finally:
             self._sock.close()
-            log.info("UDP sink closed: %d sent, %d dropped", self.stats.sent, self.stats.dropped)
+            log.info(
+                "UDP sink closed: %d sent, %d dropped (%d refused: nobody listening)",
+                self.stats.sent,
+                self.stats.dropped,
+                self.stats.refused,
+            )
 
     def __enter__(self) -> UdpSink:
         return self

@@ -30,7 +30,7 @@ from stvision.errors import InputError
 from stvision.sources.base import Source
 from stvision.sources.device import CameraSource
 from stvision.sources.images import IMAGE_SUFFIXES, ImageSequenceSource, natural_key
-from stvision.sources.pacing import paced, stamped
+from stvision.sources.pacing import PacingStats, paced, stamped
 from stvision.sources.prefetch import Prefetch
 from stvision.sources.video import VIDEO_SUFFIXES, VideoSource
 
@@ -44,6 +44,7 @@ __all__ = [
     "natural_key",
     "paced",
     "stamped",
+    "PacingStats",
     "VIDEO_SUFFIXES",
     "IMAGE_SUFFIXES",
 ]
