@@ -122,26 +122,31 @@ class SimResult:
             self.plot(out / "plot.png")
 
     def plot(self, path: str | Path) -> None:
-        """Reference and achieved displacement, velocity and acceleration (PNG)."""
+        """Displacement, velocity and acceleration: the reference and the table achieved,
+        and each floor (where logged), one panel per quantity (PNG)."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))
-        labels = ("displacement [mm]", "velocity [mm/s]", "acceleration [mm/s²]")
-        for ax, key, lab in zip(axes, REFERENCE_NAMES, labels, strict=True):
+        fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
+        labels = ("displacement d (mm)", "velocity v (mm/s)", "acceleration a (mm/s²)")
+        floors = (("d1_mm", "v1_mm_s", "a1_mm_s2"), ("d2_mm", "v2_mm_s", "a2_mm_s2"))
+        for q, (ax, key, lab) in enumerate(zip(axes, REFERENCE_NAMES, labels, strict=True)):
             ax.plot(self.t_s, self.ref[key], "k-", lw=1.0, label="reference")
-            ax.plot(self.t_s, self.out[key], "r--", lw=0.8, label="achieved")
+            ax.plot(self.t_s, self.out[key], "r--", lw=0.8, label="table achieved")
+            for i, names in enumerate(floors):
+                if names[q] in self.out:
+                    ax.plot(self.t_s, self.out[names[q]], lw=0.7, alpha=0.8, label=f"floor {i + 1}")
             ax.set_ylabel(lab)
             ax.grid(alpha=0.3)
-        axes[0].legend(loc="upper right")
+        axes[0].legend(loc="upper right", fontsize="small", ncols=2)
         n = self.nrmse_pct
         axes[0].set_title(
-            f"{self.controller}, {self.specimen}, {self.motion}: NRMSE "
+            f"{self.controller}, {self.specimen}, {self.motion}: table NRMSE d / v / a "
             f"{n['displacement']:.2f} / {n['velocity']:.2f} / {n['acceleration']:.2f} %"
         )
-        axes[-1].set_xlabel("time [s]")
+        axes[-1].set_xlabel("time (s)")
         fig.tight_layout()
         fig.savefig(path, dpi=90)
         plt.close(fig)

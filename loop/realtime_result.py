@@ -150,24 +150,24 @@ class RealtimeResult:
         fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9, 9))
         axes[0].plot(t, s.ref["d_mm"], "k-", lw=1.0, label="reference")
         axes[0].plot(t, s.out["d_mm"], "r--", lw=0.8, label="achieved")
-        axes[0].set_ylabel("table d [mm]")
+        axes[0].set_ylabel("table d (mm)")
         axes[0].legend(loc="upper right")
         axes[1].plot(t, s.ref["a_mm_s2"], "k-", lw=1.0)
         axes[1].plot(t, s.out["a_mm_s2"], "r--", lw=0.8)
-        axes[1].set_ylabel("table a [mm/s²]")
+        axes[1].set_ylabel("table a (mm/s²)")
         for i, c in ((1, "C0"), (2, "C1")):
             axes[2].plot(t, self.vision[f"rx_a{i}_mm_s2"], c, lw=0.5, alpha=0.5)
             axes[2].plot(t, self.vision[f"term_a{i}_mm_s2"], c, lw=1.0, label=f"floor{i} term")
-        axes[2].set_ylabel("vision a [mm/s²]")
+        axes[2].set_ylabel("vision a (mm/s²)")
         axes[2].legend(loc="upper right")
         axes[3].plot(t, self.late_ms, "k-", lw=0.5)
-        axes[3].set_ylabel("tick late [ms]")
-        axes[3].set_xlabel("time [s]")
+        axes[3].set_ylabel("tick late (ms)")
+        axes[3].set_xlabel("time (s)")
         for ax in axes:
             ax.grid(alpha=0.3)
         n = s.nrmse_pct
         axes[0].set_title(
-            f"real-time {s.controller}, {s.specimen}, {s.motion}: NRMSE "
+            f"real-time {s.controller}, {s.specimen}, {s.motion}: table NRMSE d / v / a "
             f"{n['displacement']:.2f} / {n['velocity']:.2f} / {n['acceleration']:.2f} %"
         )
         fig.tight_layout()

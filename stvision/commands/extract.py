@@ -230,7 +230,10 @@ def extract_one(
             if outputs.get("mcap") is not None:
                 sinks.append(_mcap_sink(outputs["mcap"], result, cam, config))
             if outputs.get("plot") is not None:
-                sinks.append(PlotSink(outputs["plot"], result.names, title=Path(video).name))
+                ref = config.reference.name if config.reference is not None else None
+                sinks.append(
+                    PlotSink(outputs["plot"], result.names, title=Path(video).name, reference=ref)
+                )
         except BaseException:
             for s in sinks:
                 s.abort()

@@ -1,9 +1,13 @@
-"""Plot sink (``stvision extract --plot result.png``): displacement time histories.
+"""Plot sink (``stvision extract --plot result.png``): time histories of every target.
 
-One panel per target (x and y displacement in mm against time), spans where the target
-was not valid shaded grey. Drawn with matplotlib's Agg backend on :meth:`PlotSink.close`
-(the sink only keeps a few floats per frame and target) to a temporary file renamed into
-place once complete (:mod:`stvision.outputs`).
+One row per target, one column per quantity: displacement (mm), velocity (mm/s) and
+acceleration (mm/s^2), x and y in each (columns whose values are all missing, e.g. with
+``--no-estimate``, are left out). Spans where the target was not valid are shaded grey.
+The fixed reference target is drawn on the scale of the moving targets (the same limits
+per column), with its RMS in the label, so that its residual noise (a few thousandths of a
+millimetre) is not mistaken for motion. Drawn with matplotlib's Agg backend on
+:meth:`PlotSink.close` (the sink keeps a few floats per frame and target) to a temporary
+file renamed into place once complete (:mod:`stvision.outputs`).
 """
 
 from __future__ import annotations
@@ -12,13 +16,14 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from stvision.outputs import OutputError, atomic_path
 from stvision.records import Feedback, Observation
 
-__all__ = ["PlotSink", "invalid_spans", "check_format"]
+__all__ = ["PlotSink", "invalid_spans", "check_format", "QUANTITIES", "TIME_LABEL"]
 
 
 def invalid_spans(t_s: np.ndarray, valid: np.ndarray) -> list[tuple[float, float]]:
@@ -48,6 +53,16 @@ def invalid_spans(t_s: np.ndarray, valid: np.ndarray) -> list[tuple[float, float
     return spans
 
 
+#: The quantities plotted: (label, unit, x field, y field).
+QUANTITIES = (
+    ("displacement", "mm", "x_mm", "y_mm"),
+    ("velocity", "mm/s", "vx_mm_s", "vy_mm_s"),
+    ("acceleration", "mm/s²", "ax_mm_s2", "ay_mm_s2"),
+)
+#: The one style of time axis label (plots of stvision, the controller and the loop).
+TIME_LABEL = "time (s)"
+
+
 class PlotSink:
     """Collect states and draw a PNG on close.
 
@@ -59,6 +74,8 @@ class PlotSink:
         Targets to plot in this order (None: all, in order of appearance).
     title : str
         Figure title.
+    reference : str, optional
+        The fixed reference target: drawn on the moving targets' scale.
     """
 
     #: The plot shows states only.
@@ -70,11 +87,14 @@ class PlotSink:
         target_names: Sequence[str] | None = None,
         *,
         title: str = "",
+        reference: str | None = None,
     ) -> None:
         self.path = Path(path)
         self.names = list(target_names) if target_names is not None else None
         self.title = title
-        self._data: dict[str, list[tuple[float, float, float, bool]]] = {}
+        self.reference = reference
+        # per target: rows of (t, x, y, vx, vy, ax, ay, valid)
+        self._data: dict[str, list[tuple[float, ...]]] = {}
         self._closed = False
 
     def write(
@@ -86,44 +106,101 @@ class PlotSink:
             if s is None:
                 continue
             t = s.t_s if math.isfinite(s.t_s) else feedback.t_s
-            self._data.setdefault(name, []).append((t, s.x_mm, s.y_mm, bool(s.valid)))
+            self._data.setdefault(name, []).append(
+                (t, s.x_mm, s.y_mm, s.vx_mm_s, s.vy_mm_s, s.ax_mm_s2, s.ay_mm_s2, float(s.valid))
+            )
+
+    def _arrays(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t, values (n, 6) NaN where invalid, valid) of one target."""
+        arr = np.array(self._data[name], dtype=np.float64).reshape(-1, 8)
+        valid = arr[:, 7] > 0
+        vals = np.where(valid[:, None], arr[:, 1:7], np.nan)
+        return arr[:, 0], vals, valid
 
     def close(self) -> None:
         """Draw and save the figure; idempotent."""
         if self._closed:
             return
         self._closed = True
+        fig = self.figure()
+        fmt = check_format(self.path)
+        with atomic_path(self.path) as tmp:  # renamed into place once complete
+            fig.savefig(tmp, dpi=100, format=fmt)
+
+    def figure(self) -> Any:
+        """The matplotlib ``Figure`` of what was written so far (rows: targets; columns:
+        displacement, velocity, acceleration where present)."""
         import matplotlib
 
         matplotlib.use("Agg", force=False)
         from matplotlib.figure import Figure
 
         names = [n for n in (self.names or list(self._data)) if n in self._data]
-        if not names:
-            names = []
+        data = {n: self._arrays(n) for n in names}
+        # columns with any value (velocity and acceleration are absent without the estimator)
+        cols = [
+            q
+            for q, quantity in enumerate(QUANTITIES)
+            if any(np.isfinite(d[1][:, 2 * q : 2 * q + 2]).any() for d in data.values())
+        ] or [0]
         rows = max(1, len(names))
-        fig = Figure(figsize=(10, 1.0 + 1.8 * rows), layout="constrained")
-        axes = fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
-        for ax, name in zip(axes, names, strict=False):
-            arr = np.array([d[:3] for d in self._data[name]], dtype=np.float64)
-            valid = np.array([d[3] for d in self._data[name]], dtype=bool)
-            t, x, y = arr[:, 0], arr[:, 1], arr[:, 2]
-            ax.plot(t, np.where(valid, x, np.nan), lw=0.9, label="x")
-            ax.plot(t, np.where(valid, y, np.nan), lw=0.9, label="y")
-            for a, b in invalid_spans(t, valid):
-                ax.axvspan(a, b, color="0.6", alpha=0.35, lw=0)
-            ax.set_ylabel(f"{name}\nmm")
-            ax.grid(True, lw=0.3)
+        fig = Figure(figsize=(4.2 * len(cols) + 1.5, 1.0 + 1.9 * rows), layout="constrained")
+        axes = fig.subplots(rows, len(cols), sharex=True, squeeze=False)
+        limits = self._moving_limits(data, cols)
+        for r, name in enumerate(names):
+            t, vals, valid = data[name]
+            is_ref = name == self.reference
+            for c, q in enumerate(cols):
+                ax = axes[r, c]
+                label, unit, _, _ = QUANTITIES[q]
+                x, y = vals[:, 2 * q], vals[:, 2 * q + 1]
+                ax.plot(t, x, lw=0.9, label="x")
+                ax.plot(t, y, lw=0.9, label="y")
+                for a, b in invalid_spans(t, valid):
+                    ax.axvspan(a, b, color="0.6", alpha=0.35, lw=0)
+                ax.grid(True, lw=0.3)
+                if r == 0:
+                    ax.set_title(f"{label} ({unit})", fontsize="medium")
+                if is_ref and limits.get(q) is not None:
+                    ax.set_ylim(*limits[q])
+                    rms = float(np.sqrt(np.nanmean(np.concatenate([x, y]) ** 2)))
+                    ax.text(
+                        0.01,
+                        0.95,
+                        f"reference, fixed scale: RMS {rms:.2g} {unit}",
+                        transform=ax.transAxes,
+                        va="top",
+                        fontsize="small",
+                    )
+            axes[r, 0].set_ylabel(f"{name}" + (" (reference)" if is_ref else ""))
         if names:
-            axes[0].legend(loc="upper right", fontsize="small", ncols=2)
+            axes[0, 0].legend(loc="upper right", fontsize="small", ncols=2)
         else:
-            axes[0].text(0.5, 0.5, "no data", ha="center", va="center")
-        axes[-1].set_xlabel("time (s)")
+            axes[0, 0].text(0.5, 0.5, "no data", ha="center", va="center")
+        for c in range(len(cols)):
+            axes[-1, c].set_xlabel(TIME_LABEL)
         if self.title:
             fig.suptitle(self.title)
-        fmt = check_format(self.path)
-        with atomic_path(self.path) as tmp:  # renamed into place once complete
-            fig.savefig(tmp, dpi=100, format=fmt)
+        return fig
+
+    def _moving_limits(
+        self, data: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]], cols: Sequence[int]
+    ) -> dict[int, tuple[float, float] | None]:
+        """Per column, the y-limits spanning every moving target (None: none moves)."""
+        out: dict[int, tuple[float, float] | None] = {}
+        for q in cols:
+            parts = [
+                d[1][:, 2 * q : 2 * q + 2].ravel() for n, d in data.items() if n != self.reference
+            ]
+            v = np.concatenate(parts) if parts else np.zeros(0)
+            v = v[np.isfinite(v)]
+            if v.size == 0 or not np.ptp(v) > 0:
+                out[q] = None
+                continue
+            lo, hi = float(v.min()), float(v.max())
+            pad = 0.05 * (hi - lo)
+            out[q] = (lo - pad, hi + pad)
+        return out
 
     def abort(self) -> None:
         """Draw nothing (an earlier file at ``path`` is untouched)."""
