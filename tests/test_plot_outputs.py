@@ -21,7 +21,8 @@ def _feed(sink: PlotSink, n: int = 200, *, estimate: bool = True, gap=(80, 90)) 
             v = amp * w * np.cos(w * t[i]) if estimate else np.nan
             a = -amp * w * w * np.sin(w * t[i]) if estimate else np.nan
             valid = not (name == "floor1" and gap[0] <= i < gap[1])
-            states[name] = State(i, t[i], name, x, 0.0, v, 0.0, a, 0.0, valid=valid)
+            z = 0.0 if estimate else np.nan
+            states[name] = State(i, t[i], name, x, 0.0, v, z, a, z, valid=valid)
         sink.write(Feedback(i, i, t[i], states))
 
 
