@@ -166,13 +166,24 @@ def _calibrate(args: argparse.Namespace, out: Path, scene: Path, n_views: int) -
     return camera
 
 
+def _exposure_ms(scene: Path) -> float:
+    """The scene's exposure time, ms (scene.json: a fraction of the frame interval)."""
+    import json
+
+    info = json.loads((scene / "scene.json").read_text())
+    return 1e3 * float(info["exposure"]) / float(info["fps"])
+
+
 def _extract(video: Path, scene: Path, camera: Path, result: Path, *, title: str) -> Path:
-    """Extract ``video`` with ``camera`` into ``result`` (+ plot and MCAP beside it)."""
+    """Extract ``video`` with ``camera`` into ``result`` (+ plot and MCAP beside it); the
+    exposure is given, as a lab gives its camera's setting, so time_s is mid-exposure."""
     _step(
         title,
         [
             "extract",
             str(video),
+            "--exposure-ms",
+            f"{_exposure_ms(scene):.6g}",
             "--camera",
             str(camera),
             "--targets",

@@ -77,6 +77,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fps", type=float, help="frame rate: overrides container time stamps")
     parser.add_argument(
+        "--exposure-ms",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="exposure time: time_s is shifted to mid-exposure (stamps taken at the start of "
+        "each exposure unless the camera file's timestamp_at says otherwise); default: the "
+        "camera file's exposure_s, else the stamps are taken as mid-exposure",
+    )
+    parser.add_argument(
         "--rest", metavar="T0:T1", help="rest window (s): displacement relative to its mean"
     )
     parser.add_argument("--out-dir", metavar="DIR", help="one result per video in DIR")
@@ -183,6 +192,7 @@ def extract_one(
     progress: bool = False,
     jobs: int = 1,
     force: bool = False,
+    exposure_ms: float | None = None,
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
@@ -198,11 +208,13 @@ def extract_one(
     from stvision.pipeline import ExtractOptions, run_offline
     from stvision.sinks.csv import CsvSink
     from stvision.sinks.plot import PlotSink
-    from stvision.sources import open_source
+    from stvision.sources import exposure_shift, open_source
     from stvision.targets import load_targets
 
     config = load_targets(targets)
     cam = CameraModel.load(camera) if camera else None
+    # time_s at mid-exposure: the shift from the exposure (--exposure-ms or the camera file)
+    exposure = exposure_shift(cam, exposure_ms, camera_path=str(camera))
     if cam is None and config.reference is not None:
         raise UserError(
             f"{targets} has a reference tag: give --camera (or use scale_mm_per_px without a "
@@ -241,8 +253,11 @@ def extract_one(
         return sinks
 
     if jobs > 1 and Path(video).is_file():
-        return _extract_segments(video, config, cam, opts, make_sinks, outputs, fps, jobs, progress)
-    with open_source(video, fps=fps, grey=True) as src:
+        text, code = _extract_segments(
+            video, config, cam, opts, make_sinks, outputs, fps, jobs, progress, exposure.shift_s
+        )
+        return text + "\n  " + exposure.note(), code
+    with open_source(video, fps=fps, grey=True, t_offset_s=exposure.shift_s) as src:
         tracker = make_tracker(config, camera=cam)
         bar = None
         if progress:
@@ -272,7 +287,7 @@ def extract_one(
                 bar.close()
     text = result.summary_text()
     written = ", ".join(str(p) for p in outputs.values() if p is not None)
-    text += f"\n  wrote {written}"
+    text += f"\n  {exposure.note()}\n  wrote {written}"
     return text, (130 if result.interrupted else 0)
 
 
@@ -286,6 +301,7 @@ def _extract_segments(
     fps: float | None,
     jobs: int,
     progress: bool,
+    t_offset_s: float = 0.0,
 ) -> tuple[str, int]:
     """One video split into ``jobs`` segments tracked in parallel processes."""
     from stvision.pipeline import run_offline_segments
@@ -308,6 +324,7 @@ def _extract_segments(
             options=opts,
             sinks=make_sinks,
             progress=bar.update if bar is not None else None,
+            t_offset_s=t_offset_s,
         )
     finally:
         if bar is not None:
@@ -377,6 +394,7 @@ def run(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
         force=args.force,
+        exposure_ms=args.exposure_ms,
     )
     # every output of every video is checked before the first one starts
     for v in videos:

@@ -60,6 +60,14 @@ def _source_arguments(parser: argparse.ArgumentParser) -> None:
         help="frame rate (synthetic camera: default 240; files: override)",
     )
     parser.add_argument(
+        "--exposure-ms",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="exposure time of a video file's frames: t_s is shifted to mid-exposure (default: "
+        "the camera file's exposure_s; see 'stvision extract --help')",
+    )
+    parser.add_argument(
         "--refine",
         action="store_true",
         help="edge-fit tag corner refinement (more accurate, ~2 ms/tag slower)",
@@ -175,7 +183,10 @@ def _open(args: argparse.Namespace):
     camera = CameraModel.load(args.camera) if args.camera else None
     if camera is None and targets.reference is not None:
         raise InputError("--camera is required with a reference tag in the targets file")
-    src = open_source(args.source, fps=args.fps, grey=True)
+    from stvision.sources import exposure_shift
+
+    shift = exposure_shift(camera, args.exposure_ms, camera_path=str(args.camera))
+    src = open_source(args.source, fps=args.fps, grey=True, t_offset_s=shift.shift_s)
     pacing = PacingStats() if args.realtime else None
     frames = paced(src, stats=pacing) if args.realtime else stamped(src)
     fps = getattr(src, "fps", None) or args.fps

@@ -277,6 +277,7 @@ def _track_segment(
     config: TargetsConfig,
     camera: CameraModel | None,
     tracker_options: dict[str, Any],
+    t_offset_s: float = 0.0,
 ) -> _Segment:
     """Worker: track frames ``start .. stop-1`` of a video into a store (own process)."""
     signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -290,6 +291,7 @@ def _track_segment(
         stop_frame=stop,
         t_first_s=t_first_s,
         decode_threads=1,
+        t_offset_s=t_offset_s,
     ) as src:
         timing = track_frames(iter(src), tracker, store, on_frame=_count_segment_frame)
         problems = list(src.problems)
@@ -331,6 +333,7 @@ def _track_segments(
     camera: CameraModel | None,
     tracker_options: dict[str, Any],
     progress: Callable[[int], None] | None,
+    t_offset_s: float = 0.0,
 ) -> tuple[list[_Segment], bool]:
     """Track the segments ``bounds[k] .. bounds[k+1]-1`` in one process each."""
     jobs = len(bounds) - 1
@@ -353,6 +356,7 @@ def _track_segments(
                 config,
                 camera,
                 tracker_options,
+                t_offset_s,
             )
             for a, b in zip(bounds[:-1], bounds[1:], strict=True)
         ]
@@ -372,6 +376,7 @@ def run_offline_segments(
     progress: Callable[[int], None] | None = None,
     tracker_options: dict[str, Any] | None = None,
     min_frames_per_job: int = 240,
+    t_offset_s: float = 0.0,
 ) -> ExtractResult:
     """Offline extraction of one video split into ``jobs`` consecutive segments in parallel.
 
@@ -393,12 +398,15 @@ def run_offline_segments(
         Number of segments (processes).
     min_frames_per_job : int
         Do not split below this many frames per segment.
+    t_offset_s : float
+        Added to every time stamp (the shift to mid-exposure, see
+        :func:`stvision.sources.exposure_shift`).
     Other parameters as :func:`run_offline`; ``tracker_options`` go to ``make_tracker``.
     """
     opt = options or ExtractOptions()
     topt = dict(tracker_options or {})
     path = Path(path)
-    with VideoSource(path, fps, grey=True) as src:
+    with VideoSource(path, fps, grey=True, t_offset_s=t_offset_s) as src:
         n = src.frame_count or 0
         split = jobs > 1 and n >= jobs * min_frames_per_job
         if split:
@@ -422,7 +430,7 @@ def run_offline_segments(
     t_wall0 = time.perf_counter()
     bounds = np.linspace(0, n, jobs + 1).round().astype(int)
     segments, interrupted = _track_segments(
-        path, bounds, t_first, fps, config, camera, topt, progress
+        path, bounds, t_first, fps, config, camera, topt, progress, t_offset_s
     )
     stores = [s.store for s in segments if s.store.n]
     if not stores:

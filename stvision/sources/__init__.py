@@ -18,6 +18,8 @@ source's module says where its stamps come from:
 - :mod:`~stvision.sources.pacing` (:func:`paced`, :func:`stamped`): release frames at
   their stamps as a camera would, stamp capture times.
 - :mod:`~stvision.sources.prefetch` (:class:`Prefetch`): decode ahead in a thread.
+- :mod:`~stvision.sources.exposure` (:func:`exposure_shift`): where in the exposure the
+  stamps fall, and the shift that makes ``t_s`` the mid-exposure time.
 
 :func:`open_source` picks the source for a command-line argument.
 """
@@ -29,6 +31,7 @@ from pathlib import Path
 from stvision.errors import InputError
 from stvision.sources.base import Source
 from stvision.sources.device import CameraSource
+from stvision.sources.exposure import ExposureShift, exposure_shift
 from stvision.sources.images import IMAGE_SUFFIXES, ImageSequenceSource, natural_key
 from stvision.sources.pacing import PacingStats, paced, stamped
 from stvision.sources.prefetch import Prefetch
@@ -45,6 +48,8 @@ __all__ = [
     "paced",
     "stamped",
     "PacingStats",
+    "ExposureShift",
+    "exposure_shift",
     "VIDEO_SUFFIXES",
     "IMAGE_SUFFIXES",
 ]
@@ -59,12 +64,15 @@ def open_source(
     *,
     fps: float | None = None,
     grey: bool = False,
+    t_offset_s: float = 0.0,
 ) -> Source:
     """Open the right source for ``spec``.
 
     A video file -> :class:`VideoSource`; a folder or a glob pattern (``*``, ``?``, ``[``)
     -> :class:`ImageSequenceSource` (``fps`` required); a device index, ``/dev/videoN``
     or a stream URL -> :class:`CameraSource`; a single image file -> a one-image sequence.
+    ``t_offset_s`` is added to the stamps of files and image sequences (the shift to
+    mid-exposure: :func:`exposure_shift`); a camera's stamps are its grab times.
 
     Raises
     ------
@@ -78,9 +86,9 @@ def open_source(
         return CameraSource(int(s) if s.isdigit() else s, grey=grey, fps=fps)
     p = Path(s)
     if p.is_dir() or (any(c in s for c in "*?[") and not p.exists()):
-        return ImageSequenceSource(s, fps, grey=grey)
+        return ImageSequenceSource(s, fps, grey=grey, t0_s=t_offset_s)
     if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
-        return ImageSequenceSource(s, fps if fps else 1.0, grey=grey)
+        return ImageSequenceSource(s, fps if fps else 1.0, grey=grey, t0_s=t_offset_s)
     if not p.exists():
         raise InputError(f"video not found: {p}")
-    return VideoSource(p, fps, grey=grey)
+    return VideoSource(p, fps, grey=grey, t_offset_s=t_offset_s)

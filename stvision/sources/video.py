@@ -2,9 +2,11 @@
 
 ``Frame.t_s`` is the container's presentation time stamp of the frame
 (``CAP_PROP_POS_MSEC``, exact on variable-rate files), relative to the first frame's
-stamp. Containers do not record exposure, so the stamp is taken as the mid-exposure time;
-``t_offset_s`` adds a known constant (e.g. half the exposure when the camera stamps the
-exposure start). A constant offset does not change displacement histories. With ``fps``
+stamp, plus ``t_offset_s``. Containers do not record exposure; a camera's recording is
+usually stamped at the start of each exposure, so ``t_offset_s`` = half the exposure makes
+``t_s`` the mid-exposure time (:func:`stvision.sources.exposure_shift`, from the camera
+file's ``exposure_s`` or ``--exposure-ms``); without it the stamp is taken as the
+mid-exposure time. A constant offset does not change displacement histories. With ``fps``
 given (the CLI's ``--fps``), ``t_s = index / fps`` instead (for files whose stamps are
 missing or wrong, e.g. high-speed footage stored at a playback rate).
 

@@ -317,6 +317,10 @@ def render_scene(
     sc.camera.save(
         paths["camera"],
         synthetic=1,
+        # the video's stamps are i / fps, the start of frame i's exposure: with these,
+        # extraction shifts time_s to the truth's mid-exposure time
+        exposure_s=float(spec.exposure_s),
+        timestamp_at="exposure_start",
         seed=int(spec.seed),
         pose_rvec=[float(v) for v in rvec],
         pose_tvec_mm=[float(v) for v in tvec],
