@@ -30,9 +30,11 @@ import numpy as np
 
 from stvision.estimate.online import OnlineEstimator
 from stvision.live_timing import BehindSummary, BehindWatch
+from stvision.live_views import EventLog, McapImageTap
 from stvision.pipeline.live import LivePipeline
 from stvision.recording import mcap_metadata
 from stvision.records import Feedback, Frame, PlanePoint, State, nan_state
+from stvision.sinks.images import FrameImages
 from stvision.sinks.mcap import McapSink
 from stvision.sinks.udp import UdpSink
 from stvision.stats import summary_ms
@@ -285,6 +287,8 @@ class _LiveSinks:
     probe: _LatencyProbe
     mcap: McapSink | None
     sinks: list[Any]
+    #: sinks offered each frame after its datagram went out (images)
+    taps: list[Any] = field(default_factory=list)
 
     @classmethod
     def open(
@@ -300,6 +304,8 @@ class _LiveSinks:
         record: str | None,
         extra_sinks: Sequence[Any],
         key: bytes | None = None,
+        record_images_hz: float = 0.0,
+        record_positions: bool = False,
     ) -> _LiveSinks:
         ref = config.reference
         udp = UdpSink(
@@ -315,13 +321,36 @@ class _LiveSinks:
         mcap = None
         try:
             if record:
-                mcap = McapSink(record, names, metadata=mcap_metadata(config, camera))
+                mcap = McapSink(
+                    record,
+                    names,
+                    metadata=mcap_metadata(config, camera),
+                    positions=record_positions,
+                )
                 sinks.append(SecondarySink(mcap, "the MCAP recording"))
+                if record_images_hz > 0:
+                    images = FrameImages(record_images_hz, names, [])
+                    mcap.attach_images(images)
+                    sinks.append(SecondarySink(McapImageTap(images, mcap.log_time_ns), "images"))
             sinks.extend(SecondarySink(x, type(x).__name__) for x in extra_sinks)
         except BaseException:
             udp.close()
+            if mcap is not None:
+                mcap.abort()
             raise
-        return cls(udp, probe, mcap, sinks)
+        taps = [
+            s for s in sinks if callable(getattr(getattr(s, "sink", None), "offer_frame", None))
+        ]
+        return cls(udp, probe, mcap, sinks, taps)
+
+    def event_log(self) -> EventLog | None:
+        """A handler forwarding the run's warnings to the sinks that log events."""
+        targets = [
+            s.sink.log_event
+            for s in self.sinks
+            if callable(getattr(getattr(s, "sink", None), "log_event", None))
+        ]
+        return EventLog(targets).attach() if targets else None
 
     def report(self, rep: LiveReport) -> None:
         """Fill the report's datagram, recording and latency figures."""
@@ -352,6 +381,7 @@ def _frame_loop(
     max_frames: int | None,
     on_frame: Callable[[Any], None] | None,
     watch: BehindWatch,
+    taps: Sequence[Any] = (),
 ) -> None:
     """Process frames until the source ends, ``duration_s`` or ``max_frames`` (sets
     ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep`` and
@@ -394,6 +424,8 @@ def _frame_loop(
             t_process_s=(b - a) * 1e-9,
             stale=stale,
         )
+        for tap in taps:  # after the datagram went out: images for the views
+            tap.offer_frame(frame)
         if probe.steady:
             probe.proc_ms.append((b - a) * 1e-6)
         elif pipe.ready and any(st.valid for st in fb.states.values()):
@@ -441,6 +473,8 @@ def run_live(
     on_frame: Callable[[Any], None] | None = None,
     clock_ns: Callable[[], int] = time.monotonic_ns,
     key: bytes | None = None,
+    record_images_hz: float = 0.0,
+    record_positions: bool = False,
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
 
@@ -455,6 +489,13 @@ def run_live(
 
     ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
     spent since a frame's ``t_capture_ns``; for tests).
+
+    ``record_images_hz`` adds low-rate frame images with the tracked targets to the
+    recording and ``record_positions`` its plot-ready positions channel
+    (:mod:`stvision.sinks.foxglove_msgs`). Sinks in ``extra_sinks`` with an
+    ``offer_frame(frame)`` method (the live view, :class:`stvision.sinks.foxglove_ws.FoxgloveLive`)
+    are offered every frame after its datagram went out, and sinks with
+    ``log_event(level, text)`` receive the run's warnings.
 
     Falling behind (fewer frames handled per second than the source makes) is logged once
     as a warning naming the cause (decode-bound, CPU-bound: :mod:`stvision.live_timing`);
@@ -486,6 +527,8 @@ def run_live(
         record=record,
         extra_sinks=extra_sinks,
         key=key,
+        record_images_hz=record_images_hz,
+        record_positions=record_positions,
     )
     pipe = LivePipeline(
         tracker,
@@ -498,6 +541,7 @@ def run_live(
     )
     rep = LiveReport()
     watch = BehindWatch(coast_s, pacing=getattr(source, "pacing", None))
+    events = out.event_log()
     t0 = time.monotonic()
     error: BaseException | None = None
     # the garbage collector's full passes scan every object alive (~59 000 after importing
@@ -519,6 +563,7 @@ def run_live(
             max_frames=max_frames,
             on_frame=on_frame,
             watch=watch,
+            taps=out.taps,
         )
     except KeyboardInterrupt:
         rep.ended_by = "interrupt"
@@ -531,6 +576,8 @@ def run_live(
         rep.duration_s = time.monotonic() - t0
         if error is not None or not rep.ended_by:
             out.udp.end(error=True)
+        if events is not None:
+            events.detach()
         pipe.close()  # closes every sink; the UDP sink sends end-of-stream datagrams
         _close_source(source)
     out.report(rep)
@@ -582,6 +629,15 @@ class SecondarySink:
             return
         try:
             self.sink.close()
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+
+    def offer_frame(self, frame: Frame) -> None:
+        """Forward a frame to a sink that takes frames (images), while it works."""
+        if self.error:
+            return
+        try:
+            self.sink.offer_frame(frame)
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
 

@@ -84,7 +84,12 @@ def test_roundtrip_fields_schema_metadata(tmp_path: Path) -> None:
         i = obj["frame"]
         fb, obs = _feedback(i)
         st = fb.states[obj["target"]]
-        assert message.log_time == fb.t_capture_ns and message.publish_time == fb.t_publish_ns
+        # log times on the Unix epoch: the monotonic capture time (kept as a field) plus the
+        # offset recorded in the "clock" metadata
+        off = sink.mono_to_log_ns
+        assert message.log_time == fb.t_capture_ns + off
+        assert message.publish_time == fb.t_publish_ns + off
+        assert obj["t_capture_ns"] == fb.t_capture_ns
         assert channel.topic == topic_for(obj["target"])
         for k in ("x_mm", "y_mm", "vx_mm_s", "vy_mm_s", "ax_mm_s2", "ay_mm_s2"):
             v = getattr(st, k)

@@ -109,6 +109,30 @@ def _output_arguments(parser: argparse.ArgumentParser) -> None:
         "is disabled and reported, the feed goes on",
     )
     parser.add_argument(
+        "--mcap-images",
+        type=float,
+        default=0.0,
+        metavar="RATE",
+        help="also record RATE frames per second as JPEG (foxglove.CompressedImage) with the "
+        "tracked targets drawn (foxglove.ImageAnnotations), to see in Foxglove whether tracking "
+        "was right; encoded in a thread of its own (0: none)",
+    )
+    parser.add_argument(
+        "--foxglove",
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve the recording's channels live over the Foxglove WebSocket protocol "
+        "(foxglove-sdk: pip install 'stvision[foxglove]'); HOST defaults to 127.0.0.1 "
+        "(loopback only); open ws://HOST:PORT in Foxglove",
+    )
+    parser.add_argument(
+        "--foxglove-images",
+        type=float,
+        default=2.0,
+        metavar="RATE",
+        help="frames per second of the live view's image channel (0: none)",
+    )
+    parser.add_argument(
         "--key-file",
         type=Path,
         default=None,
@@ -231,10 +255,32 @@ def run(args: argparse.Namespace) -> int:
         if args.source != "synthetic":
             ins.append(args.source)
         check_outputs({"--record": args.record}, inputs=ins, force=args.force)
+    if args.mcap_images < 0 or args.foxglove_images < 0:
+        raise InputError("--mcap-images and --foxglove-images must be >= 0 (frames/s)")
+    if args.mcap_images and args.record is None:
+        raise InputError("--mcap-images needs --record RUN.mcap")
+    view_addr = None
+    if args.foxglove is not None:
+        from stvision.sinks.foxglove_ws import _import_foxglove, parse_host_port
+
+        view_addr = parse_host_port(args.foxglove)
+        _import_foxglove()  # a missing optional package is said before anything starts
     source, camera, targets, name, fps = _open(args)
     tracker = make_tracker(targets, camera=camera, refine=bool(args.refine))
+    extra = []
+    if view_addr is not None:
+        from stvision.sinks.foxglove_ws import FoxgloveLive
+
+        names = [t.name for t in targets.targets]
+        extra.append(
+            FoxgloveLive(
+                names, host=view_addr[0], port=view_addr[1], images_hz=args.foxglove_images
+            )
+        )
     print(
-        f"{name} -> {args.publish}" + (f", recording {args.record}" if args.record else ""),
+        f"{name} -> {args.publish}"
+        + (f", recording {args.record}" if args.record else "")
+        + (f", live view {extra[0].url} (open it in Foxglove)" if extra else ""),
         file=sys.stderr,
         flush=True,
     )
@@ -259,6 +305,9 @@ def run(args: argparse.Namespace) -> int:
             bind=args.bind,
             estimator_kwargs=est,
             key=key,
+            extra_sinks=extra,
+            record_images_hz=args.mcap_images,
+            record_positions=True,
         )
     except (OSError, RuntimeError) as exc:
         raise InputError(f"the source failed: {exc} (what was measured is kept)") from None

@@ -11,8 +11,18 @@ Layout of a file written by :class:`McapSink`
   when the pipeline passes the raw observation, ``u_px``, ``v_px``, ``corners_px``
   (``[[u, v] x 4]`` or null), ``quality`` and ``obs_valid``. Non-finite numbers are
   written as ``null`` (JSON has no NaN).
-- ``log_time`` = the frame's capture time (``CLOCK_MONOTONIC`` ns) when known, else
-  ``t_s`` in ns; ``publish_time`` = the publication time when known, else ``log_time``.
+- ``log_time`` = the frame's capture time on the Unix epoch (wall clock, ns) when known:
+  its ``CLOCK_MONOTONIC`` capture time (kept in the message as ``t_capture_ns``) plus the
+  monotonic-to-wall offset measured when the sink opened (metadata record ``clock``), so a
+  recording lines up with the lab's data acquisition; else ``t_s`` in ns (offline files:
+  the stream's own time from 0, ``clock.log_time`` says which); ``publish_time`` likewise
+  from the publication time. ``time_base="monotonic"`` keeps the monotonic times.
+- Optional Foxglove channels (:mod:`stvision.sinks.foxglove_msgs`): ``positions=True``
+  adds ``/stvision-view/positions`` (every target in one plot-ready message per frame);
+  :meth:`McapSink.attach_images` adds ``foxglove.CompressedImage`` frames with
+  ``foxglove.ImageAnnotations`` of the tracked targets (:mod:`stvision.sinks.images`);
+  :meth:`McapSink.log_event` writes ``foxglove.Log`` messages. They have their own topics
+  (not under ``/stvision/``), so readers of the target channels see what they saw before.
 - Metadata records: ``stvision`` (version, target names, topic prefix) and every entry of
   the ``metadata`` argument (``stvision extract`` and ``stvision live`` pass ``targets``,
   ``camera`` and, offline, ``geometry``: :func:`stvision.recording.mcap_metadata`).
@@ -37,6 +47,7 @@ import json
 import logging
 import math
 import os
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -45,6 +56,7 @@ from typing import Any
 
 from stvision.outputs import is_special, output_error
 from stvision.records import Feedback, Observation, State
+from stvision.sinks import foxglove_msgs as fx
 
 __all__ = [
     "McapSink",
@@ -225,6 +237,11 @@ class McapSink:
     chunk_size : int
         Uncompressed chunk size in bytes; each complete chunk is written at once, so
         after a crash at most about this much is lost.
+    time_base : {"unix", "monotonic"}
+        ``log_time`` of frames with a capture time: on the Unix epoch (wall clock at
+        capture) or the raw ``CLOCK_MONOTONIC`` capture time.
+    positions : bool
+        Also write the plot-ready ``/stvision-view/positions`` channel.
 
     Examples
     --------
@@ -245,12 +262,22 @@ class McapSink:
         *,
         metadata: Mapping[str, Mapping[str, str]] = {},  # noqa: B006 (read-only)
         chunk_size: int = 32 * 1024,
+        time_base: str = "unix",
+        positions: bool = False,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
         from stvision import __version__
 
+        if time_base not in ("unix", "monotonic"):
+            raise ValueError(f"time_base must be 'unix' or 'monotonic', got {time_base!r}")
         self.path = Path(path)
+        #: added to CLOCK_MONOTONIC capture/publish times to make log times (0: monotonic)
+        self.mono_to_log_ns = time.time_ns() - time.monotonic_ns() if time_base == "unix" else 0
+        self._lock = threading.Lock()  # image messages come from the encoder's thread
+        self._json_channels: dict[str, int] = {}
+        self._positions = bool(positions)
+        self._images: Any = None
         self._stream = _WriteThrough(self.path)
         try:
             self._writer = Writer(
@@ -271,6 +298,7 @@ class McapSink:
                     "schema": SCHEMA_NAME,
                 },
             )
+            self._writer.add_metadata("clock", self._clock_metadata(time_base))
             for name, rec in metadata.items():
                 self._writer.add_metadata(str(name), {str(k): str(v) for k, v in rec.items()})
             for name in names:
@@ -297,38 +325,99 @@ class McapSink:
         """Number of messages written so far."""
         return self._count
 
+    def _clock_metadata(self, time_base: str) -> dict[str, str]:
+        if time_base == "unix":
+            text = (
+                "unix_ns: wall clock at capture = t_capture_ns (CLOCK_MONOTONIC) + "
+                "monotonic_to_unix_ns; frames without a capture time (offline files): "
+                "t_s in ns (stream time from 0)"
+            )
+        else:
+            text = "monotonic_ns: t_capture_ns; frames without one: t_s in ns"
+        return {"log_time": text, "monotonic_to_unix_ns": str(self.mono_to_log_ns)}
+
+    def log_time_ns(self, feedback: Feedback, state: State | None = None) -> int:
+        """``log_time`` of a frame's messages (see the module docstring)."""
+        if feedback.t_capture_ns:
+            return int(feedback.t_capture_ns) + self.mono_to_log_ns
+        t = state.t_s if state is not None and math.isfinite(state.t_s) else feedback.t_s
+        return max(0, int(round(float(t) * 1e9))) if math.isfinite(t) else 0
+
     def write(
         self, feedback: Feedback, observations: Mapping[str, Observation] | None = None
     ) -> None:
-        """Record one frame: one message per target state (with its observation if given)."""
+        """Record one frame: one message per target state (with its observation if given),
+        and the frame's positions and image messages when asked for."""
         if self._closed:
             raise ValueError("McapSink is closed")
         dumps = json.dumps
-        for name, state in feedback.states.items():
-            obs = observations.get(name) if observations else None
-            msg = state_message(feedback, state, obs)
-            if feedback.t_capture_ns:
-                log_ns = int(feedback.t_capture_ns)
-            else:
-                t = state.t_s if math.isfinite(state.t_s) else feedback.t_s
-                log_ns = max(0, int(round(float(t) * 1e9))) if math.isfinite(t) else 0
-            pub_ns = int(feedback.t_publish_ns) or log_ns
-            self._writer.add_message(
-                self._channel(name),
-                log_time=log_ns,
-                data=dumps(msg, separators=(",", ":"), allow_nan=False).encode(),
-                publish_time=pub_ns,
-                sequence=int(feedback.seq) & 0xFFFFFFFF,
-            )
-            self._count += 1
-            self._pending += 1
+        pub_mono = int(feedback.t_publish_ns)
+        with self._lock:
+            for name, state in feedback.states.items():
+                obs = observations.get(name) if observations else None
+                msg = state_message(feedback, state, obs)
+                log_ns = self.log_time_ns(feedback, state)
+                pub_ns = pub_mono + self.mono_to_log_ns if pub_mono else log_ns
+                self._writer.add_message(
+                    self._channel(name),
+                    log_time=log_ns,
+                    data=dumps(msg, separators=(",", ":"), allow_nan=False).encode(),
+                    publish_time=pub_ns,
+                    sequence=int(feedback.seq) & 0xFFFFFFFF,
+                )
+                self._count += 1
+                self._pending += 1
+            if self._positions:
+                log_ns = self.log_time_ns(feedback)
+                self._write_json(fx.TOPIC_POSITIONS, log_ns, fx.positions_message(feedback, log_ns))
+        if self._images is not None:
+            self._images.annotate(feedback.frame, self.log_time_ns(feedback), observations)
         if self._pending and time.monotonic() - self._chunk_t0 > self.max_chunk_age_s:
             self.flush()
+
+    def _write_json(self, topic: str, log_ns: int, msg: Mapping[str, Any]) -> None:
+        """Write one message on a Foxglove channel of :data:`foxglove_msgs.SCHEMAS`
+        (the caller holds the lock)."""
+        cid = self._json_channels.get(topic)
+        if cid is None:
+            schema = fx.SCHEMAS[topic]
+            sid = self._writer.register_schema(
+                schema["title"], "jsonschema", json.dumps(schema).encode()
+            )
+            cid = self._writer.register_channel(topic, "json", sid)
+            self._json_channels[topic] = cid
+        data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+        self._writer.add_message(cid, log_time=log_ns, data=data, publish_time=log_ns)
+        self._count += 1
+        self._pending += 1
+
+    def write_json(self, topic: str, log_ns: int, msg: Mapping[str, Any]) -> None:
+        """Thread-safe :meth:`_write_json` (an :data:`stvision.sinks.images.Emit`); ignored
+        once the sink is closed."""
+        with self._lock:
+            if not self._closed:
+                self._write_json(topic, log_ns, msg)
+
+    def attach_images(self, images: Any) -> None:
+        """Write the image channels of a :class:`~stvision.sinks.images.FrameImages`
+        (its messages come through :meth:`write_json`; offline, the spooled image of each
+        frame is emitted when its states are written)."""
+        self._images = images
+        images.emit.append(self.write_json)
+
+    def log_event(self, level: str, text: str, t_mono_ns: int | None = None) -> None:
+        """A ``foxglove.Log`` message on ``/stvision-view/log`` (level: a logging name)."""
+        t = (time.monotonic_ns() if t_mono_ns is None else int(t_mono_ns)) + self.mono_to_log_ns
+        self.write_json(fx.TOPIC_LOG, t, fx.log_message(level, text, t))
 
     def flush(self) -> None:
         """Close the chunk in progress and hand it to the OS (does not fsync)."""
         if self._closed:
             return
+        with self._lock:
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
         flush = getattr(self._writer, "flush", None)
         if flush is not None:
             flush()
@@ -349,7 +438,10 @@ class McapSink:
         """
         if getattr(self, "_closed", True):
             return
-        self._closed = True
+        if self._images is not None:
+            self._images.wait()  # the image being encoded goes in
+        with self._lock:
+            self._closed = True
         try:
             self._writer.finish()
             self._stream.commit()
