@@ -71,7 +71,12 @@ def test_end_to_end_against_truth(scene, tmp_path, capsys):
     assert np.abs(res["ground"]["x_mm"]).max() < 0.3
     assert (tmp_path / "r.png").stat().st_size > 10000
     rec = read_recording(tmp_path / "r.mcap")
-    assert rec.complete and len(rec.messages) == 30 * 4
+    # one message per frame and target (+ the plot-ready positions channel, one per frame)
+    per = {}
+    for m in rec.messages:
+        per[rec.channels[m.channel_id].topic] = per.get(rec.channels[m.channel_id].topic, 0) + 1
+    assert rec.complete and sum(n for t, n in per.items() if t.startswith("/stvision/")) == 30 * 4
+    assert per["/stvision-view/positions"] == 30
     assert rec.metadata["geometry"]["geometry_mode"] == "reference"
     assert "camera" in rec.metadata and "targets" in rec.metadata
 
@@ -231,7 +236,8 @@ def test_ctrl_c_writes_partial_csv_and_valid_mcap(scene, tmp_path, capsys, monke
     assert "INTERRUPTED" in capsys.readouterr().out
     assert len(read_result_csv(out)["table"]["frame"]) == 12
     rec = read_recording(tmp_path / "r.mcap")
-    assert rec.complete and len(rec.messages) == 12 * 4
+    states = [m for m in rec.messages if rec.channels[m.channel_id].topic.startswith("/stvision/")]
+    assert rec.complete and len(states) == 12 * 4
 
 
 def test_scale_targets_without_camera(scene, tmp_path, capsys, caplog):

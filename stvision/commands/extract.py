@@ -75,6 +75,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PNG",
         help="also plot the time histories (with --out-dir: a switch, DIR/<video>.png)",
     )
+    parser.add_argument(
+        "--mcap-images",
+        type=float,
+        default=0.0,
+        metavar="RATE",
+        help="with --mcap: also record RATE frames per second of the video as JPEG "
+        "(foxglove.CompressedImage) with the tracked targets drawn (foxglove.ImageAnnotations), "
+        "to see in Foxglove whether tracking was right (0: none; needs --jobs 1)",
+    )
     parser.add_argument("--fps", type=float, help="frame rate: overrides container time stamps")
     parser.add_argument(
         "--exposure-ms",
@@ -168,12 +177,32 @@ def check_extract_outputs(
         check_format(outputs["plot"])
 
 
-def _mcap_sink(path: Path, result: Any, camera: Any, config: Any) -> Any:
+def _mcap_sink(path: Path, result: Any, camera: Any, config: Any, images: Any = None) -> Any:
     from stvision.recording import mcap_metadata
     from stvision.sinks.mcap import McapSink
 
     meta = mcap_metadata(config, camera, geometry=result.metadata)
-    return McapSink(path, result.names, metadata=meta)
+    sink = McapSink(path, result.names, metadata=meta, positions=True)
+    if images is not None:
+        sink.attach_images(images)
+    return sink
+
+
+class _Tapped:
+    """A source whose frames are offered to a :class:`~stvision.sinks.images.FrameImages`
+    (spooled until the recording writes their frame) as they pass."""
+
+    def __init__(self, source: Any, images: Any) -> None:
+        self.source, self.images = source, images
+
+    @property
+    def problems(self) -> list[str]:
+        return list(getattr(self.source, "problems", []) or [])
+
+    def __iter__(self) -> Any:
+        for frame in self.source:
+            self.images.offer(frame)
+            yield frame
 
 
 def extract_one(
@@ -193,6 +222,7 @@ def extract_one(
     jobs: int = 1,
     force: bool = False,
     exposure_ms: float | None = None,
+    mcap_images_hz: float = 0.0,
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
@@ -235,12 +265,20 @@ def extract_one(
         max_frames=max_frames,
     )
 
+    images = None
+    if mcap_images_hz and outputs.get("mcap") is not None:
+        if jobs > 1:
+            raise UserError("--mcap-images needs --jobs 1 (frames are imaged as they are read)")
+        from stvision.sinks.images import FrameImages
+
+        images = FrameImages(mcap_images_hz, config.names, [], spool=True)
+
     def make_sinks(result: Any) -> list[Any]:
         sinks: list[Any] = []
         try:
             sinks.append(CsvSink(outputs["csv"], result.names))
             if outputs.get("mcap") is not None:
-                sinks.append(_mcap_sink(outputs["mcap"], result, cam, config))
+                sinks.append(_mcap_sink(outputs["mcap"], result, cam, config, images))
             if outputs.get("plot") is not None:
                 ref = config.reference.name if config.reference is not None else None
                 sinks.append(
@@ -273,7 +311,7 @@ def extract_one(
             )
         try:
             result = run_offline(
-                src,
+                src if images is None else _Tapped(src, images),
                 tracker,
                 config,
                 cam,
@@ -285,7 +323,11 @@ def extract_one(
         finally:
             if bar is not None:
                 bar.close()
+            if images is not None:
+                images.discard()
     text = result.summary_text()
+    if images is not None:
+        text += f"\n  MCAP images: {images.emitted} frames at {mcap_images_hz:g} per second"
     written = ", ".join(str(p) for p in outputs.values() if p is not None)
     text += f"\n  {exposure.note()}\n  wrote {written}"
     return text, (130 if result.interrupted else 0)
@@ -381,6 +423,10 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"videos with the same name would overwrite each other: {sorted(dup)}")
     if args.jobs < 1:
         raise UserError("--jobs must be >= 1")
+    if args.mcap_images < 0:
+        raise UserError(f"--mcap-images must be >= 0 (frames/s), got {args.mcap_images}")
+    if args.mcap_images and args.mcap is None:
+        raise UserError("--mcap-images needs --mcap")
     if args.fps is not None and not args.fps > 0:
         raise UserError(f"--fps must be > 0, got {args.fps}")
     kwargs = dict(
@@ -395,6 +441,7 @@ def run(args: argparse.Namespace) -> int:
         check_seconds=args.check_seconds,
         force=args.force,
         exposure_ms=args.exposure_ms,
+        mcap_images_hz=args.mcap_images,
     )
     # every output of every video is checked before the first one starts
     for v in videos:
