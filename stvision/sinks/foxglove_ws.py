@@ -9,10 +9,12 @@ MCAP recording holds: each target's state on ``/stvision/<name>`` (``stvision.Ta
 Foxglove (the app, or ``app.foxglove.dev``) connects to ``ws://HOST:PORT``.
 
 The UDP datagram is sent before any of this: the sink runs after the UDP sink; with no
-client subscribed a channel costs one check per frame; JSON encoding of a subscribed
-target's message takes a few tens of microseconds on the pipeline's thread (the server's
-own I/O runs in the SDK's threads); the images are encoded in a thread of their own. The
-server is a secondary sink of the live run: a failure disables it, the feed goes on.
+client subscribed a channel costs one check per frame; states go out at most ``states_hz``
+times per second (60: a screen's refresh; the recording keeps every frame), their JSON
+taking ~50 µs per target on the pipeline's thread (the server's own I/O runs in the SDK's
+threads); the images are encoded in a thread of their own. The server is a secondary sink
+of the live run: a failure disables it, the feed goes on. ``benchmarks/bench_live.py``
+measures the latency without and with the view.
 
 References
 ----------
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -90,6 +93,9 @@ class FoxgloveLive:
         Address to listen on (loopback by default; port 0: any free port, see :attr:`port`).
     images_hz : float
         Frames per second of the image channel (0: no images).
+    states_hz : float
+        Most frames per second whose states are sent (a person watching needs no more than
+        the screen's refresh; the recording keeps every frame). 0: every frame.
     name : str
         Server name shown by Foxglove.
     """
@@ -104,6 +110,7 @@ class FoxgloveLive:
         host: str = "127.0.0.1",
         port: int = DEFAULT_PORT,
         images_hz: float = 2.0,
+        states_hz: float = 60.0,
         name: str = "stvision",
     ) -> None:
         foxglove = _import_foxglove()
@@ -129,6 +136,8 @@ class FoxgloveLive:
         if images_hz and images_hz > 0:
             self._images = FrameImages(images_hz, self.names, [self._emit])
         self._last: tuple[Feedback, Mapping[str, Observation] | None] | None = None
+        self._period_s = 1.0 / states_hz if states_hz and states_hz > 0 else 0.0
+        self._next_t = -math.inf
         self.messages = 0
         self._closed = False
         log.info("Foxglove live view on ws://%s:%d", host, self.port)
@@ -157,6 +166,12 @@ class FoxgloveLive:
         if self._closed:
             return
         self._last = (feedback, observations)
+        t = feedback.t_s
+        if self._period_s and math.isfinite(t):
+            if t < self._next_t:
+                return
+            nxt = self._next_t + self._period_s
+            self._next_t = nxt if t < nxt else t + self._period_s
         log_ns = None
         for name, state in feedback.states.items():
             ch = self._states.get(name)
@@ -255,6 +270,8 @@ class ProbeClient:
         self._subs: dict[int, str] = {}
         self._lock = threading.Lock()
         self._stop = False
+        #: the server closed the connection
+        self.eof = False
         self._sock.settimeout(0.2)
         self._thread = threading.Thread(target=self._run, name="foxglove-probe", daemon=True)
         self._thread.start()
@@ -271,8 +288,10 @@ class ProbeClient:
                         return None
                     continue
                 except OSError:
+                    self.eof = True
                     return None
                 if not chunk:
+                    self.eof = True
                     return None
                 self._buf += chunk
             out, self._buf = self._buf[:n], self._buf[n:]
@@ -314,7 +333,7 @@ class ProbeClient:
         while not self._stop:
             fr = self._read_frame()
             if fr is None:
-                if self._stop:
+                if self._stop or self.eof:
                     return
                 continue
             op, payload = fr
@@ -340,7 +359,13 @@ class ProbeClient:
                     self.last[topic] = payload[13:]
                     self.log_times[topic] = t_ns
             elif op == 0x8:  # close
+                self.eof = True
                 return
+
+    @property
+    def connected(self) -> bool:
+        """Whether the connection is open (the server did not close it)."""
+        return self._thread.is_alive() and not self.eof
 
     def wait_for(self, topic: str, n: int = 1, timeout_s: float = 5.0) -> bool:
         """Wait until ``n`` messages of ``topic`` arrived."""
