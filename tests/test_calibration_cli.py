@@ -136,3 +136,35 @@ def test_compare_refuses_unrelated_files(tmp_path, capsys) -> None:
     _csv(tmp_path / "r.csv", RESULT_COLUMNS, [[0, 0.0, "b", 1, 0, "", "", "", "", 1]])
     assert main(["compare", str(tmp_path / "r.csv"), str(tmp_path / "t.csv")]) == 2
     assert "no moving target" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_readme_calibration_steps_on_real_photos(shared_dir, tmp_path, monkeypatch) -> None:
+    """The README's steps (board --example, calibrate ... photos/*.jpg) on OpenCV's real
+    chessboard photos, against OpenCV's own published calibration of them."""
+    import shutil
+
+    import cv2
+
+    src = shared_dir / "datasets" / "real" / "opencv-chessboard-left"
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for p in sorted(src.glob("left*.jpg")):
+        shutil.copy(p, photos / p.name)
+    monkeypatch.chdir(tmp_path)
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["board", "--example", "checkerboard"]) == 0
+    (tmp_path / "board.yaml").write_text(buf.getvalue())
+    images = [str(p.relative_to(tmp_path)) for p in sorted(photos.glob("*.jpg"))]
+    assert main(["calibrate", "--board", "board.yaml", "-o", "camera.yaml", *images]) == 0
+    cal = CameraModel.load(tmp_path / "camera.yaml")
+    fs = cv2.FileStorage(str(src / "left_intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    K = fs.getNode("camera_matrix").mat()
+    fs.release()
+    # OpenCV's sample fixed the aspect ratio and used its own corners: agree within 1 %
+    assert abs(cal.fx / K[0, 0] - 1) < 0.01 and abs(cal.fy / K[1, 1] - 1) < 0.01
+    assert abs(cal.cx - K[0, 2]) < 5 and abs(cal.cy - K[1, 2]) < 5
