@@ -135,7 +135,7 @@ def test_live_view_serves_the_channels_on_loopback() -> None:
     pytest.importorskip("foxglove")
     from stvision.sinks.foxglove_ws import FoxgloveLive, ProbeClient
 
-    view = FoxgloveLive(NAMES, port=0, images_hz=25.0)
+    view = FoxgloveLive(NAMES, port=0, images_hz=25.0, states_hz=0)
     try:
         assert view.url.startswith("ws://127.0.0.1:")
         with ProbeClient(view.port) as client:
@@ -179,6 +179,29 @@ def test_live_cli_with_foxglove_and_recorded_images(tmp_path, capsys) -> None:
     topics = _by_topic(rec)
     assert len(topics[fx.TOPIC_IMAGE]) >= 5 and len(topics[fx.TOPIC_ANNOTATIONS]) >= 5
     assert len(topics[fx.TOPIC_POSITIONS]) == 240
+
+
+def test_live_view_sends_states_at_most_states_hz() -> None:
+    pytest.importorskip("foxglove")
+    from stvision.sinks.foxglove_ws import FoxgloveLive, ProbeClient
+
+    view = FoxgloveLive(NAMES, port=0, images_hz=0, states_hz=60.0)
+    try:
+        with ProbeClient(view.port) as client:
+            t_end = time.monotonic() + 5
+            while len(client.channels) < 6 and time.monotonic() < t_end:
+                time.sleep(0.02)
+            time.sleep(0.3)
+            for i in range(240):  # one second of a 240 frames/s stream
+                t = i / 240
+                st = {n: State(i, t, n, 1.0, 2.0) for n in NAMES}
+                view.write(Feedback(i, i, t, st, time.monotonic_ns()))
+            assert client.wait_for(topic_for("table"), 60)
+            time.sleep(0.3)
+            assert client.counts[topic_for("table")] == 60
+            assert client.counts[fx.TOPIC_POSITIONS] == 60
+    finally:
+        view.close()
 
 
 def test_foxglove_address_errors(capsys) -> None:
