@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import socket
 import subprocess
@@ -201,7 +202,14 @@ def test_source_failure_flags_error_and_keeps_recording(clip, tmp_path: Path) ->
     assert len(got) == 43
     assert all(d.flags & P.FLAG_END_OF_STREAM and d.flags & P.FLAG_SOURCE_ERROR for d in got[40:])
     r = read_recording(rec)
-    assert r.complete and len(r.messages) == 40 * len(cfg.targets)
+    topics = [r.channels[m.channel_id].topic for m in r.messages]
+    states = [t for t in topics if t.startswith("/stvision/")]
+    assert r.complete and len(states) == 40 * len(cfg.targets)
+    # the failure is in the recording's log channel too (foxglove.Log)
+    logs = [
+        json.loads(m.data) for m, t in zip(r.messages, topics, strict=True) if t.endswith("/log")
+    ]
+    assert len(logs) == 1 and "camera unplugged" in logs[0]["message"] and logs[0]["level"] == 4
 
 
 def test_paced_releases_frames_at_their_stamps() -> None:
