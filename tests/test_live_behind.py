@@ -29,13 +29,13 @@ def clip():
 class _SlowSource:
     """A file-like source whose frames take ``decode_s`` each to produce (a slow decoder)."""
 
-    def __init__(self, images, n: int, decode_s: float) -> None:
-        self.images, self.n, self.decode_s = images, n, decode_s
+    def __init__(self, images, n: int, decode_s: float, fps: float = FPS) -> None:
+        self.images, self.n, self.decode_s, self.fps = images, n, decode_s, fps
 
     def __iter__(self):
         for i in range(self.n):
             time.sleep(self.decode_s)
-            yield Frame(i, i / FPS, self.images[i % len(self.images)])
+            yield Frame(i, i / self.fps, self.images[i % len(self.images)])
 
 
 class _Paced:
@@ -114,7 +114,8 @@ def test_cpu_bound_pipeline_is_named(clip, caplog) -> None:
 def test_a_run_that_keeps_up_gives_no_warning(clip, caplog) -> None:
     images = clip[0]
     stats = PacingStats()
-    src = _Paced(paced(_SlowSource(images, 300, 0.0), stats=stats), stats)
+    # 15 frames/s leaves ~66 ms per frame: kept up on any machine, loaded or not
+    src = _Paced(paced(_SlowSource(images, 50, 0.0, fps=15.0), stats=stats), stats)
     with caplog.at_level(logging.WARNING), FeedbackReceiver() as rx:
         rep = _run(clip, src, _tracker(clip), rx)
     assert not any("falling behind" in r.getMessage() for r in caplog.records)
