@@ -215,3 +215,10 @@ def test_foxglove_address_errors(capsys) -> None:
     assert "--foxglove" in capsys.readouterr().err
     assert main(["live", "--source", "synthetic", "--mcap-images", "2"]) == 2
     assert "--record" in capsys.readouterr().err
+
+
+def test_pre_encoded_image_message_is_the_same_json() -> None:
+    data = bytes(range(256)) * 3
+    assert json.loads(fx.image_message_json(data, 1_500_000_123)) == fx.image_message(
+        data, 1_500_000_123
+    )

@@ -51,6 +51,7 @@ __all__ = [
     "timestamp",
     "positions_message",
     "image_message",
+    "image_message_json",
     "annotations_message",
     "log_message",
     "LOG_LEVELS",
@@ -263,6 +264,20 @@ def image_message(data: bytes, log_ns: int, fmt: str = "jpeg") -> dict[str, Any]
         "data": base64.b64encode(data).decode("ascii"),
         "format": fmt,
     }
+
+
+def image_message_json(data: bytes, log_ns: int, fmt: str = "jpeg") -> bytes:
+    """:func:`image_message` already encoded as JSON, without scanning the image's base64
+    text again (it needs no escaping): the encoder thread holds the GIL for less time."""
+    ts = timestamp(log_ns)
+    return b"".join(
+        (
+            b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"%s","data":"'
+            % (ts["sec"], ts["nsec"], FRAME_ID.encode()),
+            base64.b64encode(data),
+            b'","format":"%s"}' % fmt.encode(),
+        )
+    )
 
 
 def _pt(u: float, v: float, scale: float) -> dict[str, float]:

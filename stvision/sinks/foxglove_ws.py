@@ -153,10 +153,13 @@ class FoxgloveLive:
             return int(feedback.t_capture_ns) + self.mono_to_log_ns
         return time.time_ns()
 
-    def _emit(self, topic: str, log_ns: int, msg: Mapping[str, Any]) -> None:
+    def _emit(self, topic: str, log_ns: int, msg: Mapping[str, Any] | bytes) -> None:
         ch = self._json.get(topic)
         if ch is not None and ch.has_sinks():
-            ch.log(json.dumps(msg, separators=(",", ":")).encode(), log_time=int(log_ns))
+            data = (
+                msg if isinstance(msg, bytes) else json.dumps(msg, separators=(",", ":")).encode()
+            )
+            ch.log(data, log_time=int(log_ns))
             self.messages += 1
 
     def write(

@@ -34,15 +34,16 @@ from stvision.sinks.foxglove_msgs import (
     TOPIC_ANNOTATIONS,
     TOPIC_IMAGE,
     annotations_message,
-    image_message,
+    image_message_json,
 )
 
 __all__ = ["FrameImages", "Emit"]
 
 log = logging.getLogger(__name__)
 
-#: ``emit(topic, log_ns, message)``: where the messages go (must be thread-safe).
-Emit = Callable[[str, int, dict[str, Any]], None]
+#: ``emit(topic, log_ns, message)``: where the messages go (must be thread-safe); a message
+#: is a JSON-ready dict or JSON already encoded (bytes).
+Emit = Callable[[str, int, "dict[str, Any] | bytes"], None]
 
 
 class FrameImages:
@@ -163,7 +164,7 @@ class FrameImages:
         return buf.tobytes(), scale
 
     def _send(self, data: bytes, scale: float, log_ns: int, obs: Mapping[str, Observation]) -> None:
-        img = image_message(data, log_ns)
+        img = image_message_json(data, log_ns)
         ann = annotations_message(obs, self.names, log_ns, scale=scale)
         for out in self.emit:
             out(TOPIC_IMAGE, log_ns, img)

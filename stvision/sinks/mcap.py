@@ -375,7 +375,7 @@ class McapSink:
         if self._pending and time.monotonic() - self._chunk_t0 > self.max_chunk_age_s:
             self.flush()
 
-    def _write_json(self, topic: str, log_ns: int, msg: Mapping[str, Any]) -> None:
+    def _write_json(self, topic: str, log_ns: int, msg: Mapping[str, Any] | bytes) -> None:
         """Write one message on a Foxglove channel of :data:`foxglove_msgs.SCHEMAS`
         (the caller holds the lock)."""
         cid = self._json_channels.get(topic)
@@ -386,12 +386,15 @@ class McapSink:
             )
             cid = self._writer.register_channel(topic, "json", sid)
             self._json_channels[topic] = cid
-        data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+        if isinstance(msg, (bytes, bytearray)):
+            data = bytes(msg)
+        else:
+            data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
         self._writer.add_message(cid, log_time=log_ns, data=data, publish_time=log_ns)
         self._count += 1
         self._pending += 1
 
-    def write_json(self, topic: str, log_ns: int, msg: Mapping[str, Any]) -> None:
+    def write_json(self, topic: str, log_ns: int, msg: Mapping[str, Any] | bytes) -> None:
         """Thread-safe :meth:`_write_json` (an :data:`stvision.sinks.images.Emit`); ignored
         once the sink is closed."""
         with self._lock:
