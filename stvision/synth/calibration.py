@@ -22,7 +22,15 @@ import numpy as np
 
 from calib.boards import Board, rasterize
 from stvision.camera import CameraModel
-from stvision.synth.optics import Texture, box_reduce, plane_rays, sample_texture
+from stvision.synth.optics import (
+    PlaneRays,
+    Texture,
+    box_reduce,
+    plane_homography,
+    plane_rays,
+    sample_offsets,
+    sample_texture,
+)
 
 __all__ = ["board_texture", "render_view", "truth_points", "random_poses", "RenderedView"]
 
@@ -137,7 +145,7 @@ def render_view(
     img = np.full((H, W), background, dtype=np.float32)
     if roi is not None and roi[2] > 0 and roi[3] > 0:
         x, y, w, h = roi
-        rays = plane_rays(camera, rvec_plane, tvec, S=S, roi=(x, y, w, h))
+        rays = _rays(camera, rvec_plane, tvec, S, (x, y, w, h))
         value, alpha = sample_texture(texture, rays.X_mm, rays.Y_mm, background=background)
         mix = value * alpha + background * (1.0 - alpha)
         img[y : y + h, x : x + w] = box_reduce(mix, S)
@@ -150,6 +158,58 @@ def render_view(
     return RenderedView(
         out, np.asarray(rvec, float).ravel(), np.asarray(tvec, float).ravel(), ids, uv
     )
+
+
+#: Largest sample grid (samples) whose undistortion is cached per camera (~64 MB).
+_GRID_CACHE_MAX = 4_200_000
+_GRIDS: dict[tuple[bytes, int], np.ndarray] = {}
+
+
+def _grid(camera: CameraModel, S: int) -> np.ndarray | None:
+    """Undistorted normalised coordinates of every sample of the image, ``(H*S, W*S, 2)``
+    (cached: calibration views of one camera share them), or None when too large."""
+    n = camera.width * camera.height * S * S
+    if n > _GRID_CACHE_MAX:
+        return None
+    key = (
+        camera.K.tobytes()
+        + camera.dist.tobytes()
+        + camera.model.encode()
+        + np.array([camera.width, camera.height]).tobytes(),
+        S,
+    )
+    g = _GRIDS.get(key)
+    if g is None:
+        off = sample_offsets(S)
+        us = (np.arange(camera.width)[:, None] + off[None, :]).ravel()
+        vs = (np.arange(camera.height)[:, None] + off[None, :]).ravel()
+        uu, vv = np.meshgrid(us, vs)
+        xy = camera.undistort(np.stack([uu.ravel(), vv.ravel()], axis=1))
+        g = xy.reshape(vs.size, us.size, 2)
+        _GRIDS.clear()  # one camera at a time
+        _GRIDS[key] = g
+    return g
+
+
+def _rays(
+    camera: CameraModel, rvec: np.ndarray, tvec: np.ndarray, S: int, roi: tuple[int, int, int, int]
+) -> PlaneRays:
+    """:func:`stvision.synth.optics.plane_rays` on the cached undistorted grid (the same
+    sample positions, undistorted once per camera instead of once per view)."""
+    g = _grid(camera, S)
+    if g is None:
+        return plane_rays(camera, rvec, tvec, S=S, roi=roi)
+    x, y, w, h = roi
+    xy = g[y * S : (y + h) * S, x * S : (x + w) * S].reshape(-1, 2)
+    Hinv = np.linalg.inv(plane_homography(rvec, tvec))
+    q = Hinv[:, :2] @ xy.T + Hinv[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = q[0] / q[2]
+        Y = q[1] / q[2]
+    bad = ~(q[2] > 0)
+    X[bad] = np.nan
+    Y[bad] = np.nan
+    return PlaneRays(X.reshape(h * S, w * S), Y.reshape(h * S, w * S), S)
 
 
 def _auto_pitch(
