@@ -200,7 +200,9 @@ def _extract(video: Path, scene: Path, camera: Path, result: Path, *, title: str
     return result
 
 
-def _print_accuracy(result: Path, scene: Path, truth_camera_result: Path | None) -> None:
+def _print_accuracy(
+    result: Path, scene: Path, truth_camera_result: Path | None, camera: Path | None = None
+) -> None:
     from stvision.commands.compare import footprint, format_accuracy, time_offset_s
     from stvision.evaluate import compare_to_truth
 
@@ -212,19 +214,39 @@ def _print_accuracy(result: Path, scene: Path, truth_camera_result: Path | None)
     print(f"time_s offset (truth - result): {dt * 1e3:+.3f} ms")
     if truth_camera_result is None:
         return
+    import numpy as np
+
+    from stvision.evaluate import read_table
+
     ref = compare_to_truth(truth_camera_result, scene / "truth.csv")
     by = {r.target: r for r in ref}
-    print(
-        "effect of the calibration on displacement (the same video extracted with the true camera)"
-    )
-    print("target   disp RMS x mm: calibrated  true camera  | NRMSE d %: calibrated  true")
+    a, b = read_table(result), read_table(truth_camera_result)
+    worst = (0.0, 0.0)  # (largest |difference|, the peak of its target) mm
+    print("effect of the calibration on displacement (the video extracted with the true camera)")
+    print("target   x RMS error mm: calibrated  true camera | calibrated - true: RMS mm  peak mm")
     for r in rows:
         t = by.get(r.target)
-        if t is None:
+        if t is None or r.target not in a or r.target not in b:
             continue
+        d = a[r.target]["x_mm"] - b[r.target]["x_mm"]
+        d = d[np.isfinite(d)]
+        peak = float(np.nanmax(np.abs(b[r.target]["x_mm"])))
         print(
-            f"{r.target:<8} {_fmt(r.rms_x_mm):>24}  {_fmt(t.rms_x_mm):>11}  | "
-            f"{_fmt(r.nrmse_disp_pct):>20}  {_fmt(t.nrmse_disp_pct)}"
+            f"{r.target:<8} {_fmt(r.rms_x_mm):>25}  {_fmt(t.rms_x_mm):>11} | "
+            f"{_fmt(float(np.sqrt(np.mean(d**2)))):>24}  {_fmt(float(np.abs(d).max())):>7}"
+            f" (of a {peak:.1f} mm peak)"
+        )
+        worst = max(worst, (float(np.abs(d).max()), peak))
+    if camera is not None and worst[1] > 0:
+        from stvision.camera import CameraModel
+        from stvision.commands.synth_calib import compare_cameras
+
+        err = compare_cameras(CameraModel.load(camera), CameraModel.load(scene / "camera.yaml"))
+        bound = err["scale_pct"] / 100 * worst[1]
+        verdict = "consistent" if worst[0] <= 1.5 * bound + 0.005 else "LARGER than expected"
+        print(
+            f"  the calibration's largest scale error ({err['scale_pct']:.4f} %) predicts at most "
+            f"{bound:.4f} mm at the {worst[1]:.1f} mm peak; measured {worst[0]:.4f} mm: {verdict}"
         )
 
 
@@ -305,7 +327,7 @@ def run(args: argparse.Namespace) -> int:
             out / "result.csv",
             title="3. extract displacement, velocity and acceleration of every target",
         )
-    _print_accuracy(result, scene, truth_result)
+    _print_accuracy(result, scene, truth_result, camera if n_views else None)
     _simulate(out, sim_duration, args.quick)
     print(f"\nstvision demo: done in {time.perf_counter() - t_all:.0f} s; files in {out}")
     return 0
