@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("ffv1", "mp4v", "raw"),
         default="ffv1",
         help="video of the scene: ffv1 lossless (~0.45 MB per frame: ~210 MB for the default "
-        "4 s at 120 frames/s), mp4v lossy (~20x smaller, less accurate), raw uncompressed",
+        "4 s at 120 frames/s), mp4v lossy (~30x smaller, less accurate), raw uncompressed",
     )
     parser.add_argument(
         "--calib-views",
@@ -76,7 +76,7 @@ def _step(title: str, argv: list[str]) -> int:
 
 #: bytes per pixel of the scene video by codec (measured on the demo scene: sensor noise
 #: makes FFV1 close to incompressible; mp4v at OpenCV's default quality)
-_BYTES_PER_PX = {"ffv1": 0.48, "mp4v": 0.025, "raw": 1.0}
+_BYTES_PER_PX = {"ffv1": 0.48, "mp4v": 0.014, "raw": 1.0}
 
 #: The board of the demo's calibration step (a 9 x 6 inner-corner checkerboard).
 DEMO_BOARD = {"kind": "checkerboard", "inner_corners": [9, 6], "square_mm": 30}
@@ -94,7 +94,7 @@ def _render(args: argparse.Namespace, scene: Path, duration: float) -> Path:
     print(
         f"the scene's video goes to {(scene / name).resolve()}: {frames} frames of 1280x720, "
         f"about {_size_text(guess)} ({args.codec}"
-        + ("; --codec mp4v writes a ~20x smaller, lossy one" if args.codec == "ffv1" else "")
+        + ("; --codec mp4v writes a ~30x smaller, lossy one" if args.codec == "ffv1" else "")
         + ")",
         flush=True,
     )
