@@ -10,8 +10,9 @@ Foxglove (the app, or ``app.foxglove.dev``) connects to ``ws://HOST:PORT``.
 
 The UDP datagram is sent before any of this: the sink runs after the UDP sink; with no
 client subscribed a channel costs one check per frame; states go out at most ``states_hz``
-times per second (60: a screen's refresh; the recording keeps every frame), their JSON
-taking ~50 µs per target on the pipeline's thread (the server's own I/O runs in the SDK's
+times per second (60: a screen's refresh; the recording keeps every frame), without the
+observation's pixel fields (the annotations show them), their JSON taking ~35 µs per target
+on the pipeline's thread (the server's own I/O runs in the SDK's
 threads); the images are encoded in a thread of their own. The server is a secondary sink
 of the live run: a failure disables it, the feed goes on. ``benchmarks/bench_live.py``
 measures the latency without and with the view.
@@ -182,8 +183,9 @@ class FoxgloveLive:
                 continue
             if log_ns is None:
                 log_ns = self._log_ns(feedback)
-            obs = observations.get(name) if observations else None
-            data = json.dumps(state_message(feedback, state, obs), separators=(",", ":"))
+            # without the observation's pixel fields (half the JSON time; the recording has
+            # them, the annotations show them)
+            data = json.dumps(state_message(feedback, state, None), separators=(",", ":"))
             ch.log(data.encode(), log_time=log_ns)
             self.messages += 1
         pos = self._json[fx.TOPIC_POSITIONS]
