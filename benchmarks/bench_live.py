@@ -443,7 +443,8 @@ def run(quick: bool = False) -> list[dict]:
     ]
     for r in rows:
         r["note"] = f"clip {cycle} frames rendered in {t_render:.1f} s; {duration:g} s run"
-    rows += _view_rows(images, cam, cfg, duration, pairs=2 if quick else 4)
+    # short alternating runs: the machine's load drifts slower than a pair lasts
+    rows += _view_rows(images, cam, cfg, 1.5 if quick else 3.0, pairs=4 if quick else 10)
     return rows
 
 
