@@ -29,13 +29,11 @@ from typing import Any
 import numpy as np
 
 from stvision.estimate.online import OnlineEstimator
+from stvision.live_sinks import LatencyProbe, LiveSinks, SecondarySink
+from stvision.live_timing import BehindSummary, BehindWatch
 from stvision.pipeline.live import LivePipeline
-from stvision.recording import mcap_metadata
-from stvision.records import Feedback, Frame, PlanePoint, State, nan_state
-from stvision.sinks.mcap import McapSink
-from stvision.sinks.udp import UdpSink
+from stvision.records import Frame, PlanePoint, State, nan_state
 from stvision.sources.deadline import Deadline, SourceSilent
-from stvision.stats import summary_ms
 
 __all__ = ["PredictingStage", "LiveReport", "SecondarySink", "run_live"]
 
@@ -191,117 +189,58 @@ class LiveReport:
     #: failures of secondary sinks (the recording): each disabled that sink, never the feed
     sink_errors: list[str] = field(default_factory=list)
     session: int = 0  # the UDP stream's session id
+    #: what the latency figures cover: "steady" (after the first valid feedback) or
+    #: "all frames" (no valid feedback was ever sent: every datagram is counted)
+    latency_scope: str = "steady"
+    #: timing of the run: late and stale frames, rates, decode vs processing time
+    timing: BehindSummary = field(default_factory=BehindSummary)
+    #: datagrams the receiver's host refused (nobody listening: ICMP port unreachable)
+    datagrams_refused: int = 0
 
     def text(self) -> str:
         lat = self.latency_ms
-        rate = self.frames / self.duration_s if self.duration_s > 0 else float("nan")
+        nan = float("nan")
+        rate = self.frames / self.duration_s if self.duration_s > 0 else nan
+        tm = self.timing
+        scope = "" if self.latency_scope == "steady" else f" ({self.latency_scope})"
+        refused = (
+            f" ({self.datagrams_refused} refused: nobody listening)"
+            if self.datagrams_refused
+            else ""
+        )
         return (
-            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s); "
-            f"start-up {self.startup_frames} frames, {self.startup_s:.3f} s "
+            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s"
+            + (f" of the source's {tm.source_fps:.1f}" if math.isfinite(tm.source_fps) else "")
+            + f"); start-up {self.startup_frames} frames, {self.startup_s:.3f} s "
             f"({self.startup_dropped} dropped by the source); then "
             f"{self.dropped_frames} dropped by the source; "
-            f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped; "
-            f"capture->sent latency median {lat.get('median', float('nan')):.3f} ms, "
-            f"p99 {lat.get('p99', float('nan')):.3f} ms, max {lat.get('max', float('nan')):.3f}"
-            f" ms; ended by {self.ended_by}"
+            f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped{refused}; "
+            f"capture->sent latency{scope} median {lat.get('median', nan):.3f} ms, "
+            f"p99 {lat.get('p99', nan):.3f} ms, max {lat.get('max', nan):.3f} ms; "
+            f"{tm.stale_frames} stale frames (measured but published invalid: handled more "
+            f"than the coasting limit after capture), {tm.late_frames} late after the first second"
+            + (
+                f" (up to {tm.max_lag_ms:.0f} ms)"
+                if tm.late_frames and math.isfinite(tm.max_lag_ms)
+                else ""
+            )
+            + f"; per frame: source {tm.decode_ms:.2f} ms, processing {tm.process_ms:.2f} ms"
+            f"; ended by {self.ended_by}"
             + (f"; {self.mcap_messages} MCAP messages" if self.mcap_messages else "")
+            + (
+                f"; FELL BEHIND ({tm.bound}: {tm.achieved_fps:.1f} of {tm.source_fps:.1f} "
+                "frames/s; see the warning)"
+                if tm.warning
+                else ""
+            )
             + "".join(f"; FAILED: {e}" for e in self.sink_errors)
         )
-
-
-class _LatencyProbe:
-    """A sink placed after the UDP sink: records capture -> sent from its stamp."""
-
-    #: Reads the UDP sink's send time only.
-    wants_observations = False
-
-    def __init__(self, udp: Any, stage: PredictingStage | None) -> None:
-        self.udp = udp
-        self.stage = stage
-        self.lat_ms: list[float] = []
-        self.proc_ms: list[float] = []
-        self.steady = False  # latency recorded after the start-up (run_live sets it)
-        self._sent = 0  # the UDP sink's sent count at the previous frame
-
-    def write(self, feedback: Any, observations: Any = None) -> None:
-        # only when this frame's datagram went out: a dropped one (nobody listening) leaves
-        # the previous send time, before this frame's capture (a negative "latency")
-        sent = self.udp.stats.sent
-        t_sent = self.udp.last_send_ns if sent > self._sent else 0
-        self._sent = sent
-        if self.steady and feedback.t_capture_ns and t_sent:
-            self.lat_ms.append((t_sent - feedback.t_capture_ns) * 1e-6)
-        if self.stage is not None and feedback.t_publish_ns and t_sent:
-            # learn how long pipeline-publish -> sendto takes, to predict to the send time
-            d = max(0.0, (t_sent - feedback.t_publish_ns) * 1e-9)
-            self.stage.send_allowance_s = 0.9 * self.stage.send_allowance_s + 0.1 * d
-
-    def close(self) -> None:
-        return None
-
-
-@dataclass
-class _LiveSinks:
-    """The sinks of a live run: UDP (through the stage-aware adapter), the latency probe
-    right after it, the MCAP recording and the caller's extra sinks, in that order."""
-
-    udp: UdpSink
-    probe: _LatencyProbe
-    mcap: McapSink | None
-    sinks: list[Any]
-
-    @classmethod
-    def open(
-        cls,
-        config: Any,
-        camera: Any,
-        names: Sequence[str],
-        stage: PredictingStage,
-        *,
-        publish: str,
-        bind: str | None,
-        predict: bool,
-        record: str | None,
-        extra_sinks: Sequence[Any],
-        key: bytes | None = None,
-    ) -> _LiveSinks:
-        ref = config.reference
-        udp = UdpSink(
-            publish,
-            names,
-            reference=ref.name if ref is not None else None,
-            bind=bind,
-            predicted=predict,
-            key=key,
-        )
-        probe = _LatencyProbe(udp, stage)
-        sinks: list[Any] = [_AgeAwareUdp(udp, stage), probe]
-        mcap = None
-        try:
-            if record:
-                mcap = McapSink(record, names, metadata=mcap_metadata(config, camera))
-                sinks.append(SecondarySink(mcap, "the MCAP recording"))
-            sinks.extend(SecondarySink(x, type(x).__name__) for x in extra_sinks)
-        except BaseException:
-            udp.close()
-            raise
-        return cls(udp, probe, mcap, sinks)
-
-    def report(self, rep: LiveReport) -> None:
-        """Fill the report's datagram, recording and latency figures."""
-        rep.datagrams_sent = self.udp.stats.sent
-        rep.datagrams_dropped = self.udp.stats.dropped
-        rep.mcap_messages = self.mcap.message_count if self.mcap is not None else 0
-        rep.sink_errors = [s.error for s in self.sinks if getattr(s, "error", "")]
-        rep.session = self.udp.encoder.session
-        rep.latency_ms = summary_ms(self.probe.lat_ms)
-        rep.process_ms = summary_ms(self.probe.proc_ms)
 
 
 def _frame_loop(
     pipe: LivePipeline,
     stage: PredictingStage,
-    probe: _LatencyProbe,
+    probe: LatencyProbe,
     frames: Iterable[Frame],
     rep: LiveReport,
     t0: float,
@@ -309,11 +248,16 @@ def _frame_loop(
     duration_s: float | None,
     max_frames: int | None,
     on_frame: Callable[[Any], None] | None,
+    watch: BehindWatch,
+    taps: Sequence[Any] = (),
 ) -> None:
     """Process frames until the source ends, ``duration_s`` or ``max_frames`` (sets
-    ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep``."""
+    ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep`` and
+    each frame's timing in ``watch``. ``duration_s`` is honoured while the source delivers
+    nothing (:class:`~stvision.sources.deadline.Deadline`)."""
     last_index: int | None = None
     it = iter(frames)
+    ctx = _LoopContext(pipe, stage, probe, rep, t0, watch, taps, on_frame)
     with Deadline(t0, duration_s) as deadline:
         while True:
             if max_frames is not None and rep.frames >= max_frames:
@@ -322,6 +266,7 @@ def _frame_loop(
             if duration_s is not None and time.monotonic() - t0 >= duration_s:
                 rep.ended_by = "duration"
                 return
+            t_next = time.perf_counter_ns()
             try:
                 frame = deadline.next(it)
             except StopIteration:
@@ -330,44 +275,64 @@ def _frame_loop(
             except SourceSilent:
                 rep.ended_by = f"duration (no frame for the last {deadline.waited_s:.1f} s)"
                 return
-            last_index = _one_frame(pipe, stage, probe, frame, rep, t0, last_index, on_frame)
+            last_index = _one_frame(ctx, frame, last_index, t_next)
 
 
-def _one_frame(
-    pipe: LivePipeline,
-    stage: PredictingStage,
-    probe: _LatencyProbe,
-    frame: Frame,
-    rep: LiveReport,
-    t0: float,
-    last_index: int | None,
-    on_frame: Callable[[Any], None] | None,
-) -> int:
-    """Process one frame of :func:`_frame_loop`; returns its index."""
+@dataclass
+class _LoopContext:
+    """What :func:`_one_frame` needs from :func:`_frame_loop`."""
+
+    pipe: LivePipeline
+    stage: PredictingStage
+    probe: LatencyProbe
+    rep: LiveReport
+    t0: float
+    watch: BehindWatch
+    taps: Sequence[Any]
+    on_frame: Callable[[Any], None] | None
+
+
+def _one_frame(c: _LoopContext, frame: Frame, last_index: int | None, t_next: int) -> int:
+    """Process one frame of :func:`_frame_loop` (``t_next``: perf counter, ns, before the
+    source was asked for it); returns its index."""
+    pipe, stage, probe, rep = c.pipe, c.stage, c.probe, c.rep
     if last_index is not None and frame.index > last_index + 1:
         if probe.steady:
             rep.dropped_frames += frame.index - last_index - 1
         else:
             rep.startup_dropped += frame.index - last_index - 1
-    last_index = frame.index
     stage.capture_ns = frame.t_capture_ns
     a = time.perf_counter_ns()
+    lag_s = (time.monotonic_ns() - frame.t_capture_ns) * 1e-9 if frame.t_capture_ns else math.nan
     fb = pipe.process(frame)
+    b = time.perf_counter_ns()
+    stale = bool(stage.measured) and not any(st.valid for st in fb.states.values())
+    c.watch.frame(
+        frame.index,
+        frame.t_s,
+        wall_s=a * 1e-9,
+        lag_s=lag_s,
+        t_next_s=(a - t_next) * 1e-9,
+        t_process_s=(b - a) * 1e-9,
+        stale=stale,
+    )
+    for tap in c.taps:  # after the datagram went out: images for the views
+        tap.offer_frame(frame)
     if probe.steady:
-        probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
+        probe.proc_ms.append((b - a) * 1e-6)
     elif pipe.ready and any(st.valid for st in fb.states.values()):
         # the first valid feedback ends the start-up (first detections, the
         # reference pose): latency and drops are counted from the next frame
         probe.steady = True
         rep.startup_frames = rep.frames + 1
-        rep.startup_s = time.monotonic() - t0
+        rep.startup_s = time.monotonic() - c.t0
     rep.frames += 1
     if rep.frames == _FREEZE_AFTER_FRAMES:
         gc.collect()
         gc.freeze()
-    if on_frame is not None:
-        on_frame(fb)
-    return last_index
+    if c.on_frame is not None:
+        c.on_frame(fb)
+    return frame.index
 
 
 def _close_source(source: Any) -> None:
@@ -401,6 +366,8 @@ def run_live(
     on_frame: Callable[[Any], None] | None = None,
     clock_ns: Callable[[], int] = time.monotonic_ns,
     key: bytes | None = None,
+    record_images_hz: float = 0.0,
+    record_positions: bool = False,
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
 
@@ -415,6 +382,19 @@ def run_live(
 
     ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
     spent since a frame's ``t_capture_ns``; for tests).
+
+    ``record_images_hz`` adds low-rate frame images with the tracked targets to the
+    recording and ``record_positions`` its plot-ready positions channel
+    (:mod:`stvision.sinks.foxglove_msgs`). Sinks in ``extra_sinks`` with an
+    ``offer_frame(frame)`` method (the live view, :class:`stvision.sinks.foxglove_ws.FoxgloveLive`)
+    are offered every frame after its datagram went out, and sinks with
+    ``log_event(level, text)`` receive the run's warnings.
+
+    Falling behind (fewer frames handled per second than the source makes) is logged once
+    as a warning naming the cause (decode-bound, CPU-bound: :mod:`stvision.live_timing`);
+    a ``source`` with a ``pacing`` attribute (:class:`stvision.sources.PacingStats`) has
+    its decoding time told apart from its pacing waits. ``LiveReport.timing`` counts late
+    and stale frames.
     """
     ref = config.reference
     names = [
@@ -429,7 +409,7 @@ def run_live(
         clock_ns=clock_ns,
         **dict(estimator_kwargs or {}),
     )
-    out = _LiveSinks.open(
+    out = LiveSinks.open(
         config,
         camera,
         names,
@@ -440,6 +420,8 @@ def run_live(
         record=record,
         extra_sinks=extra_sinks,
         key=key,
+        record_images_hz=record_images_hz,
+        record_positions=record_positions,
     )
     pipe = LivePipeline(
         tracker,
@@ -451,6 +433,8 @@ def run_live(
         include_reference=include_reference,
     )
     rep = LiveReport()
+    watch = BehindWatch(coast_s, pacing=getattr(source, "pacing", None))
+    events = out.event_log()
     t0 = time.monotonic()
     error: BaseException | None = None
     # the garbage collector's full passes scan every object alive (~59 000 after importing
@@ -471,6 +455,8 @@ def run_live(
             duration_s=duration_s,
             max_frames=max_frames,
             on_frame=on_frame,
+            watch=watch,
+            taps=out.taps,
         )
     except KeyboardInterrupt:
         rep.ended_by = "interrupt"
@@ -483,87 +469,12 @@ def run_live(
         rep.duration_s = time.monotonic() - t0
         if error is not None or not rep.ended_by:
             out.udp.end(error=True)
+        if events is not None:
+            events.detach()
         pipe.close()  # closes every sink; the UDP sink sends end-of-stream datagrams
         _close_source(source)
     out.report(rep)
+    rep.timing = watch.finish()
     if error is not None:
         raise error
     return rep
-
-
-class SecondarySink:
-    """A sink whose failure must never stop the feed (the recording, extra sinks).
-
-    The first exception of its ``write`` or ``close`` is logged once, the sink is disabled
-    (a recording keeps its ``NAME.part``, whose complete chunks ``stvision recover`` reads)
-    and :attr:`error` says what happened; the UDP stream goes on.
-    """
-
-    def __init__(self, sink: Any, label: str) -> None:
-        self.sink = sink
-        self.label = label
-        self.error = ""
-        self.wants_observations = bool(getattr(sink, "wants_observations", False))
-
-    def _fail(self, exc: BaseException) -> None:
-        part = getattr(self.sink, "part_path", None)
-        keep = f" ({part} keeps what was written)" if part is not None else ""
-        self.error = f"{self.label} stopped: {exc}{keep}; the feed went on"
-        log.error("%s", self.error)
-        abort = getattr(self.sink, "abort", None)
-        try:
-            if callable(abort):
-                try:
-                    abort(keep_part=True)
-                except TypeError:
-                    abort()
-        except Exception:  # noqa: BLE001 - already failed; nothing more to do
-            pass
-
-    def write(self, feedback: Any, observations: Any = None) -> None:
-        if self.error:
-            return
-        try:
-            self.sink.write(feedback, observations)
-        except Exception as exc:  # noqa: BLE001 - any failure disables this sink only
-            self._fail(exc)
-
-    def close(self) -> None:
-        if self.error:
-            return
-        try:
-            self.sink.close()
-        except Exception as exc:  # noqa: BLE001
-            self._fail(exc)
-
-
-class _AgeAwareUdp:
-    """UDP sink adapter: passes the stage's measured set and coasting ages, predicted t_s."""
-
-    #: Passed on to the UDP sink.
-    wants_observations = True
-
-    def __init__(self, udp: Any, stage: PredictingStage) -> None:
-        self.udp = udp
-        self.stage = stage
-
-    def write(self, feedback: Any, observations: Any = None) -> None:
-        ts = [s.t_s for s in feedback.states.values() if s.valid and math.isfinite(s.t_s)]
-        if ts and max(ts) != feedback.t_s:
-            feedback = Feedback(
-                feedback.seq,
-                feedback.frame,
-                max(ts),
-                feedback.states,
-                feedback.t_capture_ns,
-                feedback.t_publish_ns,
-            )
-        self.udp.write(
-            feedback,
-            observations,
-            age_ms=self.stage.age_ms,
-            measured=sorted(self.stage.measured),
-        )
-
-    def close(self) -> None:
-        self.udp.close()

@@ -53,7 +53,10 @@ def test_templates_and_scale_round_trip(tmp_path) -> None:
     [
         (DEFAULT.replace("floor2, tag_id: 3", "floor2, tag_id: 2"), "duplicate tag_id 2"),
         (DEFAULT.replace("floor2", "floor1"), "duplicate target name 'floor1'"),
-        (DEFAULT.replace("size_mm: 120}", "size_mm: -5}", 1), "size_mm must be > 0"),
+        (
+            DEFAULT.replace("size_mm: 120}", "size_mm: -5}", 1),
+            "size_mm must be a finite number in \\(0, ",
+        ),
         (DEFAULT.replace("tag36h11", "tag99"), "family 'tag99'"),
         (DEFAULT.replace(", role: reference", ""), "no reference tag"),
         (DEFAULT.replace("table,  tag_id: 1", "table, tagid: 1"), "unknown key"),

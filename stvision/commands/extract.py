@@ -91,9 +91,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also plot the time histories (with --out-dir: a switch, DIR/<video>.png)",
     )
     parser.add_argument(
+        "--mcap-images",
+        type=arg_float(0, 1000, unit="frames/s"),
+        default=0.0,
+        metavar="RATE",
+        help="with --mcap: also record RATE frames per second of the video as JPEG "
+        "(foxglove.CompressedImage) with the tracked targets drawn (foxglove.ImageAnnotations), "
+        "to see in Foxglove whether tracking was right (0: none; needs --jobs 1)",
+    )
+    parser.add_argument(
         "--fps",
         type=arg_float(0, 1e7, lo_open=True, unit="frames/s"),
         help="frame rate: overrides container time stamps",
+    )
+    parser.add_argument(
+        "--exposure-ms",
+        type=arg_float(0, 10_000, unit="ms"),
+        default=None,
+        metavar="MS",
+        help="exposure time: time_s is shifted to mid-exposure (stamps taken at the start of "
+        "each exposure unless the camera file's timestamp_at says otherwise); default: the "
+        "camera file's exposure_s, else the stamps are taken as mid-exposure",
     )
     parser.add_argument(
         "--rest", metavar="T0:T1", help="rest window (s): displacement relative to its mean"
@@ -186,12 +204,32 @@ def check_extract_outputs(
         check_format(outputs["plot"])
 
 
-def _mcap_sink(path: Path, result: Any, camera: Any, config: Any) -> Any:
+def _mcap_sink(path: Path, result: Any, camera: Any, config: Any, images: Any = None) -> Any:
     from stvision.recording import mcap_metadata
     from stvision.sinks.mcap import McapSink
 
     meta = mcap_metadata(config, camera, geometry=result.metadata)
-    return McapSink(path, result.names, metadata=meta)
+    sink = McapSink(path, result.names, metadata=meta, positions=True)
+    if images is not None:
+        sink.attach_images(images)
+    return sink
+
+
+class _Tapped:
+    """A source whose frames are offered to a :class:`~stvision.sinks.images.FrameImages`
+    (spooled until the recording writes their frame) as they pass."""
+
+    def __init__(self, source: Any, images: Any) -> None:
+        self.source, self.images = source, images
+
+    @property
+    def problems(self) -> list[str]:
+        return list(getattr(self.source, "problems", []) or [])
+
+    def __iter__(self) -> Any:
+        for frame in self.source:
+            self.images.offer(frame)
+            yield frame
 
 
 def extract_one(
@@ -211,6 +249,8 @@ def extract_one(
     jobs: int = 1,
     force: bool = False,
     track: str = "ecc",
+    exposure_ms: float | None = None,
+    mcap_images_hz: float = 0.0,
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
@@ -227,11 +267,13 @@ def extract_one(
     from stvision.pipeline import ExtractOptions, run_offline
     from stvision.sinks.csv import CsvSink
     from stvision.sinks.plot import PlotSink
-    from stvision.sources import open_source
+    from stvision.sources import exposure_shift, open_source
     from stvision.targets import load_targets
 
     config = load_targets(targets)
     cam = CameraModel.load(camera) if camera else None
+    # time_s at mid-exposure: the shift from the exposure (--exposure-ms or the camera file)
+    exposure = exposure_shift(cam, exposure_ms, camera_path=str(camera))
     if cam is None and config.reference is not None:
         raise UserError(
             f"{targets} has a reference tag: give --camera (or use scale_mm_per_px without a "
@@ -252,14 +294,25 @@ def extract_one(
         max_frames=max_frames,
     )
 
+    images = None
+    if mcap_images_hz and outputs.get("mcap") is not None:
+        if jobs > 1:
+            raise UserError("--mcap-images needs --jobs 1 (frames are imaged as they are read)")
+        from stvision.sinks.images import FrameImages
+
+        images = FrameImages(mcap_images_hz, config.names, [], spool=True)
+
     def make_sinks(result: Any) -> list[Any]:
         sinks: list[Any] = []
         try:
             sinks.append(CsvSink(outputs["csv"], result.names))
             if outputs.get("mcap") is not None:
-                sinks.append(_mcap_sink(outputs["mcap"], result, cam, config))
+                sinks.append(_mcap_sink(outputs["mcap"], result, cam, config, images))
             if outputs.get("plot") is not None:
-                sinks.append(PlotSink(outputs["plot"], result.names, title=Path(video).name))
+                ref = config.reference.name if config.reference is not None else None
+                sinks.append(
+                    PlotSink(outputs["plot"], result.names, title=Path(video).name, reference=ref)
+                )
         except BaseException:
             for s in sinks:
                 s.abort()
@@ -268,10 +321,12 @@ def extract_one(
 
     topts = {"mode": TRACK_MODES[track]}
     if jobs > 1 and Path(video).is_file():
-        return _extract_segments(
-            video, config, cam, opts, make_sinks, outputs, fps, jobs, progress, topts
-        )
-    with open_source(video, fps=fps, grey=True) as src:
+        text, code = _extract_segments(
+            video, config, cam, opts, make_sinks, outputs, fps, jobs, progress, topts,
+            exposure.shift_s,
+        )  # fmt: skip
+        return text + "\n  " + exposure.note(), code
+    with open_source(video, fps=fps, grey=True, t_offset_s=exposure.shift_s) as src:
         tracker = make_tracker(config, camera=cam, **topts)
         bar = None
         if progress:
@@ -287,7 +342,7 @@ def extract_one(
             )
         try:
             result = run_offline(
-                src,
+                src if images is None else _Tapped(src, images),
                 tracker,
                 config,
                 cam,
@@ -299,9 +354,13 @@ def extract_one(
         finally:
             if bar is not None:
                 bar.close()
+            if images is not None:
+                images.discard()
     text = result.summary_text()
+    if images is not None:
+        text += f"\n  MCAP images: {images.emitted} frames at {mcap_images_hz:g} per second"
     written = ", ".join(str(p) for p in outputs.values() if p is not None)
-    text += f"\n  wrote {written}"
+    text += f"\n  {exposure.note()}\n  wrote {written}"
     return text, (130 if result.interrupted else 0)
 
 
@@ -316,6 +375,7 @@ def _extract_segments(
     jobs: int,
     progress: bool,
     tracker_options: dict[str, Any],
+    t_offset_s: float = 0.0,
 ) -> tuple[str, int]:
     """One video split into ``jobs`` segments tracked in parallel processes."""
     from stvision.pipeline import run_offline_segments
@@ -339,6 +399,7 @@ def _extract_segments(
             sinks=make_sinks,
             progress=bar.update if bar is not None else None,
             tracker_options=tracker_options,
+            t_offset_s=t_offset_s,
         )
     finally:
         if bar is not None:
@@ -395,6 +456,10 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"videos with the same name would overwrite each other: {sorted(dup)}")
     if args.jobs < 1:
         raise UserError("--jobs must be >= 1")
+    if args.mcap_images < 0:
+        raise UserError(f"--mcap-images must be >= 0 (frames/s), got {args.mcap_images}")
+    if args.mcap_images and args.mcap is None:
+        raise UserError("--mcap-images needs --mcap")
     if args.fps is not None and not args.fps > 0:
         raise UserError(f"--fps must be > 0, got {args.fps}")
     kwargs = dict(
@@ -409,6 +474,8 @@ def run(args: argparse.Namespace) -> int:
         check_seconds=args.check_seconds,
         force=args.force,
         track=args.track,
+        exposure_ms=args.exposure_ms,
+        mcap_images_hz=args.mcap_images,
     )
     # every output of every video is checked before the first one starts
     for v in videos:

@@ -65,6 +65,14 @@ def _source_arguments(parser: argparse.ArgumentParser) -> None:
         help="frame rate (synthetic camera: default 240; files: override)",
     )
     parser.add_argument(
+        "--exposure-ms",
+        type=arg_float(0, 10_000, unit="ms"),
+        default=None,
+        metavar="MS",
+        help="exposure time of a video file's frames: t_s is shifted to mid-exposure (default: "
+        "the camera file's exposure_s; see 'stvision extract --help')",
+    )
+    parser.add_argument(
         "--refine",
         action="store_true",
         help="edge-fit tag corner refinement (more accurate, ~2 ms/tag slower)",
@@ -104,6 +112,30 @@ def _output_arguments(parser: argparse.ArgumentParser) -> None:
         help="also record to MCAP (written as RUN.mcap.part, renamed when complete; after a "
         "crash 'stvision recover RUN.mcap.part -o RUN.mcap'); a failing recording (disk full) "
         "is disabled and reported, the feed goes on",
+    )
+    parser.add_argument(
+        "--mcap-images",
+        type=arg_float(0, 1000, unit="frames/s"),
+        default=0.0,
+        metavar="RATE",
+        help="also record RATE frames per second as JPEG (foxglove.CompressedImage) with the "
+        "tracked targets drawn (foxglove.ImageAnnotations), to see in Foxglove whether tracking "
+        "was right; encoded in a thread of its own (0: none)",
+    )
+    parser.add_argument(
+        "--foxglove",
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve the recording's channels live over the Foxglove WebSocket protocol "
+        "(foxglove-sdk: pip install 'stvision[foxglove]'); HOST defaults to 127.0.0.1 "
+        "(loopback only); open ws://HOST:PORT in Foxglove",
+    )
+    parser.add_argument(
+        "--foxglove-images",
+        type=arg_float(0, 1000, unit="frames/s"),
+        default=2.0,
+        metavar="RATE",
+        help="frames per second of the live view's image channel (0: none)",
     )
     parser.add_argument(
         "--key-file",
@@ -180,17 +212,21 @@ def _open(args: argparse.Namespace):
     if args.targets is None:
         raise InputError("--targets is required (except with --source synthetic)")
     from stvision.camera import CameraModel
-    from stvision.sources import open_source, paced, stamped
+    from stvision.sources import PacingStats, open_source, paced, stamped
     from stvision.targets import load_targets
 
     targets = load_targets(args.targets)
     camera = CameraModel.load(args.camera) if args.camera else None
     if camera is None and targets.reference is not None:
         raise InputError("--camera is required with a reference tag in the targets file")
-    src = open_source(args.source, fps=args.fps, grey=True)
-    frames = paced(src) if args.realtime else stamped(src)
+    from stvision.sources import exposure_shift
+
+    shift = exposure_shift(camera, args.exposure_ms, camera_path=str(args.camera))
+    src = open_source(args.source, fps=args.fps, grey=True, t_offset_s=shift.shift_s)
+    pacing = PacingStats() if args.realtime else None
+    frames = paced(src, stats=pacing) if args.realtime else stamped(src)
     fps = getattr(src, "fps", None) or args.fps
-    return _Closing(frames, src), camera, targets, str(args.source), fps
+    return _Closing(frames, src, pacing), camera, targets, str(args.source), fps
 
 
 def _estimator_options(args: argparse.Namespace, fps: float | None) -> dict[str, float]:
@@ -245,8 +281,12 @@ def _warn(text: str) -> None:
 
 
 class _Closing:
-    def __init__(self, it, src) -> None:
+    """The frames of a source, closing it; ``pacing`` tells run_live decoding apart from
+    pacing waits."""
+
+    def __init__(self, it, src, pacing=None) -> None:
         self._it, self._src = it, src
+        self.pacing = pacing
 
     def __iter__(self):
         return iter(self._it)
@@ -278,10 +318,32 @@ def run(args: argparse.Namespace) -> int:
         if args.source != "synthetic":
             ins.append(args.source)
         check_outputs({"--record": args.record}, inputs=ins, force=args.force)
+    if args.mcap_images < 0 or args.foxglove_images < 0:
+        raise InputError("--mcap-images and --foxglove-images must be >= 0 (frames/s)")
+    if args.mcap_images and args.record is None:
+        raise InputError("--mcap-images needs --record RUN.mcap")
+    view_addr = None
+    if args.foxglove is not None:
+        from stvision.sinks.foxglove_ws import _import_foxglove, parse_host_port
+
+        view_addr = parse_host_port(args.foxglove)
+        _import_foxglove()  # a missing optional package is said before anything starts
     source, camera, targets, name, fps = _open(args)
     tracker = make_tracker(targets, camera=camera, refine=bool(args.refine))
+    extra = []
+    if view_addr is not None:
+        from stvision.sinks.foxglove_ws import FoxgloveLive
+
+        names = [t.name for t in targets.targets]
+        extra.append(
+            FoxgloveLive(
+                names, host=view_addr[0], port=view_addr[1], images_hz=args.foxglove_images
+            )
+        )
     print(
-        f"{name} -> {args.publish}" + (f", recording {args.record}" if args.record else ""),
+        f"{name} -> {args.publish}"
+        + (f", recording {args.record}" if args.record else "")
+        + (f", live view {extra[0].url} (open it in Foxglove)" if extra else ""),
         file=sys.stderr,
         flush=True,
     )
@@ -304,6 +366,9 @@ def run(args: argparse.Namespace) -> int:
             estimator_kwargs=est,
             key=key,
             on_frame=watch,
+            extra_sinks=extra,
+            record_images_hz=args.mcap_images,
+            record_positions=True,
         )
     except (OSError, RuntimeError) as exc:
         raise InputError(f"the source failed: {exc} (what was measured is kept)") from None
