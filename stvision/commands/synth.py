@@ -16,7 +16,10 @@ DESCRIPTION = (
     "(lossless FFV1; .mp4 with --codec mp4v, uncompressed .avi with --codec raw), "
     "DIR/truth.csv (frame,time_s,target,x_mm,y_mm,"
     "vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2; time at mid-exposure; x toward image-right, y up, "
-    "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json."
+    "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json. "
+    "--camera-shake-mrad/--camera-shake-mm shake the camera (a tripod resonance of 5-15 Hz "
+    "plus a slow sway; the truth stays in plane coordinates, the camera's own motion goes to "
+    "DIR/camera_motion.csv); --references N adds fixed reference tags spread over the view."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_occlusion", "parse_resolution"]
@@ -137,6 +140,47 @@ def _add_scene_options(parser: argparse.ArgumentParser) -> None:
         metavar="NAME:T0:T1",
         help="hide target NAME from T0 to T1 seconds (repeatable)",
     )
+    _add_camera_options(parser)
+
+
+def _add_camera_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--camera-shake-mrad",
+        type=float,
+        default=0.0,
+        metavar="R",
+        help="RMS rotation of the camera about each of its axes, mrad (a tripod resonance "
+        "plus a slow sway, seeded by --seed)",
+    )
+    parser.add_argument(
+        "--camera-shake-mm",
+        type=float,
+        default=0.0,
+        metavar="T",
+        help="RMS displacement of the camera's optical centre along each of its axes, mm",
+    )
+    parser.add_argument(
+        "--camera-resonance-hz",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="tripod resonance (default: drawn from --seed in 5-15 Hz)",
+    )
+    parser.add_argument(
+        "--references",
+        type=int,
+        default=0,
+        metavar="N",
+        help="extra fixed reference tags (ref1..refN, role: reference) spread over the view",
+    )
+    parser.add_argument(
+        "--glued-reference",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="an extra reference (ref1..) that moves with the table, a mistake the "
+        "measurement must detect (repeatable)",
+    )
 
 
 def _add_output_options(parser: argparse.ArgumentParser) -> None:
@@ -153,6 +197,7 @@ def _add_output_options(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from stvision.synth.render import render_scene
     from stvision.synth.scene import MotionSpec, SceneSpec
+    from stvision.synth.shake import ShakeSpec
 
     w, h = parse_resolution(args.resolution)
     occl = tuple(parse_occlusion(o) for o in args.occlude)
@@ -179,11 +224,19 @@ def run(args: argparse.Namespace) -> int:
         family=args.family,
         occlusions=occl,
         motion=motion,
+        shake=ShakeSpec(
+            rotation_mrad=args.camera_shake_mrad,
+            translation_mm=args.camera_shake_mm,
+            resonance_hz=args.camera_resonance_hz,
+        ),
+        extra_references=args.references,
+        glued_references=tuple(args.glued_reference),
     )
     paths = render_scene(
         spec, args.out, codec=args.codec, progress=None if not args.no_progress else False
     )
     print(f"wrote {spec.frame_count} frames to {paths['video']}")
-    for key in ("truth", "camera", "targets", "scene"):
-        print(f"  {key}: {paths[key]}")
+    for key in ("truth", "camera", "targets", "scene", "camera_motion"):
+        if key in paths:
+            print(f"  {key}: {paths[key]}")
     return 0

@@ -27,7 +27,15 @@ import numpy as np
 
 from stvision.camera import CameraModel
 
-__all__ = ["Texture", "PlaneRays", "plane_rays", "sample_texture", "box_reduce"]
+__all__ = [
+    "Texture",
+    "PlaneRays",
+    "plane_rays",
+    "normalised_grid",
+    "plane_points",
+    "sample_texture",
+    "box_reduce",
+]
 
 
 @dataclass(frozen=True)
@@ -94,6 +102,46 @@ def plane_homography(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 
     R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
     return np.column_stack([R[:, 0], R[:, 1], np.asarray(tvec, dtype=np.float64).ravel()])
+
+
+def normalised_grid(
+    camera: CameraModel, S: int = 4, roi: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
+    """Undistorted normalised coordinates of ``S x S`` samples per pixel.
+
+    Returns a ``(h * S, w * S, 2)`` float64 array (``x``, ``y``; see :func:`plane_rays` for
+    ``roi``). The exact undistortion is the costly part of ray tracing; a camera that moves
+    keeps these and re-intersects them with the plane per pose (:func:`plane_points`).
+    """
+    x, y, w, h = roi if roi is not None else (0, 0, camera.width, camera.height)
+    off = sample_offsets(S)
+    us = (np.arange(x, x + w)[:, None] + off[None, :]).ravel()
+    vs = (np.arange(y, y + h)[:, None] + off[None, :]).ravel()
+    uu, vv = np.meshgrid(us, vs)
+    xy = camera.undistort(np.stack([uu.ravel(), vv.ravel()], axis=1))
+    return np.ascontiguousarray(xy.reshape(h * S, w * S, 2))
+
+
+def plane_points(
+    xy: np.ndarray, rvec: np.ndarray, tvec: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Plane coordinates (mm) where rays of normalised coordinates ``xy`` meet the plane.
+
+    ``xy`` is ``(h, w, 2)`` (:func:`normalised_grid`); returns ``X, Y``, each ``(h, w)``,
+    NaN everywhere when a ray on the grid's border points away from the plane (the
+    denominator of the projective map is linear, so its sign on the grid is decided on the
+    border).
+    """
+    import cv2
+
+    Hinv = np.linalg.inv(plane_homography(rvec, tvec))
+    h, w = xy.shape[:2]
+    edge = np.concatenate([xy[0], xy[-1], xy[:, 0], xy[:, -1]])
+    if not np.all(edge @ Hinv[2, :2] + Hinv[2, 2] > 0):
+        nan = np.full((h, w), np.nan)
+        return nan, nan.copy()
+    p = cv2.perspectiveTransform(xy.reshape(1, -1, 2), Hinv).reshape(h, w, 2)
+    return p[..., 0], p[..., 1]
 
 
 def plane_rays(

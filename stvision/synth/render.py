@@ -13,7 +13,11 @@ Python API
   truth; iterating yields :class:`~stvision.records.Frame` objects (a live synthetic source).
 - :func:`iter_frames` -- generator of ``(Frame, truth_rows)``.
 - :func:`render_scene` -- writes ``video.mkv``/``.mp4``/``.avi``, ``truth.csv``, ``camera.yaml``,
-  ``targets.yaml`` and ``scene.json`` into a folder.
+  ``targets.yaml`` and ``scene.json`` into a folder, and ``camera_motion.csv`` (the camera's
+  true motion per frame) when the camera shakes.
+
+With a shaking camera (:mod:`stvision.synth.shake`) the truth stays in world (plane)
+coordinates: the targets' motion in the plane, whatever the camera does.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from stvision.synth.motion import (
     synthetic_ground_motion,
 )
 from stvision.synth.scene import Scene, SceneSpec
+from stvision.synth.shake import SHAKE_COLUMNS
 
 __all__ = [
     "TRUTH_COLUMNS",
@@ -125,7 +130,10 @@ class SynthSource:
         self.spec = spec
         self.motion = motion if motion is not None else build_motion(spec)
         self._host = {p.name: p.host for p in spec.patches}
-        names = [n for n, _ in spec.targets] + [p.name for p in spec.patches]
+        self._host.update({n: "table" for n in spec.glued_references})
+        refs = [n for n, _ in spec.reference_tags()]
+        self._fixed = {spec.targets[0][0]} | (set(refs) - set(spec.glued_references))
+        names = [n for n, _ in spec.targets] + refs + [p.name for p in spec.patches]
         self.names = tuple(names)
         if scene is None:
             scene = Scene(spec, travel_mm=self._travel())
@@ -134,7 +142,7 @@ class SynthSource:
 
     def _motion_name(self, name: str) -> str:
         name = self._host.get(name, name)
-        return "ground" if name == self.spec.targets[0][0] else name
+        return "ground" if name in self._fixed else name
 
     def _kin(self, name: str, t: Any) -> Any:
         mname = self._motion_name(name)
@@ -207,6 +215,16 @@ class SynthSource:
                 )
             )
         return rows
+
+    def camera_truth(self, index: int) -> list[Any]:
+        """The camera's motion at frame ``index``'s mid-exposure: a row of ``camera_motion.csv``.
+
+        ``[frame, time_s, rx_mrad, ry_mrad, rz_mrad, cx_mm, cy_mm, cz_mm]``
+        (:mod:`stvision.synth.shake`).
+        """
+        t = float(self.spec.frame_time_s(index))
+        m = self.scene.shake.motion(t)[0]
+        return [index, t, *(float(v) * 1e3 for v in m[:3]), *(float(v) for v in m[3:])]
 
     def frame(self, index: int) -> tuple[Frame, list[TruthRow]]:
         """Render frame ``index`` and its truth."""
@@ -293,7 +311,8 @@ def render_scene(
     Returns
     -------
     dict
-        ``{"video", "truth", "camera", "targets", "scene"}`` -> paths.
+        ``{"video", "truth", "camera", "targets", "scene"}`` -> paths, and
+        ``"camera_motion"`` when the camera shakes.
     """
     if codec not in VIDEO_NAMES:
         raise UserError(f"codec must be one of {', '.join(VIDEO_NAMES)}, got {codec!r}")
@@ -328,6 +347,9 @@ def render_scene(
     t_render = time.perf_counter()
     _write_frames(src, writer, color, paths["truth"], progress)
     t_render = time.perf_counter() - t_render
+    if sc.shake.active:
+        paths["camera_motion"] = out / "camera_motion.csv"
+        _write_camera_truth(src, paths["camera_motion"])
     timing_s = {"prepare": round(t_prep, 3), "render": round(t_render, 3)}
     info = _scene_info(spec, src, codec, timing_s)
     paths["scene"].write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
@@ -365,6 +387,16 @@ def _write_frames(src: SynthSource, writer: Any, color: bool, truth: Path, progr
             bar.close()
 
 
+def _write_camera_truth(src: SynthSource, path: Path) -> None:
+    """``camera_motion.csv``: the camera's true motion per frame (see :data:`SHAKE_COLUMNS`)."""
+    with path.open("w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(SHAKE_COLUMNS)
+        for i in range(len(src)):
+            row = src.camera_truth(i)
+            wr.writerow([row[0], f"{row[1]:.9f}", *(f"{v:.7f}" for v in row[2:])])
+
+
 def _scene_info(
     spec: SceneSpec, src: SynthSource, codec: str, timing_s: dict[str, float]
 ) -> dict[str, Any]:
@@ -394,6 +426,9 @@ def _scene_info(
             if src.motion.frame is None
             else [float(f) for f in src.motion.frame.frequencies_hz]
         ),
+        "camera_shake": sc.shake.info() if sc.shake.active else None,
+        "references": list(sc.references),
+        "glued_references": list(spec.glued_references),
         "timing_s": timing_s,
         "spec": spec.to_dict(),
     }

@@ -8,10 +8,16 @@ pre-filtered by the lens point-spread function, which also band-limits them so t
 ``S x S`` box integration has no staircase: a sub-pixel shift of a target changes the image
 continuously. Motion blur averages several sub-exposure samples of each moving target.
 
-Cost control: the static background (and the fixed reference tag) is rendered once; each
+Cost control: the static background (and the fixed reference tags) is rendered once; each
 moving target gets a region of interest covering its motion range, whose rays are traced
 once, so a frame costs a few texture look-ups (``cv2.remap``) per target and sub-exposure
 sample, plus gain, noise and quantisation of the full frame.
+
+Camera shake (:mod:`stvision.synth.shake`): the samples' undistorted normalised coordinates
+are kept (the exact undistortion is the costly part) and re-intersected with the plane at
+the shaken pose of each frame's mid-exposure, for the whole frame (the background, one
+sample per pixel) and every target region (the fixed references then get regions too). The
+shake's own motion blur (< 0.1 px at 0.3 mrad and 10 Hz) is left out.
 """
 
 from __future__ import annotations
@@ -26,7 +32,9 @@ import numpy as np
 
 from stvision import tags
 from stvision.errors import ConfigError
-from stvision.synth.optics import plane_rays
+from stvision.synth.optics import normalised_grid, plane_points, plane_rays
+from stvision.synth.raster import merge_boxes, noise_table, vignetting_map
+from stvision.synth.shake import CameraShake
 from stvision.synth.spec import DEFAULT_TARGETS, MotionSpec, Patch, SceneSpec
 from stvision.synth.textures import (
     PlaneTexture,
@@ -52,7 +60,8 @@ class _Object:
     center_mm: tuple[float, float]
     tex: PlaneTexture
     occluder: PlaneTexture
-    static: bool
+    static: bool  # rendered once into the static frame
+    fixed: bool = False  # does not move in the plane (a reference)
     tag_id: int | None = None
     size_mm: float | None = None
     mm_per_px: float = 1.0
@@ -69,6 +78,7 @@ class _Region:
     bg: np.ndarray  # (h S, w S) float32 background (with static objects) samples
     maps: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]  # (obj, tex) -> texel maps
     objects: list[str]
+    xy: np.ndarray | None = None  # (h S, w S, 2) normalised sample coords (camera shake)
 
 
 class Scene:
@@ -100,6 +110,11 @@ class Scene:
         self.layout = spec.layout_mm()
         self.S = int(spec.samples_per_px)
         self.reference = spec.targets[0][0]
+        self.references = (self.reference,) + tuple(n for n, _ in spec.reference_tags())
+        self.shake = CameraShake(spec.shake, spec.seed)
+        self._shake_px = self.shake.max_image_shift_px(
+            float(self.camera.fx), float(spec.distance_mm)
+        )
         self._objects: dict[str, _Object] = {}
         self._build_objects()
         self._check_axes()
@@ -109,10 +124,11 @@ class Scene:
             if obj.static:
                 continue
             host = next((p.host for p in spec.patches if p.name == name), name)
-            tr = travel.get(name, travel.get(host, (-60.0, 60.0, -10.0, 10.0)))
+            dflt = (0.0, 0.0, 0.0, 0.0) if obj.fixed else (-60.0, 60.0, -10.0, 10.0)
+            tr = travel.get(name, travel.get(host, dflt))
             m = spec.travel_margin_mm
             self.travel_mm[name] = (tr[0] - m, tr[1] + m, tr[2] - m, tr[3] + m)
-        self._vig = self._vignetting()
+        self._vig = vignetting_map(self.camera, spec.vignetting)
         self._build_background()
         self._build_regions()
         gain_rng = np.random.default_rng([spec.seed, 0xA11])
@@ -166,13 +182,17 @@ class Scene:
 
     @property
     def moving_names(self) -> tuple[str, ...]:
-        return tuple(n for n, o in self._objects.items() if not o.static)
+        """Targets that move in the plane (a glued reference among them)."""
+        return tuple(n for n, o in self._objects.items() if not o.fixed)
 
     def targets_config(self) -> TargetsConfig:
-        """The targets file describing this scene (template centres from the rest layout)."""
+        """The targets file describing this scene (template centres from the rest layout).
+
+        Every reference tag, a glued one included, is listed with ``role: reference``.
+        """
         out: list[Target] = []
         for name, obj in self._objects.items():
-            role = "reference" if name == self.reference else "target"
+            role = "reference" if name in self.references else "target"
             if obj.kind == "tag":
                 out.append(Target(name, "tag", obj.tag_id, float(obj.size_mm or 0), role))
             else:
@@ -208,7 +228,7 @@ class Scene:
 
         spec = self.spec
         R = cv2.Rodrigues(np.asarray(self.rvec, dtype=np.float64))[0]
-        sizes = {n: spec.plate_mm for n, _ in spec.targets}
+        sizes = {n: spec.plate_mm for n, _ in list(spec.targets) + spec.reference_tags()}
         sizes.update({p.name: p.size_mm for p in spec.patches})
         for name, size in sizes.items():
             c = np.array(self.layout[name])
@@ -232,18 +252,22 @@ class Scene:
         fam = tags.family(spec.family)
         cell = spec.tag_mm / fam.border_cells
         plate_cells = fam.pattern_cells + 2 * spec.quiet_cells
-        for i, (name, tag_id) in enumerate(spec.targets):
+        occluded = {n for n, _, _ in spec.occlusions}
+        tags_ = list(spec.targets) + spec.reference_tags()
+        for name, tag_id in tags_:
             c = self.layout[name]
             mmpp = self.footprint_mm_per_px(c)
             tex = tag_texture(spec, tag_id, c, mmpp)
             occ = occluder_texture(spec, name, c, plate_cells * cell * 1.15, mmpp)
+            fixed = name in self.references and name not in spec.glued_references
             self._objects[name] = _Object(
                 name,
                 "tag",
                 c,
                 tex,
                 occ,
-                static=(i == 0),
+                static=fixed and not self.shake.active and name not in occluded,
+                fixed=fixed,
                 tag_id=int(tag_id),
                 size_mm=spec.tag_mm,
                 mm_per_px=mmpp,
@@ -264,6 +288,7 @@ class Scene:
         spec = self.spec
         rays = plane_rays(self.camera, self.rvec, self.tvec, S=1)
         X, Y = rays.X_mm, rays.Y_mm
+        self._xy_full = normalised_grid(self.camera, 1) if self.shake.active else None
         ok = np.isfinite(X)
         if not ok.all():
             raise ConfigError("camera sees beyond the plane's horizon; reduce the tilt")
@@ -311,6 +336,7 @@ class Scene:
         """Pixel box (x, y, w, h) covering a target's texture over its travel (clipped)."""
         obj = self._objects[name]
         occluded = any(n == name for n, _, _ in self.spec.occlusions)
+        pad_px += int(math.ceil(self._shake_px))
         hx, hy = obj.tex.half_mm
         if occluded:
             hx, hy = max(hx, obj.occluder.half_mm[0]), max(hy, obj.occluder.half_mm[1])
@@ -330,69 +356,46 @@ class Scene:
             return None
         return (x0, y0, x1 - x0 + 1, y1 - y0 + 1)
 
-    def _region_bg(self, roi: tuple[int, int, int, int], rays: Any = None) -> np.ndarray:
-        """Background samples of a region with the static objects composited."""
-        if rays is None:
+    def _region_bg(
+        self,
+        roi: tuple[int, int, int, int],
+        X: np.ndarray | None = None,
+        Y: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Background samples of a region (plane points ``X, Y``) with the static objects."""
+        if X is None or Y is None:
             rays = plane_rays(self.camera, self.rvec, self.tvec, S=self.S, roi=roi)
-        bg = self._sample_bg(rays.X_mm, rays.Y_mm)
+            X, Y = rays.X_mm, rays.Y_mm
+        bg = self._sample_bg(X, Y)
         for name in [n for n, o in self._objects.items() if o.static]:
             tex = self._objects[name].tex
-            mx, my = tex.maps(rays.X_mm, rays.Y_mm)
+            mx, my = tex.maps(X, Y)
             v = remap2(tex.data, mx, my)
             bg = bg * (1.0 - v[..., 1]) + v[..., 0]
         return bg.astype(np.float32)
 
     def _build_regions(self) -> None:
         boxes: list[tuple[list[str], tuple[int, int, int, int]]] = []
-        for name in self.moving_names:
+        for name, obj in self._objects.items():
+            if obj.static:
+                continue
             roi = self._object_roi(name, self.travel_mm[name], pad_px=3)
             if roi is None:
                 log.warning("target %s is never in view", name)
                 continue
             boxes.append(([name], roi))
-        # merge overlapping boxes
-        merged = True
-        while merged:
-            merged = False
-            for i in range(len(boxes)):
-                for j in range(i + 1, len(boxes)):
-                    a, b = boxes[i][1], boxes[j][1]
-                    if (
-                        a[0] < b[0] + b[2]
-                        and b[0] < a[0] + a[2]
-                        and a[1] < b[1] + b[3]
-                        and b[1] < a[1] + a[3]
-                    ):
-                        x0, y0 = min(a[0], b[0]), min(a[1], b[1])
-                        x1 = max(a[0] + a[2], b[0] + b[2])
-                        y1 = max(a[1] + a[3], b[1] + b[3])
-                        boxes[i] = (boxes[i][0] + boxes[j][0], (x0, y0, x1 - x0, y1 - y0))
-                        del boxes[j]
-                        merged = True
-                        break
-                if merged:
-                    break
         self._regions: list[_Region] = []
-        for names, roi in boxes:
+        for names, roi in merge_boxes(boxes):
             rays = plane_rays(self.camera, self.rvec, self.tvec, S=self.S, roi=roi)
-            bg = self._region_bg(roi, rays)
+            X, Y = rays.X_mm, rays.Y_mm
+            xy = normalised_grid(self.camera, self.S, roi) if self.shake.active else None
+            bg = self._region_bg(roi, X, Y)
             maps = {}
             for n in names:
                 obj = self._objects[n]
-                maps[(n, "tex")] = obj.tex.maps(rays.X_mm, rays.Y_mm)
-                maps[(n, "occ")] = obj.occluder.maps(rays.X_mm, rays.Y_mm)
-            self._regions.append(_Region(*roi, bg, maps, names))
-
-    def _vignetting(self) -> np.ndarray | None:
-        v = self.spec.vignetting
-        if v == 0:
-            return None
-        cam = self.camera
-        u = (np.arange(cam.width, dtype=np.float32) - cam.cx) / cam.fx
-        w = (np.arange(cam.height, dtype=np.float32) - cam.cy) / cam.fy
-        r2 = u[None, :] ** 2 + w[:, None] ** 2
-        r2max = float(r2.max())
-        return (1.0 - v * r2 / r2max).astype(np.float32)
+                maps[(n, "tex")] = obj.tex.maps(X, Y)
+                maps[(n, "occ")] = obj.occluder.maps(X, Y)
+            self._regions.append(_Region(*roi, bg, maps, names, xy if self.shake.active else None))
 
     def sub_exposure_times(self, t_start_s: float, n: int) -> np.ndarray:
         """Times of ``n`` motion-blur samples (midpoints of equal slices of the exposure)."""
@@ -407,7 +410,7 @@ class Scene:
         worst = 0.0
         for name, a in disp_start_mm.items():
             obj = self._objects.get(name)
-            if obj is None or obj.static:
+            if obj is None or obj.fixed:
                 continue
             b = disp_end_mm[name]
             worst = max(worst, math.hypot(b[0] - a[0], b[1] - a[1]) / obj.mm_per_px)
@@ -448,23 +451,55 @@ class Scene:
         apply_gain : bool
             Multiply by the lighting/gain drift at mid-exposure (vignetting is always in).
         """
-        frame = self._static.copy()
-        self._render_regions(frame, t_start_s, positions)
+        pose = self.camera_pose(t_start_s + 0.5 * self.spec.exposure_s)
+        if pose is None:
+            frame = self._static.copy()
+        else:
+            X, Y = plane_points(self._xy_full, *pose)  # type: ignore[arg-type]
+            frame = self._sample_bg(X, Y)
+            if self._vig is not None:
+                frame *= self._vig
+        self._render_regions(frame, t_start_s, positions, pose)
         if apply_gain:
             g = self.gain(t_start_s + 0.5 * self.spec.exposure_s)
             if g != 1.0:
                 frame *= np.float32(g)
         return frame
 
+    def camera_pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The shaken world-to-camera pose ``(rvec, tvec)`` at ``t_s`` (None: still camera)."""
+        if not self.shake.active:
+            return None
+        return self.shake.pose(self.rvec, self.tvec, t_s)
+
+    def _region_maps(
+        self, reg: _Region, pose: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[np.ndarray, dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]]:
+        """A region's background samples and texel maps at a pose (cached at rest)."""
+        if pose is None or reg.xy is None:
+            return reg.bg, reg.maps
+        X, Y = plane_points(reg.xy, *pose)
+        maps = {}
+        for n in reg.objects:
+            obj = self._objects[n]
+            maps[(n, "tex")] = obj.tex.maps(X, Y)
+            maps[(n, "occ")] = obj.occluder.maps(X, Y)
+        return self._region_bg((reg.x, reg.y, reg.w, reg.h), X, Y), maps
+
     def _render_regions(
-        self, frame: np.ndarray, t_start_s: float, positions: Mapping[str, Any]
+        self,
+        frame: np.ndarray,
+        t_start_s: float,
+        positions: Mapping[str, Any],
+        pose: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         import cv2
 
         S = self.S
         host = {p.name: p.host for p in self.spec.patches}
         for reg in self._regions:
-            buf = reg.bg.copy()
+            bg, maps = self._region_maps(reg, pose)
+            buf = bg.copy()
             for name in reg.objects:
                 obj = self._objects[name]
                 d = positions.get(name)
@@ -491,7 +526,7 @@ class Scene:
                         continue
                     r0, r1, c0, c1 = wins[k]
                     key, tex = ((name, "occ"), obj.occluder) if occ[k] else ((name, "tex"), obj.tex)
-                    mx0, my0 = reg.maps[key]
+                    mx0, my0 = maps[key]
                     mx = mx0[r0:r1, c0:c1] - np.float32(d[k, 0] / tex.pitch_mm)
                     my = my0[r0:r1, c0:c1] + np.float32(d[k, 1] / tex.pitch_mm)
                     sub = acc[r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
@@ -517,10 +552,11 @@ class Scene:
         pts = np.array([[c[0] + a * hx, c[1] + b * hy] for a in f for b in f])
         uv = self.project_plane(pts)
         S = self.S
-        u0 = (uv[:, 0].min() - 1.5 - reg.x) * S
-        u1 = (uv[:, 0].max() + 1.5 - reg.x + 1) * S
-        v0 = (uv[:, 1].min() - 1.5 - reg.y) * S
-        v1 = (uv[:, 1].max() + 1.5 - reg.y + 1) * S
+        m = 1.5 + self._shake_px  # the shaken camera moves the image by up to _shake_px
+        u0 = (uv[:, 0].min() - m - reg.x) * S
+        u1 = (uv[:, 0].max() + m - reg.x + 1) * S
+        v0 = (uv[:, 1].min() - m - reg.y) * S
+        v1 = (uv[:, 1].max() + m - reg.y + 1) * S
         H, W = reg.h * S, reg.w * S
         inside = u0 >= 0 or reg.x == 0
         inside &= u1 <= W or reg.x + reg.w == self.spec.width
@@ -564,26 +600,10 @@ class Scene:
             return cv2.convertScaleAbs(img, alpha=g)  # rounds and saturates (radiance >= 0)
         if rng is None:
             rng = np.random.default_rng([self.spec.seed, 0x401E, int(round(t_start_s * 1e7))])
-        noise = np.take(self._noise_table(sigma), rng.integers(0, 65536, img.shape, np.uint16))
+        noise = np.take(noise_table(float(sigma)), rng.integers(0, 65536, img.shape, np.uint16))
         if g != 1.0:
             img *= np.float32(g)
         return cv2.add(img, noise, dtype=cv2.CV_8U)  # rounds and saturates
-
-    def _noise_table(self, sigma: float) -> np.ndarray:
-        """65536 equiprobable Gaussian quantiles scaled to ``sigma`` (fast exact-rate noise).
-
-        Indexing it with uniform 16-bit integers draws Gaussian noise (truncated at 4.3
-        sigma) about four times faster than ``Generator.standard_normal``.
-        """
-        cached = getattr(self, "_ntab", None)
-        if cached is None or cached[0] != sigma:
-            from scipy.special import ndtri
-
-            q = ndtri((np.arange(65536) + 0.5) / 65536)
-            q /= q.std()
-            cached = (sigma, (sigma * q).astype(np.float32))
-            self._ntab = cached
-        return cached[1]
 
     def pixel_footprint(self) -> dict[str, dict[str, float]]:
         """Per target: mm per px and the tag's edge in px at rest (for ``scene.json``)."""

@@ -21,8 +21,9 @@ import numpy as np
 from stvision import tags
 from stvision.camera import CameraModel
 from stvision.errors import ConfigError, UserError
+from stvision.synth.shake import ShakeSpec
 
-__all__ = ["SceneSpec", "MotionSpec", "Patch", "DEFAULT_TARGETS"]
+__all__ = ["SceneSpec", "MotionSpec", "Patch", "ShakeSpec", "DEFAULT_TARGETS"]
 
 #: (name, tag id) of the default tags; the first is the fixed reference on the ground.
 DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (
@@ -30,6 +31,20 @@ DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (
     ("table", 1),
     ("floor1", 2),
     ("floor2", 3),
+)
+
+#: Image positions (fractions of width, height) tried in turn for the extra fixed reference
+#: tags: spread over the view, around the column of the table and floors.
+REFERENCE_SPOTS: tuple[tuple[float, float], ...] = (
+    (0.86, 0.17),
+    (0.14, 0.17),
+    (0.86, 0.83),
+    (0.14, 0.83),
+    (0.50, 0.10),
+    (0.32, 0.90),
+    (0.68, 0.90),
+    (0.30, 0.10),
+    (0.70, 0.10),
 )
 
 
@@ -168,6 +183,14 @@ class SceneSpec:
         Extra margin of target regions beyond the motion range.
     motion : MotionSpec
         How the table and floors move.
+    shake : ShakeSpec
+        How the camera shakes (default: still).
+    extra_references : int
+        Fixed reference tags besides the first one (``ref1``, ``ref2``...; tag IDs after
+        the targets'), spread over the view (:data:`REFERENCE_SPOTS`), in the plane.
+    glued_references : tuple of str
+        Extra references that move with the table (a "fixed" tag glued to the table by
+        mistake; the targets file still calls them references).
     """
 
     width: int = 1280
@@ -207,6 +230,9 @@ class SceneSpec:
     max_blur_samples: int = 12
     travel_margin_mm: float = 3.0
     motion: MotionSpec = field(default_factory=MotionSpec)
+    shake: ShakeSpec = field(default_factory=ShakeSpec)
+    extra_references: int = 0
+    glued_references: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.width < 64 or self.height < 64:
@@ -232,7 +258,19 @@ class SceneSpec:
         fam = tags.family(self.family)
         for _, tag_id in self.targets:
             fam.check_id(tag_id)
-        names = [n for n, _ in self.targets] + [p.name for p in self.patches]
+        if self.extra_references < 0 or self.extra_references > len(REFERENCE_SPOTS):
+            raise UserError(
+                f"extra reference tags must be 0..{len(REFERENCE_SPOTS)}, got "
+                f"{self.extra_references}"
+            )
+        extra = [n for n, _ in self.reference_tags()]
+        for n in self.glued_references:
+            if n not in extra:
+                raise UserError(
+                    f"glued reference {n!r} is not an extra reference tag "
+                    f"({', '.join(extra) or 'none: add --references N'})"
+                )
+        names = [n for n, _ in self.targets] + extra + [p.name for p in self.patches]
         if len(set(names)) != len(names):
             raise UserError(f"duplicate target names in {names}")
         for name, t0, t1 in self.occlusions:
@@ -242,6 +280,18 @@ class SceneSpec:
                 )
             if not t1 > t0:
                 raise UserError(f"occlusion window of {name!r} must have T1 > T0, got {t0}:{t1}")
+
+    def reference_tags(self) -> list[tuple[str, int]]:
+        """``(name, tag_id)`` of the extra fixed reference tags (``ref1``, ``ref2``...)."""
+        used = {i for _, i in self.targets}
+        nxt = max(used) + 1
+        out = []
+        for k in range(self.extra_references):
+            while nxt in used:
+                nxt += 1
+            out.append((f"ref{k + 1}", nxt))
+            used.add(nxt)
+        return out
 
     @property
     def frame_count(self) -> int:
@@ -315,12 +365,55 @@ class SceneSpec:
         first = pos[moving[0][0]]
         g = self.ground_offset_mm or (-3.8 * self.tag_mm, 0.0)
         pos[self.targets[0][0]] = (first[0] + g[0], first[1] + g[1])
+        self._place_references(pos, plate)
         for p in self.patches:
             if p.host not in pos:
                 raise UserError(f"patch {p.name!r}: unknown host target {p.host!r}")
             h = pos[p.host]
             pos[p.name] = (h[0] + p.offset_mm[0], h[1] + p.offset_mm[1])
         return pos
+
+    def _place_references(self, pos: dict[str, tuple[float, float]], plate: float) -> None:
+        """Put the extra reference tags at the first free :data:`REFERENCE_SPOTS`."""
+        refs = self.reference_tags()
+        if not refs:
+            return
+        import cv2
+
+        cam = self.camera()
+        rvec, tvec = self.pose()
+        R = cv2.Rodrigues(rvec)[0]
+        Gi = np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], tvec]))
+        # keep-out boxes (half widths, mm) of what is there: moving tags travel along x
+        boxes = [(c, (plate + 140.0, plate + 40.0)) for c in pos.values()]
+        half = 0.5 * plate + 10.0
+        k = 0
+        for fu, fv in REFERENCE_SPOTS:
+            if k == len(refs):
+                break
+            uv = np.array([[fu * (self.width - 1), fv * (self.height - 1)]])
+            q = Gi @ np.append(cam.undistort(uv)[0], 1.0)
+            if not q[2] > 0:
+                continue
+            c = (round(float(q[0] / q[2])), round(float(q[1] / q[2])))
+            if any(abs(c[0] - b[0]) < h[0] and abs(c[1] - b[1]) < h[1] for b, h in boxes):
+                continue
+            box = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half + np.array(c)
+            P = np.column_stack([box, np.zeros(4)])
+            if np.any(P @ R.T[:, 2] + tvec[2] <= 1.0):
+                continue
+            uvb = cam.project_world(P, rvec, tvec)
+            w, h = self.width - 3, self.height - 3
+            if uvb.min() < 2 or uvb[:, 0].max() > w or uvb[:, 1].max() > h:
+                continue
+            pos[refs[k][0]] = (float(c[0]), float(c[1]))
+            boxes.append((c, (plate + 40.0, plate + 40.0)))
+            k += 1
+        if k < len(refs):
+            raise UserError(
+                f"only {k} extra reference tags fit in the {self.width}x{self.height} view "
+                f"beside the targets (asked for {len(refs)}; tag {self.tag_mm} mm)"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able description of the spec."""
