@@ -25,6 +25,11 @@ disagree on it). Corner order on input does not matter beyond being cyclic.
 Covariances are propagated with the Jacobian of the px -> mm map at the observed centre
 (central differences through the exact undistortion and the ray-plane intersection).
 
+A moving camera (:mod:`stvision.camera_motion`): the mapping takes per-row homographies
+``hc`` that carry each row's undistorted normalised coordinates back to where the point
+would be seen from the camera's rest pose; the plane (or scale) map then applies as for a
+still camera.
+
 Displacement relative to the start or a rest window: :func:`rest_positions`.
 """
 
@@ -37,6 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stvision.camera import CameraModel
+from stvision.camera_motion.points import ImageModel
 from stvision.errors import InputError
 from stvision.records import Observation, PlanePoint
 
@@ -328,12 +334,16 @@ class PlaneMapper:
         }
         return cls(camera, None, float(scale_mm_per_px), meta)
 
-    def map_px(self, uv_px: np.ndarray) -> np.ndarray:
+    def map_px(self, uv_px: np.ndarray, hc: np.ndarray | None = None) -> np.ndarray:
         """Map ``(N, 2)`` distorted pixels to ``(N, 2)`` plane coordinates (mm).
 
+        ``hc`` (``(N, 3, 3)`` or ``(3, 3)``, optional): per-row map of normalised
+        coordinates to the camera's rest pose (:mod:`stvision.camera_motion`).
         Non-finite input rows give NaN rows.
         """
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        if hc is not None:
+            return self._map_moved(uv, np.asarray(hc, dtype=np.float64))
         ok = np.isfinite(uv).all(axis=1)
         if ok.all():  # the usual case: no row selection
             ok = slice(None)
@@ -360,6 +370,60 @@ class PlaneMapper:
             return pw
         out[ok] = pw
         return out
+
+    def _map_moved(self, uv: np.ndarray, hc: np.ndarray) -> np.ndarray:
+        """:meth:`map_px` through per-row rest homographies ``hc``."""
+        xy = ImageModel(self.camera).normalise(uv)
+        M = (
+            hc
+            if self.pose is None
+            else np.einsum("ij,njk->nik", self._plane_inverse(), hc.reshape(-1, 3, 3))
+        )
+        M = np.broadcast_to(M.reshape(-1, 3, 3), (len(uv), 3, 3))
+        q = np.einsum("nij,nj->ni", M[:, :, :2], xy) + M[:, :, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pw = q[:, :2] / q[:, 2:3]
+        if self.pose is not None:
+            pw[~(q[:, 2] > 0)] = np.nan
+            return pw
+        s = float(self.scale_mm_per_px)  # type: ignore[arg-type]
+        px = self._scale_px(pw)
+        return np.column_stack([s * px[:, 0], -s * px[:, 1]])
+
+    def _scale_px(self, xy: np.ndarray) -> np.ndarray:
+        """Scale mode: normalised coordinates to undistorted pixels (raw without a camera)."""
+        if self.camera is None:
+            return xy * ImageModel(None).f_px
+        return np.column_stack(
+            [self.camera.fx * xy[:, 0] + self.camera.cx, self.camera.fy * xy[:, 1] + self.camera.cy]
+        )
+
+    def rest_jacobian(self, xy0: np.ndarray) -> np.ndarray:
+        """``(T, 2, 2)`` d(x_mm, y_mm) / d(rest normalised coordinates) at ``xy0`` (T, 2)."""
+        xy0 = np.asarray(xy0, dtype=np.float64).reshape(-1, 2)
+        if self.pose is None:
+            s = float(self.scale_mm_per_px)  # type: ignore[arg-type]
+            f = (
+                (ImageModel(None).f_px,) * 2
+                if self.camera is None
+                else (self.camera.fx, self.camera.fy)
+            )
+            return np.broadcast_to(np.diag([s * f[0], -s * f[1]]), (len(xy0), 2, 2)).copy()
+        Gi = self._plane_inverse()
+        q = xy0 @ Gi[:, :2].T + Gi[:, 2]
+        P = q[:, :2] / q[:, 2:3]
+        J = Gi[None, :2, :2] - P[:, :, None] * Gi[None, 2:3, :2]
+        return J / q[:, 2, None, None]
+
+    def rest_normalised(self, uv_px: np.ndarray) -> np.ndarray:
+        """Normalised coordinates of distorted pixels (the camera motion's image model)."""
+        return ImageModel(self.camera).normalise(uv_px)
+
+    def plane_matrix(self) -> np.ndarray:
+        """``G0``: the plane at rest, ``[r1 r2 t]`` (identity in scale mode)."""
+        if self.pose is None:
+            return np.eye(3)
+        return np.column_stack([self.pose.R[:, 0], self.pose.R[:, 1], self.pose.t])
 
     def _plane_inverse(self) -> np.ndarray:
         """``G^-1`` for ``G = [r1 r2 t]`` of the plane pose (cached per pose)."""
@@ -388,6 +452,7 @@ class PlaneMapper:
         uv_px: np.ndarray,
         corners_px: np.ndarray | None = None,
         cov_px2: np.ndarray | None = None,
+        hc: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised mapping of many observations.
 
@@ -400,6 +465,8 @@ class PlaneMapper:
             centre of the square, reference mode); others fall back to ``uv_px``.
         cov_px2 : ndarray, (N, 2, 2), optional
             Covariance of ``uv_px``; NaN gives NaN.
+        hc : ndarray, (N, 3, 3), optional
+            Per-row rest homographies of a moving camera (see :meth:`map_px`).
 
         Returns
         -------
@@ -432,7 +499,16 @@ class PlaneMapper:
             parts.append(c[has].reshape(-1, 2))
         if nj:
             parts.append((centre[jac][:, None, :] + _JAC_OFFSETS).reshape(-1, 2))
-        m = self.map_px(np.concatenate(parts) if len(parts) > 1 else centre)
+        hrows = None
+        if hc is not None:
+            H = np.broadcast_to(np.asarray(hc, dtype=np.float64).reshape(-1, 3, 3), (N, 3, 3))
+            hp = [H]
+            if nc:
+                hp.append(np.repeat(H[has], 4, axis=0))
+            if nj:
+                hp.append(np.repeat(H[jac], 4, axis=0))
+            hrows = np.concatenate(hp) if len(hp) > 1 else H
+        m = self.map_px(np.concatenate(parts) if len(parts) > 1 else centre, hrows)
         xy = m[:N].copy()
         if nc and self.pose is not None:  # the corner average: the square's exact centre
             xy[has] = m[N : N + nc].reshape(-1, 4, 2).sum(axis=1) * 0.25
@@ -445,8 +521,13 @@ class PlaneMapper:
             cov[jac] = J @ C[jac] @ J.transpose(0, 2, 1)
         return xy, cov
 
-    def map_observations(self, observations: Sequence[Observation]) -> list[PlanePoint]:
-        """Map observations to absolute plane points (mm; not yet relative to rest)."""
+    def map_observations(
+        self, observations: Sequence[Observation], hc: np.ndarray | None = None
+    ) -> list[PlanePoint]:
+        """Map observations to absolute plane points (mm; not yet relative to rest).
+
+        ``hc`` (3, 3): the frame's rest homography of a moving camera (optional).
+        """
         obs = list(observations)
         if not obs:
             return []
@@ -460,7 +541,7 @@ class PlaneMapper:
                 if o.corners_px is not None:
                     corners[i] = o.corners_px
             cov[i] = o.cov_px2 if o.cov_px2 is not None else np.nan
-        xy, cmm = self.map_arrays(uv, corners, cov)
+        xy, cmm = self.map_arrays(uv, corners, cov, hc)
         fin = np.isfinite(xy).all(axis=1).tolist()
         xs = xy.tolist()
         return [

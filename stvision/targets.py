@@ -8,7 +8,14 @@ Format (YAML)::
       - {name: table,  tag_id: 1, size_mm: 120}
       - {name: floor1, tag_id: 2, size_mm: 120}
       - {name: f1_left, template: {center_px: [148, 1904], size_px: 48}, kind: dot}
+      - {name: wall, tag_id: 9, size_mm: 120, role: reference}   # more fixed references
+      - {name: bolt, template: {center_px: [40, 60]}, role: reference}
     scale_mm_per_px: 0.5     # only for scenes without a reference tag
+
+Any number of targets may have ``role: reference``: fixed structure (tags, templates or
+dots) that does not move with the specimen. The first reference *tag* defines the world
+plane and its axes (:mod:`stvision.geometry`); all of them together measure the camera's
+own motion frame by frame (:mod:`stvision.camera_motion`).
 
 ``size_mm`` is the edge of the tag's border square, the square whose corners the detector
 reports (the outer black border of the classic families; see :mod:`stvision.tags`).
@@ -51,7 +58,8 @@ class Target:
     size_mm : float or None
         Edge of the tag's border square in mm.
     role : {"target", "reference"}
-        The reference defines the world plane and stays fixed.
+        A reference is fixed structure: the first reference tag defines the world plane,
+        all references measure the camera's motion.
     center_px : tuple of float or None
         First-frame patch centre (template/dot).
     size_px : int or None
@@ -83,15 +91,22 @@ class TargetsConfig:
 
     @property
     def reference(self) -> Target | None:
-        """The reference target, or None."""
+        """The reference tag that defines the world plane (the first one), or None."""
         for t in self.targets:
-            if t.is_reference:
+            if t.is_reference and t.kind == "tag":
                 return t
         return None
 
     @property
+    def references(self) -> tuple[Target, ...]:
+        """Every fixed reference (``role: reference``), the plane's reference tag first."""
+        ref = self.reference
+        rest = tuple(t for t in self.targets if t.is_reference and t is not ref)
+        return ((ref,) if ref is not None else ()) + rest
+
+    @property
     def moving(self) -> tuple[Target, ...]:
-        """The targets that are measured (every target but the reference)."""
+        """The targets that are measured (every target but the references)."""
         return tuple(t for t in self.targets if not t.is_reference)
 
     @property
@@ -199,15 +214,16 @@ def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
             targets.append(_template_target(src, item, name, role))
         else:
             targets.append(_tag_target(src, item, name, role, family, ids))
-    refs = [t.name for t in targets if t.is_reference]
-    if len(refs) > 1:
-        raise ConfigError(f"{src}: more than one reference target ({', '.join(refs)})")
-    if refs and targets[[t.name for t in targets].index(refs[0])].kind != "tag":
-        raise ConfigError(f"{src}: the reference target {refs[0]!r} must be a tag")
-    if not refs and scale is None:
+    refs = [t for t in targets if t.is_reference]
+    if not any(t.kind == "tag" for t in refs) and scale is None:
+        if refs:
+            raise ConfigError(
+                f"{src}: the references ({', '.join(t.name for t in refs)}) include no tag: "
+                "the world plane needs a reference tag of known size, or give scale_mm_per_px"
+            )
         raise ConfigError(f"{src}: no reference tag (role: reference) and no scale_mm_per_px")
     if not any(not t.is_reference for t in targets):
-        raise ConfigError(f"{src}: no target to measure besides the reference")
+        raise ConfigError(f"{src}: no target to measure besides the references")
     return TargetsConfig(tuple(targets), family, scale, src)
 
 

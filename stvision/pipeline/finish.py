@@ -26,6 +26,7 @@ from stvision.camera import CameraModel
 from stvision.errors import ConfigError, InputError
 from stvision.estimate.pool import smooth_targets
 from stvision.geometry import PlaneMapper, rest_positions
+from stvision.pipeline.camera import compensation, measure_camera_motion
 from stvision.pipeline.options import ExtractOptions
 from stvision.pipeline.result import ExtractResult
 from stvision.pipeline.store import ObservationStore
@@ -84,7 +85,7 @@ class TrackedRun:
 class PlaneMeasurement:
     """Measured displacement in the reference plane (N frames, T targets)."""
 
-    mapper: PlaneMapper
+    mapper: PlaneMapper  # its metadata carries the camera motion's (camera_motion_*)
     t_s: np.ndarray  # (N,)
     disp_mm: np.ndarray  # (N, T, 2), relative to rest_mm
     cov_mm2: np.ndarray  # (N, T, 2, 2)
@@ -131,6 +132,24 @@ def build_mapper(
     return PlaneMapper.from_scale(camera, config.scale_mm_per_px)
 
 
+def _pose_frames(store: ObservationStore, config: TargetsConfig, opt: ExtractOptions) -> np.ndarray:
+    """The frames of the plane pose (the rest window, else the first ``pose_frames`` where
+    the reference tag is seen; scale mode: the same frames of the start or window)."""
+    t = store.view("t_s")
+    ref = config.reference
+    if ref is not None and store.has_corners:
+        j = store.col[ref.name]
+        c = store.view("corners")[:, j]
+        ok = store.view("valid")[:, j] & np.all(np.isfinite(c), axis=(1, 2))
+    else:
+        ok = np.ones(len(t), bool)
+    if opt.rest is not None:
+        return ok & (t >= opt.rest[0]) & (t <= opt.rest[1])
+    out = np.zeros(len(t), bool)
+    out[np.flatnonzero(ok)[: opt.pose_frames]] = True
+    return out
+
+
 def _reference_corners(
     store: ObservationStore, config: TargetsConfig, opt: ExtractOptions
 ) -> np.ndarray | None:
@@ -138,14 +157,9 @@ def _reference_corners(
     ref = config.reference
     if ref is None:
         return None
-    t = store.view("t_s")
-    j = store.col[ref.name]
-    c = store.view("corners")[:, j] if store.has_corners else np.zeros((0, 4, 2))
-    ok = store.view("valid")[:, j] & np.all(np.isfinite(c), axis=(1, 2))
-    if opt.rest is not None:
-        ok &= (t >= opt.rest[0]) & (t <= opt.rest[1])
-        return c[ok]
-    return c[ok][: opt.pose_frames]
+    if not store.has_corners:
+        return np.zeros((0, 4, 2))
+    return store.view("corners")[_pose_frames(store, config, opt), store.col[ref.name]]
 
 
 def map_to_plane(
@@ -157,6 +171,10 @@ def map_to_plane(
 ) -> PlaneMeasurement:
     """Every observation in mm in the reference plane, as displacement from rest.
 
+    The camera's motion, measured from every reference frame by frame
+    (:func:`stvision.pipeline.camera.measure_camera_motion`), is compensated when it is
+    significant: each frame is mapped through the moved camera's plane pose, the motion's
+    error joins the covariance, and a frame without any usable reference is invalid.
     A target not seen in the rest window is measured from its first sighting (a warning
     appended to ``problems``).
     """
@@ -164,17 +182,29 @@ def map_to_plane(
     valid = store.view("valid").copy()
     mapper = build_mapper(config, camera, _reference_corners(store, config, opt))
     N, T = valid.shape
+    rest = _pose_frames(store, config, opt)
+    motion = measure_camera_motion(store, config, mapper, rest, problems, opt.camera_motion)
+    hc = add = None
+    if motion is not None:
+        mapper.meta.update(motion[0].metadata())
+        if motion[0].active:
+            hc, add = compensation(motion[0], mapper, motion[1])
+            valid &= motion[0].valid[:, None]
     xy = np.full((N, T, 2), np.nan)
     cov = np.full((N, T, 2, 2), np.nan)
     uv = store.view("uv")
     covpx = store.cov_full()
     corners = store.view("corners") if store.has_corners else None
-    for a in range(0, N, _MAP_BLOCK_FRAMES):
-        b = min(N, a + _MAP_BLOCK_FRAMES)
+    block = _MAP_BLOCK_FRAMES if hc is None else max(1, _MAP_BLOCK_FRAMES // 5)
+    for a in range(0, N, block):
+        b = min(N, a + block)
         cc = None if corners is None else corners[a:b].reshape(-1, 4, 2)
-        x, cm = mapper.map_arrays(uv[a:b].reshape(-1, 2), cc, covpx[a:b].reshape(-1, 2, 2))
+        h = None if hc is None else np.repeat(hc[a:b], T, axis=0)
+        x, cm = mapper.map_arrays(uv[a:b].reshape(-1, 2), cc, covpx[a:b].reshape(-1, 2, 2), h)
         xy[a:b] = x.reshape(b - a, T, 2)
         cov[a:b] = cm.reshape(b - a, T, 2, 2)
+    if add is not None:
+        cov += add
     valid &= np.all(np.isfinite(xy), axis=2)
     rest, n_rest = rest_positions(t, xy, valid, opt.rest)
     for j, name in enumerate(store.names):
@@ -341,12 +371,8 @@ def finish(
     )
     t_est = time.perf_counter() - te
 
-    ref = config.reference
-    keep = [
-        j
-        for j, n in enumerate(store.names)
-        if opt.include_reference or ref is None or n != ref.name
-    ]
+    ref_names = {t.name for t in config.references}
+    keep = [j for j, n in enumerate(store.names) if opt.include_reference or n not in ref_names]
     disp, cov, valid, rest = plane.disp_mm, plane.cov_mm2, plane.valid, plane.rest_mm
     if len(keep) != len(store.names):
         disp, cov, valid, rest = disp[:, keep], cov[:, keep], valid[:, keep], rest[keep]

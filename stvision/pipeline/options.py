@@ -33,6 +33,11 @@ class ExtractOptions:
         Stop after this many frames.
     prefetch : int
         Frames decoded ahead in a background thread (0: decode in the calling thread).
+    camera_motion : {"auto", "on", "off"}
+        Camera motion compensation from the references (:mod:`stvision.camera_motion`):
+        ``auto`` compensates when the camera's motion is significant, ``on`` always (with
+        every parameter the references determine), ``off`` never (the motion is still
+        measured and reported).
     """
 
     rest: tuple[float, float] | None = None
@@ -44,3 +49,4 @@ class ExtractOptions:
     estimator_kwargs: dict[str, Any] = field(default_factory=dict)
     max_frames: int | None = None
     prefetch: int = 4
+    camera_motion: str = "auto"

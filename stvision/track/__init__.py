@@ -41,6 +41,7 @@ _TAG_OPTIONS = {
     "check_every",
     "defer_checks",
     "workers",
+    "reference_warp",
 }
 _PATCH_OPTIONS = {
     "search_px",
@@ -73,7 +74,8 @@ def make_tracker(
         ``ecc_blur`` (ECC pre-filter size, 9), ``ecc_min_corr`` (0.9), ``check_every``
         (identity check by ROI detection every N frames per tag, 30; 0: never),
         ``defer_checks`` (run those checks after the frame is published, live; False),
-        ``workers`` (threads aligning tags in parallel, 1). Template/dot options:
+        ``workers`` (threads aligning tags in parallel, 1), ``reference_warp`` (the ECC
+        warp of reference tags, ``"affine"``; None: ``warp``). Template/dot options:
         ``search_px`` (search half-width, default 2x the patch), ``min_corr`` (0.6),
         ``groups`` (``"prefix"``: targets whose names share the part before the last
         ``_`` form a rigid group searched together; None to disable; or a list of lists of

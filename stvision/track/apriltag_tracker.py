@@ -166,6 +166,11 @@ class AprilTagTracker:
         otherwise sit in the latency of one frame in ``check_every / n_tags``).
     workers : int
         Threads aligning tags in parallel (OpenCV releases the GIL); 1: none.
+    reference_warp : "translation", "affine", "homography" or None
+        ECC warp of the reference tags (``role: reference``; None: ``warp``). Default
+        ``"affine"``: a reference's corners then follow the camera's roll and distance
+        frame by frame, which a translation warp (corners shifted rigidly) cannot show, and
+        :mod:`stvision.camera_motion` measures the camera's motion from them.
     ref_refine_frames : int
         ECC mode: the *reference* tag's corners are model-fitted in each of its first this
         many frames (reported as such, so the plane pose averages independent fits), then
@@ -196,6 +201,7 @@ class AprilTagTracker:
         defer_checks: bool = False,
         workers: int = 1,
         ref_refine_frames: int = 30,
+        reference_warp: str | None = "affine",
     ) -> None:
         import apriltag
 
@@ -207,8 +213,14 @@ class AprilTagTracker:
             raise ConfigError(f"tracker option warp must be one of {', '.join(WARPS)}: {warp!r}")
         if int(ecc_blur) < 1 or int(ecc_blur) % 2 == 0:
             raise ConfigError(f"tracker option ecc_blur must be an odd integer >= 1: {ecc_blur}")
+        if reference_warp is not None and reference_warp not in WARPS:
+            raise ConfigError(
+                f"tracker option reference_warp must be one of {', '.join(WARPS)}: "
+                f"{reference_warp!r}"
+            )
         self.mode = mode
         self.warp_model = warp
+        self.reference_warp = warp if reference_warp is None else reference_warp
         self.ecc_blur = int(ecc_blur)
         self.ecc_min_corr = float(ecc_min_corr)
         self.check_every = max(0, int(check_every))
@@ -354,6 +366,10 @@ class AprilTagTracker:
             True,
         )
 
+    def _warp_of(self, st: _TagState) -> str:
+        """The ECC warp model of a tag (references: ``reference_warp``)."""
+        return self.reference_warp if st.target.role == "reference" else self.warp_model
+
     def _accept(self, st: _TagState, rho: float) -> bool:
         if not rho >= self.ecc_min_corr:
             return False
@@ -364,10 +380,11 @@ class AprilTagTracker:
         """(warp, rho, cov) of one alignment, or None when rejected."""
         tpl = st.template
         assert tpl is not None
-        if self.warp_model == "translation":
+        model = self._warp_of(st)
+        if model == "translation":
             r = align_translation(gray, tpl, W0, pad_px=pad)
         else:
-            r = align(gray, tpl, W0, model=self.warp_model, pad_px=pad, gauss_size=self.ecc_blur)
+            r = align(gray, tpl, W0, model=model, pad_px=pad, gauss_size=self.ecc_blur)
             if r is not None:
                 # Cramer-Rao bound of the translation (noise in frame and template)
                 r = (r[0], r[1], 2.0 * tpl.sigma_n**2 * tpl.hessian_inv)
@@ -458,7 +475,7 @@ class AprilTagTracker:
         if float(np.linalg.norm(c_det.mean(axis=0) - c_ecc.mean(axis=0))) <= tol:
             return r
         log.info("tag %s: identity check moved the track; re-initialising", st.target.name)
-        return self._align(gray, st, warp_from_corners(st.template, c_det, self.warp_model), 6)
+        return self._align(gray, st, warp_from_corners(st.template, c_det, self._warp_of(st)), 6)
 
     def _emit_ecc(
         self,
@@ -529,7 +546,7 @@ class AprilTagTracker:
     def _reacquire(self, gray, st: _TagState, corners: np.ndarray) -> tuple | None:
         """Warp of a re-detected tag aligned to its original reference (None: rejected)."""
         assert st.template is not None
-        return self._align(gray, st, warp_from_corners(st.template, corners, self.warp_model), 6)
+        return self._align(gray, st, warp_from_corners(st.template, corners, self._warp_of(st)), 6)
 
     def _map(self, fn, items: list) -> list:
         if self.workers > 1 and len(items) > 1:
