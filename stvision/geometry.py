@@ -374,6 +374,10 @@ class PlaneMapper:
     def _map_moved(self, uv: np.ndarray, hc: np.ndarray) -> np.ndarray:
         """:meth:`map_px` through per-row rest homographies ``hc``."""
         xy = ImageModel(self.camera).normalise(uv)
+        if hc.ndim == 2:  # one homography for every row (a live frame)
+            M1 = hc if self.pose is None else self._plane_inverse() @ hc
+            q = xy @ M1[:, :2].T + M1[:, 2]
+            return self._finish_moved(q)
         M = (
             hc
             if self.pose is None
@@ -381,6 +385,10 @@ class PlaneMapper:
         )
         M = np.broadcast_to(M.reshape(-1, 3, 3), (len(uv), 3, 3))
         q = np.einsum("nij,nj->ni", M[:, :, :2], xy) + M[:, :, 2]
+        return self._finish_moved(q)
+
+    def _finish_moved(self, q: np.ndarray) -> np.ndarray:
+        """Homogeneous rest coordinates ``q`` (plane or normalised) to mm."""
         with np.errstate(divide="ignore", invalid="ignore"):
             pw = q[:, :2] / q[:, 2:3]
         if self.pose is not None:
@@ -500,7 +508,9 @@ class PlaneMapper:
         if nj:
             parts.append((centre[jac][:, None, :] + _JAC_OFFSETS).reshape(-1, 2))
         hrows = None
-        if hc is not None:
+        if hc is not None and np.ndim(hc) == 2:
+            hrows = np.asarray(hc, dtype=np.float64)  # one for all rows
+        elif hc is not None:
             H = np.broadcast_to(np.asarray(hc, dtype=np.float64).reshape(-1, 3, 3), (N, 3, 3))
             hp = [H]
             if nc:

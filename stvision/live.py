@@ -187,6 +187,7 @@ class LiveReport:
     ended_by: str = ""  # "source end", "duration", "interrupt", "source error: ..."
     latency_ms: dict[str, float] = field(default_factory=dict)  # capture -> sent, steady
     process_ms: dict[str, float] = field(default_factory=dict)  # per-frame processing, steady
+    camera_motion: str = ""  # the camera-stability check (stvision.camera_motion)
 
     def text(self) -> str:
         lat = self.latency_ms
@@ -201,6 +202,7 @@ class LiveReport:
             f"p99 {lat.get('p99', float('nan')):.3f} ms, max {lat.get('max', float('nan')):.3f}"
             f" ms; ended by {self.ended_by}"
             + (f"; {self.mcap_messages} MCAP messages" if self.mcap_messages else "")
+            + (f"; {self.camera_motion}" if self.camera_motion else "")
         )
 
 
@@ -367,6 +369,7 @@ def run_live(
     estimator_kwargs: Mapping[str, Any] | None = None,
     on_frame: Callable[[Any], None] | None = None,
     clock_ns: Callable[[], int] = time.monotonic_ns,
+    camera_motion: str = "auto",
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
 
@@ -375,12 +378,11 @@ def run_live(
     exception propagates after that (``ended_by`` in the report says which).
 
     ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
-    spent since a frame's ``t_capture_ns``; for tests).
+    spent since a frame's ``t_capture_ns``; for tests). ``camera_motion`` (``auto``,
+    ``on``, ``off``): compensation of the camera's own motion
+    (:class:`~stvision.pipeline.live.LivePipeline`).
     """
-    ref = config.reference
-    names = [
-        t.name for t in config.targets if include_reference or ref is None or t.name != ref.name
-    ]
+    names = [t.name for t in config.targets if include_reference or not t.is_reference]
     stage = PredictingStage(
         names,
         coast_s=coast_s,
@@ -409,6 +411,7 @@ def run_live(
         estimator=stage,
         pose_frames=pose_frames,
         include_reference=include_reference,
+        camera_motion=camera_motion,
     )
     rep = LiveReport()
     t0 = time.monotonic()
@@ -441,6 +444,7 @@ def run_live(
     finally:
         gc.unfreeze()
         rep.duration_s = time.monotonic() - t0
+        rep.camera_motion = pipe.camera_motion_summary()
         if error is not None or not rep.ended_by:
             out.udp.end(error=True)
         pipe.close()  # closes every sink; the UDP sink sends end-of-stream datagrams

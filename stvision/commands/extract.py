@@ -86,7 +86,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "segments (seekable files, >= 240 frames per segment)",
     )
     parser.add_argument(
-        "--no-reference", action="store_true", help="leave the reference target out of outputs"
+        "--no-reference", action="store_true", help="leave the reference targets out of outputs"
+    )
+    parser.add_argument(
+        "--camera-motion",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="compensate the camera's own motion measured from the references: auto (when "
+        "significant), on (always), off (measure and report only)",
     )
     parser.add_argument(
         "--positions",
@@ -161,6 +168,7 @@ def extract_one(
     check_seconds: float = 2.0,
     progress: bool = False,
     jobs: int = 1,
+    camera_motion: str = "auto",
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
@@ -198,6 +206,7 @@ def extract_one(
         estimate=estimate,
         positions=positions,
         max_frames=max_frames,
+        camera_motion=camera_motion,
     )
 
     def make_sinks(result: Any) -> list[Any]:
@@ -337,6 +346,7 @@ def run(args: argparse.Namespace) -> int:
         estimate=not args.no_estimate,
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
+        camera_motion=args.camera_motion,
     )
     tty = sys.stderr.isatty()
     if not multi or (args.jobs == 1 and len(videos) == 1):

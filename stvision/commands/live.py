@@ -117,6 +117,13 @@ def _estimator_arguments(parser: argparse.ArgumentParser) -> None:
         help="known camera delay from mid-exposure to frame arrival",
     )
     parser.add_argument(
+        "--camera-motion",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="compensate the camera's own motion measured from the references, frame by "
+        "frame: auto (when significant), on (always), off (measure and report only)",
+    )
+    parser.add_argument(
         "--bandwidth",
         type=float,
         default=None,
@@ -182,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
 
     from stvision.errors import InputError
     from stvision.live import run_live
+    from stvision.pipeline.live import live_tracker_options
     from stvision.protocol import parse_udp_url
     from stvision.track import make_tracker
 
@@ -189,7 +197,9 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 0:
         raise InputError("--duration must be positive")
     source, camera, targets, name, fps = _open(args)
-    tracker = make_tracker(targets, camera=camera, refine=bool(args.refine))
+    tracker = make_tracker(
+        targets, camera=camera, refine=bool(args.refine), **live_tracker_options(targets)
+    )
     print(
         f"{name} -> {args.publish}" + (f", recording {args.record}" if args.record else ""),
         file=sys.stderr,
@@ -215,6 +225,7 @@ def run(args: argparse.Namespace) -> int:
             capture_offset_s=args.latency_offset,
             bind=args.bind,
             estimator_kwargs=est,
+            camera_motion=args.camera_motion,
         )
     except (OSError, RuntimeError) as exc:
         raise InputError(f"the source failed: {exc} (what was measured is kept)") from None
