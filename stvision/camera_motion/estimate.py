@@ -109,6 +109,11 @@ class CameraMotion:
     admissible: str = "none"
     components: str = ""
 
+    @property
+    def references_used(self) -> tuple[str, ...]:
+        """The references the motion is measured from (the excluded ones left out)."""
+        return tuple(n for n in self.points.names if n not in self.excluded)
+
     def homographies(self, G0: np.ndarray) -> np.ndarray:
         """Per-frame maps of current normalised coordinates to rest ones (plane points)."""
         return plane_homographies(self.p, G0, self.points.z_c)
@@ -156,7 +161,7 @@ class CameraMotion:
             ],
             "dominant_hz": float(dom),
             "frames_without_reference": int(np.count_nonzero(~self.valid)),
-            "references": list(self.points.names),
+            "references": list(self.references_used),
             "excluded": dict(self.excluded),
             "residual_px": dict(self.residual_px),
         }
@@ -260,7 +265,7 @@ def estimate_camera_motion(
     adm = "none"
     amp = max_amplification or MAX_AMPLIFICATION
     if seen.any():
-        var_all = 1.0 / np.median(np.where(w > 0, w, np.nan), axis=0)[seen]
+        var_all = 1.0 / np.nanmedian(np.where(w > 0, w, np.nan)[:, seen], axis=0)
         adm = admissible(pts.jacobian()[seen], var_all, Jt, max_amp=amp).name
     fit = fit_frames(pts, obs, w, Jt, adm, max_amp=amp)
     return _smoothed(pts, t, fit, adm, Jt, fs_hz, excluded, w, mode)

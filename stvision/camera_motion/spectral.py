@@ -27,13 +27,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["F_HIGH", "Significance", "significance", "wiener_smooth", "fill_gaps"]
+__all__ = [
+    "F_HIGH",
+    "P_FALSE",
+    "BAND_HZ",
+    "Significance",
+    "significance",
+    "wiener_smooth",
+    "fill_gaps",
+]
 
 #: Share of the Nyquist frequency above which a track is taken to hold noise only.
 F_HIGH = 0.7
 
-#: Standard deviations of a noise-only spectrum's excess above which motion is significant.
-_Z = 5.0
+#: False alarm probability of the significance test (a still camera called moving).
+P_FALSE = 1e-6
+
+#: Width of the sub-bands the significance test also looks at, Hz.
+BAND_HZ = 1.0
 
 
 @dataclass(frozen=True)
@@ -45,9 +56,10 @@ class Significance:
     noise_var : float
         Per-frame noise variance (from the band above ``F_HIGH``).
     ratio : float
-        Mean power below the band over the noise's (1 for noise only).
+        Mean power over the noise's (1 for noise only) in the range or sub-band that stands
+        out most against its threshold.
     threshold : float
-        Ratio above which the motion is significant.
+        That ratio's threshold.
     signal_var : float
         The track's variance less the noise's (>= 0).
     peak_hz : float
@@ -84,6 +96,12 @@ def _dct(y: np.ndarray) -> np.ndarray:
 def significance(y: np.ndarray, ok: np.ndarray, fs_hz: float) -> Significance:
     """The spectral significance test of a track (see module docstring).
 
+    The power below the noise band is compared with the noise's over the whole range and
+    over every sub-band of :data:`BAND_HZ` (overlapping by half; a tripod's resonance is narrow: its power may
+    stand out of one band and not of the whole range); each comparison has a false alarm
+    probability below :data:`P_FALSE` / (number of bands), from the chi-squared distribution
+    of a noise-only spectrum, widened by the noise level's own uncertainty.
+
     Parameters
     ----------
     y : (N,)
@@ -91,6 +109,8 @@ def significance(y: np.ndarray, ok: np.ndarray, fs_hz: float) -> Significance:
     fs_hz : float
         Frame rate.
     """
+    from scipy.stats import chi2
+
     ok = np.asarray(ok, bool)
     n = len(y)
     if np.count_nonzero(ok) < 16:
@@ -102,17 +122,26 @@ def significance(y: np.ndarray, ok: np.ndarray, fs_hz: float) -> Significance:
     hi = f > F_HIGH * fs_hz / 2
     lo = ~hi
     lo[0] = False  # the mean
-    n_hi, n_lo = int(np.count_nonzero(hi)), int(np.count_nonzero(lo))
+    n_hi = int(np.count_nonzero(hi))
     noise = _noise_level(c[hi])
     # the gaps' interpolation removes noise: count only the share of frames measured
     share = float(np.mean(ok))
     noise_var = noise / max(share, 1e-3)
-    ratio = float(np.mean(c[lo] ** 2)) / noise if noise > 0 and n_lo else float("nan")
-    thr = 1.0 + _Z * np.sqrt(2.0 / max(n_lo, 1) + 2.0 / max(n_hi, 1))
+    starts = np.arange(0.0, fs_hz / 2, BAND_HZ / 2)  # overlapping: a line at an edge counts
+    bands = [lo] + [lo & (f >= a) & (f < a + BAND_HZ) for a in starts]
+    bands = [b for b in bands if np.count_nonzero(b) >= 4]
+    best = (-np.inf, float("nan"), float("inf"))
+    widen = 1.0 + 3.0 * np.sqrt(2.0 / max(n_hi, 1))
+    for b in bands:
+        m = int(np.count_nonzero(b))
+        ratio = float(np.mean(c[b] ** 2)) / noise if noise > 0 else float("nan")
+        thr = float(chi2.isf(P_FALSE / len(bands), m)) / m * widen
+        if np.isfinite(ratio) and ratio / thr > best[0]:
+            best = (ratio / thr, ratio, thr)
     excess = np.clip(c[lo] ** 2 - noise, 0.0, None)
     signal_var = float(np.sum(excess)) / n
-    peak = float(f[lo][np.argmax(_smooth(excess, 5))]) if n_lo and excess.any() else float("nan")
-    return Significance(noise_var, ratio, float(thr), signal_var, peak)
+    peak = float(f[lo][np.argmax(_smooth(excess, 5))]) if excess.any() else float("nan")
+    return Significance(noise_var, best[1], best[2], signal_var, peak)
 
 
 def _noise_level(c: np.ndarray) -> float:

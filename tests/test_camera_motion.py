@@ -1,0 +1,316 @@
+"""Camera motion compensation against independent truth.
+
+Analytic cases: fixed references on a plane projected through a distorted camera whose body
+rotates and translates by a known motion (the renderer's convention, not the estimator's
+parameters); the estimate is compared with that motion and the compensated plane positions
+with the exact ones. Rendered cases (slow): the synthetic renderer's camera shake and its
+world-coordinate truth, offline and live, with bad references.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stvision.camera import CameraModel
+from stvision.camera_motion import (
+    ImageModel,
+    estimate_camera_motion,
+    fixed_points,
+    inconsistent_references,
+    plane_homographies,
+)
+from stvision.camera_motion.spectral import significance, wiener_smooth
+from stvision.geometry import PlaneMapper, tag_object_points
+
+CAM = CameraModel(
+    1280,
+    720,
+    np.array([[1024.0, 0, 643.2], [0, 1024.0, 357.1], [0, 0, 1]]),
+    np.array([-0.10, 0.04, 0.0006, -0.0004, 0.0]),
+)
+FS = 120.0
+# plane: camera 2100 mm away, tilted 10 deg and panned -6 deg (the renderer's default view)
+_R0 = (
+    cv2.Rodrigues(np.array([0.0, 0.0, np.radians(1.0)]))[0]
+    @ cv2.Rodrigues(np.array([np.radians(-10.0), 0.0, 0.0]))[0]
+    @ cv2.Rodrigues(np.array([0.0, np.radians(-6.0), 0.0]))[0]
+    @ np.diag([1.0, -1.0, -1.0])
+)
+_T0 = -_R0 @ (np.array([-150.0, 0.0, 0.0]) - 2100.0 * (_R0.T @ np.array([0, 0, 1.0])))
+REFS = {"ground": (-456.0, -336.0), "ref1": (903.0, 590.0), "ref2": (-1129.0, 461.0)}
+TARGETS = {"table": (0.0, -336.0), "floor1": (0.0, 0.0), "floor2": (0.0, 336.0)}
+
+
+def body_motion(n: int, rot_mrad: float, trans_mm: float, seed: int = 0) -> np.ndarray:
+    """``(n, 6)`` camera body rotation (rad) and centre displacement (mm): a ringing
+    resonance near 9 Hz and a slow sway, per axis."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / FS
+    out = np.zeros((n, 6))
+    for k in range(6):
+        a = (rot_mrad * 1e-3) if k < 3 else trans_mm
+        f = rng.uniform(7.0, 11.0)
+        out[:, k] = a * (
+            np.sin(2 * np.pi * f * t + rng.uniform(0, 6))
+            + 0.5 * np.sin(2 * np.pi * 0.4 * t + rng.uniform(0, 6))
+        )
+    return out
+
+
+def shaken_pose(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera pose of the camera moved by ``m`` (body rotation, centre)."""
+    Rd = cv2.Rodrigues(m[:3])[0]
+    return cv2.Rodrigues(Rd.T @ _R0)[0].ravel(), Rd.T @ (_T0 - m[3:])
+
+
+def project(points_mm: np.ndarray, m: np.ndarray) -> np.ndarray:
+    rv, tv = shaken_pose(m)
+    P = np.column_stack([points_mm, np.zeros(len(points_mm))])
+    return CAM.project_world(P, rv, tv)
+
+
+def tag_corners_mm(c: tuple[float, float], size: float = 120.0) -> np.ndarray:
+    return tag_object_points(size)[:, :2] + np.asarray(c)
+
+
+def observe(motion: np.ndarray, refs: dict, noise_px: float, seed: int = 1, corners=True):
+    """The references' pixels (centre and corners) through the moving camera."""
+    rng = np.random.default_rng(seed)
+    n, R = len(motion), len(refs)
+    uv = np.zeros((n, R, 2))
+    cn = np.zeros((n, R, 4, 2))
+    for i, m in enumerate(motion):
+        for r, c in enumerate(refs.values()):
+            cc = project(tag_corners_mm(c), m) + rng.normal(0, noise_px, (4, 2))
+            cn[i, r] = cc
+            uv[i, r] = project(np.array([c]), m)[0] + rng.normal(0, noise_px / 2, 2)
+    return uv, (cn if corners else None), np.ones((n, R), bool)
+
+
+def world(pts_mm: np.ndarray) -> np.ndarray:
+    """Plane positions in the measurement's world frame (origin: the ground tag's centre)."""
+    return np.asarray(pts_mm) - np.asarray(REFS["ground"])
+
+
+def rest_relative(e: np.ndarray, n_rest: int = 30) -> np.ndarray:
+    """Errors ``(N, ...)`` relative to their mean over the rest frames: displacement errors
+    (the zero of the camera's motion is its mean pose over the rest frames)."""
+    return e - e[:n_rest].mean(axis=0)
+
+
+def mapper_at_rest() -> PlaneMapper:
+    corners = np.stack([project(tag_corners_mm(REFS["ground"]), np.zeros(6))] * 3)
+    return PlaneMapper.from_reference(CAM, corners, 120.0)
+
+
+def motion_estimate(motion, refs, noise_px=0.01, corners=True, mode="auto", valid=None):
+    mapper = mapper_at_rest()
+    uv, cn, ok = observe(motion, refs, noise_px, corners=corners)
+    if valid is not None:
+        ok = valid
+    rest = np.zeros(len(motion), bool)
+    rest[:30] = True
+    pts = fixed_points(list(refs), uv, cn, ok, rest, ImageModel(CAM), plane_G=mapper.plane_matrix())
+    cov = np.broadcast_to(np.eye(2) * (noise_px / 2) ** 2, uv.shape + (2,)).copy()
+    obs, w = pts.observe(uv, cn, cov, ok, list(refs))
+    xy0 = ImageModel(CAM).normalise(project(np.array(list(TARGETS.values())), np.zeros(6)))
+    cm = estimate_camera_motion(
+        pts, np.arange(len(motion)) / FS, obs, w, pts.on_plane(xy0), mode=mode
+    )
+    return cm, mapper
+
+
+def test_rest_homography_maps_a_moved_view_back_exactly():
+    """A plane point seen by the moved camera maps to its true plane position (mm)."""
+    from stvision.camera_motion.points import PARAMS
+
+    assert PARAMS == ("rx", "ry", "rz", "tx", "ty", "tz")
+    mapper = mapper_at_rest()
+    G0 = mapper.plane_matrix()
+    z_c = float(G0[2, 2])
+    m = np.array([0.8e-3, -0.5e-3, 1.1e-3, 0.7, -0.4, 1.2])  # body motion
+    # the same motion in the estimator's terms: points move by R^T, minus R^T c
+    Rd = cv2.Rodrigues(m[:3])[0]
+    p = np.concatenate([cv2.Rodrigues(Rd.T)[0].ravel(), -(Rd.T @ m[3:]) / z_c])
+    pts = np.random.default_rng(3).uniform(-800, 800, (40, 2))
+    uv = project(pts, m)
+    hc = plane_homographies(p[None], G0, z_c)[0]
+    # (the mapper's origin is the plane reference's centre)
+    np.testing.assert_allclose(mapper.map_px(uv, hc), pts - REFS["ground"], atol=1e-6)
+    # without the correction the same pixels are off by the camera's motion (~ mm)
+    assert np.abs(mapper.map_px(uv) - (pts - REFS["ground"])).max() > 1.0
+    np.testing.assert_allclose(mapper.map_px(uv, np.eye(3)), mapper.map_px(uv), atol=1e-9)
+
+
+def test_full_motion_from_three_spread_tags():
+    """Three tags' corners spread over the view give all six degrees of freedom."""
+    motion = body_motion(480, 0.3, 0.3)
+    cm, mapper = motion_estimate(motion, REFS, noise_px=0.01)
+    assert cm.active and cm.model == "full"
+    est = cm.camera_motion()  # mrad, mm
+    truth = np.column_stack([1e3 * motion[:, :3], motion[:, 3:]])
+    truth -= truth[:30].mean(axis=0)  # zero: the camera's mean over the rest frames
+    err = np.sqrt(np.mean((est - truth) ** 2, axis=0))
+    rms_t = truth.std(axis=0)
+    # the well determined combinations (pan/tilt with sideways translation, roll, distance)
+    # are close; rotation against translation separates by perspective only (noisier)
+    assert np.all(err[[1, 2]] < 0.1 * rms_t[[1, 2]]) and err[5] < 0.25 * rms_t[5]
+    assert np.all(err < 0.6 * rms_t)
+    # compensated plane positions of the targets (what the measurement sees)
+    hc = cm.homographies(mapper.plane_matrix())
+    tg = np.array(list(TARGETS.values()))
+    e = np.array([mapper.map_px(project(tg, m), h) - world(tg) for m, h in zip(motion, hc)])
+    assert np.sqrt(np.mean(rest_relative(e) ** 2)) < 0.01  # mm; uncompensated: ~0.3 mm
+    e0 = rest_relative(np.array([mapper.map_px(project(tg, m)) - world(tg) for m in motion]))
+    assert np.sqrt(np.mean(e0**2)) > 0.3
+
+
+def test_one_tag_gives_a_similarity_and_its_centre_only_a_shift():
+    motion = body_motion(480, 0.3, 0.3, seed=4)
+    one = {"ground": REFS["ground"]}
+    cm, _ = motion_estimate(motion, one, noise_px=0.01)
+    assert cm.model == "similarity"
+    cm2, _ = motion_estimate(motion, one, noise_px=0.01, corners=False)
+    assert cm2.model == "shift"
+    # a translation-warp tag reports rigidly shifted corners: they count as its centre
+    uv, cn, ok = observe(motion[:60], one, 0.0)
+    rigid = uv[:, :, None, :] + (cn[0, 0] - uv[0, 0])[None, None]
+    pts = fixed_points(
+        ["ground"], uv, rigid, ok, np.ones(60, bool), ImageModel(CAM), plane_G=np.eye(3)
+    )
+    assert pts.n_points == 1
+
+
+def test_still_camera_is_not_compensated():
+    """Noise alone is never significant: no compensation, no added noise."""
+    motion = np.zeros((480, 6))
+    for seed in range(3):
+        cm, _ = motion_estimate(motion, REFS, noise_px=0.02 + 0.01 * seed)
+        assert not cm.active and cm.model == "none"
+        assert np.all(cm.p == 0) and np.all(cm.valid)
+        assert "still" in cm.summary()
+    on, _ = motion_estimate(motion, REFS, noise_px=0.02, mode="on")
+    assert on.active  # forced on: the references' noise is then applied
+
+
+def test_off_measures_and_reports_but_does_not_compensate():
+    motion = body_motion(360, 0.3, 0.3, seed=2)
+    cm, _ = motion_estimate(motion, REFS, mode="off")
+    assert not cm.active and cm.model == "full"
+    s = cm.stats()
+    assert 0.15 < s["rotation_mrad_rms"][0] < 0.6
+    assert "NOT compensated" in cm.summary()
+    meta = cm.metadata()
+    assert meta["camera_motion_compensated"] == "false"
+    assert 5.0 <= float(meta["camera_motion_dominant_hz"]) <= 12.0 or (
+        float(meta["camera_motion_dominant_hz"]) < 1.0
+    )
+
+
+def test_glued_reference_is_named_and_excluded():
+    """A "fixed" tag on the moving table breaks its consistency with the other two."""
+    motion = body_motion(360, 0.3, 0.3, seed=5)
+    refs = dict(REFS)
+    mapper = mapper_at_rest()
+    uv, cn, ok = observe(motion, refs, 0.01)
+    # ref2 glued to a table moving 20 mm along x
+    t = np.arange(len(motion)) / FS
+    d = np.column_stack([20 * np.sin(2 * np.pi * 1.3 * t), np.zeros_like(t)])
+    for i, m in enumerate(motion):
+        c = np.asarray(refs["ref2"]) + d[i]
+        cn[i, 2] = project(tag_corners_mm(tuple(c)), m)
+        uv[i, 2] = project(c[None], m)[0]
+    rest = np.arange(len(t)) < 30
+    pts = fixed_points(list(refs), uv, cn, ok, rest, ImageModel(CAM), plane_G=mapper.plane_matrix())
+    cov = np.broadcast_to(np.eye(2) * 1e-4, uv.shape + (2,)).copy()
+    obs, w = pts.observe(uv, cn, cov, ok, list(refs))
+    bad = inconsistent_references(pts, obs, w)
+    assert list(bad) == ["ref2"] and "moves relative" in bad["ref2"]
+    problems: list[str] = []
+    xy0 = ImageModel(CAM).normalise(project(np.array(list(TARGETS.values())), np.zeros(6)))
+    cm = estimate_camera_motion(pts, t, obs, w, pts.on_plane(xy0), problems=problems)
+    assert "ref2" in cm.excluded and any("'ref2' excluded" in p for p in problems)
+    assert cm.active and cm.references_used == ("ground", "ref1")
+    # the glued tag does not drag the compensation: targets stay within 0.05 mm
+    hc = cm.homographies(mapper.plane_matrix())
+    tg = np.array(list(TARGETS.values()))
+    e = np.array([mapper.map_px(project(tg, m), h) - world(tg) for m, h in zip(motion, hc)])
+    assert np.sqrt(np.mean(rest_relative(e) ** 2)) < 0.05
+    # consistent references are never flagged
+    uv2, cn2, _ = observe(motion, refs, 0.01)
+    obs2, w2 = pts.observe(uv2, cn2, cov, ok, list(refs))
+    assert inconsistent_references(pts, obs2, w2) == {}
+
+
+def test_occluded_and_lost_references():
+    """References hidden for a while: the one left carries on (fewer degrees of freedom, a
+    larger uncertainty);
+    all hidden: the frames are invalid, not mapped with a stale pose."""
+    motion = body_motion(480, 0.3, 0.3, seed=6)
+    valid = np.ones((480, 3), bool)
+    valid[150:250, 1:] = False  # ref1 and ref2 hidden for 0.8 s
+    valid[300:330, :] = False  # every reference hidden
+    cm, _ = motion_estimate(motion, REFS, valid=valid)
+    assert cm.active
+    assert not cm.valid[300:330].any() and cm.valid[:300].all() and cm.valid[330:].all()
+    assert set(cm.frame_model[150:250]) == {"similarity"}
+    # the uncertainty grows while a reference is hidden
+    s_full = np.trace(cm.cov[100]), np.trace(cm.cov[200])
+    assert s_full[1] > s_full[0]
+    est = cm.camera_motion()
+    truth = 1e3 * (motion[:, :3] - motion[:30, :3].mean(axis=0))
+    err = np.sqrt(np.mean((est[150:250, 2] - truth[150:250, 2]) ** 2))
+    stated = 1e3 * np.sqrt(np.mean(cm.cov[150:250, 2, 2]))
+    assert err < 0.7 * truth[:, 2].std()  # the roll is still measured, from one tag
+    assert 0.5 * stated < err < 2.0 * stated  # and right within its stated uncertainty
+
+
+def test_significance_and_wiener_smoothing():
+    rng = np.random.default_rng(0)
+    n = 960
+    t = np.arange(n) / FS
+    fp = 0
+    for seed in range(20):
+        y = np.random.default_rng(seed).normal(0, 1.0, n)
+        fp += significance(y, np.ones(n, bool), FS).significant
+    assert fp == 0
+    s = 0.5 * np.sin(2 * np.pi * 9.0 * t)  # SNR 0.125 per frame, all in one line
+    y = s + rng.normal(0, 1.0, n)
+    st = significance(y, np.ones(n, bool), FS)
+    assert st.significant and abs(st.peak_hz - 9.0) < 0.5
+    assert st.noise_var == pytest.approx(1.0, rel=0.15)
+    ys, share = wiener_smooth(y, np.ones(n, bool), FS, st.noise_var)
+    assert np.sqrt(np.mean((ys - s) ** 2)) < 0.35 * np.sqrt(np.mean((y - s) ** 2))
+    assert 0 < share < 0.2
+
+
+def test_off_plane_reference_tag_is_detected():
+    """A reference tag 300 mm nearer the camera than the plane looks larger: flagged and
+    its depth corrected."""
+    motion = np.zeros((40, 6))
+    mapper = mapper_at_rest()
+    refs = {"ground": REFS["ground"], "ref1": REFS["ref1"]}
+    uv, cn, ok = observe(motion, refs, 0.0)
+    # ref1: a 120 mm tag at 0.85 of the depth looks like a 141 mm tag in the plane
+    c = np.asarray(REFS["ref1"])
+    big = tag_object_points(120.0 / 0.85)[:, :2] + c
+    cn[:, 1] = project(big, np.zeros(6))
+    problems: list[str] = []
+    pts = fixed_points(
+        list(refs),
+        uv,
+        cn,
+        ok,
+        np.ones(40, bool),
+        ImageModel(CAM),
+        plane_G=mapper.plane_matrix(),
+        sizes_mm=[120.0, 120.0],
+        problems=problems,
+    )
+    assert any("'ref1'" in p and "off the plane" in p for p in problems)
+    z = pts.X0[pts.point_ref == 1, 2].mean() / pts.X0[pts.point_ref == 0, 2].mean()
+    z_plane = np.mean(cv2.transform(np.array([[[*c, 0.0]]]), np.column_stack([_R0, _T0]))[0, 0, 2])
+    z_ground = (_R0 @ [*REFS["ground"], 0.0] + _T0)[2]
+    assert z == pytest.approx(0.85 * z_plane / z_ground, rel=0.02)
