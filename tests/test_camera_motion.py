@@ -161,7 +161,9 @@ def test_full_motion_from_three_spread_tags():
     # compensated plane positions of the targets (what the measurement sees)
     hc = cm.homographies(mapper.plane_matrix())
     tg = np.array(list(TARGETS.values()))
-    e = np.array([mapper.map_px(project(tg, m), h) - world(tg) for m, h in zip(motion, hc)])
+    e = np.array(
+        [mapper.map_px(project(tg, m), h) - world(tg) for m, h in zip(motion, hc, strict=True)]
+    )
     assert np.sqrt(np.mean(rest_relative(e) ** 2)) < 0.01  # mm; uncompensated: ~0.3 mm
     e0 = rest_relative(np.array([mapper.map_px(project(tg, m)) - world(tg) for m in motion]))
     assert np.sqrt(np.mean(e0**2)) > 0.3
@@ -236,7 +238,9 @@ def test_glued_reference_is_named_and_excluded():
     # the glued tag does not drag the compensation: targets stay within 0.05 mm
     hc = cm.homographies(mapper.plane_matrix())
     tg = np.array(list(TARGETS.values()))
-    e = np.array([mapper.map_px(project(tg, m), h) - world(tg) for m, h in zip(motion, hc)])
+    e = np.array(
+        [mapper.map_px(project(tg, m), h) - world(tg) for m, h in zip(motion, hc, strict=True)]
+    )
     assert np.sqrt(np.mean(rest_relative(e) ** 2)) < 0.05
     # consistent references are never flagged
     uv2, cn2, _ = observe(motion, refs, 0.01)
@@ -314,3 +318,283 @@ def test_off_plane_reference_tag_is_detected():
     z_plane = np.mean(cv2.transform(np.array([[[*c, 0.0]]]), np.column_stack([_R0, _T0]))[0, 0, 2])
     z_ground = (_R0 @ [*REFS["ground"], 0.0] + _T0)[2]
     assert z == pytest.approx(0.85 * z_plane / z_ground, rel=0.02)
+
+
+# ---------------------------------------------------------------------------- rendered
+def _render(**changes):
+    """Frames, truth rows, camera truth, camera and targets of a small rendered scene."""
+    from stvision.synth.render import SynthSource
+    from stvision.synth.scene import SceneSpec
+
+    spec = SceneSpec(
+        width=640,
+        height=360,
+        fps=FS,
+        duration_s=2.5,
+        noise_sigma=1.0,
+        samples_per_px=2,
+        seed=3,
+        **changes,
+    )
+    src = SynthSource(spec)
+    frames, truth, cam_truth = [], [], []
+    for i in range(len(src)):
+        fr, rows = src.frame(i)
+        frames.append(fr)
+        truth.append({r.target: r for r in rows})
+        cam_truth.append(src.camera_truth(i))
+    return frames, truth, np.array(cam_truth), spec.camera(), src.scene.targets_config()
+
+
+def _extract(scene, mode="auto", **opts):
+    from stvision.pipeline import ExtractOptions, run_offline
+    from stvision.synth.sources import SyntheticSource
+    from stvision.track import make_tracker
+
+    frames, _, _, cam, cfg = scene
+    return run_offline(
+        SyntheticSource(frames=frames, grey=True),
+        make_tracker(cfg, camera=cam),
+        cfg,
+        cam,
+        options=ExtractOptions(camera_motion=mode, estimate=False, **opts),
+    )
+
+
+def _errors(scene, res, names=("table", "floor1", "floor2")) -> dict[str, float]:
+    """RMS displacement error (mm) per target over its valid frames (truth from frame 0)."""
+    truth = scene[1]
+    out = {}
+    for n in names:
+        j = res.names.index(n)
+        t = np.array([[r[n].x_mm, r[n].y_mm] for r in truth])
+        ok = res.measured_valid[:, j]
+        e = res.measured_mm[ok, j] - t[ok]
+        out[n] = float(np.sqrt(np.mean(np.sum(e**2, axis=1) / 2)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def shaking3():
+    from stvision.synth.shake import ShakeSpec
+
+    return _render(extra_references=2, shake=ShakeSpec(0.3, 0.3))
+
+
+@pytest.mark.slow
+def test_rendered_shaking_camera_three_references(shaking3):
+    """The renderer's camera shake is measured and removed: the targets come back to the
+    world-coordinate truth (the uncompensated run beside it is several times worse)."""
+    on = _extract(shaking3)
+    off = _extract(shaking3, mode="off")
+    e_on, e_off = _errors(shaking3, on), _errors(shaking3, off)
+    meta = on.metadata
+    assert meta["camera_motion_compensated"] == "true"
+    assert meta["camera_motion_model"] in ("similarity", "full")
+    for n in e_on:
+        assert e_on[n] < 0.25 * e_off[n], (e_on, e_off)
+        assert e_on[n] < 0.04 * 4  # mm (~0.04 px at 4 mm/px)
+    # the reported rotation against the renderer's own camera motion (mrad RMS per axis)
+    cam = shaking3[2][:, 2:5]
+    true_rms = (cam - cam[:30].mean(axis=0)).std(axis=0)
+    got = np.array([float(v) for v in meta["camera_motion_rotation_mrad_rms"].split()])
+    np.testing.assert_allclose(got, true_rms, rtol=0.3)
+    # the fixed references themselves stay put once compensated
+    e_ref = _errors(shaking3, on, names=("ground", "ref1", "ref2"))
+    assert max(e_ref.values()) < 0.1
+    assert "camera motion compensated" in meta["camera_motion"]
+
+
+@pytest.mark.slow
+def test_rendered_still_camera_is_left_alone():
+    """A still camera with three references: not compensated, bit-identical to off."""
+    scene = _render(extra_references=2)
+    on, off = _extract(scene), _extract(scene, mode="off")
+    assert on.metadata["camera_motion_model"] == "none"
+    assert "still" in on.metadata["camera_motion"]
+    np.testing.assert_array_equal(on.measured_mm, off.measured_mm)
+    np.testing.assert_array_equal(on.measured_cov_mm2, off.measured_cov_mm2)
+
+
+@pytest.mark.slow
+def test_rendered_glued_reference_and_lost_references():
+    """A "fixed" tag glued to the table is named and excluded; when every reference is
+    hidden the targets are invalid, not mapped with a stale pose."""
+    from stvision.synth.shake import ShakeSpec
+
+    scene = _render(
+        extra_references=2,
+        glued_references=("ref2",),
+        shake=ShakeSpec(0.3, 0.3),
+        occlusions=(("ground", 1.2, 1.5), ("ref1", 1.2, 1.5), ("ref2", 1.2, 1.5)),
+    )
+    res = _extract(scene)
+    assert any("'ref2'" in p and "excluded" in p for p in res.problems), res.problems
+    assert "ref2" in res.metadata["camera_motion_excluded"]
+    t = res.t_s
+    hidden = (t > 1.25) & (t < 1.45)
+    j = [res.names.index(n) for n in ("table", "floor1", "floor2")]
+    assert not res.measured_valid[np.ix_(hidden, j)].any()
+    assert res.measured_valid[np.ix_(t < 1.1, j)].all()
+    e = _errors(scene, res)
+    assert max(e.values()) < 0.2  # mm, the uncompensated run is ~0.6 mm
+
+
+@pytest.mark.slow
+def test_live_pipeline_compensates_frame_by_frame(shaking3):
+    """LivePipeline: the same compensation per frame (no estimator), against the truth."""
+    from stvision.pipeline.live import LivePipeline, live_tracker_options
+    from stvision.track import make_tracker
+
+    frames, truth, _, cam, cfg = shaking3
+
+    def run(mode):
+        tr = make_tracker(cfg, camera=cam, refine=False, **live_tracker_options(cfg))
+        pipe = LivePipeline(tr, cfg, cam, camera_motion=mode)
+        fbs = [pipe.process(f) for f in frames]
+        errs = []
+        for n in ("table", "floor1", "floor2"):
+            x = np.array([[fb.states[n].x_mm, fb.states[n].y_mm] for fb in fbs])
+            tt = np.array([[r[n].x_mm, r[n].y_mm] for r in truth])
+            ok = np.isfinite(x).all(axis=1)
+            i0 = np.flatnonzero(ok)[0]
+            late = ok & (np.arange(len(x)) > i0 + 2 * int(FS))  # after the first window
+            e = (x[late] - x[i0]) - (tt[late] - tt[i0])
+            errs.append(float(np.sqrt(np.mean(e**2))))
+        return pipe, np.array(errs)
+
+    pipe, e_on = run("auto")
+    _, e_off = run("off")
+    assert "compensated live" in pipe.camera_motion_summary()
+    assert np.all(e_on < 0.35 * e_off), (e_on, e_off)
+
+
+# ---------------------------------------------------------------------------- renderer
+def test_shake_spectrum_rms_and_seed():
+    """The shake has the requested RMS per axis, rings at a 5-15 Hz resonance, and the
+    same seed gives the same motion."""
+    from stvision.synth.shake import CameraShake, ShakeSpec
+
+    sh = CameraShake(ShakeSpec(0.3, 0.5, sway_share=0.3), seed=7)
+    t = np.arange(0, 400, 1 / 200)
+    m = sh.motion(t)
+    rms = np.sqrt(np.mean(m**2, axis=0))
+    np.testing.assert_allclose(rms[:3], 0.3e-3, rtol=0.1)
+    np.testing.assert_allclose(rms[3:], 0.5, rtol=0.1)
+    assert np.all((sh.resonance_hz > 5 * 0.85) & (sh.resonance_hz < 15 * 1.15))
+    f = np.fft.rfftfreq(len(t), 1 / 200)
+    for k in range(6):
+        P = np.abs(np.fft.rfft(m[:, k])) ** 2
+        fr = sh.resonance_hz[k]
+        res = P[(f > 0.8 * fr) & (f < 1.2 * fr)].sum()
+        sway = P[(f > 0.05) & (f < 1.0)].sum()
+        assert res / P.sum() == pytest.approx(0.7, abs=0.1)
+        assert sway / P.sum() == pytest.approx(0.3, abs=0.1)
+    again = CameraShake(ShakeSpec(0.3, 0.5), 7).motion(t[:50])
+    np.testing.assert_allclose(again, m[:50], rtol=1e-12, atol=1e-15)
+    other = CameraShake(ShakeSpec(0.3, 0.5), 8).motion(t[:50])
+    assert np.abs(other - m[:50]).max() > 0.1 * np.abs(m[:50]).max()
+    assert not CameraShake(ShakeSpec(), 7).active
+
+
+def test_rendered_shake_moves_the_image_as_the_shaken_pose_says():
+    """Independent check of the renderer: the detector sees the fixed tag where the shaken
+    camera projects it, not where the rest camera would."""
+    import apriltag
+
+    from stvision.synth.render import SynthSource
+    from stvision.synth.scene import SceneSpec
+    from stvision.synth.shake import ShakeSpec
+    from stvision.track.apriltag_tracker import corners_from_detection
+
+    spec = SceneSpec(
+        width=640, height=360, duration_s=0.5, noise_sigma=0.0, shake=ShakeSpec(4.0, 4.0), seed=2
+    )
+    src = SynthSource(spec)
+    det = apriltag.apriltag(spec.family, decimate=1.0, blur=0.0, refine_edges=True)
+    sc = src.scene
+    d_shaken, d_rest = [], []
+    P = np.column_stack([sc.tag_corners_mm("ground"), np.zeros(4)])
+    for i in range(0, 60, 3):
+        rv, tv = sc.camera_pose(float(spec.frame_time_s(i)))
+        pred = sc.camera.project_world(P, rv, tv)
+        if np.abs(pred - sc.tag_corners_px("ground")).max() < 1.5:
+            continue  # the shake passes near zero here
+        fr, _ = src.frame(i)
+        c = [corners_from_detection(d) for d in det.detect(fr.image) if d["id"] == 0][0]
+        d_shaken.append(np.abs(c - pred).max())
+        d_rest.append(np.abs(c - sc.tag_corners_px("ground")).max())
+    assert len(d_shaken) >= 3
+    assert max(d_shaken) < 0.25  # the detector's own corner accuracy
+    assert min(d_rest) > 1.2
+
+
+def test_synth_cli_camera_shake_and_references(tmp_path, capsys):
+    from stvision.cli import main
+    from stvision.targets import load_targets
+
+    out = tmp_path / "s"
+    code = main(
+        [
+            "synth",
+            "-o",
+            str(out),
+            "--duration",
+            "0.1",
+            "--resolution",
+            "640x360",
+            "--camera-shake-mrad",
+            "0.3",
+            "--camera-shake-mm",
+            "0.3",
+            "--references",
+            "2",
+            "--no-progress",
+            "--codec",
+            "raw",
+        ]
+    )
+    assert code == 0
+    rows = np.loadtxt(out / "camera_motion.csv", delimiter=",", skiprows=1)
+    assert rows.shape == (12, 8) and np.abs(rows[:, 2:]).max() > 0.01
+    cfg = load_targets(out / "targets.yaml")
+    assert [t.name for t in cfg.references] == ["ground", "ref1", "ref2"]
+    assert cfg.reference.name == "ground"
+    for bad, what in (
+        (["--camera-shake-mrad", "-1"], "camera shake must be >= 0"),
+        (["--references", "99"], "extra reference tags must be"),
+        (["--glued-reference", "ref7"], "glued reference 'ref7'"),
+    ):
+        capsys.readouterr()
+        assert main(["synth", "-o", str(tmp_path / "x"), "--duration", "0.1", *bad]) == 2
+        assert what in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- targets file
+def test_targets_file_takes_several_references():
+    from stvision.errors import ConfigError
+    from stvision.targets import parse_targets
+
+    data = {
+        "family": "tag36h11",
+        "targets": [
+            {"name": "bolt", "template": {"center_px": [40, 60]}, "role": "reference"},
+            {"name": "ground", "tag_id": 0, "size_mm": 120, "role": "reference"},
+            {"name": "table", "tag_id": 1, "size_mm": 120},
+            {"name": "wall", "tag_id": 9, "size_mm": 100, "role": "reference"},
+        ],
+    }
+    cfg = parse_targets(data, "t.yaml")
+    assert cfg.reference.name == "ground"  # the plane: the first reference tag
+    assert [t.name for t in cfg.references] == ["ground", "bolt", "wall"]
+    assert [t.name for t in cfg.moving] == ["table"]
+    again = parse_targets(cfg.to_dict(), "again")
+    assert [t.name for t in again.references] == ["ground", "bolt", "wall"]
+    # template references only: fine in scale mode, an error naming the file otherwise
+    only_tpl = {"targets": [data["targets"][0], data["targets"][2]]}
+    with pytest.raises(ConfigError, match=r"t\.yaml: the references \(bolt\) include no tag"):
+        parse_targets(only_tpl, "t.yaml")
+    ok = parse_targets({**only_tpl, "scale_mm_per_px": 0.5}, "t.yaml")
+    assert ok.reference is None and [t.name for t in ok.references] == ["bolt"]
+    with pytest.raises(ConfigError, match="no target to measure besides the references"):
+        parse_targets({"targets": [data["targets"][1], data["targets"][3]]}, "t.yaml")

@@ -205,3 +205,34 @@ def test_errors():
     check_resolution(CAM, (1280, 720), "the video")
     with pytest.raises(InputError, match="no frame"):
         estimate_plane_pose(CAM, np.full((3, 4, 2), np.nan), 100)
+
+
+def test_rest_homographies_identity_and_scale_mode():
+    """Per-row rest homographies: the identity changes nothing; in scale mode a known
+    homography of normalised coordinates acts on the undistorted pixels."""
+    R = FLIP @ rot(12, -8, 3)
+    t = np.array([60.0, -40.0, 2000.0])
+    m = PlaneMapper.from_reference(CAM, tag_corners(R, t, (0, 0), 120)[None], 120)
+    uv = np.array([[100.0, 200.0], [640.0, 360.0], [1100.0, 650.0], [np.nan, 3.0]])
+    I = np.broadcast_to(np.eye(3), (4, 3, 3))
+    np.testing.assert_allclose(m.map_px(uv, I), m.map_px(uv), atol=1e-9, equal_nan=True)
+    xy, cov = m.map_arrays(uv, None, np.broadcast_to(np.eye(2) * 0.01, (4, 2, 2)), I)
+    xy0, cov0 = m.map_arrays(uv, None, np.broadcast_to(np.eye(2) * 0.01, (4, 2, 2)))
+    np.testing.assert_allclose(xy, xy0, atol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(cov, cov0, rtol=1e-6, equal_nan=True)
+    s = PlaneMapper.from_scale(CAM, 0.5)
+    shift = np.array([[1.0, 0, 0.01], [0, 1.0, -0.02], [0, 0, 1.0]])  # normalised units
+    got = s.map_px(uv[:3], shift) - s.map_px(uv[:3])
+    np.testing.assert_allclose(got[:, 0], 0.5 * CAM.fx * 0.01, rtol=1e-9)
+    np.testing.assert_allclose(got[:, 1], -0.5 * CAM.fy * -0.02, rtol=1e-9)
+    # the Jacobian of mm in rest normalised coordinates, against central differences
+    x0 = CAM.undistort(uv[:3])
+    J = m.rest_jacobian(x0)
+    h = 1e-6
+    for k in range(2):
+        d = np.zeros(2)
+        d[k] = h
+        H1 = np.array([[1, 0, d[0]], [0, 1, d[1]], [0, 0, 1.0]])
+        H2 = np.array([[1, 0, -d[0]], [0, 1, -d[1]], [0, 0, 1.0]])
+        num = (m.map_px(uv[:3], H1) - m.map_px(uv[:3], H2)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], num, rtol=1e-5)
