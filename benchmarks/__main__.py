@@ -21,11 +21,22 @@ import traceback
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["synth", "calib", "track", "extract", "estimate", "controller", "live", "loop"]
+ORDER = [
+    "synth",
+    "calib",
+    "track",
+    "extract",
+    "camera-motion",
+    "estimate",
+    "controller",
+    "live",
+    "loop",
+]
 
 
 def discover() -> list[str]:
-    names = sorted(p.stem[len("bench_") :] for p in HERE.glob("bench_*.py"))
+    """Benchmark areas: ``bench_<area>.py`` (underscores in the file name read as dashes)."""
+    names = sorted(p.stem[len("bench_") :].replace("_", "-") for p in HERE.glob("bench_*.py"))
     return sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
 
 
@@ -77,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         t0 = time.perf_counter()
         try:
-            mod = importlib.import_module(f"benchmarks.bench_{name}")
+            mod = importlib.import_module(f"benchmarks.bench_{name.replace('-', '_')}")
             got = mod.run(quick=args.quick)
         except Exception as exc:  # a broken benchmark is reported, the others still run
             traceback.print_exc(file=sys.stderr)

@@ -191,6 +191,41 @@ class CameraMotion:
             + (f", {n_bad} frames without a reference (invalid)" if n_bad else "")
         )
 
+    def write_csv(self, path: Any, frames: np.ndarray | None = None) -> None:
+        """Per-frame camera motion: ``frame,time_s,rx_mrad,ry_mrad,rz_mrad,cx_mm,cy_mm,cz_mm,
+        valid`` (the renderer's ``camera_motion.csv`` columns, plus ``valid``: a usable
+        reference in that frame). The motion is the one applied (zero when not compensated).
+        """
+        import csv
+        from pathlib import Path
+
+        m = self.camera_motion()
+        idx = np.arange(len(self.t_s)) if frames is None else np.asarray(frames)
+        with Path(path).open("w", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(
+                [
+                    "frame",
+                    "time_s",
+                    "rx_mrad",
+                    "ry_mrad",
+                    "rz_mrad",
+                    "cx_mm",
+                    "cy_mm",
+                    "cz_mm",
+                    "valid",
+                ]
+            )
+            for i in range(len(self.t_s)):
+                wr.writerow(
+                    [
+                        int(idx[i]),
+                        f"{self.t_s[i]:.9f}",
+                        *(f"{v:.7f}" for v in m[i]),
+                        int(bool(self.valid[i])),
+                    ]
+                )
+
     def metadata(self) -> dict[str, str]:
         """``camera_motion_*`` metadata (str -> str) for the result files."""
         s = self.stats()

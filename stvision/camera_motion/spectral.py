@@ -97,8 +97,9 @@ def significance(y: np.ndarray, ok: np.ndarray, fs_hz: float) -> Significance:
     """The spectral significance test of a track (see module docstring).
 
     The power below the noise band is compared with the noise's over the whole range and
-    over every sub-band of :data:`BAND_HZ` (overlapping by half; a tripod's resonance is narrow: its power may
-    stand out of one band and not of the whole range); each comparison has a false alarm
+    over every sub-band of :data:`BAND_HZ` (overlapping by half; a tripod's resonance is
+    narrow: its power may stand out of one band and not of the whole range); each
+    comparison has a false alarm
     probability below :data:`P_FALSE` / (number of bands), from the chi-squared distribution
     of a noise-only spectrum, widened by the noise level's own uncertainty.
 

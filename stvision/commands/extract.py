@@ -18,8 +18,11 @@ tag's plane (or with scale_mm_per_px), estimate velocity and acceleration with a
 smoother, and write one CSV row per frame and target:
 frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid.
 Displacement is relative to each target's first valid position, or to its mean over --rest.
-The reference target is included (its displacement is a camera-stability check) unless
---no-reference. Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
+The reference targets are included (their displacement is a camera-stability check) unless
+--no-reference. Every reference (role: reference) measures the camera's own motion frame by
+frame; when it is significant it is compensated (--camera-motion), reported in the summary and
+the MCAP metadata, and written per frame to <output>.camera_motion.csv.
+Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
 Ctrl-C writes what was measured so far and exits with status 130."""
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_rest", "extract_one"]
@@ -248,9 +251,20 @@ def extract_one(
             if bar is not None:
                 bar.close()
     text = result.summary_text()
-    written = ", ".join(str(p) for p in outputs.values() if p is not None)
+    written = ", ".join(str(p) for p in [*outputs.values(), _write_camera(result, outputs)] if p)
     text += f"\n  wrote {written}"
     return text, (130 if result.interrupted else 0)
+
+
+def _write_camera(result: Any, outputs: dict[str, Path | None]) -> Path | None:
+    """``<csv stem>.camera_motion.csv`` beside the result: the camera's measured motion."""
+    cm = getattr(result, "camera_motion", None)
+    csv_path = outputs.get("csv")
+    if cm is None or csv_path is None:
+        return None
+    path = csv_path.with_name(csv_path.stem + ".camera_motion.csv")
+    cm.write_csv(path, result.frame)
+    return path
 
 
 def _extract_segments(
@@ -290,7 +304,9 @@ def _extract_segments(
         if bar is not None:
             bar.close()
     text = result.summary_text()
-    text += "\n  wrote " + ", ".join(str(p) for p in outputs.values() if p is not None)
+    text += "\n  wrote " + ", ".join(
+        str(p) for p in [*outputs.values(), _write_camera(result, outputs)] if p
+    )
     return text, (130 if result.interrupted else 0)
 
 

@@ -91,6 +91,7 @@ class PlaneMeasurement:
     cov_mm2: np.ndarray  # (N, T, 2, 2)
     valid: np.ndarray  # (N, T)
     rest_mm: np.ndarray  # (T, 2)
+    camera_motion: Any = None  # stvision.camera_motion.CameraMotion, or None
 
 
 def build_mapper(
@@ -215,7 +216,8 @@ def map_to_plane(
             problems.append(msg)
             log.warning("%s", msg)
             rest[j] = xy[np.flatnonzero(valid[:, j])[0], j]
-    return PlaneMeasurement(mapper, t, xy - rest[None], cov, valid, rest)
+    cm = motion[0] if motion is not None else None
+    return PlaneMeasurement(mapper, t, xy - rest[None], cov, valid, rest, cm)
 
 
 def estimate_arrays(
@@ -395,6 +397,7 @@ def finish(
         estimated=estimated,
         source_name=run.source_name,
         observation_store=store,
+        camera_motion=plane.camera_motion,
     )
     tw = time.perf_counter()
     write_to_sinks(result, sinks)

@@ -51,6 +51,8 @@ class ExtractResult:
     estimated: bool = False
     source_name: str = ""
     observation_store: ObservationStore | None = None
+    #: the camera's measured motion (:class:`stvision.camera_motion.CameraMotion`), or None
+    camera_motion: Any = None
 
     @property
     def n_frames(self) -> int:
@@ -112,6 +114,7 @@ class ExtractResult:
             "rate_fps": rate,
             "interrupted": self.interrupted,
             "geometry": self.metadata.get("geometry_mode", ""),
+            "camera_motion": self.metadata.get("camera_motion", ""),
             "estimated": self.estimated,
             "problems": list(self.problems),
         }
@@ -137,6 +140,8 @@ class ExtractResult:
                 f"  {name:>12s}: tracked {100 * d['tracked_share']:6.2f} %"
                 + (f", lost {d['lost_frames']} frames: {txt}" if spans else "")
             )
+        if s["camera_motion"]:
+            lines.append(f"  {s['camera_motion']}")
         for p in s["problems"]:
             lines.append(f"  warning: {p}")
         return "\n".join(lines)
