@@ -46,6 +46,9 @@ P_FALSE = 1e-6
 #: Width of the sub-bands the significance test also looks at, Hz.
 BAND_HZ = 1.0
 
+#: Half width of the smoothing of the measured spectrum in the Wiener filter, Hz.
+SMOOTH_HZ = 0.3
+
 
 @dataclass(frozen=True)
 class Significance:
@@ -193,8 +196,8 @@ def wiener_smooth(
     mean = float(yy.mean())
     c = _dct(yy - mean)
     noise = noise_var * max(float(np.mean(ok)), 1e-3)
-    # the signal spectrum: the measured one, smoothed over ~0.3 Hz, less the noise
-    half = max(2, int(round(0.3 / (fs_hz / (2 * n)))))
+    # the signal spectrum: the measured one, smoothed over +-SMOOTH_HZ, less the noise
+    half = max(2, int(round(SMOOTH_HZ / (fs_hz / (2 * n)))))
     p = _smooth(c**2, half)
     g = np.clip(1.0 - noise / np.maximum(p, 1e-300), 0.0, 1.0)
     f = np.arange(n) * fs_hz / (2 * n)

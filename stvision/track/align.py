@@ -37,7 +37,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["TagTemplate", "make_template", "align", "noise_sigma"]
+__all__ = ["TagTemplate", "make_template", "align", "align_affine", "noise_sigma"]
 
 WARPS = ("translation", "affine", "homography")
 
@@ -164,9 +164,18 @@ def make_template(
         np.float64
     )
     Dm = D * m[:, None]
+    # affine solver: the linear part's steepest-descent images about the template centre
+    cxy = np.asarray(center_px, dtype=np.float64) - origin
+    yy, xx = np.mgrid[0 : tb.shape[0], 0 : tb.shape[1]]
+    X, Y = (xx.ravel() - cxy[0]), (yy.ravel() - cxy[1])
+    Da = np.column_stack(
+        [D[:, :3], X * D[:, 1], Y * D[:, 1], X * D[:, 2], Y * D[:, 2], np.ones(tb.size)]
+    )
     try:
         pinv = np.linalg.solve(Dm.T @ D, Dm.T)  # (4, N): masked least squares
         Hb_inv = np.linalg.inv(Dm[:, 1:3].T @ D[:, 1:3])
+        Dam = Da * m[:, None]
+        pinv_a = np.linalg.solve(Dam.T @ Da, Dam.T)  # (8, N)
     except np.linalg.LinAlgError:
         return None
     fast = {
@@ -177,6 +186,8 @@ def make_template(
         "gauss": int(gauss_size),
         "var_t": float(np.var(tb.ravel()[m > 0])),
         "tb": tb,
+        "pinv_a": np.ascontiguousarray(pinv_a.astype(np.float32)),
+        "c": cxy,
     }
     return TagTemplate(
         tpl,
@@ -355,6 +366,90 @@ def align_translation(
     out = np.eye(3)
     out[:2, 2] = t
     return out, rho, cov
+
+
+def align_affine(
+    gray: np.ndarray,
+    tpl: TagTemplate,
+    warp: np.ndarray,
+    *,
+    pad_px: int = 6,
+    iterations: int = 10,
+    tol_px: float = 1e-3,
+) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Affine + gain/offset alignment (inverse-compositional Gauss-Newton, [1]_).
+
+    :func:`align_translation` with the six affine parameters (about the template centre):
+    ``I(W(x)) = a T(x + D (x - c) + d) + b`` solved from precomputed steepest-descent images,
+    the warp updated as ``W <- W o (x -> x + D (x - c) + d)^-1``. An iteration is one
+    bilinear warp of the window and an 8xN product (several times faster than
+    ``cv2.findTransformECC`` with an affine warp). Stops when the update moves no template
+    corner by more than ``tol_px``. Returns ``(warp, correlation, cov_px2)`` (the
+    covariance of the centre: the translation's bound) or None.
+
+    References
+    ----------
+    .. [1] Baker, S. and Matthews, I. (2004) "Lucas-Kanade 20 years on: a unifying
+       framework", International Journal of Computer Vision 56(3), 221-255.
+    """
+    import cv2
+
+    fast = tpl.fast
+    assert fast is not None and "pinv_a" in fast
+    th, tw = tpl.shape
+    W = np.asarray(warp, dtype=np.float64).copy()
+    h, w = gray.shape
+    g = fast["gauss"]
+    pad = max(int(pad_px), g // 2 + 2)
+    box = np.array([[0, 0], [tw - 1, 0], [tw - 1, th - 1], [0, th - 1]], np.float64)
+    q = box @ W[:2, :2].T + W[:2, 2]
+    x0 = int(np.floor(q[:, 0].min())) - pad
+    y0 = int(np.floor(q[:, 1].min())) - pad
+    x1 = int(np.ceil(q[:, 0].max())) + pad + 1
+    y1 = int(np.ceil(q[:, 1].max())) + pad + 1
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    roi = gray[y0:y1, x0:x1]
+    if g > 1:
+        roi = cv2.sepFilter2D(roi, cv2.CV_32F, _gauss_kernel(g), _gauss_kernel(g))
+    else:
+        roi = roi.astype(np.float32)
+    pinv, m, c = fast["pinv_a"], fast["m"], fast["c"]
+    reach = float(np.abs(box - c).max())
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    p = Iw = None
+    for _ in range(iterations):
+        M = W[:2].copy()
+        M[:, 2] -= (x0, y0)
+        Iw = cv2.warpAffine(roi, M, (tw, th), flags=flags).ravel()
+        p = pinv @ Iw
+        if not p[0] > 1e-6:
+            return None
+        d = p[1:7] / p[0]  # dx, dy, d11, d12, d21, d22
+        Dm = np.array([[d[2], d[3]], [d[4], d[5]]])
+        U = np.eye(3)
+        U[:2, :2] += Dm
+        U[:2, 2] = d[:2] - Dm @ c
+        W = W @ np.linalg.inv(U)
+        if max(abs(d[0]), abs(d[1])) + reach * float(np.abs(Dm).max()) < tol_px:
+            break
+    else:
+        if p is None or np.hypot(*(p[1:3] / p[0])) > 0.05:
+            return None
+    assert Iw is not None and p is not None
+    q = box @ W[:2, :2].T + W[:2, 2]
+    if q[:, 0].min() < x0 or q[:, 1].min() < y0 or q[:, 0].max() > x1 or q[:, 1].max() > y1:
+        return None
+    n = fast["n"]
+    s1 = float(m @ Iw)
+    s2 = float(m @ (Iw * Iw))
+    var_i = max(s2 / n - (s1 / n) ** 2, 1e-12)
+    a = float(p[0])
+    var_model = a * a * fast["var_t"]
+    rho = float(np.sqrt(min(var_model / var_i, 1.0)))
+    res_var = max(var_i - var_model, 1e-12)
+    cov = _KAPPA * res_var / (a * a) * fast["Hb_inv"]
+    return W, rho, cov
 
 
 def apply_warp(warp: np.ndarray, pts: np.ndarray) -> np.ndarray:

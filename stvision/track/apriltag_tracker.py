@@ -52,6 +52,7 @@ from stvision.track.align import (
     WARPS,
     TagTemplate,
     align,
+    align_affine,
     align_translation,
     apply_warp,
     make_template,
@@ -383,6 +384,8 @@ class AprilTagTracker:
         model = self._warp_of(st)
         if model == "translation":
             r = align_translation(gray, tpl, W0, pad_px=pad)
+        elif model == "affine" and tpl.fast is not None and "pinv_a" in tpl.fast:
+            r = align_affine(gray, tpl, W0, pad_px=pad)
         else:
             r = align(gray, tpl, W0, model=model, pad_px=pad, gauss_size=self.ecc_blur)
             if r is not None:
