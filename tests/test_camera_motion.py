@@ -598,3 +598,64 @@ def test_targets_file_takes_several_references():
     assert ok.reference is None and [t.name for t in ok.references] == ["bolt"]
     with pytest.raises(ConfigError, match="no target to measure besides the references"):
         parse_targets({"targets": [data["targets"][1], data["targets"][3]]}, "t.yaml")
+
+
+# ---------------------------------------------------------------------------- real video
+@pytest.mark.slow
+def test_recorded_video_wall_references(shared_dir):
+    """The recorded building video, with brick-wall templates as fixed references: the
+    camera stands still (not compensated); the wall spots the model's swinging left column
+    passes over are named and excluded, and their own tracks confirm it (they moved)."""
+    from pathlib import Path
+
+    import yaml
+
+    from stvision.pipeline import ExtractOptions, run_offline
+    from stvision.sources import open_source
+    from stvision.targets import parse_targets
+    from stvision.track import make_tracker
+
+    frames = shared_dir / "datasets" / "building-model-4storey" / "frames"
+    if not frames.is_dir():
+        pytest.skip("recorded video not available")
+    repo = Path(__file__).resolve().parents[1]
+    data = yaml.safe_load((repo / "datasets" / "building-model-4storey.targets.yaml").read_text())
+    data["targets"] = [t for t in data["targets"] if t["name"].startswith(("floor2", "floor4"))]
+    # well-textured brick corners of frame 1 (cv2.cornerMinEigenVal maxima); names without
+    # "_" so that the tracker does not search them as one rigid group
+    walls = {
+        "wall1": (44, 222),
+        "wall2": (54, 759),
+        "wall3": (54, 1087),
+        "wall4": (1214, 969),
+        "wall5": (1200, 1120),
+    }
+    for n, c in walls.items():
+        data["targets"].append(
+            {"name": n, "template": {"center_px": list(c), "size_px": 40}, "role": "reference"}
+        )
+    cfg = parse_targets(data, "building")
+    with open_source(str(frames), fps=20.0, grey=True) as src:
+        res = run_offline(
+            src,
+            make_tracker(cfg),
+            cfg,
+            None,
+            options=ExtractOptions(estimate=False, max_frames=300),
+        )
+    meta = res.metadata
+    assert meta["camera_motion_model"] == "none" and "still" in meta["camera_motion"]
+    excluded = set(res.camera_motion.excluded)
+    kept = set(res.camera_motion.references_used)
+    # the model's left column swings over wall2 from frame ~220 on (its track latches on)
+    assert {"wall1", "wall4"} <= kept and "wall2" in excluded
+
+    def ptp(n):
+        j = res.names.index(n)
+        x = res.measured_mm[res.measured_valid[:, j], j, 0]
+        return float(np.ptp(x))
+
+    assert min(ptp(n) for n in excluded) > 3 * max(ptp(n) for n in ("wall1", "wall4"))
+    for n in ("wall1", "wall4"):  # px (scale 1 mm/px): brick corners in JPEG frames
+        j = res.names.index(n)
+        assert np.std(res.measured_mm[res.measured_valid[:, j], j, 0]) < 0.5

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stvision.camera_motion.points import FixedPoints, interaction_matrix
+from stvision.camera_motion.spectral import white_noise_var
 
 __all__ = [
     "MotionModel",
@@ -291,7 +292,9 @@ def inconsistent_references(
     A camera motion moves the images of fixed points nearly alike: two references a
     normalised distance ``d`` apart differ by the camera's roll and distance change times
     ``d`` (and less from perspective), so their difference stays within ``margin * (d +
-    0.1)`` times the smaller one's own image motion plus the tracking noise. A "fixed" tag
+    0.1)`` times the smaller one's own image motion plus six times their tracking noise
+    (the larger of the tracker's stated one and the track's own white noise, from its
+    spectrum: trackers understate it on real images). A "fixed" tag
     that moves (glued to the specimen) breaks this with every other reference; one whose
     every partner is inconsistent with it is returned. With two references that disagree,
     the one that is not the plane's (the first) is returned.
@@ -306,15 +309,23 @@ def inconsistent_references(
         return {}
     f = pts.image.f_px
     shift = np.full((len(obs), R, 2), np.nan)
-    noise = np.zeros(R)
+    stated = np.zeros(R)
+    own = np.full(R, np.nan)
     centre = np.zeros((R, 2))
     for r in range(R):
         sel = pts.point_ref == r
         d = obs[:, sel] - pts.xy0[sel][None]
         ok = np.all(w[:, sel] > 0, axis=1)
         shift[ok, r] = d[ok].mean(axis=1)
-        noise[r] = float(np.sqrt(np.median(1.0 / w[:, sel][w[:, sel] > 0]))) if ok.any() else 0.0
+        stated[r] = float(np.sqrt(np.median(1.0 / w[:, sel][w[:, sel] > 0]))) if ok.any() else 0.0
+        v = [white_noise_var(np.nan_to_num(shift[:, r, k]), ok) for k in range(2)]
+        if np.isfinite(v).any():
+            own[r] = float(np.sqrt(np.nanmean(v)))
         centre[r] = pts.xy0[sel].mean(axis=0)
+    # the tracker's stated noise, or the track's own white noise (its spectrum) if more, but
+    # no more than the references' typical one (a reference that jumps is not "noisy")
+    typical = float(np.nanmedian(own)) if np.isfinite(own).any() else 0.0
+    noise = np.maximum(stated, np.nan_to_num(np.minimum(own, typical)))
     bad_pair = np.zeros((R, R), bool)
     info: dict[tuple[int, int], tuple[float, float]] = {}
     for a in range(R):

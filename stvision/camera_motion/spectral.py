@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "white_noise_var",
     "F_HIGH",
     "P_FALSE",
     "BAND_HZ",
@@ -146,6 +147,19 @@ def significance(y: np.ndarray, ok: np.ndarray, fs_hz: float) -> Significance:
     signal_var = float(np.sum(excess)) / n
     peak = float(f[lo][np.argmax(_smooth(excess, 5))]) if excess.any() else float("nan")
     return Significance(noise_var, best[1], best[2], signal_var, peak)
+
+
+def white_noise_var(y: np.ndarray, ok: np.ndarray) -> float:
+    """Per-frame variance of a track's white noise, from its spectrum above :data:`F_HIGH`
+    of the Nyquist frequency (NaN with fewer than 16 frames)."""
+    ok = np.asarray(ok, bool)
+    n = len(y)
+    if np.count_nonzero(ok) < 16:
+        return float("nan")
+    yy = fill_gaps(y, ok)
+    c = _dct(yy - yy[ok].mean())
+    hi = np.arange(n) / (2 * n) > F_HIGH / 2
+    return _noise_level(c[hi]) / max(float(np.mean(ok)), 1e-3)
 
 
 def _noise_level(c: np.ndarray) -> float:
