@@ -31,6 +31,9 @@ would be seen from the camera's rest pose; the plane (or scale) map then applies
 still camera.
 
 Displacement relative to the start or a rest window: :func:`rest_positions`.
+
+(About 600 lines: the mapper's still- and moving-camera paths share its projective map and
+its covariance stencil, so they stay in one class.)
 """
 
 from __future__ import annotations

@@ -5,16 +5,20 @@ Steps (offline; the live path is :mod:`stvision.camera_motion.online`):
 1. the references' fixed points at rest (:func:`~stvision.camera_motion.points.fixed_points`);
 2. references that move relative to the others are named and excluded
    (:func:`~stvision.camera_motion.fit.inconsistent_references`);
-3. every frame is fitted with the largest model its visible points determine
-   (:func:`~stvision.camera_motion.fit.fit_frames`), robustly;
-4. each parameter's track is tested for significance and the model is cut back to the
-   parameters the data show (:mod:`~stvision.camera_motion.spectral`): a still camera gives
-   the model ``none`` and no compensation at all;
-5. the kept parameters are refitted and smoothed (zero-lag Wiener filter); their error
-   covariance per frame is the fit's, scaled to the noise measured in the track, times the
-   smoothing's variance reduction, plus the motion's own variance for a parameter a frame
-   could not determine (its motion is then unknown, not zero);
-6. a frame without any usable reference is invalid when the camera moves.
+3. the largest model the references' geometry determines (``admissible``) is fitted to every
+   frame, robustly; a frame that sees too few points gets the model its points determine
+   (:func:`~stvision.camera_motion.fit.fit_frames`);
+4. the model's parameters are split into decorrelated components (the eigenvectors of the
+   fit's mean information, scaled to unit noise): the well determined image shift apart from
+   the poorly determined rotation-against-translation;
+5. each component's track is tested for significance (:mod:`~stvision.camera_motion.spectral`)
+   and kept only if it shows motion that moves the targets' images by at least
+   :data:`MIN_EFFECT_PX`; kept components are smoothed (zero-lag Wiener filter), the others
+   left out; nothing kept: the camera is still, model ``none``, no compensation at all;
+6. the motion's error covariance per frame: the kept components' noise times the
+   smoothing's share, the left-out ones' own motion (and, in frames fitted with a smaller
+   model, the fit's covariance plus the spread of the parameters they could not determine);
+7. a frame without any usable reference is invalid when the camera is compensated.
 """
 
 from __future__ import annotations

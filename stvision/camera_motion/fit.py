@@ -43,6 +43,7 @@ __all__ = [
     "FrameFit",
     "fit_frames",
     "inconsistent_references",
+    "target_jacobians",
 ]
 
 log = logging.getLogger(__name__)

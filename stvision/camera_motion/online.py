@@ -7,9 +7,10 @@ multiplied by a gain ``g = max(0, 1 - noise / variance)`` (the Wiener gain of a 
 signal, [1]_) learned over the last ``window_s`` seconds by :meth:`OnlineCameraMotion.update`
 (run between frames, after a frame's feedback is sent): 0 for a component whose motion is not
 significant (:func:`~stvision.camera_motion.spectral.significance`), so a still camera is not
-compensated and gets none of the references' noise. Until the first window is full the raw
-motion is applied (gain 1): a shaking camera left uncompensated errs far more than the
-references' noise. The same window detects a reference that moves relative to the others
+compensated and gets none of the references' noise. The first assessment comes after
+``first_s`` seconds (0.5 s), then every half second over the last ``window_s`` (2 s); before
+it nothing is applied (as with a still camera). The same window detects a reference that
+moves relative to the others
 (:func:`~stvision.camera_motion.fit.inconsistent_references`): it is named in a warning and
 dropped. A frame without a usable reference is invalid once the camera is known to move.
 
@@ -52,6 +53,8 @@ class OnlineCameraMotion:
         Frame rate (for the significance test's spectrum).
     mode : {"auto", "on", "off"}
         ``on``: every component always applied (gain 1); ``off``: measured, never applied.
+    first_s : float
+        Frames before the first assessment (seconds).
     window_s : float
         Length of the window the gains and the consistency check use.
 
@@ -67,6 +70,7 @@ class OnlineCameraMotion:
         *,
         mode: str = "auto",
         window_s: float = 2.0,
+        first_s: float = 0.5,
     ) -> None:
         self.points = points
         self.G0 = np.asarray(G0, dtype=np.float64)
@@ -82,7 +86,7 @@ class OnlineCameraMotion:
         lam = np.clip(lam, 1e-300, None)
         self._W = np.sqrt(lam)[:, None] * V.T
         self._Winv = V / np.sqrt(lam)[None, :]
-        self.gain = np.ones(k) if mode != "off" else np.zeros(k)
+        self.gain = np.ones(k) if mode == "on" else np.zeros(k)
         self.assessed = False
         self.excluded: dict[str, str] = {}
         self._on = np.ones(points.n_points, bool)
@@ -94,6 +98,7 @@ class OnlineCameraMotion:
         self._w = np.zeros((n, points.n_points))
         self._i = 0
         self._filled = 0
+        self._first = min(n, max(32, int(round(first_s * self.fs_hz))))
         self.noise_var = np.full(k, np.nan)
         self.signal_var = np.zeros(k)
         self.cov = np.zeros((6, 6))  # error covariance of the applied motion (latest gains)
@@ -124,8 +129,8 @@ class OnlineCameraMotion:
     def step(self, by_name: Mapping[str, Observation]) -> tuple[np.ndarray | None, bool]:
         """This frame's rest homography ``(3, 3)`` (None: no correction) and validity.
 
-        Invalid (False) when no reference is usable while the motion is applied (before
-        the first assessment too: the camera may move), never mapped with a stale pose.
+        Invalid (False) when no reference is usable while the motion is applied: never
+        mapped with a stale pose.
         """
         pts = self.points
         uv = np.full((pts.n_points, 2), np.nan)
@@ -182,15 +187,15 @@ class OnlineCameraMotion:
         self._filled = min(self._filled + 1, len(self._q))
 
     def update(self) -> bool:
-        """Re-learn the gains (and check the references) when a window is full.
+        """Re-learn the gains (and check the references) over the frames of the window so far.
 
         Returns True when it ran. Cheap (a DCT of the window per component); the live
         pipeline calls it every half window, after a frame's feedback is sent.
         """
         n = len(self._q)
-        if self._filled < n:
+        if self._filled < self._first:
             return False
-        order = np.roll(np.arange(n), -(self._i % n))
+        order = np.roll(np.arange(n), -(self._i % n))[n - self._filled :]
         q, ok = self._q[order], self._qok[order]
         self._check_references(self._obs[order], self._w[order])
         f = self.points.image.f_px
@@ -242,7 +247,7 @@ class OnlineCameraMotion:
         """The camera-stability check of the run so far."""
         names = ", ".join(n for n in self.points.names if n not in self.excluded)
         if not self.assessed:
-            return f"camera motion: not assessed yet (references {names}; raw motion applied)"
+            return f"camera motion: not assessed yet (references {names}; not compensated)"
         if not self.active:
             return f"camera still within the noise (references {names}): not compensated"
         rot = np.sqrt(

@@ -254,6 +254,23 @@ def _rest_mean(xy: np.ndarray, ok: np.ndarray, rest: np.ndarray, common: np.ndar
     return xy[use].mean(axis=0)
 
 
+def _rest_points(
+    uv: np.ndarray,
+    corners: np.ndarray | None,
+    valid: np.ndarray,
+    rest: np.ndarray,
+    common: np.ndarray,
+    image: ImageModel,
+) -> tuple[np.ndarray, list[int]]:
+    """One reference's rest points (normalised) and their corner numbers (-1: centre)."""
+    if corners is not None and not corners_are_rigid(uv, corners, valid):
+        ok = valid & np.isfinite(corners).all(axis=(1, 2))
+        xy = image.normalise(corners.reshape(-1, 2)).reshape(-1, 4, 2)
+        return _rest_mean(xy, ok, rest, common), [0, 1, 2, 3]
+    xy = image.normalise(uv).reshape(-1, 1, 2)
+    return _rest_mean(xy, valid, rest, common), [-1]
+
+
 def fixed_points(
     names: Sequence[str],
     uv_px: np.ndarray,
@@ -307,19 +324,15 @@ def fixed_points(
     common = np.all(valid[:, seen], axis=1)
     refs, pref, pcorner, xy0 = [], [], [], []
     for r in seen:
-        use_corners = corners_px is not None and not corners_are_rigid(
-            uv_px[:, r], corners_px[:, r], valid[:, r]
+        m, corner = _rest_points(
+            uv_px[:, r],
+            None if corners_px is None else corners_px[:, r],
+            valid[:, r],
+            rest,
+            common,
+            image,
         )
-        if use_corners:
-            ok = valid[:, r] & np.isfinite(corners_px[:, r]).all(axis=(1, 2))  # type: ignore[index]
-            xy = image.normalise(corners_px[:, r].reshape(-1, 2)).reshape(-1, 4, 2)  # type: ignore[index]
-            m = _rest_mean(xy, ok, rest, common)
-            pcorner += [0, 1, 2, 3]
-        else:
-            ok = valid[:, r]
-            xy = image.normalise(uv_px[:, r]).reshape(-1, 1, 2)
-            m = _rest_mean(xy, ok, rest, common)
-            pcorner += [-1]
+        pcorner += corner
         pref += [len(refs)] * len(m)
         xy0.append(m)
         refs.append(names[r])

@@ -18,6 +18,9 @@ are kept (the exact undistortion is the costly part) and re-intersected with the
 the shaken pose of each frame's mid-exposure, for the whole frame (the background, one
 sample per pixel) and every target region (the fixed references then get regions too). The
 shake's own motion blur (< 0.1 px at 0.3 mrad and 10 Hz) is left out.
+
+(About 620 lines: :class:`Scene` is one renderer whose preparation and per-frame steps share
+the prepared regions and textures; raster helpers live in :mod:`stvision.synth.raster`.)
 """
 
 from __future__ import annotations

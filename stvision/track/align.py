@@ -164,18 +164,11 @@ def make_template(
         np.float64
     )
     Dm = D * m[:, None]
-    # affine solver: the linear part's steepest-descent images about the template centre
     cxy = np.asarray(center_px, dtype=np.float64) - origin
-    yy, xx = np.mgrid[0 : tb.shape[0], 0 : tb.shape[1]]
-    X, Y = (xx.ravel() - cxy[0]), (yy.ravel() - cxy[1])
-    Da = np.column_stack(
-        [D[:, :3], X * D[:, 1], Y * D[:, 1], X * D[:, 2], Y * D[:, 2], np.ones(tb.size)]
-    )
     try:
         pinv = np.linalg.solve(Dm.T @ D, Dm.T)  # (4, N): masked least squares
         Hb_inv = np.linalg.inv(Dm[:, 1:3].T @ D[:, 1:3])
-        Dam = Da * m[:, None]
-        pinv_a = np.linalg.solve(Dam.T @ Da, Dam.T)  # (8, N)
+        pinv_a = _affine_solver(D, m, cxy, tb.shape)
     except np.linalg.LinAlgError:
         return None
     fast = {
@@ -200,6 +193,22 @@ def make_template(
         edge,
         fast,
     )
+
+
+def _affine_solver(
+    D: np.ndarray, m: np.ndarray, cxy: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """``(8, N)`` masked least squares of :func:`align_affine`: template, the six affine
+    steepest-descent images (about the template centre ``cxy``), offset.
+
+    ``D`` holds the blurred template and its gradients as columns (``T, gx, gy, 1``).
+    """
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
+    X, Y = xx.ravel() - cxy[0], yy.ravel() - cxy[1]
+    gx, gy = D[:, 1], D[:, 2]
+    Da = np.column_stack([D[:, :3], X * gx, Y * gx, X * gy, Y * gy, D[:, 3]])
+    Dam = Da * m[:, None]
+    return np.linalg.solve(Dam.T @ Da, Dam.T)
 
 
 _MOTION = {"translation": 0, "affine": 2, "homography": 3}  # cv2.MOTION_* values
@@ -414,7 +423,7 @@ def align_affine(
         roi = cv2.sepFilter2D(roi, cv2.CV_32F, _gauss_kernel(g), _gauss_kernel(g))
     else:
         roi = roi.astype(np.float32)
-    pinv, m, c = fast["pinv_a"], fast["m"], fast["c"]
+    pinv, c = fast["pinv_a"], fast["c"]
     reach = float(np.abs(box - c).max())
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     p = Iw = None
@@ -440,16 +449,19 @@ def align_affine(
     q = box @ W[:2, :2].T + W[:2, 2]
     if q[:, 0].min() < x0 or q[:, 1].min() < y0 or q[:, 0].max() > x1 or q[:, 1].max() > y1:
         return None
-    n = fast["n"]
+    return (W, *_fit_quality(fast, Iw, float(p[0])))
+
+
+def _fit_quality(fast: dict, Iw: np.ndarray, a: float) -> tuple[float, np.ndarray]:
+    """Correlation and centre covariance of a fit ``a T + b`` of the warped window ``Iw``."""
+    m, n = fast["m"], fast["n"]
     s1 = float(m @ Iw)
     s2 = float(m @ (Iw * Iw))
     var_i = max(s2 / n - (s1 / n) ** 2, 1e-12)
-    a = float(p[0])
     var_model = a * a * fast["var_t"]
     rho = float(np.sqrt(min(var_model / var_i, 1.0)))
     res_var = max(var_i - var_model, 1e-12)
-    cov = _KAPPA * res_var / (a * a) * fast["Hb_inv"]
-    return W, rho, cov
+    return rho, _KAPPA * res_var / (a * a) * fast["Hb_inv"]
 
 
 def apply_warp(warp: np.ndarray, pts: np.ndarray) -> np.ndarray:
