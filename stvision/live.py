@@ -196,6 +196,7 @@ class LiveReport:
     timing: BehindSummary = field(default_factory=BehindSummary)
     #: datagrams the receiver's host refused (nobody listening: ICMP port unreachable)
     datagrams_refused: int = 0
+    camera_motion: str = ""  # the camera-stability check (stvision.camera_motion)
 
     def text(self) -> str:
         lat = self.latency_ms
@@ -234,6 +235,7 @@ class LiveReport:
                 else ""
             )
             + "".join(f"; FAILED: {e}" for e in self.sink_errors)
+            + (f"; {self.camera_motion}" if self.camera_motion else "")
         )
 
 
@@ -368,6 +370,7 @@ def run_live(
     key: bytes | None = None,
     record_images_hz: float = 0.0,
     record_positions: bool = False,
+    camera_motion: str = "auto",
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
 
@@ -381,7 +384,9 @@ def run_live(
     every datagram.
 
     ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
-    spent since a frame's ``t_capture_ns``; for tests).
+    spent since a frame's ``t_capture_ns``; for tests). ``camera_motion`` (``auto``,
+    ``on``, ``off``): compensation of the camera's own motion
+    (:class:`~stvision.pipeline.live.LivePipeline`).
 
     ``record_images_hz`` adds low-rate frame images with the tracked targets to the
     recording and ``record_positions`` its plot-ready positions channel
@@ -396,10 +401,7 @@ def run_live(
     its decoding time told apart from its pacing waits. ``LiveReport.timing`` counts late
     and stale frames.
     """
-    ref = config.reference
-    names = [
-        t.name for t in config.targets if include_reference or ref is None or t.name != ref.name
-    ]
+    names = [t.name for t in config.targets if include_reference or not t.is_reference]
     stage = PredictingStage(
         names,
         coast_s=coast_s,
@@ -431,6 +433,7 @@ def run_live(
         estimator=stage,
         pose_frames=pose_frames,
         include_reference=include_reference,
+        camera_motion=camera_motion,
     )
     rep = LiveReport()
     watch = BehindWatch(coast_s, pacing=getattr(source, "pacing", None))
@@ -467,6 +470,7 @@ def run_live(
     finally:
         gc.unfreeze()
         rep.duration_s = time.monotonic() - t0
+        rep.camera_motion = pipe.camera_motion_summary()
         if error is not None or not rep.ended_by:
             out.udp.end(error=True)
         if events is not None:

@@ -20,8 +20,11 @@ tag's plane (or with scale_mm_per_px), estimate velocity and acceleration with a
 smoother, and write one CSV row per frame and target:
 frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid.
 Displacement is relative to each target's first valid position, or to its mean over --rest.
-The reference target is included (its displacement is a camera-stability check) unless
---no-reference. Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
+The reference targets are included (their displacement is a camera-stability check) unless
+--no-reference. Every reference (role: reference) measures the camera's own motion frame by
+frame; when it is significant it is compensated (--camera-motion), reported in the summary and
+the MCAP metadata, and written per frame to <output>.camera_motion.csv.
+Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
 Ctrl-C, SIGTERM and SIGHUP write what was measured so far (exit status 130, 143, 129).
 Outputs: an output that is an input, or two outputs naming one file, is refused; an
 existing output needs --force; every file is written to a temporary name and renamed into
@@ -126,7 +129,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "segments (seekable files, >= 240 frames per segment)",
     )
     parser.add_argument(
-        "--no-reference", action="store_true", help="leave the reference target out of outputs"
+        "--no-reference", action="store_true", help="leave the reference targets out of outputs"
+    )
+    parser.add_argument(
+        "--camera-motion",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="compensate the camera's own motion measured from the references: auto (when "
+        "significant), on (always), off (measure and report only)",
     )
     parser.add_argument(
         "--positions",
@@ -198,7 +208,14 @@ def check_extract_outputs(
     from stvision.outputs import check_outputs
     from stvision.sinks.plot import check_format
 
-    opts = {"-o": outputs.get("csv"), "--mcap": outputs.get("mcap"), "--plot": outputs.get("plot")}
+    csv_path = outputs.get("csv")
+    opts = {
+        "-o": csv_path,
+        "--mcap": outputs.get("mcap"),
+        "--plot": outputs.get("plot"),
+        # written when the references measure the camera's motion (_write_camera)
+        "-o (camera motion)": None if csv_path is None else camera_motion_path(csv_path),
+    }
     check_outputs(opts, inputs=[*videos, targets, camera], force=force)
     if outputs.get("plot") is not None:
         check_format(outputs["plot"])
@@ -251,6 +268,7 @@ def extract_one(
     track: str = "ecc",
     exposure_ms: float | None = None,
     mcap_images_hz: float = 0.0,
+    camera_motion: str = "auto",
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
@@ -292,6 +310,7 @@ def extract_one(
         estimate=estimate,
         positions=positions,
         max_frames=max_frames,
+        camera_motion=camera_motion,
     )
 
     images = None
@@ -359,9 +378,25 @@ def extract_one(
     text = result.summary_text()
     if images is not None:
         text += f"\n  MCAP images: {images.emitted} frames at {mcap_images_hz:g} per second"
-    written = ", ".join(str(p) for p in outputs.values() if p is not None)
+    written = ", ".join(str(p) for p in [*outputs.values(), _write_camera(result, outputs)] if p)
     text += f"\n  {exposure.note()}\n  wrote {written}"
     return text, (130 if result.interrupted else 0)
+
+
+def camera_motion_path(csv_path: Path) -> Path:
+    """``<csv stem>.camera_motion.csv`` beside the result CSV."""
+    return csv_path.with_name(csv_path.stem + ".camera_motion.csv")
+
+
+def _write_camera(result: Any, outputs: dict[str, Path | None]) -> Path | None:
+    """``<csv stem>.camera_motion.csv`` beside the result: the camera's measured motion."""
+    cm = getattr(result, "camera_motion", None)
+    csv_path = outputs.get("csv")
+    if cm is None or csv_path is None:
+        return None
+    path = camera_motion_path(csv_path)
+    cm.write_csv(path, result.frame)
+    return path
 
 
 def _extract_segments(
@@ -405,7 +440,9 @@ def _extract_segments(
         if bar is not None:
             bar.close()
     text = result.summary_text()
-    text += "\n  wrote " + ", ".join(str(p) for p in outputs.values() if p is not None)
+    text += "\n  wrote " + ", ".join(
+        str(p) for p in [*outputs.values(), _write_camera(result, outputs)] if p
+    )
     return text, (130 if result.interrupted else 0)
 
 
@@ -476,6 +513,7 @@ def run(args: argparse.Namespace) -> int:
         track=args.track,
         exposure_ms=args.exposure_ms,
         mcap_images_hz=args.mcap_images,
+        camera_motion=args.camera_motion,
     )
     # every output of every video is checked before the first one starts
     for v in videos:

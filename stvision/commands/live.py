@@ -169,6 +169,13 @@ def _estimator_arguments(parser: argparse.ArgumentParser) -> None:
         help="known camera delay from mid-exposure to frame arrival",
     )
     parser.add_argument(
+        "--camera-motion",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="compensate the camera's own motion measured from the references, frame by "
+        "frame: auto (when significant), on (always), off (measure and report only)",
+    )
+    parser.add_argument(
         "--bandwidth",
         type=arg_float(0, 5000, lo_open=True, unit="Hz"),
         default=None,
@@ -300,6 +307,7 @@ def run(args: argparse.Namespace) -> int:
 
     from stvision.errors import InputError
     from stvision.live import run_live
+    from stvision.pipeline.live import live_tracker_options
     from stvision.protocol import parse_udp_url
     from stvision.track import make_tracker
 
@@ -329,7 +337,9 @@ def run(args: argparse.Namespace) -> int:
         view_addr = parse_host_port(args.foxglove)
         _import_foxglove()  # a missing optional package is said before anything starts
     source, camera, targets, name, fps = _open(args)
-    tracker = make_tracker(targets, camera=camera, refine=bool(args.refine))
+    tracker = make_tracker(
+        targets, camera=camera, refine=bool(args.refine), **live_tracker_options(targets)
+    )
     extra = []
     if view_addr is not None:
         from stvision.sinks.foxglove_ws import FoxgloveLive
@@ -369,6 +379,7 @@ def run(args: argparse.Namespace) -> int:
             extra_sinks=extra,
             record_images_hz=args.mcap_images,
             record_positions=True,
+            camera_motion=args.camera_motion,
         )
     except (OSError, RuntimeError) as exc:
         raise InputError(f"the source failed: {exc} (what was measured is kept)") from None
