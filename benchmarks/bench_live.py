@@ -92,7 +92,7 @@ def _session(images, cam, cfg, duration: float) -> dict:
                 f"udp://127.0.0.1:{port}",
                 "-o",
                 str(received),
-                "--duration",
+                "--duration-s",
                 str(duration + 30),
             ],
             stdout=subprocess.PIPE,

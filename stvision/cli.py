@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from importlib.metadata import EntryPoint, entry_points
 
 from stvision import __version__
+from stvision.cli_options import HelpFormatter, add_logging_options
 
 #: Entry-point group of the subcommands.
 GROUP = "stvision.commands"
@@ -66,23 +67,16 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-def _formatter(prog: str) -> argparse.HelpFormatter:
-    return argparse.ArgumentDefaultsHelpFormatter(prog, max_help_position=32, width=100)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Build the full argument parser (imports every command module's light part)."""
     parser = _Parser(
         prog="stvision",
         description="Measure every floor of a shake-table specimen with one camera, "
         "and feed the measurements to the table's controller.",
-        formatter_class=_formatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"stvision {__version__}")
-    parser.add_argument(
-        "--debug", action="store_true", help="show tracebacks and debug logging on errors"
-    )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress (INFO level)")
+    add_logging_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, ep in commands().items():
         mod = ep.load()
@@ -90,9 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
             name,
             help=mod.HELP,
             description=getattr(mod, "DESCRIPTION", mod.HELP),
-            formatter_class=_formatter,
+            formatter_class=HelpFormatter,
         )
         mod.add_arguments(p)
+        add_logging_options(p)
         p.set_defaults(_run=mod.run)
     return parser
 

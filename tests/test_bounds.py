@@ -390,16 +390,16 @@ def test_simulate_refuses_before_running(capsys, monkeypatch) -> None:
     [
         (["live", "--source", "synthetic", "--fps", "nan"], "--fps"),
         (["live", "--source", "synthetic", "--fps", "0"], "--fps"),
-        (["live", "--source", "synthetic", "--fps", "1e6", "--duration", "2"], "--fps"),
-        (["live", "--source", "synthetic", "--duration", "nan"], "--duration"),
-        (["live", "--source", "synthetic", "--latency-offset", "nan"], "--latency-offset"),
-        (["live", "--source", "synthetic", "--coast", "-1"], "--coast"),
-        (["live", "--source", "synthetic", "--coast", "nan"], "--coast"),
+        (["live", "--source", "synthetic", "--fps", "1e6", "--duration-s", "2"], "--fps"),
+        (["live", "--source", "synthetic", "--duration-s", "nan"], "--duration-s"),
+        (["live", "--source", "synthetic", "--latency-offset-s", "nan"], "--latency-offset-s"),
+        (["live", "--source", "synthetic", "--coast-s", "-1"], "--coast-s"),
+        (["live", "--source", "synthetic", "--coast-s", "nan"], "--coast-s"),
         (["live", "--source", "synthetic", "--bandwidth", "-3"], "--bandwidth"),
-        (["listen", "udp://127.0.0.1:0", "-o", "x.csv", "--duration", "nan"], "--duration"),
+        (["listen", "udp://127.0.0.1:0", "-o", "x.csv", "--duration-s", "nan"], "--duration-s"),
         (["synth", "-o", "d", "--seed", "-1"], "--seed"),
         (["synth", "-o", "d", "--f1-hz", "1e6"], "--f1-hz"),
-        (["synth", "-o", "d", "--noise", "nan"], "--noise"),
+        (["synth", "-o", "d", "--noise-grey", "nan"], "--noise-grey"),
         (["simulate", "--seed", "-1"], "--seed"),
         (["simulate", "--rate-hz", "1e7"], "--rate-hz"),
         (["simulate", "--rate-hz", "nan"], "--rate-hz"),
@@ -421,12 +421,23 @@ def test_bad_options_are_usage_errors_naming_the_option(argv, option, capsys) ->
 
 def test_run_level_option_errors(tmp_path, capsys) -> None:
     line = _usage_error(
-        ["live", "--source", "synthetic", "--fps", "240", "--bandwidth", "200", "--duration", "1"],
+        [
+            "live",
+            "--source",
+            "synthetic",
+            "--fps",
+            "240",
+            "--bandwidth",
+            "200",
+            "--duration-s",
+            "1",
+        ],
         capsys,
     )
     assert "--bandwidth 200 Hz must be below half the frame rate" in line
     line = _usage_error(
-        ["synth", "-o", str(tmp_path / "s"), "--occlude", "ground:0:1", "--duration", "0.2"], capsys
+        ["synth", "-o", str(tmp_path / "s"), "--occlude", "ground:0:1", "--duration-s", "0.2"],
+        capsys,
     )
     assert "reference tag" in line and "cannot be occluded" in line
     line = _usage_error(

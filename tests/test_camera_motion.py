@@ -539,7 +539,7 @@ def test_synth_cli_camera_shake_and_references(tmp_path, capsys):
             "synth",
             "-o",
             str(out),
-            "--duration",
+            "--duration-s",
             "0.1",
             "--resolution",
             "640x360",
@@ -566,7 +566,7 @@ def test_synth_cli_camera_shake_and_references(tmp_path, capsys):
         (["--glued-reference", "ref7"], "glued reference 'ref7'"),
     ):
         capsys.readouterr()
-        assert main(["synth", "-o", str(tmp_path / "x"), "--duration", "0.1", *bad]) == 2
+        assert main(["synth", "-o", str(tmp_path / "x"), "--duration-s", "0.1", *bad]) == 2
         assert what in capsys.readouterr().err
 
 

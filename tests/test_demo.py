@@ -49,7 +49,7 @@ def test_compare_to_truth_against_known_errors(tmp_path) -> None:
 def test_demo_runs_end_to_end_and_is_accurate(tmp_path, capsys) -> None:
     out = tmp_path / "demo"
     code = main(
-        ["demo", "--out", str(out), "--duration", "1.5", "--fps", "60", "--sim-duration", "3"]
+        ["demo", "--out", str(out), "--duration-s", "1.5", "--fps", "60", "--sim-duration-s", "3"]
         + ["--calib-views", "6"]
     )
     assert code == 0

@@ -40,7 +40,17 @@ def test_exposure_shift_from_the_camera_file_and_the_option() -> None:
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     out = tmp_path_factory.mktemp("exposure") / "scene"
-    argv = ["synth", "-o", str(out), "--duration", "2.05", "--fps", "240", "--exposure", "1.0"]
+    argv = [
+        "synth",
+        "-o",
+        str(out),
+        "--duration-s",
+        "2.05",
+        "--fps",
+        "240",
+        "--exposure-fraction",
+        "1.0",
+    ]
     assert main(argv + ["--resolution", "640x360", "--no-progress", "--codec", "raw"]) == 0
     return out
 

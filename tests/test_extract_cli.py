@@ -196,7 +196,7 @@ def test_bad_inputs(scene, tmp_path, capsys):
     err = one_line_error(capsys, code, "'floor9' (tag_id 9) never seen")
     assert "IDs seen: 0, 1, 2, 3" in err
     # usage errors
-    one_line_error(capsys, main(args(scene, out, "--rest", "2:1")), "--rest")
+    one_line_error(capsys, main(args(scene, out, "--rest-s", "2:1")), "--rest-s")
     one_line_error(
         capsys,
         main(args(scene, out)[:2] + ["--targets", str(scene / "targets.yaml"), "-o", str(out)]),

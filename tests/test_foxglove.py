@@ -93,7 +93,7 @@ def test_annotations_convert_pixel_conventions_and_mark_lost_targets() -> None:
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     out = tmp_path_factory.mktemp("fox") / "scene"
-    argv = ["synth", "-o", str(out), "--duration", "1", "--fps", "60", "--no-progress"]
+    argv = ["synth", "-o", str(out), "--duration-s", "1", "--fps", "60", "--no-progress"]
     assert main(argv + ["--resolution", "960x540", "--codec", "raw"]) == 0
     return out
 

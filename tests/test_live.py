@@ -276,7 +276,7 @@ def test_live_and_listen_cli(tmp_path: Path, capsys) -> None:
             f"udp://127.0.0.1:{port}",
             "-o",
             str(out),
-            "--duration",
+            "--duration-s",
             "60",
         ],
         stdout=subprocess.PIPE,

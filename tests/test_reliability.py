@@ -293,8 +293,8 @@ def test_live_record_on_a_full_disk_keeps_the_feed(full_fs: Path) -> None:
 
 def _synth_video(tmp: Path, seconds: float) -> Path:
     code = subprocess.run(
-        [sys.executable, "-m", "stvision.cli", "synth", "-o", str(tmp / "scene"), "--duration",
-         str(seconds), "--fps", "30", "--resolution", "640x480", "--tag-mm", "120",
+        [sys.executable, "-m", "stvision.cli", "synth", "-o", str(tmp / "scene"), "--duration-s",
+         str(seconds), "--fps", "30", "--resolution", "640x480", "--size-mm", "120",
          "--no-progress"],
         capture_output=True, timeout=600,
     ).returncode  # fmt: skip

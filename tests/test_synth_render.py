@@ -175,7 +175,7 @@ def test_cli_synth(tmp_path, capsys):
             "synth",
             "--out",
             str(out),
-            "--duration",
+            "--duration-s",
             "0.1",
             "--fps",
             "30",
@@ -188,7 +188,7 @@ def test_cli_synth(tmp_path, capsys):
             "--no-progress",
             "--occlude",
             "table:0:0.05",
-            "--tag-mm",
+            "--size-mm",
             "120",
         ]
     )
@@ -207,10 +207,10 @@ def test_cli_synth(tmp_path, capsys):
         ["--resolution", "12x"],
         ["--occlude", "table:1"],
         ["--occlude", "x:0:1"],
-        ["--exposure", "2"],
+        ["--exposure-fraction", "2"],
         ["--motion", str(tmp_path / "none.csv")],
         ["--fps", "-1"],
-        ["--tag-mm", "900"],
+        ["--size-mm", "900"],
     ):
         capsys.readouterr()
         try:

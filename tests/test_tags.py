@@ -216,8 +216,17 @@ def test_extract_end_to_end_other_families(tmp_path, capsys, family):
     from stvision.sinks.csv import read_result_csv
 
     d = tmp_path / "scene"
-    args = ["synth", "--out", str(d), "--codec", "raw", "--duration", "0.5", "--fps", "60"]
-    args += ["--resolution", "640x400", "--tag-mm", "80", "--peak-mm", "5", "--family", family]
+    args = ["synth", "--out", str(d), "--codec", "raw", "--duration-s", "0.5", "--fps", "60"]
+    args += [
+        "--resolution",
+        "640x400",
+        "--size-mm",
+        "80",
+        "--peak-disp-mm",
+        "5",
+        "--family",
+        family,
+    ]
     args += ["--no-progress"]
     assert main(args) == 0
     out = tmp_path / "r.csv"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from stvision.outputs import add_force_argument
@@ -59,6 +60,9 @@ __all__ = [
     "add_arguments",
     "run",
     "write_png_dpi",
+    "paper_warning",
+    "add_paper_argument",
+    "PAPER_MM",
     "check_image_output",
 ]
 
@@ -84,8 +88,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=arg_float(0, 10_000, lo_open=True, unit="dots/inch"),
         default=300.0,
         help="printer resolution",
+        metavar="DPI",
     )
+    add_paper_argument(parser)
     add_force_argument(parser)
+
+
+#: Paper sizes (mm, portrait) of ``--paper``; printers leave about 5 mm unprinted per edge.
+PAPER_MM = {"a4": (210.0, 297.0), "letter": (215.9, 279.4), "a3": (297.0, 420.0)}
+PRINTER_MARGIN_MM = 5.0
+
+
+def add_paper_argument(parser: argparse.ArgumentParser) -> None:
+    """``--paper`` for the printable sheets of ``board`` and ``tags``."""
+    parser.add_argument(
+        "--paper",
+        choices=[*PAPER_MM, "none"],
+        default="a4",
+        help="the paper it is printed on: a warning when the sheet does not fit (either "
+        "orientation, 5 mm printer margins); none: no check",
+    )
+
+
+def paper_warning(width_mm: float, height_mm: float, paper: str) -> str | None:
+    """A warning when a ``width_mm`` x ``height_mm`` sheet does not fit ``paper``
+    (:data:`PAPER_MM`, either orientation, :data:`PRINTER_MARGIN_MM` per edge); None when
+    it fits or ``paper`` is ``"none"``."""
+    if paper == "none":
+        return None
+    pw, ph = (x - 2 * PRINTER_MARGIN_MM for x in PAPER_MM[paper])
+    fits = (width_mm <= pw and height_mm <= ph) or (width_mm <= ph and height_mm <= pw)
+    if fits:
+        return None
+    bigger = [p for p, (a, b) in PAPER_MM.items() if _fits(width_mm, height_mm, a, b)]
+    hint = f"print it on {bigger[0].upper()} (--paper {bigger[0]})" if bigger else "split it"
+    return (
+        f"the sheet is {width_mm:.0f} x {height_mm:.0f} mm, larger than the printable "
+        f"{pw:.0f} x {ph:.0f} mm of {paper.upper()}: {hint}; 'fit to page' would scale it "
+        "and its sizes would no longer be the ones in the file"
+    )
+
+
+def _fits(w: float, h: float, a: float, b: float) -> bool:
+    a, b = a - 2 * PRINTER_MARGIN_MM, b - 2 * PRINTER_MARGIN_MM
+    return (w <= a and h <= b) or (w <= b and h <= a)
 
 
 def write_png_dpi(path: str, img: object, dpi: float) -> None:
@@ -147,4 +193,7 @@ def run(args: argparse.Namespace) -> int:
         f"{img.shape[1] * 25.4 / args.dpi:.1f} x {img.shape[0] * 25.4 / args.dpi:.1f} mm; "
         "print at 100 % (no 'fit to page') and measure a square"
     )
+    warn = paper_warning(img.shape[1] * 25.4 / args.dpi, img.shape[0] * 25.4 / args.dpi, args.paper)
+    if warn:
+        print(f"stvision board: warning: {warn}", file=sys.stderr)
     return 0

@@ -66,12 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=arg_float(0, 100, lo_open=True, unit="px"),
         default=2.5,
         help="skip views whose edge blur sigma exceeds this (px)",
+        metavar="PX",
     )
     parser.add_argument(
         "--min-views",
         type=arg_int(1, 100_000),
         default=None,
         help="fewest usable views accepted (None: what the model needs)",
+        metavar="N",
     )
     add_force_argument(parser)
     parser.add_argument(
@@ -79,6 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=arg_float(0, 1000, lo_open=True),
         default=5.0,
         help="reject points beyond this many robust sigmas",
+        metavar="SIGMA",
     )
     parser.add_argument(
         "--corners",

@@ -24,6 +24,7 @@ import shlex
 import time
 from pathlib import Path
 
+from stvision.cli_options import deprecated_alias
 from stvision.errors import UserError
 from stvision.validate import arg_float, arg_int, arg_seed
 
@@ -34,27 +35,41 @@ __all__ = ["HELP", "add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--out", type=Path, default=Path("stvision-demo"), help="folder for every file written"
+        "-o",
+        "--out",
+        type=Path,
+        default=Path("stvision-demo"),
+        metavar="DIR",
+        help="folder for every file written",
     )
     parser.add_argument(
-        "--duration",
+        "--duration-s",
+        dest="duration",
         type=arg_float(0, 3600, lo_open=True, unit="s"),
         default=4.0,
         help="video length, s",
+        metavar="S",
     )
+    deprecated_alias(parser, "--duration", "--duration-s")
     parser.add_argument(
         "--fps",
         type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
         default=120.0,
         help="camera frame rate, frames/s",
+        metavar="FPS",
     )
-    parser.add_argument("--seed", type=arg_seed, default=0, help="seed of the scene and its motion")
     parser.add_argument(
-        "--sim-duration",
+        "--seed", type=arg_seed, default=0, help="seed of the scene and its motion", metavar="N"
+    )
+    parser.add_argument(
+        "--sim-duration-s",
+        dest="sim_duration",
         type=arg_float(1, 3600, unit="s"),
         default=20.0,
         help="length of the simulated record, s",
+        metavar="S",
     )
+    deprecated_alias(parser, "--sim-duration", "--sim-duration-s")
     parser.add_argument(
         "--codec",
         choices=("ffv1", "mp4v", "raw"),
@@ -118,7 +133,7 @@ def _render(args: argparse.Namespace, scene: Path, duration: float) -> Path:
             "synth",
             "--out",
             str(scene),
-            "--duration",
+            "--duration-s",
             f"{duration:g}",
             "--fps",
             f"{args.fps:g}",
@@ -306,7 +321,7 @@ def run(args: argparse.Namespace) -> int:
     sim_duration = 8.0 if args.quick else args.sim_duration
     n_views = min(args.calib_views, 6) if args.quick else args.calib_views
     if duration <= 0 or sim_duration <= 0 or args.fps <= 0:
-        raise UserError("--duration, --sim-duration and --fps must be > 0")
+        raise UserError("--duration-s, --sim-duration-s and --fps must be > 0")
     if n_views < 0 or 0 < n_views < 4:
         raise UserError(f"--calib-views must be 0 (no calibration) or at least 4, got {n_views}")
     out: Path = args.out

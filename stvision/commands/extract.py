@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from stvision.cli_options import deprecated_alias
 from stvision.errors import UserError
 from stvision.outputs import OutputError, add_force_argument
 from stvision.validate import arg_float, arg_int
@@ -19,7 +20,7 @@ Track every target of the targets file in each frame, map it to millimetres in t
 tag's plane (or with scale_mm_per_px), estimate velocity and acceleration with a zero-lag
 smoother, and write one CSV row per frame and target:
 frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid.
-Displacement is relative to each target's first valid position, or to its mean over --rest.
+Displacement is relative to each target's first valid position, or to its mean over --rest-s.
 The reference targets are included (their displacement is a camera-stability check) unless
 --no-reference. Every reference (role: reference) measures the camera's own motion frame by
 frame; when it is significant it is compensated (--camera-motion), reported in the summary and
@@ -59,11 +60,11 @@ def parse_rest(text: str | None) -> tuple[float, float] | None:
     try:
         a, b = (float(x) for x in text.split(":"))
     except ValueError:
-        raise UserError(f"--rest must be T0:T1 in seconds (e.g. 0:1.5), got {text!r}") from None
+        raise UserError(f"--rest-s must be T0:T1 in seconds (e.g. 0:1.5), got {text!r}") from None
     if not (math.isfinite(a) and math.isfinite(b)):
-        raise UserError(f"--rest window must be finite seconds, got {text!r}")
+        raise UserError(f"--rest-s window must be finite seconds, got {text!r}")
     if not b > a:
-        raise UserError(f"--rest window must have T1 > T0, got {text!r}")
+        raise UserError(f"--rest-s window must have T1 > T0, got {text!r}")
     return (a, b)
 
 
@@ -106,6 +107,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fps",
         type=arg_float(0, 1e7, lo_open=True, unit="frames/s"),
         help="frame rate: overrides container time stamps",
+        metavar="FPS",
     )
     parser.add_argument(
         "--exposure-ms",
@@ -117,8 +119,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "camera file's exposure_s, else the stamps are taken as mid-exposure",
     )
     parser.add_argument(
-        "--rest", metavar="T0:T1", help="rest window (s): displacement relative to its mean"
+        "--rest-s",
+        dest="rest",
+        metavar="T0:T1",
+        help="rest window (s): displacement relative to its mean",
     )
+    deprecated_alias(parser, "--rest", "--rest-s")
     parser.add_argument("--out-dir", metavar="DIR", help="one result per video in DIR")
     parser.add_argument(
         "--jobs",
@@ -158,14 +164,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "in the whole frame, every frame: for footage where tracking cannot help)",
     )
     parser.add_argument("--max-frames", type=arg_int(1), metavar="N", help="stop after N frames")
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (shown on a terminal)"
+    )
     add_force_argument(parser)
     parser.add_argument(
-        "--check-seconds",
+        "--check-s",
+        dest="check_seconds",
         type=arg_float(0, 1e6, unit="s"),
         default=2.0,
         metavar="S",
         help="a target not seen within the first S seconds is an error",
     )
+    deprecated_alias(parser, "--check-seconds", "--check-s")
 
 
 def _outputs(video: str, args: Any, multi: bool) -> dict[str, Path | None]:
@@ -524,7 +535,7 @@ def run(args: argparse.Namespace) -> int:
             camera=args.camera,
             force=args.force,
         )
-    tty = sys.stderr.isatty()
+    tty = sys.stderr.isatty() and not args.no_progress
     if not multi or (args.jobs == 1 and len(videos) == 1):
         outs = _outputs(videos[0], args, multi)
         # one video: --jobs N splits it into N segments tracked in parallel

@@ -6,6 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
+from stvision.cli_options import deprecated_alias
 from stvision.outputs import add_force_argument
 from stvision.records import RECEIVED_COLUMNS
 from stvision.stream_guard import DEFAULT_LIMITS
@@ -20,7 +21,7 @@ DESCRIPTION = (
     "from another sender than --from (default: the first one, pinned), of another session "
     "while the current one is live, with an old sequence number (replays), without a CRC, or "
     "(with --key-file) without a valid HMAC tag; implausible values are written invalid. Stops "
-    "at the current session's end of stream, after --duration seconds, or on Ctrl-C/SIGTERM, "
+    "at the current session's end of stream, after --duration-s seconds, or on Ctrl-C/SIGTERM, "
     "and prints loss and latency statistics. The CSV is written as OUTPUT.part and renamed at "
     "the end; an existing OUTPUT needs --force."
 )
@@ -39,16 +40,24 @@ COLUMNS = RECEIVED_COLUMNS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("url", help="address to bind, udp://HOST:PORT (e.g. udp://127.0.0.1:9870)")
-    parser.add_argument("-o", "--output", type=Path, required=True, help="received CSV")
     parser.add_argument(
-        "--duration",
+        "-o", "--output", type=Path, required=True, help="received CSV", metavar="CSV"
+    )
+    parser.add_argument(
+        "--duration-s",
+        dest="duration",
         type=arg_float(0, 1e7, lo_open=True, unit="s"),
         default=None,
         metavar="S",
         help="stop after S s",
     )
+    deprecated_alias(parser, "--duration", "--duration-s")
     parser.add_argument(
-        "--targets", type=Path, default=None, help="targets file, to name targets (else target<i>)"
+        "--targets",
+        type=Path,
+        default=None,
+        help="targets file, to name targets (else target<i>)",
+        metavar="TARGETS.yaml",
     )
     parser.add_argument(
         "--keep-listening",
@@ -56,12 +65,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="do not stop at the end-of-stream datagram (wait for a new stream)",
     )
     parser.add_argument(
-        "--idle-timeout",
+        "--idle-timeout-s",
+        dest="idle_timeout",
         type=arg_float(0, 1e7, lo_open=True, unit="s"),
         default=None,
         metavar="S",
         help="stop when nothing arrived for S s (after the first datagram)",
     )
+    deprecated_alias(parser, "--idle-timeout", "--idle-timeout-s")
     add_receiver_arguments(parser)
     add_force_argument(parser)
 
@@ -94,18 +105,21 @@ def add_receiver_arguments(parser: argparse.ArgumentParser) -> None:
         type=arg_float(0, 1e9, lo_open=True, unit="mm"),
         default=DEFAULT_LIMITS.x_mm,
         help="plausibility limit of |x|, |y| of every target: beyond it a value is invalid",
+        metavar="MM",
     )
     g.add_argument(
         "--max-v-mm-s",
         type=arg_float(0, 1e9, lo_open=True, unit="mm/s"),
         default=DEFAULT_LIMITS.v_mm_s,
         help="limit of |vx|, |vy|",
+        metavar="MM_S",
     )
     g.add_argument(
         "--max-a-mm-s2",
         type=arg_float(0, 1e12, lo_open=True, unit="mm/s2"),
         default=DEFAULT_LIMITS.a_mm_s2,
         help="limit of |ax|, |ay|",
+        metavar="MM_S2",
     )
     g.add_argument(
         "--limit",
@@ -151,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     from stvision.sinks.csv import csv_field
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise InputError("--duration must be finite and positive")
+        raise InputError("--duration-s must be finite and positive")
     check_outputs({"-o": args.output}, inputs=[args.targets, args.key_file], force=args.force)
     rx_kw = receiver_options(args)
     names: list[str] = []

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from stvision.cli_options import deprecated_alias
 from stvision.outputs import add_force_argument
 from stvision.validate import arg_float, arg_int
 
@@ -15,7 +16,7 @@ DESCRIPTION = (
     "stvision/stvision_feedback.h) to --publish (loopback by default). SRC: a camera index "
     "or device path, a stream URL, a video file (--realtime paces it at its frame rate), "
     "or 'synthetic' (the renderer as a live camera). Stops when the source ends, after "
-    "--duration, or on Ctrl-C, SIGTERM or SIGHUP; the last datagrams are flagged end-of-stream "
+    "--duration-s, or on Ctrl-C, SIGTERM or SIGHUP; the last datagrams are flagged end-of-stream "
     "and the recording is finalised. Each run is a new session (a random id in the header). "
     "An existing --record file needs --force."
 )
@@ -37,13 +38,18 @@ def _source_arguments(parser: argparse.ArgumentParser) -> None:
         help="camera index/device, stream URL, video file, or 'synthetic'",
     )
     parser.add_argument(
-        "--camera", type=Path, default=None, help="camera file (required unless --source synthetic)"
+        "--camera",
+        type=Path,
+        default=None,
+        help="camera file (required unless --source synthetic)",
+        metavar="CAMERA.yaml",
     )
     parser.add_argument(
         "--targets",
         type=Path,
         default=None,
         help="targets file (required unless --source synthetic)",
+        metavar="TARGETS.yaml",
     )
     parser.add_argument(
         "--realtime",
@@ -51,18 +57,23 @@ def _source_arguments(parser: argparse.ArgumentParser) -> None:
         help="pace a video file at its frame rate, as a camera would",
     )
     parser.add_argument(
-        "--duration",
+        "--duration-s",
+        dest="duration",
         type=arg_float(0, 1e7, lo_open=True, unit="s"),
         default=None,
         metavar="S",
         help="stop after S seconds",
     )
-    parser.add_argument("--max-frames", type=arg_int(1), default=None, metavar="N")
+    deprecated_alias(parser, "--duration", "--duration-s")
+    parser.add_argument(
+        "--max-frames", type=arg_int(1), default=None, metavar="N", help="stop after N frames"
+    )
     parser.add_argument(
         "--fps",
         type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
         default=None,
         help="frame rate (synthetic camera: default 240; files: override)",
+        metavar="FPS",
     )
     parser.add_argument(
         "--exposure-ms",
@@ -150,24 +161,28 @@ def _output_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _estimator_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--coast",
+        "--coast-s",
+        dest="coast",
         type=arg_float(0, 10, unit="s"),
         default=0.05,
         metavar="S",
         help="publish a lost target as valid (predicted) for at most S s",
     )
+    deprecated_alias(parser, "--coast", "--coast-s")
     parser.add_argument(
         "--no-predict",
         action="store_true",
         help="publish states at mid-exposure time instead of the send time",
     )
     parser.add_argument(
-        "--latency-offset",
+        "--latency-offset-s",
+        dest="latency_offset",
         type=arg_float(0, 10, unit="s"),
         default=0.0,
         metavar="S",
         help="known camera delay from mid-exposure to frame arrival",
     )
+    deprecated_alias(parser, "--latency-offset", "--latency-offset-s")
     parser.add_argument(
         "--camera-motion",
         choices=("auto", "on", "off"),
@@ -313,7 +328,7 @@ def run(args: argparse.Namespace) -> int:
 
     parse_udp_url(args.publish)  # fail early on a bad address
     if args.duration is not None and args.duration <= 0:
-        raise InputError("--duration must be positive")
+        raise InputError("--duration-s must be positive")
     key = None
     if args.key_file is not None:
         from stvision.protocol import load_key

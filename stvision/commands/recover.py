@@ -21,7 +21,9 @@ __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", type=Path, help="recording to recover (.mcap or .mcap.part)")
-    parser.add_argument("-o", "--output", type=Path, required=True, help="complete copy (.mcap)")
+    parser.add_argument(
+        "-o", "--output", type=Path, required=True, help="complete copy (.mcap)", metavar="MCAP"
+    )
     add_force_argument(parser)
 
 

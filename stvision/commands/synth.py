@@ -7,6 +7,7 @@ import math
 import re
 from pathlib import Path
 
+from stvision.cli_options import deprecated_alias
 from stvision.errors import UserError
 from stvision.outputs import add_force_argument
 from stvision.tags import FAMILIES
@@ -22,7 +23,7 @@ DESCRIPTION = (
     "vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2; time at mid-exposure; x toward image-right, y up, "
     "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json. A DIR that "
     "exists and is not empty needs --force; the files are rendered in a staging folder and "
-    "moved into DIR only when all are complete."
+    "moved into DIR only when all are complete. "
     "--camera-shake-mrad/--camera-shake-mm shake the camera (a tripod resonance of 5-15 Hz "
     "plus a slow sway; the truth stays in plane coordinates, the camera's own motion goes to "
     "DIR/camera_motion.csv); --references N adds fixed reference tags spread over the view."
@@ -68,14 +69,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_video_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", "-o", required=True, metavar="DIR", help="output folder")
+    parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
-        "--duration",
+        "--duration-s",
+        dest="duration",
         type=arg_float(0, 3600, lo_open=True, unit="s"),
         default=5.0,
         metavar="S",
         help="video length in seconds",
     )
+    deprecated_alias(parser, "--duration", "--duration-s")
     parser.add_argument(
         "--fps",
         type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
@@ -94,46 +97,57 @@ def _add_video_options(parser: argparse.ArgumentParser) -> None:
         help="random seed (motion, textures, noise); same seed, same files",
     )
     parser.add_argument(
-        "--noise",
+        "--noise-grey",
+        dest="noise",
         type=arg_float(0, 100, unit="grey levels"),
         default=2.0,
         metavar="SIGMA",
         help="sensor noise standard deviation in grey levels (0..255 scale)",
     )
+    deprecated_alias(parser, "--noise", "--noise-grey")
     parser.add_argument(
-        "--exposure",
+        "--exposure-fraction",
+        dest="exposure",
         type=arg_float(0, 1, lo_open=True),
         default=0.5,
         metavar="F",
         help="exposure time as a fraction of the frame interval (0 < F <= 1)",
     )
+    deprecated_alias(parser, "--exposure", "--exposure-fraction")
 
 
 def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--tag-mm",
+        "--size-mm",
+        dest="tag_mm",
         type=arg_float(0, 2000, lo_open=True, unit="mm"),
         default=150.0,
         metavar="MM",
         help="edge of each tag's border square in mm (the outer black border of the classic "
         "families; ~75 px at 720p; <= ~200 fit)",
     )
+    deprecated_alias(parser, "--tag-mm", "--size-mm")
     parser.add_argument(
-        "--family", default="tag36h11", help=f"AprilTag family ({', '.join(FAMILIES)})"
+        "--family",
+        default="tag36h11",
+        help=f"AprilTag family ({', '.join(FAMILIES)})",
+        metavar="FAMILY",
     )
     parser.add_argument(
-        "--peak-mm",
+        "--peak-disp-mm",
+        dest="peak_mm",
         type=arg_float(0, 1000, unit="mm"),
         default=30.0,
         metavar="MM",
         help="peak table displacement of the synthetic record in mm",
     )
+    deprecated_alias(parser, "--peak-mm", "--peak-disp-mm")
     parser.add_argument(
         "--motion",
         metavar="FILE",
         default=None,
         help="table displacement CSV with columns time_s,disp_mm; without it, a synthetic "
-        "earthquake-like record made from --seed and --peak-mm",
+        "earthquake-like record made from --seed and --peak-disp-mm",
     )
     parser.add_argument(
         "--f1-hz",
@@ -143,7 +157,11 @@ def _add_scene_options(parser: argparse.ArgumentParser) -> None:
         help="first-mode frequency of the two-storey shear frame in Hz",
     )
     parser.add_argument(
-        "--zeta", type=arg_float(0, 2), default=0.03, help="modal damping ratio of the shear frame"
+        "--zeta",
+        type=arg_float(0, 2),
+        default=0.03,
+        help="modal damping ratio of the shear frame",
+        metavar="RATIO",
     )
     parser.add_argument(
         "--vertical-mm",
@@ -223,12 +241,12 @@ def run(args: argparse.Namespace) -> int:
     w, h = parse_resolution(args.resolution)
     occl = tuple(parse_occlusion(o) for o in args.occlude)
     if args.peak_mm < 0:
-        raise UserError(f"--peak-mm must be >= 0, got {args.peak_mm}")
+        raise UserError(f"--peak-disp-mm must be >= 0, got {args.peak_mm}")
     if args.duration > 3600:
-        raise UserError(f"--duration {args.duration} s is too long (max 3600 s)")
+        raise UserError(f"--duration-s {args.duration} s is too long (max 3600 s)")
     if args.duration * args.fps > _MAX_FRAMES:
         raise UserError(
-            f"--duration {args.duration:g} s at --fps {args.fps:g} is "
+            f"--duration-s {args.duration:g} s at --fps {args.fps:g} is "
             f"{args.duration * args.fps:.0f} frames (at most {_MAX_FRAMES})"
         )
     motion = MotionSpec(

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from stvision.cli_options import deprecated_alias
 from stvision.outputs import add_force_argument
 from stvision.validate import arg_float, arg_int
 
@@ -51,12 +52,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed", type=arg_int(0, 2**32 - 1), default=0, metavar="N", help="poses and noise seed"
     )
     parser.add_argument(
-        "--noise",
+        "--noise-grey",
+        dest="noise",
         type=arg_float(0, 255, unit="grey levels"),
         default=2.0,
         metavar="SIGMA",
         help="sensor noise standard deviation in grey levels",
     )
+    deprecated_alias(parser, "--noise", "--noise-grey")
     parser.add_argument(
         "--blur-px",
         type=arg_float(0, 50, unit="px"),
@@ -243,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
     if args.samples < 1 or args.samples > 8:
         raise InputError(f"--samples must be 1..8, got {args.samples}")
     if args.noise < 0 or args.blur_px < 0:
-        raise InputError("--noise and --blur-px must be >= 0")
+        raise InputError("--noise-grey and --blur-px must be >= 0")
     check_output_dir(args.out, inputs=[args.board, args.camera], force=args.force)
     board = load_board(args.board)
     camera = CameraModel.load(args.camera)

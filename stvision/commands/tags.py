@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
+from stvision.commands.board import add_paper_argument
 from stvision.outputs import add_force_argument
 from stvision.tags import FAMILIES
 from stvision.validate import arg_float, arg_int
@@ -29,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=arg_float(0, 2000, lo_open=True, unit="mm"),
         required=True,
         help="side of each tag's border square (the corners the detector reports), mm",
+        metavar="MM",
     )
     parser.add_argument("-o", "--output", required=True, metavar="tags.png", help="image to write")
     parser.add_argument(
@@ -36,11 +39,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=arg_float(0, 10_000, lo_open=True, unit="dots/inch"),
         default=300.0,
         help="printer resolution",
+        metavar="DPI",
     )
-    parser.add_argument("--family", default="tag36h11", help=f"tag family ({', '.join(FAMILIES)})")
     parser.add_argument(
-        "--columns", type=arg_int(1, 1000), default=None, help="tags per row (default: auto)"
+        "--family", default="tag36h11", help=f"tag family ({', '.join(FAMILIES)})", metavar="FAMILY"
     )
+    parser.add_argument(
+        "--columns",
+        type=arg_int(1, 1000),
+        default=None,
+        help="tags per row (default: auto)",
+        metavar="N",
+    )
+    add_paper_argument(parser)
     add_force_argument(parser)
 
 
@@ -157,7 +168,7 @@ def render_tags(
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvision.commands.board import check_image_output, write_png_dpi
+    from stvision.commands.board import check_image_output, paper_warning, write_png_dpi
 
     check_image_output(args.output, inputs=[], force=args.force)
     ids = parse_ids(args.ids)
@@ -168,4 +179,7 @@ def run(args: argparse.Namespace) -> int:
         f"{img.shape[1]}x{img.shape[0]} px at {args.dpi:g} dpi "
         f"({img.shape[1] * 25.4 / args.dpi:.1f} x {img.shape[0] * 25.4 / args.dpi:.1f} mm)"
     )
+    warn = paper_warning(img.shape[1] * 25.4 / args.dpi, img.shape[0] * 25.4 / args.dpi, args.paper)
+    if warn:
+        print(f"stvision tags: warning: {warn} (or fewer --columns)", file=sys.stderr)
     return 0

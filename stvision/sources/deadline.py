@@ -2,7 +2,7 @@
 
 :class:`Deadline` wraps the ``next`` of a frame loop: from ``t0 + duration_s`` on, a source
 that blocks (a camera that stopped sending, a pacing loop that cannot keep up) is
-interrupted with :class:`SourceSilent`, so ``stvision live --duration`` ends on time.
+interrupted with :class:`SourceSilent`, so ``stvision live --duration-s`` ends on time.
 
 References
 ----------
