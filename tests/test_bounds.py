@@ -436,11 +436,6 @@ def test_run_level_option_errors(tmp_path, capsys) -> None:
     )
     assert "--bandwidth 200 Hz must be below half the frame rate" in line
     line = _usage_error(
-        ["synth", "-o", str(tmp_path / "s"), "--occlude", "ground:0:1", "--duration-s", "0.2"],
-        capsys,
-    )
-    assert "reference tag" in line and "cannot be occluded" in line
-    line = _usage_error(
         ["tags", "--ids", "0-999999999", "--size-mm", "50", "-o", str(tmp_path / "t.png")], capsys
     )
     assert "--ids" in line

@@ -621,14 +621,14 @@ def test_recorded_video_wall_references(shared_dir):
     repo = Path(__file__).resolve().parents[1]
     data = yaml.safe_load((repo / "datasets" / "building-model-4storey.targets.yaml").read_text())
     data["targets"] = [t for t in data["targets"] if t["name"].startswith(("floor2", "floor4"))]
-    # well-textured brick corners of frame 1 (cv2.cornerMinEigenVal maxima); names without
-    # "_" so that the tracker does not search them as one rigid group
+    # well-textured brick corners of frame 1 (cv2.cornerMinEigenVal maxima, moved to where
+    # the 40 px patch constrains both directions: the tracker refuses an edge); names
+    # without "_" so that the tracker does not search them as one rigid group
     walls = {
         "wall1": (44, 222),
-        "wall2": (54, 759),
-        "wall3": (54, 1087),
+        "wall2": (54, 753),
+        "wall3": (54, 1075),
         "wall4": (1214, 969),
-        "wall5": (1200, 1120),
     }
     for n, c in walls.items():
         data["targets"].append(

@@ -20,6 +20,7 @@ from stvision.feedback_client import FeedbackReceiver
 from stvision.live import run_live
 from stvision.recording import read_messages, read_metadata, read_recording
 from stvision.records import Frame
+from stvision.sinks.mcap import TOPIC_PREFIX
 from stvision.sources import paced
 from stvision.synth.sources import periodic_synthetic_clip, synthetic_camera
 
@@ -116,7 +117,10 @@ def test_end_to_end_accuracy_eos_and_recording(clip, tmp_path: Path) -> None:
     assert rep.latency_ms["n"] == n - rep.startup_frames and rep.latency_ms["median"] > 0
     # the recording: complete, one message per frame and target, metadata
     r = read_recording(rec)
-    assert r.complete and len(r.messages) == n * len(names) == rep.mcap_messages
+    states = [m for m in r.messages if r.channels[m.channel_id].topic.startswith(TOPIC_PREFIX)]
+    # (besides the states, the run's warnings - e.g. falling behind on a loaded machine - are
+    # foxglove.Log messages on their own topic)
+    assert r.complete and len(states) == n * len(names) and len(r.messages) == rep.mcap_messages
     md = read_metadata(rec)
     assert md["targets"]["names"] == ",".join(names) and "camera_matrix" in md["camera"]
     frames = sorted({m["frame"] for _, _, m in read_messages(rec)})

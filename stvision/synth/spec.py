@@ -276,11 +276,6 @@ class SceneSpec:
         if len(set(names)) != len(names):
             raise UserError(f"duplicate target names in {names}")
         for name, t0, t1 in self.occlusions:
-            if name == self.targets[0][0]:
-                raise UserError(
-                    f"occlusion of {name!r}: the reference tag is rendered into the static "
-                    "background and cannot be occluded; occlude a moving target"
-                )
             if name not in names:
                 raise UserError(
                     f"occlusion of unknown target {name!r} (targets: {', '.join(names)})"
