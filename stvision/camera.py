@@ -338,7 +338,7 @@ class CameraModel:
             raise InputError(f"camera file {path} is {why} (OpenCV or ROS camera YAML expected)")
         head = text[:64].lstrip()
         if head.startswith(("%YAML", "<?xml", "{")):
-            fields = _read_filestorage(path)
+            fields = _read_filestorage(path, text)
         else:
             fields = _read_ros(path, text)
         try:
@@ -479,55 +479,47 @@ def _check_matrix(K: np.ndarray, width: int, height: int) -> None:
         raise InputError("camera matrix must have positive focal lengths")
     finite("camera_matrix fx", K[0, 0], 0, _MAX_FOCAL_PX, lo_open=True, unit="px")
     finite("camera_matrix fy", K[1, 1], 0, _MAX_FOCAL_PX, lo_open=True, unit="px")
-    finite("camera_matrix skew", K[0, 1], -K[0, 0], K[0, 0], unit="px")
+    if K[0, 1] != 0:
+        # OpenCV's distortion model (undistortPoints, projectPoints, calibrateCamera) has no
+        # skew: a nonzero one would be ignored on one side of every mapping
+        raise InputError(
+            f"camera_matrix skew must be 0 (got {K[0, 1]:g} px): OpenCV's camera model, "
+            "which stvision uses, has none; recalibrate without a skew term"
+        )
     # the principal point near the image (within one image size of it)
     finite("camera_matrix cx", K[0, 2], -width, 2 * width, unit="px")
     finite("camera_matrix cy", K[1, 2], -height, 2 * height, unit="px")
 
 
-def _read_filestorage(path: Path) -> dict[str, Any]:
-    """The fields of an OpenCV FileStorage camera file (keyword arguments of CameraModel)."""
-    import cv2
+def _read_filestorage(path: Path, text: str) -> dict[str, Any]:
+    """The fields of an OpenCV FileStorage camera file (keyword arguments of CameraModel),
+    read by :func:`stvision.filestorage.read_filestorage` (never ``cv2.FileStorage``, whose
+    parser aborts the process on some malformed files)."""
+    from stvision.filestorage import read_filestorage
 
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as exc:
-        msg = getattr(exc, "err", "") or "not OpenCV FileStorage YAML/XML/JSON"
-        raise InputError(f"cannot parse camera file {path}: {msg}") from None
-    try:
-        if not fs.isOpened():
-            raise InputError(f"cannot parse camera file {path}")
-        try:
-            return _filestorage_fields(path, fs)
-        except cv2.error as exc:  # a matrix whose data does not match rows x cols x dt
-            raise InputError(f"camera file {path}: malformed matrix ({exc.err})") from None
-    finally:
-        fs.release()
+    data = read_filestorage(path, text)
 
+    def number(key: str, where: Any = data, label: str | None = None) -> float:
+        if key not in where:
+            raise InputError(f"camera file {path} lacks '{label or key}'")
+        v = where[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise InputError(
+                f"camera file {path}: '{label or key}' must be a number, got {show(v)}"
+            )
+        return float(v)
 
-def _fs_number(path: Path, fs: Any, key: str) -> float:
-    node = fs.getNode(key)
-    if node.empty():
-        raise InputError(f"camera file {path} lacks '{key}'")
-    if not (node.isInt() or node.isReal()):
-        raise InputError(f"camera file {path}: '{key}' must be a number")
-    return node.real()
+    def matrix(key: str) -> np.ndarray:
+        m = data[key]
+        if not isinstance(m, np.ndarray) or m.ndim != 2:
+            raise InputError(f"camera file {path}: '{key}' is not a matrix (!!opencv-matrix)")
+        return m
 
-
-def _fs_matrix(path: Path, fs: Any, key: str) -> np.ndarray:
-    node = fs.getNode(key)
-    m = node.mat() if node.isMap() else None
-    if m is None:
-        raise InputError(f"camera file {path}: '{key}' is not a matrix (!!opencv-matrix)")
-    return np.asarray(m, dtype=np.float64)
-
-
-def _filestorage_fields(path: Path, fs: Any) -> dict[str, Any]:
-    width = _fs_number(path, fs, "image_width")
-    height = _fs_number(path, fs, "image_height")
-    if fs.getNode("camera_matrix").empty():
+    width = number("image_width")
+    height = number("image_height")
+    if "camera_matrix" not in data:
         raise InputError(f"camera file {path} lacks 'camera_matrix'")
-    K = _fs_matrix(path, fs, "camera_matrix")
+    K = matrix("camera_matrix")
     if K.shape != (3, 3):
         raise InputError(f"camera file {path}: 'camera_matrix' must be a 3x3 matrix")
     out: dict[str, Any] = {
@@ -535,36 +527,27 @@ def _filestorage_fields(path: Path, fs: Any) -> dict[str, Any]:
         "height": integer(f"camera file {path}: image_height", height, 1, _MAX_SIZE_PX),
         "K": K,
     }
-    if not fs.getNode("distortion_coefficients").empty():
-        out["dist"] = _fs_matrix(path, fs, "distortion_coefficients").ravel()
-    mnode = fs.getNode("distortion_model")
-    if not mnode.empty():
-        out["model"] = _model(path, mnode.string() if mnode.isString() else mnode.real())
-    if not fs.getNode("rms_px").empty():
-        out["rms_px"] = _fs_number(path, fs, "rms_px")
-    snode = fs.getNode("std_intrinsics")
-    if not snode.empty():
-        if not snode.isMap():
+    if "distortion_coefficients" in data:
+        out["dist"] = matrix("distortion_coefficients").ravel()
+    if "distortion_model" in data:
+        out["model"] = _model(path, data["distortion_model"])
+    if "rms_px" in data:
+        out["rms_px"] = number("rms_px")
+    if "std_intrinsics" in data:
+        std = data["std_intrinsics"]
+        if not isinstance(std, dict):
             raise InputError(f"camera file {path}: 'std_intrinsics' must be a map")
-        out["std_intrinsics"] = {k: _std_value(path, k, snode.getNode(k)) for k in snode.keys()}
+        out["std_intrinsics"] = {k: number(k, std, f"std_intrinsics.{k}") for k in std}
     meta: dict[str, Any] = {}
-    root = fs.root()
-    for key in root.keys():
+    for key, v in data.items():
         if key in _KNOWN_KEYS:
             continue
-        node = root.getNode(key)
-        if node.isString():
-            meta[key] = node.string()
-        elif node.isReal() or node.isInt():
-            meta[key] = node.real()
+        if isinstance(v, str):
+            meta[key] = v
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            meta[key] = float(v)
     out["meta"] = meta
     return out
-
-
-def _std_value(path: Path, key: str, node: Any) -> float:
-    if not (node.isInt() or node.isReal()):
-        raise InputError(f"camera file {path}: 'std_intrinsics.{key}' must be a number")
-    return node.real()
 
 
 _KNOWN_KEYS = {

@@ -125,7 +125,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="rest window (s): displacement relative to its mean",
     )
     deprecated_alias(parser, "--rest", "--rest-s")
-    parser.add_argument("--out-dir", metavar="DIR", help="one result per video in DIR")
+    parser.add_argument(
+        "--out-dir",
+        metavar="DIR",
+        help="one result per video in DIR, with DIR/manifest.json: a re-run skips the videos "
+        "done and retries the others",
+    )
+    parser.add_argument(
+        "--cluster",
+        metavar="tcp://HOST:PORT",
+        help="with --out-dir: run the videos on this Dask scheduler's workers (needs the "
+        "'distributed' package; the workers must see the files at the same paths; see "
+        "docs/campaigns.md)",
+    )
+    parser.add_argument(
+        "--cluster-timeout-s",
+        type=arg_float(0, 3600, lo_open=True, unit="s"),
+        default=10.0,
+        metavar="S",
+        help="how long to wait for the --cluster scheduler to answer",
+    )
     parser.add_argument(
         "--jobs",
         type=arg_int(1, 256),
@@ -466,7 +485,10 @@ def _worker(video: str, kwargs: dict[str, Any]) -> tuple[str, int, str]:
         cv2.setNumThreads(1)
     except Exception:  # pragma: no cover
         pass
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    import threading
+
+    if threading.current_thread() is threading.main_thread():  # (a Dask worker's thread)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         text, code = extract_one(video, **kwargs)
         return video, code, text
@@ -483,11 +505,15 @@ def run(args: argparse.Namespace) -> int:
     if not multi:
         if len(videos) > 1:
             raise UserError("several videos need --out-dir DIR (one result per video)")
+        if args.cluster:
+            raise UserError("--cluster needs --out-dir DIR (the campaign's folder)")
         if not args.output:
             raise UserError("give -o result.csv (or --out-dir DIR)")
     else:
         if args.output:
             raise UserError("-o and --out-dir exclude each other")
+        if args.cluster and args.mcap_images:
+            raise UserError("--mcap-images needs --jobs 1 without --cluster")
         if args.mcap or args.plot:
             raise UserError("with --out-dir, --mcap and --plot are switches (no file name)")
         if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
@@ -526,49 +552,76 @@ def run(args: argparse.Namespace) -> int:
         mcap_images_hz=args.mcap_images,
         camera_motion=args.camera_motion,
     )
-    # every output of every video is checked before the first one starts
-    for v in videos:
-        check_extract_outputs(
-            videos,
-            _outputs(v, args, multi),
-            targets=args.targets,
-            camera=args.camera,
-            force=args.force,
-        )
     tty = sys.stderr.isatty() and not args.no_progress
-    if not multi or (args.jobs == 1 and len(videos) == 1):
+    if not multi:
         outs = _outputs(videos[0], args, multi)
+        check_extract_outputs(
+            videos, outs, targets=args.targets, camera=args.camera, force=args.force
+        )
         # one video: --jobs N splits it into N segments tracked in parallel
         text, code = extract_one(videos[0], outputs=outs, progress=tty, jobs=args.jobs, **kwargs)
         print(text)
         return code
-    # several videos: in parallel processes (or one after another with --jobs 1)
-    worst = 0
-    jobs = [(v, {**kwargs, "outputs": _outputs(v, args, True), "progress": False}) for v in videos]
-    if args.jobs == 1:
-        results = (_worker(v, kw) for v, kw in jobs)
-        for video, code, text in results:
-            print(text if code in (0, 130) else f"{video}: {text}")
-            worst = max(worst, code)
-        return worst
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    return _campaign(args, videos, kwargs, tty)
 
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(args.jobs, len(videos)), mp_context=ctx) as ex:
-        futs = {ex.submit(_worker, v, kw): v for v, kw in jobs}
-        try:
-            for fut in as_completed(futs):
-                video, code, text = fut.result()
-                print(text if code in (0, 130) else f"{video}: {text}", flush=True)
-                worst = max(worst, code)
-        except KeyboardInterrupt:
-            # workers got the signal too: each writes what it measured; wait for them
-            for fut in futs:
-                try:
-                    video, code, text = fut.result()
-                    print(text, flush=True)
-                except Exception:  # pragma: no cover
-                    pass
-            return 130
-    return worst
+
+def _files(outputs: dict[str, Path | None]) -> list[Path]:
+    """Every file a video's extraction may write (its camera motion beside the CSV too)."""
+    files = [p for p in outputs.values() if p is not None]
+    if outputs.get("csv") is not None:
+        files.append(camera_motion_path(outputs["csv"]))
+    return files
+
+
+def _campaign(
+    args: argparse.Namespace, videos: list[str], kwargs: dict[str, Any], tty: bool
+) -> int:
+    """``--out-dir``: every video into DIR, resumable through DIR's manifest, locally or on a
+    Dask cluster (:mod:`stvision.campaign`)."""
+    from stvision.campaign import Manifest, connect, fingerprint, options_key, run_videos
+
+    manifest = Manifest.load(args.out_dir)
+    key = options_key(
+        {k: v for k, v in kwargs.items() if k != "force"}, files=[args.targets, args.camera]
+    )
+    one = len(videos) == 1
+    jobs = []
+    for v in videos:
+        outs = _outputs(v, args, True)
+        if manifest.is_done(v, fingerprint(v), key):
+            jobs.append((v, {}))  # skipped by run_videos
+            continue
+        # outputs an earlier run of this campaign wrote (an interrupted video's partial
+        # result) are replaced without --force; any other existing file needs it
+        owned = all(manifest.owns(p) for p in _files(outs) if p.exists())
+        force = args.force or owned
+        check_extract_outputs(videos, outs, targets=args.targets, camera=args.camera, force=force)
+        kw = {**kwargs, "force": force, "outputs": outs, "progress": tty and one}
+        if one and not args.cluster:
+            kw["jobs"] = args.jobs  # one video: --jobs N splits it into segments
+        jobs.append((v, kw))
+
+    def outputs_of(v: str) -> list[str]:
+        return [str(p) for p in _files(_outputs(v, args, True))]
+
+    client = connect(args.cluster, args.cluster_timeout_s) if args.cluster else None
+    try:
+        code = run_videos(
+            _worker,
+            jobs,
+            manifest,
+            options=key,
+            outputs_of=outputs_of,
+            processes=1 if one else args.jobs,
+            client=client,
+            report=lambda text: print(text, flush=True),
+        )
+    finally:
+        if client is not None:
+            client.close()
+    c = manifest.counts()
+    print(
+        f"campaign {manifest.path}: "
+        + ", ".join(f"{c[s]} {s}" for s in ("done", "interrupted", "failed") if s in c)
+    )
+    return code

@@ -123,7 +123,7 @@ def smooth_many(
     work = [(t_s, *inputs[j], jobs[j]) for j in keys]
     n = min(len(keys), workers if workers is not None else (os.cpu_count() or 1))
     n = min(n, workers_fitting_memory(len(t_s)))
-    if n > 1:
+    if n > 1 and not mp.current_process().daemon:  # (a daemon, e.g. a Dask worker, has none)
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with ProcessPoolExecutor(
             max_workers=n, mp_context=ctx, initializer=one_blas_thread
