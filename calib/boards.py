@@ -31,6 +31,9 @@ Frames
 Rendering is exact: each board is a list of axis-aligned black/white rectangles in the print
 frame, rasterised by exact pixel-area coverage (no staircase, any resolution), so a printed
 board at ``dpi`` has its edges exactly where the object points say.
+
+(About 660 lines: the four board kinds share one parser, one rectangle rasteriser and one
+set of object points; split by kind they would repeat the file format's checks.)
 """
 
 from __future__ import annotations

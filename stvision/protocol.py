@@ -72,6 +72,9 @@ Clocks: ``t_capture_ns`` and ``t_publish_ns`` are ``CLOCK_MONOTONIC`` of the pub
 host, so ``receive_time - t_capture_ns`` is the end-to-end latency when the receiver runs
 on the same host (``time.monotonic_ns()`` / ``clock_gettime(CLOCK_MONOTONIC)``); across
 hosts use ``t_wall_ns`` with synchronised clocks (PTP/NTP).
+
+(About 630 lines: the datagram layout, its encoder, decoder and CRC/HMAC are one wire
+format, kept in one file beside its C twin ``stvision_feedback.h``.)
 """
 
 from __future__ import annotations

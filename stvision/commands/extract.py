@@ -562,66 +562,6 @@ def run(args: argparse.Namespace) -> int:
         text, code = extract_one(videos[0], outputs=outs, progress=tty, jobs=args.jobs, **kwargs)
         print(text)
         return code
-    return _campaign(args, videos, kwargs, tty)
+    from stvision.commands._campaign import run_campaign
 
-
-def _files(outputs: dict[str, Path | None]) -> list[Path]:
-    """Every file a video's extraction may write (its camera motion beside the CSV too)."""
-    files = [p for p in outputs.values() if p is not None]
-    if outputs.get("csv") is not None:
-        files.append(camera_motion_path(outputs["csv"]))
-    return files
-
-
-def _campaign(
-    args: argparse.Namespace, videos: list[str], kwargs: dict[str, Any], tty: bool
-) -> int:
-    """``--out-dir``: every video into DIR, resumable through DIR's manifest, locally or on a
-    Dask cluster (:mod:`stvision.campaign`)."""
-    from stvision.campaign import Manifest, connect, fingerprint, options_key, run_videos
-
-    manifest = Manifest.load(args.out_dir)
-    key = options_key(
-        {k: v for k, v in kwargs.items() if k != "force"}, files=[args.targets, args.camera]
-    )
-    one = len(videos) == 1
-    jobs = []
-    for v in videos:
-        outs = _outputs(v, args, True)
-        if manifest.is_done(v, fingerprint(v), key):
-            jobs.append((v, {}))  # skipped by run_videos
-            continue
-        # outputs an earlier run of this campaign wrote (an interrupted video's partial
-        # result) are replaced without --force; any other existing file needs it
-        owned = all(manifest.owns(p) for p in _files(outs) if p.exists())
-        force = args.force or owned
-        check_extract_outputs(videos, outs, targets=args.targets, camera=args.camera, force=force)
-        kw = {**kwargs, "force": force, "outputs": outs, "progress": tty and one}
-        if one and not args.cluster:
-            kw["jobs"] = args.jobs  # one video: --jobs N splits it into segments
-        jobs.append((v, kw))
-
-    def outputs_of(v: str) -> list[str]:
-        return [str(p) for p in _files(_outputs(v, args, True))]
-
-    client = connect(args.cluster, args.cluster_timeout_s) if args.cluster else None
-    try:
-        code = run_videos(
-            _worker,
-            jobs,
-            manifest,
-            options=key,
-            outputs_of=outputs_of,
-            processes=1 if one else args.jobs,
-            client=client,
-            report=lambda text: print(text, flush=True),
-        )
-    finally:
-        if client is not None:
-            client.close()
-    c = manifest.counts()
-    print(
-        f"campaign {manifest.path}: "
-        + ", ".join(f"{c[s]} {s}" for s in ("done", "interrupted", "failed") if s in c)
-    )
-    return code
+    return run_campaign(args, videos, kwargs, tty)
