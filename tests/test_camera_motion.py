@@ -248,6 +248,34 @@ def test_glued_reference_is_named_and_excluded():
     assert inconsistent_references(pts, obs2, w2) == {}
 
 
+def test_reference_that_moves_for_a_while_only_is_excluded():
+    """A reference whose track latches onto something moving for the last sixth of the
+    record (the specimen passing over it): diluted in the whole record's RMS, caught by the
+    windowed test; the shaking camera alone flags nothing."""
+    motion = body_motion(360, 0.3, 0.3, seed=6)
+    refs = dict(REFS)
+    mapper = mapper_at_rest()
+    uv, cn, ok = observe(motion, refs, 0.01)
+    t = np.arange(len(motion)) / FS
+    late = t >= t[-1] * 5 / 6
+    # 6 mm sideways (~3 px; the whole-record test alone misses it up to ~9 mm), ramped in
+    # over 10 frames, then held with the latch
+    d = np.zeros((len(t), 2))
+    d[late, 0] = 6.0 * np.minimum(1.0, np.arange(late.sum()) / 10.0)
+    for i, m in enumerate(motion):
+        c = np.asarray(refs["ref2"]) + d[i]
+        cn[i, 2] = project(tag_corners_mm(tuple(c)), m)
+        uv[i, 2] = project(c[None], m)[0]
+    rest = np.arange(len(t)) < 30
+    pts = fixed_points(list(refs), uv, cn, ok, rest, ImageModel(CAM), plane_G=mapper.plane_matrix())
+    cov = np.broadcast_to(np.eye(2) * 1e-4, uv.shape + (2,)).copy()
+    obs, w = pts.observe(uv, cn, cov, ok, list(refs))
+    assert list(inconsistent_references(pts, obs, w)) == ["ref2"]
+    uv2, cn2, _ = observe(motion, refs, 0.01)
+    obs2, w2 = pts.observe(uv2, cn2, cov, ok, list(refs))
+    assert inconsistent_references(pts, obs2, w2) == {}
+
+
 def test_occluded_and_lost_references():
     """References hidden for a while: the one left carries on (fewer degrees of freedom, a
     larger uncertainty);

@@ -342,9 +342,18 @@ def inconsistent_references(
                 float(np.sqrt(np.mean(np.sum(rb**2, axis=1)))),
             )
             dist = float(np.linalg.norm(centre[a] - centre[b]))
-            allowed = margin * (dist + 0.1) * own + 6.0 * np.hypot(noise[a], noise[b]) + 0.05 / f
+            floor = 6.0 * np.hypot(noise[a], noise[b]) + 0.05 / f
+            allowed = margin * (dist + 0.1) * own + floor
             info[(a, b)] = (diff * f, allowed * f)
             bad_pair[a, b] = bad_pair[b, a] = diff > allowed
+            if not bad_pair[a, b]:
+                # a reference that moves for a while only (a track that latches onto the
+                # specimen passing over it) is diluted in the whole record's RMS: the same
+                # test on windows of the record
+                wd, wa = _worst_window(ra, rb, margin * (dist + 0.1), floor)
+                if wd > wa:
+                    info[(a, b)] = (wd * f, wa * f)
+                    bad_pair[a, b] = bad_pair[b, a] = True
     out: dict[str, str] = {}
     partners = [
         [b for b in range(R) if b != a and ((min(a, b), max(a, b)) in info)] for a in range(R)
@@ -365,6 +374,34 @@ def inconsistent_references(
             )
         )
     return out
+
+
+#: Window of the windowed consistency test (valid samples; at least a tenth of the record).
+CONSISTENCY_WINDOW = 30
+
+
+def _worst_window(
+    ra: np.ndarray, rb: np.ndarray, gain: float, floor: float
+) -> tuple[float, float]:
+    """The window of ``ra``/``rb`` (shifts of two references about their record medians)
+    whose RMS difference most exceeds what camera motion explains there (``gain`` times the
+    smaller own RMS motion, plus ``floor``); returns ``(difference, allowed)`` of it."""
+    n = len(ra)
+    w = max(CONSISTENCY_WINDOW, n // 10)
+    if n < 2 * w:
+        return 0.0, 1.0
+    best = (0.0, 1.0)
+    for s in range(0, n - w + 1, max(1, w // 2)):
+        da, db = ra[s : s + w], rb[s : s + w]
+        diff = float(np.sqrt(np.mean(np.sum((da - db) ** 2, axis=1))))
+        own = min(
+            float(np.sqrt(np.mean(np.sum(da**2, axis=1)))),
+            float(np.sqrt(np.mean(np.sum(db**2, axis=1)))),
+        )
+        allowed = gain * own + floor
+        if diff - allowed > best[0] - best[1]:
+            best = (diff, allowed)
+    return best
 
 
 def target_jacobians(X_targets: np.ndarray, z_c: float) -> np.ndarray:
