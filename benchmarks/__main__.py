@@ -30,6 +30,7 @@ ORDER = [
     "estimate",
     "controller",
     "live",
+    "latency",
     "loop",
 ]
 
