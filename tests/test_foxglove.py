@@ -131,6 +131,14 @@ def test_extract_records_images_whose_outlines_are_where_the_tags_are(scene, tmp
             assert d < 0.6
 
 
+def _wait_subscribed(view, n: int, timeout_s: float = 20.0) -> None:
+    """Until the server has the client's ``n`` subscriptions (a loaded machine is slow)."""
+    t_end = time.monotonic() + timeout_s
+    while view.subscribed() < n and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert view.subscribed() >= n
+
+
 def test_live_view_serves_the_channels_on_loopback() -> None:
     pytest.importorskip("foxglove")
     from stvision.sinks.foxglove_ws import FoxgloveLive, ProbeClient
@@ -144,7 +152,7 @@ def test_live_view_serves_the_channels_on_loopback() -> None:
                 time.sleep(0.02)
             topics = {c["topic"] for c in client.channels.values()}
             assert {topic_for(n) for n in NAMES} | set(fx.SCHEMAS) <= topics
-            time.sleep(0.3)  # the subscriptions reach the server
+            _wait_subscribed(view, len(client.channels))  # the subscriptions reach the server
             img = np.tile(np.arange(64, dtype=np.uint8), (48, 1))
             for i in range(40):
                 fb = _fb(i)
@@ -191,7 +199,7 @@ def test_live_view_sends_states_at_most_states_hz() -> None:
             t_end = time.monotonic() + 5
             while len(client.channels) < 6 and time.monotonic() < t_end:
                 time.sleep(0.02)
-            time.sleep(0.3)
+            _wait_subscribed(view, len(client.channels))
             for i in range(240):  # one second of a 240 frames/s stream
                 t = i / 240
                 st = {n: State(i, t, n, 1.0, 2.0) for n in NAMES}

@@ -143,6 +143,11 @@ class FoxgloveLive:
         self._closed = False
         log.info("Foxglove live view on ws://%s:%d", host, self.port)
 
+    def subscribed(self) -> int:
+        """How many of the view's channels a client subscribed to (states and JSON)."""
+        chans = [*self._states.values(), *self._json.values()]
+        return sum(1 for ch in chans if ch.has_sinks())
+
     @property
     def url(self) -> str:
         """The WebSocket URL a Foxglove client connects to."""
