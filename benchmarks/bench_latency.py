@@ -4,7 +4,8 @@
 benchmark's receiver decodes the datagrams itself from the layout documented in
 docs/live.md (``struct``, not :mod:`stvision.protocol`) and takes, for every datagram with a
 valid target after the start-up, ``CLOCK_MONOTONIC at receipt - t_capture_ns`` (one host, one
-clock). Sources: the synthetic camera (720p, 4 tags) and an uncompressed AVI replayed with
+clock) of every datagram from half a second after the first valid one on (valid or not: a
+stale frame's latency counts). Sources: the synthetic camera (720p, 4 tags) and an uncompressed AVI replayed with
 ``--realtime`` (640x360), at 60, 120 and 240 frames/s. The anchor is the sender's own figure
 (capture -> ``sendto``, from its summary) in the same run; the UDP hop lies between the two.
 """
@@ -87,8 +88,10 @@ def _session(source: list[str], fps: int, seconds: float) -> dict:
         out.update(median=np.nan, p99=np.nan, lost=-1, n=0)
         return out
     t0 = rec[ok[0], 0]
-    steady = rec[(rec[:, 0] >= t0 + SETTLE_S * 1e9) & (rec[:, 3] == 1)]
+    # every datagram after the start-up, valid or not: a stale frame's latency is real too
+    steady = rec[rec[:, 0] >= t0 + SETTLE_S * 1e9]
     lat_ms = (steady[:, 0] - steady[:, 1]) * 1e-6
+    out["valid"] = int(np.count_nonzero(steady[:, 3]))
     seqs = rec[:, 2]
     out.update(
         median=float(np.median(lat_ms)) if len(lat_ms) else np.nan,
@@ -137,11 +140,13 @@ def _rows(bench: str, s: dict, fps: int, seconds: float) -> list[dict]:
         },
         {
             "benchmark": bench,
-            "metric": "steady-state datagrams with a valid target; lost (sequence gaps)",
-            "ours": f"{s['n']}; {s['lost']}",
+            "metric": "steady-state datagrams (with a valid target); lost (sequence gaps)",
+            "ours": f"{s['n']} ({s.get('valid', 0)}); {s['lost']}",
             "anchor": f"~{expected} frames due",
-            "target": ">= 95 % of due; 0 lost",
-            "pass": bool(s["n"] >= 0.95 * expected and s["lost"] == 0),
+            "target": ">= 95 % of due, all valid; 0 lost",
+            "pass": bool(
+                s["n"] >= 0.95 * expected and s.get("valid", 0) == s["n"] and s["lost"] == 0
+            ),
         },
     ]
 
