@@ -2,10 +2,10 @@
 
 `stvision live` runs as its own process (as in the lab), publishing to 127.0.0.1; this
 benchmark's receiver decodes the datagrams itself from the layout documented in
-docs/live.md (``struct``, not :mod:`stvision.protocol`) and takes, for every datagram with a
-valid target after the start-up, ``CLOCK_MONOTONIC at receipt - t_capture_ns`` (one host, one
-clock) of every datagram from half a second after the first valid one on (valid or not: a
-stale frame's latency counts). Sources: the synthetic camera (720p, 4 tags) and an uncompressed AVI replayed with
+docs/live.md (``struct``, not :mod:`stvision.protocol`) and takes
+``CLOCK_MONOTONIC at receipt - t_capture_ns`` (one host, one clock) of every datagram from
+half a second after the first valid one on (valid or not: a stale frame's latency counts).
+Sources: the synthetic camera (720p, 4 tags) and an uncompressed AVI replayed with
 ``--realtime`` (640x360), at 60, 120 and 240 frames/s. The anchor is the sender's own figure
 (capture -> ``sendto``, from its summary) in the same run; the UDP hop lies between the two.
 """
