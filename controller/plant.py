@@ -17,8 +17,9 @@ Servo-hydraulic table with a specimen (:class:`ServoHydraulicTable`)
         Q = Q_cmd - K_ce P                          flow-pressure coefficient (incl. leakage)
         Q = A v_t + C_h dP/dt                       oil-column compressibility, C_h = V/(4 beta)
         m_t a_t = A P - c_t v_t - F_b               table (piston + platen) mass, damping
-        F_b = k_1 (d_t - d_1) + c_1 (v_t - v_1)     base shear of a two-storey shear frame
-        m_1 a_1 = F_b - k_2 (d_1 - d_2) - c_2 (v_1 - v_2),   m_2 a_2 = k_2 (d_1 - d_2) + ...
+        F_b = k_1 (d_t - d_1) + c_1 (v_t - v_1)     base shear of an n-storey shear frame
+        m_i a_i = S_i - S_{i+1},  S_i = k_i (d_{i-1} - d_i) + c_i (v_{i-1} - v_i)
+                                                    (storey shears, d_0 = d_t, S_{n+1} = 0)
 
     **Which mode of eq. (15) is the oil column.** Eq. (15) has an integrator, pole pairs at
     21.0 Hz (zeta 0.71), 32.3 Hz (zeta 0.061) and 46.0 Hz (zeta 0.17), a real zero at 8.1 Hz
@@ -38,21 +39,26 @@ Servo-hydraulic table with a specimen (:class:`ServoHydraulicTable`)
     degree requirement from 0.5 to 20 Hz (see :func:`bode_overlay`).
 
 Internally the servo-hydraulic model works in SI units (m, kg, N, Pa); the public outputs are
-in mm. Model mismatch for benchmarks: ``mass_factor`` scales the specimen masses and
-``gain_factor`` the valve gain ``K_q``; controllers are designed on the nominal eq. (15).
+in mm. The specimen is a :class:`controller.specimen.ShearFrame` (built in: ``two-storey``;
+any n-storey frame from a specimen file). Model mismatch for benchmarks: ``mass_factor``,
+``stiffness_factor`` and ``damping_factor`` scale the specimen's masses, storey stiffnesses
+and storey dampings, ``gain_factor`` the valve gain ``K_q``; the controllers know none of
+them (they are designed on the nominal eq. 15 and see the specimen only through the
+floors' measured motion).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import scipy.linalg
 import scipy.signal
 
+from controller.specimen import ShearFrame, two_storey
 from stvision.errors import UserError
 
 __all__ = [
@@ -60,7 +66,7 @@ __all__ = [
     "EQ15_DEN",
     "EQ16_NUM",
     "EQ16_DEN",
-    "FrameParams",
+    "BUILTIN_SPECIMENS",
     "HydraulicParams",
     "Plant",
     "PlantOutputs",
@@ -69,6 +75,7 @@ __all__ = [
     "StrokeExceeded",
     "eq15_tf",
     "make_plant",
+    "resolve_specimen",
     "split_eq15",
     "zoh",
     "bode_overlay",
@@ -124,35 +131,42 @@ def zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarr
 class PlantOutputs:
     """Kinematic outputs of a plant at the current sample (mm, mm/s, mm/s^2).
 
-    Floors are NaN for the bare table. ``force_N`` is the actuator force ``A P`` (NaN when
-    the model has none).
+    ``floors`` holds, floor by floor from the bottom, ``(d_i, v_i, a_i)`` flattened (empty
+    for the bare table). ``force_N`` is the actuator force ``A P`` (NaN when the model has
+    none). ``d1_mm`` ... ``a2_mm_s2`` are floors 1 and 2 (NaN when absent).
     """
 
     d_mm: float
     v_mm_s: float
     a_mm_s2: float
-    d1_mm: float = math.nan
-    v1_mm_s: float = math.nan
-    a1_mm_s2: float = math.nan
-    d2_mm: float = math.nan
-    v2_mm_s: float = math.nan
-    a2_mm_s2: float = math.nan
+    floors: tuple[float, ...] = ()
     force_N: float = math.nan
 
-    def kinematics(self) -> tuple[float, ...]:
-        """Table, floor 1 and floor 2 displacement, velocity and acceleration, in the order
-        of :data:`controller.results.OUTPUT_NAMES`."""
-        return (
-            self.d_mm,
-            self.v_mm_s,
-            self.a_mm_s2,
-            self.d1_mm,
-            self.v1_mm_s,
-            self.a1_mm_s2,
-            self.d2_mm,
-            self.v2_mm_s,
-            self.a2_mm_s2,
-        )
+    @property
+    def n_floors(self) -> int:
+        return len(self.floors) // 3
+
+    def floor(self, i: int) -> tuple[float, float, float]:
+        """``(d, v, a)`` of floor ``i`` (1 = bottom); NaNs if there is no such floor."""
+        j = 3 * (i - 1)
+        if i < 1 or j + 3 > len(self.floors):
+            return (math.nan, math.nan, math.nan)
+        f = self.floors
+        return (f[j], f[j + 1], f[j + 2])
+
+    d1_mm = property(lambda self: self.floor(1)[0])
+    v1_mm_s = property(lambda self: self.floor(1)[1])
+    a1_mm_s2 = property(lambda self: self.floor(1)[2])
+    d2_mm = property(lambda self: self.floor(2)[0])
+    v2_mm_s = property(lambda self: self.floor(2)[1])
+    a2_mm_s2 = property(lambda self: self.floor(2)[2])
+
+    def kinematics(self, min_floors: int = 2) -> tuple[float, ...]:
+        """Table, then each floor's displacement, velocity and acceleration, padded with NaN
+        to at least ``min_floors`` floors (the columns of
+        :func:`controller.results.output_names`)."""
+        pad = 3 * max(0, min_floors - self.n_floors)
+        return (self.d_mm, self.v_mm_s, self.a_mm_s2, *self.floors) + (math.nan,) * pad
 
 
 class Plant(Protocol):
@@ -280,34 +294,6 @@ class HydraulicParams:
     v_max_mm_s: float | None = None  # optional hard velocity limit (flow saturation)
 
 
-@dataclass(frozen=True, slots=True)
-class FrameParams:
-    """Two-storey shear frame (SI units).
-
-    Defaults: a small lab frame, 150 kg per floor, storey stiffness 139.5 kN/m, stiffness-
-    proportional storey damping (2 % in the first mode, 5.2 % in the second): modes at
-    3.00 Hz and 7.85 Hz.
-    """
-
-    m1_kg: float = 150.0
-    m2_kg: float = 150.0
-    k1_N_m: float = 139.5e3
-    k2_N_m: float = 139.5e3
-    c1_N_s_m: float = 296.0
-    c2_N_s_m: float = 296.0
-
-    def scaled(self, mass_factor: float) -> FrameParams:
-        """Frame with both floor masses multiplied by ``mass_factor``."""
-        return replace(self, m1_kg=self.m1_kg * mass_factor, m2_kg=self.m2_kg * mass_factor)
-
-    def modes_hz(self) -> np.ndarray:
-        """Undamped natural frequencies of the fixed-base frame in Hz."""
-        m = np.diag([self.m1_kg, self.m2_kg])
-        k = np.array([[self.k1_N_m + self.k2_N_m, -self.k2_N_m], [-self.k2_N_m, self.k2_N_m]])
-        w2 = scipy.linalg.eigh(k, m, eigvals_only=True)
-        return np.sqrt(w2) / (2 * np.pi)
-
-
 def split_eq15() -> tuple[np.ndarray, np.ndarray, float, float]:
     """Factor eq. (15): ``(N4, rest of the denominator, w_oc rad/s, zeta_oc)``.
 
@@ -328,32 +314,42 @@ def split_eq15() -> tuple[np.ndarray, np.ndarray, float, float]:
 
 
 class ServoHydraulicTable:
-    """Servo-hydraulic table, optionally carrying a two-storey shear frame (see module doc).
+    """Servo-hydraulic table, optionally carrying an n-storey shear frame (see module doc).
 
     Parameters
     ----------
     dt_s : float
         Sample period in seconds.
-    frame : FrameParams or None
-        The specimen; None for the bare table.
+    frame : ShearFrame or None
+        The specimen (:mod:`controller.specimen`); None for the bare table.
     hydraulic : HydraulicParams
         Actuator and table constants.
-    mass_factor, gain_factor : float
-        Multiply the specimen masses and the valve gain ``K_q`` (unknown to controllers).
+    mass_factor, stiffness_factor, damping_factor : float
+        Multiply the specimen's masses, storey stiffnesses and storey damping coefficients
+        (the plant's specimen differs from the nominal one; unknown to the controllers).
+    gain_factor : float
+        Multiplies the valve gain ``K_q``.
     """
 
     def __init__(
         self,
         dt_s: float,
-        frame: FrameParams | None = None,
+        frame: ShearFrame | None = None,
         hydraulic: HydraulicParams | None = None,
         mass_factor: float = 1.0,
         gain_factor: float = 1.0,
+        stiffness_factor: float = 1.0,
+        damping_factor: float = 1.0,
     ) -> None:
         hp = hydraulic or HydraulicParams()
         self.hydraulic = hp
-        self.frame = frame.scaled(mass_factor) if frame is not None else None
+        self.frame = (
+            frame.scaled(mass_factor, stiffness_factor, damping_factor)
+            if frame is not None
+            else None
+        )
         self.has_frame = frame is not None
+        self.n_floors = self.frame.n_floors if self.frame is not None else 0
         self.dt_s = float(dt_s)
         n4, d_rest, w_oc, z_oc = split_eq15()
         m, area, ct = hp.m_t_kg, hp.area_m2, hp.c_t_N_s_m
@@ -367,9 +363,9 @@ class ServoHydraulicTable:
         self.w_oc, self.z_oc = w_oc, z_oc
         a_h, b_h, c_hv, d_hv = _scaled_tf2ss(h_num * gain_factor, d_rest)
         nh = a_h.shape[0]
-        # state: [x_h (nh), P, d_t, v_t, d1, v1, d2, v2]
-        nf = 6 if self.frame is not None else 2
-        n = nh + 1 + nf
+        nfl = self.n_floors
+        # state: [x_h (nh), P, d_t, v_t, d_1 .. d_n, v_1 .. v_n]
+        n = nh + 3 + 2 * nfl
         a = np.zeros((n, n))
         b = np.zeros((n, 1))
         a[:nh, :nh] = a_h
@@ -385,31 +381,42 @@ class ServoHydraulicTable:
         acc_t = np.zeros(n)
         acc_t[ip] = area / m
         acc_t[ivt] = -ct / m
-        cy = np.zeros((10, n))
+        cy = np.zeros((4 + 3 * nfl, n))
         if self.frame is not None:
-            fp = self.frame
-            i1, iv1, i2, iv2 = nh + 3, nh + 4, nh + 5, nh + 6
-            fb = np.zeros(n)  # base shear row
-            fb[idt], fb[i1] = fp.k1_N_m, -fp.k1_N_m
-            fb[ivt], fb[iv1] = fp.c1_N_s_m, -fp.c1_N_s_m
-            f2 = np.zeros(n)  # second-storey shear
-            f2[i1], f2[i2] = fp.k2_N_m, -fp.k2_N_m
-            f2[iv1], f2[iv2] = fp.c2_N_s_m, -fp.c2_N_s_m
-            acc_t = acc_t - fb / m
-            acc1 = (fb - f2) / fp.m1_kg
-            acc2 = f2 / fp.m2_kg
-            a[i1, iv1] = 1.0
-            a[iv1] = acc1
-            a[i2, iv2] = 1.0
-            a[iv2] = acc2
-            cy[3, i1], cy[4, iv1], cy[5] = 1e3, 1e3, 1e3 * acc1
-            cy[6, i2], cy[7, iv2], cy[8] = 1e3, 1e3, 1e3 * acc2
+            acc_t = acc_t - self._frame_rows(a, cy, nh + 3, idt, ivt) / m
         a[ivt] = acc_t
         cy[0, idt], cy[1, ivt], cy[2] = 1e3, 1e3, 1e3 * acc_t
-        cy[9, ip] = area
+        cy[-1, ip] = area
         self._ivt, self._idt = ivt, idt
         self.a, self.b, self.cy = a, b, cy
         self._sys = _LinearZOH(a, b, cy, dt_s)
+
+    def _frame_rows(self, a: np.ndarray, cy: np.ndarray, i0: int, idt: int, ivt: int) -> np.ndarray:
+        """Fill the frame's rows of ``a`` and its output rows of ``cy``; returns the base-shear
+        row ``F_b`` (N per state). Floor ``i``'s states: ``d_i = i0 + i``, ``v_i = i0 + n + i``.
+        """
+        fr = self.frame
+        nfl = fr.n_floors
+        n = a.shape[0]
+        # storey j (below floor j) joins "node" j-1 (the table for j = 0) and floor j
+        shear = []
+        for j in range(nfl):
+            row = np.zeros(n)
+            lo_d, lo_v = (idt, ivt) if j == 0 else (i0 + j - 1, i0 + nfl + j - 1)
+            row[lo_d] += fr.stiffness_N_m[j]
+            row[i0 + j] -= fr.stiffness_N_m[j]
+            row[lo_v] += fr.damping_N_s_m[j]
+            row[i0 + nfl + j] -= fr.damping_N_s_m[j]
+            shear.append(row)
+        for j in range(nfl):
+            above = shear[j + 1] if j + 1 < nfl else np.zeros(n)
+            acc = (shear[j] - above) / fr.masses_kg[j]
+            a[i0 + j, i0 + nfl + j] = 1.0
+            a[i0 + nfl + j] = acc
+            cy[3 + 3 * j, i0 + j] = 1e3
+            cy[4 + 3 * j, i0 + nfl + j] = 1e3
+            cy[5 + 3 * j] = 1e3 * acc
+        return shear[0]
 
     def reset(self) -> None:
         self._sys.reset()
@@ -424,10 +431,8 @@ class ServoHydraulicTable:
         self._sys.step(u_V)
 
     def outputs(self) -> PlantOutputs:
-        y = self._sys.y
-        if self.has_frame:
-            return PlantOutputs(*y.tolist())
-        return PlantOutputs(float(y[0]), float(y[1]), float(y[2]), force_N=float(y[9]))
+        y = self._sys.y.tolist()
+        return PlantOutputs(y[0], y[1], y[2], tuple(y[3:-1]), y[-1])
 
     def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:
         """Complex response voltage -> table displacement [mm/V] at ``f_hz``."""
@@ -464,33 +469,76 @@ class ServoHydraulicTable:
         """Low-frequency valve voltage that balances a steady force on the table [V/N]."""
         return self.k_ce / (self.hydraulic.area_m2 * self.k_q)
 
-    def ideal_floor_weights(self) -> tuple[float, float]:
+    def ideal_floor_weights(self) -> tuple[float, ...]:
         """Voltage that cancels the specimen's base shear, per unit floor acceleration.
 
         At frequencies well below the valve block's dynamics, ``u = (K_ce/(A K_q)) F_b`` with
-        ``F_b = m_1 d''_1 + m_2 d''_2`` (eq. 1) restores the bare table's motion; returned in
-        V per (mm/s^2) for floors 1 and 2 (0 for the bare table).
+        ``F_b = sum_i m_i d''_i`` (eq. 1) restores the bare table's motion; returned in V per
+        (mm/s^2) per floor, bottom to top (empty for the bare table).
         """
         if self.frame is None:
-            return 0.0, 0.0
+            return ()
         g = self.k_ce / (self.hydraulic.area_m2 * self.k_q) * 1e-3
-        return g * self.frame.m1_kg, g * self.frame.m2_kg
+        return tuple(g * m for m in self.frame.masses_kg)
+
+
+#: The built-in specimens of ``--specimen``.
+BUILTIN_SPECIMENS = ("bare", "two-storey")
+
+
+def resolve_specimen(specimen: str | ShearFrame | None) -> ShearFrame | None:
+    """The frame named by ``specimen``: ``'bare'`` (None), ``'two-storey'``, a specimen file
+    (a path ending in ``.yaml``/``.yml`` or an existing file), or a :class:`ShearFrame`.
+
+    Raises
+    ------
+    UserError
+        For an unknown name or a bad specimen file (the message names the field).
+    """
+    from pathlib import Path
+
+    from controller.specimen import load_specimen, two_storey
+
+    if specimen is None or isinstance(specimen, ShearFrame):
+        return specimen
+    if specimen == "bare":
+        return None
+    if specimen == "two-storey":
+        return two_storey()
+    p = Path(specimen)
+    if p.suffix.lower() in (".yaml", ".yml") or p.is_file():
+        return load_specimen(p)
+    raise UserError(
+        f"unknown specimen {specimen!r} (choose 'bare', 'two-storey' or a specimen file .yaml)"
+    )
 
 
 def make_plant(
-    specimen: str,
+    specimen: str | ShearFrame | None,
     dt_s: float,
     mass_factor: float = 1.0,
     gain_factor: float = 1.0,
-    frame: FrameParams | None = None,
+    stiffness_factor: float = 1.0,
+    damping_factor: float = 1.0,
     hydraulic: HydraulicParams | None = None,
 ) -> ServoHydraulicTable:
-    """Build the simulation plant for ``specimen`` ``'bare'`` or ``'two-storey'``."""
-    if specimen not in ("bare", "two-storey"):
-        raise UserError(f"unknown specimen {specimen!r} (choose 'bare' or 'two-storey')")
-    fr = (frame or FrameParams()) if specimen == "two-storey" else None
+    """Build the simulation plant for ``specimen`` (see :func:`resolve_specimen`)."""
+    for name, v in (
+        ("mass-factor", mass_factor),
+        ("gain-factor", gain_factor),
+        ("stiffness-factor", stiffness_factor),
+        ("damping-factor", damping_factor),
+    ):
+        if not (math.isfinite(v) and v > 0):
+            raise UserError(f"--{name} must be a positive number, got {v}")
     return ServoHydraulicTable(
-        dt_s, fr, hydraulic, mass_factor=mass_factor, gain_factor=gain_factor
+        dt_s,
+        resolve_specimen(specimen),
+        hydraulic,
+        mass_factor=mass_factor,
+        gain_factor=gain_factor,
+        stiffness_factor=stiffness_factor,
+        damping_factor=damping_factor,
     )
 
 
@@ -509,7 +557,7 @@ def bode_overlay(path: str, f_hz: np.ndarray | None = None) -> dict[str, float]:
     num, den = eq15_tf()
     _, g15 = scipy.signal.freqs(num, den, worN=2 * np.pi * f)
     bare = ServoHydraulicTable(1e-3).frequency_response(f)
-    withf = ServoHydraulicTable(1e-3, FrameParams()).frequency_response(f)
+    withf = ServoHydraulicTable(1e-3, two_storey()).frequency_response(f)
     band = (f >= 0.5) & (f <= 20)
     dmag = np.max(np.abs(20 * np.log10(np.abs(bare[band]) / np.abs(g15[band]))))
     dph = np.max(np.abs(np.degrees(np.angle(bare[band] / g15[band]))))

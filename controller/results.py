@@ -2,7 +2,7 @@
 
 ``timeseries.csv`` has one row per control period and the columns :data:`TIMESERIES_LEADING`
 (``time_s``, the reference ``ref_d_mm``, ``ref_v_mm_s``, ``ref_a_mm_s2``), the plant's true
-outputs :data:`OUTPUT_NAMES`, :data:`COMMAND_NAMES` (``d_cmd_mm``, ``u_V``), then the
+outputs (:func:`output_names`), :data:`COMMAND_NAMES` (``d_cmd_mm``, ``u_V``), then the
 controller's diagnostics and any extra columns of the runner (e.g. the real-time loop's
 vision term and tick timing), written with six significant digits.
 :func:`write_timeseries` writes it and :func:`read_timeseries` reads it back.
@@ -26,23 +26,25 @@ __all__ = [
     "REFERENCE_NAMES",
     "TIMESERIES_LEADING",
     "SimResult",
+    "output_names",
     "read_timeseries",
     "write_metrics",
     "write_timeseries",
 ]
 
-#: Plant outputs logged by the runners, in column order (table, floor 1, floor 2).
-OUTPUT_NAMES = (
-    "d_mm",
-    "v_mm_s",
-    "a_mm_s2",
-    "d1_mm",
-    "v1_mm_s",
-    "a1_mm_s2",
-    "d2_mm",
-    "v2_mm_s",
-    "a2_mm_s2",
-)
+
+def output_names(n_floors: int = 2) -> tuple[str, ...]:
+    """Plant outputs logged by the runners, in column order: the table's ``d_mm``,
+    ``v_mm_s``, ``a_mm_s2``, then ``d<i>_mm``, ``v<i>_mm_s``, ``a<i>_mm_s2`` of floors 1 ..
+    ``max(n_floors, 2)`` (floors 1 and 2 are always there: NaN for the bare table)."""
+    names = ["d_mm", "v_mm_s", "a_mm_s2"]
+    for i in range(1, max(n_floors, 2) + 1):
+        names += [f"d{i}_mm", f"v{i}_mm_s", f"a{i}_mm_s2"]
+    return tuple(names)
+
+
+#: The outputs of a table with up to two floors (:func:`output_names`).
+OUTPUT_NAMES = output_names(2)
 #: The reference's signals (keys of :attr:`SimResult.ref`; columns ``ref_<name>``).
 REFERENCE_NAMES = ("d_mm", "v_mm_s", "a_mm_s2")
 #: The controller's command columns.

@@ -85,7 +85,7 @@ class PlantScenePublisher:
             if snap is None:
                 continue
             t_ns, y = snap
-            v = np.array(y.kinematics()) + rng.standard_normal(9) * sig
+            v = np.array(y.kinematics()[:9]) + rng.standard_normal(9) * sig
             if self.delay_s and self._stop.wait(self.delay_s):
                 break
             t_s = t_ns * 1e-9

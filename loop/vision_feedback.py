@@ -222,8 +222,15 @@ class VisionFeedback:
         self.tracker_options = dict(tracker_options or {})
         self.record = bool(record)
         self.scene: PlantScene | None = None
+        self._n_scene: int | None = None
+        self._ready = False
+        self._bare = False
+        self._dt = 1e-3
+        self.n_frames = self.n_delivered = 0
+        self.n_valid: dict[str, int] = {}
+        self.render_s = self.process_s = self.predict_s = 0.0
 
-    def _build_scene(self) -> None:
+    def _build_scene(self, n_floors: int) -> None:
         self.scene = PlantScene(
             self.camera_fps,
             exposure=self.exposure,
@@ -233,21 +240,32 @@ class VisionFeedback:
             drift_mm=self.drift_mm,
             render=self.render_mode,
             spec_changes=self.spec_changes,
+            n_floors=n_floors,
         )
+        self._n_scene = n_floors
         self.spec = self.scene.spec
         self.camera = self.scene.camera
         self.targets = self.scene.targets
         self.travel_mm = self.scene.travel_mm
 
     def reset(self, dt_s: float) -> None:
-        """Start a run with simulation period ``dt_s`` (re-creates tracker and estimators)."""
+        """Start a run with simulation period ``dt_s`` (the scene, tracker and estimators are
+        set up at the first :meth:`observe`, when the number of floors is known)."""
+        self._dt = float(dt_s)
+        self._ready = False
+
+    def _setup(self, n_floors: int) -> None:
+        """Scene (one tag per floor), tracker, geometry and estimators for ``n_floors``."""
         from stvision.estimate import OnlineEstimator
         from stvision.live import PredictingStage
         from stvision.pipeline import LivePipeline
         from stvision.track import make_tracker
 
-        if self.scene is None:
-            self._build_scene()
+        dt_s = self._dt
+        if self.scene is None or self._n_scene != n_floors:
+            self._build_scene(n_floors)
+        self._ready = True
+        self._floor_names = [n for n in self.scene.moving if n != "table"] if n_floors else []
         self._now_s = 0.0
         clock = self._clock_ns
         self._est: dict[str, Any] = {}
@@ -289,7 +307,6 @@ class VisionFeedback:
         self._last_frame = -1
         self._t_frame = 0.0
         self._seq = 0
-        self._bare = False
         self.scene.reset()
         self.n_frames = 0
         self.n_delivered = 0
@@ -311,12 +328,16 @@ class VisionFeedback:
 
     def observe(self, t_s: float, truth: PlantOutputs) -> None:
         """Record the plant's outputs; render every frame whose exposure has ended."""
+        if not self._ready:
+            self._setup(truth.n_floors)
+            self._bare = truth.n_floors == 0
         self._table_fb.observe(t_s, truth)
-        d1, v1, d2, v2 = truth.d1_mm, truth.v1_mm_s, truth.d2_mm, truth.v2_mm_s
-        if not math.isfinite(d1):  # bare table: no floors; their tags stay at rest
-            self._bare = True
-            d1 = v1 = d2 = v2 = 0.0
-        self._hist.append((t_s, truth.d_mm, truth.v_mm_s, d1, v1, d2, v2))
+        if self._bare:  # bare table: no floors; the scene's floor tags stay at rest
+            fl = (0.0,) * 4
+        else:
+            f = truth.floors
+            fl = tuple(f[j] for i in range(0, len(f), 3) for j in (i, i + 1))
+        self._hist.append((t_s, truth.d_mm, truth.v_mm_s, *fl))
         if len(self._hist) == 1:
             self._preroll()
         if len(self._hist) < 2:
@@ -420,8 +441,8 @@ class VisionFeedback:
             states["table"] = table_lvdt
             t_fb = tab.t_s
         if not self._bare:
-            states["floor1"] = self._vision_state("floor1", t_s)
-            states["floor2"] = self._vision_state("floor2", t_s)
+            for name in self._floor_names:
+                states[name] = self._vision_state(name, t_s)
         states["table_vision"] = tv
         self.predict_s += time.perf_counter() - w0
         if self.record:
@@ -529,27 +550,51 @@ def make_vision_feedback(
 def run_with_ideal(
     controller: str,
     motion: Any,
-    specimen: str = "two-storey",
+    specimen: Any = "two-storey",
     mass_factor: float = 1.0,
     gain_factor: float = 1.0,
     vision: VisionFeedback | None = None,
     ideal: SensorModel | None = None,
+    *,
+    stiffness_factor: float = 1.0,
+    damping_factor: float = 1.0,
+    options: Mapping[str, Any] | None = None,
+    ideal_options: Mapping[str, Any] | None = None,
 ) -> tuple[Any, Any]:
     """Run ``controller`` with vision feedback and with ideal sensors on the same case.
 
     Returns ``(vision_result, ideal_result)`` (:class:`controller.results.SimResult`);
     the vision result's ``info`` holds :meth:`VisionFeedback.info`. ``ideal`` defaults to
-    :meth:`SensorModel.perfect` (noise- and delay-free sensors).
+    :meth:`SensorModel.perfect` (noise- and delay-free sensors for every signal: the one
+    meaning of *ideal*). ``options`` / ``ideal_options``: the controller factory's options
+    for each run (e.g. its design delay).
     """
     from controller import simulate as sim
 
     fb = vision or make_vision_feedback()
+    kw = {"stiffness_factor": stiffness_factor, "damping_factor": damping_factor}
     w0 = time.perf_counter()
-    res_v = sim.run_case(controller, motion, specimen, mass_factor, gain_factor, feedback=fb)
+    res_v = sim.run_case(
+        controller,
+        motion,
+        specimen,
+        mass_factor,
+        gain_factor,
+        feedback=fb,
+        options=dict(options or {}),
+        **kw,
+    )
     res_v.info.update(fb.info())
     res_v.info["run_wall_s"] = time.perf_counter() - w0
     res_i = sim.run_case(
-        controller, motion, specimen, mass_factor, gain_factor, ideal or SensorModel.perfect()
+        controller,
+        motion,
+        specimen,
+        mass_factor,
+        gain_factor,
+        ideal or SensorModel.perfect(),
+        options=dict(ideal_options if ideal_options is not None else options or {}),
+        **kw,
     )
     res_i.info["feedback"] = "ideal"
     return res_v, res_i

@@ -275,7 +275,7 @@ def test_stream_without_floor_targets_is_reported() -> None:
 
 def test_loopback_scene_publishes_the_plant_outputs() -> None:
     """The loopback scene sends the plant's own outputs (here noise-free, without delay)."""
-    y = PlantOutputs(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0)
+    y = PlantOutputs(1.0, 2.0, 3.0, (4.0, 5.0, 6.0, 7.0, 8.0, 9.0))
     with FeedbackReceiver("udp://127.0.0.1:0") as rx:
         host, port = rx.address
         pub = PlantScenePublisher(

@@ -82,7 +82,7 @@ def _step_run(latency_ms: float, predict: str = "none", t_step_s: float = 0.5):
     for i in range(n):
         t = i * DT
         d1 = 5.0 if t >= t_step_s else 0.0
-        fb.observe(t, PlantOutputs(0.0, 0.0, 0.0, d1, 0.0, 0.0, 0.0, 0.0, 0.0))
+        fb.observe(t, PlantOutputs(0.0, 0.0, 0.0, (d1, 0.0, 0.0, 0.0, 0.0, 0.0)))
         fb.latest(t)
     return fb
 

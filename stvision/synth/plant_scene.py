@@ -2,10 +2,12 @@
 
 :class:`PlantScene` prepares the renderer's default scene (:class:`~stvision.synth.scene.SceneSpec`:
 1280x720, its camera pose and distortion, the tags ``ground``, ``table``, ``floor1``,
-``floor2``) with target regions sized for the plant's travel (the table over
-``+-stroke_mm``, the floors over ``+-(stroke_mm + drift_mm)``), and renders frame ``k`` from
-the plant's sampled history: the rows ``(t_s, d_mm, v_mm_s, d1_mm, v1_mm_s, d2_mm, v2_mm_s)``
-of the last few control periods. The table and floor displacements at the renderer's
+``floor2``; with ``n_floors`` other than 2, one tag per floor, ``floor1`` ... ``floorN``
+stacked above the table, the tags made smaller so that they fit in the frame) with target
+regions sized for the plant's travel (the table over ``+-stroke_mm``, the floors over
+``+-(stroke_mm + drift_mm)``), and renders frame ``k`` from the plant's sampled history: the
+rows ``(t_s, d_mm, v_mm_s, d1_mm, v1_mm_s, ..., dN_mm, vN_mm_s)`` of the last few control
+periods. The table and floor displacements at the renderer's
 sub-exposure times (motion blur) are cubic Hermite interpolations of the sampled
 displacement and velocity.
 
@@ -33,10 +35,31 @@ import numpy as np
 
 from stvision.errors import UserError
 
-__all__ = ["MOVING", "BeyondTravel", "PlantScene"]
+__all__ = ["MOVING", "BeyondTravel", "PlantScene", "moving_tags"]
 
-#: The moving tags, in the order of the history rows' (d, v) pairs.
+#: The moving tags of the default (two-floor) scene, in the order of the history rows.
 MOVING = ("table", "floor1", "floor2")
+
+#: Plane height (mm) the stacked tags of a scene with more floors are fitted into.
+_STACK_MM = 1300.0
+
+
+def moving_tags(n_floors: int) -> tuple[str, ...]:
+    """``table``, ``floor1`` ... ``floor<n_floors>``: the moving tags, history-row order."""
+    return ("table", *(f"floor{i + 1}" for i in range(n_floors)))
+
+
+def _floor_spec(n_floors: int, changes: Mapping[str, Any]) -> dict[str, Any]:
+    """SceneSpec fields for ``n_floors`` floors: targets, and a smaller tag for more than two
+    (the stack ``n_floors`` storeys of ``2.8 tag`` plus a plate fits in ``_STACK_MM``)."""
+    if n_floors == 2:
+        return {}
+    targets = (("ground", 0), ("table", 1), *((f"floor{i + 1}", i + 2) for i in range(n_floors)))
+    out: dict[str, Any] = {"targets": targets}
+    if n_floors > 2 and "tag_mm" not in changes:
+        out["tag_mm"] = round(min(150.0, _STACK_MM / (2.8 * n_floors + 1.75)), 1)
+    return out
+
 
 # A prepared scene costs ~2 s; keep the last few (keyed by spec and travel).
 _SCENES: dict[Any, Any] = {}
@@ -77,6 +100,9 @@ class PlantScene:
         Rendering mode.
     spec_changes : mapping, optional
         Further :class:`~stvision.synth.scene.SceneSpec` fields (e.g. ``noise_sigma``).
+    n_floors : int
+        Floors of the specimen (one tag each; 0 for the bare table, whose scene keeps the
+        two default floor tags at rest).
 
     Attributes
     ----------
@@ -102,20 +128,27 @@ class PlantScene:
         drift_mm: float,
         render: str = "roi",
         spec_changes: Mapping[str, Any] | None = None,
+        n_floors: int = 2,
     ) -> None:
         from scipy.special import ndtri
 
         from stvision.synth.scene import SceneSpec
 
+        if n_floors < 0:
+            raise UserError(f"n_floors must be >= 0, got {n_floors}")
+        shown = n_floors if n_floors > 0 else 2
         kw = {"fps": fps, "exposure": exposure, "seed": seed}
         kw["samples_per_px"] = samples_per_px
+        kw.update(_floor_spec(shown, spec_changes or {}))
         kw.update(spec_changes or {})
         self.spec = SceneSpec(**kw)
         self.seed = int(seed)
         self.render_mode = render
+        self.moving = moving_tags(shown)
         s, f = stroke_mm, stroke_mm + drift_mm
-        travel = {"table": (-s, s, -1.0, 1.0), "floor1": (-f, f, -1.0, 1.0)}
-        travel["floor2"] = travel["floor1"]
+        travel = {"table": (-s, s, -1.0, 1.0)}
+        for name in self.moving[1:]:
+            travel[name] = (-f, f, -1.0, 1.0)
         self.travel_mm = travel
         self.scene = _prepared_scene(self.spec, travel)
         self.camera = self.scene.camera
@@ -169,12 +202,11 @@ class PlantScene:
                 out.append((x0, y0, x1, y1))
         return out
 
-    @staticmethod
-    def positions(history: Sequence[tuple], ts: np.ndarray) -> dict[str, np.ndarray]:
+    def positions(self, history: Sequence[tuple], ts: np.ndarray) -> dict[str, np.ndarray]:
         """Displacements (n, 2) of the moving tags at times ``ts`` (Hermite interpolation).
 
-        ``history``: at least two rows ``(t_s, d_mm, v_mm_s, d1_mm, v1_mm_s, d2_mm,
-        v2_mm_s)`` in time order.
+        ``history``: at least two rows ``(t_s, d_mm, v_mm_s, d1_mm, v1_mm_s, ...)`` (the
+        table, then each floor of :attr:`moving`) in time order.
         """
         h = history
         t = np.array([r[0] for r in h])
@@ -186,9 +218,9 @@ class PlantScene:
         h10 = s * (1 - s) ** 2
         h01 = s * s * (3 - 2 * s)
         h11 = s * s * (s - 1)
-        rows = np.array([r[1:] for r in h])  # (m, 6): d, v of table, floor1, floor2
+        rows = np.array([r[1:] for r in h])  # (m, 2 k): d, v of each moving tag
         out = {}
-        for j, name in enumerate(MOVING):
+        for j, name in enumerate(self.moving):
             p0, p1 = rows[i, 2 * j], rows[i + 1, 2 * j]
             v0, v1 = rows[i, 2 * j + 1], rows[i + 1, 2 * j + 1]
             x = h00 * p0 + h10 * hh * v0 + h01 * p1 + h11 * hh * v1
@@ -211,7 +243,7 @@ class PlantScene:
         sc = self.scene
         t1 = t0_s + self.spec.exposure_s
         if history is None:
-            pos = {m: np.zeros((1, 2)) for m in MOVING}
+            pos = {m: np.zeros((1, 2)) for m in self.moving}
         else:
             ends = self.positions(history, np.array([t0_s, t1]))
             n = sc.blur_samples(
@@ -223,7 +255,7 @@ class PlantScene:
         if self.render_mode == "full":
             return sc.render(t0_s, pos, rng=rng)
         if self._base is None:
-            self._base = sc.render(t0_s, {m: np.zeros((1, 2)) for m in MOVING}, rng=rng)
+            self._base = sc.render(t0_s, {m: np.zeros((1, 2)) for m in self.moving}, rng=rng)
         img = sc.render_float(t0_s, pos)
         out = self._base.copy()
         sigma = float(self.spec.noise_sigma)
