@@ -16,9 +16,10 @@ from typing import Protocol
 import numpy as np
 
 from controller.api import Controller, Reference
+from controller.divergence import DivergenceLimits, DivergenceWatchdog
 from controller.motions import Motion
 from controller.plant import Plant, PlantOutputs
-from controller.results import OUTPUT_NAMES, SimResult
+from controller.results import SimResult, output_names
 from stvision.errors import UserError
 from stvision.records import Feedback
 
@@ -26,7 +27,8 @@ __all__ = ["ClosedLoop", "FeedbackProvider", "LoopDiverged"]
 
 
 class LoopDiverged(UserError):
-    """The closed loop left the stroke or produced non-finite values; the run was stopped.
+    """The closed loop diverged (growing oscillation, saturated valve), left the stroke or
+    produced non-finite values; the run was stopped.
 
     Attributes
     ----------
@@ -66,13 +68,17 @@ class ClosedLoop:
     feedback : FeedbackProvider
     stroke_mm : float
         :meth:`step` raises :class:`LoopDiverged` when the table leaves ``+-stroke_mm``.
+    divergence : DivergenceLimits, optional
+        The divergence watchdog's thresholds (default :class:`DivergenceLimits`): a growing
+        oscillation or a saturated valve raises :class:`LoopDiverged` too.
 
     Attributes
     ----------
     k : int
         Number of completed steps (the next step is at ``t = k dt_s``).
-    out : ndarray, shape (n, 9)
-        Plant outputs per step, columns :data:`~controller.results.OUTPUT_NAMES`.
+    out : ndarray, shape (n, 3 + 3 max(n_floors, 2))
+        Plant outputs per step, columns :func:`~controller.results.output_names`.
+    watchdog : DivergenceWatchdog or None
     u_V, d_cmd_mm : ndarray
         Commands per step.
     """
@@ -85,6 +91,7 @@ class ClosedLoop:
         feedback: FeedbackProvider,
         *,
         stroke_mm: float = 75.0,
+        divergence: DivergenceLimits | None = None,
     ) -> None:
         dt = motion.dt_s
         if abs(plant.dt_s - dt) > 1e-12:
@@ -102,11 +109,23 @@ class ClosedLoop:
         prep = getattr(controller, "prepare", None)
         if prep is not None:
             prep(motion.d_mm)  # preview of the drive record (known before a test)
-        self.out = np.full((n, 9), np.nan)
+        self.n_floors = max(int(getattr(plant, "n_floors", 0)), 2)
+        self.out = np.full((n, 3 + 3 * self.n_floors), np.nan)
+        lim = divergence or DivergenceLimits()
+        self.watchdog = (
+            DivergenceWatchdog(
+                lim,
+                dt,
+                float(np.max(np.abs(motion.d_mm), initial=0.0)),
+                float(np.max(np.abs(motion.a_mm_s2), initial=0.0)),
+            )
+            if lim.enabled
+            else None
+        )
         self.u_V = np.zeros(n)
         self.d_cmd_mm = np.zeros(n)
-        self.diag_keys = list(controller.diagnostics().keys())
-        self.diag = np.full((n, len(self.diag_keys)), np.nan)
+        self.diag_keys: list[str] | None = None  # read after the controller's first step
+        self.diag = np.zeros((n, 0))
         self.k = 0
 
     def step(self) -> PlantOutputs:
@@ -122,7 +141,7 @@ class ClosedLoop:
         t = k * self.dt_s
         name = self.controller.name
         y = self.plant.outputs()
-        self.out[k] = y.kinematics()
+        self.out[k] = y.kinematics(self.n_floors)
         if not (abs(y.d_mm) <= self.stroke_mm):  # also catches NaN
             why = (
                 f"table displacement {y.d_mm:.1f} mm beyond the stroke "
@@ -137,8 +156,16 @@ class ClosedLoop:
         if not math.isfinite(u) or not math.isfinite(cmd.d_cmd_mm):
             why = f"non-finite command at t = {t:.3f} s"
             raise LoopDiverged(f"{name}: {why}; stopped", why)
+        wd = self.watchdog
+        if wd is not None:
+            why = wd.update(t, y.d_mm - m.d_mm[k], y.a_mm_s2 - m.a_mm_s2[k], cmd.saturated)
+            if why:
+                raise LoopDiverged(f"{name}: diverged: {why}; the loop was stopped", why)
         self.u_V[k] = u
         self.d_cmd_mm[k] = cmd.d_cmd_mm
+        if self.diag_keys is None:
+            self.diag_keys = list(self.controller.diagnostics().keys())
+            self.diag = np.full((self.n, len(self.diag_keys)), np.nan)
         if self.diag_keys:
             dg = self.controller.diagnostics()
             self.diag[k] = [dg[key] for key in self.diag_keys]
@@ -151,7 +178,7 @@ class ClosedLoop:
         k = self.k
         if k == 0 and self.n > 0:
             k = 1  # keep one (initial) sample so that the record is well formed
-            self.out[0] = self.plant.outputs().kinematics()
+            self.out[0] = self.plant.outputs().kinematics(self.n_floors)
         m = self.motion
         return SimResult(
             controller=self.controller.name,
@@ -160,9 +187,21 @@ class ClosedLoop:
             dt_s=self.dt_s,
             t_s=np.arange(k) * self.dt_s,
             ref={"d_mm": m.d_mm[:k], "v_mm_s": m.v_mm_s[:k], "a_mm_s2": m.a_mm_s2[:k]},
-            out={nm: self.out[:k, i] for i, nm in enumerate(OUTPUT_NAMES)},
+            out={nm: self.out[:k, i] for i, nm in enumerate(output_names(self.n_floors))},
             u_V=self.u_V[:k],
             d_cmd_mm=self.d_cmd_mm[:k],
-            diagnostics={key: self.diag[:k, i] for i, key in enumerate(self.diag_keys)},
+            diagnostics={key: self.diag[:k, i] for i, key in enumerate(self.diag_keys or [])},
             wall_s=wall_s,
+            info=self.watchdog_info(),
         )
+
+    def watchdog_info(self) -> dict[str, float]:
+        """The divergence watchdog's largest normalised error envelope and saturated share
+        over the windows so far (empty without a watchdog)."""
+        wd = self.watchdog
+        if wd is None:
+            return {}
+        return {
+            "watchdog_max_envelope": wd.max_envelope,
+            "watchdog_max_saturation_share": wd.max_saturation_share,
+        }

@@ -58,6 +58,7 @@ import numpy as np
 
 from controller.api import Controller
 from controller.closed_loop import ClosedLoop, LoopDiverged
+from controller.divergence import DivergenceLimits
 from controller.motions import Motion
 from controller.plant import Plant, PlantOutputs
 from controller.simulate import IdealSensorFeedback, SensorModel
@@ -120,6 +121,11 @@ class RealtimeConfig:
         Wait up to this long for the first datagram before starting (0: start at once).
     stroke_mm : float
         The loop stops (diverged) if the table leaves this stroke.
+    divergence : DivergenceLimits, optional
+        The divergence watchdog of the closed loop (default
+        :class:`~controller.divergence.DivergenceLimits`): a growing oscillation or a valve
+        saturated beyond its share of a window stops the run as diverged, long before the
+        stroke.
     """
 
     timeout_s: float = 0.025
@@ -129,6 +135,7 @@ class RealtimeConfig:
     spin_s: float = 0.0
     wait_first_s: float = 0.0
     stroke_mm: float = 75.0
+    divergence: DivergenceLimits | None = None
 
 
 class _VisionInput:
@@ -510,7 +517,9 @@ def run_realtime(
     """
     cfg = config or RealtimeConfig()
     fb = _StreamFeedback(sensor or SensorModel.vision(), plant.has_frame, scene)
-    loop = ClosedLoop(controller, plant, motion, fb, stroke_mm=cfg.stroke_mm)
+    loop = ClosedLoop(
+        controller, plant, motion, fb, stroke_mm=cfg.stroke_mm, divergence=cfg.divergence
+    )
     wd = VisionWatchdog(
         6,
         timeout_s=cfg.timeout_s,

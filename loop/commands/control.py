@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from loop.commands._case import add_case_arguments
+from loop.commands._case import add_case_arguments, check_factors, make_case_plant
 from stvision.errors import UserError
 
 HELP = "run a controller and plant simulator in real time, fed by the live UDP stream"
@@ -27,7 +27,10 @@ DESCRIPTION = (
     "this plant's, so this demonstrates the real-time plumbing, latency and watchdog, not "
     "the controller's accuracy; --loopback-scene publishes the plant's own floor motion "
     "(sampled at the camera rate with vision noise) to the listening address from a thread, "
-    "so that vision and plant agree."
+    "so that vision and plant agree. A loop that diverges (a growing oscillation, the valve "
+    "saturated more than --saturation-share of a window, the stroke) is stopped at once with "
+    "a message and exit status 2. With a specimen of more than two floors, floors 3 and up "
+    "come from the simulated plant's sensors (the stream carries floor1 and floor2)."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
@@ -90,6 +93,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="busy-wait this long before each tick (less jitter, more CPU)",
     )
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png")
+    parser.add_argument(
+        "--saturation-share",
+        type=float,
+        default=0.2,
+        help="divergence watchdog: stop when the valve is saturated more than this share "
+        "of a 0.25 s window (default 0.2)",
+    )
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -100,7 +110,10 @@ def _check(args: argparse.Namespace) -> None:
         raise UserError("--rate-hz must be above 100 Hz and at most 20 kHz")
     if args.duration is not None and not args.duration >= 1.0:
         raise UserError("--duration must be at least 1 s")
-    for name in ("timeout_ms", "fade_ms", "mass_factor", "gain_factor", "progress", "peak_disp_mm"):
+    check_factors(args)
+    if not 0 < args.saturation_share <= 1:
+        raise UserError("--saturation-share must be in (0, 1]")
+    for name in ("timeout_ms", "fade_ms", "progress", "peak_disp_mm"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
             raise UserError(f"--{name.replace('_', '-')} must be positive")
@@ -201,18 +214,13 @@ def run(args: argparse.Namespace) -> int:
     _check(args)
     from controller import api
     from controller.closed_loop import LoopDiverged
-    from controller.plant import make_plant
+    from controller.divergence import DivergenceLimits
     from controller.simulate import SensorModel
     from loop.realtime import PlantScenePublisher, RealtimeConfig, run_realtime
     from stvision.feedback_client import FeedbackReceiver
 
     ctrl = api.create(args.controller)  # UserError listing the registered ones
-    plant = make_plant(
-        args.specimen,
-        1.0 / args.rate_hz,
-        mass_factor=args.mass_factor,
-        gain_factor=args.gain_factor,
-    )
+    plant = make_case_plant(args)
     stroke = plant.hydraulic.stroke_mm
     motion = _motion(args, stroke)
     sensor = SensorModel() if args.noise == "vision" else SensorModel.perfect()
@@ -223,6 +231,7 @@ def run(args: argparse.Namespace) -> int:
         spin_s=args.spin_us * 1e-6,
         wait_first_s=args.wait,
         stroke_mm=stroke,
+        divergence=DivergenceLimits(saturation_share=args.saturation_share),
     )
     if not logging.getLogger().isEnabledFor(logging.INFO):
         # the events are printed below with their time; avoid saying each one twice
