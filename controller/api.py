@@ -29,6 +29,7 @@ __all__ = [
     "Command",
     "Controller",
     "Reference",
+    "accepts",
     "available",
     "create",
     "register",
@@ -101,6 +102,28 @@ def available() -> list[str]:
     return sorted(set(_entry_points()) | set(_LOCAL))
 
 
+def _factory(name: str) -> Callable[..., Controller]:
+    if name in _LOCAL:
+        return _LOCAL[name]
+    eps = _entry_points()
+    if name not in eps:
+        known = ", ".join(available()) or "none"
+        raise UserError(f"unknown controller {name!r} (registered: {known})")
+    return eps[name].load()
+
+
+def accepts(name: str, option: str) -> bool:
+    """True if the factory of ``name`` declares the keyword ``option`` (e.g.
+    ``design_delay_s``, the feedback delay a design assumes)."""
+    import inspect
+
+    try:
+        sig = inspect.signature(_factory(name))
+    except (TypeError, ValueError):
+        return False
+    return option in sig.parameters
+
+
 def create(name: str, **options: Any) -> Controller:
     """Instantiate the controller registered as ``name``.
 
@@ -109,14 +132,6 @@ def create(name: str, **options: Any) -> Controller:
     UserError
         If no controller of that name is registered (the message lists the known ones).
     """
-    if name in _LOCAL:
-        factory = _LOCAL[name]
-    else:
-        eps = _entry_points()
-        if name not in eps:
-            known = ", ".join(available()) or "none"
-            raise UserError(f"unknown controller {name!r} (registered: {known})")
-        factory = eps[name].load()
-    ctrl = factory(**options)
+    ctrl = _factory(name)(**options)
     log.debug("created controller %s", name)
     return ctrl

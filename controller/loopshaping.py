@@ -97,15 +97,10 @@ def loop_margins(
     num, den = eq15_tf()
     _, g = scipy.signal.freqs(num, den, worN=2 * np.pi * f)
     lo = freq_response(design, f, dt_s) * g * np.exp(-2j * np.pi * f * (delay_s + dt_s / 2))
-    mag = np.abs(lo)
-    ph = np.unwrap(np.angle(lo))
-    ic = np.where(np.diff(np.sign(mag - 1.0)) != 0)[0]
-    pm = min(float(np.degrees(ph[i]) % 360.0 - 180.0) for i in ic) if ic.size else math.inf
-    fc = float(f[ic[-1]]) if ic.size else math.nan
-    # phase crossings of -180 deg (mod 360)
-    wrapped = (ph + math.pi) % (2 * math.pi) - math.pi
-    ig = np.where((np.diff(np.sign(wrapped)) != 0) & (np.abs(np.diff(wrapped)) < math.pi))[0]
-    gm = min(float(-20 * np.log10(mag[i])) for i in ig) if ig.size else math.inf
+    from controller.margins import loop_margins_from_response
+
+    m = loop_margins_from_response(lo, f)
+    gm, pm, fc = m.gain_margin_db, m.phase_margin_deg, m.phase_margin_hz
     t = lo / (1 + lo)
     below = np.where(np.abs(t) < 10 ** (-3 / 20))[0]
     bw = float(f[below[0]]) if below.size else math.nan

@@ -5,9 +5,10 @@
 
 Tuning rule (stated, applied on the nominal eq. 15 with the 2 ms design feedback delay):
 the largest proportional gain for which the loop keeps the same robustness as the loop-
-shaping design, gain margin >= 6 dB and phase margin >= 40 deg, with ``T_i = 1/(2 pi 1 Hz)``
-and ``T_d = 0`` (any derivative action lifts the loop gain at the 32 Hz mode and costs more
-gain margin than it gains phase). ``K_p = 0.13 V/mm`` is the result (gain margin 7.6 dB,
+shaping design, gain margin >= 6 dB and phase margin >= 40 deg, with a single gain crossover
+(the lightly damped 32 Hz mode of eq. 15 stays below 0 dB), ``T_i = 1/(2 pi 1 Hz)`` and
+``T_d = 0`` (any derivative action lifts the loop gain at the 32 Hz mode and costs more
+gain margin than it gains phase). ``K_p = 0.13 V/mm`` is the result (gain margin 8.5 dB,
 phase margin 61 deg, crossover 1.6 Hz; at 0.14 V/mm the 32 Hz mode crosses 0 dB);
 :func:`pid_margins` reproduces the check (see the tests).
 """
@@ -46,12 +47,11 @@ def pid_margins(gains: PIDGains | None = None, delay_s: float = 2e-3) -> dict[st
     wf = 2 * math.pi * g.deriv_filter_hz
     k = g.kp_V_mm + g.ki_V_mm_s / s + g.kd_V_s_mm * s * wf / (s + wf)
     lo = k * gp * np.exp(-s * (delay_s + 0.5e-3))
-    mag, ph = np.abs(lo), np.unwrap(np.angle(lo))
-    ic = np.where(np.diff(np.sign(mag - 1)) != 0)[0]
-    pm = min(float(np.degrees(ph[i]) % 360 - 180) for i in ic)
-    wr = (ph + math.pi) % (2 * math.pi) - math.pi
-    ig = np.where((np.diff(np.sign(wr)) != 0) & (np.abs(np.diff(wr)) < math.pi))[0]
-    gm = min(float(-20 * np.log10(mag[i])) for i in ig)
+    from controller.margins import loop_margins_from_response
+
+    m = loop_margins_from_response(lo, f)
+    gm, pm = m.gain_margin_db, m.phase_margin_deg
+    ic = np.where(np.diff(np.sign(np.abs(lo) - 1)) != 0)[0]
     return {"gain_margin_db": gm, "phase_margin_deg": pm, "crossover_hz": float(f[ic[-1]])}
 
 

@@ -28,9 +28,11 @@ import numpy as np
 from controller import api
 from controller.api import Controller
 from controller.closed_loop import ClosedLoop, FeedbackProvider, LoopDiverged
+from controller.divergence import DivergenceLimits
 from controller.motions import Motion
 from controller.plant import Plant, PlantOutputs, make_plant
 from controller.results import OUTPUT_NAMES, SimResult
+from controller.specimen import ShearFrame
 from stvision.records import Feedback, State
 
 __all__ = [
@@ -77,10 +79,13 @@ _NAN6.setflags(write=False)
 
 
 class IdealSensorFeedback:
-    """Feedback from ideal sensors (LVDT/accelerometers) with a :class:`SensorModel`.
+    """Feedback from the table's and the floors' own sensors through a :class:`SensorModel`.
 
     A sample taken at ``t`` becomes available at ``t + delay`` (fractional delays by linear
-    interpolation between simulation steps); samples are taken at ``rate_hz`` and held.
+    interpolation between simulation steps); samples are taken at ``rate_hz`` and held. The
+    states are ``table`` and, with a frame, ``floor1`` ... ``floorN`` (as many as the plant
+    has floors; ``has_frame=True`` with a plant output without floors gives ``floor1`` and
+    ``floor2`` at rest). With :meth:`SensorModel.perfect` this is the *ideal* feedback.
     """
 
     def __init__(self, sensor: SensorModel | None = None, has_frame: bool = True) -> None:
@@ -91,8 +96,9 @@ class IdealSensorFeedback:
         self._seq = 0
         self._next_sample = 0.0
         self._rng = np.random.default_rng(self.sensor.seed)
-        self._noise = np.zeros((0, 9))
+        self._noise = np.zeros((0, 3))
         self._k = 0
+        self._nf = 0
 
     def reset(self, dt_s: float) -> None:
         s = self.sensor
@@ -104,31 +110,25 @@ class IdealSensorFeedback:
         self._next_sample = 0.0
         self._rng = np.random.default_rng(s.seed)
         self._k = 0
-        self._noise = np.zeros((0, 9))
-        self._sigma = np.array([s.noise_d_mm, s.noise_v_mm_s, s.noise_a_mm_s2] * 3)
+        self._nf = 0
+        self._noise = np.zeros((0, 3))
+        self._sigma = np.array([s.noise_d_mm, s.noise_v_mm_s, s.noise_a_mm_s2])
+        self._noisy = bool(np.any(self._sigma > 0))
 
     def observe(self, t_s: float, truth: PlantOutputs) -> None:
-        self._buf.append(
-            (
-                truth.d_mm,
-                truth.v_mm_s,
-                truth.a_mm_s2,
-                truth.d1_mm,
-                truth.v1_mm_s,
-                truth.a1_mm_s2,
-                truth.d2_mm,
-                truth.v2_mm_s,
-                truth.a2_mm_s2,
-            )
-        )
+        if self.has_frame and not self._nf:
+            self._nf = max(truth.n_floors, 2)
+        n = 3 + 3 * self._nf if self.has_frame else 3
+        self._buf.append(truth.kinematics(self._nf)[:n])
 
-    def _noise_row(self) -> np.ndarray:
-        if self._k >= self._noise.shape[0]:
-            self._noise = self._rng.standard_normal((4096, 9)) * self._sigma
+    def _noise_row(self, n: int) -> list[float]:
+        if self._k >= self._noise.shape[0] or self._noise.shape[1] != n:
+            sig = np.tile(self._sigma, n // 3)
+            self._noise = self._rng.standard_normal((4096, n)) * sig
             self._k = 0
         row = self._noise[self._k]
         self._k += 1
-        return row
+        return row.tolist()
 
     def latest(self, t_s: float) -> Feedback:
         if self._fb is not None and t_s + 1e-12 < self._next_sample:
@@ -141,8 +141,9 @@ class IdealSensorFeedback:
         t_meas = t_s - self.sensor.delay_s
         if n == 0:
             raise RuntimeError("latest() before observe()")
+        width = len(buf[-1])
         if i0 >= n:  # nothing measured yet: the table is at rest
-            vals = [0.0] * 9
+            vals = [0.0] * width
         else:
             a = buf[n - 1 - i0]
             if frac > 0 and i0 + 1 < n:
@@ -150,13 +151,15 @@ class IdealSensorFeedback:
                 vals = [x + frac * (y - x) for x, y in zip(a, b, strict=True)]
             else:
                 vals = list(a)
-        nz = self._noise_row()
-        v = [x + e for x, e in zip(vals, nz, strict=True)]
+        if self._noisy:
+            vals = [x + e for x, e in zip(vals, self._noise_row(width), strict=True)]
+        v = [0.0 if x != x else x for x in vals]  # a plant without floors: floors at rest
         k = self._seq
         states = {"table": State(k, t_meas, "table", v[0], 0.0, v[1], 0.0, v[2], 0.0, _NAN6, True)}
-        if self.has_frame:
-            states["floor1"] = State(k, t_meas, "floor1", v[3], 0.0, v[4], 0.0, v[5], 0.0, _NAN6)
-            states["floor2"] = State(k, t_meas, "floor2", v[6], 0.0, v[7], 0.0, v[8], 0.0, _NAN6)
+        for i in range(1, width // 3):
+            j = 3 * i
+            name = f"floor{i}"
+            states[name] = State(k, t_meas, name, v[j], 0.0, v[j + 1], 0.0, v[j + 2], 0.0, _NAN6)
         self._fb = Feedback(k, k, t_meas, states)
         self._seq += 1
         self._next_sample = (
@@ -172,16 +175,19 @@ def run(
     feedback: FeedbackProvider | None = None,
     specimen: str = "",
     stroke_mm: float = 75.0,
+    divergence: DivergenceLimits | None = None,
 ) -> SimResult:
     """Simulate the closed loop over the whole motion at the motion's sample period.
 
     Raises
     ------
     LoopDiverged
-        If the table leaves ``stroke_mm`` or a signal becomes non-finite.
+        If the table leaves ``stroke_mm``, a signal becomes non-finite, or the divergence
+        watchdog (``divergence``, default :class:`~controller.divergence.DivergenceLimits`)
+        sees a growing oscillation or a saturated valve.
     """
     fbp = feedback or IdealSensorFeedback(has_frame=plant.has_frame)
-    loop = ClosedLoop(controller, plant, motion, fbp, stroke_mm=stroke_mm)
+    loop = ClosedLoop(controller, plant, motion, fbp, stroke_mm=stroke_mm, divergence=divergence)
     t0 = time.perf_counter()
     for _ in range(loop.n):
         loop.step()
@@ -191,11 +197,16 @@ def run(
 def run_case(
     controller: str | Controller,
     motion: Motion,
-    specimen: str = "two-storey",
+    specimen: str | ShearFrame | None = "two-storey",
     mass_factor: float = 1.0,
     gain_factor: float = 1.0,
     sensor: SensorModel | None = None,
     feedback: FeedbackProvider | None = None,
+    *,
+    stiffness_factor: float = 1.0,
+    damping_factor: float = 1.0,
+    divergence: DivergenceLimits | None = None,
+    options: dict[str, Any] | None = None,
 ) -> SimResult:
     """Build the plant and the feedback, run one controller on one motion.
 
@@ -203,15 +214,53 @@ def run_case(
     ----------
     controller : str or Controller
         A registered name (see :func:`controller.api.available`) or an instance.
+    specimen : str, ShearFrame or None
+        ``'bare'``, ``'two-storey'``, a specimen file or a frame
+        (:func:`controller.plant.resolve_specimen`).
+    mass_factor, gain_factor, stiffness_factor, damping_factor : float
+        Mismatch of the plant (unknown to the controller).
     sensor : SensorModel
-        Used by the default ideal-sensor feedback (ignored if ``feedback`` is given).
+        Used by the default sensor feedback (ignored if ``feedback`` is given; default
+        :class:`SensorModel`, the noisy 2 ms model; :meth:`SensorModel.perfect` is ideal).
+    options : dict, optional
+        Keyword options of the controller factory (with a registered name only).
     """
-    ctrl = api.create(controller) if isinstance(controller, str) else controller
-    plant = make_plant(specimen, motion.dt_s, mass_factor=mass_factor, gain_factor=gain_factor)
+    ctrl = api.create(controller, **(options or {})) if isinstance(controller, str) else controller
+    plant = make_plant(
+        specimen,
+        motion.dt_s,
+        mass_factor=mass_factor,
+        gain_factor=gain_factor,
+        stiffness_factor=stiffness_factor,
+        damping_factor=damping_factor,
+    )
     fbp = feedback or IdealSensorFeedback(sensor, has_frame=plant.has_frame)
-    res = run(ctrl, plant, motion, fbp, specimen=specimen, stroke_mm=plant.hydraulic.stroke_mm)
-    res.info.update({"mass_factor": mass_factor, "gain_factor": gain_factor})
-    if hasattr(plant, "ideal_floor_weights"):
-        w1, w2 = plant.ideal_floor_weights()
-        res.info["ideal_floor_weights_V_per_mm_s2"] = [w1, w2]
+    label = _label(specimen, plant)
+    res = run(
+        ctrl,
+        plant,
+        motion,
+        fbp,
+        specimen=label,
+        stroke_mm=plant.hydraulic.stroke_mm,
+        divergence=divergence,
+    )
+    res.info.update(
+        {
+            "mass_factor": mass_factor,
+            "gain_factor": gain_factor,
+            "stiffness_factor": stiffness_factor,
+            "damping_factor": damping_factor,
+        }
+    )
+    if plant.frame is not None:
+        res.info["ideal_floor_weights_V_per_mm_s2"] = list(plant.ideal_floor_weights())
+        res.info["specimen_modes_hz"] = plant.frame.modes_hz().tolist()
+        res.info["specimen_damping_ratios"] = plant.frame.damping_ratios().tolist()
     return res
+
+
+def _label(specimen: Any, plant: Any) -> str:
+    if isinstance(specimen, str) and specimen in ("bare", "two-storey"):
+        return specimen
+    return plant.frame.name if plant.frame is not None else "bare"

@@ -10,7 +10,8 @@ import pytest
 from controller import simulate as sim
 from controller.motions import prepare, synthetic_record
 from controller.mrac import MRAC, MRACDesign, SpecimenModel
-from controller.plant import FrameParams, ServoHydraulicTable
+from controller.plant import ServoHydraulicTable
+from controller.specimen import two_storey
 
 
 @pytest.fixture(scope="module")
@@ -21,9 +22,9 @@ def motion():
 def test_specimen_model_matches_plant_force_balance():
     # the voltage that balances a steady force, from the controller's nominal model, equals
     # the plant's own ideal weight per kg (computed from the plant's hydraulic constants)
-    plant = ServoHydraulicTable(1e-3, FrameParams())
+    plant = ServoHydraulicTable(1e-3, two_storey())
     w1, _ = plant.ideal_floor_weights()
-    assert SpecimenModel().v_per_n * 1e-3 * plant.frame.m1_kg == pytest.approx(w1, rel=1e-6)
+    assert SpecimenModel().v_per_n * 1e-3 * plant.frame.masses_kg[0] == pytest.approx(w1, rel=1e-6)
     # and L(0) = 1, with the 8 Hz pole of L (eq. 15's zero) visible as a drop above it
     lr = SpecimenModel().force_inverse_response(np.array([0.01, 20.0]))
     assert abs(lr[0] - 1) < 1e-3 and abs(lr[1]) < 0.5

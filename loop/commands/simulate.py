@@ -4,22 +4,37 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
-from loop.commands._case import add_case_arguments
+from loop.commands._case import add_case_arguments, check_factors, controller_options
 from stvision.errors import UserError
 
 HELP = "closed-loop shake-table simulation with a controller plug-in"
 DESCRIPTION = (
-    "Simulate the table (eq. 15 servo-hydraulic model, optional two-storey frame) under a "
-    "controller following a ground motion; print NRMSE (eq. 17) and optionally write "
-    "metrics.json, timeseries.csv and plot.png."
+    "Simulate the table (eq. 15 servo-hydraulic model; the bare table, the built-in "
+    "two-storey frame or an n-storey frame from a specimen file) under a controller "
+    "following a ground motion; print NRMSE (eq. 17) and optionally write metrics.json, "
+    "timeseries.csv and plot.png. A loop that diverges (growing oscillation, valve "
+    "saturated, stroke) is stopped with a message and exit status 2."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
 log = logging.getLogger(__name__)
+
+FEEDBACK_HELP = (
+    "where the controller's feedback comes from. ideal: perfect sensors for every signal "
+    "(no noise, no delay). sensors: the table's and the floors' sensors through the noise "
+    "and delay model (white 0.02 mm, 1 mm/s, 100 mm/s^2 RMS, --sensor-delay-ms; this is "
+    "what 'ideal' meant before: use 'sensors' for it). vision: the floors' displacement, "
+    "velocity and acceleration (the MRAC's regressors) measured from rendered camera "
+    "frames (one tag per floor) through the real tracking pipeline and online estimator; "
+    "the table's displacement, velocity and acceleration from its own LVDT and "
+    "accelerometer (2 um, 0.5 mm/s, 20 mm/s^2 RMS, no delay); the run is printed beside "
+    "the same case with ideal feedback. Default: sensors"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,14 +42,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--compare",
         action="store_true",
-        help="run every registered controller and print them side by side",
+        help="run every registered controller (mrac, mrac-fixed, loopshaping-ff, "
+        "loopshaping, pid, and any plug-in) and print them side by side",
     )
     parser.add_argument(
-        "--feedback",
-        choices=("ideal", "vision"),
-        default="ideal",
-        help="ideal: plant states through the sensor model; vision: floors (and table "
-        "displacement) measured from rendered frames through the real pipeline",
+        "--feedback", choices=("ideal", "sensors", "vision"), default=None, help=FEEDBACK_HELP
+    )
+    parser.add_argument(
+        "--sensor-delay-ms",
+        type=float,
+        default=2.0,
+        help="with --feedback sensors: the sensors' delay, ms; it is also the delay the "
+        "controllers' designs assume (MRAC, mrac-fixed, loopshaping-ff) unless "
+        "--design-delay-ms is given (default 2)",
+    )
+    parser.add_argument(
+        "--design-delay-ms",
+        type=float,
+        default=None,
+        help="feedback delay the controllers' designs assume, ms (default: the feedback's: "
+        "--sensor-delay-ms with sensors, 0 with ideal and vision feedback)",
     )
     parser.add_argument(
         "--camera-fps",
@@ -64,34 +91,66 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--noise",
         choices=("vision", "none"),
-        default="vision",
-        help="sensor noise/delay model of the ideal feedback",
+        default=None,
+        help="deprecated: '--noise vision' is '--feedback sensors', '--noise none' is "
+        "'--feedback ideal'",
     )
     parser.add_argument("--bode", metavar="PNG", help="also write the plant Bode overlay")
 
 
 def _table(rows: list[dict]) -> str:
-    hdr = f"{'controller':<18} {'disp %':>8} {'vel %':>8} {'acc %':>8} {'wall s':>7}"
+    hdr = f"{'controller':<22} {'disp %':>8} {'vel %':>8} {'acc %':>8} {'wall s':>7}"
     lines = [hdr, "-" * len(hdr)]
     for r in rows:
+        if "diverged" in r:
+            lines.append(f"{r['controller']:<22} diverged: {r['diverged']}")
+            continue
         n = r["nrmse_pct"]
         lines.append(
-            f"{r['controller']:<18} {n['displacement']:8.3f} {n['velocity']:8.3f} "
+            f"{r['controller']:<22} {n['displacement']:8.3f} {n['velocity']:8.3f} "
             f"{n['acceleration']:8.3f} {r['wall_s']:7.2f}"
         )
     return "\n".join(lines)
 
 
+def _resolve_feedback(args: argparse.Namespace) -> None:
+    """``args.feedback`` from ``--feedback`` and the deprecated ``--noise``."""
+    if args.noise is not None:
+        new = "sensors" if args.noise == "vision" else "ideal"
+        print(
+            f"note: --noise is deprecated; '--noise {args.noise}' is '--feedback {new}'",
+            file=sys.stderr,
+        )
+        if args.feedback is None:
+            args.feedback = new
+        elif args.feedback == "ideal" and args.noise == "vision":
+            raise UserError(
+                "--feedback ideal means perfect sensors now; the noise and delay model is "
+                "--feedback sensors"
+            )
+    if args.feedback is None:
+        args.feedback = "sensors"
+
+
 def _check(args: argparse.Namespace) -> None:
+    _resolve_feedback(args)
     if args.feedback == "vision" and not args.camera_fps > 0:
         raise UserError("--camera-fps must be > 0")
     if args.feedback == "vision" and args.latency_ms < 0:
         raise UserError("--latency-ms must be >= 0")
-    for name in ("mass_factor", "gain_factor"):
-        if getattr(args, name) <= 0:
-            raise UserError(f"--{name.replace('_', '-')} must be positive")
+    check_factors(args)
     if args.rate_hz <= 100:
         raise UserError("--rate-hz must be above 100 Hz")
+    if not 0 <= args.sensor_delay_ms <= 100:
+        raise UserError("--sensor-delay-ms must be in 0 .. 100 ms")
+    if args.design_delay_ms is not None and not 0 <= args.design_delay_ms <= 100:
+        raise UserError("--design-delay-ms must be in 0 .. 100 ms")
+
+
+def _design_delay_s(args: argparse.Namespace) -> float:
+    if args.design_delay_ms is not None:
+        return args.design_delay_ms * 1e-3
+    return args.sensor_delay_ms * 1e-3 if args.feedback == "sensors" else 0.0
 
 
 def _motion(args: argparse.Namespace) -> Any:
@@ -109,54 +168,66 @@ def _motion(args: argparse.Namespace) -> Any:
     )
 
 
-def _run_cases(args: argparse.Namespace, names: list[str], motion: Any) -> tuple[list, list]:
-    """Per controller: the result, and (``--feedback vision``) the ideal-sensor result."""
+def _case_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "mass_factor": args.mass_factor,
+        "gain_factor": args.gain_factor,
+        "stiffness_factor": args.stiffness_factor,
+        "damping_factor": args.damping_factor,
+    }
+
+
+def _run_one(args: argparse.Namespace, name: str, motion: Any, specimen: Any) -> tuple:
+    """The result (or the divergence) of one controller, and the ideal run beside vision."""
     from controller import simulate as sim
 
-    sensor = sim.SensorModel() if args.noise == "vision" else sim.SensorModel.perfect()
-    results, ideal_results = [], []
-    for name in names:
-        if args.feedback == "vision":
-            # the same case twice: feedback from rendered frames, and from ideal sensors
-            from loop.vision_feedback import make_vision_feedback, run_with_ideal
+    opts = controller_options(name, _design_delay_s(args))
+    kw = _case_kwargs(args)
+    if args.feedback == "vision":
+        from loop.vision_feedback import make_vision_feedback, run_with_ideal
 
-            res, res_ideal = run_with_ideal(
-                name,
-                motion,
-                args.specimen,
-                args.mass_factor,
-                args.gain_factor,
-                vision=make_vision_feedback(args.camera_fps, args.latency_ms),
-                ideal=sensor,
-            )
-            ideal_results.append(res_ideal)
-        else:
-            res = sim.run_case(
-                name,
-                motion,
-                specimen=args.specimen,
-                mass_factor=args.mass_factor,
-                gain_factor=args.gain_factor,
-                sensor=sensor,
-            )
-        results.append(res)
-    return results, ideal_results
-
-
-def _print_table(args: argparse.Namespace, motion: Any, rows: list[dict], ideal_rows: list) -> None:
-    fb_text = (
-        f"vision feedback at {args.camera_fps:g} frames/s, +{args.latency_ms:g} ms"
-        if args.feedback == "vision"
-        else f"ideal sensors ({args.noise} noise)"
+        return run_with_ideal(
+            name,
+            motion,
+            specimen,
+            vision=make_vision_feedback(args.camera_fps, args.latency_ms),
+            options=opts,
+            ideal_options=controller_options(name, 0.0),
+            **kw,
+        )
+    sensor = (
+        sim.SensorModel(delay_s=args.sensor_delay_ms * 1e-3)
+        if args.feedback == "sensors"
+        else sim.SensorModel.perfect()
     )
+    res = sim.run_case(name, motion, specimen, sensor=sensor, options=opts, **kw)
+    res.info["feedback"] = args.feedback
+    return res, None
+
+
+def _rows(results: list, names: list[str]) -> list[dict]:
+    return [
+        res.metrics() if not isinstance(res, str) else {"controller": nm, "diverged": res}
+        for res, nm in zip(results, names, strict=True)
+    ]
+
+
+def _print_table(args: argparse.Namespace, motion: Any, frame: Any, rows: list, ideal: list):
+    fb = {
+        "vision": f"vision feedback at {args.camera_fps:g} frames/s, +{args.latency_ms:g} ms",
+        "sensors": f"sensors (noise model, {args.sensor_delay_ms:g} ms delay)",
+        "ideal": "ideal sensors (no noise, no delay)",
+    }[args.feedback]
+    spec = frame.describe() if frame is not None else "bare table"
     print(
-        f"motion {motion.name} ({motion.duration_s:.1f} s, peak {args.peak_disp_mm:g} mm), "
-        f"specimen {args.specimen}, mass x{args.mass_factor:g}, gain x{args.gain_factor:g}, "
-        f"{fb_text}"
+        f"motion {motion.name} ({motion.duration_s:.1f} s, peak {args.peak_disp_mm:g} mm); "
+        f"specimen {spec}; mass x{args.mass_factor:g}, stiffness x{args.stiffness_factor:g}, "
+        f"damping x{args.damping_factor:g}, valve gain x{args.gain_factor:g}; {fb}; design "
+        f"delay {1e3 * _design_delay_s(args):g} ms"
     )
-    if ideal_rows:
+    if ideal:
         both = []
-        for rv, ri in zip(rows, ideal_rows, strict=True):
+        for rv, ri in zip(rows, ideal, strict=True):
             both += [
                 {**rv, "controller": f"{rv['controller']} vision"},
                 {**ri, "controller": f"{ri['controller']} ideal"},
@@ -169,15 +240,17 @@ def _print_table(args: argparse.Namespace, motion: Any, rows: list[dict], ideal_
 def _write(out: Path, results: list, ideal_results: list, rows: list[dict]) -> None:
     from controller.results import write_metrics
 
-    if len(results) == 1:
-        results[0].write(out)
-        if ideal_results:
+    done = [r for r in results if not isinstance(r, str)]
+    if len(results) == 1 and done:
+        done[0].write(out)
+        if ideal_results and ideal_results[0] is not None and not isinstance(ideal_results[0], str):
             ideal_results[0].write(out / "ideal-sensors")
     else:
-        for res in results:
+        for res in done:
             res.write(out / res.controller)
         for res in ideal_results:
-            res.write(out / res.controller / "ideal-sensors")
+            if res is not None and not isinstance(res, str):
+                res.write(out / res.controller / "ideal-sensors")
         write_metrics(out / "compare.json", rows)
     print(f"wrote {out}")
 
@@ -185,17 +258,30 @@ def _write(out: Path, results: list, ideal_results: list, rows: list[dict]) -> N
 def run(args: argparse.Namespace) -> int:
     _check(args)
     from controller import api
-    from controller.plant import bode_overlay
+    from controller.closed_loop import LoopDiverged
+    from controller.plant import bode_overlay, resolve_specimen
 
     names = api.available() if args.compare else [args.controller]
     if not args.compare and args.controller not in api.available():
         api.create(args.controller)  # raises the UserError listing the registered ones
+    frame = resolve_specimen(args.specimen)  # a bad specimen file fails before the record
+    specimen = args.specimen if args.specimen in ("bare", "two-storey") else frame
     motion = _motion(args)
-    results, ideal_results = _run_cases(args, names, motion)
-    rows = [res.metrics() for res in results]
-    _print_table(args, motion, rows, [r.metrics() for r in ideal_results])
+    results, ideal_results = [], []
+    for name in names:
+        try:
+            res, res_i = _run_one(args, name, motion, specimen)
+        except LoopDiverged as exc:
+            if not args.compare:
+                raise
+            res, res_i = exc.reason, None
+        results.append(res)
+        ideal_results.append(res_i)
+    rows = _rows(results, names)
+    irows = [r.metrics() for r in ideal_results if r is not None]
+    _print_table(args, motion, frame, rows, irows if len(irows) == len(rows) else [])
     if args.output:
-        _write(Path(args.output), results, ideal_results, rows)
+        _write(Path(args.output), results, [r for r in ideal_results if r is not None], rows)
     if args.bode:
         d = bode_overlay(args.bode)
         print(
