@@ -118,6 +118,7 @@ def test_interaction_degrades_loopshaping(motion):
     assert fr.nrmse_pct["displacement"] > 1.1 * bare.nrmse_pct["displacement"]
 
 
+@pytest.mark.slow
 def test_mrac_better_than_loopshaping_on_bare_table(motion):
     m = sim.run_case("mrac", motion, specimen="bare")
     ls = sim.run_case("loopshaping", motion, specimen="bare")
@@ -136,6 +137,7 @@ def test_diverging_loop_is_stopped(motion):
         sim.run_case(wild, motion, specimen="bare")
 
 
+@pytest.mark.slow
 def test_cli_simulate_writes_outputs(tmp_path, capsys):
     rc = main(["simulate", "--controller", "loopshaping", "--duration", "3", "-o", str(tmp_path)])
     assert rc == 0
@@ -159,10 +161,11 @@ def test_timeseries_round_trip(tmp_path):
 
 
 def test_cli_simulate_errors(tmp_path, capsys):
-    assert main(["simulate", "--feedback", "vision", "--camera-fps", "0", "--duration", "1"]) == 2
-    assert "--camera-fps" in capsys.readouterr().err
-    assert main(["simulate", "--feedback", "vision", "--latency-ms", "-1", "--duration", "1"]) == 2
-    assert "--latency-ms" in capsys.readouterr().err
+    # out-of-range numbers are usage errors of the parser (exit status 2, the option named)
+    for opt, bad in (("--camera-fps", "0"), ("--latency-ms", "-1")):
+        with pytest.raises(SystemExit) as exc:
+            main(["simulate", "--feedback", "vision", opt, bad, "--duration", "1"])
+        assert exc.value.code == 2 and f"argument {opt}" in capsys.readouterr().err
     assert main(["simulate", "--controller", "nope", "--duration", "1"]) == 2
     assert "registered" in capsys.readouterr().err
     bad = tmp_path / "bad.AT2"

@@ -58,6 +58,7 @@ def _feedback(i: int, capture: bool = True) -> tuple[Feedback, dict[str, Observa
     return Feedback(i, i, t, states, cap, cap + 1000 if capture else 0), obs
 
 
+@pytest.mark.slow
 def test_roundtrip_fields_schema_metadata(tmp_path: Path) -> None:
     from jsonschema import validate
     from mcap.reader import make_reader
@@ -83,7 +84,12 @@ def test_roundtrip_fields_schema_metadata(tmp_path: Path) -> None:
         i = obj["frame"]
         fb, obs = _feedback(i)
         st = fb.states[obj["target"]]
-        assert message.log_time == fb.t_capture_ns and message.publish_time == fb.t_publish_ns
+        # log times on the Unix epoch: the monotonic capture time (kept as a field) plus the
+        # offset recorded in the "clock" metadata
+        off = sink.mono_to_log_ns
+        assert message.log_time == fb.t_capture_ns + off
+        assert message.publish_time == fb.t_publish_ns + off
+        assert obj["t_capture_ns"] == fb.t_capture_ns
         assert channel.topic == topic_for(obj["target"])
         for k in ("x_mm", "y_mm", "vx_mm_s", "vy_mm_s", "ax_mm_s2", "ay_mm_s2"):
             v = getattr(st, k)
@@ -182,6 +188,7 @@ _CHILD = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sigkill_loses_at_most_one_chunk(tmp_path: Path) -> None:
     p = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
@@ -200,6 +207,9 @@ def test_sigkill_loses_at_most_one_chunk(tmp_path: Path) -> None:
         proc.wait(timeout=10)
         proc.stdout.close()
     assert last >= 1500
+    # the recording in progress is NAME.part; NAME appears only when it is complete
+    assert not p.exists()
+    p = p.with_name(p.name + ".part")
     # mcap's own non-seeking reader reads the complete chunks
     from mcap.reader import NonSeekingReader
 

@@ -10,8 +10,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from loop.commands._case import add_case_arguments, check_factors, make_case_plant
+from loop.commands._case import (
+    add_case_arguments,
+    check_case_size,
+    check_factors,
+    make_case_plant,
+)
+from stvision.commands.listen import add_receiver_arguments, receiver_options
 from stvision.errors import UserError
+from stvision.validate import arg_float
 
 HELP = "run a controller and plant simulator in real time, fed by the live UDP stream"
 DESCRIPTION = (
@@ -46,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--duration",
-        type=float,
+        type=arg_float(1, 1e6, unit="s"),
         default=None,
         metavar="S",
         help="run S seconds (the reference is the record's first S - 1 s, padded and tapered); "
@@ -54,12 +61,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--timeout-ms",
-        type=float,
+        type=arg_float(0, 1e6, lo_open=True, unit="ms"),
         default=25.0,
         help="watchdog: no fresh vision data for this long -> hold and fade",
     )
     parser.add_argument(
-        "--fade-ms", type=float, default=200.0, help="watchdog: fade-out and fade-in duration"
+        "--fade-ms",
+        type=arg_float(0, 1e6, lo_open=True, unit="ms"),
+        default=200.0,
+        help="watchdog: fade-out and fade-in duration",
     )
     parser.add_argument(
         "--noise",
@@ -74,32 +84,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(no 'stvision live' needed; vision and plant agree)",
     )
     parser.add_argument(
-        "--loopback-fps", type=float, default=240.0, help="frame rate of --loopback-scene"
+        "--loopback-fps",
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
+        default=240.0,
+        help="frame rate of --loopback-scene",
     )
     parser.add_argument(
         "--wait",
-        type=float,
+        type=arg_float(0, 1e6, unit="s"),
         default=0.0,
         metavar="S",
         help="wait up to S s for the first datagram before starting (0: start at once)",
     )
     parser.add_argument(
-        "--progress", type=float, default=1.0, metavar="S", help="print NRMSE every S s"
+        "--progress",
+        type=arg_float(0, 1e6, lo_open=True, unit="s"),
+        default=1.0,
+        metavar="S",
+        help="print NRMSE every S s",
     )
     parser.add_argument(
         "--spin-us",
-        type=float,
+        type=arg_float(0, 1e6, unit="us"),
         default=0.0,
         help="busy-wait this long before each tick (less jitter, more CPU)",
     )
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     parser.add_argument(
         "--saturation-share",
-        type=float,
+        type=arg_float(0, 1, lo_open=True),
         default=0.2,
         help="divergence watchdog: stop when the valve is saturated more than this share "
         "of a 0.25 s window (default 0.2)",
     )
+    add_receiver_arguments(parser)
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -121,8 +139,10 @@ def _check(args: argparse.Namespace) -> None:
         raise UserError("--wait and --spin-us must not be negative")
     if args.loopback_fps <= 0:
         raise UserError("--loopback-fps must be positive")
-    if args.output and Path(args.output).exists() and not Path(args.output).is_dir():
-        raise UserError(f"-o {args.output}: exists and is not a directory")
+    if args.output:
+        from stvision.outputs import check_output_dir
+
+        check_output_dir(args.output, inputs=[args.motion], force=args.force)
 
 
 def _fmt_lat(d: dict) -> str:
@@ -134,6 +154,7 @@ def _motion(args: argparse.Namespace, stroke_mm: float) -> Any:
     from controller.motions import load_record, prepare, synthetic_record
 
     rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
+    check_case_size(rec, args.rate_hz, duration_s=args.duration)
     motion = prepare(
         rec,
         1.0 / args.rate_hz,
@@ -236,13 +257,16 @@ def run(args: argparse.Namespace) -> int:
     if not logging.getLogger().isEnabledFor(logging.INFO):
         # the events are printed below with their time; avoid saying each one twice
         logging.getLogger("stvision.feedback_client").setLevel(logging.ERROR)
-    with FeedbackReceiver(args.listen) as rx:
+    rx_kw = receiver_options(args)  # sender, sessions, CRC, HMAC, plausibility limits
+    with FeedbackReceiver(args.listen, **rx_kw) as rx:
         host, port = rx.address
         _print_header(args, ctrl, motion, f"udp://{host}:{port}")
         scene = None
         if args.loopback_scene:
             dest = f"udp://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
-            scene = PlantScenePublisher(dest, fps=args.loopback_fps, sensor=SensorModel()).start()
+            scene = PlantScenePublisher(
+                dest, fps=args.loopback_fps, sensor=SensorModel(), key=rx_kw["key"]
+            ).start()
         try:
             res = run_realtime(
                 ctrl,
@@ -260,9 +284,13 @@ def run(args: argparse.Namespace) -> int:
             if scene is not None:
                 scene.close()
     _print_summary(res)
+    print(f"stream: {rx.stats.sessions} session(s); {rx.stats.rejected_text()}")
     if args.output:
+        from stvision.outputs import StagedDir
+
         out = Path(args.output)
-        res.write(out, plot=not args.no_plot)
+        with StagedDir(out) as stage:  # moved into OUT once every file is complete
+            res.write(stage.staging, plot=not args.no_plot)
         print(f"wrote {out}")
     if res.diverged:
         raise LoopDiverged(f"{res.sim.controller}: {res.ended_by}; the loop was stopped")

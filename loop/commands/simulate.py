@@ -8,8 +8,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from loop.commands._case import add_case_arguments, check_factors, controller_options
+from loop.commands._case import (
+    add_case_arguments,
+    check_case_size,
+    check_factors,
+    controller_options,
+)
 from stvision.errors import UserError
+from stvision.validate import arg_float
 
 HELP = "closed-loop shake-table simulation with a controller plug-in"
 DESCRIPTION = (
@@ -17,12 +23,16 @@ DESCRIPTION = (
     "two-storey frame or an n-storey frame from a specimen file) under a controller "
     "following a ground motion; print NRMSE (eq. 17) and optionally write metrics.json, "
     "timeseries.csv and plot.png. A loop that diverges (growing oscillation, valve "
-    "saturated, stroke) is stopped with a message and exit status 2."
+    "saturated, stroke) is stopped with a message and exit status 2. -o DIR: an existing, "
+    "non-empty DIR needs --force; the files are moved in only once all are complete."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run"]
 
 log = logging.getLogger(__name__)
+
+#: a reference peak below 100x the ideal sensors' position noise (0.02 mm RMS)
+_NOISE_PEAK_MM = 2.0
 
 FEEDBACK_HELP = (
     "where the controller's feedback comes from. ideal: perfect sensors for every signal "
@@ -50,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--sensor-delay-ms",
-        type=float,
+        type=arg_float(0, 100, unit="ms"),
         default=2.0,
         help="with --feedback sensors: the sensors' delay, ms; it is also the delay the "
         "controllers' designs assume (MRAC, mrac-fixed, loopshaping-ff) unless "
@@ -58,32 +68,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--design-delay-ms",
-        type=float,
+        type=arg_float(0, 100, unit="ms"),
         default=None,
         help="feedback delay the controllers' designs assume, ms (default: the feedback's: "
         "--sensor-delay-ms with sensors, 0 with ideal and vision feedback)",
     )
     parser.add_argument(
         "--camera-fps",
-        type=float,
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
         default=240.0,
         help="with --feedback vision: camera frame rate, frames/s",
     )
     parser.add_argument(
         "--latency-ms",
-        type=float,
+        type=arg_float(0, 10_000, unit="ms"),
         default=0.0,
         help="with --feedback vision: added latency from end of exposure to use, ms",
     )
     parser.add_argument(
         "--time-scale",
-        type=float,
+        type=arg_float(0, 1000, lo_open=True),
         default=1.0,
         help="time scaling for scaled models (t -> t * factor)",
     )
     parser.add_argument(
         "--duration",
-        type=float,
+        type=arg_float(0, 1e6, lo_open=True, unit="s"),
         default=None,
         metavar="S",
         help="use only the first S seconds of the record",
@@ -141,10 +151,13 @@ def _check(args: argparse.Namespace) -> None:
     check_factors(args)
     if args.rate_hz <= 100:
         raise UserError("--rate-hz must be above 100 Hz")
-    if not 0 <= args.sensor_delay_ms <= 100:
-        raise UserError("--sensor-delay-ms must be in 0 .. 100 ms")
-    if args.design_delay_ms is not None and not 0 <= args.design_delay_ms <= 100:
-        raise UserError("--design-delay-ms must be in 0 .. 100 ms")
+    if args.feedback != "ideal" and args.peak_disp_mm < _NOISE_PEAK_MM:
+        print(
+            f"stvision simulate: warning: --peak-disp-mm {args.peak_disp_mm:g} is less than "
+            f"{_NOISE_PEAK_MM:g} mm (100x the sensor noise, 0.02 mm RMS): the NRMSE measures "
+            "mostly noise",
+            file=sys.stderr,
+        )
 
 
 def _design_delay_s(args: argparse.Namespace) -> float:
@@ -154,10 +167,19 @@ def _design_delay_s(args: argparse.Namespace) -> float:
 
 
 def _motion(args: argparse.Namespace) -> Any:
+    from controller import api
     from controller.motions import load_record, prepare, synthetic_record
     from controller.plant import HydraulicParams
 
     rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
+    n_runs = len(api.available()) if args.compare else 1
+    check_case_size(
+        rec,
+        args.rate_hz,
+        time_scale=args.time_scale,
+        duration_s=args.duration,
+        runs=n_runs * (2 if args.feedback == "vision" else 1),
+    )
     return prepare(
         rec,
         1.0 / args.rate_hz,
@@ -239,24 +261,44 @@ def _print_table(args: argparse.Namespace, motion: Any, frame: Any, rows: list, 
 
 def _write(out: Path, results: list, ideal_results: list, rows: list[dict]) -> None:
     from controller.results import write_metrics
+    from stvision.outputs import StagedDir
 
     done = [r for r in results if not isinstance(r, str)]
-    if len(results) == 1 and done:
-        done[0].write(out)
-        if ideal_results and ideal_results[0] is not None and not isinstance(ideal_results[0], str):
-            ideal_results[0].write(out / "ideal-sensors")
-    else:
-        for res in done:
-            res.write(out / res.controller)
-        for res in ideal_results:
-            if res is not None and not isinstance(res, str):
-                res.write(out / res.controller / "ideal-sensors")
-        write_metrics(out / "compare.json", rows)
+    ideal = [r for r in ideal_results if r is not None and not isinstance(r, str)]
+    # written into a staging folder, moved into OUT once every file is complete
+    with StagedDir(out) as stage:
+        d = stage.staging
+        if len(results) == 1 and done:
+            done[0].write(d)
+            if ideal:
+                ideal[0].write(d / "ideal-sensors")
+        else:
+            for res in done:
+                res.write(d / res.controller)
+            for res in ideal:
+                res.write(d / res.controller / "ideal-sensors")
+            write_metrics(d / "compare.json", rows)
     print(f"wrote {out}")
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse unsafe outputs before the simulation runs (:mod:`stvision.outputs`)."""
+    from stvision.outputs import check_output_dir, check_outputs
+
+    if args.output:
+        check_output_dir(args.output, inputs=[args.motion], force=args.force)
+    if args.bode:
+        from stvision.sinks.plot import check_format
+
+        check_format(args.bode)
+        check_outputs({"--bode": args.bode}, inputs=[args.motion], force=args.force)
+        if args.output and Path(args.bode).resolve().is_relative_to(Path(args.output).resolve()):
+            raise UserError("--bode must not be inside the -o folder")
 
 
 def run(args: argparse.Namespace) -> int:
     _check(args)
+    _check_outputs(args)
     from controller import api
     from controller.closed_loop import LoopDiverged
     from controller.plant import bode_overlay, resolve_specimen
@@ -283,7 +325,10 @@ def run(args: argparse.Namespace) -> int:
     if args.output:
         _write(Path(args.output), results, [r for r in ideal_results if r is not None], rows)
     if args.bode:
-        d = bode_overlay(args.bode)
+        from stvision.outputs import atomic_path
+
+        with atomic_path(args.bode) as tmp:
+            d = bode_overlay(str(tmp))
         print(
             f"wrote {args.bode} (bare model vs eq. 15, 0.5-20 Hz: "
             f"{d['max_mag_diff_db']:.2g} dB, {d['max_phase_diff_deg']:.2g} deg)"

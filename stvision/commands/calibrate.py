@@ -8,12 +8,18 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+from stvision.outputs import add_force_argument
+from stvision.validate import arg_float, arg_int
+
 HELP = "calibrate a camera from board images or videos"
 DESCRIPTION = (
     "Detect the board's corners (sub-pixel) in every image or video frame, reject outlier "
     "views and points, solve the intrinsics and distortion and write an OpenCV FileStorage "
     "camera file (or ROS camera_info with --ros). Prints a report: RMS, per-view RMS, "
-    "image coverage, standard deviation of every parameter and warnings."
+    "image coverage, standard deviation of every parameter (formal, and leave-one-view-out "
+    "linearised and re-solved) and warnings. --corners writes every corner found and whether "
+    "it was used; --overlay draws them on each view. The output may not be one of the inputs; "
+    "an existing one needs --force and is replaced only once the new file is complete."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "iter_frames"]
@@ -44,7 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="distortion model: 5 coefficients, 4 (k3 = 0), rational 8, or fisheye (equidistant)",
     )
     parser.add_argument(
-        "--every", type=int, default=10, metavar="N", help="use every N-th frame of videos"
+        "--every",
+        type=arg_int(1, 1_000_000),
+        default=10,
+        metavar="N",
+        help="use every N-th frame of videos",
     )
     parser.add_argument(
         "--ros",
@@ -53,21 +63,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--max-blur-px",
-        type=float,
+        type=arg_float(0, 100, lo_open=True, unit="px"),
         default=2.5,
         help="skip views whose edge blur sigma exceeds this (px)",
     )
     parser.add_argument(
         "--min-views",
-        type=int,
+        type=arg_int(1, 100_000),
         default=None,
         help="fewest usable views accepted (None: what the model needs)",
     )
+    add_force_argument(parser)
     parser.add_argument(
         "--point-sigma",
-        type=float,
+        type=arg_float(0, 1000, lo_open=True),
         default=5.0,
         help="reject points beyond this many robust sigmas",
+    )
+    parser.add_argument(
+        "--corners",
+        metavar="CSV",
+        default=None,
+        help="write every detected corner: image,corner,u_px,v_px,used (1 = in the solution)",
+    )
+    parser.add_argument(
+        "--overlay",
+        metavar="DIR",
+        default=None,
+        help="draw the corners on each view into DIR (green used, red outlier, orange "
+        "dropped by the refinement; squares: refinement windows)",
     )
 
 
@@ -122,11 +146,17 @@ def run(args: argparse.Namespace) -> int:
     from calib.report import format_report
     from calib.solve import calibrate
     from stvision.errors import InputError
+    from stvision.outputs import atomic_path, check_outputs
 
+    out = Path(args.output)
+    outputs = {"-o": out}
+    if args.corners:
+        outputs["--corners"] = Path(args.corners)
+    check_outputs(outputs, inputs=[args.board, *_input_files(args.inputs)], force=args.force)
     board = load_board(args.board)
     detector = Detector(board, max_blur_px=args.max_blur_px)
-    out = Path(args.output)
     detections = []
+    found = []  # every detection with corners, usable or not (for --corners / --overlay)
     skipped: list[tuple[str, str]] = []
     size: tuple[int, int] | None = None
     first_name = ""
@@ -149,6 +179,8 @@ def run(args: argparse.Namespace) -> int:
                 f"{size[0]}x{size[1]}; calibrate one camera setting at a time"
             )
         det = detector.detect(img, name)
+        if det.n or det.dropped_ids.size:
+            found.append(det)
         if det.ok:
             detections.append(det)
             log.info("%s: %d corners", name, det.n)
@@ -166,17 +198,91 @@ def run(args: argparse.Namespace) -> int:
     cal = calibrate(
         detections, size, model=args.model, min_views=args.min_views, point_k=args.point_sigma
     )
-    print(format_report(cal, skipped=skipped))
-    if args.ros:
-        cal.camera.save_ros(out, camera_name=out.stem)
-    else:
-        cal.camera.save(
-            out,
-            board=board.to_dict(),
-            model_name=args.model,
-            views_used=len(cal.views),
-            views_rejected=len(cal.rejected_views),
-            points_rejected=cal.n_rejected_points,
-        )
+    print(format_report(cal, skipped=skipped, detections=detections))
+    if args.corners:
+        from calib.export import write_corners_csv
+
+        with atomic_path(Path(args.corners)) as tmp:
+            write_corners_csv(tmp, found, cal)
+        print(f"wrote {args.corners}")
+    if args.overlay:
+        n = _write_overlays(Path(args.overlay), args.inputs, args.every, found, cal, skipped)
+        print(f"wrote {n} overlays to {args.overlay}")
+    with atomic_path(out) as tmp:  # renamed into place once written and read back
+        if args.ros:
+            cal.camera.save_ros(tmp, camera_name=out.stem)
+        else:
+            cal.camera.save(
+                tmp,
+                board=board.to_dict(),
+                model_name=args.model,
+                views_used=len(cal.views),
+                views_rejected=len(cal.rejected_views),
+                points_rejected=cal.n_rejected_points,
+            )
+        _read_back(tmp, out, cal.camera)
     print(f"wrote {out}")
     return 0
+
+
+def _input_files(inputs: list[str]) -> list[Path]:
+    """The files among the inputs, folders' images and videos included."""
+    files: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            files += [f for f in p.iterdir() if f.suffix.lower() in IMAGE_EXTS | VIDEO_EXTS]
+        elif p.exists():
+            files.append(p)
+    return files
+
+
+def _read_back(tmp: Path, out: Path, camera: object) -> None:
+    """Check the written camera file reads back as the camera solved (a writer that failed
+    silently, e.g. on a full disk, leaves a short file)."""
+    import numpy as np
+
+    from stvision.camera import CameraModel
+    from stvision.outputs import OutputError
+
+    try:
+        back = CameraModel.load(tmp)
+        ok = np.allclose(back.K, camera.K, rtol=1e-9, atol=1e-9)  # type: ignore[attr-defined]
+    except Exception as exc:  # noqa: BLE001 - any failure to read back is a failed write
+        raise OutputError(f"cannot write {out}: it does not read back ({exc})") from None
+    if not ok:
+        raise OutputError(f"cannot write {out}: it reads back differently")
+
+
+def _write_overlays(
+    folder: Path,
+    inputs: list[str],
+    every: int,
+    found: list,
+    cal: object,
+    skipped: list[tuple[str, str]],
+) -> int:
+    """Draw every view that had corners (second pass over the inputs); how many were written."""
+    import cv2
+
+    from calib.export import draw_overlay, overlay_name
+    from stvision.outputs import OutputError, atomic_path
+
+    folder.mkdir(parents=True, exist_ok=True)
+    by_name = {d.name: d for d in found}
+    why = dict(skipped)
+    n = 0
+    for name, img in iter_frames(inputs, every):
+        det = by_name.get(name)
+        if det is None or img is None:
+            continue
+        status = f"skipped: {why[name]}" if name in why else ""
+        rejected = dict(getattr(cal, "rejected_views", []))
+        if name in rejected:
+            status = f"rejected: {rejected[name]}"
+        target = folder / overlay_name(name)
+        with atomic_path(target) as tmp:
+            if not cv2.imwrite(str(tmp), draw_overlay(img, det, cal, status)):
+                raise OutputError(f"--overlay: cannot write {target}")
+        n += 1
+    return n

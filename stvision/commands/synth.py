@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import re
+from pathlib import Path
 
 from stvision.errors import UserError
+from stvision.outputs import add_force_argument
 from stvision.tags import FAMILIES
+from stvision.validate import arg_float, arg_seed
 
 HELP = "render a synthetic shake-table video with exact ground truth"
 DESCRIPTION = (
@@ -16,10 +20,18 @@ DESCRIPTION = (
     "(lossless FFV1; .mp4 with --codec mp4v, uncompressed .avi with --codec raw), "
     "DIR/truth.csv (frame,time_s,target,x_mm,y_mm,"
     "vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2; time at mid-exposure; x toward image-right, y up, "
-    "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json."
+    "relative to frame 0), DIR/camera.yaml, DIR/targets.yaml and DIR/scene.json. A DIR that "
+    "exists and is not empty needs --force; the files are rendered in a staging folder and "
+    "moved into DIR only when all are complete."
+    "--camera-shake-mrad/--camera-shake-mm shake the camera (a tripod resonance of 5-15 Hz "
+    "plus a slow sway; the truth stays in plane coordinates, the camera's own motion goes to "
+    "DIR/camera_motion.csv); --references N adds fixed reference tags spread over the view."
 )
 
 __all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_occlusion", "parse_resolution"]
+
+
+_MAX_FRAMES = 1_000_000
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -42,6 +54,8 @@ def parse_occlusion(text: str) -> tuple[str, float, float]:
         t0, t1 = float(parts[1]), float(parts[2])
     except ValueError:
         raise UserError(f"--occlude {text!r}: T0 and T1 must be numbers (seconds)") from None
+    if not (math.isfinite(t0) and math.isfinite(t1)):
+        raise UserError(f"--occlude {text!r}: T0 and T1 must be finite (seconds)")
     if not t1 > t0:
         raise UserError(f"--occlude {text!r}: T1 must be greater than T0")
     return parts[0], t0, t1
@@ -56,31 +70,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _add_video_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", "-o", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
-        "--duration", type=float, default=5.0, metavar="S", help="video length in seconds"
+        "--duration",
+        type=arg_float(0, 3600, lo_open=True, unit="s"),
+        default=5.0,
+        metavar="S",
+        help="video length in seconds",
     )
     parser.add_argument(
-        "--fps", type=float, default=120.0, metavar="F", help="frame rate in frames per second"
+        "--fps",
+        type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
+        default=120.0,
+        metavar="F",
+        help="frame rate in frames per second",
     )
     parser.add_argument(
         "--resolution", default="1280x720", metavar="WxH", help="image size in pixels"
     )
     parser.add_argument(
         "--seed",
-        type=int,
+        type=arg_seed,
         default=0,
         metavar="N",
         help="random seed (motion, textures, noise); same seed, same files",
     )
     parser.add_argument(
         "--noise",
-        type=float,
+        type=arg_float(0, 100, unit="grey levels"),
         default=2.0,
         metavar="SIGMA",
         help="sensor noise standard deviation in grey levels (0..255 scale)",
     )
     parser.add_argument(
         "--exposure",
-        type=float,
+        type=arg_float(0, 1, lo_open=True),
         default=0.5,
         metavar="F",
         help="exposure time as a fraction of the frame interval (0 < F <= 1)",
@@ -90,7 +112,7 @@ def _add_video_options(parser: argparse.ArgumentParser) -> None:
 def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--tag-mm",
-        type=float,
+        type=arg_float(0, 2000, lo_open=True, unit="mm"),
         default=150.0,
         metavar="MM",
         help="edge of each tag's border square in mm (the outer black border of the classic "
@@ -101,7 +123,7 @@ def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--peak-mm",
-        type=float,
+        type=arg_float(0, 1000, unit="mm"),
         default=30.0,
         metavar="MM",
         help="peak table displacement of the synthetic record in mm",
@@ -115,17 +137,17 @@ def _add_scene_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--f1-hz",
-        type=float,
+        type=arg_float(0, 100, lo_open=True, unit="Hz"),
         default=3.0,
         metavar="HZ",
         help="first-mode frequency of the two-storey shear frame in Hz",
     )
     parser.add_argument(
-        "--zeta", type=float, default=0.03, help="modal damping ratio of the shear frame"
+        "--zeta", type=arg_float(0, 2), default=0.03, help="modal damping ratio of the shear frame"
     )
     parser.add_argument(
         "--vertical-mm",
-        type=float,
+        type=arg_float(0, 1000, unit="mm"),
         default=0.0,
         metavar="MM",
         help="peak of an optional small vertical table motion in mm",
@@ -136,6 +158,47 @@ def _add_scene_options(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="NAME:T0:T1",
         help="hide target NAME from T0 to T1 seconds (repeatable)",
+    )
+    _add_camera_options(parser)
+
+
+def _add_camera_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--camera-shake-mrad",
+        type=float,
+        default=0.0,
+        metavar="R",
+        help="RMS rotation of the camera about each of its axes, mrad (a tripod resonance "
+        "plus a slow sway, seeded by --seed)",
+    )
+    parser.add_argument(
+        "--camera-shake-mm",
+        type=float,
+        default=0.0,
+        metavar="T",
+        help="RMS displacement of the camera's optical centre along each of its axes, mm",
+    )
+    parser.add_argument(
+        "--camera-resonance-hz",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="tripod resonance (default: drawn from --seed in 5-15 Hz)",
+    )
+    parser.add_argument(
+        "--references",
+        type=int,
+        default=0,
+        metavar="N",
+        help="extra fixed reference tags (ref1..refN, role: reference) spread over the view",
+    )
+    parser.add_argument(
+        "--glued-reference",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="an extra reference (ref1..) that moves with the table, a mistake the "
+        "measurement must detect (repeatable)",
     )
 
 
@@ -148,11 +211,14 @@ def _add_output_options(parser: argparse.ArgumentParser) -> None:
         "video.avi (fast to decode, 0.9 MB per 720p frame)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_force_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    from stvision.outputs import StagedDir, check_output_dir
     from stvision.synth.render import render_scene
     from stvision.synth.scene import MotionSpec, SceneSpec
+    from stvision.synth.shake import ShakeSpec
 
     w, h = parse_resolution(args.resolution)
     occl = tuple(parse_occlusion(o) for o in args.occlude)
@@ -160,6 +226,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--peak-mm must be >= 0, got {args.peak_mm}")
     if args.duration > 3600:
         raise UserError(f"--duration {args.duration} s is too long (max 3600 s)")
+    if args.duration * args.fps > _MAX_FRAMES:
+        raise UserError(
+            f"--duration {args.duration:g} s at --fps {args.fps:g} is "
+            f"{args.duration * args.fps:.0f} frames (at most {_MAX_FRAMES})"
+        )
     motion = MotionSpec(
         peak_mm=args.peak_mm,
         csv=args.motion,
@@ -179,11 +250,43 @@ def run(args: argparse.Namespace) -> int:
         family=args.family,
         occlusions=occl,
         motion=motion,
+        shake=ShakeSpec(
+            rotation_mrad=args.camera_shake_mrad,
+            translation_mm=args.camera_shake_mm,
+            resonance_hz=args.camera_resonance_hz,
+        ),
+        extra_references=args.references,
+        glued_references=tuple(args.glued_reference),
     )
-    paths = render_scene(
-        spec, args.out, codec=args.codec, progress=None if not args.no_progress else False
-    )
+    check_output_dir(args.out, inputs=[args.motion], force=args.force)
+    out = Path(args.out)
+    # rendered into a staging folder; the files are moved into --out once all are complete
+    with StagedDir(out) as stage:
+        paths = render_scene(
+            spec, stage.staging, codec=args.codec, progress=None if not args.no_progress else False
+        )
+        _check_video(paths["video"], spec.frame_count, out / paths["video"].name)
+    paths = {k: out / Path(v).name for k, v in paths.items()}
     print(f"wrote {spec.frame_count} frames to {paths['video']}")
-    for key in ("truth", "camera", "targets", "scene"):
-        print(f"  {key}: {paths[key]}")
+    for key in ("truth", "camera", "targets", "scene", "camera_motion"):
+        if key in paths:
+            print(f"  {key}: {paths[key]}")
     return 0
+
+
+def _check_video(path: Path, frames: int, final: Path) -> None:
+    """The video writer reports no error (a full disk leaves a short file): count frames."""
+    import cv2
+
+    from stvision.outputs import OutputError
+
+    cap = cv2.VideoCapture(str(path))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    if n != frames:
+        raise OutputError(
+            f"cannot write {final}: the video holds {n} of {frames} frames (disk full?); "
+            "nothing was written"
+        )
