@@ -62,14 +62,16 @@ def fit_force_inverse(
     noise_weight: float,
     noise_V: float = 7e-3,
     notch_zeta: float = 0.5,
+    order: int = 2,
 ):
     """Causal, stable approximation ``L~(s)`` of ``L(s) e^{s lead}``, traded against noise.
 
-    ``L~(s) = N32(s)/D32(s) (1 + b1 s + b2 s^2) / ((1 + s/w_a) B2(s))``: ``N32`` is eq. (15)'s
+    ``L~(s) = N32(s)/D32(s) (1 + b1 s + ... + b_order s^order) / ((1 + s/w_a) B2(s))``
+    (``order`` 2 or 3): ``N32`` is eq. (15)'s
     lightly damped 32 Hz pair (a zero pair of ``L``: a notch, which also keeps noise away from
     that mode), ``D32`` the same frequency with damping ``notch_zeta``, ``w_a`` the 8.06 Hz
     zero of eq. (15) (a pole of ``L``), ``B2`` a 2nd-order Butterworth at ``rolloff_hz``.
-    ``b1, b2`` by linear least squares minimising the relative error over ``band_hz`` plus
+    ``b1 .. b_order`` by linear least squares minimising the relative error over ``band_hz`` plus
     ``noise_weight`` times the table-acceleration noise (through eq. 16) that white floor-
     acceleration noise (``noise_V`` volts RMS after the weights) would cause over 15-500 Hz.
     Returns the state-space block and the largest relative error over the band.
@@ -90,20 +92,21 @@ def fit_force_inverse(
     s = 2j * np.pi * f
     target = model.force_inverse_response(f) * np.exp(s * lead_s)
     den, nnv = np.polyval(dpoly, s), np.polyval(nn, s)
-    a1 = np.stack([nnv * s / den, nnv * s**2 / den], 1) / target[:, None] / math.sqrt(f.size)
+    pw = range(1, order + 1)
+    a1 = np.stack([nnv * s**p / den for p in pw], 1) / target[:, None] / math.sqrt(f.size)
     r1 = (1.0 - nnv / den / target) / math.sqrt(f.size)
     fh = np.linspace(15.0, 499.0, 400)
     sh = 2j * np.pi * fh
     _, gh = scipy.signal.freqs(EQ16_NUM, EQ16_DEN, worN=2 * np.pi * fh)
     dh, nh = np.polyval(dpoly, sh), np.polyval(nn, sh)
     sc = noise_V * math.sqrt((fh[1] - fh[0]) / 500.0 * noise_weight) / 1000.0  # per m/s^2
-    a2 = np.stack([gh * nh * sh / dh, gh * nh * sh**2 / dh], 1) * sc
+    a2 = np.stack([gh * nh * sh**p / dh for p in pw], 1) * sc
     r2 = -gh * nh / dh * sc
     aa = np.concatenate([a1, a2])
     rr = np.concatenate([r1, r2])
-    (b1, b2), *_ = np.linalg.lstsq(
+    coef, *_ = np.linalg.lstsq(
         np.concatenate([aa.real, aa.imag]), np.concatenate([rr.real, rr.imag]), rcond=None
     )
-    sys = tf(np.polymul(nn, [b2, b1, 1.0]), dpoly)
+    sys = tf(np.polymul(nn, [*coef[::-1], 1.0]), dpoly)
     err = float(np.max(np.abs(freq(sys, f) / target - 1)))
     return sys, err

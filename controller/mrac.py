@@ -100,6 +100,7 @@ import scipy.signal
 from controller.api import Command, Reference
 from controller.compensation import SpecimenModel, fit_force_inverse
 from controller.filters import butter50
+from controller.frame_id import FrameIdentifier, FramePredictor
 from controller.linsys import fanout, parallel, series, tf
 from controller.loopshaping import LoopShaping, LoopShapingDesign
 from controller.preview import (
@@ -161,11 +162,22 @@ class MRACDesign:
     force_compensation: bool = True  # add the specimen-force voltage w_hat^T phi
     comp_fit_hz: tuple[float, float] = (0.2, 12.0)  # band of the causal inverse fit
     comp_rolloff_hz: float = 30.0
-    comp_noise_weight: float = 1000.0  # noise penalty of the causal inverse fit (0: pure fit)
+    comp_order: int = 3  # numerator order of the force-inverse fit
+    comp_noise_weight: float = 0.0  # noise penalty of the force-inverse fit (its input is
+    # the predicted, noise-free base shear: 0, a pure fit)
     observer_hz: float | None = 5.0  # complementary-filter corner of the model-based feedback
     observer_floors: bool = True  # the model-based feedback includes the estimated base shear
     comp_lowpass_hz: float | None = None  # 2nd-order low-pass on the compensation (None: none)
     comp_lowpass_zeta: float = 0.7
+    comp_fraction: float = 1.0  # share of the estimated base shear compensated
+    frame_id: bool = True  # identify the frame online; compensate its predicted base shear
+    frame_start_s: float = 2.0  # the identified frame is used from this time on
+    frame_every_s: float = 0.5  # the predictor's model is refreshed this often
+    frame_settle: float = 0.01  # ... and used once two refreshes agree on f1 within this
+    frame_forget_s: float = 30.0
+    frame_sync_s: float | None = 0.5  # time constant pulling the predictor to the measured
+    # relative floor motion (None: a pure feedforward)
+    frame_sync_hz: float = 10.0  # ... through the identified modes below this only
 
 
 def proj(theta: float, y: float, bound: float, eps: float = 0.1, centre: float = 0.0) -> float:
@@ -232,6 +244,7 @@ class MRAC:
         self._design_compensation(float(dt_s))
         self._floors = None  # sized at the first step
         self._u_hist: deque = deque([0.0] * 64, maxlen=64)
+        self._a_ref: list[float] | None = None
         self._sat = False
         self._k = 0
 
@@ -275,9 +288,11 @@ class MRAC:
         lp = tf([wl**2], [1.0, math.sqrt(2) * wl, wl**2])
         f2 = series(tf([1.0], [1.0, wh]), lp)  # F(s) = s F2(s) applied to velocities
         fz = series(tf([1.0, 0.0], [1.0, wh]), lp)  # F(s) on the measured displacement
-        lead = d.design_delay_s + 1.5 * dt
+        # the compensated force is predicted ahead by the feedback delay (the reference is
+        # known), so the force inverse needs no lead and sees no sensor noise
+        self.n_lead = int(round((d.design_delay_s + 1.5 * dt) / dt))
         self.comp_sys, self.comp_fit_err = fit_force_inverse(
-            mdl, lead, d.comp_fit_hz, d.comp_rolloff_hz, d.comp_noise_weight
+            mdl, 0.0, d.comp_fit_hz, d.comp_rolloff_hz, d.comp_noise_weight, order=d.comp_order
         )
         if d.comp_lowpass_hz is not None:
             wc = 2 * math.pi * d.comp_lowpass_hz
@@ -285,7 +300,8 @@ class MRAC:
             self.comp_sys = series(self.comp_sys, tf([wc**2], [1.0, 2 * zc * wc, wc**2]))
         # one single-input multi-output block per input (obs_*: the model-based displacement
         # feedback, see the module doc):
-        #   u(t - delay) -> [psi_u, obs_u];  a_i -> [psi_i, obs_i, phi_i];  d -> [z, obs_d]
+        #   u(t - delay) -> [psi_u, obs_u];  a_i -> psi_i;  d -> [z, obs_d];
+        #   F_b predicted now -> obs_f;  F_b predicted ahead -> comp
         # The valve voltage is piecewise constant (zero-order hold, exact); the measured
         # signals are samples of continuous ones (first-order hold).
         self._obs = d.observer_hz is not None
@@ -296,15 +312,18 @@ class MRAC:
         vel_floor = (af, -1e-3 * bf, cf, df)  # per kg: F_ext = -F_b = -m a 1e-3 (a in mm/s^2)
         self._blocks = {
             "u": (fanout(mdl.vel_u, [f2, obs_hi]), "zoh"),
-            "floor": (parallel(fanout(vel_floor, [f2, obs_hi]), self.comp_sys), "foh"),
+            "floor": (series(vel_floor, f2), "foh"),
             "d": (parallel(fz, obs_lo), "foh"),
+            "fb_now": (series(vel_floor, obs_hi), "foh"),
+            "fb_ahead": (self.comp_sys, "foh"),
         }
 
     def _size_for(self, n: int) -> None:
         """Build the discrete filter bank and the adaptation for ``n`` floors."""
         d = self.design
         dt = self.dt
-        chans = [self._blocks["u"]] + [self._blocks["floor"]] * n + [self._blocks["d"]]
+        b = self._blocks
+        chans = [b["u"]] + [b["floor"]] * n + [b["d"], b["fb_now"], b["fb_ahead"]]
         n_in = len(chans)
         dsys = []
         for src, ((a_, b_, c_, d_), method) in enumerate(chans):
@@ -316,8 +335,7 @@ class MRAC:
         bd = np.vstack([q[1] for q in dsys])
         cd = scipy.linalg.block_diag(*[q[2] for q in dsys])
         dd = np.vstack([q[3] for q in dsys])
-        # outputs: 0 psi_u, 1 obs_u, then per floor i (3 + 3i ..): psi_i, obs_i, phi_i,
-        # then z, obs_d
+        # outputs: 0 psi_u, 1 obs_u, 2 .. 1 + n psi_i, then z, obs_d, obs_f, comp
         nx = ad.shape[0]
         self._bank = np.ascontiguousarray(np.vstack([np.hstack([cd, dd]), np.hstack([ad, bd])]))
         self._bank_ucol = np.ascontiguousarray(bd[:, 0])
@@ -337,7 +355,19 @@ class MRAC:
         ]
         self._p_max = 2.0 * (p0[0] + n * p0[1])
         self._lam = math.exp(-d.adapt_every * dt / d.ls_forget_s) if d.ls_forget_s else 1.0
-        self._diag = {"gain_hat": 1.0, "u_ad_V": 0.0}
+        self._fid = (
+            FrameIdentifier(n, dt, d.frame_forget_s, every=d.adapt_every)
+            if n and d.adapt and d.frame_id
+            else None
+        )
+        self._pred = FramePredictor(n, dt, d.frame_sync_hz) if n else None
+        self._fb_hist: deque = deque([0.0] * (self.n_lead + 1), maxlen=self.n_lead + 1)
+        self._sig = np.zeros(3 * n + 2)
+        # predicted relative states, back to the feedback's time (lead + the design delay)
+        back = self.n_lead + int(round(d.design_delay_s / dt)) + 1
+        self._x_hist: deque = deque([np.zeros(2 * n)] * back, maxlen=back)
+        self._f1_hat = math.nan
+        self._diag = {"gain_hat": 1.0, "u_ad_V": 0.0, "f1_hat_hz": math.nan, "fb_hat_N": 0.0}
         for i in range(n):
             self._diag[f"w_floor{i + 1}"] = 0.0
             self._diag[f"m{i + 1}_hat_kg"] = 0.0
@@ -360,6 +390,11 @@ class MRAC:
         """Precompute the preview feedforward for the whole reference (call after reset)."""
         if self._ff is not None:
             self._ff.prepare(d_mm, self.dt)
+        d_mm = np.asarray(d_mm, float)
+        a = np.zeros(d_mm.size)
+        if d_mm.size > 2:
+            a[1:-1] = (d_mm[2:] - 2 * d_mm[1:-1] + d_mm[:-2]) / (self.dt * self.dt)
+        self._a_ref = a.tolist()
 
     # --- adaptation ---------------------------------------------------------------------
 
@@ -452,20 +487,20 @@ class MRAC:
             bi[nx + 1 + i] = fs.ax_mm_s2 if fs is not None and fs.valid else 0.0
         bi[nx + 1 + n] = dm
         th = self.theta
-        out = self._bank @ bi
-        y = out[:ny].tolist()
         ms = d.mass_scale_kg
         gain_hat = th[0]
+        fb_ahead = self._frame_step(t_s, feedback, ref.a_mm_s2) if n else 0.0
+        hist_f = self._fb_hist
+        hist_f.append(fb_ahead)
+        bi[nx + 2 + n] = hist_f[0]  # the prediction made n_lead samples ago: now
+        bi[nx + 3 + n] = fb_ahead
+        out = self._bank @ bi
+        y = out[:ny].tolist()
         wk = ms * 1e-3 * self.v_per_n / gain_hat  # V per mm/s^2 per unit of theta_i
-        obs_f = 0.0
-        u_ad = 0.0
-        for i in range(n):
-            j = 2 + 3 * i
-            obs_f += th[i + 1] * y[j + 1]
-            u_ad += th[i + 1] * y[j + 2]
-        u_ad = u_ad * wk if d.force_compensation else 0.0
+        u_ad = y[ny - 1] * 1e-3 * self.v_per_n / gain_hat
+        u_ad = u_ad * d.comp_fraction if d.force_compensation else 0.0
         if self._obs:
-            d_fb = y[ny - 1] + th[0] * y[1] + (obs_f * ms if d.observer_floors else 0.0)
+            d_fb = y[ny - 3] + th[0] * y[1] + (y[ny - 2] if d.observer_floors else 0.0)
         else:
             d_fb = dm
         g_in = 1.0 / gain_hat if d.gain_compensation else 1.0
@@ -478,8 +513,8 @@ class MRAC:
         # adaptation: epsilon = z - theta^T psi, normalised, with projection
         self._k += 1
         if d.adapt and not sat and self._k % d.adapt_every == 0:
-            psi = [y[0]] + [y[2 + 3 * i] * ms for i in range(n)]
-            self._adapt(psi, y[ny - 2])
+            psi = [y[0]] + [y[2 + i] * ms for i in range(n)]
+            self._adapt(psi, y[ny - 4])
         # integral state and reference model
         if not sat:
             self.x_i += (dm - r) * dt
@@ -492,10 +527,64 @@ class MRAC:
         dg = self._diag
         dg["gain_hat"] = gain_hat
         dg["u_ad_V"] = u_ad
+        dg["f1_hat_hz"] = self._f1_hat
+        dg["fb_hat_N"] = 1e-3 * hist_f[0]
         for i in range(n):
             dg[f"w_floor{i + 1}"] = th[i + 1] * wk
             dg[f"m{i + 1}_hat_kg"] = th[i + 1] * ms
         return Command(d_cmd, u_v, sat)
+
+    def _frame_step(self, t_s: float, feedback: Feedback, a_now: float) -> float:
+        """Identify the frame from this sample, refresh the predictor, and return the base
+        shear ``sum_i m_i_hat a_i`` the identified frame predicts ``n_lead`` samples ahead
+        (kg mm/s^2; 0 until the frame is identified)."""
+        d = self.design
+        n = self._n
+        fid = self._fid
+        if fid is not None:
+            st = feedback.states
+            tab = st.get("table_vision") or st["table"]  # same timing as the floors
+            sig = self._sig
+            sig[0], sig[n + 1] = tab.x_mm, tab.vx_mm_s
+            ok = True
+            for i, name in enumerate(self._floors):
+                fs = st.get(name)
+                if fs is None or not fs.valid:
+                    ok = False
+                    break
+                sig[1 + i], sig[n + 2 + i], sig[2 * n + 2 + i] = fs.x_mm, fs.vx_mm_s, fs.ax_mm_s2
+            masses = np.asarray(self.theta[1:]) * d.mass_scale_kg
+            if ok:
+                fid.update(sig, masses, regress=self._k % d.adapt_every == 0)
+            every = max(1, int(round(d.frame_every_s / self.dt)))
+            if t_s >= d.frame_start_s and self._k % every == 0:
+                modes = fid.modes(masses)
+                f1 = float(modes[0][0]) if modes is not None else math.nan
+                # used once two refreshes in a row agree within frame_settle (converged)
+                settled = abs(f1 - self._f1_hat) <= d.frame_settle * f1
+                if self._pred.ready or settled:
+                    if not self._pred.ready and ok:  # start on the measured relative state
+                        self._pred.x = np.concatenate(
+                            [sig[1 : n + 1] - sig[0], sig[n + 2 : 2 * n + 2] - sig[n + 1]]
+                        )
+                    if modes is not None:
+                        self._pred.set_model(*fid.matrices(masses))
+                self._f1_hat = f1
+        pred = self._pred
+        if not pred.ready:
+            return 0.0
+        if d.frame_sync_s and fid is not None and ok:
+            # the prediction made for the measurement's time, against the measurement
+            past = self._x_hist[0]
+            meas = np.concatenate([sig[1 : n + 1] - sig[0], sig[n + 2 : 2 * n + 2] - sig[n + 1]])
+            pred.correct(meas - past, self.dt / d.frame_sync_s)
+        a_ref = self._a_ref
+        k = int(t_s / self.dt + 0.5) + self.n_lead
+        a = a_ref[min(k, len(a_ref) - 1)] if a_ref else a_now
+        acc = pred.step(a)
+        self._x_hist.append(pred.x.copy())
+        ms = d.mass_scale_kg
+        return float(sum(self.theta[i + 1] * ms * acc[i] for i in range(n)))
 
     def diagnostics(self) -> dict[str, float]:
         return dict(self._diag)

@@ -83,8 +83,8 @@ class IdealSensorFeedback:
 
     A sample taken at ``t`` becomes available at ``t + delay`` (fractional delays by linear
     interpolation between simulation steps); samples are taken at ``rate_hz`` and held. The
-    states are ``table`` and, with a frame, ``floor1`` ... ``floorN`` (as many as the plant
-    has floors; ``has_frame=True`` with a plant output without floors gives ``floor1`` and
+    states are ``table`` and, with a frame, ``floor1`` ... ``floorN`` (exactly the plant's
+    floors; ``has_frame=True`` with a plant output without floors gives ``floor1`` and
     ``floor2`` at rest). With :meth:`SensorModel.perfect` this is the *ideal* feedback.
     """
 
@@ -117,7 +117,7 @@ class IdealSensorFeedback:
 
     def observe(self, t_s: float, truth: PlantOutputs) -> None:
         if self.has_frame and not self._nf:
-            self._nf = max(truth.n_floors, 2)
+            self._nf = truth.n_floors or 2  # outputs without floors: two floors at rest
         n = 3 + 3 * self._nf if self.has_frame else 3
         self._buf.append(truth.kinematics(self._nf)[:n])
 
