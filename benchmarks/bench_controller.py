@@ -1,15 +1,25 @@
-"""Controller benchmark: MRAC vs loop-shaping vs PID under model mismatch.
+"""Controller benchmark: the MRAC and its baselines across a family of specimens.
 
 Cases: the PEER records RSN1006 UCL090 and RSN4013 (36258021) from a ``shared/motions/``
 folder beside the checkout when present (they are not distributed with the repository; a
-seeded synthetic record is used instead), two-storey specimen, reference scaled to 40 mm
-peak, specimen mass x0.5 / x1.0 / x1.5 with valve gain x1.1 / x1.0 / x0.9, all unknown to the
-controllers (designed on the nominal eq. 15), vision-like feedback (white noise 0.02 mm,
-1 mm/s, 100 mm/s^2 RMS, 2 ms delay), 1 kHz control. Also times a 60 s run on one core.
+seeded synthetic record is used instead), reference scaled to 40 mm peak; specimens: the
+seeded family :func:`controller.specimen.specimen_family` (10 frames, seed 17: one to five
+storeys, first modes 1.5-16 Hz, first-mode damping 0.3-10 %, listed in the output) and the
+built-in ``two-storey``; mismatch unknown to the controllers (designed on the nominal eq. 15):
+specimen mass x0.5 with valve gain x1.2, and mass x2 with gain x0.8; default sensor model
+(white noise 0.02 mm, 1 mm/s, 100 mm/s^2 RMS, 2 ms delay), 1 kHz control. Controllers side
+by side: ``mrac``, ``mrac-fixed`` (adaptation off), ``loopshaping-ff`` (the same preview
+feedforward and 50 Hz filter as the MRAC), ``loopshaping``, ``pid``. Per case, the stability
+margins of the MRAC's loop at the valve input (:func:`controller.margins.measure_margins`,
+weights frozen at the end of the run, noise-free sensors with the 2 ms delay) and the
+divergence watchdog's largest error envelope. Also times a 60 s run on one core.
 
-Targets: MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration),
-acceleration NRMSE at least 3x lower than ``pid`` and clearly (we use 2x) lower than
-``loopshaping`` on the same run; a 60 s record in < 2 s.
+Targets: MRAC NRMSE <= 0.5 / 2 / 5 % (displacement / velocity / acceleration) on every case,
+never diverged; ``loopshaping-ff`` acceleration NRMSE >= 1.5x the MRAC's (median over the
+cases); a 60 s record in < 2 s wall.
+
+``--quick``: the first 20 s of each record, the mass x2 / gain x0.8 case only, the first
+eight specimens; margins from a 10 s pulse response.
 
 Real time (``stvision control --loopback-scene``, 1 kHz, floors at 240 frames/s over UDP
 loopback; 3 s, 10 s in the full run): median tick lateness < 1 ms, median receive latency
@@ -22,48 +32,84 @@ delay): displacement within +-50 %, acceleration within 3x.
 
 from __future__ import annotations
 
+import statistics
 import sys
 import time
 from pathlib import Path
 
 MOTIONS = Path(__file__).resolve().parents[2] / "shared" / "motions"
 RECORDS = ("RSN1006_NORTHR_UCL090.AT2", "RSN4013_SANSIMEO_36258021.AT2")
-CASES = ((0.5, 1.1), (1.0, 1.0), (1.5, 0.9))
-CONTROLLERS = ("mrac", "loopshaping", "pid")
+CASES = ((0.5, 1.2), (2.0, 0.8))
+CONTROLLERS = ("mrac", "mrac-fixed", "loopshaping-ff", "loopshaping", "pid")
 TARGET = (0.5, 2.0, 5.0)
+KEYS = ("displacement", "velocity", "acceleration")
 
 
 def _fmt3(n: dict) -> str:
     return f"{n['displacement']:.3g}/{n['velocity']:.3g}/{n['acceleration']:.3g}"
 
 
+def specimens(quick: bool = False) -> list:
+    """The benchmark's specimens: the seeded family (8 of them with ``quick``) and the
+    built-in two-storey frame."""
+    from controller.specimen import specimen_family, two_storey
+
+    fam = specimen_family(10, seed=17)
+    return (fam[:8] if quick else fam) + [two_storey()]
+
+
+def _margins(ctrl, frame, mf: float, gf: float, quick: bool) -> str:
+    from controller import simulate as sim
+    from controller.margins import measure_margins
+    from controller.plant import make_plant
+
+    plant = make_plant(frame, 1e-3, mass_factor=mf, gain_factor=gf)
+    clean = sim.SensorModel(noise_d_mm=0.0, noise_v_mm_s=0.0, noise_a_mm_s2=0.0)
+    m, _, _ = measure_margins(
+        ctrl.frozen(),
+        plant,
+        lambda: sim.IdealSensorFeedback(clean, has_frame=True),
+        duration_s=10.0 if quick else 30.0,
+    )
+    return m.text()
+
+
 def run_cases(quick: bool = False) -> list[dict]:
-    """Raw results: one dict per (motion, mass, gain, controller)."""
+    """Raw results: one dict per (motion, specimen, mass, gain, controller)."""
+    from controller import api
     from controller import simulate as sim
     from controller.motions import prepare, read_peer, synthetic_record
 
     recs = [read_peer(MOTIONS / r) for r in RECORDS if (MOTIONS / r).exists()]
     if not recs:
         recs = [synthetic_record(duration_s=60.0, seed=0)]
-    cases = CASES[2:] if quick else CASES
+    cases = CASES[1:] if quick else CASES
     out = []
     for rec in recs:
         motion = prepare(rec, 1e-3, peak_disp_mm=40.0, duration_s=20.0 if quick else None)
-        for mf, gf in cases:
-            for name in CONTROLLERS:
-                row = {"motion": rec.name, "mass_factor": mf, "gain_factor": gf, "controller": name}
-                try:
-                    res = sim.run_case(name, motion, "two-storey", mf, gf, sim.SensorModel())
-                    row["nrmse_pct"] = res.nrmse_pct
-                    row["wall_s"] = res.wall_s
-                    if name == "mrac":
-                        ideal = res.info["ideal_floor_weights_V_per_mm_s2"]
-                        w = [float(res.diagnostics[k][-1]) for k in ("w_floor1", "w_floor2")]
-                        row["weight_ratio"] = [w[0] / ideal[0], w[1] / ideal[1]]
-                        row["gain_hat"] = float(res.diagnostics["gain_hat"][-1])
-                except sim.LoopDiverged as exc:
-                    row["error"] = str(exc)
-                out.append(row)
+        for frame in specimens(quick):
+            for mf, gf in cases:
+                for name in CONTROLLERS:
+                    row = {
+                        "motion": rec.name,
+                        "specimen": frame.name,
+                        "mass_factor": mf,
+                        "gain_factor": gf,
+                        "controller": name,
+                    }
+                    ctrl = api.create(name)
+                    try:
+                        res = sim.run_case(ctrl, motion, frame, mf, gf, sim.SensorModel())
+                        row["nrmse_pct"] = res.nrmse_pct
+                        row["wall_s"] = res.wall_s
+                        row["envelope"] = res.info.get("watchdog_max_envelope")
+                        if name == "mrac":
+                            row["margins"] = _margins(ctrl, frame, mf, gf, quick)
+                            f1 = res.diagnostics.get("f1_hat_hz")
+                            row["f1_hat_hz"] = float(f1[-1]) if f1 is not None else None
+                    except sim.LoopDiverged as exc:
+                        row["error"] = str(exc)
+                    out.append(row)
     return out
 
 
@@ -77,50 +123,73 @@ def _timing() -> dict:
     return {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
 
 
-def _case_rows(tag: str, res: dict) -> list[dict]:
-    """Rows of one (motion, mass, gain) case: ``res`` maps controller -> raw result."""
-    m, ls, pid = res["mrac"], res["loopshaping"], res["pid"]
-    if "error" in m:
-        return [{"metric": f"mrac NRMSE d/v/a % ({tag})", "ours": m["error"], "pass": False}]
-    n = m["nrmse_pct"]
-    keys = ("displacement", "velocity", "acceleration")
-    ok = all(n[k] <= t for k, t in zip(keys, TARGET, strict=True))
-    rows = [
-        {
-            "metric": f"mrac NRMSE d/v/a % ({tag}); anchor loopshaping",
-            "ours": _fmt3(n),
-            "anchor": _fmt3(ls["nrmse_pct"]) if "nrmse_pct" in ls else "diverged",
-            "target": "<= 0.5/2/5",
-            "pass": bool(ok),
-            "pid": _fmt3(pid["nrmse_pct"]) if "nrmse_pct" in pid else "diverged",
-            "weight_ratio": m.get("weight_ratio"),
-            "gain_hat": m.get("gain_hat"),
-        }
-    ]
-    a = n["acceleration"]
-    for other, name, least in ((pid, "pid", 3.0), (ls, "loopshaping", 2.0)):
-        if "nrmse_pct" in other:
-            ratio = other["nrmse_pct"]["acceleration"] / a
+def _family_rows(raw: list[dict]) -> list[dict]:
+    """Per case the MRAC's row (NRMSE, the baselines beside it, margins); then the summary
+    rows: every case within the targets, none diverged, loopshaping-ff / mrac median."""
+    by: dict = {}
+    for r in raw:
+        key = (r["motion"], r["specimen"], r["mass_factor"], r["gain_factor"])
+        by.setdefault(key, {})[r["controller"]] = r
+    rows, ratios, fails, diverged = [], [], 0, 0
+    for (mo, sp, mf, gf), res in by.items():
+        tag = f"{mo.split('_')[0]} {sp} m x{mf:g} g x{gf:g}"
+        m = res["mrac"]
+        if "error" in m:
+            diverged += 1
+            fails += 1
             rows.append(
-                {
-                    "metric": f"{name} / mrac acceleration NRMSE ({tag})",
-                    "ours": ratio,
-                    "anchor": other["nrmse_pct"]["acceleration"],
-                    "target": f">= {least:g}",
-                    "pass": bool(ratio >= least),
-                }
+                {"metric": f"mrac NRMSE d/v/a % ({tag})", "ours": m["error"], "pass": False}
             )
-    wr = m.get("weight_ratio")
-    if wr:
-        worst = max(abs(w - 1) for w in wr)
+            continue
+        n = m["nrmse_pct"]
+        ok = all(n[k] <= t for k, t in zip(KEYS, TARGET, strict=True))
+        fails += not ok
+        others = {c: _fmt3(res[c]["nrmse_pct"]) if "nrmse_pct" in res[c] else "diverged"
+                  for c in CONTROLLERS[1:]}  # fmt: skip
+        ff = res["loopshaping-ff"]
+        if "nrmse_pct" in ff:
+            ratios.append(ff["nrmse_pct"]["acceleration"] / n["acceleration"])
         rows.append(
             {
-                "metric": f"adapted floor weights / ideal at end ({tag})",
-                "ours": f"{wr[0]:.3f}/{wr[1]:.3f}",
-                "target": "within 20 %",
-                "pass": bool(worst <= 0.2),
+                "metric": f"mrac NRMSE d/v/a % ({tag}); anchor loopshaping-ff",
+                "ours": _fmt3(n),
+                "anchor": others["loopshaping-ff"],
+                "target": "<= 0.5/2/5",
+                "pass": bool(ok),
+                **{c: v for c, v in others.items() if c != "loopshaping-ff"},
+                "margins": m.get("margins"),
+                "f1_hat_hz": m.get("f1_hat_hz"),
+                "watchdog_max_envelope": m.get("envelope"),
             }
         )
+    n_cases = len(by)
+    med = statistics.median(ratios) if ratios else float("nan")
+    rows.append(
+        {
+            "metric": f"mrac cases within 0.5/2/5 % ({n_cases} cases)",
+            "ours": n_cases - fails,
+            "anchor": n_cases,
+            "target": f"{n_cases}",
+            "pass": fails == 0,
+        }
+    )
+    rows.append(
+        {
+            "metric": "mrac diverged cases",
+            "ours": diverged,
+            "target": "0",
+            "pass": diverged == 0,
+        }
+    )
+    rows.append(
+        {
+            "metric": "loopshaping-ff / mrac acceleration NRMSE, median over the cases",
+            "ours": round(med, 3),
+            "anchor": f"min {min(ratios):.2f}, max {max(ratios):.2f}" if ratios else "",
+            "target": ">= 1.5",
+            "pass": bool(med >= 1.5),
+        }
+    )
     return rows
 
 
@@ -230,13 +299,7 @@ def _realtime_rows(quick: bool) -> list[dict]:
 
 def run(quick: bool = False) -> list[dict]:
     """Benchmark rows (``benchmark, metric, ours, anchor, target, pass`` + details)."""
-    raw = run_cases(quick)
-    rows: list[dict] = []
-    by = {}
-    for r in raw:
-        by.setdefault((r["motion"], r["mass_factor"], r["gain_factor"]), {})[r["controller"]] = r
-    for (mo, mf, gf), res in by.items():
-        rows += _case_rows(f"{mo.split('_')[0]} m x{mf:g} g x{gf:g}", res)
+    rows = _family_rows(run_cases(quick))
     tm = _timing()
     rows.append(
         {
@@ -256,26 +319,29 @@ def run(quick: bool = False) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     quick = "--quick" in argv
+    for fr in specimens(quick):
+        print(fr.describe())
     raw = run_cases(quick)
     print(
-        f"{'motion':<28} {'mass':>5} {'gain':>5} {'ctrl':<12} {'d %':>7} {'v %':>7} "
-        f"{'a %':>7} {'wall s':>7}  w1/w1*  w2/w2*  gain^"
+        f"{'motion':<8} {'specimen':<26} {'mass':>4} {'gain':>4} {'ctrl':<15} {'d %':>7} "
+        f"{'v %':>7} {'a %':>7}  margins"
     )
     for r in raw:
-        head = f"{r['motion']:<28} {r['mass_factor']:5.2f} {r['gain_factor']:5.2f} "
+        head = (
+            f"{r['motion'].split('_')[0]:<8} {r['specimen']:<26} {r['mass_factor']:4.1f} "
+            f"{r['gain_factor']:4.1f} {r['controller']:<15} "
+        )
         if "error" in r:
-            print(head + f"{r['controller']:<12} DIVERGED: {r['error']}")
+            print(head + f"DIVERGED: {r['error']}")
             continue
         n = r["nrmse_pct"]
-        extra = ""
-        if "weight_ratio" in r:
-            extra = (
-                f"  {r['weight_ratio'][0]:6.3f}  {r['weight_ratio'][1]:6.3f}  {r['gain_hat']:.3f}"
-            )
         print(
-            head + f"{r['controller']:<12} {n['displacement']:7.3f} {n['velocity']:7.3f} "
-            f"{n['acceleration']:7.3f} {r['wall_s']:7.2f}" + extra
+            head
+            + f"{n['displacement']:7.3f} {n['velocity']:7.3f} {n['acceleration']:7.3f}"
+            + (f"  {r['margins']}" if "margins" in r else "")
         )
+    for row in _family_rows(raw)[-3:]:
+        print(f"{row['metric']}: {row['ours']} (target {row['target']})")
     tm = _timing()
     print(f"60 s record, mrac: {tm['wall_s']:.2f} s wall, {tm['cpu_s']:.2f} s cpu")
     return 0

@@ -182,6 +182,7 @@ class FramePredictor:
         self.dt_s = float(dt_s)
         self.sync_hz = float(sync_hz)
         self._proj = np.eye(self.n)
+        self.model: tuple[np.ndarray, np.ndarray] | None = None
         self.x = np.zeros(2 * self.n)
         self._ad: np.ndarray | None = None
         self._bd = np.zeros(2 * self.n)
@@ -192,7 +193,9 @@ class FramePredictor:
         return self._ad is not None
 
     def set_model(self, mk: np.ndarray, mc: np.ndarray) -> None:
+        """Use ``M^-1 K`` and ``M^-1 C`` (kept as :attr:`model`) from now on."""
         n = self.n
+        self.model = (np.array(mk, float), np.array(mc, float))
         a = np.zeros((2 * n, 2 * n))
         a[:n, n:] = np.eye(n)
         a[n:, :n] = -mk

@@ -45,17 +45,27 @@ Three parts, all active by default (``MRACDesign`` switches each off for ablatio
    sigma-modification, adaptation frozen while the valve saturates (anti-windup).
 
 3. **Use of the weights (certainty equivalence).**
-   * specimen-force compensation at the valve, where the force is matched:
-     ``u_ad = w_1 L~(s) d1'' + w_2 L~(s) d2''`` with ``w_i = m_i_hat v_n / gamma_hat`` in V per
-     mm/s^2 (``v_n`` = volts that balance 1 N at DC; the true values are
-     :meth:`controller.plant.ServoHydraulicTable.ideal_floor_weights`), and ``L~`` a causal
-     approximation of ``L = P_n / (G_n v_n)`` times the feedback delay's lead, fitted with a
-     penalty on the table-acceleration noise it would inject (``comp_noise_weight``);
+   * specimen-force compensation at the valve, where the force is matched, as a
+     *feedforward*: the frame is identified online (:mod:`controller.frame_id`: per-storey
+     least squares of ``k_j, c_j`` from the storey shears ``sum_{i>=j} m_i_hat a_i``), the
+     identified frame is driven by the known reference acceleration ``n_lead`` samples ahead
+     (the design delay plus 1.5 periods), pulled slowly toward the measured relative floor
+     motion (0.5 s, modes below 10 Hz only), and its base shear ``F_b_hat = sum_i m_i_hat
+     a_i_pred`` goes through ``L~(s)``: ``u_ad = v_n L~ F_b_hat / gamma_hat`` (``v_n`` =
+     volts that balance 1 N at DC; ``w_floor<i> = m_i_hat v_n / gamma_hat`` in V per mm/s^2
+     compare with :meth:`controller.plant.ServoHydraulicTable.ideal_floor_weights`). ``L~``
+     is a causal fit of ``L = P_n / (G_n v_n)`` (third-order numerator, 0.2-12 Hz, within
+     ~5 %); it needs no lead and no noise penalty, its input being predicted. The
+     compensation is used once two identifications 0.5 s apart agree on the first mode
+     within 1 %. A compensation fed back from the *measured* floor accelerations (the former
+     design) closes a loop through the specimen's lightly damped modes and diverged on frames
+     1.5-2x stiffer than the built-in one or with 0.4 % damping; fed forward it cannot
+     destabilise the loop (only the slow state correction is feedback);
    * gain compensation: the inner loop's output is scaled by ``1/gamma_hat``;
    * model-based displacement feedback for the inner loop (noise): ``d_fb = F_o d_meas +
-     (1 - F_o)(gamma_hat G_n u - P_n F_b_hat)``, ``F_o`` a 5 Hz 2nd-order low-pass. With an
-     exact model ``d_fb = d + F_o noise``: the loop is unchanged, the 0.02 mm displacement
-     noise no longer reaches the valve above 5 Hz.
+     (1 - F_o)(gamma_hat G_n u - P_n F_b_hat)``, ``F_o`` a 5 Hz 2nd-order low-pass, with the
+     predicted base shear. With an exact model ``d_fb = d + F_o noise``: the loop is
+     unchanged, the 0.02 mm displacement noise no longer reaches the valve above 5 Hz.
 
 Symbols (paper -> here): ``X_p = [d_t, d_t']`` -> ``[d, v]``; ``X`` (eq. 3) -> ``[x_I, d,
 v]``; ``E_r = I`` (eq. 4) -> integral state ``x_I`` (the paper's ``A`` cannot be made
@@ -82,8 +92,11 @@ specimen's masses, stiffnesses or damping, nor the valve gain.
 Known limits: with the white 100 mm/s^2 acceleration noise of the vision model the split
 between ``m_1`` and ``m_2`` is biased (errors in variables on strongly correlated
 regressors: typically ``w_1`` 10-25 % low, ``w_2`` 0-12 % high, their sum within ~7 %);
-without noise the weights converge to within a few per cent. ``L~`` trades in-band accuracy
-(phase error ~15 deg at 2.5 Hz, ~40 deg at 6.4 Hz, ~50 deg at 8 Hz) for noise.
+without noise the weights converge to within a few per cent. The biased split limits the
+predicted base shear of the higher modes (on a 3-storey frame at 5.7 Hz / 0.4 % damping,
+two thirds of the remaining acceleration error is at its second mode); frames whose first
+mode is above the inner loop's bandwidth (12-16 Hz) keep 6-14 % acceleration NRMSE (see the
+controller benchmark).
 """
 
 from __future__ import annotations
@@ -233,6 +246,9 @@ class MRAC:
         self._model: SpecimenModel | None = None
         self._floors: list[str] | None = None
         self.theta: list[float] = [1.0]
+        self._pred: FramePredictor | None = None
+        self._fid: FrameIdentifier | None = None
+        self._preset_frame: tuple[np.ndarray, np.ndarray] | None = None
 
     # --- design -------------------------------------------------------------------------
 
@@ -361,6 +377,8 @@ class MRAC:
             else None
         )
         self._pred = FramePredictor(n, dt, d.frame_sync_hz) if n else None
+        if self._pred is not None and self._preset_frame is not None:
+            self._pred.set_model(*self._preset_frame)
         self._fb_hist: deque = deque([0.0] * (self.n_lead + 1), maxlen=self.n_lead + 1)
         self._sig = np.zeros(3 * n + 2)
         # predicted relative states, back to the feedback's time (lead + the design delay)
@@ -540,19 +558,10 @@ class MRAC:
         (kg mm/s^2; 0 until the frame is identified)."""
         d = self.design
         n = self._n
+        sig, ok = self._measured(feedback)
         fid = self._fid
+        pred = self._pred
         if fid is not None:
-            st = feedback.states
-            tab = st.get("table_vision") or st["table"]  # same timing as the floors
-            sig = self._sig
-            sig[0], sig[n + 1] = tab.x_mm, tab.vx_mm_s
-            ok = True
-            for i, name in enumerate(self._floors):
-                fs = st.get(name)
-                if fs is None or not fs.valid:
-                    ok = False
-                    break
-                sig[1 + i], sig[n + 2 + i], sig[2 * n + 2 + i] = fs.x_mm, fs.vx_mm_s, fs.ax_mm_s2
             masses = np.asarray(self.theta[1:]) * d.mass_scale_kg
             if ok:
                 fid.update(sig, masses, regress=self._k % d.adapt_every == 0)
@@ -562,22 +571,17 @@ class MRAC:
                 f1 = float(modes[0][0]) if modes is not None else math.nan
                 # used once two refreshes in a row agree within frame_settle (converged)
                 settled = abs(f1 - self._f1_hat) <= d.frame_settle * f1
-                if self._pred.ready or settled:
-                    if not self._pred.ready and ok:  # start on the measured relative state
-                        self._pred.x = np.concatenate(
-                            [sig[1 : n + 1] - sig[0], sig[n + 2 : 2 * n + 2] - sig[n + 1]]
-                        )
+                if pred.ready or settled:
+                    if not pred.ready and ok:  # start on the measured relative state
+                        pred.x = self._relative(sig)
                     if modes is not None:
-                        self._pred.set_model(*fid.matrices(masses))
+                        pred.set_model(*fid.matrices(masses))
                 self._f1_hat = f1
-        pred = self._pred
         if not pred.ready:
             return 0.0
-        if d.frame_sync_s and fid is not None and ok:
+        if d.frame_sync_s and ok:
             # the prediction made for the measurement's time, against the measurement
-            past = self._x_hist[0]
-            meas = np.concatenate([sig[1 : n + 1] - sig[0], sig[n + 2 : 2 * n + 2] - sig[n + 1]])
-            pred.correct(meas - past, self.dt / d.frame_sync_s)
+            pred.correct(self._relative(sig) - self._x_hist[0], self.dt / d.frame_sync_s)
         a_ref = self._a_ref
         k = int(t_s / self.dt + 0.5) + self.n_lead
         a = a_ref[min(k, len(a_ref) - 1)] if a_ref else a_now
@@ -585,6 +589,27 @@ class MRAC:
         self._x_hist.append(pred.x.copy())
         ms = d.mass_scale_kg
         return float(sum(self.theta[i + 1] * ms * acc[i] for i in range(n)))
+
+    def _measured(self, feedback: Feedback) -> tuple[np.ndarray, bool]:
+        """``[d_0 .. d_n, v_0 .. v_n, a_1 .. a_n]`` from the feedback (the table from its
+        vision state when there is one: the same timing as the floors), and whether every
+        floor was valid."""
+        n = self._n
+        st = feedback.states
+        tab = st.get("table_vision") or st["table"]
+        sig = self._sig
+        sig[0], sig[n + 1] = tab.x_mm, tab.vx_mm_s
+        for i, name in enumerate(self._floors):
+            fs = st.get(name)
+            if fs is None or not fs.valid:
+                return sig, False
+            sig[1 + i], sig[n + 2 + i], sig[2 * n + 2 + i] = fs.x_mm, fs.vx_mm_s, fs.ax_mm_s2
+        return sig, True
+
+    def _relative(self, sig: np.ndarray) -> np.ndarray:
+        """Floor displacements and velocities relative to the table, ``[x, x']``."""
+        n = self._n
+        return np.concatenate([sig[1 : n + 1] - sig[0], sig[n + 2 : 2 * n + 2] - sig[n + 1]])
 
     def diagnostics(self) -> dict[str, float]:
         return dict(self._diag)
@@ -601,6 +626,8 @@ class MRAC:
         )
         out = MRAC(d, self.inner_design)
         out.name = self.name
+        if self._pred is not None and self._pred.ready:  # keep the identified frame
+            out._preset_frame = self._pred.model
         return out
 
 

@@ -44,6 +44,7 @@ import numpy as np
 import scipy.linalg
 
 from stvision.errors import ConfigError
+from stvision.validate import finite, show
 
 __all__ = [
     "FLOOR_KEYS",
@@ -264,13 +265,18 @@ def _yaml_loader() -> Any:
     return Loader
 
 
-def _number(src: str, field: str, value: Any) -> float:
+#: Bounds of a specimen file's values (a number beyond them is a typo or a unit error).
+MAX_FLOORS = 50
+MAX_MASS_KG = 1e6
+MAX_STIFFNESS_N_M = 1e12
+MAX_DAMPING_N_S_M = 1e10
+
+
+def _number(src: str, field: str, value: Any, lo: float, hi: float, lo_open: bool) -> float:
+    """``value`` as a finite float in the range, else a SpecimenError naming the field."""
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise SpecimenError(f"{src}: {field}: expected a number, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise SpecimenError(f"{src}: {field}: expected a finite number, got {value!r}")
-    return v
+        raise SpecimenError(f"{src}: {field}: expected a number, got {show(value)}")
+    return finite(f"{src}: {field}", value, lo, hi, lo_open=lo_open, err=SpecimenError)
 
 
 def _floor(src: str, i: int, item: Any) -> tuple[float, float, float | None, float | None]:
@@ -286,23 +292,17 @@ def _floor(src: str, i: int, item: Any) -> tuple[float, float, float | None, flo
     for key in ("mass_kg", "stiffness_N_m"):
         if key not in item:
             raise SpecimenError(f"{src}: {where}.{key}: missing")
-    m = _number(src, f"{where}.mass_kg", item["mass_kg"])
-    k = _number(src, f"{where}.stiffness_N_m", item["stiffness_N_m"])
-    if m <= 0:
-        raise SpecimenError(f"{src}: {where}.mass_kg: must be > 0, got {m:g}")
-    if k <= 0:
-        raise SpecimenError(f"{src}: {where}.stiffness_N_m: must be > 0, got {k:g}")
+    m = _number(src, f"{where}.mass_kg", item["mass_kg"], 0, MAX_MASS_KG, True)
+    k = _number(src, f"{where}.stiffness_N_m", item["stiffness_N_m"], 0, MAX_STIFFNESS_N_M, True)
     has_c, has_z = "damping_N_s_m" in item, "damping_ratio" in item
     if has_c == has_z:
         raise SpecimenError(f"{src}: {where}: give exactly one of damping_N_s_m and damping_ratio")
     if has_c:
-        c = _number(src, f"{where}.damping_N_s_m", item["damping_N_s_m"])
-        if c < 0:
-            raise SpecimenError(f"{src}: {where}.damping_N_s_m: must be >= 0, got {c:g}")
+        c = _number(
+            src, f"{where}.damping_N_s_m", item["damping_N_s_m"], 0, MAX_DAMPING_N_S_M, False
+        )
         return m, k, c, None
-    z = _number(src, f"{where}.damping_ratio", item["damping_ratio"])
-    if not 0 <= z < 1:
-        raise SpecimenError(f"{src}: {where}.damping_ratio: must be in [0, 1), got {z:g}")
+    z = _number(src, f"{where}.damping_ratio", item["damping_ratio"], 0, 0.99, False)
     return m, k, None, z
 
 
@@ -325,6 +325,8 @@ def parse_specimen(doc: Any, source: str = "specimen", default_name: str = "fram
     floors = doc.get("floors")
     if not isinstance(floors, list) or not floors:
         raise SpecimenError(f"{source}: floors: expected a non-empty list of floors")
+    if len(floors) > MAX_FLOORS:
+        raise SpecimenError(f"{source}: floors: at most {MAX_FLOORS} floors, got {len(floors)}")
     rows = [_floor(source, i, item) for i, item in enumerate(floors)]
     masses = tuple(r[0] for r in rows)
     stiff = tuple(r[1] for r in rows)

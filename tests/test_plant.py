@@ -168,6 +168,18 @@ def test_equal_damping_ratios_give_that_ratio_in_the_first_mode(tmp_path):
         ("floors: []\n", "floors: expected a non-empty list"),
         ("name: x\nfloor: []\n", "unknown key(s) floor"),
         ("floors: [\n", "not valid YAML"),
+        (
+            "floors:\n  - {mass_kg: 1e300, stiffness_N_m: 1e5, damping_ratio: 0.02}\n",
+            "floors[0].mass_kg must be a finite number in (0, 1000000]",
+        ),
+        (
+            "floors:\n  - {mass_kg: 100, stiffness_N_m: .inf, damping_ratio: 0.02}\n",
+            "floors[0].stiffness_N_m must be a finite number",
+        ),
+        (
+            "floors:\n" + "  - {mass_kg: 1, stiffness_N_m: 1e5, damping_ratio: 0.02}\n" * 51,
+            "floors: at most 50 floors, got 51",
+        ),
     ],
 )
 def test_bad_specimen_files_name_the_field(tmp_path, text, field):
