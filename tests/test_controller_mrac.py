@@ -81,3 +81,25 @@ def test_projection_keeps_estimates_in_their_sets(motion):
     assert np.all((g >= 0.8 - 1e-9) & (g <= 1.25 + 1e-9))
     m = res.diagnostics["m1_hat_kg"]
     assert np.all((m >= -1e-9) & (m <= des.mass_bound_kg + 1e-9))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "plant_kw", [{"stiffness_factor": 2.0}, {"stiffness_factor": 4.0}, {"damping_factor": 0.2}]
+)
+def test_stiffer_or_lightly_damped_specimen_stays_stable_and_accurate(plant_kw):
+    """The two-storey frame 2x and 4x stiffer (modes 4.2 / 11 Hz, 6 / 16 Hz) or with 0.4 %
+    damping: the former feedback compensation through the measured floor accelerations
+    diverged on these; the identified frame's feedforward keeps the loop stable and beats
+    the same preview feedforward without adaptation."""
+    from controller.motions import prepare, synthetic_record
+
+    motion = prepare(synthetic_record(duration_s=15.0, seed=4), 1e-3, peak_disp_mm=30.0)
+    m = sim.run_case("mrac", motion, "two-storey", sensor=sim.SensorModel(), **plant_kw)
+    ff = sim.run_case("loopshaping-ff", motion, "two-storey", sensor=sim.SensorModel(), **plant_kw)
+    assert np.mean(np.abs(m.u_V) >= 10.0) == 0.0  # the valve never saturates
+    assert m.info["watchdog_max_envelope"] < 1.0  # the error never reaches the record's peak
+    assert m.nrmse_pct["acceleration"] < ff.nrmse_pct["acceleration"]
+    # while the record drives it, the identified first mode is the plant's (as simulated)
+    f1 = np.median(m.diagnostics["f1_hat_hz"][4000:12000])
+    assert f1 == pytest.approx(m.info["specimen_modes_hz"][0], rel=0.05)
