@@ -47,25 +47,9 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
+from controller.linsys import series
+
 __all__ = ["FrameIdentifier", "FramePredictor"]
-
-
-class _VectorFilter:
-    """The same discrete SOS filter applied to each entry of a vector signal."""
-
-    def __init__(self, sos: np.ndarray, width: int) -> None:
-        self.sos = np.asarray(sos, float)
-        self.z = np.zeros((self.sos.shape[0], 2, width))
-
-    def step(self, x: np.ndarray) -> np.ndarray:
-        y = x
-        for i, (b0, b1, b2, _, a1, a2) in enumerate(self.sos):
-            z = self.z[i]
-            out = b0 * y + z[0]
-            z[0] = b1 * y - a1 * out + z[1]
-            z[1] = b2 * y - a2 * out
-            y = out
-        return y
 
 
 class FrameIdentifier:
@@ -96,44 +80,89 @@ class FrameIdentifier:
         n = self.n
         hp = scipy.signal.butter(1, band_hz[0], "highpass", fs=1 / dt_s, output="sos")
         lp = scipy.signal.butter(2, band_hz[1], "lowpass", fs=1 / dt_s, output="sos")
-        # signals: d_0..d_n, v_0..v_n, a_1..a_n
-        self._filt = _VectorFilter(np.vstack([hp, lp]), 3 * n + 2)
-        # per storey: theta = [k_j, c_j] (N/m per kg of the masses' unit, see update);
-        # covariance in the normalised units of the regressors
+        # signals: d_0..d_n, v_0..v_n, a_1..a_n; filtered in blocks (the samples between
+        # two regressions), with the filter state carried over
+        self._every = max(1, int(every))
+        self._block_filter(np.vstack([hp, lp]), self._every)
+        self._x = np.zeros((self._am.shape[0], 3 * n + 2))
+        self._buf: list = []
+        # per storey: theta = [k_j, c_j] (N/m and N s/m: kg mm/s^2 per mm, per mm/s) and
+        # the 2 x 2 covariance [p00, p01, p11]
         self.theta = np.zeros((n, 2))
-        self._p = np.tile(np.diag([1e12, 1e8]), (n, 1, 1))
+        self._p = [[1e12, 0.0, 1e8] for _ in range(n)]
         self._lam = math.exp(-every * dt_s / forget_s)
-        self._p_max = np.array([1e12, 1e8])
+        self._p_max = (1e12, 1e8)
         self.n_updates = 0
 
-    def update(self, signals: np.ndarray, masses: np.ndarray, regress: bool = True) -> None:
+    def update(self, signals, masses, regress: bool = True) -> None:
         """One sample of ``signals`` = ``[d_0 .. d_n, v_0 .. v_n, a_1 .. a_n]`` (mm, mm/s,
         mm/s^2; index 0 the table, the floors' accelerations absolute), filtered always;
         when ``regress``, one least-squares update per storey ``j``: its shear
         ``s_j = sum_{i >= j} m_i a_i`` (``masses`` the current estimates) against
         ``[d_{j-1} - d_j, v_{j-1} - v_j]``."""
-        n = self.n
-        y = self._filt.step(signals)
+        self._buf.append(list(signals))
+        if not regress and len(self._buf) < self._every:
+            return
+        u = np.array(self._buf)
+        if u.shape[0] != self._every:  # an irregular block: the filter sample by sample
+            for row in u:
+                y_row = self._c @ self._x + self._d * row
+                self._x = self._a @ self._x + np.outer(self._b, row)
+            y_arr = y_row
+        else:
+            y_arr = self._cy @ self._x + self._hy @ u
+            self._x = self._am @ self._x + self._gx @ u
+        self._buf = []
         if not regress:
             return
+        y = y_arr.tolist()
+        n = self.n
         d, v, a = y[: n + 1], y[n + 1 : 2 * n + 2], y[2 * n + 2 :]
-        shear = np.cumsum((masses * a)[::-1])[::-1]  # s_j, j = 1 .. n
+        shear = [0.0] * n
+        acc = 0.0
+        for j in range(n - 1, -1, -1):  # s_j = sum_{i >= j} m_i a_i
+            acc += float(masses[j]) * a[j]
+            shear[j] = acc
         lam = self._lam
+        th_all = self.theta
+        pmax0, pmax1 = self._p_max
         for j in range(n):
-            phi = np.array([d[j] - d[j + 1], v[j] - v[j + 1]])
-            p = self._p[j]
-            g = p @ phi
-            k = g / (lam + phi @ g)
-            th = self.theta[j] + k * (shear[j] - phi @ self.theta[j])
-            th[0] = max(th[0], 0.0)  # a storey spring and dashpot are never negative
-            th[1] = max(th[1], 0.0)
-            self.theta[j] = th
-            p = (p - np.outer(k, g)) / lam
-            dg = np.diag(p)
-            if np.any(dg > self._p_max):  # no excitation: stop forgetting
-                p *= float(np.min(self._p_max / np.maximum(dg, 1e-300)))
-            self._p[j] = 0.5 * (p + p.T)
+            x0, x1 = d[j] - d[j + 1], v[j] - v[j + 1]
+            p00, p01, p11 = self._p[j]
+            g0, g1 = p00 * x0 + p01 * x1, p01 * x0 + p11 * x1
+            den = lam + x0 * g0 + x1 * g1
+            k0, k1 = g0 / den, g1 / den
+            t0, t1 = float(th_all[j, 0]), float(th_all[j, 1])
+            e = shear[j] - x0 * t0 - x1 * t1
+            # a storey spring and dashpot are never negative
+            th_all[j, 0] = max(t0 + k0 * e, 0.0)
+            th_all[j, 1] = max(t1 + k1 * e, 0.0)
+            p00, p01, p11 = (p00 - k0 * g0) / lam, (p01 - k0 * g1) / lam, (p11 - k1 * g1) / lam
+            if p00 > pmax0 or p11 > pmax1:  # no excitation: stop forgetting
+                sc = min(pmax0 / max(p00, 1e-300), pmax1 / max(p11, 1e-300))
+                p00, p01, p11 = p00 * sc, p01 * sc, p11 * sc
+            self._p[j] = [p00, p01, p11]
         self.n_updates += 1
+
+    def _block_filter(self, sos: np.ndarray, m: int) -> None:
+        """State space of the SOS chain, and its ``m``-sample block form: the last output
+        ``y_{m-1} = cy x_0 + hy u`` and the next state ``x_m = am x_0 + gx u`` of a block of
+        inputs ``u`` (m rows)."""
+        sys = None
+        for sec in sos:
+            a_, b_, c_, d_ = scipy.signal.tf2ss(sec[:3], sec[3:])
+            blk = (a_, b_.reshape(-1, 1), c_.reshape(1, -1), np.atleast_2d(d_))
+            sys = blk if sys is None else series(sys, blk)
+        a, b, c, d = sys
+        self._a, self._b, self._c, self._d = a, b[:, 0], c[0], float(d[0, 0])
+        ns = a.shape[0]
+        pw = [np.eye(ns)]
+        for _ in range(m):
+            pw.append(a @ pw[-1])
+        self._cy = c[0] @ pw[m - 1]
+        self._hy = np.array([c[0] @ pw[m - 2 - j] @ b[:, 0] for j in range(m - 1)] + [d[0, 0]])
+        self._am = pw[m]
+        self._gx = np.column_stack([pw[m - 1 - j] @ b[:, 0] for j in range(m)])
 
     def matrices(self, masses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The identified ``M^-1 K`` and ``M^-1 C`` (n x n, 1/s^2 and 1/s) for ``masses``."""

@@ -187,6 +187,7 @@ class MRACDesign:
     frame_start_s: float = 2.0  # the identified frame is used from this time on
     frame_every_s: float = 0.5  # the predictor's model is refreshed this often
     frame_settle: float = 0.01  # ... and used once two refreshes agree on f1 within this
+    frame_ramp_s: float = 1.0  # the compensation fades in over this time
     frame_forget_s: float = 30.0
     frame_sync_s: float | None = 0.5  # time constant pulling the predictor to the measured
     # relative floor motion (None: a pure feedforward)
@@ -385,6 +386,7 @@ class MRAC:
         back = self.n_lead + int(round(d.design_delay_s / dt)) + 1
         self._x_hist: deque = deque([np.zeros(2 * n)] * back, maxlen=back)
         self._f1_hat = math.nan
+        self._t_on = 0.0
         self._diag = {"gain_hat": 1.0, "u_ad_V": 0.0, "f1_hat_hz": math.nan, "fb_hat_N": 0.0}
         for i in range(n):
             self._diag[f"w_floor{i + 1}"] = 0.0
@@ -574,21 +576,28 @@ class MRAC:
                 if pred.ready or settled:
                     if not pred.ready and ok:  # start on the measured relative state
                         pred.x = self._relative(sig)
+                        self._t_on = t_s
                     if modes is not None:
                         pred.set_model(*fid.matrices(masses))
                 self._f1_hat = f1
         if not pred.ready:
             return 0.0
-        if d.frame_sync_s and ok:
+        if d.frame_sync_s and ok and self._k % d.adapt_every == 0:
             # the prediction made for the measurement's time, against the measurement
-            pred.correct(self._relative(sig) - self._x_hist[0], self.dt / d.frame_sync_s)
+            # (every adapt_every samples, the gain scaled to match)
+            gain = d.adapt_every * self.dt / d.frame_sync_s
+            pred.correct(self._relative(sig) - self._x_hist[0], gain)
         a_ref = self._a_ref
         k = int(t_s / self.dt + 0.5) + self.n_lead
         a = a_ref[min(k, len(a_ref) - 1)] if a_ref else a_now
         acc = pred.step(a)
         self._x_hist.append(pred.x.copy())
         ms = d.mass_scale_kg
-        return float(sum(self.theta[i + 1] * ms * acc[i] for i in range(n)))
+        fb = float(sum(self.theta[i + 1] * ms * acc[i] for i in range(n)))
+        x = (t_s - self._t_on) / d.frame_ramp_s if d.frame_ramp_s > 0 else 1.0
+        if x < 1.0:  # faded in (smoothstep): no step into the force inverse
+            fb *= max(x, 0.0) ** 2 * (3.0 - 2.0 * max(x, 0.0))
+        return fb
 
     def _measured(self, feedback: Feedback) -> tuple[np.ndarray, bool]:
         """``[d_0 .. d_n, v_0 .. v_n, a_1 .. a_n]`` from the feedback (the table from its
