@@ -240,7 +240,12 @@ def _print_table(args: argparse.Namespace, motion: Any, frame: Any, rows: list, 
         "sensors": f"sensors (noise model, {args.sensor_delay_ms:g} ms delay)",
         "ideal": "ideal sensors (no noise, no delay)",
     }[args.feedback]
-    spec = frame.describe() if frame is not None else "bare table"
+    spec = (
+        frame.scaled(args.mass_factor, args.stiffness_factor, args.damping_factor).describe()
+        + " (as simulated)"
+        if frame is not None
+        else "bare table"
+    )
     print(
         f"motion {motion.name} ({motion.duration_s:.1f} s, peak {args.peak_disp_mm:g} mm); "
         f"specimen {spec}; mass x{args.mass_factor:g}, stiffness x{args.stiffness_factor:g}, "
