@@ -100,7 +100,7 @@ class FrameIdentifier:
         when ``regress``, one least-squares update per storey ``j``: its shear
         ``s_j = sum_{i >= j} m_i a_i`` (``masses`` the current estimates) against
         ``[d_{j-1} - d_j, v_{j-1} - v_j]``."""
-        self._buf.append(list(signals))
+        self._buf.append(signals.tolist() if isinstance(signals, np.ndarray) else list(signals))
         if not regress and len(self._buf) < self._every:
             return
         u = np.array(self._buf)
@@ -222,8 +222,15 @@ class FramePredictor:
         return self._ad is not None
 
     def set_model(self, mk: np.ndarray, mc: np.ndarray) -> None:
-        """Use ``M^-1 K`` and ``M^-1 C`` (kept as :attr:`model`) from now on."""
+        """Use ``M^-1 K`` and ``M^-1 C`` (kept as :attr:`model`) from now on (a change below
+        1e-4 of the largest entry keeps the present discretisation)."""
         n = self.n
+        if self.model is not None:
+            scale = max(float(np.max(np.abs(mk))), 1e-12)
+            if np.max(np.abs(mk - self.model[0])) < 1e-4 * scale and np.max(
+                np.abs(mc - self.model[1])
+            ) < 1e-4 * max(float(np.max(np.abs(mc))), 1e-12):
+                return
         self.model = (np.array(mk, float), np.array(mc, float))
         a = np.zeros((2 * n, 2 * n))
         a[:n, n:] = np.eye(n)
@@ -261,5 +268,4 @@ class FramePredictor:
         if self._ad is not None:
             n = self.n
             p = self._proj
-            self.x[:n] += gain * (p @ error[:n])
-            self.x[n:] += gain * (p @ error[n:])
+            self.x = self.x + gain * np.concatenate([p @ error[:n], p @ error[n:]])

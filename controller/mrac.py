@@ -564,11 +564,13 @@ class MRAC:
         fid = self._fid
         pred = self._pred
         if fid is not None:
-            masses = np.asarray(self.theta[1:]) * d.mass_scale_kg
-            if ok:
-                fid.update(sig, masses, regress=self._k % d.adapt_every == 0)
+            regress = self._k % d.adapt_every == 0
             every = max(1, int(round(d.frame_every_s / self.dt)))
-            if t_s >= d.frame_start_s and self._k % every == 0:
+            refresh = t_s >= d.frame_start_s and self._k % every == 0
+            masses = np.asarray(self.theta[1:]) * d.mass_scale_kg if regress or refresh else None
+            if ok:
+                fid.update(sig, masses, regress=regress)
+            if refresh:
                 modes = fid.modes(masses)
                 f1 = float(modes[0][0]) if modes is not None else math.nan
                 # used once two refreshes in a row agree within frame_settle (converged)
@@ -591,7 +593,7 @@ class MRAC:
         k = int(t_s / self.dt + 0.5) + self.n_lead
         a = a_ref[min(k, len(a_ref) - 1)] if a_ref else a_now
         acc = pred.step(a)
-        self._x_hist.append(pred.x.copy())
+        self._x_hist.append(pred.x)  # a new array each step (step and correct copy)
         ms = d.mass_scale_kg
         fb = float(sum(self.theta[i + 1] * ms * acc[i] for i in range(n)))
         x = (t_s - self._t_on) / d.frame_ramp_s if d.frame_ramp_s > 0 else 1.0
