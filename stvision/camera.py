@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from stvision.errors import InputError
-from stvision.validate import finite, integer, show
+from stvision.validate import finite, integer
 
 __all__ = ["CameraModel"]
 
@@ -336,11 +336,9 @@ class CameraModel:
         if not text.strip() or "\0" in text:
             why = "empty" if not raw.strip() else "not a text file"
             raise InputError(f"camera file {path} is {why} (OpenCV or ROS camera YAML expected)")
-        head = text[:64].lstrip()
-        if head.startswith(("%YAML", "<?xml", "{")):
-            fields = _read_filestorage(path)
-        else:
-            fields = _read_ros(path, text)
+        from stvision.camera_files import read_fields
+
+        fields = read_fields(path, text)
         try:
             if "dist" not in fields:
                 log.warning(
@@ -479,186 +477,13 @@ def _check_matrix(K: np.ndarray, width: int, height: int) -> None:
         raise InputError("camera matrix must have positive focal lengths")
     finite("camera_matrix fx", K[0, 0], 0, _MAX_FOCAL_PX, lo_open=True, unit="px")
     finite("camera_matrix fy", K[1, 1], 0, _MAX_FOCAL_PX, lo_open=True, unit="px")
-    finite("camera_matrix skew", K[0, 1], -K[0, 0], K[0, 0], unit="px")
+    if K[0, 1] != 0:
+        # OpenCV's distortion model (undistortPoints, projectPoints, calibrateCamera) has no
+        # skew: a nonzero one would be ignored on one side of every mapping
+        raise InputError(
+            f"camera_matrix skew must be 0 (got {K[0, 1]:g} px): OpenCV's camera model, "
+            "which stvision uses, has none; recalibrate without a skew term"
+        )
     # the principal point near the image (within one image size of it)
     finite("camera_matrix cx", K[0, 2], -width, 2 * width, unit="px")
     finite("camera_matrix cy", K[1, 2], -height, 2 * height, unit="px")
-
-
-def _read_filestorage(path: Path) -> dict[str, Any]:
-    """The fields of an OpenCV FileStorage camera file (keyword arguments of CameraModel)."""
-    import cv2
-
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as exc:
-        msg = getattr(exc, "err", "") or "not OpenCV FileStorage YAML/XML/JSON"
-        raise InputError(f"cannot parse camera file {path}: {msg}") from None
-    try:
-        if not fs.isOpened():
-            raise InputError(f"cannot parse camera file {path}")
-        try:
-            return _filestorage_fields(path, fs)
-        except cv2.error as exc:  # a matrix whose data does not match rows x cols x dt
-            raise InputError(f"camera file {path}: malformed matrix ({exc.err})") from None
-    finally:
-        fs.release()
-
-
-def _fs_number(path: Path, fs: Any, key: str) -> float:
-    node = fs.getNode(key)
-    if node.empty():
-        raise InputError(f"camera file {path} lacks '{key}'")
-    if not (node.isInt() or node.isReal()):
-        raise InputError(f"camera file {path}: '{key}' must be a number")
-    return node.real()
-
-
-def _fs_matrix(path: Path, fs: Any, key: str) -> np.ndarray:
-    node = fs.getNode(key)
-    m = node.mat() if node.isMap() else None
-    if m is None:
-        raise InputError(f"camera file {path}: '{key}' is not a matrix (!!opencv-matrix)")
-    return np.asarray(m, dtype=np.float64)
-
-
-def _filestorage_fields(path: Path, fs: Any) -> dict[str, Any]:
-    width = _fs_number(path, fs, "image_width")
-    height = _fs_number(path, fs, "image_height")
-    if fs.getNode("camera_matrix").empty():
-        raise InputError(f"camera file {path} lacks 'camera_matrix'")
-    K = _fs_matrix(path, fs, "camera_matrix")
-    if K.shape != (3, 3):
-        raise InputError(f"camera file {path}: 'camera_matrix' must be a 3x3 matrix")
-    out: dict[str, Any] = {
-        "width": integer(f"camera file {path}: image_width", width, 1, _MAX_SIZE_PX),
-        "height": integer(f"camera file {path}: image_height", height, 1, _MAX_SIZE_PX),
-        "K": K,
-    }
-    if not fs.getNode("distortion_coefficients").empty():
-        out["dist"] = _fs_matrix(path, fs, "distortion_coefficients").ravel()
-    mnode = fs.getNode("distortion_model")
-    if not mnode.empty():
-        out["model"] = _model(path, mnode.string() if mnode.isString() else mnode.real())
-    if not fs.getNode("rms_px").empty():
-        out["rms_px"] = _fs_number(path, fs, "rms_px")
-    snode = fs.getNode("std_intrinsics")
-    if not snode.empty():
-        if not snode.isMap():
-            raise InputError(f"camera file {path}: 'std_intrinsics' must be a map")
-        out["std_intrinsics"] = {k: _std_value(path, k, snode.getNode(k)) for k in snode.keys()}
-    meta: dict[str, Any] = {}
-    root = fs.root()
-    for key in root.keys():
-        if key in _KNOWN_KEYS:
-            continue
-        node = root.getNode(key)
-        if node.isString():
-            meta[key] = node.string()
-        elif node.isReal() or node.isInt():
-            meta[key] = node.real()
-    out["meta"] = meta
-    return out
-
-
-def _std_value(path: Path, key: str, node: Any) -> float:
-    if not (node.isInt() or node.isReal()):
-        raise InputError(f"camera file {path}: 'std_intrinsics.{key}' must be a number")
-    return node.real()
-
-
-_KNOWN_KEYS = {
-    "image_width",
-    "image_height",
-    "camera_matrix",
-    "distortion_coefficients",
-    "distortion_model",
-    "rms_px",
-    "std_intrinsics",
-}
-
-
-def _model(path: Path, name: Any) -> str:
-    model = _MODELS.get(str(name).strip().lower()) if isinstance(name, str) else None
-    if model is None:
-        raise InputError(
-            f"camera file {path}: unknown distortion_model {show(name)} ({', '.join(_MODELS)})"
-        )
-    return model
-
-
-def _read_ros(path: Path, text: str) -> dict[str, Any]:
-    """The fields of a ROS ``camera_info`` YAML file (keyword arguments of CameraModel)."""
-    import yaml
-
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise InputError(f"cannot parse camera file {path}: not valid YAML{at}") from None
-    if not isinstance(data, dict):
-        raise InputError(f"camera file {path} is not a YAML mapping")
-
-    def num(key: str) -> Any:
-        if key not in data:
-            raise InputError(f"camera file {path} lacks '{key}'")
-        v = data[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise InputError(f"camera file {path}: '{key}' must be a number, got {show(v)}")
-        return v
-
-    out: dict[str, Any] = {
-        "width": integer(f"camera file {path}: image_width", num("image_width"), 1, _MAX_SIZE_PX),
-        "height": integer(
-            f"camera file {path}: image_height", num("image_height"), 1, _MAX_SIZE_PX
-        ),
-        "K": _ros_matrix(path, data, "camera_matrix", (3, 3)),
-    }
-    if "distortion_coefficients" in data:
-        out["dist"] = _ros_matrix(path, data, "distortion_coefficients", None).ravel()
-    if "distortion_model" in data:
-        out["model"] = _model(path, data["distortion_model"])
-    if data.get("rms_px") is not None:
-        out["rms_px"] = num("rms_px")
-    std = data.get("std_intrinsics")
-    if std is not None:
-        if not isinstance(std, dict):
-            raise InputError(f"camera file {path}: 'std_intrinsics' must be a mapping")
-        out["std_intrinsics"] = {}
-        for k, v in std.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise InputError(
-                    f"camera file {path}: 'std_intrinsics.{k}' must be a number, got {show(v)}"
-                )
-            out["std_intrinsics"][str(k)] = float(v)
-    if "camera_name" in data:
-        out["meta"] = {"camera_name": str(data["camera_name"])}
-    return out
-
-
-def _ros_matrix(path: Path, data: dict, key: str, shape: tuple[int, int] | None) -> np.ndarray:
-    if key not in data:
-        raise InputError(f"camera file {path} lacks '{key}'")
-    node = data[key]
-    values = node.get("data") if isinstance(node, dict) else node
-    if not isinstance(values, list) or not all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in values
-    ):
-        raise InputError(f"camera file {path}: '{key}' data must be a list of numbers")
-    arr = np.asarray(values, dtype=np.float64)
-    if isinstance(node, dict) and ("rows" in node or "cols" in node):
-        r, c = node.get("rows"), node.get("cols")
-        if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in (r, c)):
-            raise InputError(f"camera file {path}: '{key}' rows and cols must be integers")
-        if r * c != arr.size:
-            raise InputError(
-                f"camera file {path}: '{key}' has {arr.size} values, rows x cols = {r}x{c}"
-            )
-        if shape is not None and (r, c) != shape:
-            raise InputError(f"camera file {path}: '{key}' must be {shape[0]}x{shape[1]}")
-    if shape is not None:
-        if arr.size != shape[0] * shape[1]:
-            raise InputError(f"camera file {path}: '{key}' must have {shape} values")
-        arr = arr.reshape(shape)
-    return arr
