@@ -11,7 +11,7 @@ vision term and tick timing), written with six significant digits.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -116,12 +116,7 @@ class SimResult:
 
     def write(self, out: str | Path, *, plot: bool = True) -> None:
         """Write ``metrics.json``, ``timeseries.csv`` and (``plot``) ``plot.png`` to ``out``."""
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_metrics(out / "metrics.json", self.metrics())
-        write_timeseries(out / "timeseries.csv", self.columns())
-        if plot:
-            self.plot(out / "plot.png")
+        write_folder(out, self.metrics(), self.columns(), self.plot if plot else None)
 
     def plot(self, path: str | Path) -> None:
         """Displacement, velocity and acceleration: the reference and the table achieved,
@@ -152,6 +147,22 @@ class SimResult:
         fig.tight_layout()
         fig.savefig(path, dpi=90)
         plt.close(fig)
+
+
+def write_folder(
+    out: str | Path,
+    metrics: Any,
+    columns: Mapping[str, np.ndarray],
+    plot: Callable[[Path], None] | None = None,
+) -> None:
+    """A run's folder: ``metrics.json``, ``timeseries.csv`` and, given ``plot`` (a function
+    of the file's path), ``plot.png`` (the one layout of ``simulate -o`` and ``control -o``)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_metrics(out / "metrics.json", metrics)
+    write_timeseries(out / "timeseries.csv", columns)
+    if plot is not None:
+        plot(out / "plot.png")
 
 
 def write_metrics(path: str | Path, metrics: Any) -> None:

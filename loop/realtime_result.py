@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.results import SimResult, write_metrics, write_timeseries
+from controller.results import SimResult, write_folder
 
 __all__ = [
     "FLOORS",
@@ -132,12 +132,7 @@ class RealtimeResult:
 
     def write(self, out: str | Path, *, plot: bool = True) -> None:
         """Write ``metrics.json``, ``timeseries.csv`` (and ``plot.png``) to ``out``."""
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_metrics(out / "metrics.json", self.metrics())
-        write_timeseries(out / "timeseries.csv", self.columns())
-        if plot:
-            self._plot(out / "plot.png")
+        write_folder(out, self.metrics(), self.columns(), self._plot if plot else None)
 
     def _plot(self, path: Path) -> None:
         import matplotlib

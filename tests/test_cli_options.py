@@ -29,6 +29,14 @@ RENAMED = [
     (["listen", "udp://127.0.0.1:0", "-o", "x.csv"], "--idle-timeout", "--idle-timeout-s", "2"),
     (["extract", "v.mkv", "--targets", "t.yaml"], "--rest", "--rest-s", "0:1"),
     (["extract", "v.mkv", "--targets", "t.yaml"], "--check-seconds", "--check-s", "3"),
+    (["simulate"], "--duration", "--duration-s", "3"),
+    (["simulate"], "--camera-fps", "--fps", "120"),
+    (["simulate"], "--output", "--out", "sim"),
+    (["control", "--listen", "udp://127.0.0.1:9"], "--duration", "--duration-s", "3"),
+    (["control", "--listen", "udp://127.0.0.1:9"], "--loopback-fps", "--fps", "120"),
+    (["control", "--listen", "udp://127.0.0.1:9"], "--wait", "--wait-s", "1"),
+    (["control", "--listen", "udp://127.0.0.1:9"], "--progress", "--progress-s", "2"),
+    (["control", "--listen", "udp://127.0.0.1:9"], "--output", "--out", "run"),
 ]
 
 
@@ -57,7 +65,7 @@ def test_old_spellings_are_hidden_from_help_and_bounded_like_the_new() -> None:
         sp = subs[prefix[0]]
         text = sp.format_help()
         assert new in text and f"{old} " not in text.replace(new, "")
-        if old == "--rest":  # T0:T1, parsed by the command (test_extract_cli)
+        if old in ("--rest", "--output"):  # T0:T1 (parsed by the command), a folder name
             continue
         with pytest.raises(SystemExit) as exc:
             build_parser().parse_args([*prefix, old, "nan"])
@@ -80,7 +88,10 @@ def test_help_shows_defaults_only_where_they_exist_and_marks_required() -> None:
 
 def test_every_option_has_help_and_a_metavar_or_choices() -> None:
     # the measurement subcommands (the controller's follow the same rule in their module)
-    for name in ("demo", "synth", "synth-calib", "calibrate", "board", "tags", "extract"):
+    for name in (
+        "demo", "synth", "synth-calib", "calibrate", "board", "tags", "extract", "simulate",
+        "control",
+    ):  # fmt: skip
         for action in _subparsers()[name]._actions:
             if not action.option_strings or isinstance(action, _Deprecated):
                 continue
@@ -90,7 +101,7 @@ def test_every_option_has_help_and_a_metavar_or_choices() -> None:
 
 
 def test_time_options_carry_their_unit() -> None:
-    for name in ("demo", "synth", "extract", "live", "listen", "compare"):
+    for name in ("demo", "synth", "extract", "live", "listen", "compare", "simulate", "control"):
         for action in _subparsers()[name]._actions:
             if isinstance(action, _Deprecated) or action.metavar != "S":
                 continue
@@ -111,7 +122,7 @@ def test_logging_options_after_the_subcommand() -> None:
 
 def test_folder_outputs_are_dash_o_out() -> None:
     subs = _subparsers()
-    for name in ("demo", "synth", "synth-calib"):
+    for name in ("demo", "synth", "synth-calib", "simulate", "control"):
         flags = {s for a in subs[name]._actions for s in a.option_strings}
         assert {"-o", "--out"} <= flags, name
 
@@ -139,3 +150,11 @@ def test_tags_sheet_larger_than_the_paper_is_warned(
     argv = ["tags", "--ids", "0", "--size-mm", "100", "-o", str(out2), "--dpi", "50"]
     assert main(argv) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_peak_displacement_native_keeps_the_record(capsys) -> None:
+    args = build_parser().parse_args(["simulate", "--peak-disp-mm", "native"])
+    assert args.peak_disp_mm is None
+    assert build_parser().parse_args(["simulate", "--peak-disp-mm", "12"]).peak_disp_mm == 12.0
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["simulate", "--peak-disp-mm", "nan"])

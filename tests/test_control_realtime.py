@@ -303,7 +303,7 @@ def test_loopback_scene_publishes_the_plant_outputs() -> None:
 def test_cli_loopback_scene_runs_and_writes_contract(tmp_path, capsys) -> None:
     out = tmp_path / "rt"
     argv = ["control", "--listen", f"udp://127.0.0.1:{_free_port()}", "--loopback-scene"]
-    rc = main([*argv, "--duration", "1.5", "--peak-disp-mm", "20", "-o", str(out)])
+    rc = main([*argv, "--duration-s", "1.5", "--peak-disp-mm", "20", "-o", str(out)])
     assert rc == 0
     err = capsys.readouterr().err
     assert "NRMSE" in err and "loopback scene" in err
@@ -334,7 +334,7 @@ def test_cli_loopback_scene_runs_and_writes_contract(tmp_path, capsys) -> None:
         (["--listen", "udp://127.0.0.1"], "port"),
         (["--listen", "udp://127.0.0.1:0", "--controller", "nope"], "nope"),
         (["--listen", "udp://127.0.0.1:0", "--rate-hz", "50"], "--rate-hz"),
-        (["--listen", "udp://127.0.0.1:0", "--duration", "0.2"], "--duration"),
+        (["--listen", "udp://127.0.0.1:0", "--duration-s", "0.2"], "--duration-s"),
         (["--listen", "udp://127.0.0.1:0", "--timeout-ms", "0"], "--timeout-ms"),
         (["--listen", "udp://127.0.0.1:0", "--motion", "/nonexistent/x.AT2"], "x.AT2"),
     ],
@@ -354,6 +354,6 @@ def test_address_in_use_is_one_line_exit_2(capsys) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-        assert main(["control", "--listen", f"udp://127.0.0.1:{port}", "--duration", "1"]) == 2
+        assert main(["control", "--listen", f"udp://127.0.0.1:{port}", "--duration-s", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cannot listen" in err

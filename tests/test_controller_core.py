@@ -139,7 +139,7 @@ def test_diverging_loop_is_stopped(motion):
 
 @pytest.mark.slow
 def test_cli_simulate_writes_outputs(tmp_path, capsys):
-    rc = main(["simulate", "--controller", "loopshaping", "--duration", "3", "-o", str(tmp_path)])
+    rc = main(["simulate", "--controller", "loopshaping", "--duration-s", "3", "-o", str(tmp_path)])
     assert rc == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["controller"] == "loopshaping" and m["specimen"] == "two-storey"
@@ -162,15 +162,15 @@ def test_timeseries_round_trip(tmp_path):
 
 def test_cli_simulate_errors(tmp_path, capsys):
     # out-of-range numbers are usage errors of the parser (exit status 2, the option named)
-    for opt, bad in (("--camera-fps", "0"), ("--latency-ms", "-1")):
+    for opt, bad in (("--fps", "0"), ("--latency-ms", "-1")):
         with pytest.raises(SystemExit) as exc:
-            main(["simulate", "--feedback", "vision", opt, bad, "--duration", "1"])
+            main(["simulate", "--feedback", "vision", opt, bad, "--duration-s", "1"])
         assert exc.value.code == 2 and f"argument {opt}" in capsys.readouterr().err
-    assert main(["simulate", "--controller", "nope", "--duration", "1"]) == 2
+    assert main(["simulate", "--controller", "nope", "--duration-s", "1"]) == 2
     assert "registered" in capsys.readouterr().err
     bad = tmp_path / "bad.AT2"
     bad.write_text("a\nb\nc\nNPTS= 2, DT= .01\n 0.1 zz\n")
     assert main(["simulate", "--motion", str(bad)]) == 2
     assert "bad.AT2:5" in capsys.readouterr().err
-    assert main(["simulate", "--peak-disp-mm", "500", "--duration", "1"]) == 2
+    assert main(["simulate", "--peak-disp-mm", "500", "--duration-s", "1"]) == 2
     assert "stroke" in capsys.readouterr().err

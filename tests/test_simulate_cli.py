@@ -35,7 +35,7 @@ def _run(argv: list[str], capsys) -> tuple[int, str, str]:
 def test_bad_specimen_file_is_one_line_naming_the_field(tmp_path, capsys):
     p = tmp_path / "frame.yaml"
     p.write_text("floors:\n  - {mass_kg: 100, stiffness_N_m: -3, damping_ratio: 0.02}\n")
-    code, _, err = _run(["simulate", "--specimen", str(p), "--duration", "1"], capsys)
+    code, _, err = _run(["simulate", "--specimen", str(p), "--duration-s", "1"], capsys)
     assert code == 2
     assert "floors[0].stiffness_N_m" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
@@ -62,7 +62,7 @@ def test_specimen_file_runs_with_one_state_per_floor(tmp_path, capsys):
             str(p),
             "--stiffness-factor",
             "1.5",
-            "--duration",
+            "--duration-s",
             "4",
             "--peak-disp-mm",
             "10",
@@ -84,7 +84,7 @@ def test_specimen_file_runs_with_one_state_per_floor(tmp_path, capsys):
 @pytest.mark.slow
 def test_deprecated_noise_option_says_so_in_one_line(capsys):
     code, out, err = _run(
-        ["simulate", "--noise", "none", "--duration", "2", "--peak-disp-mm", "10"], capsys
+        ["simulate", "--noise", "none", "--duration-s", "2", "--peak-disp-mm", "10"], capsys
     )
     assert code == 0, err
     notes = [ln for ln in err.splitlines() if "deprecated" in ln]

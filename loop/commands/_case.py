@@ -8,6 +8,7 @@ import argparse
 import math
 from typing import Any
 
+from stvision.cli_options import deprecated_alias
 from stvision.errors import UserError
 from stvision.outputs import add_force_argument
 from stvision.validate import arg_float, arg_seed
@@ -43,7 +44,9 @@ def add_case_arguments(parser: argparse.ArgumentParser) -> None:
         help="PEER .AT2 or CSV (time_s,acc_g | time_s,disp_mm); default: a "
         "seeded synthetic Kanai-Tajimi record",
     )
-    parser.add_argument("--controller", default="mrac", help="registered controller name")
+    parser.add_argument(
+        "--controller", default="mrac", help="registered controller name", metavar="NAME"
+    )
     parser.add_argument(
         "--specimen",
         default="two-storey",
@@ -57,40 +60,73 @@ def add_case_arguments(parser: argparse.ArgumentParser) -> None:
         type=arg_float(0, 100, lo_open=True),
         default=1.0,
         help="the plant's floor masses x this (the controllers do not know it)",
+        metavar="X",
     )
     parser.add_argument(
         "--stiffness-factor",
         type=arg_float(0, 100, lo_open=True),
         default=1.0,
         help="the plant's storey stiffnesses x this (the controllers do not know it)",
+        metavar="X",
     )
     parser.add_argument(
         "--damping-factor",
         type=arg_float(0, 100, lo_open=True),
         default=1.0,
         help="the plant's storey damping coefficients x this (the controllers do not know it)",
+        metavar="X",
     )
     parser.add_argument(
         "--gain-factor",
         type=arg_float(0, 100, lo_open=True),
         default=1.0,
         help="valve gain x this (the controllers do not know it)",
+        metavar="X",
     )
     parser.add_argument(
         "--peak-disp-mm",
-        type=arg_float(0.1, 10_000, unit="mm"),
+        type=peak_disp_mm,
         default=40.0,
-        help="scale the reference to this peak displacement, mm",
+        metavar="MM|native",
+        help="scale the reference to this peak displacement, mm ('native': keep the record's "
+        "own; the scale is printed)",
     )
-    parser.add_argument("--seed", type=arg_seed, default=0, help="seed of the synthetic record")
+    parser.add_argument(
+        "--seed", type=arg_seed, default=0, help="seed of the synthetic record", metavar="N"
+    )
     parser.add_argument(
         "--rate-hz",
         type=arg_float(100, 1e6, lo_open=True, unit="Hz"),
         default=1000.0,
         help="control rate, Hz",
+        metavar="HZ",
     )
-    parser.add_argument("-o", "--output", metavar="DIR", help="write results to DIR")
+    parser.add_argument("-o", "--out", dest="output", metavar="DIR", help="write results to DIR")
+    deprecated_alias(parser, "--output", "--out")
     add_force_argument(parser)
+
+
+_PEAK_MM = arg_float(0.1, 10_000, unit="mm")
+
+
+def peak_disp_mm(text: str) -> float | None:
+    """``--peak-disp-mm``: a peak in mm, or ``native`` (None: the record is not scaled)."""
+    return None if text.strip().lower() == "native" else _PEAK_MM(text)
+
+
+def motion_note(motion: Any, given: str | None) -> str:
+    """What was done to the record's size: its native peak and the scale applied."""
+    import numpy as np
+
+    peak = float(np.max(np.abs(motion.d_mm)))
+    native = peak / motion.scale if motion.scale else peak
+    src = f"record {given}" if given else f"synthetic record {motion.name}"
+    if abs(motion.scale - 1.0) < 1e-12:
+        return f"{src}: peak displacement {peak:.4g} mm (native, not scaled)"
+    return (
+        f"{src}: native peak displacement {native:.4g} mm, scaled x{motion.scale:.4g} to "
+        f"{peak:.4g} mm (--peak-disp-mm native keeps the record's own)"
+    )
 
 
 def check_case_size(
@@ -118,7 +154,7 @@ def check_case_size(
     if duration_s is None and not length_s <= MAX_RECORD_S:
         raise InputError(
             f"{name}: the record lasts {length_s:.0f} s (more than {MAX_RECORD_S:.0f} s): "
-            "give --duration to use a part of it"
+            "give --duration-s to use a part of it"
         )
     use_s = length_s if duration_s is None else min(length_s, duration_s)
     samples = (use_s + 1.0) * rate_hz  # + the 0.5 s of padding at both ends
@@ -126,7 +162,7 @@ def check_case_size(
         f"simulating {use_s:.0f} s of {name} at {rate_hz:g} Hz ({samples:.3g} samples"
         f"{f', {runs} runs' if runs > 1 else ''})",
         _BASE_BYTES + samples * BYTES_PER_SAMPLE * runs,
-        hint="lower --rate-hz, or give --duration",
+        hint="lower --rate-hz, or give --duration-s",
     )
 
 

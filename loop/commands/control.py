@@ -15,7 +15,9 @@ from loop.commands._case import (
     check_case_size,
     check_factors,
     make_case_plant,
+    motion_note,
 )
+from stvision.cli_options import deprecated_alias
 from stvision.commands.listen import add_receiver_arguments, receiver_options
 from stvision.errors import UserError
 from stvision.validate import arg_float
@@ -52,24 +54,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="address to receive the feedback stream on (as given to 'stvision live --publish')",
     )
     parser.add_argument(
-        "--duration",
+        "--duration-s",
+        dest="duration",
         type=arg_float(1, 1e6, unit="s"),
         default=None,
         metavar="S",
         help="run S seconds (the reference is the record's first S - 1 s, padded and tapered); "
         "default: the whole record",
     )
+    deprecated_alias(parser, "--duration", "--duration-s")
     parser.add_argument(
         "--timeout-ms",
         type=arg_float(0, 1e6, lo_open=True, unit="ms"),
         default=25.0,
         help="watchdog: no fresh vision data for this long -> hold and fade",
+        metavar="MS",
     )
     parser.add_argument(
         "--fade-ms",
         type=arg_float(0, 1e6, lo_open=True, unit="ms"),
         default=200.0,
         help="watchdog: fade-out and fade-in duration",
+        metavar="MS",
     )
     parser.add_argument(
         "--noise",
@@ -84,30 +90,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(no 'stvision live' needed; vision and plant agree)",
     )
     parser.add_argument(
-        "--loopback-fps",
+        "--fps",
+        dest="loopback_fps",
         type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
         default=240.0,
         help="frame rate of --loopback-scene",
+        metavar="FPS",
     )
+    deprecated_alias(parser, "--loopback-fps", "--fps")
     parser.add_argument(
-        "--wait",
+        "--wait-s",
+        dest="wait",
         type=arg_float(0, 1e6, unit="s"),
         default=0.0,
         metavar="S",
         help="wait up to S s for the first datagram before starting (0: start at once)",
     )
+    deprecated_alias(parser, "--wait", "--wait-s")
     parser.add_argument(
-        "--progress",
+        "--progress-s",
+        dest="progress",
         type=arg_float(0, 1e6, lo_open=True, unit="s"),
         default=1.0,
         metavar="S",
         help="print NRMSE every S s",
     )
+    deprecated_alias(parser, "--progress", "--progress-s")
     parser.add_argument(
         "--spin-us",
         type=arg_float(0, 1e6, unit="us"),
         default=0.0,
         help="busy-wait this long before each tick (less jitter, more CPU)",
+        metavar="US",
     )
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     parser.add_argument(
@@ -116,6 +130,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.2,
         help="divergence watchdog: stop when the valve is saturated more than this share "
         "of a 0.25 s window (default 0.2)",
+        metavar="FRACTION",
     )
     add_receiver_arguments(parser)
 
@@ -127,16 +142,23 @@ def _check(args: argparse.Namespace) -> None:
     if not 100 < args.rate_hz <= 20000:
         raise UserError("--rate-hz must be above 100 Hz and at most 20 kHz")
     if args.duration is not None and not args.duration >= 1.0:
-        raise UserError("--duration must be at least 1 s")
+        raise UserError("--duration-s must be at least 1 s")
     check_factors(args)
     if not 0 < args.saturation_share <= 1:
         raise UserError("--saturation-share must be in (0, 1]")
-    for name in ("timeout_ms", "fade_ms", "progress", "peak_disp_mm"):
+    for name, flag in (
+        ("timeout_ms", "--timeout-ms"),
+        ("fade_ms", "--fade-ms"),
+        ("progress", "--progress-s"),
+        ("peak_disp_mm", "--peak-disp-mm"),
+    ):
         v = getattr(args, name)
+        if name == "peak_disp_mm" and v is None:  # native
+            continue
         if not (math.isfinite(v) and v > 0):
-            raise UserError(f"--{name.replace('_', '-')} must be positive")
+            raise UserError(f"{flag} must be positive")
     if args.wait < 0 or args.spin_us < 0:
-        raise UserError("--wait and --spin-us must not be negative")
+        raise UserError("--wait-s and --spin-us must not be negative")
     if args.loopback_fps <= 0:
         raise UserError("--loopback-fps must be positive")
     if args.output:
@@ -189,7 +211,8 @@ def _on_event(ev: Any) -> None:
 def _print_header(args: argparse.Namespace, ctrl: Any, motion: Any, url: str) -> None:
     print(
         f"control: {ctrl.name} on {args.specimen}, motion {motion.name} "
-        f"({motion.d_mm.size / args.rate_hz:.1f} s, peak {args.peak_disp_mm:g} mm) at "
+        f"({motion.d_mm.size / args.rate_hz:.1f} s, peak "
+        f"{float(abs(motion.d_mm).max()):.4g} mm) at "
         f"{args.rate_hz:g} Hz; vision term (floor1, floor2) from {url}"
         + (" (loopback scene)" if args.loopback_scene else "")
         + f"; watchdog {args.timeout_ms:g} ms / fade {args.fade_ms:g} ms",
@@ -244,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
     plant = make_case_plant(args)
     stroke = plant.hydraulic.stroke_mm
     motion = _motion(args, stroke)
+    print(motion_note(motion, args.motion))
     sensor = SensorModel() if args.noise == "vision" else SensorModel.perfect()
     cfg = RealtimeConfig(
         timeout_s=args.timeout_ms * 1e-3,

@@ -13,7 +13,9 @@ from loop.commands._case import (
     check_case_size,
     check_factors,
     controller_options,
+    motion_note,
 )
+from stvision.cli_options import deprecated_alias
 from stvision.errors import UserError
 from stvision.validate import arg_float
 
@@ -65,6 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --feedback sensors: the sensors' delay, ms; it is also the delay the "
         "controllers' designs assume (MRAC, mrac-fixed, loopshaping-ff) unless "
         "--design-delay-ms is given (default 2)",
+        metavar="MS",
     )
     parser.add_argument(
         "--design-delay-ms",
@@ -72,32 +75,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="feedback delay the controllers' designs assume, ms (default: the feedback's: "
         "--sensor-delay-ms with sensors, 0 with ideal and vision feedback)",
+        metavar="MS",
     )
     parser.add_argument(
-        "--camera-fps",
+        "--fps",
+        dest="camera_fps",
         type=arg_float(0, 10_000, lo_open=True, unit="frames/s"),
         default=240.0,
         help="with --feedback vision: camera frame rate, frames/s",
+        metavar="FPS",
     )
+    deprecated_alias(parser, "--camera-fps", "--fps")
     parser.add_argument(
         "--latency-ms",
         type=arg_float(0, 10_000, unit="ms"),
         default=0.0,
         help="with --feedback vision: added latency from end of exposure to use, ms",
+        metavar="MS",
     )
     parser.add_argument(
         "--time-scale",
         type=arg_float(0, 1000, lo_open=True),
         default=1.0,
         help="time scaling for scaled models (t -> t * factor)",
+        metavar="X",
     )
     parser.add_argument(
-        "--duration",
+        "--duration-s",
+        dest="duration",
         type=arg_float(0, 1e6, lo_open=True, unit="s"),
         default=None,
         metavar="S",
         help="use only the first S seconds of the record",
     )
+    deprecated_alias(parser, "--duration", "--duration-s")
     parser.add_argument(
         "--noise",
         choices=("vision", "none"),
@@ -145,13 +156,17 @@ def _resolve_feedback(args: argparse.Namespace) -> None:
 def _check(args: argparse.Namespace) -> None:
     _resolve_feedback(args)
     if args.feedback == "vision" and not args.camera_fps > 0:
-        raise UserError("--camera-fps must be > 0")
+        raise UserError("--fps must be > 0")
     if args.feedback == "vision" and args.latency_ms < 0:
         raise UserError("--latency-ms must be >= 0")
     check_factors(args)
     if args.rate_hz <= 100:
         raise UserError("--rate-hz must be above 100 Hz")
-    if args.feedback != "ideal" and args.peak_disp_mm < _NOISE_PEAK_MM:
+    if (
+        args.feedback != "ideal"
+        and args.peak_disp_mm is not None
+        and args.peak_disp_mm < _NOISE_PEAK_MM
+    ):
         print(
             f"stvision simulate: warning: --peak-disp-mm {args.peak_disp_mm:g} is less than "
             f"{_NOISE_PEAK_MM:g} mm (100x the sensor noise, 0.02 mm RMS): the NRMSE measures "
@@ -247,7 +262,8 @@ def _print_table(args: argparse.Namespace, motion: Any, frame: Any, rows: list, 
         else "bare table"
     )
     print(
-        f"motion {motion.name} ({motion.duration_s:.1f} s, peak {args.peak_disp_mm:g} mm); "
+        f"motion {motion.name} ({motion.duration_s:.1f} s, peak "
+        f"{float(abs(motion.d_mm).max()):.4g} mm); "
         f"specimen {spec}; mass x{args.mass_factor:g}, stiffness x{args.stiffness_factor:g}, "
         f"damping x{args.damping_factor:g}, valve gain x{args.gain_factor:g}; {fb}; design "
         f"delay {1e3 * _design_delay_s(args):g} ms"
@@ -314,6 +330,7 @@ def run(args: argparse.Namespace) -> int:
     frame = resolve_specimen(args.specimen)  # a bad specimen file fails before the record
     specimen = args.specimen if args.specimen in ("bare", "two-storey") else frame
     motion = _motion(args)
+    print(motion_note(motion, args.motion))
     results, ideal_results = [], []
     for name in names:
         try:
