@@ -130,13 +130,14 @@ def test_two_axes_and_filterpy_reference_agree():
     z[100:110, 1] = np.nan
     sig = np.full(z.shape, 0.02)
     sig[::7, 0] = 0.05
-    r1 = smooth(t, z, sig, model="cj", sigma_scale=1.0)  # sigmas trusted as given
+    # sigmas trusted as given; white noise (the filterpy reference has no AR(1) noise)
+    r1 = smooth(t, z, sig, model="cj", sigma_scale=1.0, noise="white")
     r2 = smooth(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj", sigma_scale=1.0)
     np.testing.assert_allclose(r2.x_mm, r1.x_mm, atol=1e-7)
     np.testing.assert_allclose(r2.a_mm_s2, r1.a_mm_s2, rtol=1e-6, atol=1e-3)
     np.testing.assert_allclose(r2.a_std_mm_s2, r1.a_std_mm_s2, rtol=1e-6)
     np.testing.assert_allclose(r2.loglik, r1.loglik, rtol=1e-9)
-    f1 = kalman_filter(t, z, sig, q=r1.q_psd, model="cj", sigma_scale=1.0)
+    f1 = kalman_filter(t, z, sig, q=r1.q_psd, model="cj", sigma_scale=1.0, noise="white")
     f2 = kalman_filter(t, z, sig, q=r1.q_psd, backend="filterpy", model="cj", sigma_scale=1.0)
     np.testing.assert_allclose(f2.v_mm_s, f1.v_mm_s, rtol=1e-6, atol=1e-5)
     assert r1.x_mm.shape == (300, 2) and np.shape(r1.q_psd) == (2,)
@@ -456,8 +457,13 @@ def test_sigma_under_reported_gives_same_accuracy(car_runs):
     np.testing.assert_allclose(low.sigma_scale, 4.0, rtol=0.15)
     err = lambda e: np.sqrt(np.mean((e.a_mm_s2 - x[:, :2, 2])[30:-30] ** 2, axis=0))  # noqa: E731
     assert np.all(err(low) < 1.1 * err(good))
-    trusted = smooth(t, zz, sigma * rel / 4, sigma_scale=1.0)  # trusting them hurts
+    # trusting them hurts: the model's estimate is worse, and the self-checks say so
+    trusted = smooth(t, zz, sigma * rel / 4, sigma_scale=1.0, fallback=False)
     assert np.all(err(trusted) > 1.3 * err(good))
+    assert not trusted.checks.passed.any()
+    fell_back = smooth(t, zz, sigma * rel / 4, sigma_scale=1.0)  # default: the measurements
+    np.testing.assert_array_equal(fell_back.x_mm, zz)
+    assert all(trusted.checks.reason) and all(trusted.checks.fallback == "")
 
 
 def test_still_axis_has_no_signal_and_no_warning(caplog):
@@ -560,7 +566,9 @@ def test_adaptive_q_on_enveloped_record():
     gap = (t > 2.0) & (t < 2.25)  # occlusion in the strong phase, axes 0 and 1
     z[gap, :2] = np.nan
     ad = smooth(t, z, sigma)
-    st = smooth(t, z, sigma, adaptive=False)
+    # white noise: the stationary model's misfit of this record is not to be taken up by
+    # a correlated-noise model (compared here: the adaptive fit's stationary stage)
+    st = smooth(t, z, sigma, adaptive=False, noise="white")
     assert ad.model == st.model == "car"
     assert ad.adaptive.all() and st.adaptive is None and st.q_scale_t is None
     assert np.all(ad.loglik - ad.loglik_stationary > 20)

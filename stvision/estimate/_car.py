@@ -9,6 +9,7 @@ with the adaptive process noise (:mod:`stvision.estimate._adaptive`) when asked.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ from stvision.estimate._kalman import (
     kalman_smooth,
 )
 from stvision.estimate._models import car_stationary_cov, car_steps
+from stvision.estimate._noise import FinalModel
 from stvision.estimate._passes import measurement_row, problem_priors
 from stvision.estimate._result import AdaptiveReport, build_result
 from stvision.estimate._types import N_DIFFUSE_CAR, EstimateResult, NoiseChoice, Prepared
@@ -155,6 +157,8 @@ class _CarPass:
     m: np.ndarray
     means: np.ndarray
     variances: np.ndarray
+    nu: np.ndarray | None = None  # innovations (N, D) and their variances, for the checks
+    S: np.ndarray | None = None
 
 
 def _car_smooth(
@@ -164,9 +168,11 @@ def _car_smooth(
     n = CAR_STATES
     g = rec.step_s ** np.arange(n)
     problem = _car_problem(rec, models, rho)
-    fp, xs, Pd = kalman_smooth(problem, smoothed=smoothed, states=3, n_diffuse=N_DIFFUSE_CAR)
+    fp, xs, Pd = kalman_smooth(
+        problem, smoothed=smoothed, states=3, n_diffuse=N_DIFFUSE_CAR, store_innovations=True
+    )
     g3 = g[:3]
-    return _CarPass(fp.loglik(), fp.sum_nis, fp.m, xs / g3, Pd / (g3 * g3))
+    return _CarPass(fp.loglik(), fp.sum_nis, fp.m, xs / g3, Pd / (g3 * g3), fp.nu, fp.S)
 
 
 @dataclass
@@ -327,7 +333,7 @@ def estimate_car(
     smoothed: bool,
     quiet: dict[int, float] | None = None,
     adaptive: bool = False,
-) -> EstimateResult | None:
+) -> tuple[EstimateResult, FinalModel] | None:
     """``car`` estimate of every axis (None when an axis has too few samples to fit).
 
     ``params`` None: fitted (Whittle, ranked by the exact likelihood), else the given
@@ -335,7 +341,8 @@ def estimate_car(
     ``quiet`` maps axes without motion above the noise to their measurement variance
     (mm^2): they get critically damped factors at the record's frequency resolution and
     the ``q`` that puts the model's spectrum at the noise floor there (no fit).
-    ``adaptive``: try the variance-adaptive process noise on the other axes.
+    ``adaptive``: try the variance-adaptive process noise on the other axes. Returns the
+    estimate and its final pass (:class:`~stvision.estimate._noise.FinalModel`).
     """
     quiet = quiet or {}
     D = rec.n_axes
@@ -349,6 +356,11 @@ def estimate_car(
         rho, report, final = _adapt_car(rec, models, quiet, smoothed=smoothed)
     if final is None:  # the final pass of every axis (unless the candidates' pass gave it)
         final = _car_smooth(rec, models, rho, smoothed=smoothed)
+    if final.nu is None:  # the candidates' pass keeps no innovations: filter the chosen ones
+        fp = kalman_forward(
+            _car_problem(rec, models, rho), store=False, n_diffuse=0, store_innovations=True
+        )
+        final = dataclasses.replace(final, nu=fp.nu, S=fp.S)
     qs, rs, ll, nis, bw = (np.empty(D) for _ in range(5))
     pars = np.empty((D, 4))
     for d, model in enumerate(models):
@@ -372,7 +384,18 @@ def estimate_car(
     edge = np.where(bw >= 0.45 / rec.step_s, "high", "").astype(object)
     edge[list(quiet)] = "low"
     choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)", edge)
-    return build_result(
+    g3 = rec.step_s ** np.arange(3)
+    fm = FinalModel(
+        _car_problem(rec, models, rho),
+        N_DIFFUSE_CAR,
+        g3,
+        choice,
+        lambda d, q_d, r_d: car_bandwidth_hz(models[d].params, q_d, r_d, rec.step_s),
+        "car",
+        pars,
+        report,
+    )
+    res = build_result(
         rec,
         final.means,
         final.variances,
@@ -384,4 +407,6 @@ def estimate_car(
         model="car",
         params=pars,
         adaptive=report,
+        innovations=(final.nu, final.S, N_DIFFUSE_CAR),
     )
+    return res, fm

@@ -506,12 +506,15 @@ def kalman_smooth(
     n_diffuse: int = 0,
     smoothed: bool = True,
     states: int | None = None,
+    store_innovations: bool = False,
 ) -> tuple[ForwardPass, np.ndarray, np.ndarray]:
     """Forward filter and RTS smoother in memory that does not grow with ``N`` (but for
     the outputs): the same numbers as :func:`rts_backward` of :func:`kalman_forward`.
 
     ``n_diffuse`` as in :func:`kalman_forward`; ``smoothed=False`` gives the filter's
-    moments, ``states`` keeps the first that many states (default: all).
+    moments, ``states`` keeps the first that many states (default: all);
+    ``store_innovations`` keeps the innovations and their variances in ``fp`` (``nu``,
+    ``S``, as :func:`kalman_forward`).
 
     The forward pass keeps only its state at the start of each smoother block
     (:data:`BLOCK_STEPS` steps); the backward pass re-runs each block from there (the
@@ -529,26 +532,29 @@ def kalman_smooth(
     if not smoothed:
         N, B = problem.shape
         ns = problem.n_states if states is None else int(states)
-        lik = _Likelihood(N, B, n_diffuse, False)
+        lik = _Likelihood(N, B, n_diffuse, store_innovations)
         xs = np.empty((N, B, ns))
         Pd = np.empty((N, B, ns))
         _Filter(problem).run(0, N, *problem.prior(), sink=(None, None, xs, None, Pd), lik=lik)
         return lik.result(), xs, Pd
-    ck = kalman_checkpoints(problem, n_diffuse=n_diffuse)
+    ck = kalman_checkpoints(problem, n_diffuse=n_diffuse, store_innovations=store_innovations)
     return (ck.fp, *ck.smooth(states=states))
 
 
 KEEP_LAST_BYTES = 64 << 20  # checkpointed pass: keep its last block's moments up to this
 
 
-def kalman_checkpoints(problem: KalmanProblem, *, n_diffuse: int = 0) -> Checkpoints:
+def kalman_checkpoints(
+    problem: KalmanProblem, *, n_diffuse: int = 0, store_innovations: bool = False
+) -> Checkpoints:
     """The forward pass of :func:`kalman_smooth`: likelihood sums and checkpoints, from
     which :meth:`Checkpoints.smooth` smooths all problems or some of them (candidates
-    scored in one pass, the chosen ones smoothed without filtering them again)."""
+    scored in one pass, the chosen ones smoothed without filtering them again).
+    ``store_innovations`` as in :func:`kalman_forward`."""
     N, B = problem.shape
     n = problem.n_states
     flt = _Filter(problem)
-    lik = _Likelihood(N, B, n_diffuse, False)
+    lik = _Likelihood(N, B, n_diffuse, store_innovations)
     x, P = problem.prior()
     blocks = _gain_blocks(N)
     b_last = blocks[0][0] if blocks else 0

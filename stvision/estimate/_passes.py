@@ -29,6 +29,7 @@ __all__ = [
     "kalman_problem",
     "measurement_row",
     "model_steps_of",
+    "n_diffuse_of",
     "problem_priors",
 ]
 
@@ -172,10 +173,20 @@ def final_pass(
     problem: KalmanProblem, *, smoothed: bool
 ) -> tuple[ForwardPass, np.ndarray, np.ndarray]:
     """:func:`forward_pass` with the moments: the smoothed (or filtered) means of position,
-    velocity and acceleration ``(N, B, 3)`` and their variances ``(N, B, 3)``."""
+    velocity and acceleration ``(N, B, 3)`` and their variances ``(N, B, 3)``. The
+    innovations are kept (``fp.nu``, ``fp.S``: the self-checks read them)."""
     return kalman_smooth(
-        problem, n_diffuse=_n_diffuse(problem.F, None), smoothed=smoothed, states=3
+        problem,
+        n_diffuse=_n_diffuse(problem.F, None),
+        smoothed=smoothed,
+        states=3,
+        store_innovations=True,
     )
+
+
+def n_diffuse_of(F: StepTable) -> int:
+    """Measurements left out of the likelihood (and of the checks) for the model ``F``."""
+    return _n_diffuse(F, None)
 
 
 def filterpy_pass(

@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
 import numpy as np
 
+from stvision.estimate._checks import AxisChecks, axis_checks, difference_derivatives
 from stvision.estimate._types import EstimateResult, NoiseChoice, Prepared
 
-__all__ = ["AdaptiveReport", "build_result", "coast_mask", "log_fit"]
+__all__ = [
+    "AdaptiveReport",
+    "apply_fallback",
+    "build_result",
+    "coast_mask",
+    "log_fit",
+    "run_checks",
+]
 
 log = logging.getLogger(__name__)
 
@@ -75,9 +84,13 @@ def build_result(
     model: str,
     params: np.ndarray | None = None,
     adaptive: AdaptiveReport | None = None,
+    innovations: tuple[np.ndarray, np.ndarray, int] | None = None,
 ) -> EstimateResult:
     """The result of the axes' moments ``(N, D, >= 3)`` (means and variances of position,
     velocity and acceleration), shaped as the input (``(N,)`` for one axis given as such).
+
+    ``innovations`` ``(nu, S, n_diffuse)``, the forward filter's innovations and their
+    variances ``(N, D)``: the self-checks (:attr:`EstimateResult.checks`) are run on them.
     """
     std = np.sqrt(np.maximum(variances, 0.0))
     valid = coast_mask(rec.t_s, rec.measured, coast_s, two_sided=smoothed)
@@ -124,6 +137,35 @@ def build_result(
             else series(np.asarray(adaptive.q_scale_t, dtype=float))
         ),
         loglik_stationary=None if adaptive is None else number(adaptive.loglik_stationary),
+        checks=None
+        if innovations is None
+        else run_checks(rec, means, variances, choice, edge, innovations),
+    )
+
+
+def run_checks(
+    rec: Prepared,
+    means: np.ndarray,
+    variances: np.ndarray,
+    choice: NoiseChoice,
+    edge: np.ndarray,
+    innovations: tuple[np.ndarray, np.ndarray, int],
+) -> AxisChecks:
+    """The self-checks of the moments ``(N, D, >= 1)`` fitted with ``choice``."""
+    nu, S, n_diffuse = innovations
+    prior = np.where(rec.sigma_given, np.sqrt(rec.median_var_mm2()) / rec.sigma_factor, np.nan)
+    return axis_checks(
+        nu,
+        S,
+        n_diffuse,
+        rec.z_mm,
+        rec.measured,
+        means[..., 0],
+        variances[..., 0],
+        rec.var_mm2 * choice.r_scale[None, :],
+        prior_sigma_mm=prior,
+        scale_fitted=~rec.sigma_trusted,
+        resolved=np.asarray(edge) != "high",
     )
 
 
@@ -146,3 +188,37 @@ def log_fit(res: EstimateResult) -> EstimateResult:
         elif not signal[d]:
             log.info("axis %d: no motion above the measurement noise (model %s)", d, res.model)
     return res
+
+
+def apply_fallback(rec: Prepared, res: EstimateResult) -> EstimateResult:
+    """``res`` with each axis that failed its self-checks replaced by its measured positions
+    (the fitted noise as their standard deviation) and velocity and acceleration from
+    central differences of them (NaN where the motion is not resolved by the frame rate):
+    :attr:`AxisChecks.fallback` says which (:mod:`~stvision.estimate._checks`)."""
+    checks = res.checks
+    if checks is None or not np.any(checks.fallback != ""):
+        return res
+    N, D = rec.z_mm.shape
+    arrays = {
+        k: np.array(getattr(res, k), dtype=float).reshape(N, D)
+        for k in ("x_mm", "v_mm_s", "a_mm_s2", "x_std_mm", "v_std_mm_s", "a_std_mm_s2")
+    }
+    valid = np.array(res.valid, dtype=bool).reshape(N, D)
+    sigma = np.array(res.sigma_mm, dtype=float).reshape(N, D)
+    for d in range(D):
+        what = checks.fallback[d]
+        if not what:
+            continue
+        m = rec.measured[:, d]
+        arrays["x_mm"][:, d] = np.where(m, rec.z_mm[:, d], np.nan)
+        arrays["x_std_mm"][:, d] = np.where(m, sigma[:, d], np.nan)
+        valid[:, d] = m
+        if what == "measured":
+            v, a, vs, as_ = difference_derivatives(rec.t_s, rec.z_mm[:, d], m, sigma[:, d])
+        else:
+            v = a = vs = as_ = np.full(N, np.nan)
+        arrays["v_mm_s"][:, d], arrays["a_mm_s2"][:, d] = v, a
+        arrays["v_std_mm_s"][:, d], arrays["a_std_mm_s2"][:, d] = vs, as_
+    one = rec.one_axis
+    shaped = {k: (a[:, 0] if one else a) for k, a in arrays.items()}
+    return dataclasses.replace(res, valid=valid[:, 0] if one else valid, **shaped)

@@ -10,8 +10,12 @@ those steps can import it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from stvision.estimate._checks import AxisChecks
 
 __all__ = [
     "N_DIFFUSE",
@@ -19,6 +23,7 @@ __all__ = [
     "Q_UNITS",
     "EstimateResult",
     "NoiseChoice",
+    "NoiseModel",
     "Prepared",
     "bandwidth_from_q",
     "prepare",
@@ -94,6 +99,14 @@ class EstimateResult:
     loglik_stationary : float or ndarray or None
         Log-likelihood of the stationary model (one ``q`` for the whole record), beside
         :attr:`loglik` of the model used; None when the adaptive noise was not tried.
+    checks : AxisChecks or None
+        The self-checks per axis (innovation whiteness, NIS, residual, noise against the
+        given sigma; arrays ``(D,)`` also for one axis), what failed and what the output
+        of a failed axis is (:attr:`AxisChecks.fallback`); None when not run (the
+        filterpy backend, fusion).
+    noise : NoiseModel or None
+        The measurement-noise model used when it is not white (an AR(1) part and/or a
+        periodic, frame-type variance); None for white noise.
     """
 
     t_s: np.ndarray
@@ -121,11 +134,39 @@ class EstimateResult:
     adaptive: bool | np.ndarray | None = None
     q_scale_t: np.ndarray | None = None
     loglik_stationary: float | np.ndarray | None = None
+    checks: AxisChecks | None = None
+    noise: NoiseModel | None = None
 
     @property
     def q_units(self) -> str:
         """Units of :attr:`q_psd`."""
         return Q_UNITS[self.model.split("+")[0]]
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """A measurement noise that is not white, per axis (``(D,)`` arrays).
+
+    The noise of sample ``k`` is ``s_k (c_k + w_k)``: ``c`` a first-order autoregressive
+    (AR(1)) sequence with coefficient ``ar1`` per median step (``ar1 ** (dt / T)`` over a
+    step ``dt``), ``w`` white, ``white_share`` of the variance; ``s_k^2`` the given
+    relative variance of the sample (the tracker's) times ``phase_scale[(k - phase0) %
+    period]``, a variance pattern that repeats every ``period`` samples (a video codec's
+    group of pictures: intra-coded frames have less error), 1 when ``period`` is 0.
+    """
+
+    ar1: np.ndarray
+    white_share: np.ndarray
+    period: int = 0
+    phase_scale: np.ndarray | None = None
+
+    def describe(self, d: int) -> str:
+        """A short text for axis ``d``."""
+        out = f"AR(1) {float(self.ar1[d]):.2f}, white {100 * float(self.white_share[d]):.0f} %"
+        if self.period and self.phase_scale is not None:
+            lo, hi = float(np.min(self.phase_scale)), float(np.max(self.phase_scale))
+            out += f", variance pattern of period {self.period} (x{lo:.2f}-x{hi:.2f})"
+        return out
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ process noise (:mod:`~stvision.estimate._adaptive`).
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import logging
 from collections.abc import Iterable
@@ -22,8 +23,15 @@ from stvision.estimate._adaptive import adapt_poly
 from stvision.estimate._car import CAR_EXTRA_PARAMS, car_bandwidth_hz, estimate_car
 from stvision.estimate._kalman import StepTable
 from stvision.estimate._models import MODELS
-from stvision.estimate._passes import filterpy_pass, final_pass, kalman_problem, model_steps_of
-from stvision.estimate._result import build_result, coast_mask, log_fit
+from stvision.estimate._noise import FinalModel, needs_refit, refit_noise
+from stvision.estimate._passes import (
+    filterpy_pass,
+    final_pass,
+    kalman_problem,
+    model_steps_of,
+    n_diffuse_of,
+)
+from stvision.estimate._result import apply_fallback, build_result, coast_mask, log_fit
 from stvision.estimate._tune import tune, tune_ranked
 from stvision.estimate._types import (
     N_DIFFUSE_CAR,
@@ -68,6 +76,8 @@ class _Request:
     model_params: np.ndarray | None
     sigma_scale: float | str
     adaptive: bool
+    noise: str = "auto"
+    fallback: bool = True
 
     @property
     def auto_q(self) -> bool:
@@ -112,6 +122,8 @@ def smooth(
     model_params: np.ndarray | None = None,
     sigma_scale: float | Literal["auto"] = "auto",
     adaptive: bool = True,
+    noise: Literal["auto", "white"] = "auto",
+    fallback: bool = True,
     report: bool = True,
 ) -> EstimateResult:
     """Zero-lag offline estimate: forward Kalman filter and Rauch-Tung-Striebel smoother.
@@ -159,6 +171,15 @@ def smooth(
         records that rise, hold and decay (earthquake-like) are smoothed by their local
         signal power while stationary data keep one ``q``. Reported in
         :attr:`EstimateResult.adaptive` and :attr:`EstimateResult.q_scale_t`.
+    noise : {"auto", "white"}
+        ``"auto"`` (default): where the white-noise model's innovations are not white,
+        refit the measurement noise with an AR(1) part and a periodic (frame-type)
+        variance by maximum likelihood (:mod:`stvision.estimate._noise`); reported in
+        :attr:`EstimateResult.noise`. ``"white"``: white noise only.
+    fallback : bool
+        Replace the output of an axis that fails its self-checks
+        (:attr:`EstimateResult.checks`) by its measured positions and differences of them
+        (default True); False keeps the model's estimate (the checks are still reported).
     report : bool
         Log the noise fit's diagnostics (a WARNING per axis whose bandwidth hit the top of
         its search range). False when the caller reports them itself from
@@ -169,7 +190,18 @@ def smooth(
     EstimateResult
     """
     request = _Request(
-        model, q, bandwidth_hz, tau_s, coast_s, backend, True, model_params, sigma_scale, adaptive
+        model,
+        q,
+        bandwidth_hz,
+        tau_s,
+        coast_s,
+        backend,
+        True,
+        model_params,
+        sigma_scale,
+        adaptive,
+        noise,
+        fallback,
     )
     return _estimate(t_s, z_mm, sigma_mm, valid, request, report=report)
 
@@ -179,7 +211,7 @@ def smooth(
 _SMOOTH_OPTIONS: dict[str, Any] = {
     name: par.default
     for name, par in inspect.signature(smooth).parameters.items()
-    if par.kind is inspect.Parameter.KEYWORD_ONLY and name != "adaptive"
+    if par.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("adaptive", "fallback")
 }
 
 
@@ -195,9 +227,10 @@ def kalman_filter(
     """Causal (filtered, not smoothed) estimate over a whole record.
 
     Parameters and keyword options (``model``, ``q``, ``bandwidth_hz``, ``tau_s``,
-    ``coast_s``, ``backend``, ``model_params``, ``sigma_scale``, ``report``) as
-    :func:`smooth`, with its defaults. Validity is one-sided here: invalid more than
-    ``coast_s`` after the last measurement. ``adaptive`` is off by default: its local
+    ``coast_s``, ``backend``, ``model_params``, ``sigma_scale``, ``noise``, ``report``) as
+    :func:`smooth`, with its defaults; no fallback (the checks are reported). Validity
+    is one-sided here: invalid more than ``coast_s`` after the last measurement.
+    ``adaptive`` is off by default: its local
     level is fitted from the whole record (past and future samples), so the estimate
     would no longer be causal.
     """
@@ -206,7 +239,7 @@ def kalman_filter(
         raise TypeError(f"kalman_filter() got unexpected keyword arguments {unknown}")
     kw = {**_SMOOTH_OPTIONS, **options}
     report = kw.pop("report")
-    request = _Request(**kw, smoothed=False, adaptive=adaptive)
+    request = _Request(**kw, smoothed=False, adaptive=adaptive, fallback=False)
     return _estimate(t_s, z_mm, sigma_mm, valid, request, report=report)
 
 
@@ -222,6 +255,8 @@ def estimate_states(
     min_points: int = 4,
     sigma_scale: float | Literal["auto"] = "auto",
     adaptive: bool | None = None,
+    noise: Literal["auto", "white"] = "auto",
+    fallback: bool = True,
 ) -> list[State]:
     """Turn plane points of many targets into states (one per input point, same order).
 
@@ -231,7 +266,8 @@ def estimate_states(
     :func:`smooth` (default: relative weights, scale fitted per axis). Points with
     ``valid=False`` or NaN coordinates are predicted through. A target with fewer than
     ``min_points`` valid points gets invalid NaN states. ``adaptive`` as in :func:`smooth`
-    (default: on when ``smoothed``).
+    (default: on when ``smoothed``); ``noise`` and ``fallback`` as in :func:`smooth`
+    (the fallback only when ``smoothed``).
     """
     request = _Request(
         model=model,
@@ -244,6 +280,8 @@ def estimate_states(
         model_params=None,
         sigma_scale=sigma_scale,
         adaptive=smoothed if adaptive is None else adaptive,
+        noise=noise,
+        fallback=fallback and smoothed,
     )
     pts = list(points)
     out: list[State] = [None] * len(pts)  # type: ignore[list-item]
@@ -315,7 +353,9 @@ def _diag2(cov) -> tuple[float, float]:
 
 
 def _estimate(t_s, z_mm, sigma_mm, valid, request: _Request, *, report: bool) -> EstimateResult:
-    """The estimate of :func:`smooth` and :func:`kalman_filter` (``request.smoothed``)."""
+    """The estimate of :func:`smooth` and :func:`kalman_filter` (``request.smoothed``):
+    the white-noise fit, its noise refitted where its innovations are not white, the
+    self-checks and the fallback of the axes that fail them."""
     if request.model not in (*MODELS, "auto"):
         raise ValueError(f"unknown model {request.model!r}; expected one of {(*MODELS, 'auto')}")
     rec = prepare(t_s, z_mm, sigma_mm, valid, request.sigma_scale)
@@ -323,13 +363,23 @@ def _estimate(t_s, z_mm, sigma_mm, valid, request: _Request, *, report: bool) ->
         raise ValueError("no valid measurement")
     adaptive = bool(request.adaptive) and request.auto_q and request.backend == "numpy"
     if request.model == "car":
-        res = _estimate_car_model(rec, request, adaptive)
+        res, fm = _estimate_car_model(rec, request, adaptive)
     else:
-        res = _estimate_kinematic(rec, request, adaptive)
+        res, fm = _estimate_kinematic(rec, request, adaptive)
+    if fm is not None and request.noise == "auto" and needs_refit(res):
+        res = refit_noise(rec, res, fm, smoothed=request.smoothed, coast_s=request.coast_s)
+    if request.fallback:
+        res = apply_fallback(rec, res)
+    elif res.checks is not None:  # the output stays the estimate: say so
+        none = np.full(rec.n_axes, "", dtype=object)
+        res = dataclasses.replace(res, checks=dataclasses.replace(res.checks, fallback=none))
     return log_fit(res) if report else res
 
 
-def _estimate_car_model(rec: Prepared, request: _Request, adaptive: bool) -> EstimateResult:
+_Fit = tuple[EstimateResult, FinalModel | None]
+
+
+def _estimate_car_model(rec: Prepared, request: _Request, adaptive: bool) -> _Fit:
     """``model="car"``: fitted, or with the given ``model_params`` and ``q``."""
     if request.backend != "numpy":
         raise ValueError("the car model has the numpy backend only")
@@ -349,7 +399,7 @@ def _estimate_car_model(rec: Prepared, request: _Request, adaptive: bool) -> Est
     return car
 
 
-def _estimate_kinematic(rec: Prepared, request: _Request, adaptive: bool) -> EstimateResult:
+def _estimate_kinematic(rec: Prepared, request: _Request, adaptive: bool) -> _Fit:
     """``ca``, ``cj``, ``singer``; or ``auto``: ``cj``, or ``car`` where it fits better."""
     try_car = request.model == "auto" and request.auto_q and request.backend == "numpy"
     model = "cj" if request.model == "auto" else request.model
@@ -369,7 +419,7 @@ def _estimate_kinematic(rec: Prepared, request: _Request, adaptive: bool) -> Est
 
 def _car_if_better(
     rec: Prepared, request: _Request, choice: NoiseChoice, ll_rank: np.ndarray, adaptive: bool
-) -> EstimateResult | None:
+) -> _Fit | None:
     """The ``car`` estimate when its likelihood beats ``cj``'s (``ll_rank``, the same
     samples) by more than its extra parameters (AIC); else None.
 
@@ -384,7 +434,7 @@ def _car_if_better(
         for d in range(D)
         if choice.edge is not None and choice.edge[d] == "low"
     }
-    car = estimate_car(
+    fit = estimate_car(
         rec,
         params=None,
         q=None,
@@ -393,8 +443,9 @@ def _car_if_better(
         quiet=quiet,
         adaptive=adaptive,
     )
-    if car is None:
+    if fit is None:
         return None
+    car = fit[0]
     car_ll = car.loglik if car.loglik_stationary is None else car.loglik_stationary
     ll_cj = float(np.sum(ll_rank))
     ll_car = float(np.sum(car_ll))
@@ -404,7 +455,7 @@ def _car_if_better(
         ll_car = float(np.sum(np.atleast_1d(car_ll)[moving]))
     extra = CAR_EXTRA_PARAMS * (D - len(quiet))
     log.debug("auto model: loglik car %.2f (%d more parameters), cj %.2f", ll_car, extra, ll_cj)
-    return car if ll_car - extra > ll_cj else None
+    return fit if ll_car - extra > ll_cj else None
 
 
 def _finish(
@@ -415,11 +466,12 @@ def _finish(
     model: str,
     request: _Request,
     adaptive: bool,
-) -> EstimateResult:
+) -> _Fit:
     """The final pass of a ``ca``/``cj``/``singer`` estimate at the chosen noise."""
     axes = np.arange(rec.n_axes)
     smoothed = request.smoothed
     report = None
+    fm = None
     if request.backend == "numpy":
         rho = None
         if adaptive:
@@ -428,11 +480,24 @@ def _finish(
         fp, means, variances = final_pass(problem, smoothed=smoothed)
         ll = fp.loglik()
         nis = fp.sum_nis / np.maximum(fp.m, 1)
+        innovations = (fp.nu, fp.S, n_diffuse_of(F))
+        order = F.shape[-1]
+        fm = FinalModel(
+            problem,
+            n_diffuse_of(F),
+            np.ones(3),
+            choice,
+            lambda d, q_d, r_d: bandwidth_from_q(q_d, np.sqrt(r_d), rec.step_s, order),
+            model,
+            None,
+            report,
+        )
     elif request.backend == "filterpy":
         means, variances, ll, nis = filterpy_pass(rec, F, Q1, choice, smoothed=smoothed)
+        innovations = None
     else:
         raise ValueError(f"backend must be 'numpy' or 'filterpy', got {request.backend!r}")
-    return build_result(
+    res = build_result(
         rec,
         means,
         variances,
@@ -443,4 +508,6 @@ def _finish(
         coast_s=request.coast_s,
         model=model,
         adaptive=report,
+        innovations=innovations,
     )
+    return res, fm
