@@ -63,6 +63,7 @@ __all__ = [
     "NIS_WINDOW",
     "PREDICTABLE_FAIL",
     "PREDICTABLE_MAX",
+    "PEAK_P",
     "PRIOR_CONFIRM",
     "PRIOR_MAX",
     "RESIDUAL_BAND",
@@ -79,10 +80,12 @@ PREDICTABLE_MAX = 0.05  # ... and more than this share of their variance predict
 PREDICTABLE_FAIL = 0.2  # ... and above this share the axis fails (the model misses the data)
 RESIDUAL_BAND = (0.5, 2.0)  # mean (z - x)^2 / (R - P) outside this: residual inconsistent
 PRIOR_MAX = 10.0  # fitted noise sigma above this times the given (tracker's) sigma: fails
-PRIOR_CONFIRM = 3.0  # within this factor of the given sigma the fitted noise is confirmed
+PRIOR_CONFIRM = 2.0  # within this factor of the given sigma the fitted noise is confirmed
 NIS_WINDOW = 256  # innovations per window of the local NIS (fewer on short records) ...
 NIS_WINDOWS_MIN = 8  # ... so that there are at least this many windows of >= 32
 NIS_LOCAL_MAX = 0.25  # warn when more than this share of windows leave their 99.9 % band
+PEAK_P = 1e-3  # a residual beyond the Bonferroni bound at this level: the model lost the motion
+PEAK_MIN_SIGMA = 7.0
 MIN_CHECK_SAMPLES = 32  # fewer innovations: the axis is not checked (reported)
 NIS_P = 1e-3  # two-sided band of the NIS: its 0.05 % and 99.95 % points
 
@@ -109,6 +112,10 @@ class AxisChecks:
         Share of windows of :data:`NIS_WINDOW` innovations whose mean NIS leaves its band.
     residual_ratio : ndarray
         ``mean((z - x)^2 / (R - P))`` of the smoothed positions (about 1).
+    residual_peak : ndarray
+        The largest ``|z - x| / sqrt(R - P)``: beyond the Gaussian bound of the record's
+        length (probability :data:`PEAK_P`) the axis fails (the model did not follow the
+        motion somewhere, e.g. an under-sampled fast move).
     prior_ratio : ndarray
         Fitted noise sigma over the given sigma (median of each); NaN without a given one.
     passed : ndarray of bool
@@ -132,6 +139,7 @@ class AxisChecks:
     nis_band: np.ndarray
     nis_local_out: np.ndarray
     residual_ratio: np.ndarray
+    residual_peak: np.ndarray
     prior_ratio: np.ndarray
     passed: np.ndarray
     reason: np.ndarray
@@ -148,6 +156,7 @@ class AxisChecks:
             "nis_band": [float(v) for v in self.nis_band[d]],
             "nis_local_out": float(self.nis_local_out[d]),
             "residual_ratio": float(self.residual_ratio[d]),
+            "residual_peak": float(self.residual_peak[d]),
             "prior_ratio": float(self.prior_ratio[d]),
             "passed": bool(self.passed[d]),
             "reason": str(self.reason[d]),
@@ -249,7 +258,7 @@ def axis_checks(
         whether a fallback keeps derivatives from differences.
     """
     D = z_mm.shape[1]
-    out = {k: np.full(D, np.nan) for k in ("p", "pred", "nis", "local", "resid", "prior")}
+    out = {k: np.full(D, np.nan) for k in ("p", "pred", "nis", "local", "resid", "prior", "peak")}
     n = np.zeros(D, dtype=int)
     lags = np.zeros(D, dtype=int)
     band = np.full((D, 2), np.nan)
@@ -270,6 +279,7 @@ def axis_checks(
         e2 = (z_mm[m, d] - x_mm[m, d]) ** 2
         den = np.maximum(r_mm2[m, d] - x_var_mm2[m, d], 1e-3 * r_mm2[m, d])
         out["resid"][d] = float(np.mean(e2 / den))
+        out["peak"][d] = float(np.sqrt(np.max(e2 / den)))
         reason[d] = _first_failure(
             out["p"][d],
             out["pred"][d],
@@ -280,6 +290,12 @@ def axis_checks(
             out["prior"][d],
             bool(scale_fitted[d]),
         )
+        if not reason[d] and out["peak"][d] > _peak_limit(int(np.count_nonzero(m))):
+            reason[d] = (
+                f"smoothed position {out['peak'][d]:.3g} sigma from its measurement (at most "
+                f"{_peak_limit(int(np.count_nonzero(m))):.2g}): the model does not follow the "
+                "motion there"
+            )
     failed = np.array([bool(r) and not r.startswith("not checked") for r in reason])
     warning = np.array(
         [
@@ -300,6 +316,7 @@ def axis_checks(
         band,
         out["local"],
         out["resid"],
+        out["peak"],
         out["prior"],
         ~failed,
         reason,
@@ -328,6 +345,14 @@ def _warning(p: float, pred: float, local: float, prior: float, resid: float) ->
             "band): the stated uncertainty holds on average"
         )
     return "; ".join(out)
+
+
+def _peak_limit(n: int) -> float:
+    """The largest standardised residual of ``n`` that Gaussian noise exceeds with
+    probability :data:`PEAK_P` (two-sided, Bonferroni over the samples), at least
+    :data:`PEAK_MIN_SIGMA` (real tracker errors have heavier tails than Gaussian ones:
+    compressed video gives 6-sigma residuals where the estimate is right)."""
+    return max(PEAK_MIN_SIGMA, float(stats.norm.isf(0.5 * PEAK_P / max(n, 1))))
 
 
 def _first_failure(p, pred, nis, band, local, resid, prior, scale_fitted: bool) -> str:
