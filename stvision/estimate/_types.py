@@ -328,7 +328,7 @@ def _variances(t, z, measured, sigma_mm, factor: float | None) -> tuple[np.ndarr
     sig = None
     if sigma_mm is not None:
         s = np.asarray(sigma_mm, dtype=float)
-        if s.ndim == 1 and s.size == N and D > 1:
+        if s.ndim == 1 and s.size == N and (D > 1 or N > 1):
             s = s[:, None]
         sig = np.array(np.broadcast_to(s, (N, D)), dtype=float)
     for d in range(D):
