@@ -14,11 +14,11 @@ from stvision.records import Frame
 from stvision.sources import (
     CameraSource,
     ImageSequenceSource,
-    SyntheticSource,
     VideoSource,
     natural_key,
     open_source,
 )
+from stvision.synth.sources import SyntheticSource
 
 
 def write_video(path, n=30, fps=25.0, size=(64, 48), codec="FFV1"):
@@ -139,9 +139,8 @@ def test_synthetic_source_pacing():
     assert time.monotonic() - t0 >= 0.045
     assert all(f.image.ndim == 2 for f in out)
     caps = np.array([f.t_capture_ns for f in out])
-    assert np.all(np.diff(caps) > 0)
-    # pacing: capture times follow the stamps (10 ms apart) within scheduling slack
-    assert abs((caps[-1] - caps[0]) / 1e9 - 0.05) < 0.03
+    # paced: each frame's capture time is its due time, the stamps' 10 ms apart
+    np.testing.assert_allclose(np.diff(caps), 10_000_000, atol=1)
     fast = list(SyntheticSource(frames=[(0.5, imgs[0]), (0.6, imgs[1])]))
     assert [f.t_s for f in fast] == [0.5, 0.6] and fast[1].t_capture_ns == 0
 
@@ -160,11 +159,9 @@ def test_camera_source_on_a_stream(tmp_path):
 
 
 def test_grey_video_decoded_grey_directly_and_identically(tmp_path):
-    from stvision.sources import _codec_is_grey
-
     p = write_video(tmp_path / "g.mkv", n=6)
     with VideoSource(p, grey=True) as src:
-        assert _codec_is_grey(src._cap)
+        assert src.decodes_grey
         direct = [f.image for f in src]
     with VideoSource(p) as src:  # the BGR expansion, converted here
         via_bgr = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in src]
@@ -177,5 +174,5 @@ def test_grey_video_decoded_grey_directly_and_identically(tmp_path):
         w.write(np.full((48, 64, 3), 40 * i, np.uint8))
     w.release()
     with VideoSource(q, grey=True) as src:
-        assert not _codec_is_grey(src._cap)
+        assert not src.decodes_grey
         assert all(f.image.ndim == 2 for f in src)

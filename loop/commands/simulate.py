@@ -1,13 +1,13 @@
-"""`stvision simulate`: closed-loop shake-table simulation (controller plug-ins, issue 6)."""
+"""`stvision simulate`: closed-loop shake-table simulation with a controller plug-in."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
+from typing import Any
 
-from stvision.commands._case import add_case_arguments
+from loop.commands._case import add_case_arguments
 from stvision.errors import UserError
 
 HELP = "closed-loop shake-table simulation with a controller plug-in"
@@ -82,56 +82,7 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _write(res, out: Path) -> None:
-    import numpy as np
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(res.metrics(), indent=2, default=float) + "\n")
-    cols = {"time_s": res.t_s}
-    for k, v in res.ref.items():
-        cols[f"ref_{k}"] = v
-    for k, v in res.out.items():
-        cols[k] = v
-    cols["d_cmd_mm"] = res.d_cmd_mm
-    cols["u_V"] = res.u_V
-    cols.update(res.diagnostics)
-    names = list(cols)
-    data = np.column_stack([cols[k] for k in names])
-    np.savetxt(
-        out / "timeseries.csv", data, delimiter=",", header=",".join(names), comments="", fmt="%.6g"
-    )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))
-    for ax, (rk, ok, lab) in zip(
-        axes,
-        (
-            ("d_mm", "d_mm", "displacement [mm]"),
-            ("v_mm_s", "v_mm_s", "velocity [mm/s]"),
-            ("a_mm_s2", "a_mm_s2", "acceleration [mm/s²]"),
-        ),
-        strict=True,
-    ):
-        ax.plot(res.t_s, res.ref[rk], "k-", lw=1.0, label="reference")
-        ax.plot(res.t_s, res.out[ok], "r--", lw=0.8, label="achieved")
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right")
-    n = res.nrmse_pct
-    axes[0].set_title(
-        f"{res.controller}, {res.specimen}, {res.motion}: NRMSE "
-        f"{n['displacement']:.2f} / {n['velocity']:.2f} / {n['acceleration']:.2f} %"
-    )
-    axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(out / "plot.png", dpi=90)
-    plt.close(fig)
-
-
-def run(args: argparse.Namespace) -> int:
+def _check(args: argparse.Namespace) -> None:
     if args.feedback == "vision" and not args.camera_fps > 0:
         raise UserError("--camera-fps must be > 0")
     if args.feedback == "vision" and args.latency_ms < 0:
@@ -141,31 +92,33 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--{name.replace('_', '-')} must be positive")
     if args.rate_hz <= 100:
         raise UserError("--rate-hz must be above 100 Hz")
-    from controller import api
-    from controller import simulate as sim
-    from controller.motions import load_record, prepare, synthetic_record
-    from controller.plant import HydraulicParams, bode_overlay
 
-    names = api.available() if args.compare else [args.controller]
-    if not args.compare and args.controller not in names and args.controller not in api.available():
-        api.create(args.controller)  # raises the UserError listing the registered ones
+
+def _motion(args: argparse.Namespace) -> Any:
+    from controller.motions import load_record, prepare, synthetic_record
+    from controller.plant import HydraulicParams
+
     rec = load_record(args.motion) if args.motion else synthetic_record(seed=args.seed)
-    stroke = HydraulicParams().stroke_mm
-    motion = prepare(
+    return prepare(
         rec,
         1.0 / args.rate_hz,
         peak_disp_mm=args.peak_disp_mm,
         time_scale=args.time_scale,
         duration_s=args.duration,
-        stroke_mm=stroke,
+        stroke_mm=HydraulicParams().stroke_mm,
     )
+
+
+def _run_cases(args: argparse.Namespace, names: list[str], motion: Any) -> tuple[list, list]:
+    """Per controller: the result, and (``--feedback vision``) the ideal-sensor result."""
+    from controller import simulate as sim
+
     sensor = sim.SensorModel() if args.noise == "vision" else sim.SensorModel.perfect()
-    rows, results = [], []
-    ideal_results = []
+    results, ideal_results = [], []
     for name in names:
         if args.feedback == "vision":
             # the same case twice: feedback from rendered frames, and from ideal sensors
-            from controller.vision_feedback import make_vision_feedback, run_with_ideal
+            from loop.vision_feedback import make_vision_feedback, run_with_ideal
 
             res, res_ideal = run_with_ideal(
                 name,
@@ -187,7 +140,10 @@ def run(args: argparse.Namespace) -> int:
                 sensor=sensor,
             )
         results.append(res)
-        rows.append(res.metrics())
+    return results, ideal_results
+
+
+def _print_table(args: argparse.Namespace, motion: Any, rows: list[dict], ideal_rows: list) -> None:
     fb_text = (
         f"vision feedback at {args.camera_fps:g} frames/s, +{args.latency_ms:g} ms"
         if args.feedback == "vision"
@@ -198,9 +154,9 @@ def run(args: argparse.Namespace) -> int:
         f"specimen {args.specimen}, mass x{args.mass_factor:g}, gain x{args.gain_factor:g}, "
         f"{fb_text}"
     )
-    if ideal_results:
+    if ideal_rows:
         both = []
-        for rv, ri in zip(rows, (r.metrics() for r in ideal_results), strict=True):
+        for rv, ri in zip(rows, ideal_rows, strict=True):
             both += [
                 {**rv, "controller": f"{rv['controller']} vision"},
                 {**ri, "controller": f"{ri['controller']} ideal"},
@@ -208,19 +164,38 @@ def run(args: argparse.Namespace) -> int:
         print(_table(both))
     else:
         print(_table(rows))
+
+
+def _write(out: Path, results: list, ideal_results: list, rows: list[dict]) -> None:
+    from controller.results import write_metrics
+
+    if len(results) == 1:
+        results[0].write(out)
+        if ideal_results:
+            ideal_results[0].write(out / "ideal-sensors")
+    else:
+        for res in results:
+            res.write(out / res.controller)
+        for res in ideal_results:
+            res.write(out / res.controller / "ideal-sensors")
+        write_metrics(out / "compare.json", rows)
+    print(f"wrote {out}")
+
+
+def run(args: argparse.Namespace) -> int:
+    _check(args)
+    from controller import api
+    from controller.plant import bode_overlay
+
+    names = api.available() if args.compare else [args.controller]
+    if not args.compare and args.controller not in api.available():
+        api.create(args.controller)  # raises the UserError listing the registered ones
+    motion = _motion(args)
+    results, ideal_results = _run_cases(args, names, motion)
+    rows = [res.metrics() for res in results]
+    _print_table(args, motion, rows, [r.metrics() for r in ideal_results])
     if args.output:
-        out = Path(args.output)
-        if len(results) == 1:
-            _write(results[0], out)
-            if ideal_results:
-                _write(ideal_results[0], out / "ideal-sensors")
-        else:
-            for res in results:
-                _write(res, out / res.controller)
-            for res in ideal_results:
-                _write(res, out / res.controller / "ideal-sensors")
-            (out / "compare.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
-        print(f"wrote {out}")
+        _write(Path(args.output), results, ideal_results, rows)
     if args.bode:
         d = bode_overlay(args.bode)
         print(
