@@ -402,14 +402,23 @@ def test_estimator_edge_warnings_are_reported_once_for_all_targets(caplog):
     valid = np.ones((N, T), bool)
     names = [f"dot{j}" for j in range(T)]
     with caplog.at_level("WARNING"):
-        st, done = estimate_arrays(t, z, cov, valid, names=names, workers=1, trust_sigma=True)
+        st, done, checks = estimate_arrays(
+            t, z, cov, valid, names=names, workers=1, trust_sigma=True
+        )
     assert done
     pool = "stvision.estimate.pool"
     est = [r for r in caplog.records if r.name.startswith("stvision.estimate") and r.name != pool]
-    pipe = [r for r in caplog.records if r.name == pool]
+    pipe = [r.getMessage() for r in caplog.records if r.name == pool]
     assert not est
-    assert len(pipe) == 1 and "top of its search range" in pipe[0].getMessage()
-    assert "dot0.x" in pipe[0].getMessage() and "of 10 target axes" in pipe[0].getMessage()
+    edge = [m for m in pipe if "top of its search range" in m]
+    assert len(edge) == 1 and "dot0.x" in edge[0] and "of 10 target axes" in edge[0]
+    # at most one more record: the axes that fail their self-checks, each named
+    failed = [
+        f"{n}.{'xy'[d]}" for n, ax in checks.items() for d, a in enumerate(ax) if not a["passed"]
+    ]
+    rest = [m for m in pipe if m not in edge]
+    assert len(rest) == (1 if failed else 0)
+    assert all(f"{k}:" in rest[0] for k in failed)
 
 
 def _blas_threads() -> list[int]:

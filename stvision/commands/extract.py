@@ -16,7 +16,10 @@ DESCRIPTION = """\
 Track every target of the targets file in each frame, map it to millimetres in the reference
 tag's plane (or with scale_mm_per_px), estimate velocity and acceleration with a zero-lag
 smoother, and write one CSV row per frame and target:
-frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid.
+frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid (and with --std their
+standard deviations). Each target axis is checked against its data; one that fails is named
+in the summary and keeps its measured positions; valid=1 means measured (or bridged) and
+consistent with the data.
 Displacement is relative to each target's first valid position, or to its mean over --rest.
 The reference target is included (its displacement is a camera-stability check) unless
 --no-reference. Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
@@ -99,6 +102,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip the estimator (velocity and acceleration left empty)",
     )
+    parser.add_argument(
+        "--std",
+        action="store_true",
+        help="also write standard-deviation columns (x_std_mm, y_std_mm, vx_std_mm_s, "
+        "vy_std_mm_s, ax_std_mm_s2, ay_std_mm_s2) after valid",
+    )
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     parser.add_argument(
         "--check-seconds",
@@ -143,6 +152,7 @@ def _mcap_sink(path: Path, result: Any, camera: Any, config: Any) -> Any:
     from stvision.sinks.mcap import McapSink
 
     meta = mcap_metadata(config, camera, geometry=result.metadata)
+    meta["estimator"] = result.estimator_metadata()  # the self-checks per target axis
     return McapSink(path, result.names, metadata=meta)
 
 
@@ -161,6 +171,7 @@ def extract_one(
     check_seconds: float = 2.0,
     progress: bool = False,
     jobs: int = 1,
+    std: bool = False,
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
 
@@ -201,7 +212,7 @@ def extract_one(
     )
 
     def make_sinks(result: Any) -> list[Any]:
-        sinks: list[Any] = [CsvSink(outputs["csv"], result.names)]
+        sinks: list[Any] = [CsvSink(outputs["csv"], result.names, std=std)]
         if outputs.get("mcap") is not None:
             sinks.append(_mcap_sink(outputs["mcap"], result, cam, config))
         if outputs.get("plot") is not None:
@@ -337,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
         estimate=not args.no_estimate,
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
+        std=args.std,
     )
     tty = sys.stderr.isatty()
     if not multi or (args.jobs == 1 and len(videos) == 1):

@@ -86,7 +86,8 @@ NIS_WINDOWS_MIN = 8  # ... so that there are at least this many windows of >= 32
 NIS_LOCAL_MAX = 0.25  # warn when more than this share of windows leave their 99.9 % band
 PEAK_P = 1e-3  # a residual beyond the Bonferroni bound at this level: the model lost the motion
 PEAK_MIN_SIGMA = 7.0
-MIN_CHECK_SAMPLES = 32  # fewer innovations: the axis is not checked (reported)
+MIN_CHECK_SAMPLES = 32  # fewer innovations: whiteness and NIS are not tested (reported) ...
+MIN_RESIDUAL_SAMPLES = 8  # ... the residual and the prior noise level down to this many
 NIS_P = 1e-3  # two-sided band of the NIS: its 0.05 % and 99.95 % points
 
 
@@ -270,16 +271,17 @@ def axis_checks(
         m = measured[:, d]
         fitted_sigma = float(np.sqrt(np.median(r_mm2[m, d]))) if np.any(m) else np.nan
         out["prior"][d] = fitted_sigma / prior_sigma_mm[d]
-        if u.size < MIN_CHECK_SAMPLES:
-            reason[d] = f"not checked: {u.size} innovations"
+        if np.count_nonzero(m) < MIN_RESIDUAL_SAMPLES:
+            reason[d] = f"not checked: {np.count_nonzero(m)} measurements"
             continue
-        lags[d], out["p"][d], out["pred"][d], out["nis"][d], band[d], out["local"][d] = (
-            _axis_values(u)
-        )
         e2 = (z_mm[m, d] - x_mm[m, d]) ** 2
         den = np.maximum(r_mm2[m, d] - x_var_mm2[m, d], 1e-3 * r_mm2[m, d])
         out["resid"][d] = float(np.mean(e2 / den))
         out["peak"][d] = float(np.sqrt(np.max(e2 / den)))
+        if u.size >= MIN_CHECK_SAMPLES:
+            lags[d], out["p"][d], out["pred"][d], out["nis"][d], band[d], out["local"][d] = (
+                _axis_values(u)
+            )
         reason[d] = _first_failure(
             out["p"][d],
             out["pred"][d],
@@ -328,6 +330,8 @@ def axis_checks(
 def _warning(p: float, pred: float, local: float, prior: float, resid: float) -> str:
     """Findings that leave the estimate in place but its uncertainty in doubt."""
     out = []
+    if not np.isfinite(p) and np.isfinite(resid):
+        out.append(f"fewer than {MIN_CHECK_SAMPLES} innovations: whiteness and NIS not tested")
     if resid < RESIDUAL_BAND[0]:
         out.append(
             f"smoothed positions closer to the measurements than the fitted noise implies "
@@ -363,7 +367,7 @@ def _first_failure(p, pred, nis, band, local, resid, prior, scale_fitted: bool) 
             f"innovations not white (Ljung-Box p {p:.2g}, {100 * pred:.0f} % of their "
             "variance predictable)"
         )
-    if not scale_fitted and not band[0] <= nis <= band[1]:
+    if not scale_fitted and np.isfinite(nis) and not band[0] <= nis <= band[1]:
         return f"NIS mean {nis:.3g} outside its 99.9 % band {band[0]:.3g}-{band[1]:.3g}"
     if resid > RESIDUAL_BAND[1]:
         return (
@@ -378,34 +382,49 @@ def _first_failure(p, pred, nis, band, local, resid, prior, scale_fitted: bool) 
 def difference_derivatives(
     t_s: np.ndarray, z_mm: np.ndarray, measured: np.ndarray, sigma_mm: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Velocity and acceleration from central differences of measured positions, and their
+    """Velocity and acceleration from differences of measured positions, and their
     standard deviations from the measurements' (one axis, ``(N,)`` each).
 
-    ``v_k = (z_{k+1} - z_{k-1}) / (t_{k+1} - t_{k-1})`` and ``a_k = 2 ((z_{k+1} - z_k) /
-    h_2 - (z_k - z_{k-1}) / h_1) / (h_1 + h_2)`` (the second divided difference) where both
-    neighbours are measured, else NaN. The standard deviations propagate independent
-    measurement errors; they do not include the differences' truncation error (small for
-    motion well below the Nyquist rate).
+    At each sample, the derivatives of the parabola through it and its two neighbours
+    (``v_k = (z_{k+1} - z_{k-1}) / (t_{k+1} - t_{k-1})`` on a regular grid, and the second
+    divided difference ``a_k``) where both neighbours are measured; else through the two
+    next samples on one side (at the ends of the record and of its gaps: one-sided
+    differences), else NaN. The standard deviations propagate independent measurement
+    errors; they do not include the differences' truncation error (small for motion well
+    below the Nyquist rate).
     """
     N = t_s.size
     v, a, vs, as_ = (np.full(N, np.nan) for _ in range(4))
     if N < 3:
         return v, a, vs, as_
-    ok = measured[:-2] & measured[1:-1] & measured[2:]
-    h1 = t_s[1:-1] - t_s[:-2]
-    h2 = t_s[2:] - t_s[1:-1]
-    ok &= (h1 > 0) & (h2 > 0)
-    h1, h2 = np.where(ok, h1, 1.0), np.where(ok, h2, 1.0)
-    z0, z1, z2 = z_mm[:-2], z_mm[1:-1], z_mm[2:]
-    s0, s1, s2 = sigma_mm[:-2], sigma_mm[1:-1], sigma_mm[2:]
-    with np.errstate(invalid="ignore"):
-        vk = (z2 - z0) / (h1 + h2)
-        vsk = np.sqrt(s0**2 + s2**2) / (h1 + h2)
-        c0, c2 = 2.0 / (h1 * (h1 + h2)), 2.0 / (h2 * (h1 + h2))
-        ak = c2 * z2 - (c0 + c2) * z1 + c0 * z0
-        ask = np.sqrt((c2 * s2) ** 2 + ((c0 + c2) * s1) ** 2 + (c0 * s0) ** 2)
-    v[1:-1] = np.where(ok, vk, np.nan)
-    a[1:-1] = np.where(ok, ak, np.nan)
-    vs[1:-1] = np.where(ok, vsk, np.nan)
-    as_[1:-1] = np.where(ok, ask, np.nan)
+    z = np.where(measured, z_mm, np.nan)
+    # the triples (k-1, k, k+1), then (k, k+1, k+2), then (k-2, k-1, k)
+    for offsets in ((-1, 0, 1), (0, 1, 2), (-2, -1, 0)):
+        todo = np.flatnonzero(np.isnan(v) & measured)
+        idx = todo[:, None] + np.array(offsets)[None, :]
+        inside = np.all((idx >= 0) & (idx < N), axis=1)
+        todo, idx = todo[inside], idx[inside]
+        if not todo.size:
+            continue
+        tt, zz, ss = t_s[idx], z[idx], sigma_mm[idx]
+        ok = np.all(np.isfinite(zz), axis=1) & (np.diff(tt, axis=1) > 0).all(axis=1)
+        todo, tt, zz, ss = todo[ok], tt[ok], zz[ok], ss[ok]
+        wv, wa = _parabola_weights(tt, t_s[todo])
+        v[todo] = np.sum(wv * zz, axis=1)
+        a[todo] = np.sum(wa * zz, axis=1)
+        vs[todo] = np.sqrt(np.sum((wv * ss) ** 2, axis=1))
+        as_[todo] = np.sqrt(np.sum((wa * ss) ** 2, axis=1))
     return v, a, vs, as_
+
+
+def _parabola_weights(tt: np.ndarray, t0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weights ``(M, 3)`` of the first derivative at ``t0`` and the second derivative of
+    the parabola through the points at times ``tt`` ``(M, 3)`` (Lagrange form)."""
+    wv = np.empty_like(tt)
+    wa = np.empty_like(tt)
+    for i in range(3):
+        j, k = [m for m in range(3) if m != i]
+        den = (tt[:, i] - tt[:, j]) * (tt[:, i] - tt[:, k])
+        wv[:, i] = (2.0 * t0 - tt[:, j] - tt[:, k]) / den
+        wa[:, i] = 2.0 / den
+    return wv, wa

@@ -16,6 +16,7 @@ __all__ = [
     "apply_fallback",
     "build_result",
     "coast_mask",
+    "keep_failed",
     "log_fit",
     "run_checks",
 ]
@@ -222,3 +223,14 @@ def apply_fallback(rec: Prepared, res: EstimateResult) -> EstimateResult:
     one = rec.one_axis
     shaped = {k: (a[:, 0] if one else a) for k, a in arrays.items()}
     return dataclasses.replace(res, valid=valid[:, 0] if one else valid, **shaped)
+
+
+def keep_failed(rec: Prepared, res: EstimateResult) -> EstimateResult:
+    """``res`` with its estimate kept on every axis (no fallback asked for):
+    :attr:`AxisChecks.fallback` ``""`` everywhere; :attr:`AxisChecks.passed` still says
+    which axes are not consistent with their data."""
+    checks = res.checks
+    if checks is None:
+        return res
+    none = np.full(rec.n_axes, "", dtype=object)
+    return dataclasses.replace(res, checks=dataclasses.replace(checks, fallback=none))

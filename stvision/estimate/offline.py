@@ -10,7 +10,6 @@ process noise (:mod:`~stvision.estimate._adaptive`).
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import logging
 from collections.abc import Iterable
@@ -31,7 +30,13 @@ from stvision.estimate._passes import (
     model_steps_of,
     n_diffuse_of,
 )
-from stvision.estimate._result import apply_fallback, build_result, coast_mask, log_fit
+from stvision.estimate._result import (
+    apply_fallback,
+    build_result,
+    coast_mask,
+    keep_failed,
+    log_fit,
+)
 from stvision.estimate._tune import tune, tune_ranked
 from stvision.estimate._types import (
     N_DIFFUSE_CAR,
@@ -370,9 +375,8 @@ def _estimate(t_s, z_mm, sigma_mm, valid, request: _Request, *, report: bool) ->
         res = refit_noise(rec, res, fm, smoothed=request.smoothed, coast_s=request.coast_s)
     if request.fallback:
         res = apply_fallback(rec, res)
-    elif res.checks is not None:  # the output stays the estimate: say so
-        none = np.full(rec.n_axes, "", dtype=object)
-        res = dataclasses.replace(res, checks=dataclasses.replace(res.checks, fallback=none))
+    elif res.checks is not None:  # the output stays the estimate: flagged invalid
+        res = keep_failed(rec, res)
     return log_fit(res) if report else res
 
 

@@ -1,4 +1,4 @@
-"""Smoothing many targets: worker processes within a memory budget, pooled noise scale.
+"""Smoothing many targets: worker processes within a memory budget, checks reported.
 
 :func:`smooth_targets` runs :func:`stvision.estimate.smooth` once per target of an
 offline extraction (all targets of a record share one time base):
@@ -10,15 +10,19 @@ offline extraction (all targets of a record share one time base):
   small matrix products gain nothing from BLAS threads, and N processes x N threads
   oversubscribe the cores (28 targets took 11 s in 2 processes against 7 s with one
   thread each).
-- **Pooled tracker calibration**: the trackers' covariances rank observations well but
-  are not calibrated in absolute terms (x0.1-x0.4 of the true error on synthetic
-  truth). Unless told to trust them they are relative weights whose scale the estimator
-  fits per axis by maximum likelihood. That scale is one number for the tracker and the
-  scene, so it is pooled (median over all axes of all targets); an axis whose own fit
-  strays from the pool by more than x3 has explained motion as noise (a short or
-  under-sampled record) and is refitted with the pooled scale.
+- **Noise from each target's own data**: the trackers' covariances rank observations
+  well but are not calibrated in absolute terms, and the error of a compressed video is
+  not the tracker's at all (correlated, frame-type dependent). Each target's noise is
+  fitted from its own measurements (:func:`~stvision.estimate.smooth` with
+  ``sigma_scale="auto"``: the covariances as relative weights, their scale, and a
+  correlated or periodic part where the innovations call for one, by maximum
+  likelihood), never pooled over targets: targets differ in size, blur and position in
+  the image, and a common scale makes some of them wrong (on compressed video a pooled
+  scale set one floor's acceleration error to 11 % where its own fit gives 0.7 %).
 - **Diagnostics once for all targets**: the axes whose fitted bandwidth hit the top of
-  its search range are named in one WARNING (:func:`report_search_edges`).
+  its search range are named in one WARNING (:func:`report_search_edges`); every axis
+  that failed its self-checks is named with the reason and what its output is instead
+  (:func:`report_checks`, :func:`target_checks`).
 """
 
 from __future__ import annotations
@@ -38,11 +42,14 @@ __all__ = [
     "SMOOTH_BYTES_FIXED",
     "SMOOTH_BYTES_PER_SAMPLE",
     "available_memory_bytes",
+    "describe_fallback",
     "workers_fitting_memory",
     "one_blas_thread",
     "smooth_many",
+    "report_checks",
     "report_search_edges",
     "smooth_targets",
+    "target_checks",
 ]
 
 log = logging.getLogger(__name__)
@@ -168,6 +175,72 @@ def report_search_edges(results: Mapping[int, Any], names: Sequence[str] | None)
     )
 
 
+def _axis_label(names: Sequence[str] | None, j: int, d: int, n_axes: int) -> str:
+    name = names[j] if names is not None and j < len(names) else f"target {j}"
+    return f"{name}.{'xy'[d] if n_axes == 2 else d}"
+
+
+def target_checks(results: Mapping[int, Any]) -> dict[int, list[dict[str, Any]]]:
+    """Per target index, per axis: the self-checks (:meth:`AxisChecks.axis`) with the
+    fitted noise (``model``, ``bandwidth_hz``, ``sigma_scale``, ``noise``: the measurement
+    noise model in words) as plain numbers and strings (for a summary or metadata).
+
+    An axis without checks (not run) has ``passed`` None and ``reason`` "not checked".
+    """
+    out: dict[int, list[dict[str, Any]]] = {}
+    for j, res in sorted(results.items()):
+        bw = np.atleast_1d(np.asarray(res.bandwidth_hz, dtype=float))
+        scale = np.atleast_1d(np.asarray(res.sigma_scale, dtype=float))
+        D = np.asarray(res.x_mm).reshape(len(res.t_s), -1).shape[1]
+        axes = []
+        for d in range(D):
+            if res.checks is not None:
+                rec = res.checks.axis(d)
+            else:
+                rec = {"passed": None, "reason": "not checked", "fallback": "", "warning": ""}
+            rec["model"] = str(res.model)
+            rec["bandwidth_hz"] = float(bw[d if bw.size > d else 0])
+            rec["sigma_scale"] = float(scale[d if scale.size > d else 0])
+            rec["noise"] = "white" if res.noise is None else res.noise.describe(d)
+            axes.append(rec)
+        out[j] = axes
+    return out
+
+
+def report_checks(results: Mapping[int, Any], names: Sequence[str] | None) -> None:
+    """One WARNING naming every target axis that failed its self-checks (each with the
+    reason and what its output is instead); one INFO per axis with a finding that leaves
+    its estimate in place."""
+    failed: list[str] = []
+    n_axes = 0
+    for j, axes in target_checks(results).items():
+        for d, rec in enumerate(axes):
+            n_axes += 1
+            label = _axis_label(names, j, d, len(axes))
+            if rec["passed"] is False:
+                failed.append(f"{label}: {rec['reason']}; {describe_fallback(rec['fallback'])}")
+            if rec["warning"]:
+                log.info("estimator: %s: %s", label, rec["warning"])
+    if failed:
+        log.warning(
+            "estimator: %d of %d target axes fail their self-checks:\n  %s",
+            len(failed),
+            n_axes,
+            "\n  ".join(failed),
+        )
+
+
+def describe_fallback(fallback: str) -> str:
+    """What the output of an axis is, in words (:attr:`AxisChecks.fallback`)."""
+    return {
+        "": "the estimate is kept (flagged invalid)",
+        "measured": "output is the measured positions, velocity and acceleration from "
+        "central differences",
+        "measured, no derivatives": "output is the measured positions; velocity and "
+        "acceleration empty (the motion is not resolved by the frame rate)",
+    }.get(fallback, fallback)
+
+
 def _target_inputs(
     z_mm: np.ndarray, cov_mm2: np.ndarray, valid: np.ndarray
 ) -> dict[int, TargetInputs]:
@@ -183,36 +256,6 @@ def _target_inputs(
         usable = bool(np.all(np.isfinite(sig[ok])) and np.all(sig[ok] > 0))
         inputs[j] = (z, sig if usable else None, ok)
     return inputs
-
-
-def _stray_refits(
-    results: Mapping[int, Any], inputs: Mapping[int, TargetInputs], kwargs: Mapping[str, Any]
-) -> dict[int, dict[str, Any]]:
-    """Smoother arguments of the targets to refit with the pooled noise scale."""
-    fitted = [
-        np.atleast_1d(np.asarray(r.sigma_scale, float))
-        for j, r in results.items()
-        if inputs[j][1] is not None
-    ]
-    scales = np.concatenate(fitted) if fitted else np.zeros(0)
-    scales = scales[np.isfinite(scales) & (scales > 0)]
-    if not scales.size:
-        return {}
-    pooled = float(np.median(scales))
-    redo: dict[int, dict[str, Any]] = {}
-    for j, r in results.items():
-        own = np.atleast_1d(np.asarray(r.sigma_scale, float))
-        if inputs[j][1] is None or not np.any(np.abs(np.log(own / pooled)) > np.log(3.0)):
-            continue
-        log.info(
-            "target %d: noise fit x%s strays from the pooled tracker calibration x%.2f: "
-            "refitted with it",
-            j,
-            np.round(own, 2),
-            pooled,
-        )
-        redo[j] = {"report": False, **kwargs, "sigma_scale": pooled}
-    return redo
 
 
 def smooth_targets(
@@ -232,15 +275,14 @@ def smooth_targets(
     ----------
     t_s : (N,), z_mm : (N, T, 2), cov_mm2 : (N, T, 2, 2), valid : (N, T)
     trust_sigma : bool
-        Pass the tracker's standard deviations as absolute measurement noise (no fitted,
-        no pooled scale).
+        Pass the tracker's standard deviations as absolute measurement noise (no fitted
+        scale).
     workers : int, optional
         Worker processes (default: one per core; 1: in this process).
     names : sequence of str, optional
         The T targets' names, for the diagnostics.
     **kwargs
-        Passed to :func:`~stvision.estimate.smooth`; a ``sigma_scale`` given here is not
-        pooled.
+        Passed to :func:`~stvision.estimate.smooth`.
 
     Returns
     -------
@@ -260,10 +302,8 @@ def smooth_targets(
         for j in inputs
     }
     results = smooth_many(t_s, inputs, jobs, workers)
-    if "sigma_scale" not in kwargs and not trust_sigma:
-        redo = _stray_refits(results, inputs, kwargs)
-        results.update(smooth_many(t_s, inputs, redo, workers))
     report_search_edges(results, names)
+    report_checks(results, names)
     for j, res in results.items():
         log.info(
             "target %d: tracker sigma calibration x%s, motion on axes %s",

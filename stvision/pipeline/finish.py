@@ -7,7 +7,9 @@
    observation mapped to mm in one vectorised pass, displacement relative to each
    target's mean over the rest window or its first valid position;
 2. :func:`estimate_arrays`: the zero-lag RTS smoother per target (velocity,
-   acceleration, uncertainty; NaN without the estimator, never faked);
+   acceleration, uncertainty; NaN without the estimator, never faked), each axis
+   checked against its data (an axis that fails gets its measured positions and
+   derivatives from differences, and is named in the result's checks);
 3. :func:`write_to_sinks`: one :class:`~stvision.records.Feedback` per frame to every
    sink, the sinks closed in a ``finally``.
 """
@@ -24,7 +26,7 @@ import numpy as np
 
 from stvision.camera import CameraModel
 from stvision.errors import ConfigError, InputError
-from stvision.estimate.pool import smooth_targets
+from stvision.estimate.pool import smooth_targets, target_checks
 from stvision.geometry import PlaneMapper, rest_positions
 from stvision.pipeline.options import ExtractOptions
 from stvision.pipeline.result import ExtractResult
@@ -200,11 +202,11 @@ def estimate_arrays(
     workers: int | None = None,
     names: Sequence[str] | None = None,
     **kwargs: Any,
-) -> tuple[dict[str, np.ndarray], bool]:
+) -> tuple[dict[str, np.ndarray], bool, dict[str, list[dict[str, Any]]]]:
     """Estimate states for T targets from measured displacement arrays.
 
-    The smoothing itself (worker processes, pooled noise scale, diagnostics) is
-    :func:`stvision.estimate.pool.smooth_targets`.
+    The smoothing itself (worker processes, each target's noise fitted from its own
+    data, self-checks, diagnostics) is :func:`stvision.estimate.pool.smooth_targets`.
 
     Parameters
     ----------
@@ -228,9 +230,13 @@ def estimate_arrays(
     -------
     state : dict of arrays
         ``x_mm, y_mm, vx_mm_s, vy_mm_s, ax_mm_s2, ay_mm_s2`` (N, T), ``std`` (N, T, 6),
-        ``valid`` (N, T).
+        ``valid`` (N, T): measured or bridged within the coast time, and consistent with
+        the data (every axis passed its self-checks, or is its measured positions).
     estimated : bool
         Whether the estimator ran (else velocity/acceleration are NaN).
+    checks : dict
+        Per target name, per axis (x, y): the self-checks and the noise fitted
+        (:func:`stvision.estimate.pool.target_checks`); empty without the estimator.
     """
     N, T = valid.shape
     nan = np.full((N, T), np.nan)
@@ -243,12 +249,16 @@ def estimate_arrays(
         st["std"][..., 0] = np.sqrt(cov_mm2[..., 0, 0])
         st["std"][..., 1] = np.sqrt(cov_mm2[..., 1, 1])
     if not estimate or N < 4:
-        return st, False
+        return st, False, {}
     results, used = smooth_targets(
         t_s, z_mm, cov_mm2, valid, trust_sigma=trust_sigma, workers=workers, names=names, **kwargs
     )
     for j, res in results.items():
         ev = np.all(np.asarray(res.valid, bool).reshape(N, -1), axis=1)
+        # consistent with the data: no axis failed its checks with its estimate kept
+        kept_failed = res.checks is not None and bool(
+            np.any(~np.asarray(res.checks.passed, bool) & (res.checks.fallback == ""))
+        )
         xs, vs, as_ = (
             np.asarray(a, float).reshape(N, 2) for a in (res.x_mm, res.v_mm_s, res.a_mm_s2)
         )
@@ -268,8 +278,10 @@ def estimate_arrays(
         st["std"][:, j, 4:6] = np.where(
             ev[:, None], np.asarray(res.a_std_mm_s2).reshape(N, 2), np.nan
         )
-        st["valid"][:, j] = used[j] & ev
-    return st, bool(results)
+        st["valid"][:, j] = used[j] & ev & (not kept_failed)
+    label = (lambda j: names[j]) if names is not None else (lambda j: f"target {j}")
+    checks = {label(j): axes for j, axes in target_checks(results).items()}
+    return st, bool(results), checks
 
 
 def _metadata(
@@ -329,7 +341,7 @@ def finish(
     t_geom = time.perf_counter() - tg
 
     te = time.perf_counter()
-    state, estimated = estimate_arrays(
+    state, estimated, checks = estimate_arrays(
         plane.t_s,
         plane.disp_mm,
         plane.cov_mm2,
@@ -369,6 +381,7 @@ def finish(
         estimated=estimated,
         source_name=run.source_name,
         observation_store=store,
+        checks={n: checks[n] for n in store.names if n in checks},
     )
     tw = time.perf_counter()
     write_to_sinks(result, sinks)

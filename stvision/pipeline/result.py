@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,7 +33,9 @@ class ExtractResult:
     ``measured_cov_mm2`` its covariance; ``state`` holds the estimator's arrays
     ``x_mm, y_mm, vx_mm_s, vy_mm_s, ax_mm_s2, ay_mm_s2`` (N, T), ``std`` (N, T, 6) and
     ``valid`` (N, T) as reported. ``observation_store`` holds the raw pixel observations
-    of the reported targets (:meth:`observations`).
+    of the reported targets (:meth:`observations`). ``checks`` holds the estimator's
+    self-checks per target name and axis (x, y) (:func:`stvision.estimate.pool.target_checks`;
+    empty when the estimator did not run).
     """
 
     names: list[str]
@@ -51,6 +54,7 @@ class ExtractResult:
     estimated: bool = False
     source_name: str = ""
     observation_store: ObservationStore | None = None
+    checks: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
@@ -113,8 +117,34 @@ class ExtractResult:
             "interrupted": self.interrupted,
             "geometry": self.metadata.get("geometry_mode", ""),
             "estimated": self.estimated,
+            "checks": {n: [dict(a) for a in axes] for n, axes in self.checks.items()},
             "problems": list(self.problems),
         }
+
+    def failed_axes(self) -> list[tuple[str, dict[str, Any]]]:
+        """``("target.axis", checks)`` of every axis that failed its self-checks."""
+        return [
+            (f"{n}.{_axis(d, len(axes))}", a)
+            for n, axes in self.checks.items()
+            for d, a in enumerate(axes)
+            if a.get("passed") is False
+        ]
+
+    def estimator_metadata(self) -> dict[str, str]:
+        """The self-checks as a metadata record (``target.axis``: JSON of its checks, and
+        ``failed``: the failed axes), e.g. for an MCAP ``estimator`` record."""
+        meta = {
+            "estimated": str(self.estimated).lower(),
+            "failed": ", ".join(k for k, _ in self.failed_axes()),
+            "valid": "measured or bridged within the coast time, and every axis consistent "
+            "with its data (checks passed, or the measured positions)"
+            if self.estimated
+            else "tracked (not checked: no estimator)",
+        }
+        for n, axes in self.checks.items():
+            for d, a in enumerate(axes):
+                meta[f"{n}.{_axis(d, len(axes))}"] = json.dumps(_json_safe(a))
+        return meta
 
     def summary_text(self) -> str:
         """A few human-readable lines (printed by the CLI at the end)."""
@@ -137,6 +167,50 @@ class ExtractResult:
                 f"  {name:>12s}: tracked {100 * d['tracked_share']:6.2f} %"
                 + (f", lost {d['lost_frames']} frames: {txt}" if spans else "")
             )
+        lines += self._checks_lines()
         for p in s["problems"]:
             lines.append(f"  warning: {p}")
         return "\n".join(lines)
+
+    def _checks_lines(self) -> list[str]:
+        """The estimator's self-checks: a count, each failed axis, each finding."""
+        if not self.checks:
+            return []
+        axes = [
+            (f"{n}.{_axis(d, len(ax))}", a)
+            for n, ax in self.checks.items()
+            for d, a in enumerate(ax)
+        ]
+        failed = [(k, a) for k, a in axes if a.get("passed") is False]
+        lines = [
+            f"  estimator checks: {len(axes) - len(failed)} of {len(axes)} target axes "
+            "consistent with their data"
+        ]
+        for k, a in failed:
+            what = {
+                "measured": "measured positions, velocity/acceleration from differences",
+                "measured, no derivatives": "measured positions, no velocity/acceleration",
+                "": "estimate kept, rows invalid",
+            }.get(a.get("fallback", ""), a.get("fallback", ""))
+            lines.append(f"  FAILED {k}: {a.get('reason', '')}; output: {what}")
+        for k, a in axes:
+            if a.get("warning"):
+                lines.append(f"  note {k}: {a['warning']}")
+        return lines
+
+
+def _axis(d: int, n_axes: int) -> str:
+    return "xy"[d] if n_axes == 2 else str(d)
+
+
+def _json_safe(v: Any) -> Any:
+    """``v`` with numpy values as plain ones and non-finite numbers as None (strict JSON)."""
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v

@@ -8,8 +8,12 @@ Columns (:data:`stvision.records.RESULT_COLUMNS`)::
   position (frame 0 or the rest window), x toward image-right, y toward image-up.
 - ``vx..ay``: velocity and acceleration from the state estimator; an empty cell where they
   are not estimated (never a made-up number). Every non-finite number is an empty cell.
-- ``valid``: 1 when the state is valid (measured, or bridged by the estimator within its
-  coast time), else 0.
+- ``valid``: 1 when the state is valid: measured, or bridged by the estimator within its
+  coast time, and consistent with the data (each axis passed the estimator's self-checks,
+  or is its measured positions); else 0. Without the estimator: tracked.
+- With ``std=True`` (``stvision extract --std``) the columns :data:`STD_COLUMNS` follow
+  ``valid``: the standard deviations of ``x_mm .. ay_mm_s2`` (the same as the MCAP
+  recording's), an empty cell where not known.
 - Rows follow the targets file's order within a frame. The reference target is included
   by default (like ``truth.csv``): its displacement should stay near 0 and so checks the
   camera's stability; the pipeline can leave it out.
@@ -29,14 +33,30 @@ import numpy as np
 
 from stvision.records import RESULT_COLUMNS, Feedback, Observation
 
-__all__ = ["CsvSink", "COLUMNS", "read_result_csv"]
+__all__ = ["CsvSink", "COLUMNS", "STD_COLUMNS", "read_result_csv"]
 
 COLUMNS = RESULT_COLUMNS
+#: The optional standard-deviation columns, in the order of :attr:`State.std`.
+STD_COLUMNS = (
+    "x_std_mm",
+    "y_std_mm",
+    "vx_std_mm_s",
+    "vy_std_mm_s",
+    "ax_std_mm_s2",
+    "ay_std_mm_s2",
+)
+_STD_FORMATS = (".4g",) * 6  # four significant digits
 
 
 def _num(x: float, fmt: str) -> str:
     x = float(x)
     return format(x, fmt) if math.isfinite(x) else ""
+
+
+def _std_cells(std: object) -> str:
+    """``,x_std,...`` of a state's six standard deviations (empty cells where unknown)."""
+    v = np.asarray(std if std is not None else (), dtype=float).reshape(-1)
+    return "".join("," + (_num(v[i], f) if i < v.size else "") for i, f in enumerate(_STD_FORMATS))
 
 
 class CsvSink:
@@ -50,6 +70,8 @@ class CsvSink:
         Targets to write, in this order; None: every state of each feedback, in its order.
     flush_every : int
         Flush to the OS every this many frames.
+    std : bool
+        Also write the standard-deviation columns :data:`STD_COLUMNS`.
     """
 
     #: The result CSV holds states only.
@@ -61,12 +83,14 @@ class CsvSink:
         target_names: Sequence[str] | None = None,
         *,
         flush_every: int = 100,
+        std: bool = False,
     ) -> None:
         self.path = Path(path)
         if self.path.parent and not self.path.parent.exists():
             self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f: io.TextIOWrapper | None = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115
-        self._f.write(",".join(COLUMNS) + "\n")
+        self.std = bool(std)
+        self._f.write(",".join(COLUMNS + (STD_COLUMNS if self.std else ())) + "\n")
         self.names = list(target_names) if target_names is not None else None
         self.flush_every = max(1, int(flush_every))
         self.rows = 0
@@ -88,7 +112,9 @@ class CsvSink:
             lines.append(
                 f"{int(s.frame)},{_num(t, '.6f')},{name},{_num(s.x_mm, '.6f')},"
                 f"{_num(s.y_mm, '.6f')},{_num(s.vx_mm_s, '.5f')},{_num(s.vy_mm_s, '.5f')},"
-                f"{_num(s.ax_mm_s2, '.4f')},{_num(s.ay_mm_s2, '.4f')},{1 if s.valid else 0}\n"
+                f"{_num(s.ax_mm_s2, '.4f')},{_num(s.ay_mm_s2, '.4f')},{1 if s.valid else 0}"
+                + (_std_cells(s.std) if self.std else "")
+                + "\n"
             )
         self._f.write("".join(lines))
         self.rows += len(lines)
