@@ -217,7 +217,8 @@ def _select_axes(
     out = []
     for d, scored in zip(axes, per_axis, strict=True):
         for s in scored:
-            s.loglik = float(next(lls))
+            ll = float(next(lls))
+            s.loglik = ll if np.isfinite(ll) else -np.inf  # NaN: numerically broken
         best = max(s.loglik for s in scored)
         tied = [s for s in scored if s.loglik >= best - CAR_LL_TIE]
         chosen = min(tied, key=lambda s: s.bandwidth_hz)

@@ -66,6 +66,7 @@ __all__ = [
     "PEAK_P",
     "PRIOR_CONFIRM",
     "PRIOR_MAX",
+    "PRIOR_WHITE_MAX",
     "RESIDUAL_BAND",
     "WHITE_P",
     "AxisChecks",
@@ -80,6 +81,9 @@ PREDICTABLE_MAX = 0.05  # ... and more than this share of their variance predict
 PREDICTABLE_FAIL = 0.2  # ... and above this share the axis fails (the model misses the data)
 RESIDUAL_BAND = (0.5, 2.0)  # mean (z - x)^2 / (R - P) outside this: residual inconsistent
 PRIOR_MAX = 10.0  # fitted noise sigma above this times the given (tracker's) sigma: fails
+PRIOR_WHITE_MAX = 3.0  # the fitted noise's white part above this times it: fails too (a
+# tracker's white error is not several times what it states; compressed video's excess is
+# correlated and goes to the noise's AR(1) part)
 PRIOR_CONFIRM = 2.0  # within this factor of the given sigma the fitted noise is confirmed
 NIS_WINDOW = 256  # innovations per window of the local NIS (fewer on short records) ...
 NIS_WINDOWS_MIN = 8  # ... so that there are at least this many windows of >= 32
@@ -238,6 +242,7 @@ def axis_checks(
     prior_sigma_mm: np.ndarray,
     scale_fitted: np.ndarray,
     resolved: np.ndarray,
+    white_share: np.ndarray | None = None,
 ) -> AxisChecks:
     """The checks of every axis (see the module) and the fallback that a failure calls for.
 
@@ -257,8 +262,11 @@ def axis_checks(
     resolved : ndarray of bool, shape (D,)
         The motion is resolved by the frame rate (bandwidth below Nyquist): decides
         whether a fallback keeps derivatives from differences.
+    white_share : ndarray, shape (D,), optional
+        The white part of the fitted noise's variance (default 1: white noise).
     """
     D = z_mm.shape[1]
+    ws = np.ones(D) if white_share is None else np.asarray(white_share, dtype=float)
     out = {k: np.full(D, np.nan) for k in ("p", "pred", "nis", "local", "resid", "prior", "peak")}
     n = np.zeros(D, dtype=int)
     lags = np.zeros(D, dtype=int)
@@ -291,6 +299,7 @@ def axis_checks(
             out["resid"][d],
             out["prior"][d],
             bool(scale_fitted[d]),
+            float(out["prior"][d] * np.sqrt(ws[d])),
         )
         if not reason[d] and out["peak"][d] > _peak_limit(int(np.count_nonzero(m))):
             reason[d] = (
@@ -359,7 +368,9 @@ def _peak_limit(n: int) -> float:
     return max(PEAK_MIN_SIGMA, float(stats.norm.isf(0.5 * PEAK_P / max(n, 1))))
 
 
-def _first_failure(p, pred, nis, band, local, resid, prior, scale_fitted: bool) -> str:
+def _first_failure(
+    p, pred, nis, band, local, resid, prior, scale_fitted: bool, prior_white: float
+) -> str:
     """The reason of the first failed check, ``""`` when all pass."""
     confirmed = prior <= PRIOR_CONFIRM  # the given sigma vouches for the fitted noise
     if p < WHITE_P and pred > PREDICTABLE_FAIL and not confirmed:
@@ -376,6 +387,11 @@ def _first_failure(p, pred, nis, band, local, resid, prior, scale_fitted: bool) 
         )
     if prior > PRIOR_MAX:
         return f"fitted noise {prior:.3g}x the given sigma: motion taken for noise"
+    if prior_white > PRIOR_WHITE_MAX:
+        return (
+            f"fitted white noise {prior_white:.3g}x the given sigma (at most "
+            f"{PRIOR_WHITE_MAX:g}): motion taken for noise"
+        )
     return ""
 
 

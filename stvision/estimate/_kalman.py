@@ -391,7 +391,8 @@ class _Likelihood:
             self.cnt = count[-1] + 1
         use = valid & (count >= self.n_diffuse)
         S_use = np.where(use, S, 1.0)
-        lt = np.log(S_use)
+        with np.errstate(invalid="ignore"):  # S <= 0: a numerically broken problem (NaN)
+            lt = np.log(S_use)
         nt = np.where(use, nu * nu / S_use, 0.0)
         self.m += np.sum(use, axis=0)
         if self.keep:

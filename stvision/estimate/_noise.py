@@ -389,6 +389,7 @@ def refit_noise(
     fp, xs, Pd = kalman_smooth(
         problem, n_diffuse=fm.n_diffuse, smoothed=smoothed, states=3, store_innovations=True
     )
+    noise = noise_model(fit, period, factors)
     g = fm.unscale
     ch = fm.choice
     level = np.array([c.level for c in final])
@@ -416,5 +417,6 @@ def refit_noise(
         params=fm.params,
         adaptive=fm.adaptive,
         innovations=(fp.nu, fp.S, fm.n_diffuse),
+        white_share=noise.white_share,
     )
-    return dataclasses.replace(out, noise=noise_model(fit, period, factors))
+    return dataclasses.replace(out, noise=noise)

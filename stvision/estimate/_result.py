@@ -86,12 +86,14 @@ def build_result(
     params: np.ndarray | None = None,
     adaptive: AdaptiveReport | None = None,
     innovations: tuple[np.ndarray, np.ndarray, int] | None = None,
+    white_share: np.ndarray | None = None,
 ) -> EstimateResult:
     """The result of the axes' moments ``(N, D, >= 3)`` (means and variances of position,
     velocity and acceleration), shaped as the input (``(N,)`` for one axis given as such).
 
     ``innovations`` ``(nu, S, n_diffuse)``, the forward filter's innovations and their
-    variances ``(N, D)``: the self-checks (:attr:`EstimateResult.checks`) are run on them.
+    variances ``(N, D)``: the self-checks (:attr:`EstimateResult.checks`) are run on them;
+    ``white_share`` ``(D,)``: the white part of the measurement noise's variance (1: all).
     """
     std = np.sqrt(np.maximum(variances, 0.0))
     valid = coast_mask(rec.t_s, rec.measured, coast_s, two_sided=smoothed)
@@ -140,7 +142,7 @@ def build_result(
         loglik_stationary=None if adaptive is None else number(adaptive.loglik_stationary),
         checks=None
         if innovations is None
-        else run_checks(rec, means, variances, choice, edge, innovations),
+        else run_checks(rec, means, variances, choice, edge, innovations, white_share),
     )
 
 
@@ -151,6 +153,7 @@ def run_checks(
     choice: NoiseChoice,
     edge: np.ndarray,
     innovations: tuple[np.ndarray, np.ndarray, int],
+    white_share: np.ndarray | None = None,
 ) -> AxisChecks:
     """The self-checks of the moments ``(N, D, >= 1)`` fitted with ``choice``."""
     nu, S, n_diffuse = innovations
@@ -167,6 +170,7 @@ def run_checks(
         prior_sigma_mm=prior,
         scale_fitted=~rec.sigma_trusted,
         resolved=np.asarray(edge) != "high",
+        white_share=white_share,
     )
 
 

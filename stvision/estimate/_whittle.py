@@ -17,12 +17,15 @@ from stvision.estimate._types import Prepared
 
 __all__ = [
     "CAR_F_MIN_HZ",
+    "axis_line_hz",
+    "LINE_P",
     "WhittleAxis",
     "car_gain2",
     "car_psd",
     "car_whittle_multi",
     "regular_axis",
     "regular_grid",
+    "spectral_line_hz",
     "whittle_fit_group",
     "whittle_nll",
     "whittle_nll_grad",
@@ -31,7 +34,10 @@ __all__ = [
 
 CAR_F_MIN_HZ = 0.05
 CAR_SHARP_MAX = 0.4  # factors above this fraction of Nyquist ...
-CAR_SHARP_ZETA = 0.3  # ... need at least this damping (a sharp one only fits noise there)
+CAR_SHARP_ZETA = 0.3  # ... need at least this damping (a sharp one only fits noise there) ...
+LINE_P = 1e-6  # ... unless the periodogram has a line there, significant at this level ...
+LINE_BAND = 0.05  # ... and the factor is within this relative distance of it
+LINE_ZETA = 0.01  # damping of the factor started at a line
 CAR_ZETA = (0.005, 3.0)
 
 
@@ -124,9 +130,58 @@ class WhittleAxis:
     ww2: np.ndarray
     r: float
     free_r: bool
+    line_hz: float = float("nan")  # a significant spectral line (sharp factors allowed there)
     starts: np.ndarray | None = None
     lo: np.ndarray | None = None
     hi: np.ndarray | None = None
+
+
+def _sharp(fz: np.ndarray, f_hi: float, line_hz) -> np.ndarray:
+    """(M,) rows with a sharp factor in the upper band (outside the domain) that is not
+    at the axis' significant line ``line_hz`` (a number or ``(M,)``, NaN: none)."""
+    f, z = fz[:, 0::2], fz[:, 1::2]
+    line = np.asarray(line_hz, dtype=float).reshape(-1, 1)
+    with np.errstate(invalid="ignore"):
+        at_line = np.abs(f / line - 1.0) <= LINE_BAND
+    return ((f > CAR_SHARP_MAX * f_hi) & (z < CAR_SHARP_ZETA) & ~at_line).any(axis=1)
+
+
+def spectral_line_hz(w: np.ndarray, per: np.ndarray, Dw: np.ndarray, f_min_hz: float) -> float:
+    """The frequency (Hz) of the strongest line of the noise-whitened periodogram
+    ``per / Dw`` above ``f_min_hz``, or NaN when none is significant.
+
+    Each ordinate over the running median of its neighbourhood is about exponential
+    (the median of an exponential is ``ln 2`` times its mean) where the spectrum is
+    smooth; a line is kept when its ratio exceeds the Bonferroni bound of the ordinates
+    tested at :data:`LINE_P` (a sinusoid of amplitude ``A`` in white noise ``sigma``
+    over ``n`` samples stands ``~n A^2 / (4 sigma^2)`` above the floor: far beyond it).
+    """
+    from scipy.ndimage import median_filter
+
+    f = w / (2.0 * np.pi)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y = np.where(Dw > 0, per / Dw, np.nan)
+    sel = (f > f_min_hz) & np.isfinite(y)
+    m = int(np.count_nonzero(sel))
+    if m < 32:
+        return float("nan")
+    half = max(8, m // 64)
+    ys = y[sel]
+    med = median_filter(ys, size=2 * half + 1, mode="nearest")
+    ratio = ys / np.maximum(med, 1e-300)
+    k = int(np.argmax(ratio))
+    if m * np.exp(-np.log(2.0) * ratio[k]) >= LINE_P:
+        return float("nan")
+    return float(f[sel][k])
+
+
+def axis_line_hz(zg: np.ndarray | None, T: float) -> float:
+    """:func:`spectral_line_hz` of a regularly sampled axis (:func:`regular_axis`; NaN
+    for None): a sinusoid the data hold, which a random-motion model may take for noise."""
+    if zg is None:
+        return float("nan")
+    w, per, _ = _car_periodogram(zg, T)
+    return spectral_line_hz(w, per, (2.0 - 2.0 * np.cos(w * T)) ** 2, 0.0)
 
 
 def _whittle_shape(s: WhittleAxis, U: np.ndarray, fz: np.ndarray | None = None) -> np.ndarray:
@@ -155,20 +210,21 @@ def _whittle_shape(s: WhittleAxis, U: np.ndarray, fz: np.ndarray | None = None) 
         return d1.sum(axis=1) / T
 
 
-def whittle_nll(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r) -> np.ndarray:
+def whittle_nll(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r, line_hz=None) -> np.ndarray:
     """Whittle negative log-likelihood per row of ``U``.
 
     ``per`` is the periodogram ``(nf,)`` or one per row ``(M, nf)``; ``r`` the noise
-    variance when it is not free (a number, or ``(M, 1)`` per row). Each row's value is
-    computed independently of the other rows.
+    variance when it is not free (a number, or ``(M, 1)`` per row); ``line_hz`` the
+    significant line per row (default the axis'). Each row's value is computed
+    independently of the other rows.
     """
     U = np.atleast_2d(U)
     free_r = s.free_r
     f_hi = 0.5 / s.T
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         fz = np.exp(U[:, :4])
-        # no sharp factor in the upper band: there it only fits noise
-        sharp = ((fz[:, 0::2] > CAR_SHARP_MAX * f_hi) & (fz[:, 1::2] < CAR_SHARP_ZETA)).any(1)
+        # no sharp factor in the upper band (there it only fits noise) but at a line
+        sharp = _sharp(fz, f_hi, s.line_hz if line_hz is None else line_hz)
         if not sharp.any():
             V = U
         else:
@@ -199,7 +255,7 @@ def whittle_nll(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r) -> np.ndarray
     return out
 
 
-def whittle_nll_grad(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r):
+def whittle_nll_grad(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r, line_hz=None):
     """Whittle negative log-likelihood, its gradient and Fisher information per row of ``U``.
 
     As :func:`whittle_nll` (same value), plus the analytic gradient ``(M, n)`` and the
@@ -215,7 +271,7 @@ def whittle_nll_grad(s: WhittleAxis, U: np.ndarray, per: np.ndarray, r):
     H = np.broadcast_to(np.eye(n), (M, n, n)).copy()
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         fz = np.exp(U[:, :4])
-        sharp = ((fz[:, 0::2] > CAR_SHARP_MAX * f_hi) & (fz[:, 1::2] < CAR_SHARP_ZETA)).any(1)
+        sharp = _sharp(fz, f_hi, s.line_hz if line_hz is None else line_hz)
         ok = np.flatnonzero(~sharp)
         if ok.size == 0:
             return f, g, H
@@ -288,7 +344,8 @@ def _scoring_batch(
     when it lowers ``f`` (``lam`` then shrinks) and otherwise retried with a larger
     ``lam``. A problem stops when a kept step lowers ``f`` by less than ``ftol``
     (relative, plus 1e-9 absolute) twice in a row, or ``lam`` exceeds 1e10. ``project``
-    (optional) maps rows into a further feasible set (after the bounds), and components
+    (optional; ``project(X, which)``) maps rows into a further feasible set (after the
+    bounds), and components
     that it moves on a small descent step are held too. Returns ``x (P, n)`` and
     ``f (P,)``.
     """
@@ -297,7 +354,7 @@ def _scoring_batch(
     lb = np.broadcast_to(np.asarray(lb, dtype=float), (P, n))
     ub = np.broadcast_to(np.asarray(ub, dtype=float), (P, n))
     if project is not None:
-        x = project(x)
+        x = project(x, np.arange(P))
     fx, gx, Hx = fun(x, np.arange(P))
     lam = np.full(P, 1e-3)
     small = np.zeros(P, dtype=int)
@@ -312,7 +369,7 @@ def _scoring_batch(
         held = ((x[a] <= lb[a]) & (g > 0)) | ((x[a] >= ub[a]) & (g < 0))
         if project is not None:
             probe = x[a] - 1e-6 * np.sign(g)
-            held |= np.abs(project(probe) - probe) > 0
+            held |= np.abs(project(probe, a) - probe) > 0
         g = np.where(held, 0.0, g)
         dg = np.maximum(np.diagonal(H, axis1=1, axis2=2), 1e-12)
         A = H + lam[a, None, None] * (dg[:, :, None] * eye)
@@ -325,7 +382,7 @@ def _scoring_batch(
         d = np.clip(d, -2.0, 2.0)  # at most a factor e^2 per step in any parameter
         xt = np.clip(x[a] + d, lb[a], ub[a])
         if project is not None:
-            xt = project(xt)
+            xt = project(xt, a)
         ft, gt, Ht = fun(xt, a)
         acc = ft < fx[a]
         gain = fx[a] - ft
@@ -341,16 +398,22 @@ def _scoring_batch(
     return x, fx
 
 
-def _whittle_project(T: float):
+def _whittle_project(T: float, line_hz: np.ndarray):
     """Projection onto the Whittle fit's domain: a factor above :data:`CAR_SHARP_MAX` of
-    Nyquist gets its damping raised to :data:`CAR_SHARP_ZETA` (log parameters)."""
+    Nyquist gets its damping raised to :data:`CAR_SHARP_ZETA` (log parameters), unless it
+    is at the significant line of its row's axis (``line_hz`` per problem row, NaN:
+    none). ``project(U, which)``: rows ``U`` of the problems ``which``."""
     lf = np.log(CAR_SHARP_MAX * 0.5 / T)
     lz = np.log(CAR_SHARP_ZETA)
+    line = np.asarray(line_hz, dtype=float)
 
-    def project(U: np.ndarray) -> np.ndarray:
+    def project(U: np.ndarray, which: np.ndarray) -> np.ndarray:
         U = U.copy()
+        ln = line[which]
         for j in (0, 2):
-            bad = (U[:, j] > lf) & (U[:, j + 1] < lz)
+            with np.errstate(invalid="ignore"):
+                at_line = np.abs(np.exp(U[:, j]) / ln - 1.0) <= LINE_BAND
+            bad = (U[:, j] > lf) & (U[:, j + 1] < lz) & ~at_line
             U[bad, j + 1] = lz
         return U
 
@@ -408,7 +471,17 @@ def whittle_setup(zg: np.ndarray, T: float, r: float, r_known: bool) -> WhittleA
     low = [i for i in order if np.all(np.exp(U0[i, [0, 2]]) < 0.125 / T)]
     if low and low[0] not in sel:
         sel.append(low[0])
-    s.starts, s.lo, s.hi = U0[sel], lo_all, hi_all
+    starts = U0[sel]
+    # a significant line (a structure's mode, however close to Nyquist): sharp factors are
+    # allowed there, and the best start with either factor moved onto it is tried too
+    s.line_hz = spectral_line_hz(w, per, Dw, 0.0)
+    if np.isfinite(s.line_hz):
+        at = np.log([s.line_hz, LINE_ZETA])
+        extra = np.repeat(U0[order[:1]], 2, axis=0)
+        extra[0, 2:4], extra[1, 0:2] = at, at
+        extra[:, 4] = best_q(extra[:, :4], r)
+        starts = np.r_[starts, extra]
+    s.starts, s.lo, s.hi = starts, lo_all, hi_all
     return s
 
 
@@ -430,13 +503,14 @@ def whittle_fit_group(group: list[WhittleAxis]) -> list[tuple[np.ndarray, np.nda
         and (s.wt is None or np.array_equal(s.wt, s0.wt))
         for s in group
     )
+    LINE = np.array([s.line_hz for s in group])
     if stack or len(group) == 1:
         PER = np.stack([s.per for s in group])
         RR = np.array([[s.r] for s in group])
 
         def f(X, which):
             o = owner[which]
-            return whittle_nll_grad(s0, X, PER[o], RR[o])
+            return whittle_nll_grad(s0, X, PER[o], RR[o], LINE[o])
 
     else:
         n = starts.shape[1]
@@ -452,7 +526,7 @@ def whittle_fit_group(group: list[WhittleAxis]) -> list[tuple[np.ndarray, np.nda
                         dst[m] = src
             return out
 
-    X, fX = _scoring_batch(f, starts, lb, ub, project=_whittle_project(s0.T))
+    X, fX = _scoring_batch(f, starts, lb, ub, project=_whittle_project(s0.T, LINE[owner]))
     return [(X[owner == a], fX[owner == a]) for a in range(len(group))]
 
 

@@ -48,6 +48,7 @@ from stvision.estimate._types import (
     prepare,
     q_from_bandwidth,
 )
+from stvision.estimate._whittle import axis_line_hz, regular_axis
 from stvision.records import PlanePoint, State, nan_state
 
 __all__ = [
@@ -429,14 +430,17 @@ def _car_if_better(
 
     Axes where ``cj`` finds no motion above the noise get a quiet ``car`` model (a fit
     would only model the noise's periodogram: sharp spurious factors) and are left out
-    of the ranking. Both models are ranked stationary (the adaptive noise, tried on the
-    winner, is not ranked here).
+    of the ranking, unless their data hold a significant spectral line (a vibration that
+    ``cj``, a random-motion model, takes for noise; :func:`axis_line_hz`). Both models
+    are ranked stationary (the adaptive noise, tried on the winner, is not ranked here).
     """
     D = rec.n_axes
     quiet = {
         d: float(choice.r_mm2[d])
         for d in range(D)
-        if choice.edge is not None and choice.edge[d] == "low"
+        if choice.edge is not None
+        and choice.edge[d] == "low"
+        and not np.isfinite(axis_line_hz(regular_axis(rec, d), rec.step_s))
     }
     fit = estimate_car(
         rec,
