@@ -29,11 +29,16 @@ normalised innovation squared (NIS)
 residual
     The smoothed positions' residual against the measurements, ``e_k = z_k - x_k``, has
     variance ``R_k - P_k`` (the fitted noise less the smoothed position's variance; the
-    smoothed error is orthogonal to the data). ``mean(e_k^2 / (R_k - P_k))`` above
-    :data:`RESIDUAL_BAND` means the smoother moved the positions by more than the fitted
-    noise explains (a failure); below it, the noise is overstated (a warning). Given a
-    prior noise level (the tracker's sigma), a fitted noise above :data:`PRIOR_MAX` times
-    it means motion was taken for noise.
+    smoothed error is orthogonal to the data, for a correlated noise model too).
+    ``sum(e_k^2) / sum(R_k - P_k)`` above :data:`RESIDUAL_BAND` means the smoother moved
+    the positions by more than the fitted noise explains (a failure); below it, the noise
+    is overstated (a warning). Locally: the largest standardised residual beyond the
+    Bonferroni bound of the record (at least :data:`PEAK_MIN_SIGMA`), or a run of
+    :data:`BURST_WINDOW` innovations whose squares sum beyond their ``chi^2`` bound (the
+    model did not follow a fast move), fails the axis. Given a prior noise level (the
+    tracker's sigma), a fitted noise above :data:`PRIOR_MAX` times it means motion was
+    taken for noise (and on an axis without motion, a white one above
+    :data:`PRIOR_WHITE_MAX` times it).
 
 An axis failing a check keeps its measured positions (with the fitted noise as their
 standard deviation), and velocity and acceleration from central differences of them
@@ -69,6 +74,8 @@ __all__ = [
     "PRIOR_WHITE_MAX",
     "RESIDUAL_BAND",
     "WHITE_P",
+    "BURST_P",
+    "BURST_WINDOW",
     "AxisChecks",
     "axis_checks",
     "difference_derivatives",
@@ -79,17 +86,21 @@ WHITE_P = 1e-3  # Ljung-Box p-value below which the innovations are not white ..
 PREDICTABLE_MAX = 0.05  # ... and more than this share of their variance predictable: the
 # noise is refitted (correlated noise) and, if it stays so, a warning ...
 PREDICTABLE_FAIL = 0.2  # ... and above this share the axis fails (the model misses the data)
-RESIDUAL_BAND = (0.5, 2.0)  # mean (z - x)^2 / (R - P) outside this: residual inconsistent
+RESIDUAL_BAND = (0.5, 2.0)  # sum (z - x)^2 / sum (R - P) outside this: residual inconsistent
 PRIOR_MAX = 10.0  # fitted noise sigma above this times the given (tracker's) sigma: fails
-PRIOR_WHITE_MAX = 3.0  # the fitted noise's white part above this times it: fails too (a
-# tracker's white error is not several times what it states; compressed video's excess is
-# correlated and goes to the noise's AR(1) part)
+PRIOR_WHITE_MAX = 3.0  # on an axis where no motion is found, a fitted white noise above
+# this times the given sigma fails too: a motion at the frame rate's limit (broadband to
+# Nyquist) looks like white noise, and only the tracker's noise level tells it (on moving
+# axes of compressed video the fitted noise is up to ~5x the tracker's and right)
 PRIOR_CONFIRM = 2.0  # within this factor of the given sigma the fitted noise is confirmed
 NIS_WINDOW = 256  # innovations per window of the local NIS (fewer on short records) ...
 NIS_WINDOWS_MIN = 8  # ... so that there are at least this many windows of >= 32
 NIS_LOCAL_MAX = 0.25  # warn when more than this share of windows leave their 99.9 % band
 PEAK_P = 1e-3  # a residual beyond the Bonferroni bound at this level: the model lost the motion
 PEAK_MIN_SIGMA = 7.0
+BURST_WINDOW = 5  # consecutive residuals summed by the burst check ...
+BURST_P = 1e-7  # ... against the chi^2 bound at this level (Bonferroni over the windows;
+# compressed video's heavy-tailed errors reach 0.9x the bound, under-sampled motion 1.4x)
 MIN_CHECK_SAMPLES = 32  # fewer innovations: whiteness and NIS are not tested (reported) ...
 MIN_RESIDUAL_SAMPLES = 8  # ... the residual and the prior noise level down to this many
 NIS_P = 1e-3  # two-sided band of the NIS: its 0.05 % and 99.95 % points
@@ -116,11 +127,19 @@ class AxisChecks:
     nis_local_out : ndarray
         Share of windows of :data:`NIS_WINDOW` innovations whose mean NIS leaves its band.
     residual_ratio : ndarray
-        ``mean((z - x)^2 / (R - P))`` of the smoothed positions (about 1).
+        ``sum((z - x)^2) / sum(R - P)`` of the smoothed positions (about 1: the residual
+        of the optimal smoother has variance ``R - P``, for any noise the model holds).
     residual_peak : ndarray
         The largest ``|z - x| / sqrt(R - P)``: beyond the Gaussian bound of the record's
         length (probability :data:`PEAK_P`) the axis fails (the model did not follow the
         motion somewhere, e.g. an under-sampled fast move).
+    residual_burst : ndarray
+        The largest sum of the squared standardised innovations over
+        :data:`BURST_WINDOW` consecutive measurements, over its ``chi^2`` bound at
+        :data:`BURST_P` (Bonferroni over the windows): above 1 the axis fails (a run of
+        samples where the model could not follow the motion; a tracker's isolated
+        outliers do not make a run, and the innovations are white under a correlated
+        noise model too).
     prior_ratio : ndarray
         Fitted noise sigma over the given sigma (median of each); NaN without a given one.
     passed : ndarray of bool
@@ -145,6 +164,7 @@ class AxisChecks:
     nis_local_out: np.ndarray
     residual_ratio: np.ndarray
     residual_peak: np.ndarray
+    residual_burst: np.ndarray
     prior_ratio: np.ndarray
     passed: np.ndarray
     reason: np.ndarray
@@ -162,6 +182,7 @@ class AxisChecks:
             "nis_local_out": float(self.nis_local_out[d]),
             "residual_ratio": float(self.residual_ratio[d]),
             "residual_peak": float(self.residual_peak[d]),
+            "residual_burst": float(self.residual_burst[d]),
             "prior_ratio": float(self.prior_ratio[d]),
             "passed": bool(self.passed[d]),
             "reason": str(self.reason[d]),
@@ -243,6 +264,7 @@ def axis_checks(
     scale_fitted: np.ndarray,
     resolved: np.ndarray,
     white_share: np.ndarray | None = None,
+    moving: np.ndarray | None = None,
 ) -> AxisChecks:
     """The checks of every axis (see the module) and the fallback that a failure calls for.
 
@@ -264,10 +286,14 @@ def axis_checks(
         whether a fallback keeps derivatives from differences.
     white_share : ndarray, shape (D,), optional
         The white part of the fitted noise's variance (default 1: white noise).
+    moving : ndarray of bool, shape (D,), optional
+        Motion was found above the noise (default: on every axis).
     """
     D = z_mm.shape[1]
     ws = np.ones(D) if white_share is None else np.asarray(white_share, dtype=float)
-    out = {k: np.full(D, np.nan) for k in ("p", "pred", "nis", "local", "resid", "prior", "peak")}
+    mv = np.ones(D, dtype=bool) if moving is None else np.asarray(moving, dtype=bool)
+    keys = ("p", "pred", "nis", "local", "resid", "prior", "peak", "burst")
+    out = {k: np.full(D, np.nan) for k in keys}
     n = np.zeros(D, dtype=int)
     lags = np.zeros(D, dtype=int)
     band = np.full((D, 2), np.nan)
@@ -284,8 +310,11 @@ def axis_checks(
             continue
         e2 = (z_mm[m, d] - x_mm[m, d]) ** 2
         den = np.maximum(r_mm2[m, d] - x_var_mm2[m, d], 1e-3 * r_mm2[m, d])
-        out["resid"][d] = float(np.mean(e2 / den))
-        out["peak"][d] = float(np.sqrt(np.max(e2 / den)))
+        out["resid"][d] = float(np.sum(e2) / np.sum(den))
+        # the peak against a variance no smaller than a quarter of the typical one: a
+        # frame type's fitted variance (a coarse grid of levels) is not a sample's own
+        out["peak"][d] = float(np.sqrt(np.max(e2 / np.maximum(den, 0.25 * np.median(den)))))
+        out["burst"][d], at = _burst(u * u)
         if u.size >= MIN_CHECK_SAMPLES:
             lags[d], out["p"][d], out["pred"][d], out["nis"][d], band[d], out["local"][d] = (
                 _axis_values(u)
@@ -299,8 +328,14 @@ def axis_checks(
             out["resid"][d],
             out["prior"][d],
             bool(scale_fitted[d]),
-            float(out["prior"][d] * np.sqrt(ws[d])),
+            float(out["prior"][d] * np.sqrt(ws[d])) if not mv[d] else float("nan"),
         )
+        if not reason[d] and out["burst"][d] > 1.0:
+            k = int(ok[at])
+            reason[d] = (
+                f"innovations {out['burst'][d]:.3g}x their bound over {BURST_WINDOW} "
+                f"samples from sample {k}: the model does not follow the motion there"
+            )
         if not reason[d] and out["peak"][d] > _peak_limit(int(np.count_nonzero(m))):
             reason[d] = (
                 f"smoothed position {out['peak'][d]:.3g} sigma from its measurement (at most "
@@ -328,6 +363,7 @@ def axis_checks(
         out["local"],
         out["resid"],
         out["peak"],
+        out["burst"],
         out["prior"],
         ~failed,
         reason,
@@ -360,6 +396,18 @@ def _warning(p: float, pred: float, local: float, prior: float, resid: float) ->
     return "; ".join(out)
 
 
+def _burst(u2: np.ndarray) -> tuple[float, int]:
+    """``(ratio, start)``: the largest sum of :data:`BURST_WINDOW` consecutive standardised
+    squared residuals ``u2`` over its ``chi^2`` bound at :data:`BURST_P` (Bonferroni over
+    the windows), and where that window starts; NaN for a record shorter than a window."""
+    if u2.size < BURST_WINDOW:
+        return float("nan"), 0
+    sums = np.convolve(u2, np.ones(BURST_WINDOW), "valid")
+    k = int(np.argmax(sums))
+    bound = float(stats.chi2.isf(BURST_P / sums.size, BURST_WINDOW))
+    return float(sums[k] / bound), k
+
+
 def _peak_limit(n: int) -> float:
     """The largest standardised residual of ``n`` that Gaussian noise exceeds with
     probability :data:`PEAK_P` (two-sided, Bonferroni over the samples), at least
@@ -389,8 +437,9 @@ def _first_failure(
         return f"fitted noise {prior:.3g}x the given sigma: motion taken for noise"
     if prior_white > PRIOR_WHITE_MAX:
         return (
-            f"fitted white noise {prior_white:.3g}x the given sigma (at most "
-            f"{PRIOR_WHITE_MAX:g}): motion taken for noise"
+            f"no motion found, and the fitted white noise is {prior_white:.3g}x the given "
+            f"sigma (at most {PRIOR_WHITE_MAX:g}): a motion at the frame rate's limit taken "
+            "for noise"
         )
     return ""
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy import stats
@@ -64,6 +65,7 @@ __all__ = [
     "augmented",
     "fit_ar1",
     "needs_refit",
+    "refit_axes",
     "noise_model",
     "phase_pattern",
     "refit_noise",
@@ -73,13 +75,31 @@ __all__ = [
 PERIODS = tuple(range(2, 33))  # periods (samples) of a variance pattern tried
 PHASE_P = 1e-6  # p-value (of the best period, before the multiple-test factor) to keep it
 PHASE_MIN_RATIO = 1.5  # the phases' largest variance over their smallest, at least
-PHASE_FACTORS = (0.05, 0.15, 0.4, 2.5)  # variance of the deviant phase over the others, tried
+PHASE_FACTORS = (0.05, 0.1, 0.2, 0.4, 2.5)  # variance of the deviant phase over the others
 AR1_GRID = (0.3, 0.5, 0.65, 0.8, 0.9, 0.95)  # AR(1) coefficients per median step tried
 WHITE_GRID = (0.02, 0.3)  # white shares of the noise variance tried with them
-LEVEL_DECADES = 3.0  # process-noise level factors tried: 10^-3 .. 10^3 of the white fit's
-LEVEL_POINTS = 7
-LEVEL_FINE = 7
+COARSE_LEVELS = tuple(10.0 ** np.array([-1.5, -0.5, 0.5]))  # process-noise levels (factors
+# on the white fit's) of the coarse grid, then a fine grid around the best:
+FINE_DECADES = 0.5  # +- this many decades,
+LEVEL_FINE = 5  # this many levels, with the neighbouring AR(1) coefficients
 AIC_GAIN = 2.0  # log-likelihood gain per axis for the AR(1) model over the white one
+SCREEN_NOISES = ((0.5, 0.3), (0.8, 0.3), (0.8, 0.02), (0.95, 0.02))  # the screen's noises
+SWITCH_GAIN = 10.0  # log-likelihood gain of the stationary AR(1) model over the stationary
+# white one that makes an axis with an adaptive (white-noise) level stationary with AR(1)
+
+
+class Phase(NamedTuple):
+    """A frame-type pattern per sample: ``scale`` ``s_k`` (the square root of the phase's
+    variance factor) and ``intra``, the samples of the deviant phase whose noise is
+    independent of the others' (an intra-coded frame: the AR(1) part restarts into it and
+    out of it)."""
+
+    scale: np.ndarray
+    intra: np.ndarray
+
+    @classmethod
+    def none(cls, n: int) -> Phase:
+        return cls(np.ones(n), np.zeros(n, dtype=bool))
 
 
 def phase_pattern(
@@ -143,20 +163,22 @@ def _pattern_candidates(period: int, factors: np.ndarray | None) -> list:
     for gamma in PHASE_FACTORS:
         g = np.ones(period)
         g[dev] = gamma
-        out.append((period, g / np.mean(g)))
+        out.append((period, g / np.mean(g), dev))
     return out
 
 
 def with_phase(
-    rec: Prepared, period: int, factors: np.ndarray | None
-) -> tuple[Prepared, np.ndarray]:
-    """The record with its variances times the phase factors, and ``s_k`` ``(N,)``."""
+    rec: Prepared, period: int, factors: np.ndarray | None, dev: int | None = None
+) -> tuple[Prepared, Phase]:
+    """The record with its variances times the phase factors, and the :class:`Phase` of
+    its samples (``dev``: the deviant phase, whose noise is independent)."""
     N = rec.t_s.size
     if not period or factors is None:
-        return rec, np.ones(N)
+        return rec, Phase.none(N)
     k = np.rint((rec.t_s - rec.t_s[0]) / rec.step_s).astype(np.int64)
     gk = factors[k % period]
-    return dataclasses.replace(rec, var_mm2=rec.var_mm2 * gk[:, None]), np.sqrt(gk)
+    intra = (k % period == dev) if dev is not None else np.zeros(N, dtype=bool)
+    return dataclasses.replace(rec, var_mm2=rec.var_mm2 * gk[:, None]), Phase(np.sqrt(gk), intra)
 
 
 def _as_steps(a, n_problems: int) -> StepTable:
@@ -193,11 +215,12 @@ class Candidate:
 
 
 def augmented(
-    base: KalmanProblem, rec: Prepared, s_k: np.ndarray, cands: list[Candidate]
+    base: KalmanProblem, rec: Prepared, s_k: Phase, cands: list[Candidate]
 ) -> KalmanProblem:
     """The problems of ``cands``: each the ``base`` problem ``src`` (on ``rec``'s variances,
     phase-scaled) with its process noise times ``level`` and the AR(1) noise state
-    appended (see the module)."""
+    appended (see the module); the state restarts (from its stationary variance) on the
+    steps into and out of the intra samples of ``s_k``."""
     N, B0 = base.shape
     n = base.n_states
     K = len(cands)
@@ -215,9 +238,20 @@ def augmented(
     cols = base.z.cols[src]
     rv = (base.R.scale[src] if base.R.scale is not None else np.ones(K)) * scale
     r0 = np.array([float(np.median(rec.var_mm2[rec.measured[:, d], d])) for d in cols]) * rv
+    index = F0.index
+    restart = s_k.intra | np.r_[False, s_k.intra[:-1]]
+    restart[0] = False
+    if np.any(restart):  # the restarting steps: rows of their own (after the others)
+        index = np.where(restart, index + rows, index)
+        dt_row = np.r_[dt_row, dt_row]
+        F0 = StepTable(np.concatenate([F0.table, F0.table]), index)
+        Q0 = StepTable(np.concatenate([Q0.table, Q0.table]), index)
+    a = phi[None, :] ** (dt_row[:, None] / rec.step_s)
+    if np.any(restart):
+        a[rows:] = 0.0
+    rows = F0.table.shape[0]
     F = np.zeros((rows, K, n + 1, n + 1))
     F[:, :, :n, :n] = F0.table[:, src]
-    a = phi[None, :] ** (dt_row[:, None] / rec.step_s)
     F[:, :, n, n] = a
     Q = np.zeros((rows, K, n + 1, n + 1))
     Q[:, :, :n, :n] = Q0.table[:, src]
@@ -225,15 +259,15 @@ def augmented(
     Qc[:, :, n, n] = (1.0 - a * a) * ((1.0 - white) * r0)[None, :]
     H = np.zeros((N, n + 1))
     H[:, 0] = 1.0
-    H[:, n] = s_k
+    H[:, n] = s_k.scale
     x0 = np.zeros((K, n + 1))
     x0[:, :n] = base.x0[src]
     P0 = np.zeros((K, n + 1, n + 1))
     P0[:, :n, :n] = base.P0[src]
     P0[:, n, n] = (1.0 - white) * r0
     return KalmanProblem(
-        StepTable(F, F0.index),
-        StepTable(Q, F0.index),
+        StepTable(F, index),
+        StepTable(Q, index),
         base.qscale[src] * level * scale,
         H,
         Columns(rec.z_mm, cols),
@@ -241,7 +275,7 @@ def augmented(
         Columns(rec.measured, cols),
         x0,
         P0,
-        Qc=StepTable(Qc, F0.index),
+        Qc=StepTable(Qc, index),
         qscale_t=None if base.qscale_t is None else np.asarray(base.qscale_t)[:, src],
     )
 
@@ -260,12 +294,6 @@ class NoiseFit:
     scale_white: np.ndarray
 
 
-def _grid(B0: int, order: int) -> list[Candidate]:
-    levels = 10.0 ** np.linspace(-LEVEL_DECADES, LEVEL_DECADES, LEVEL_POINTS)
-    noise = [(0.0, 1.0)] + [(p, w) for p in AR1_GRID for w in WHITE_GRID]
-    return [Candidate(b, float(lv), p, w) for b in range(B0) for p, w in noise for lv in levels]
-
-
 def _scores(problem: KalmanProblem, n_diffuse: int, concentrated: np.ndarray):
     fp = kalman_forward(problem, store=False, n_diffuse=n_diffuse)
     ll_plain = fp.loglik()
@@ -273,51 +301,73 @@ def _scores(problem: KalmanProblem, n_diffuse: int, concentrated: np.ndarray):
     return np.where(concentrated, ll_conc, ll_plain), np.where(concentrated, c, 1.0)
 
 
+def _score(base, rec, s_k, cands, n_diffuse, concentrated) -> tuple[np.ndarray, np.ndarray]:
+    """Log-likelihood and concentrated scale of each candidate (one filter pass)."""
+    if not cands:
+        return np.zeros(0), np.zeros(0)
+    src = [x.src for x in cands]
+    return _scores(augmented(base, rec, s_k, cands), n_diffuse, concentrated[src])
+
+
+def _coarse(which: np.ndarray, noises) -> list[Candidate]:
+    """The white noise at the fitted level of every problem, and the AR(1) ``noises`` at
+    the :data:`COARSE_LEVELS` of the problems ``which``."""
+    out = []
+    for b, fit in enumerate(which):
+        out.append(Candidate(b, 1.0, 0.0, 1.0))
+        if fit:
+            out += [Candidate(b, float(lv), p, w) for p, w in noises for lv in COARSE_LEVELS]
+    return out
+
+
+def _fine(x: Candidate) -> list[Candidate]:
+    """Levels around ``x``'s, with its and the neighbouring AR(1) coefficients."""
+    i = AR1_GRID.index(x.phi)
+    phis = AR1_GRID[max(0, i - 1) : i + 2]
+    lv = np.log10(x.level) + np.linspace(-FINE_DECADES, FINE_DECADES, LEVEL_FINE)
+    return [Candidate(x.src, float(10.0**v), p, x.white) for p in phis for v in lv]
+
+
 def fit_ar1(
     base: KalmanProblem,
     rec: Prepared,
-    s_k: np.ndarray,
+    s_k: Phase,
     n_diffuse: int,
     concentrated: np.ndarray,
+    which: np.ndarray | None = None,
+    *,
+    screen: bool = False,
 ) -> NoiseFit:
     """The AR(1) noise of every problem of ``base`` by maximum likelihood (see the module).
 
-    ``concentrated`` ``(B0,)``: the problem's noise scale is fitted (else trusted).
+    ``concentrated`` ``(B0,)``: the problem's noise scale is fitted (else trusted);
+    ``which`` ``(B0,)``: the problems to fit (default all; the others are scored white).
+    A coarse grid (every AR(1) noise of :data:`AR1_GRID` x :data:`WHITE_GRID` at the
+    levels :data:`COARSE_LEVELS`), then a fine one around the best (the levels within
+    :data:`FINE_DECADES`, the neighbouring coefficients). ``screen``: the coarse grid of
+    the :data:`SCREEN_NOISES` only (a test for correlation, no refinement).
     """
     B0 = base.shape[1]
-    cands = _grid(B0, base.n_states)
-    ll, c = _scores(
-        augmented(base, rec, s_k, cands), n_diffuse, concentrated[[x.src for x in cands]]
-    )
+    which = np.ones(B0, dtype=bool) if which is None else np.asarray(which, dtype=bool)
+    noises = SCREEN_NOISES if screen else [(p, w) for p in AR1_GRID for w in WHITE_GRID]
+    cands = _coarse(which, noises)
+    ll, c = _score(base, rec, s_k, cands, n_diffuse, concentrated)
     white = np.full(B0, -np.inf)
     c_white = np.ones(B0)
     best: list[int] = [-1] * B0
     for i, x in enumerate(cands):
-        if x.phi == 0.0 and x.level == 1.0:
+        if x.phi == 0.0:
             white[x.src], c_white[x.src] = ll[i], c[i]
         if best[x.src] < 0 or ll[i] > ll[best[x.src]]:
             best[x.src] = i
-    # refine the level at the best noise of each problem: a fine grid and a parabola
-    step = 2.0 * LEVEL_DECADES / (LEVEL_POINTS - 1)
-    fine = []
-    for b in range(B0):
-        x = cands[best[b]]
-        lv = np.log10(x.level) + np.linspace(-step, step, LEVEL_FINE)
-        fine += [Candidate(b, float(10.0**v), x.phi, x.white) for v in lv]
-    llf, cf = _scores(
-        augmented(base, rec, s_k, fine), n_diffuse, concentrated[[x.src for x in fine]]
-    )
-    chosen, scale, loglik = [], np.ones(B0), np.full(B0, -np.inf)
-    for b in range(B0):
-        sl = slice(b * LEVEL_FINE, (b + 1) * LEVEL_FINE)
-        j = int(np.argmax(llf[sl]))
-        cand = fine[sl][j]
-        if ll[best[b]] > llf[sl][j]:
-            cand, j_ll, j_c = cands[best[b]], ll[best[b]], c[best[b]]
-        else:
-            j_ll, j_c = llf[sl][j], cf[sl][j]
-        chosen.append(cand)
-        scale[b], loglik[b] = j_c, j_ll
+    chosen = [cands[best[b]] for b in range(B0)]
+    loglik = np.array([ll[best[b]] for b in range(B0)])
+    scale = np.array([c[best[b]] for b in range(B0)])
+    fine = [] if screen else [f for x in chosen if x.phi > 0 for f in _fine(x)]
+    llf, cf = _score(base, rec, s_k, fine, n_diffuse, concentrated)
+    for i, x in enumerate(fine):
+        if llf[i] > loglik[x.src]:
+            chosen[x.src], loglik[x.src], scale[x.src] = x, llf[i], cf[i]
     better = (loglik - white > AIC_GAIN) & np.array([x.phi > 0 for x in chosen])
     return NoiseFit(chosen, scale, loglik, white, better, c_white)
 
@@ -350,12 +400,18 @@ class FinalModel:
     adaptive: AdaptiveReport | None = None
 
 
-def needs_refit(res: EstimateResult) -> bool:
-    """Some axis' innovations are not white (the first self-check failed)."""
+def refit_axes(res: EstimateResult) -> np.ndarray:
+    """``(D,)`` bool: the axes whose innovations are not white (the first self-check)."""
     c = res.checks
     if c is None:
-        return False
-    return bool(np.any((c.ljung_box_p < WHITE_P) & (c.predictable > PREDICTABLE_MAX)))
+        return np.zeros(0, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        return (c.ljung_box_p < WHITE_P) & (c.predictable > PREDICTABLE_MAX)
+
+
+def needs_refit(res: EstimateResult) -> bool:
+    """Some axis' innovations are not white (the first self-check failed)."""
+    return bool(np.any(refit_axes(res)))
 
 
 def refit_noise(
@@ -366,19 +422,47 @@ def refit_noise(
     x = np.asarray(res.x_mm, dtype=float).reshape(rec.z_mm.shape)
     resid = np.where(rec.measured, rec.z_mm - x, np.nan)
     period, factors, _ = phase_pattern(rec.t_s, resid, rec.step_s)
-    base = fm.problem
-    conc = ~rec.sigma_trusted[base.z.cols]
+    # the adaptive process noise's local level was fitted against white noise: where the
+    # noise is correlated it takes part of the noise's slow component for motion (and its
+    # likelihood still wins, an AR(1) part then absorbing motion that it leaves): an axis
+    # whose noise the stationary model finds correlated (a screen, then the full fit) is
+    # refitted stationary with AR(1) noise; the others keep their estimate
+    conc = ~rec.sigma_trusted[fm.problem.z.cols]
+    stationary = dataclasses.replace(fm.problem, qscale_t=None)
+    # the screen, without and with the frame-type variance patterns to score
     best = None
-    for per, fac in [(0, None)] + _pattern_candidates(period, factors):
-        rec2, s_k = with_phase(rec, per, fac)
-        fit = fit_ar1(base, rec2, s_k, fm.n_diffuse, conc)
-        ll = np.where(fit.better, fit.loglik, fit.loglik_white)
+    for per, fac, dev in [(0, None, None)] + _pattern_candidates(period, factors):
+        rec2, s_k = with_phase(rec, per, fac, dev)
+        fit = fit_ar1(stationary, rec2, s_k, fm.n_diffuse, conc, screen=True)
+        ll = np.maximum(fit.loglik, fit.loglik_white)
+        if best is None:
+            white0 = fit.loglik_white  # stationary, white, no pattern: the reference
         score = float(np.sum(ll)) - (1.0 if per else 0.0)  # AIC: the pattern's factor
         if best is None or score > best[0]:
             best = (score, per, fac, rec2, s_k, fit)
     _, period, factors, rec2, s_k, fit = best
-    if not period and not np.any(fit.better):
+    which = fit.better | (np.maximum(fit.loglik, fit.loglik_white) - white0 > SWITCH_GAIN)
+    if not np.any(which):
         return res
+    fit = fit_ar1(stationary, rec2, s_k, fm.n_diffuse, conc, which)
+    which &= np.maximum(fit.loglik, fit.loglik_white) - white0 > SWITCH_GAIN
+    if not np.any(which):
+        return res
+    rho = fm.problem.qscale_t
+    if rho is not None:
+        rho = np.where(which[None, :], 1.0, rho)
+        rho = None if np.all(rho == 1.0) else rho
+    base = dataclasses.replace(fm.problem, qscale_t=rho)
+    # the other axes: white at their level (and adaptive profile), under the pattern
+    other = fit_ar1(base, rec2, s_k, fm.n_diffuse, conc, np.zeros(rec.n_axes, dtype=bool))
+    fit = NoiseFit(
+        [x if which[x.src] else Candidate(x.src, 1.0, 0.0, 1.0) for x in fit.chosen],
+        np.where(which, fit.scale, other.scale_white),
+        np.where(which, fit.loglik, other.loglik_white),
+        np.where(which, fit.loglik_white, other.loglik_white),
+        fit.better & which,
+        np.where(which, fit.scale_white, other.scale_white),
+    )
     final = [
         Candidate(b, x_.level, x_.phi, x_.white, float(fit.scale[b]))
         if fit.better[b]
@@ -401,6 +485,11 @@ def refit_noise(
     edge = np.array(ch.edge if ch.edge is not None else [""] * rec.n_axes, dtype=object)
     edge = np.where(bw >= 0.45 / rec.step_s, "high", np.where(edge == "high", "", edge))
     ll = fp.loglik()
+    adaptive = fm.adaptive  # the refitted axes are stationary (see above)
+    if adaptive is not None:
+        used = np.asarray(adaptive.used, dtype=bool) & ~which
+        ll_stat = np.where(which, ll, adaptive.loglik_stationary)
+        adaptive = AdaptiveReport(used, ll_stat, rho if used.any() else None)
     choice = NoiseChoice(
         q_psd, r_scale, r_mm2, bw, ll, ch.method + ", ML AR(1) noise", edge.astype(object)
     )
@@ -415,7 +504,7 @@ def refit_noise(
         coast_s=coast_s,
         model=fm.model,
         params=fm.params,
-        adaptive=fm.adaptive,
+        adaptive=adaptive,
         innovations=(fp.nu, fp.S, fm.n_diffuse),
         white_share=noise.white_share,
     )

@@ -171,6 +171,7 @@ def run_checks(
         scale_fitted=~rec.sigma_trusted,
         resolved=np.asarray(edge) != "high",
         white_share=white_share,
+        moving=_has_signal(rec, choice, np.asarray(edge)),
     )
 
 

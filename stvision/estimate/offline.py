@@ -22,7 +22,7 @@ from stvision.estimate._adaptive import adapt_poly
 from stvision.estimate._car import CAR_EXTRA_PARAMS, car_bandwidth_hz, estimate_car
 from stvision.estimate._kalman import StepTable
 from stvision.estimate._models import MODELS
-from stvision.estimate._noise import FinalModel, needs_refit, refit_noise
+from stvision.estimate._noise import FinalModel, refit_noise
 from stvision.estimate._passes import (
     filterpy_pass,
     final_pass,
@@ -372,7 +372,7 @@ def _estimate(t_s, z_mm, sigma_mm, valid, request: _Request, *, report: bool) ->
         res, fm = _estimate_car_model(rec, request, adaptive)
     else:
         res, fm = _estimate_kinematic(rec, request, adaptive)
-    if fm is not None and request.noise == "auto" and needs_refit(res):
+    if fm is not None and request.noise == "auto":  # the noise: white, or correlated
         res = refit_noise(rec, res, fm, smoothed=request.smoothed, coast_s=request.coast_s)
     if request.fallback:
         res = apply_fallback(rec, res)
