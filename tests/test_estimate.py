@@ -472,7 +472,9 @@ def test_still_axis_has_no_signal_and_no_warning(caplog):
     w = 2 * np.pi * 2.5
     z = np.c_[3 * np.sin(w * t), np.zeros(t.size)] + 0.015 * rng.standard_normal((t.size, 2))
     with caplog.at_level(logging.WARNING):
-        r = smooth(t, z, np.full(z.shape, 0.004))  # under-reported, as the trackers do
+        # under-reported 2.5x (a white noise several times the tracker's on an axis without
+        # motion is flagged: test_broadband_motion_taken_for_noise_is_flagged)
+        r = smooth(t, z, np.full(z.shape, 0.006))
     assert caplog.text == ""
     assert list(r.has_signal) == [True, False]
     assert r.search_edge[1] == "low"

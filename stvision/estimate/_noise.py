@@ -422,30 +422,27 @@ def refit_noise(
     x = np.asarray(res.x_mm, dtype=float).reshape(rec.z_mm.shape)
     resid = np.where(rec.measured, rec.z_mm - x, np.nan)
     period, factors, _ = phase_pattern(rec.t_s, resid, rec.step_s)
-    # the adaptive process noise's local level was fitted against white noise: where the
-    # noise is correlated it takes part of the noise's slow component for motion (and its
-    # likelihood still wins, an AR(1) part then absorbing motion that it leaves): an axis
-    # whose noise the stationary model finds correlated (a screen, then the full fit) is
-    # refitted stationary with AR(1) noise; the others keep their estimate
+    # Where the white-noise model's level is adaptive, it takes part of a correlated
+    # noise's slow component for motion, and leaves innovations nearly white; an AR(1)
+    # noise on top of it then absorbs motion that the level leaves (its likelihood still
+    # wins). So: a screen of the exact likelihood on the model as fitted (the adaptive
+    # level kept) decides which axes have a correlated noise (or a frame-type pattern)
+    # that the level does not explain; those are refitted stationary with the noise model,
+    # the others keep their estimate.
     conc = ~rec.sigma_trusted[fm.problem.z.cols]
-    stationary = dataclasses.replace(fm.problem, qscale_t=None)
-    # the screen, without and with the frame-type variance patterns to score
     best = None
+    white0 = None
     for per, fac, dev in [(0, None, None)] + _pattern_candidates(period, factors):
         rec2, s_k = with_phase(rec, per, fac, dev)
-        fit = fit_ar1(stationary, rec2, s_k, fm.n_diffuse, conc, screen=True)
+        fit = fit_ar1(fm.problem, rec2, s_k, fm.n_diffuse, conc, screen=True)
         ll = np.maximum(fit.loglik, fit.loglik_white)
-        if best is None:
-            white0 = fit.loglik_white  # stationary, white, no pattern: the reference
+        if white0 is None:
+            white0 = fit.loglik_white  # white, no pattern: the model as fitted
         score = float(np.sum(ll)) - (1.0 if per else 0.0)  # AIC: the pattern's factor
         if best is None or score > best[0]:
-            best = (score, per, fac, rec2, s_k, fit)
-    _, period, factors, rec2, s_k, fit = best
-    which = fit.better | (np.maximum(fit.loglik, fit.loglik_white) - white0 > SWITCH_GAIN)
-    if not np.any(which):
-        return res
-    fit = fit_ar1(stationary, rec2, s_k, fm.n_diffuse, conc, which)
-    which &= np.maximum(fit.loglik, fit.loglik_white) - white0 > SWITCH_GAIN
+            best = (score, per, fac, dev, ll)
+    _, period, factors, dev, ll = best
+    which = ll - white0 > SWITCH_GAIN
     if not np.any(which):
         return res
     rho = fm.problem.qscale_t
@@ -453,6 +450,8 @@ def refit_noise(
         rho = np.where(which[None, :], 1.0, rho)
         rho = None if np.all(rho == 1.0) else rho
     base = dataclasses.replace(fm.problem, qscale_t=rho)
+    rec2, s_k = with_phase(rec, period, factors, dev)
+    fit = fit_ar1(base, rec2, s_k, fm.n_diffuse, conc, which)
     # the other axes: white at their level (and adaptive profile), under the pattern
     other = fit_ar1(base, rec2, s_k, fm.n_diffuse, conc, np.zeros(rec.n_axes, dtype=bool))
     fit = NoiseFit(

@@ -178,10 +178,11 @@ def smooth(
         signal power while stationary data keep one ``q``. Reported in
         :attr:`EstimateResult.adaptive` and :attr:`EstimateResult.q_scale_t`.
     noise : {"auto", "white"}
-        ``"auto"`` (default): where the white-noise model's innovations are not white,
-        refit the measurement noise with an AR(1) part and a periodic (frame-type)
-        variance by maximum likelihood (:mod:`stvision.estimate._noise`); reported in
-        :attr:`EstimateResult.noise`. ``"white"``: white noise only.
+        ``"auto"`` (default, with a fitted ``q``): where the exact likelihood finds the
+        measurement noise correlated (an AR(1) part) or its level periodic (a video
+        codec's frame types), refit it by maximum likelihood
+        (:mod:`stvision.estimate._noise`); reported in :attr:`EstimateResult.noise`.
+        ``"white"``: white noise only (also with a given ``q`` or ``bandwidth_hz``).
     fallback : bool
         Replace the output of an axis that fails its self-checks
         (:attr:`EstimateResult.checks`) by its measured positions and differences of them
@@ -372,7 +373,7 @@ def _estimate(t_s, z_mm, sigma_mm, valid, request: _Request, *, report: bool) ->
         res, fm = _estimate_car_model(rec, request, adaptive)
     else:
         res, fm = _estimate_kinematic(rec, request, adaptive)
-    if fm is not None and request.noise == "auto":  # the noise: white, or correlated
+    if fm is not None and request.noise == "auto" and request.auto_q:  # white or correlated
         res = refit_noise(rec, res, fm, smoothed=request.smoothed, coast_s=request.coast_s)
     if request.fallback:
         res = apply_fallback(rec, res)
