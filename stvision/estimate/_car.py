@@ -357,10 +357,9 @@ def estimate_car(
         rho, report, final = _adapt_car(rec, models, quiet, smoothed=smoothed)
     if final is None:  # the final pass of every axis (unless the candidates' pass gave it)
         final = _car_smooth(rec, models, rho, smoothed=smoothed)
+    problem = _car_problem(rec, models, rho)
     if final.nu is None:  # the candidates' pass keeps no innovations: filter the chosen ones
-        fp = kalman_forward(
-            _car_problem(rec, models, rho), store=False, n_diffuse=0, store_innovations=True
-        )
+        fp = kalman_forward(problem, store=False, n_diffuse=0, store_innovations=True)
         final = dataclasses.replace(final, nu=fp.nu, S=fp.S)
     qs, rs, ll, nis, bw = (np.empty(D) for _ in range(5))
     pars = np.empty((D, 4))
@@ -387,7 +386,7 @@ def estimate_car(
     choice = NoiseChoice(qs, rs, r_nom * rs, bw, ll, "Whittle ML (car)", edge)
     g3 = rec.step_s ** np.arange(3)
     fm = FinalModel(
-        _car_problem(rec, models, rho),
+        problem,
         N_DIFFUSE_CAR,
         g3,
         choice,

@@ -211,16 +211,17 @@ def ljung_box(u: np.ndarray, lags: int) -> tuple[float, float, float]:
 
 
 def _predictable(acf: np.ndarray) -> float:
-    """``1 - prod (1 - phi_kk^2)`` from the autocorrelations ``acf[0] = rho_1, ...``."""
-    phi = np.zeros(0)
-    err = 1.0
-    for k in range(acf.size):
-        r = np.r_[1.0, acf]
-        num = r[k + 1] - (phi @ r[k:0:-1] if k else 0.0)
-        pk = float(np.clip(num / err, -0.999999, 0.999999))
-        phi = np.r_[phi - pk * phi[::-1], pk]
-        err *= 1.0 - pk * pk
-    return float(1.0 - err)
+    """``1 - prod (1 - phi_kk^2)`` from the autocorrelations ``acf[0] = rho_1, ...``: one
+    minus the prediction-error variance of the best linear predictor of that order (the
+    Yule-Walker equations, a Toeplitz system; equal to the Durbin-Levinson product)."""
+    from scipy.linalg import solve_toeplitz
+
+    r = np.r_[1.0, acf[:-1]]
+    try:
+        a = solve_toeplitz(r, acf)
+    except np.linalg.LinAlgError:
+        return 1.0
+    return float(np.clip(acf @ a, 0.0, 1.0))
 
 
 def _local_nis(nis: np.ndarray) -> float:

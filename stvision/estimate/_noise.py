@@ -83,7 +83,9 @@ COARSE_LEVELS = tuple(10.0 ** np.array([-1.5, -0.5, 0.5]))  # process-noise leve
 FINE_DECADES = 0.5  # +- this many decades,
 LEVEL_FINE = 5  # this many levels, with the neighbouring AR(1) coefficients
 AIC_GAIN = 2.0  # log-likelihood gain per axis for the AR(1) model over the white one
-SCREEN_NOISES = ((0.5, 0.3), (0.8, 0.3), (0.8, 0.02), (0.95, 0.02))  # the screen's noises
+SCREEN_NOISES = ((0.8, 0.3), (0.95, 0.02))  # the screen's AR(1) noises, at the levels ...
+SCREEN_LEVELS = tuple(10.0 ** np.array([-1.5, -0.5]))  # ... (a noise that takes up part
+# of the motion's fitted level)
 SWITCH_GAIN = 10.0  # log-likelihood gain of the stationary AR(1) model over the stationary
 # white one that makes an axis with an adaptive (white-noise) level stationary with AR(1)
 
@@ -122,8 +124,8 @@ def phase_pattern(
     e2 = np.nanmean(u2[rows], axis=1)
     kk = k[rows]
     n = e2.size
-    best = (0, None, 1.0)
     total = float(np.mean(e2)) if n else 1.0
+    tried: list[tuple[int, np.ndarray, float]] = []
     for G in PERIODS:
         if n < 16 * G:
             break
@@ -134,9 +136,12 @@ def phase_pattern(
         var = np.bincount(ph, weights=e2, minlength=G) / cnt
         # Bartlett's statistic on mean squares (zero-mean residuals)
         lr = n * np.log(total) - float(np.sum(cnt * np.log(np.maximum(var, 1e-300))))
-        p = float(stats.chi2.sf(lr, G - 1))
-        if p < best[2]:
-            best = (G, var / total, p)
+        tried.append((G, var, lr))
+    best = (0, None, 1.0)
+    if tried:
+        ps = stats.chi2.sf([x[2] for x in tried], [x[0] - 1 for x in tried])
+        i = int(np.argmin(ps))
+        best = (tried[i][0], tried[i][1] / total, float(ps[i]))
     G, g, p = best
     if (
         g is None
@@ -309,14 +314,14 @@ def _score(base, rec, s_k, cands, n_diffuse, concentrated) -> tuple[np.ndarray, 
     return _scores(augmented(base, rec, s_k, cands), n_diffuse, concentrated[src])
 
 
-def _coarse(which: np.ndarray, noises) -> list[Candidate]:
+def _coarse(which: np.ndarray, noises, levels) -> list[Candidate]:
     """The white noise at the fitted level of every problem, and the AR(1) ``noises`` at
-    the :data:`COARSE_LEVELS` of the problems ``which``."""
+    the ``levels`` of the problems ``which``."""
     out = []
     for b, fit in enumerate(which):
         out.append(Candidate(b, 1.0, 0.0, 1.0))
         if fit:
-            out += [Candidate(b, float(lv), p, w) for p, w in noises for lv in COARSE_LEVELS]
+            out += [Candidate(b, float(lv), p, w) for p, w in noises for lv in levels]
     return out
 
 
@@ -345,12 +350,15 @@ def fit_ar1(
     A coarse grid (every AR(1) noise of :data:`AR1_GRID` x :data:`WHITE_GRID` at the
     levels :data:`COARSE_LEVELS`), then a fine one around the best (the levels within
     :data:`FINE_DECADES`, the neighbouring coefficients). ``screen``: the coarse grid of
-    the :data:`SCREEN_NOISES` only (a test for correlation, no refinement).
+    the :data:`SCREEN_NOISES` at the :data:`SCREEN_LEVELS` only (a test for correlation,
+    no refinement).
     """
     B0 = base.shape[1]
     which = np.ones(B0, dtype=bool) if which is None else np.asarray(which, dtype=bool)
-    noises = SCREEN_NOISES if screen else [(p, w) for p in AR1_GRID for w in WHITE_GRID]
-    cands = _coarse(which, noises)
+    if screen:
+        cands = _coarse(which, SCREEN_NOISES, SCREEN_LEVELS)
+    else:
+        cands = _coarse(which, [(p, w) for p in AR1_GRID for w in WHITE_GRID], COARSE_LEVELS)
     ll, c = _score(base, rec, s_k, cands, n_diffuse, concentrated)
     white = np.full(B0, -np.inf)
     c_white = np.ones(B0)

@@ -140,10 +140,12 @@ def _sharp(fz: np.ndarray, f_hi: float, line_hz) -> np.ndarray:
     """(M,) rows with a sharp factor in the upper band (outside the domain) that is not
     at the axis' significant line ``line_hz`` (a number or ``(M,)``, NaN: none)."""
     f, z = fz[:, 0::2], fz[:, 1::2]
+    sharp = (f > CAR_SHARP_MAX * f_hi) & (z < CAR_SHARP_ZETA)
     line = np.asarray(line_hz, dtype=float).reshape(-1, 1)
-    with np.errstate(invalid="ignore"):
-        at_line = np.abs(f / line - 1.0) <= LINE_BAND
-    return ((f > CAR_SHARP_MAX * f_hi) & (z < CAR_SHARP_ZETA) & ~at_line).any(axis=1)
+    if sharp.any() and not np.all(np.isnan(line)):
+        with np.errstate(invalid="ignore"):
+            sharp &= ~(np.abs(f / line - 1.0) <= LINE_BAND)
+    return sharp.any(axis=1)
 
 
 def spectral_line_hz(w: np.ndarray, per: np.ndarray, Dw: np.ndarray, f_min_hz: float) -> float:
@@ -407,13 +409,15 @@ def _whittle_project(T: float, line_hz: np.ndarray):
     lz = np.log(CAR_SHARP_ZETA)
     line = np.asarray(line_hz, dtype=float)
 
+    any_line = not np.all(np.isnan(line))
+
     def project(U: np.ndarray, which: np.ndarray) -> np.ndarray:
         U = U.copy()
-        ln = line[which]
         for j in (0, 2):
-            with np.errstate(invalid="ignore"):
-                at_line = np.abs(np.exp(U[:, j]) / ln - 1.0) <= LINE_BAND
-            bad = (U[:, j] > lf) & (U[:, j + 1] < lz) & ~at_line
+            bad = (U[:, j] > lf) & (U[:, j + 1] < lz)
+            if any_line and bad.any():
+                with np.errstate(invalid="ignore"):
+                    bad &= ~(np.abs(np.exp(U[:, j]) / line[which] - 1.0) <= LINE_BAND)
             U[bad, j + 1] = lz
         return U
 
