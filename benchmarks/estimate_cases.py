@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -119,7 +118,9 @@ def extract_scene(scene: Path):
     from stvision.targets import load_targets
     from stvision.track import make_tracker
 
-    video = next(scene / f"video.{e}" for e in ("avi", "mkv", "mp4") if (scene / f"video.{e}").exists())
+    video = next(
+        scene / f"video.{e}" for e in ("avi", "mkv", "mp4") if (scene / f"video.{e}").exists()
+    )
     cam = CameraModel.load(scene / "camera.yaml")
     cfg = load_targets(scene / "targets.yaml")
     with open_source(str(video), grey=True) as src:
@@ -148,7 +149,10 @@ def scene_metrics(scene: Path, res) -> dict[str, dict]:
         ex = ex - np.mean(ex[ok])
         errs = (ex, st["vx_mm_s"][:, j] - tr["vx_mm_s"], st["ax_mm_s2"][:, j] - tr["ax_mm_s2"])
         sds = (st["std"][:, j, 0], st["std"][:, j, 2], st["std"][:, j, 4])
-        hits = [int(np.count_nonzero(np.abs(e[ok]) <= 2 * s[ok])) for e, s in zip(errs, sds, strict=True)]
+        hits = [
+            int(np.count_nonzero(np.abs(e[ok]) <= 2 * s[ok]))
+            for e, s in zip(errs, sds, strict=True)
+        ]
         out[name] = {
             "v": nrmse_pct(tr["vx_mm_s"][ok], st["vx_mm_s"][ok, j]),
             "a": nrmse_pct(tr["ax_mm_s2"][ok], st["ax_mm_s2"][ok, j]),

@@ -29,14 +29,13 @@ from typing import Any
 import numpy as np
 
 from stvision.estimate.online import OnlineEstimator
+from stvision.live_sinks import LatencyProbe, LiveSinks, SecondarySink
+from stvision.live_timing import BehindSummary, BehindWatch
 from stvision.pipeline.live import LivePipeline
-from stvision.recording import mcap_metadata
-from stvision.records import Feedback, Frame, PlanePoint, State, nan_state
-from stvision.sinks.mcap import McapSink
-from stvision.sinks.udp import UdpSink
-from stvision.stats import summary_ms
+from stvision.records import Frame, PlanePoint, State, nan_state
+from stvision.sources.deadline import Deadline, SourceSilent
 
-__all__ = ["PredictingStage", "LiveReport", "run_live"]
+__all__ = ["PredictingStage", "LiveReport", "SecondarySink", "run_live"]
 
 log = logging.getLogger(__name__)
 
@@ -187,107 +186,63 @@ class LiveReport:
     ended_by: str = ""  # "source end", "duration", "interrupt", "source error: ..."
     latency_ms: dict[str, float] = field(default_factory=dict)  # capture -> sent, steady
     process_ms: dict[str, float] = field(default_factory=dict)  # per-frame processing, steady
+    #: failures of secondary sinks (the recording): each disabled that sink, never the feed
+    sink_errors: list[str] = field(default_factory=list)
+    session: int = 0  # the UDP stream's session id
+    #: what the latency figures cover: "steady" (after the first valid feedback) or
+    #: "all frames" (no valid feedback was ever sent: every datagram is counted)
+    latency_scope: str = "steady"
+    #: timing of the run: late and stale frames, rates, decode vs processing time
+    timing: BehindSummary = field(default_factory=BehindSummary)
+    #: datagrams the receiver's host refused (nobody listening: ICMP port unreachable)
+    datagrams_refused: int = 0
+    camera_motion: str = ""  # the camera-stability check (stvision.camera_motion)
 
     def text(self) -> str:
         lat = self.latency_ms
-        rate = self.frames / self.duration_s if self.duration_s > 0 else float("nan")
+        nan = float("nan")
+        rate = self.frames / self.duration_s if self.duration_s > 0 else nan
+        tm = self.timing
+        scope = "" if self.latency_scope == "steady" else f" ({self.latency_scope})"
+        refused = (
+            f" ({self.datagrams_refused} refused: nobody listening)"
+            if self.datagrams_refused
+            else ""
+        )
         return (
-            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s); "
-            f"start-up {self.startup_frames} frames, {self.startup_s:.3f} s "
+            f"{self.frames} frames in {self.duration_s:.2f} s ({rate:.1f} frames/s"
+            + (f" of the source's {tm.source_fps:.1f}" if math.isfinite(tm.source_fps) else "")
+            + f"); start-up {self.startup_frames} frames, {self.startup_s:.3f} s "
             f"({self.startup_dropped} dropped by the source); then "
             f"{self.dropped_frames} dropped by the source; "
-            f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped; "
-            f"capture->sent latency median {lat.get('median', float('nan')):.3f} ms, "
-            f"p99 {lat.get('p99', float('nan')):.3f} ms, max {lat.get('max', float('nan')):.3f}"
-            f" ms; ended by {self.ended_by}"
+            f"{self.datagrams_sent} datagrams sent, {self.datagrams_dropped} dropped{refused}; "
+            f"capture->sent latency{scope} median {lat.get('median', nan):.3f} ms, "
+            f"p99 {lat.get('p99', nan):.3f} ms, max {lat.get('max', nan):.3f} ms; "
+            f"{tm.stale_frames} stale frames (measured but published invalid: handled more "
+            f"than the coasting limit after capture), {tm.late_frames} late after the first second"
+            + (
+                f" (up to {tm.max_lag_ms:.0f} ms)"
+                if tm.late_frames and math.isfinite(tm.max_lag_ms)
+                else ""
+            )
+            + f"; per frame: source {tm.decode_ms:.2f} ms, processing {tm.process_ms:.2f} ms"
+            f"; ended by {self.ended_by}"
             + (f"; {self.mcap_messages} MCAP messages" if self.mcap_messages else "")
+            + (
+                f"; FELL BEHIND ({tm.bound}: {tm.achieved_fps:.1f} of {tm.source_fps:.1f} "
+                "frames/s; see the warning)"
+                if tm.warning
+                else ""
+            )
+            + "".join(f"; FAILED: {e}" for e in self.sink_errors)
+            + (f"; {self.camera_motion}" if self.camera_motion else "")
         )
-
-
-class _LatencyProbe:
-    """A sink placed after the UDP sink: records capture -> sent from its stamp."""
-
-    #: Reads the UDP sink's send time only.
-    wants_observations = False
-
-    def __init__(self, udp: Any, stage: PredictingStage | None) -> None:
-        self.udp = udp
-        self.stage = stage
-        self.lat_ms: list[float] = []
-        self.proc_ms: list[float] = []
-        self.steady = False  # latency recorded after the start-up (run_live sets it)
-
-    def write(self, feedback: Any, observations: Any = None) -> None:
-        t_sent = self.udp.last_send_ns
-        if self.steady and feedback.t_capture_ns and t_sent:
-            self.lat_ms.append((t_sent - feedback.t_capture_ns) * 1e-6)
-        if self.stage is not None and feedback.t_publish_ns and t_sent:
-            # learn how long pipeline-publish -> sendto takes, to predict to the send time
-            d = max(0.0, (t_sent - feedback.t_publish_ns) * 1e-9)
-            self.stage.send_allowance_s = 0.9 * self.stage.send_allowance_s + 0.1 * d
-
-    def close(self) -> None:
-        return None
-
-
-@dataclass
-class _LiveSinks:
-    """The sinks of a live run: UDP (through the stage-aware adapter), the latency probe
-    right after it, the MCAP recording and the caller's extra sinks, in that order."""
-
-    udp: UdpSink
-    probe: _LatencyProbe
-    mcap: McapSink | None
-    sinks: list[Any]
-
-    @classmethod
-    def open(
-        cls,
-        config: Any,
-        camera: Any,
-        names: Sequence[str],
-        stage: PredictingStage,
-        *,
-        publish: str,
-        bind: str | None,
-        predict: bool,
-        record: str | None,
-        extra_sinks: Sequence[Any],
-    ) -> _LiveSinks:
-        ref = config.reference
-        udp = UdpSink(
-            publish,
-            names,
-            reference=ref.name if ref is not None else None,
-            bind=bind,
-            predicted=predict,
-        )
-        probe = _LatencyProbe(udp, stage)
-        sinks: list[Any] = [_AgeAwareUdp(udp, stage), probe]
-        mcap = None
-        try:
-            if record:
-                mcap = McapSink(record, names, metadata=mcap_metadata(config, camera))
-                sinks.append(mcap)
-            sinks.extend(extra_sinks)
-        except BaseException:
-            udp.close()
-            raise
-        return cls(udp, probe, mcap, sinks)
-
-    def report(self, rep: LiveReport) -> None:
-        """Fill the report's datagram, recording and latency figures."""
-        rep.datagrams_sent = self.udp.stats.sent
-        rep.datagrams_dropped = self.udp.stats.dropped
-        rep.mcap_messages = self.mcap.message_count if self.mcap is not None else 0
-        rep.latency_ms = summary_ms(self.probe.lat_ms)
-        rep.process_ms = summary_ms(self.probe.proc_ms)
 
 
 def _frame_loop(
     pipe: LivePipeline,
     stage: PredictingStage,
-    probe: _LatencyProbe,
+    probe: LatencyProbe,
     frames: Iterable[Frame],
     rep: LiveReport,
     t0: float,
@@ -295,46 +250,91 @@ def _frame_loop(
     duration_s: float | None,
     max_frames: int | None,
     on_frame: Callable[[Any], None] | None,
+    watch: BehindWatch,
+    taps: Sequence[Any] = (),
 ) -> None:
     """Process frames until the source ends, ``duration_s`` or ``max_frames`` (sets
-    ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep``."""
+    ``rep.ended_by``); counts frames, source-side drops and the start-up in ``rep`` and
+    each frame's timing in ``watch``. ``duration_s`` is honoured while the source delivers
+    nothing (:class:`~stvision.sources.deadline.Deadline`)."""
     last_index: int | None = None
     it = iter(frames)
-    while True:
-        if max_frames is not None and rep.frames >= max_frames:
-            rep.ended_by = "max frames"
-            return
-        if duration_s is not None and time.monotonic() - t0 >= duration_s:
-            rep.ended_by = "duration"
-            return
-        try:
-            frame = next(it)
-        except StopIteration:
-            rep.ended_by = "source end"
-            return
-        if last_index is not None and frame.index > last_index + 1:
-            if probe.steady:
-                rep.dropped_frames += frame.index - last_index - 1
-            else:
-                rep.startup_dropped += frame.index - last_index - 1
-        last_index = frame.index
-        stage.capture_ns = frame.t_capture_ns
-        a = time.perf_counter_ns()
-        fb = pipe.process(frame)
+    ctx = _LoopContext(pipe, stage, probe, rep, t0, watch, taps, on_frame)
+    with Deadline(t0, duration_s) as deadline:
+        while True:
+            if max_frames is not None and rep.frames >= max_frames:
+                rep.ended_by = "max frames"
+                return
+            if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                rep.ended_by = "duration"
+                return
+            t_next = time.perf_counter_ns()
+            try:
+                frame = deadline.next(it)
+            except StopIteration:
+                rep.ended_by = "source end"
+                return
+            except SourceSilent:
+                rep.ended_by = f"duration (no frame for the last {deadline.waited_s:.1f} s)"
+                return
+            last_index = _one_frame(ctx, frame, last_index, t_next)
+
+
+@dataclass
+class _LoopContext:
+    """What :func:`_one_frame` needs from :func:`_frame_loop`."""
+
+    pipe: LivePipeline
+    stage: PredictingStage
+    probe: LatencyProbe
+    rep: LiveReport
+    t0: float
+    watch: BehindWatch
+    taps: Sequence[Any]
+    on_frame: Callable[[Any], None] | None
+
+
+def _one_frame(c: _LoopContext, frame: Frame, last_index: int | None, t_next: int) -> int:
+    """Process one frame of :func:`_frame_loop` (``t_next``: perf counter, ns, before the
+    source was asked for it); returns its index."""
+    pipe, stage, probe, rep = c.pipe, c.stage, c.probe, c.rep
+    if last_index is not None and frame.index > last_index + 1:
         if probe.steady:
-            probe.proc_ms.append((time.perf_counter_ns() - a) * 1e-6)
-        elif pipe.ready and any(st.valid for st in fb.states.values()):
-            # the first valid feedback ends the start-up (first detections, the
-            # reference pose): latency and drops are counted from the next frame
-            probe.steady = True
-            rep.startup_frames = rep.frames + 1
-            rep.startup_s = time.monotonic() - t0
-        rep.frames += 1
-        if rep.frames == _FREEZE_AFTER_FRAMES:
-            gc.collect()
-            gc.freeze()
-        if on_frame is not None:
-            on_frame(fb)
+            rep.dropped_frames += frame.index - last_index - 1
+        else:
+            rep.startup_dropped += frame.index - last_index - 1
+    stage.capture_ns = frame.t_capture_ns
+    a = time.perf_counter_ns()
+    lag_s = (time.monotonic_ns() - frame.t_capture_ns) * 1e-9 if frame.t_capture_ns else math.nan
+    fb = pipe.process(frame)
+    b = time.perf_counter_ns()
+    stale = bool(stage.measured) and not any(st.valid for st in fb.states.values())
+    c.watch.frame(
+        frame.index,
+        frame.t_s,
+        wall_s=a * 1e-9,
+        lag_s=lag_s,
+        t_next_s=(a - t_next) * 1e-9,
+        t_process_s=(b - a) * 1e-9,
+        stale=stale,
+    )
+    for tap in c.taps:  # after the datagram went out: images for the views
+        tap.offer_frame(frame)
+    if probe.steady:
+        probe.proc_ms.append((b - a) * 1e-6)
+    elif pipe.ready and any(st.valid for st in fb.states.values()):
+        # the first valid feedback ends the start-up (first detections, the
+        # reference pose): latency and drops are counted from the next frame
+        probe.steady = True
+        rep.startup_frames = rep.frames + 1
+        rep.startup_s = time.monotonic() - c.t0
+    rep.frames += 1
+    if rep.frames == _FREEZE_AFTER_FRAMES:
+        gc.collect()
+        gc.freeze()
+    if c.on_frame is not None:
+        c.on_frame(fb)
+    return frame.index
 
 
 def _close_source(source: Any) -> None:
@@ -367,6 +367,10 @@ def run_live(
     estimator_kwargs: Mapping[str, Any] | None = None,
     on_frame: Callable[[Any], None] | None = None,
     clock_ns: Callable[[], int] = time.monotonic_ns,
+    key: bytes | None = None,
+    record_images_hz: float = 0.0,
+    record_positions: bool = False,
+    camera_motion: str = "auto",
 ) -> LiveReport:
     """Run the live pipeline until the source ends, ``duration_s``, ``max_frames`` or Ctrl-C.
 
@@ -374,13 +378,30 @@ def run_live(
     ``FLAG_SOURCE_ERROR``, every sink is closed (the MCAP file is complete), and the
     exception propagates after that (``ended_by`` in the report says which).
 
+    The recording and ``extra_sinks`` are secondary (:class:`SecondarySink`): a failure
+    there (a full disk) is logged once, disables that sink and is listed in
+    ``LiveReport.sink_errors``; the UDP feed goes on. ``key`` adds an HMAC-SHA256 tag to
+    every datagram.
+
     ``clock_ns`` is the monotonic clock the prediction horizon is measured on (the time
-    spent since a frame's ``t_capture_ns``; for tests).
+    spent since a frame's ``t_capture_ns``; for tests). ``camera_motion`` (``auto``,
+    ``on``, ``off``): compensation of the camera's own motion
+    (:class:`~stvision.pipeline.live.LivePipeline`).
+
+    ``record_images_hz`` adds low-rate frame images with the tracked targets to the
+    recording and ``record_positions`` its plot-ready positions channel
+    (:mod:`stvision.sinks.foxglove_msgs`). Sinks in ``extra_sinks`` with an
+    ``offer_frame(frame)`` method (the live view, :class:`stvision.sinks.foxglove_ws.FoxgloveLive`)
+    are offered every frame after its datagram went out, and sinks with
+    ``log_event(level, text)`` receive the run's warnings.
+
+    Falling behind (fewer frames handled per second than the source makes) is logged once
+    as a warning naming the cause (decode-bound, CPU-bound: :mod:`stvision.live_timing`);
+    a ``source`` with a ``pacing`` attribute (:class:`stvision.sources.PacingStats`) has
+    its decoding time told apart from its pacing waits. ``LiveReport.timing`` counts late
+    and stale frames.
     """
-    ref = config.reference
-    names = [
-        t.name for t in config.targets if include_reference or ref is None or t.name != ref.name
-    ]
+    names = [t.name for t in config.targets if include_reference or not t.is_reference]
     stage = PredictingStage(
         names,
         coast_s=coast_s,
@@ -390,7 +411,7 @@ def run_live(
         clock_ns=clock_ns,
         **dict(estimator_kwargs or {}),
     )
-    out = _LiveSinks.open(
+    out = LiveSinks.open(
         config,
         camera,
         names,
@@ -400,6 +421,9 @@ def run_live(
         predict=predict,
         record=record,
         extra_sinks=extra_sinks,
+        key=key,
+        record_images_hz=record_images_hz,
+        record_positions=record_positions,
     )
     pipe = LivePipeline(
         tracker,
@@ -409,8 +433,11 @@ def run_live(
         estimator=stage,
         pose_frames=pose_frames,
         include_reference=include_reference,
+        camera_motion=camera_motion,
     )
     rep = LiveReport()
+    watch = BehindWatch(coast_s, pacing=getattr(source, "pacing", None))
+    events = out.event_log()
     t0 = time.monotonic()
     error: BaseException | None = None
     # the garbage collector's full passes scan every object alive (~59 000 after importing
@@ -431,6 +458,8 @@ def run_live(
             duration_s=duration_s,
             max_frames=max_frames,
             on_frame=on_frame,
+            watch=watch,
+            taps=out.taps,
         )
     except KeyboardInterrupt:
         rep.ended_by = "interrupt"
@@ -441,43 +470,15 @@ def run_live(
     finally:
         gc.unfreeze()
         rep.duration_s = time.monotonic() - t0
+        rep.camera_motion = pipe.camera_motion_summary()
         if error is not None or not rep.ended_by:
             out.udp.end(error=True)
+        if events is not None:
+            events.detach()
         pipe.close()  # closes every sink; the UDP sink sends end-of-stream datagrams
         _close_source(source)
     out.report(rep)
+    rep.timing = watch.finish()
     if error is not None:
         raise error
     return rep
-
-
-class _AgeAwareUdp:
-    """UDP sink adapter: passes the stage's measured set and coasting ages, predicted t_s."""
-
-    #: Passed on to the UDP sink.
-    wants_observations = True
-
-    def __init__(self, udp: Any, stage: PredictingStage) -> None:
-        self.udp = udp
-        self.stage = stage
-
-    def write(self, feedback: Any, observations: Any = None) -> None:
-        ts = [s.t_s for s in feedback.states.values() if s.valid and math.isfinite(s.t_s)]
-        if ts and max(ts) != feedback.t_s:
-            feedback = Feedback(
-                feedback.seq,
-                feedback.frame,
-                max(ts),
-                feedback.states,
-                feedback.t_capture_ns,
-                feedback.t_publish_ns,
-            )
-        self.udp.write(
-            feedback,
-            observations,
-            age_ms=self.stage.age_ms,
-            measured=sorted(self.stage.measured),
-        )
-
-    def close(self) -> None:
-        self.udp.close()

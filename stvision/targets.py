@@ -8,31 +8,60 @@ Format (YAML)::
       - {name: table,  tag_id: 1, size_mm: 120}
       - {name: floor1, tag_id: 2, size_mm: 120}
       - {name: f1_left, template: {center_px: [148, 1904], size_px: 48}, kind: dot}
+      - {name: beam_p1, template: {center_px: [300, 20], size_px: 24}, axes: [y]}
+      - {name: wall, tag_id: 9, size_mm: 120, role: reference}   # more fixed references
+      - {name: bolt, template: {center_px: [40, 60]}, role: reference}
     scale_mm_per_px: 0.5     # only for scenes without a reference tag
+
+Any number of targets may have ``role: reference``: fixed structure (tags, templates or
+dots) that does not move with the specimen. The first reference *tag* defines the world
+plane and its axes (:mod:`stvision.geometry`); all of them together measure the camera's
+own motion frame by frame (:mod:`stvision.camera_motion`).
 
 ``size_mm`` is the edge of the tag's border square, the square whose corners the detector
 reports (the outer black border of the classic families; see :mod:`stvision.tags`).
 ``family`` is one of :data:`stvision.tags.FAMILIES`.
 Template targets name a patch of ``size_px`` pixels around ``center_px`` (OpenCV
 convention, pixel centres at integers) in the first frame; ``kind: dot`` marks a dark
-dot to be located by a sub-pixel blob fit instead of correlation.
+dot to be located by a sub-pixel blob fit instead of correlation. A template whose patch
+varies in one direction only (an edge, a band) fixes only the position across it; the tracker
+refuses it unless ``axes`` says which image axis alone to track (``[y]`` or ``[x]``): that
+coordinate is then tracked and reported, the other left empty.
 
 Validation errors name the file and the bad key or value.
 """
 
 from __future__ import annotations
 
+import unicodedata
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from stvision import tags
 from stvision.errors import ConfigError
 from stvision.tags import FAMILIES
+from stvision.validate import finite, integer, show
 
-__all__ = ["Target", "TargetsConfig", "load_targets", "parse_targets", "FAMILIES"]
+__all__ = [
+    "AXES",
+    "Target",
+    "TargetsConfig",
+    "load_targets",
+    "parse_targets",
+    "FAMILIES",
+    "tracked_axes",
+    "blank_untracked_axes",
+    "blank_untracked_state",
+    "blank_untracked_live",
+]
 
-_TARGET_KEYS = {"name", "tag_id", "size_mm", "role", "template", "kind"}
+_TARGET_KEYS = {"name", "tag_id", "size_mm", "role", "template", "kind", "axes"}
+#: the image axes a target can be tracked along
+AXES = ("x", "y")
 _TOP_KEYS = {"family", "targets", "scale_mm_per_px", "units", "description"}
 
 
@@ -51,11 +80,15 @@ class Target:
     size_mm : float or None
         Edge of the tag's border square in mm.
     role : {"target", "reference"}
-        The reference defines the world plane and stays fixed.
+        A reference is fixed structure: the first reference tag defines the world plane,
+        all references measure the camera's motion.
     center_px : tuple of float or None
         First-frame patch centre (template/dot).
     size_px : int or None
         Patch edge in pixels (template/dot).
+    axes : tuple of str
+        Image axes tracked: ``("x", "y")`` (default), or one of them for a template that
+        constrains one direction only (the other coordinate is left empty).
     """
 
     name: str
@@ -65,6 +98,7 @@ class Target:
     role: str = "target"
     center_px: tuple[float, float] | None = None
     size_px: int | None = None
+    axes: tuple[str, ...] = AXES
 
     @property
     def is_reference(self) -> bool:
@@ -83,15 +117,22 @@ class TargetsConfig:
 
     @property
     def reference(self) -> Target | None:
-        """The reference target, or None."""
+        """The reference tag that defines the world plane (the first one), or None."""
         for t in self.targets:
-            if t.is_reference:
+            if t.is_reference and t.kind == "tag":
                 return t
         return None
 
     @property
+    def references(self) -> tuple[Target, ...]:
+        """Every fixed reference (``role: reference``), the plane's reference tag first."""
+        ref = self.reference
+        rest = tuple(t for t in self.targets if t.is_reference and t is not ref)
+        return ((ref,) if ref is not None else ()) + rest
+
+    @property
     def moving(self) -> tuple[Target, ...]:
-        """The targets that are measured (every target but the reference)."""
+        """The targets that are measured (every target but the references)."""
         return tuple(t for t in self.targets if not t.is_reference)
 
     @property
@@ -116,6 +157,8 @@ class TargetsConfig:
                 d["template"] = {"center_px": list(t.center_px or ()), "size_px": t.size_px}
                 if t.kind == "dot":
                     d["kind"] = "dot"
+                if tuple(t.axes) != AXES:
+                    d["axes"] = list(t.axes)
             if t.is_reference:
                 d["role"] = "reference"
             out.append(d)
@@ -141,12 +184,32 @@ class TargetsConfig:
         return path
 
 
+#: largest tag or patch edge accepted, mm (a 10 m target is beyond any specimen)
+_MAX_SIZE_MM = 10_000.0
+#: largest |pixel coordinate| of a template centre (images up to 100 000 px)
+_MAX_PX = 100_000.0
+_MAX_PATCH_PX = 4096
+
+
 def _num(src: str, where: str, value: Any, *, positive: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{src}: {where} must be a number, got {value!r}")
-    if positive and not value > 0:
-        raise ConfigError(f"{src}: {where} must be > 0, got {value!r}")
-    return float(value)
+    """A finite number (``positive``: in (0, 10000], a size in mm or mm/px)."""
+    if positive:
+        return finite(f"{src}: {where}", value, 0, _MAX_SIZE_MM, lo_open=True, err=ConfigError)
+    return finite(f"{src}: {where}", value, -_MAX_PX, _MAX_PX, err=ConfigError)
+
+
+def _check_name(src: str, where: str, name: Any) -> str:
+    """A target name: a non-empty string without control characters (a newline or tab
+    would break the one-line messages and the CSV rows that carry it)."""
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError(f"{src}: {where} needs a 'name' (a non-empty string)")
+    bad = [c for c in name if unicodedata.category(c)[0] == "C"]
+    if bad:
+        raise ConfigError(
+            f"{src}: {where}: name {show(name)} contains a control character "
+            f"({show(bad[0])}): use letters, digits, spaces and punctuation"
+        )
+    return name
 
 
 def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
@@ -184,9 +247,7 @@ def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
             raise ConfigError(
                 f"{src}: {where} has unknown key(s) {', '.join(sorted(map(str, bad)))}"
             )
-        name = item.get("name")
-        if not isinstance(name, str) or not name.strip():
-            raise ConfigError(f"{src}: {where} needs a 'name' (a non-empty string)")
+        name = _check_name(src, where, item.get("name"))
         if name in names:
             raise ConfigError(f"{src}: duplicate target name {name!r}")
         names.add(name)
@@ -199,15 +260,16 @@ def parse_targets(data: Any, source: str = "<targets>") -> TargetsConfig:
             targets.append(_template_target(src, item, name, role))
         else:
             targets.append(_tag_target(src, item, name, role, family, ids))
-    refs = [t.name for t in targets if t.is_reference]
-    if len(refs) > 1:
-        raise ConfigError(f"{src}: more than one reference target ({', '.join(refs)})")
-    if refs and targets[[t.name for t in targets].index(refs[0])].kind != "tag":
-        raise ConfigError(f"{src}: the reference target {refs[0]!r} must be a tag")
-    if not refs and scale is None:
+    refs = [t for t in targets if t.is_reference]
+    if not any(t.kind == "tag" for t in refs) and scale is None:
+        if refs:
+            raise ConfigError(
+                f"{src}: the references ({', '.join(t.name for t in refs)}) include no tag: "
+                "the world plane needs a reference tag of known size, or give scale_mm_per_px"
+            )
         raise ConfigError(f"{src}: no reference tag (role: reference) and no scale_mm_per_px")
     if not any(not t.is_reference for t in targets):
-        raise ConfigError(f"{src}: no target to measure besides the reference")
+        raise ConfigError(f"{src}: no target to measure besides the references")
     return TargetsConfig(tuple(targets), family, scale, src)
 
 
@@ -224,17 +286,34 @@ def _template_target(src: str, item: dict, name: str, role: str) -> Target:
         raise ConfigError(f"{src}: {where}: template.center_px must be [x, y]")
     cx = _num(src, f"{where}: template.center_px", c[0], positive=False)
     cy = _num(src, f"{where}: template.center_px", c[1], positive=False)
-    size_px = tpl.get("size_px", 48)
-    size_px = _num(src, f"{where}: template.size_px", size_px)
-    if size_px < 8 or size_px != int(size_px):
-        raise ConfigError(f"{src}: {where}: template.size_px must be an integer >= 8")
+    size_px = integer(
+        f"{src}: {where}: template.size_px",
+        tpl.get("size_px", 48),
+        8,
+        _MAX_PATCH_PX,
+        unit="px",
+        err=ConfigError,
+    )
     kind = item.get("kind", "template")
     if kind not in ("template", "dot"):
         raise ConfigError(f"{src}: {where}: kind must be 'template' or 'dot', got {kind!r}")
     size_mm = item.get("size_mm")
     if size_mm is not None:
         size_mm = _num(src, f"{where}: size_mm", size_mm)
-    return Target(name, kind, None, size_mm, role, (cx, cy), int(size_px))
+    axes = _axes(src, where, item.get("axes", list(AXES)))
+    if role == "reference" and axes != AXES:
+        raise ConfigError(f"{src}: {where}: the reference must be tracked along both axes")
+    return Target(name, kind, None, size_mm, role, (cx, cy), int(size_px), axes)
+
+
+def _axes(src: str, where: str, value: Any) -> tuple[str, ...]:
+    """``axes: [x]``, ``[y]`` or ``[x, y]`` as a tuple in the order x, y."""
+    if not isinstance(value, (list, tuple)) or not value:
+        raise ConfigError(f"{src}: {where}: axes must be a list, [x], [y] or [x, y]; got {value!r}")
+    bad = [a for a in value if a not in AXES]
+    if bad or len(set(value)) != len(value):
+        raise ConfigError(f"{src}: {where}: axes must be [x], [y] or [x, y], got {value!r}")
+    return tuple(a for a in AXES if a in value)
 
 
 def _tag_target(
@@ -261,6 +340,11 @@ def _tag_target(
     kind = item.get("kind", "tag")
     if kind != "tag":
         raise ConfigError(f"{src}: {where}: a tag target cannot have kind {kind!r}")
+    if "axes" in item:
+        raise ConfigError(
+            f"{src}: {where}: axes applies to template and dot targets (a tag "
+            "constrains both directions)"
+        )
     return Target(name, "tag", tag_id, size_mm, role)
 
 
@@ -286,3 +370,64 @@ def load_targets(path: str | Path) -> TargetsConfig:
         at = f" at line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{path}: not valid YAML{at}") from None
     return parse_targets(data, str(path))
+
+
+def tracked_axes(config: TargetsConfig, names: Sequence[str]) -> np.ndarray:
+    """``(T, 2)`` bool: which of x, y each named target is tracked along."""
+    out = np.ones((len(names), 2), dtype=bool)
+    for j, n in enumerate(names):
+        axes = config.by_name(n).axes
+        out[j] = [a in axes for a in AXES]
+    return out
+
+
+def blank_untracked_axes(config: TargetsConfig, names: Sequence[str], *arrays: np.ndarray) -> None:
+    """Set the untracked coordinate of one-axis targets to NaN, in place.
+
+    Each array is ``(N, T, 2, ...)`` (displacement ``(N, T, 2)``, covariance
+    ``(N, T, 2, 2)``: rows and columns) or a state dict's ``x_mm``-like ``(N, T)`` entries
+    (pass the dict's arrays by name with :func:`blank_untracked_state`).
+    """
+    mask = tracked_axes(config, names)
+    if mask.all():
+        return
+    for a in arrays:
+        for j, k in zip(*np.nonzero(~mask), strict=True):
+            a[:, j, k, ...] = np.nan
+            if a.ndim == 4:
+                a[:, j, :, k] = np.nan
+
+
+def blank_untracked_state(config: TargetsConfig, names: Sequence[str], state: dict) -> None:
+    """Set the state arrays (``x_mm`` ... ``ay_mm_s2`` (N, T), ``std`` (N, T, 6)) of the
+    untracked coordinate of one-axis targets to NaN, in place."""
+    mask = tracked_axes(config, names)
+    if mask.all():
+        return
+    keys = (("x_mm", "vx_mm_s", "ax_mm_s2"), ("y_mm", "vy_mm_s", "ay_mm_s2"))
+    for j, k in zip(*np.nonzero(~mask), strict=True):
+        for key in keys[k]:
+            if key in state:
+                state[key][:, j] = np.nan
+        if "std" in state:
+            state["std"][:, j, k::2] = np.nan
+
+
+def blank_untracked_live(config: TargetsConfig, states: dict) -> dict:
+    """Live states (name -> :class:`~stvision.records.State`) with the untracked coordinate
+    of one-axis targets (position, velocity, acceleration and their std) set to NaN."""
+    import dataclasses
+
+    if all(len(t.axes) == 2 for t in config.targets):
+        return states
+    out = dict(states)
+    for t in config.targets:
+        if len(t.axes) == 2 or t.name not in out:
+            continue
+        st = out[t.name]
+        k = 0 if t.axes == ("y",) else 1
+        names = (("x_mm", "vx_mm_s", "ax_mm_s2"), ("y_mm", "vy_mm_s", "ay_mm_s2"))[k]
+        std = np.array(st.std, dtype=np.float64, copy=True)
+        std[k::2] = np.nan
+        out[t.name] = dataclasses.replace(st, **dict.fromkeys(names, float("nan")), std=std)
+    return out

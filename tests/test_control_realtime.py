@@ -70,7 +70,9 @@ class Publisher(threading.Thread):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.stop_ev = threading.Event()
         self.sent_values: list[tuple[float, float]] = []
-        self.sent_ns: list[int] = []  # monotonic time of each valid datagram's send
+        # monotonic time just before each valid datagram's send: a lower bound of its arrival
+        # (a stamp taken after sendto can be late by a descheduling on a loaded machine)
+        self.sent_ns: list[int] = []
         self.pause_ns: tuple[int, int] | None = None
         self.n_valid = self.n_foreign = self.n_malformed = 0
 
@@ -118,8 +120,8 @@ class Publisher(threading.Thread):
             if "floor2" in states:
                 states["floor2"] = State(k, t_s, "floor2", 2.0, 0.0, 20.0, 0.0, a2, 0.0)
             good = self.enc.encode(Feedback(k, k, t_s, states, time.monotonic_ns()))
-            self.sock.sendto(good, self.addr)
             self.sent_ns.append(time.monotonic_ns())
+            self.sock.sendto(good, self.addr)
             self.sent_values.append((a1, a2))
             self.n_valid += 1
             if self.garbage_every and k % self.garbage_every == 0:
@@ -178,6 +180,7 @@ def _live_terms_were_sent(res, pub) -> None:
         assert np.all(d < 1e-9), col
 
 
+@pytest.mark.slow
 def test_stable_run_from_a_240hz_stream() -> None:
     res, pub, motion = _run({"accel": _sine}, RealtimeConfig(timeout_s=0.06, fade_s=0.1))
     _assert_stable(res, motion)
@@ -194,6 +197,7 @@ def test_stable_run_from_a_240hz_stream() -> None:
     assert tm["wall_s"] >= res.wall_s[-1] >= (motion.d_mm.size - 1) * DT
 
 
+@pytest.mark.slow
 def test_pause_engages_watchdog_fades_without_jump_and_recovers() -> None:
     a1, a2 = 400.0, -600.0
     timeout, fade = 0.06, 0.1
@@ -242,6 +246,7 @@ def test_pause_engages_watchdog_fades_without_jump_and_recovers() -> None:
         assert np.all(dv <= bound), (i_floor, float(np.max(dv - bound)))
 
 
+@pytest.mark.slow
 def test_malformed_and_foreign_datagrams_are_ignored_and_counted() -> None:
     res, pub, motion = _run(
         {"accel": _sine, "n_frames": 192, "garbage_every": 6},
@@ -259,6 +264,7 @@ def test_malformed_and_foreign_datagrams_are_ignored_and_counted() -> None:
     assert res.vision["term_a1_mm_s2"][-1] == 0.0
 
 
+@pytest.mark.slow
 def test_stream_without_floor_targets_is_reported() -> None:
     res, _, motion = _run(
         {"accel": _sine, "names": ("ground", "tableX")},
@@ -293,6 +299,7 @@ def test_loopback_scene_publishes_the_plant_outputs() -> None:
         assert r.valid and (r.x_mm, r.vx_mm_s, r.ax_mm_s2) == y.kinematics()[3 * i : 3 * i + 3]
 
 
+@pytest.mark.slow
 def test_cli_loopback_scene_runs_and_writes_contract(tmp_path, capsys) -> None:
     out = tmp_path / "rt"
     argv = ["control", "--listen", f"udp://127.0.0.1:{_free_port()}", "--loopback-scene"]

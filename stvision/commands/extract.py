@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
-from stvision.errors import InputError, UserError
+from stvision.errors import UserError
+from stvision.outputs import OutputError, add_force_argument
+from stvision.validate import arg_float, arg_int
 
 HELP = "extract per-target displacement (mm) time histories from videos"
 DESCRIPTION = """\
@@ -21,11 +23,28 @@ standard deviations). Each target axis is checked against its data; one that fai
 in the summary and keeps its measured positions; valid=1 means measured (or bridged) and
 consistent with the data.
 Displacement is relative to each target's first valid position, or to its mean over --rest.
-The reference target is included (its displacement is a camera-stability check) unless
---no-reference. Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
-Ctrl-C writes what was measured so far and exits with status 130."""
+The reference targets are included (their displacement is a camera-stability check) unless
+--no-reference. Every reference (role: reference) measures the camera's own motion frame by
+frame; when it is significant it is compensated (--camera-motion), reported in the summary and
+the MCAP metadata, and written per frame to <output>.camera_motion.csv.
+Several videos: --out-dir DIR (one DIR/<video>.csv each) and --jobs N.
+Ctrl-C, SIGTERM and SIGHUP write what was measured so far (exit status 130, 143, 129).
+Outputs: an output that is an input, or two outputs naming one file, is refused; an
+existing output needs --force; every file is written to a temporary name and renamed into
+place only when complete (a failed write leaves no partial file and an earlier one intact)."""
 
-__all__ = ["HELP", "DESCRIPTION", "add_arguments", "run", "parse_rest", "extract_one"]
+__all__ = [
+    "HELP",
+    "DESCRIPTION",
+    "TRACK_MODES",
+    "add_arguments",
+    "run",
+    "parse_rest",
+    "extract_one",
+]
+
+#: ``--track`` choice -> tag tracker mode (:func:`stvision.track.make_tracker`)
+TRACK_MODES = {"ecc": "ecc", "roi": "detect", "detect": "full"}
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +63,8 @@ def parse_rest(text: str | None) -> tuple[float, float] | None:
         a, b = (float(x) for x in text.split(":"))
     except ValueError:
         raise UserError(f"--rest must be T0:T1 in seconds (e.g. 0:1.5), got {text!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise UserError(f"--rest window must be finite seconds, got {text!r}")
     if not b > a:
         raise UserError(f"--rest window must have T1 > T0, got {text!r}")
     return (a, b)
@@ -75,21 +96,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PNG",
         help="also plot the time histories (with --out-dir: a switch, DIR/<video>.png)",
     )
-    parser.add_argument("--fps", type=float, help="frame rate: overrides container time stamps")
+    parser.add_argument(
+        "--mcap-images",
+        type=arg_float(0, 1000, unit="frames/s"),
+        default=0.0,
+        metavar="RATE",
+        help="with --mcap: also record RATE frames per second of the video as JPEG "
+        "(foxglove.CompressedImage) with the tracked targets drawn (foxglove.ImageAnnotations), "
+        "to see in Foxglove whether tracking was right (0: none; needs --jobs 1)",
+    )
+    parser.add_argument(
+        "--fps",
+        type=arg_float(0, 1e7, lo_open=True, unit="frames/s"),
+        help="frame rate: overrides container time stamps",
+    )
+    parser.add_argument(
+        "--exposure-ms",
+        type=arg_float(0, 10_000, unit="ms"),
+        default=None,
+        metavar="MS",
+        help="exposure time: time_s is shifted to mid-exposure (stamps taken at the start of "
+        "each exposure unless the camera file's timestamp_at says otherwise); default: the "
+        "camera file's exposure_s, else the stamps are taken as mid-exposure",
+    )
     parser.add_argument(
         "--rest", metavar="T0:T1", help="rest window (s): displacement relative to its mean"
     )
     parser.add_argument("--out-dir", metavar="DIR", help="one result per video in DIR")
     parser.add_argument(
         "--jobs",
-        type=int,
+        type=arg_int(1, 256),
         default=1,
         metavar="N",
         help="parallel processes: several videos at once, or one long video split into N "
         "segments (seekable files, >= 240 frames per segment)",
     )
     parser.add_argument(
-        "--no-reference", action="store_true", help="leave the reference target out of outputs"
+        "--no-reference", action="store_true", help="leave the reference targets out of outputs"
+    )
+    parser.add_argument(
+        "--camera-motion",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="compensate the camera's own motion measured from the references: auto (when "
+        "significant), on (always), off (measure and report only)",
     )
     parser.add_argument(
         "--positions",
@@ -108,10 +158,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also write standard-deviation columns (x_std_mm, y_std_mm, vx_std_mm_s, "
         "vy_std_mm_s, ax_std_mm_s2, ay_std_mm_s2) after valid",
     )
-    parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument(
+        "--track",
+        choices=tuple(TRACK_MODES),
+        default="ecc",
+        help="how tags are followed: ecc (align each tag's image in a window around its "
+        "prediction; default), roi (detect each tag in that window), detect (detect every tag "
+        "in the whole frame, every frame: for footage where tracking cannot help)",
+    )
+    parser.add_argument("--max-frames", type=arg_int(1), metavar="N", help="stop after N frames")
+    add_force_argument(parser)
     parser.add_argument(
         "--check-seconds",
-        type=float,
+        type=arg_float(0, 1e6, unit="s"),
         default=2.0,
         metavar="S",
         help="a target not seen within the first S seconds is an error",
@@ -139,21 +198,65 @@ def _outputs(video: str, args: Any, multi: bool) -> dict[str, Path | None]:
     }
 
 
-def _check_writable(path: Path) -> None:
-    parent = path.parent if str(path.parent) else Path(".")
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise InputError(f"cannot write {path}: folder not writable")
-    if path.exists() and path.is_dir():
-        raise InputError(f"cannot write {path}: it is a folder")
+def check_extract_outputs(
+    videos: list[str],
+    outputs: dict[str, Path | None],
+    *,
+    targets: str | None,
+    camera: str | None,
+    force: bool,
+) -> None:
+    """Refuse, before any work, outputs that are inputs, name one file twice, exist
+    without ``--force`` or cannot be written (:func:`stvision.outputs.check_outputs`).
+
+    Raises
+    ------
+    OutputError
+        Naming the option and the file.
+    """
+    from stvision.outputs import check_outputs
+    from stvision.sinks.plot import check_format
+
+    csv_path = outputs.get("csv")
+    opts = {
+        "-o": csv_path,
+        "--mcap": outputs.get("mcap"),
+        "--plot": outputs.get("plot"),
+        # written when the references measure the camera's motion (_write_camera)
+        "-o (camera motion)": None if csv_path is None else camera_motion_path(csv_path),
+    }
+    check_outputs(opts, inputs=[*videos, targets, camera], force=force)
+    if outputs.get("plot") is not None:
+        check_format(outputs["plot"])
 
 
-def _mcap_sink(path: Path, result: Any, camera: Any, config: Any) -> Any:
+def _mcap_sink(path: Path, result: Any, camera: Any, config: Any, images: Any = None) -> Any:
     from stvision.recording import mcap_metadata
     from stvision.sinks.mcap import McapSink
 
     meta = mcap_metadata(config, camera, geometry=result.metadata)
     meta["estimator"] = result.estimator_metadata()  # the self-checks per target axis
-    return McapSink(path, result.names, metadata=meta)
+    sink = McapSink(path, result.names, metadata=meta, positions=True)
+    if images is not None:
+        sink.attach_images(images)
+    return sink
+
+
+class _Tapped:
+    """A source whose frames are offered to a :class:`~stvision.sinks.images.FrameImages`
+    (spooled until the recording writes their frame) as they pass."""
+
+    def __init__(self, source: Any, images: Any) -> None:
+        self.source, self.images = source, images
+
+    @property
+    def problems(self) -> list[str]:
+        return list(getattr(self.source, "problems", []) or [])
+
+    def __iter__(self) -> Any:
+        for frame in self.source:
+            self.images.offer(frame)
+            yield frame
 
 
 def extract_one(
@@ -172,8 +275,17 @@ def extract_one(
     progress: bool = False,
     jobs: int = 1,
     std: bool = False,
+    force: bool = False,
+    track: str = "ecc",
+    exposure_ms: float | None = None,
+    mcap_images_hz: float = 0.0,
+    camera_motion: str = "auto",
 ) -> tuple[str, int]:
     """Extract one video; returns ``(summary text, exit status)`` (130 when interrupted).
+
+    Outputs are checked before any work (``force``: existing ones may be replaced) and
+    written under temporary names renamed into place once complete (:mod:`stvision.outputs`).
+    ``track`` is a ``--track`` choice (:data:`TRACK_MODES`).
 
     Raises
     ------
@@ -184,11 +296,13 @@ def extract_one(
     from stvision.pipeline import ExtractOptions, run_offline
     from stvision.sinks.csv import CsvSink
     from stvision.sinks.plot import PlotSink
-    from stvision.sources import open_source
+    from stvision.sources import exposure_shift, open_source
     from stvision.targets import load_targets
 
     config = load_targets(targets)
     cam = CameraModel.load(camera) if camera else None
+    # time_s at mid-exposure: the shift from the exposure (--exposure-ms or the camera file)
+    exposure = exposure_shift(cam, exposure_ms, camera_path=str(camera))
     if cam is None and config.reference is not None:
         raise UserError(
             f"{targets} has a reference tag: give --camera (or use scale_mm_per_px without a "
@@ -197,9 +311,7 @@ def extract_one(
     # without --camera, stvision.geometry warns that distortion is ignored
     if cam is not None and config.reference is None:
         log.info("no reference tag: using scale_mm_per_px on undistorted pixels")
-    for p in outputs.values():
-        if p is not None:
-            _check_writable(p)
+    check_extract_outputs([video], outputs, targets=targets, camera=camera, force=force)
     from stvision.track import make_tracker
 
     opts = ExtractOptions(
@@ -209,20 +321,43 @@ def extract_one(
         estimate=estimate,
         positions=positions,
         max_frames=max_frames,
+        camera_motion=camera_motion,
     )
 
+    images = None
+    if mcap_images_hz and outputs.get("mcap") is not None:
+        if jobs > 1:
+            raise UserError("--mcap-images needs --jobs 1 (frames are imaged as they are read)")
+        from stvision.sinks.images import FrameImages
+
+        images = FrameImages(mcap_images_hz, config.names, [], spool=True)
+
     def make_sinks(result: Any) -> list[Any]:
-        sinks: list[Any] = [CsvSink(outputs["csv"], result.names, std=std)]
-        if outputs.get("mcap") is not None:
-            sinks.append(_mcap_sink(outputs["mcap"], result, cam, config))
-        if outputs.get("plot") is not None:
-            sinks.append(PlotSink(outputs["plot"], result.names, title=Path(video).name))
+        sinks: list[Any] = []
+        try:
+            sinks.append(CsvSink(outputs["csv"], result.names, std=std))
+            if outputs.get("mcap") is not None:
+                sinks.append(_mcap_sink(outputs["mcap"], result, cam, config, images))
+            if outputs.get("plot") is not None:
+                ref = config.reference.name if config.reference is not None else None
+                sinks.append(
+                    PlotSink(outputs["plot"], result.names, title=Path(video).name, reference=ref)
+                )
+        except BaseException:
+            for s in sinks:
+                s.abort()
+            raise
         return sinks
 
+    topts = {"mode": TRACK_MODES[track]}
     if jobs > 1 and Path(video).is_file():
-        return _extract_segments(video, config, cam, opts, make_sinks, outputs, fps, jobs, progress)
-    with open_source(video, fps=fps, grey=True) as src:
-        tracker = make_tracker(config, camera=cam)
+        text, code = _extract_segments(
+            video, config, cam, opts, make_sinks, outputs, fps, jobs, progress, topts,
+            exposure.shift_s,
+        )  # fmt: skip
+        return text + "\n  " + exposure.note(), code
+    with open_source(video, fps=fps, grey=True, t_offset_s=exposure.shift_s) as src:
+        tracker = make_tracker(config, camera=cam, **topts)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -237,7 +372,7 @@ def extract_one(
             )
         try:
             result = run_offline(
-                src,
+                src if images is None else _Tapped(src, images),
                 tracker,
                 config,
                 cam,
@@ -249,10 +384,30 @@ def extract_one(
         finally:
             if bar is not None:
                 bar.close()
+            if images is not None:
+                images.discard()
     text = result.summary_text()
-    written = ", ".join(str(p) for p in outputs.values() if p is not None)
-    text += f"\n  wrote {written}"
+    if images is not None:
+        text += f"\n  MCAP images: {images.emitted} frames at {mcap_images_hz:g} per second"
+    written = ", ".join(str(p) for p in [*outputs.values(), _write_camera(result, outputs)] if p)
+    text += f"\n  {exposure.note()}\n  wrote {written}"
     return text, (130 if result.interrupted else 0)
+
+
+def camera_motion_path(csv_path: Path) -> Path:
+    """``<csv stem>.camera_motion.csv`` beside the result CSV."""
+    return csv_path.with_name(csv_path.stem + ".camera_motion.csv")
+
+
+def _write_camera(result: Any, outputs: dict[str, Path | None]) -> Path | None:
+    """``<csv stem>.camera_motion.csv`` beside the result: the camera's measured motion."""
+    cm = getattr(result, "camera_motion", None)
+    csv_path = outputs.get("csv")
+    if cm is None or csv_path is None:
+        return None
+    path = camera_motion_path(csv_path)
+    cm.write_csv(path, result.frame)
+    return path
 
 
 def _extract_segments(
@@ -265,6 +420,8 @@ def _extract_segments(
     fps: float | None,
     jobs: int,
     progress: bool,
+    tracker_options: dict[str, Any],
+    t_offset_s: float = 0.0,
 ) -> tuple[str, int]:
     """One video split into ``jobs`` segments tracked in parallel processes."""
     from stvision.pipeline import run_offline_segments
@@ -287,12 +444,16 @@ def _extract_segments(
             options=opts,
             sinks=make_sinks,
             progress=bar.update if bar is not None else None,
+            tracker_options=tracker_options,
+            t_offset_s=t_offset_s,
         )
     finally:
         if bar is not None:
             bar.close()
     text = result.summary_text()
-    text += "\n  wrote " + ", ".join(str(p) for p in outputs.values() if p is not None)
+    text += "\n  wrote " + ", ".join(
+        str(p) for p in [*outputs.values(), _write_camera(result, outputs)] if p
+    )
     return text, (130 if result.interrupted else 0)
 
 
@@ -329,13 +490,24 @@ def run(args: argparse.Namespace) -> int:
             raise UserError("-o and --out-dir exclude each other")
         if args.mcap or args.plot:
             raise UserError("with --out-dir, --mcap and --plot are switches (no file name)")
-        Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+        if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
+            raise OutputError(f"--out-dir {args.out_dir}: exists and is not a folder")
+        try:
+            Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(
+                f"--out-dir {args.out_dir}: cannot create it ({exc.strerror})"
+            ) from None  # noqa: E501
         stems = [Path(v.rstrip("/")).stem for v in videos]
         dup = {s for s in stems if stems.count(s) > 1}
         if dup:
             raise UserError(f"videos with the same name would overwrite each other: {sorted(dup)}")
     if args.jobs < 1:
         raise UserError("--jobs must be >= 1")
+    if args.mcap_images < 0:
+        raise UserError(f"--mcap-images must be >= 0 (frames/s), got {args.mcap_images}")
+    if args.mcap_images and args.mcap is None:
+        raise UserError("--mcap-images needs --mcap")
     if args.fps is not None and not args.fps > 0:
         raise UserError(f"--fps must be > 0, got {args.fps}")
     kwargs = dict(
@@ -349,7 +521,21 @@ def run(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
         std=args.std,
+        force=args.force,
+        track=args.track,
+        exposure_ms=args.exposure_ms,
+        mcap_images_hz=args.mcap_images,
+        camera_motion=args.camera_motion,
     )
+    # every output of every video is checked before the first one starts
+    for v in videos:
+        check_extract_outputs(
+            videos,
+            _outputs(v, args, multi),
+            targets=args.targets,
+            camera=args.camera,
+            force=args.force,
+        )
     tty = sys.stderr.isatty()
     if not multi or (args.jobs == 1 and len(videos) == 1):
         outs = _outputs(videos[0], args, multi)

@@ -55,6 +55,8 @@ class ExtractResult:
     source_name: str = ""
     observation_store: ObservationStore | None = None
     checks: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    #: the camera's measured motion (:class:`stvision.camera_motion.CameraMotion`), or None
+    camera_motion: Any = None
 
     @property
     def n_frames(self) -> int:
@@ -116,6 +118,7 @@ class ExtractResult:
             "rate_fps": rate,
             "interrupted": self.interrupted,
             "geometry": self.metadata.get("geometry_mode", ""),
+            "camera_motion": self.metadata.get("camera_motion", ""),
             "estimated": self.estimated,
             "checks": {n: [dict(a) for a in axes] for n, axes in self.checks.items()},
             "problems": list(self.problems),
@@ -168,6 +171,8 @@ class ExtractResult:
                 + (f", lost {d['lost_frames']} frames: {txt}" if spans else "")
             )
         lines += self._checks_lines()
+        if s["camera_motion"]:
+            lines.append(f"  {s['camera_motion']}")
         for p in s["problems"]:
             lines.append(f"  warning: {p}")
         return "\n".join(lines)

@@ -14,16 +14,18 @@ Columns (:data:`stvision.records.RESULT_COLUMNS`)::
 - With ``std=True`` (``stvision extract --std``) the columns :data:`STD_COLUMNS` follow
   ``valid``: the standard deviations of ``x_mm .. ay_mm_s2`` (the same as the MCAP
   recording's), an empty cell where not known.
+- ``target``: the name from the targets file, quoted (RFC 4180) when it holds a comma or
+  a quote.
 - Rows follow the targets file's order within a frame. The reference target is included
   by default (like ``truth.csv``): its displacement should stay near 0 and so checks the
   camera's stability; the pipeline can leave it out.
 
-Rows are written as they arrive and flushed every ``flush_every`` frames and on close.
+Rows are written as they arrive (to a temporary file in the same folder) and flushed every
+``flush_every`` frames; ``close`` fsyncs and renames it into place (:mod:`stvision.outputs`).
 """
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -31,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from stvision.outputs import AtomicFile
 from stvision.records import RESULT_COLUMNS, Feedback, Observation
 
-__all__ = ["CsvSink", "COLUMNS", "STD_COLUMNS", "read_result_csv"]
+__all__ = ["CsvSink", "COLUMNS", "STD_COLUMNS", "read_result_csv", "csv_field"]
 
 COLUMNS = RESULT_COLUMNS
 #: The optional standard-deviation columns, in the order of :attr:`State.std`.
@@ -46,6 +49,15 @@ STD_COLUMNS = (
     "ay_std_mm_s2",
 )
 _STD_FORMATS = (".4g",) * 6  # four significant digits
+
+
+def csv_field(text: str) -> str:
+    """``text`` as one CSV field (RFC 4180): quoted, with doubled quotes, when it holds a
+    comma, a quote or a line break; as it is otherwise (so :func:`read_result_csv` and any
+    CSV reader read back the same string)."""
+    if any(c in text for c in ',"\r\n'):
+        return '"' + text.replace('"', '""') + '"'
+    return text
 
 
 def _num(x: float, fmt: str) -> str:
@@ -65,7 +77,9 @@ class CsvSink:
     Parameters
     ----------
     path : str or Path
-        Output CSV (created or truncated; parent folders are created).
+        Output CSV (parent folders are created). Written to a temporary name in the same
+        folder and renamed over ``path`` by :meth:`close`; :meth:`abort` (or a failed
+        write) removes it and leaves an earlier file untouched.
     target_names : sequence of str, optional
         Targets to write, in this order; None: every state of each feedback, in its order.
     flush_every : int
@@ -86,9 +100,8 @@ class CsvSink:
         std: bool = False,
     ) -> None:
         self.path = Path(path)
-        if self.path.parent and not self.path.parent.exists():
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: io.TextIOWrapper | None = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115
+        # written under a temporary name, renamed into place by close() (stvision.outputs)
+        self._f: AtomicFile | None = AtomicFile(self.path, "w", newline="", encoding="utf-8")
         self.std = bool(std)
         self._f.write(",".join(COLUMNS + (STD_COLUMNS if self.std else ())) + "\n")
         self.names = list(target_names) if target_names is not None else None
@@ -110,7 +123,7 @@ class CsvSink:
                 continue
             t = s.t_s if math.isfinite(s.t_s) else feedback.t_s
             lines.append(
-                f"{int(s.frame)},{_num(t, '.6f')},{name},{_num(s.x_mm, '.6f')},"
+                f"{int(s.frame)},{_num(t, '.6f')},{csv_field(name)},{_num(s.x_mm, '.6f')},"
                 f"{_num(s.y_mm, '.6f')},{_num(s.vx_mm_s, '.5f')},{_num(s.vy_mm_s, '.5f')},"
                 f"{_num(s.ax_mm_s2, '.4f')},{_num(s.ay_mm_s2, '.4f')},{1 if s.valid else 0}"
                 + (_std_cells(s.std) if self.std else "")
@@ -127,17 +140,31 @@ class CsvSink:
             self._f.flush()
 
     def close(self) -> None:
-        """Flush and close; idempotent."""
+        """Flush, fsync and rename the file into place; idempotent.
+
+        Raises
+        ------
+        OutputError
+            It could not be written whole (the temporary is removed, an earlier file kept).
+        """
         if self._f is not None:
-            self._f.flush()
-            self._f.close()
-            self._f = None
+            f, self._f = self._f, None
+            f.commit()
+
+    def abort(self) -> None:
+        """Discard what was written (an earlier file at ``path`` is untouched)."""
+        if self._f is not None:
+            f, self._f = self._f, None
+            f.abort()
 
     def __enter__(self) -> CsvSink:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 def read_result_csv(path: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:
