@@ -84,8 +84,10 @@ def test_band_axes_y_tracks_y_against_truth():
     assert "tracked along y only (x empty)" in " ".join(tracker_notes(trk))
 
 
-def test_axes_y_output_has_x_empty(tmp_path):
-    """End to end: the result CSV has y and no x for a one-axis target."""
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_axes_y_output_has_x_empty(tmp_path, capsys):
+    """End to end: the result CSV has y and no x for a one-axis target; the untracked
+    axis (exactly constant) gives no numerical warning and is not counted as checked."""
     import csv
 
     import cv2
@@ -109,6 +111,9 @@ def test_axes_y_output_has_x_empty(tmp_path):
     y = np.array([float(r["y_mm"]) for r in rows])
     truth = -0.3 * np.sin(np.arange(12))  # image-down is -y
     np.testing.assert_allclose(y - y[0], truth - truth[0], atol=0.03)
+    cap = capsys.readouterr()
+    text = cap.out + cap.err
+    assert "estimator checks: 1 of 1 target axes" in text and "p.x" not in text
 
 
 def test_edge_sliding_detected_and_flagged():

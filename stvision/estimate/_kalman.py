@@ -49,6 +49,12 @@ __all__ = [
 ]
 
 LOG2PI = float(np.log(2.0 * np.pi))
+#: The smallest concentrated scale (a variance factor: the fitted noise at least a
+#: thousandth of the nominal one). The data cannot say more: where the innovations vanish
+#: (an exactly constant axis) the ML scale goes to 0, and at a scale of 1e-300 the
+#: innovation variances come out of the cancellation of the prior's (about -1e-15 mm^2:
+#: negative, the log-likelihood and the checks NaN).
+SCALE_MIN = 1e-6
 
 
 @dataclass
@@ -78,14 +84,14 @@ class ForwardPass:
         return -0.5 * (self.sum_logS + self.sum_nis + self.m * LOG2PI)
 
     def concentrated(self) -> tuple[np.ndarray, np.ndarray]:
-        """Profile log-likelihood and ML scale ``c`` when all of R, Q, P0 scale with ``c``.
+        """Profile log-likelihood and ML scale ``c`` when all of R, Q, P0 scale with ``c``
+        (at least :data:`SCALE_MIN`).
 
         Returns ``(loglik, c)``, each ``(B,)``.
         """
         m = np.maximum(self.m, 1)
-        c = self.sum_nis / m
-        c = np.maximum(c, 1e-300)
-        ll = -0.5 * (self.sum_logS + m * np.log(c) + m + m * LOG2PI)
+        c = np.maximum(self.sum_nis / m, SCALE_MIN)  # see SCALE_MIN
+        ll = -0.5 * (self.sum_logS + m * np.log(c) + self.sum_nis / c + m * LOG2PI)
         return ll, c
 
 

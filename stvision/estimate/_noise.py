@@ -46,6 +46,7 @@ from scipy import stats
 
 from stvision.estimate._checks import PREDICTABLE_MAX, WHITE_P
 from stvision.estimate._kalman import (
+    SCALE_MIN,
     Columns,
     KalmanProblem,
     StepTable,
@@ -470,10 +471,12 @@ def refit_noise(
         fit.better & which,
         np.where(which, fit.scale_white, other.scale_white),
     )
+    # the refit's scale multiplies the first fit's: the product at least SCALE_MIN
+    floor = SCALE_MIN / np.asarray(fm.choice.r_scale, dtype=float)
     final = [
-        Candidate(b, x_.level, x_.phi, x_.white, float(fit.scale[b]))
+        Candidate(b, x_.level, x_.phi, x_.white, max(float(fit.scale[b]), floor[b]))
         if fit.better[b]
-        else Candidate(b, 1.0, 0.0, 1.0, float(fit.scale_white[b]))
+        else Candidate(b, 1.0, 0.0, 1.0, max(float(fit.scale_white[b]), floor[b]))
         for b, x_ in enumerate(fit.chosen)
     ]
     problem = augmented(base, rec2, s_k, final)

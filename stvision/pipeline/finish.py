@@ -32,7 +32,12 @@ from stvision.pipeline.camera import compensation, measure_camera_motion
 from stvision.pipeline.options import ExtractOptions
 from stvision.pipeline.result import ExtractResult
 from stvision.pipeline.store import ObservationStore
-from stvision.targets import TargetsConfig, blank_untracked_axes, blank_untracked_state
+from stvision.targets import (
+    TargetsConfig,
+    blank_untracked_axes,
+    blank_untracked_state,
+    tracked_axes,
+)
 from stvision.track.sizes import size_consistency
 
 __all__ = [
@@ -47,6 +52,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: The checks record of an axis a one-axis target is not tracked along.
+NOT_TRACKED = {"passed": None, "reason": "not tracked", "fallback": "", "warning": ""}
 
 #: Called once the geometry and the estimates are known; returns the sinks to write to.
 SinkFactory = Callable[[ExtractResult], Sequence[Any]]
@@ -234,6 +242,7 @@ def estimate_arrays(
     trust_sigma: bool = False,
     workers: int | None = None,
     names: Sequence[str] | None = None,
+    tracked: np.ndarray | None = None,
     **kwargs: Any,
 ) -> tuple[dict[str, np.ndarray], bool, dict[str, list[dict[str, Any]]]]:
     """Estimate states for T targets from measured displacement arrays.
@@ -256,6 +265,10 @@ def estimate_arrays(
         noise (default False: they are relative weights whose scale the estimator fits).
     names : sequence of str, optional
         The T targets' names, for the diagnostics (logged once for all targets).
+    tracked : (T, 2) bool, optional
+        The axes each target is tracked along (:func:`stvision.targets.tracked_axes`;
+        default all): an untracked one's checks are "not tracked" and leave the rows'
+        validity alone.
     **kwargs
         Passed to :func:`stvision.estimate.smooth`.
 
@@ -289,8 +302,9 @@ def estimate_arrays(
     for j, res in results.items():
         ev = np.all(np.asarray(res.valid, bool).reshape(N, -1), axis=1)
         # consistent with the data: no axis failed its checks with its estimate kept
+        axes_j = np.ones(2, dtype=bool) if tracked is None else np.asarray(tracked[j], bool)
         kept_failed = res.checks is not None and bool(
-            np.any(~np.asarray(res.checks.passed, bool) & (res.checks.fallback == ""))
+            np.any(~np.asarray(res.checks.passed, bool) & (res.checks.fallback == "") & axes_j)
         )
         xs, vs, as_ = (
             np.asarray(a, float).reshape(N, 2) for a in (res.x_mm, res.v_mm_s, res.a_mm_s2)
@@ -314,6 +328,10 @@ def estimate_arrays(
         st["valid"][:, j] = used[j] & ev & (not kept_failed)
     label = (lambda j: names[j]) if names is not None else (lambda j: f"target {j}")
     checks = {label(j): axes for j, axes in target_checks(results).items()}
+    for j in range(T if tracked is not None else 0):
+        for d in np.flatnonzero(~np.asarray(tracked[j], bool)):
+            if label(j) in checks:
+                checks[label(j)][d] = dict(NOT_TRACKED)
     return st, bool(results), checks
 
 
@@ -403,6 +421,7 @@ def finish(
         positions=opt.positions,
         estimate=opt.estimate,
         names=store.names,
+        tracked=tracked_axes(config, store.names),
         **opt.estimator_kwargs,
     )
     t_est = time.perf_counter() - te

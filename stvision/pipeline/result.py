@@ -187,8 +187,9 @@ class ExtractResult:
             for d, a in enumerate(ax)
         ]
         failed = [(k, a) for k, a in axes if a.get("passed") is False]
+        checked = [k for k, a in axes if a.get("passed") is not None]
         lines = [
-            f"  estimator checks: {len(axes) - len(failed)} of {len(axes)} target axes "
+            f"  estimator checks: {len(checked) - len(failed)} of {len(checked)} target axes "
             "consistent with their data"
         ]
         for k, a in failed:
