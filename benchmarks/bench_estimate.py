@@ -41,7 +41,14 @@ seeds ours <= anchor/2; ``pass`` = RMS ours <= RMS anchor / 2): one draw moves a
 by several percent, enough to flip a verdict near the target. The other rows use one
 draw and say so ("seed 1").
 
-``python -m benchmarks.bench_estimate [--quick] [--seeds N]`` prints the table.
+Realistic inputs (:mod:`benchmarks.estimate_cases`, listed last): end to end from rendered
+video (clean, hard and mp4v-compressed scenes, the Butterworth anchor on the same run's
+measured positions), a vibration scene of small high-frequency motion (the measured
+positions as anchor) and the recorded building video against independent dot centroids
+(skipped without the shared datasets).
+
+``python -m benchmarks.bench_estimate [--quick] [--seeds N] [--cases]`` prints the table
+(``--cases``: the realistic inputs only).
 """
 
 from __future__ import annotations
@@ -437,7 +444,7 @@ def _band_row(qty: str, case: str, err_ours, err_oracle, t) -> dict:
     }
 
 
-def run(quick: bool = False, n_seeds: int | None = None) -> list[dict]:
+def run(quick: bool = False, n_seeds: int | None = None, cases_only: bool = False) -> list[dict]:
     """Run the benchmark; rows per (fps, noise, signal, quantity) and for fusion and speed.
 
     The 120 fps accuracy rows are the multi-seed ones of :func:`seed_rows` (``n_seeds``
@@ -447,8 +454,12 @@ def run(quick: bool = False, n_seeds: int | None = None) -> list[dict]:
     speed rows. The seed-1 figures of the 120 fps cases are kept in the multi-seed rows
     (``ours_seed1``, ``anchor_seed1``; not printed) for comparison with earlier runs.
     """
+    from benchmarks import estimate_cases
     from stvision.estimate import fuse, smooth
     from stvision.synth.accelerometer import simulate_accelerometer
+
+    if cases_only:
+        return estimate_cases.rows(quick)
 
     fps_list = (120, 240) if quick else (60, 120, 240)
     truth, (tf, fine) = scene_truth(fps_list)
@@ -602,7 +613,7 @@ def run(quick: bool = False, n_seeds: int | None = None) -> list[dict]:
             "pass": bool(np.median(speeds) < 50.0),
         }
     )
-    return rows
+    return rows + estimate_cases.rows(quick)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -618,11 +629,12 @@ def main(argv: list[str] | None = None) -> int:
         help=f"noise seeds of the 120 fps accuracy rows (default {SEEDS_QUICK} quick, "
         f"{SEEDS_FULL} full)",
     )
+    ap.add_argument("--cases", action="store_true", help="the realistic inputs only")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     if args.seeds is not None and args.seeds < 1:
         ap.error("--seeds must be >= 1")
-    rows = run(quick=args.quick, n_seeds=args.seeds)
-    cols = ["metric", "ours", "online", "anchor", "anchor_half", "wiener", "oracle"]
+    rows = run(quick=args.quick, n_seeds=args.seeds, cases_only=args.cases)
+    cols = ["metric", "ours", "online", "anchor", "anchor_half", "wiener", "oracle", "ratio"]
     cols += ["smoother", "us_per_step", "model", "target", "pass"]
     heads = [{"anchor_half": "anchor/2"}.get(c, c) for c in cols]
     w = [

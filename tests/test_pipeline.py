@@ -7,6 +7,7 @@ measured displacement must come back exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -18,7 +19,7 @@ from stvision.errors import InputError
 from stvision.geometry import order_corners, tag_object_points
 from stvision.pipeline import ExtractOptions, LivePipeline, lost_spans, run_offline
 from stvision.records import Frame, Observation
-from stvision.sinks.csv import CsvSink, read_result_csv
+from stvision.sinks.csv import STD_COLUMNS, CsvSink, read_result_csv
 from stvision.sinks.plot import PlotSink, invalid_spans
 from stvision.targets import parse_targets
 
@@ -445,3 +446,44 @@ def test_smoothing_workers_run_one_blas_thread():
     with ProcessPoolExecutor(1, mp_context=ctx, initializer=one_blas_thread) as pool:
         threads = pool.submit(_blas_threads).result()
     assert len(threads) >= 1 and all(n == 1 for n in threads)
+
+
+class _ScatteredAxis(FakeTracker):
+    """The dot's image row scatters 30x more than its stated covariance says."""
+
+    def track(self, frame: Frame) -> list[Observation]:
+        out = []
+        for o in super().track(frame):
+            if o.target == "dot" and o.valid:
+                o = dataclasses.replace(o, v_px=o.v_px + self.rng.normal(0, 0.3))
+            out.append(o)
+        return out
+
+
+@pytest.mark.slow
+def test_failed_axis_named_in_summary_csv_and_metadata(tmp_path):
+    """An axis inconsistent with its stated noise fails its checks: the summary names it
+    with the reason, its output is the measured positions (rows valid: consistent with
+    the data), the MCAP metadata record lists it, and --std columns are written."""
+    cfg = config()
+    out = tmp_path / "r.csv"
+    res = run_offline(
+        frames(200),
+        _ScatteredAxis(cfg, noise_px=0.01, seed=3),
+        cfg,
+        CAM,
+        sinks=lambda r: [CsvSink(out, r.names, std=True)],
+    )
+    failed = [k for k, _ in res.failed_axes()]
+    assert failed == ["dot.y"], failed
+    text = res.summary_text()
+    assert "FAILED dot.y:" in text and "output: measured positions" in text
+    meta = res.estimator_metadata()
+    assert meta["failed"] == "dot.y" and '"passed": false' in meta["dot.y"]
+    j = res.names.index("dot")
+    np.testing.assert_array_equal(res.state["y_mm"][:, j], res.measured_mm[:, j, 1])
+    header = out.read_text().splitlines()[0].split(",")
+    assert header[-7:] == ["valid", *STD_COLUMNS]
+    d = read_result_csv(out)
+    assert np.all(d["dot"]["valid"])  # the measured positions are consistent with the data
+    assert np.all(d["table"]["valid"])
