@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 
 import numpy as np
@@ -54,10 +56,11 @@ def test_end_to_end_against_truth(scene, tmp_path, capsys):
     from stvision.recording import read_recording
 
     out = tmp_path / "r.csv"
-    code = main(args(scene, out, "--plot", "--mcap"))
+    code = main(args(scene, out, "--plot", "--mcap", "--std"))
     text = capsys.readouterr().out
     assert code == 0
     assert "tracked 100.00 %" in text and "frames/s" in text
+    assert re.search(r"estimator checks: \d of 8 target axes consistent with their data", text)
     res, tru = read_result_csv(out), read_result_csv(scene / "truth.csv")
     assert set(res) == set(tru)  # reference included, like truth.csv
     for name in ("table", "floor1", "floor2"):
@@ -79,6 +82,18 @@ def test_end_to_end_against_truth(scene, tmp_path, capsys):
     assert per["/stvision-view/positions"] == 30
     assert rec.metadata["geometry"]["geometry_mode"] == "reference"
     assert "camera" in rec.metadata and "targets" in rec.metadata
+    # the self-checks per target axis, as in the summary
+    est = rec.metadata["estimator"]
+    assert est["estimated"] == "true"
+    assert {f"{n}.{a}" for n in tru for a in "xy"} <= set(est)
+    failed = {k for k in est["failed"].split(", ") if k}
+    assert failed == set(re.findall(r"FAILED (\S+):", text))
+    assert all(json.loads(est[k])["passed"] is (k not in failed) for k in est if "." in k)
+    # --std: the standard deviations follow valid
+    header = out.read_text().splitlines()[0].split(",")
+    assert header[header.index("valid") + 1 :] == [
+        "x_std_mm", "y_std_mm", "vx_std_mm_s", "vy_std_mm_s", "ax_std_mm_s2", "ay_std_mm_s2"
+    ]  # fmt: skip
 
 
 @pytest.mark.slow
