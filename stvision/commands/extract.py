@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from stvision.cli_options import deprecated_alias
 from stvision.errors import UserError
 from stvision.outputs import OutputError, add_force_argument
 from stvision.validate import arg_float, arg_int
@@ -22,7 +23,7 @@ frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid (and with 
 standard deviations). Each target axis is checked against its data; one that fails is named
 in the summary and keeps its measured positions; valid=1 means measured (or bridged) and
 consistent with the data.
-Displacement is relative to each target's first valid position, or to its mean over --rest.
+Displacement is relative to each target's first valid position, or to its mean over --rest-s.
 The reference targets are included (their displacement is a camera-stability check) unless
 --no-reference. Every reference (role: reference) measures the camera's own motion frame by
 frame; when it is significant it is compensated (--camera-motion), reported in the summary and
@@ -62,11 +63,11 @@ def parse_rest(text: str | None) -> tuple[float, float] | None:
     try:
         a, b = (float(x) for x in text.split(":"))
     except ValueError:
-        raise UserError(f"--rest must be T0:T1 in seconds (e.g. 0:1.5), got {text!r}") from None
+        raise UserError(f"--rest-s must be T0:T1 in seconds (e.g. 0:1.5), got {text!r}") from None
     if not (math.isfinite(a) and math.isfinite(b)):
-        raise UserError(f"--rest window must be finite seconds, got {text!r}")
+        raise UserError(f"--rest-s window must be finite seconds, got {text!r}")
     if not b > a:
-        raise UserError(f"--rest window must have T1 > T0, got {text!r}")
+        raise UserError(f"--rest-s window must have T1 > T0, got {text!r}")
     return (a, b)
 
 
@@ -109,6 +110,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fps",
         type=arg_float(0, 1e7, lo_open=True, unit="frames/s"),
         help="frame rate: overrides container time stamps",
+        metavar="FPS",
     )
     parser.add_argument(
         "--exposure-ms",
@@ -120,9 +122,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "camera file's exposure_s, else the stamps are taken as mid-exposure",
     )
     parser.add_argument(
-        "--rest", metavar="T0:T1", help="rest window (s): displacement relative to its mean"
+        "--rest-s",
+        dest="rest",
+        metavar="T0:T1",
+        help="rest window (s): displacement relative to its mean",
     )
-    parser.add_argument("--out-dir", metavar="DIR", help="one result per video in DIR")
+    deprecated_alias(parser, "--rest", "--rest-s")
+    parser.add_argument(
+        "--out-dir",
+        metavar="DIR",
+        help="one result per video in DIR, with DIR/manifest.json: a re-run skips the videos "
+        "done and retries the others",
+    )
+    parser.add_argument(
+        "--cluster",
+        metavar="tcp://HOST:PORT",
+        help="with --out-dir: run the videos on this Dask scheduler's workers (needs the "
+        "'distributed' package; the workers must see the files at the same paths; see "
+        "docs/campaigns.md)",
+    )
+    parser.add_argument(
+        "--cluster-timeout-s",
+        type=arg_float(0, 3600, lo_open=True, unit="s"),
+        default=10.0,
+        metavar="S",
+        help="how long to wait for the --cluster scheduler to answer",
+    )
     parser.add_argument(
         "--jobs",
         type=arg_int(1, 256),
@@ -167,14 +192,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "in the whole frame, every frame: for footage where tracking cannot help)",
     )
     parser.add_argument("--max-frames", type=arg_int(1), metavar="N", help="stop after N frames")
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (shown on a terminal)"
+    )
     add_force_argument(parser)
     parser.add_argument(
-        "--check-seconds",
+        "--check-s",
+        dest="check_seconds",
         type=arg_float(0, 1e6, unit="s"),
         default=2.0,
         metavar="S",
         help="a target not seen within the first S seconds is an error",
     )
+    deprecated_alias(parser, "--check-seconds", "--check-s")
 
 
 def _outputs(video: str, args: Any, multi: bool) -> dict[str, Path | None]:
@@ -466,7 +496,10 @@ def _worker(video: str, kwargs: dict[str, Any]) -> tuple[str, int, str]:
         cv2.setNumThreads(1)
     except Exception:  # pragma: no cover
         pass
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    import threading
+
+    if threading.current_thread() is threading.main_thread():  # (a Dask worker's thread)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         text, code = extract_one(video, **kwargs)
         return video, code, text
@@ -483,11 +516,15 @@ def run(args: argparse.Namespace) -> int:
     if not multi:
         if len(videos) > 1:
             raise UserError("several videos need --out-dir DIR (one result per video)")
+        if args.cluster:
+            raise UserError("--cluster needs --out-dir DIR (the campaign's folder)")
         if not args.output:
             raise UserError("give -o result.csv (or --out-dir DIR)")
     else:
         if args.output:
             raise UserError("-o and --out-dir exclude each other")
+        if args.cluster and args.mcap_images:
+            raise UserError("--mcap-images needs --jobs 1 without --cluster")
         if args.mcap or args.plot:
             raise UserError("with --out-dir, --mcap and --plot are switches (no file name)")
         if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
@@ -527,49 +564,16 @@ def run(args: argparse.Namespace) -> int:
         mcap_images_hz=args.mcap_images,
         camera_motion=args.camera_motion,
     )
-    # every output of every video is checked before the first one starts
-    for v in videos:
-        check_extract_outputs(
-            videos,
-            _outputs(v, args, multi),
-            targets=args.targets,
-            camera=args.camera,
-            force=args.force,
-        )
-    tty = sys.stderr.isatty()
-    if not multi or (args.jobs == 1 and len(videos) == 1):
+    tty = sys.stderr.isatty() and not args.no_progress
+    if not multi:
         outs = _outputs(videos[0], args, multi)
+        check_extract_outputs(
+            videos, outs, targets=args.targets, camera=args.camera, force=args.force
+        )
         # one video: --jobs N splits it into N segments tracked in parallel
         text, code = extract_one(videos[0], outputs=outs, progress=tty, jobs=args.jobs, **kwargs)
         print(text)
         return code
-    # several videos: in parallel processes (or one after another with --jobs 1)
-    worst = 0
-    jobs = [(v, {**kwargs, "outputs": _outputs(v, args, True), "progress": False}) for v in videos]
-    if args.jobs == 1:
-        results = (_worker(v, kw) for v, kw in jobs)
-        for video, code, text in results:
-            print(text if code in (0, 130) else f"{video}: {text}")
-            worst = max(worst, code)
-        return worst
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from stvision.commands._campaign import run_campaign
 
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(args.jobs, len(videos)), mp_context=ctx) as ex:
-        futs = {ex.submit(_worker, v, kw): v for v, kw in jobs}
-        try:
-            for fut in as_completed(futs):
-                video, code, text = fut.result()
-                print(text if code in (0, 130) else f"{video}: {text}", flush=True)
-                worst = max(worst, code)
-        except KeyboardInterrupt:
-            # workers got the signal too: each writes what it measured; wait for them
-            for fut in futs:
-                try:
-                    video, code, text = fut.result()
-                    print(text, flush=True)
-                except Exception:  # pragma: no cover
-                    pass
-            return 130
-    return worst
+    return run_campaign(args, videos, kwargs, tty)
