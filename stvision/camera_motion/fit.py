@@ -380,9 +380,7 @@ def inconsistent_references(
 CONSISTENCY_WINDOW = 30
 
 
-def _worst_window(
-    ra: np.ndarray, rb: np.ndarray, gain: float, floor: float
-) -> tuple[float, float]:
+def _worst_window(ra: np.ndarray, rb: np.ndarray, gain: float, floor: float) -> tuple[float, float]:
     """The window of ``ra``/``rb`` (shifts of two references about their record medians)
     whose RMS difference most exceeds what camera motion explains there (``gain`` times the
     smaller own RMS motion, plus ``floor``); returns ``(difference, allowed)`` of it."""
