@@ -147,8 +147,16 @@ def smooth_many(
     return out
 
 
-def report_search_edges(results: Mapping[int, Any], names: Sequence[str] | None) -> None:
-    """One WARNING for all target axes whose fitted bandwidth hit the top of its range."""
+def _untracked(tracked: np.ndarray | None, j: int, d: int) -> bool:
+    """Axis ``d`` of target ``j`` is not tracked (``tracked`` (T, D) bool, None: all are)."""
+    return tracked is not None and not bool(np.asarray(tracked)[j, d])
+
+
+def report_search_edges(
+    results: Mapping[int, Any], names: Sequence[str] | None, tracked: np.ndarray | None = None
+) -> None:
+    """One WARNING for all target axes whose fitted bandwidth hit the top of its range
+    (the axes ``tracked`` (T, D) marks False left out)."""
     hit: list[str] = []
     bw: list[float] = []
     for j, res in sorted(results.items()):
@@ -156,7 +164,7 @@ def report_search_edges(results: Mapping[int, Any], names: Sequence[str] | None)
         edge = np.atleast_1d(np.asarray("" if se is None else se, dtype=object))
         band = np.atleast_1d(np.asarray(res.bandwidth_hz, dtype=float))
         for d in range(edge.size):
-            if edge[d] == "high":
+            if edge[d] == "high" and not _untracked(tracked, j, d):
                 name = names[j] if names is not None and j < len(names) else f"target {j}"
                 hit.append(f"{name}.{'xy'[d] if edge.size == 2 else d}")
                 bw.append(float(band[d if band.size > d else 0]))
@@ -168,7 +176,7 @@ def report_search_edges(results: Mapping[int, Any], names: Sequence[str] | None)
         "search range (%.3g-%.3g Hz): velocity and acceleration there are hardly smoothed; "
         "the motion is not resolved by the frame rate, or the tracker's noise is under-stated",
         len(hit),
-        2 * len(results),
+        sum(not _untracked(tracked, j, d) for j in results for d in range(2)),
         listed,
         min(bw),
         max(bw),
@@ -207,14 +215,18 @@ def target_checks(results: Mapping[int, Any]) -> dict[int, list[dict[str, Any]]]
     return out
 
 
-def report_checks(results: Mapping[int, Any], names: Sequence[str] | None) -> None:
+def report_checks(
+    results: Mapping[int, Any], names: Sequence[str] | None, tracked: np.ndarray | None = None
+) -> None:
     """One WARNING naming every target axis that failed its self-checks (each with the
     reason and what its output is instead); one INFO per axis with a finding that leaves
-    its estimate in place."""
+    its estimate in place. The axes ``tracked`` (T, D) marks False are left out."""
     failed: list[str] = []
     n_axes = 0
     for j, axes in target_checks(results).items():
         for d, rec in enumerate(axes):
+            if _untracked(tracked, j, d):
+                continue
             n_axes += 1
             label = _axis_label(names, j, d, len(axes))
             if rec["passed"] is False:
@@ -267,6 +279,7 @@ def smooth_targets(
     trust_sigma: bool = False,
     workers: int | None = None,
     names: Sequence[str] | None = None,
+    tracked: np.ndarray | None = None,
     **kwargs: Any,
 ) -> tuple[dict[int, Any], dict[int, np.ndarray]]:
     """Smooth every target with at least 4 usable samples (see module docstring).
@@ -281,6 +294,9 @@ def smooth_targets(
         Worker processes (default: one per core; 1: in this process).
     names : sequence of str, optional
         The T targets' names, for the diagnostics.
+    tracked : (T, 2) bool, optional
+        The axes each target is tracked along (default all): the others are left out of
+        the diagnostics.
     **kwargs
         Passed to :func:`~stvision.estimate.smooth`.
 
@@ -302,8 +318,8 @@ def smooth_targets(
         for j in inputs
     }
     results = smooth_many(t_s, inputs, jobs, workers)
-    report_search_edges(results, names)
-    report_checks(results, names)
+    report_search_edges(results, names, tracked)
+    report_checks(results, names, tracked)
     for j, res in results.items():
         log.info(
             "target %d: tracker sigma calibration x%s, motion on axes %s",

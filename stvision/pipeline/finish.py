@@ -297,7 +297,15 @@ def estimate_arrays(
     if not estimate or N < 4:
         return st, False, {}
     results, used = smooth_targets(
-        t_s, z_mm, cov_mm2, valid, trust_sigma=trust_sigma, workers=workers, names=names, **kwargs
+        t_s,
+        z_mm,
+        cov_mm2,
+        valid,
+        trust_sigma=trust_sigma,
+        workers=workers,
+        names=names,
+        tracked=tracked,
+        **kwargs,
     )
     for j, res in results.items():
         ev = np.all(np.asarray(res.valid, bool).reshape(N, -1), axis=1)
