@@ -19,7 +19,10 @@ DESCRIPTION = """\
 Track every target of the targets file in each frame, map it to millimetres in the reference
 tag's plane (or with scale_mm_per_px), estimate velocity and acceleration with a zero-lag
 smoother, and write one CSV row per frame and target:
-frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid.
+frame,time_s,target,x_mm,y_mm,vx_mm_s,vy_mm_s,ax_mm_s2,ay_mm_s2,valid (and with --std their
+standard deviations). Each target axis is checked against its data; one that fails is named
+in the summary and keeps its measured positions; valid=1 means measured (or bridged) and
+consistent with the data.
 Displacement is relative to each target's first valid position, or to its mean over --rest-s.
 The reference targets are included (their displacement is a camera-stability check) unless
 --no-reference. Every reference (role: reference) measures the camera's own motion frame by
@@ -175,6 +178,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="skip the estimator (velocity and acceleration left empty)",
     )
     parser.add_argument(
+        "--std",
+        action="store_true",
+        help="also write standard-deviation columns (x_std_mm, y_std_mm, vx_std_mm_s, "
+        "vy_std_mm_s, ax_std_mm_s2, ay_std_mm_s2) after valid",
+    )
+    parser.add_argument(
         "--track",
         choices=tuple(TRACK_MODES),
         default="ecc",
@@ -256,6 +265,7 @@ def _mcap_sink(path: Path, result: Any, camera: Any, config: Any, images: Any = 
     from stvision.sinks.mcap import McapSink
 
     meta = mcap_metadata(config, camera, geometry=result.metadata)
+    meta["estimator"] = result.estimator_metadata()  # the self-checks per target axis
     sink = McapSink(path, result.names, metadata=meta, positions=True)
     if images is not None:
         sink.attach_images(images)
@@ -294,6 +304,7 @@ def extract_one(
     check_seconds: float = 2.0,
     progress: bool = False,
     jobs: int = 1,
+    std: bool = False,
     force: bool = False,
     track: str = "ecc",
     exposure_ms: float | None = None,
@@ -354,7 +365,7 @@ def extract_one(
     def make_sinks(result: Any) -> list[Any]:
         sinks: list[Any] = []
         try:
-            sinks.append(CsvSink(outputs["csv"], result.names))
+            sinks.append(CsvSink(outputs["csv"], result.names, std=std))
             if outputs.get("mcap") is not None:
                 sinks.append(_mcap_sink(outputs["mcap"], result, cam, config, images))
             if outputs.get("plot") is not None:
@@ -546,6 +557,7 @@ def run(args: argparse.Namespace) -> int:
         estimate=not args.no_estimate,
         max_frames=args.max_frames,
         check_seconds=args.check_seconds,
+        std=args.std,
         force=args.force,
         track=args.track,
         exposure_ms=args.exposure_ms,
