@@ -357,3 +357,30 @@ def test_address_in_use_is_one_line_exit_2(capsys) -> None:
         assert main(["control", "--listen", f"udp://127.0.0.1:{port}", "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cannot listen" in err
+
+
+@pytest.mark.slow
+def test_diverging_loop_is_stopped_in_real_time_long_before_the_stroke() -> None:
+    """The PID at 2.9x its gain (its 12 Hz mode grows until the valve saturates, inside the
+    stroke): the real-time loop's watchdog stops it as diverged, the table within a few mm."""
+    from controller.divergence import DivergenceLimits
+    from controller.pid import PID, PIDGains
+
+    motion = prepare(synthetic_record(duration_s=6.0, seed=2), DT, peak_disp_mm=20.0)
+    wild = PID(PIDGains(kp_V_mm=0.13 * 2.9, ki_V_mm_s=0.13 * 2 * math.pi))
+    plant = make_plant("bare", DT)
+    with FeedbackReceiver("udp://127.0.0.1:0") as rx:
+        res = run_realtime(
+            wild,
+            plant,
+            motion,
+            rx,
+            sensor=sim.SensorModel.perfect(),
+            specimen="bare",
+            config=RealtimeConfig(divergence=DivergenceLimits()),
+        )
+    assert res.ended_by.startswith("diverged")
+    assert any(w in res.ended_by for w in ("oscillation", "saturated", "record's peak"))
+    n = res.sim.t_s.size
+    assert n < 0.6 * motion.d_mm.size  # stopped early
+    assert np.max(np.abs(res.sim.out["d_mm"])) < 0.2 * 75.0
