@@ -57,10 +57,11 @@ Three parts, all active by default (``MRACDesign`` switches each off for ablatio
      is a causal fit of ``L = P_n / (G_n v_n)`` (third-order numerator, 0.2-12 Hz, within
      ~5 %); it needs no lead and no noise penalty, its input being predicted. The
      compensation is used once two identifications 0.5 s apart agree on the first mode
-     within 1 %. A compensation fed back from the *measured* floor accelerations (the former
-     design) closes a loop through the specimen's lightly damped modes and diverged on frames
-     1.5-2x stiffer than the built-in one or with 0.4 % damping; fed forward it cannot
-     destabilise the loop (only the slow state correction is feedback);
+     within 3 % (faded in over 0.5 s). A compensation fed back from the *measured* floor
+     accelerations (the former design) closes a loop through the specimen's lightly damped
+     modes and diverged on frames 1.5-2x stiffer than the built-in one or with 0.4 %
+     damping; fed forward it cannot destabilise the loop (only the slow state correction is
+     feedback);
    * gain compensation: the inner loop's output is scaled by ``1/gamma_hat``;
    * model-based displacement feedback for the inner loop (noise): ``d_fb = F_o d_meas +
      (1 - F_o)(gamma_hat G_n u - P_n F_b_hat)``, ``F_o`` a 5 Hz 2nd-order low-pass, with the
@@ -184,10 +185,10 @@ class MRACDesign:
     comp_lowpass_zeta: float = 0.7
     comp_fraction: float = 1.0  # share of the estimated base shear compensated
     frame_id: bool = True  # identify the frame online; compensate its predicted base shear
-    frame_start_s: float = 2.0  # the identified frame is used from this time on
+    frame_start_s: float = 1.0  # the identified frame is used from this time on
     frame_every_s: float = 0.5  # the predictor's model is refreshed this often
-    frame_settle: float = 0.01  # ... and used once two refreshes agree on f1 within this
-    frame_ramp_s: float = 1.0  # the compensation fades in over this time
+    frame_settle: float = 0.03  # ... and used once two refreshes agree on f1 within this
+    frame_ramp_s: float = 0.5  # the compensation fades in over this time
     frame_forget_s: float = 30.0
     frame_sync_s: float | None = 0.5  # time constant pulling the predictor to the measured
     # relative floor motion (None: a pure feedforward)
