@@ -34,8 +34,9 @@ residual
     the positions by more than the fitted noise explains (a failure); below it, the noise
     is overstated (a warning). Locally: the largest standardised residual beyond the
     Bonferroni bound of the record (at least :data:`PEAK_MIN_SIGMA`), or a run of
-    :data:`BURST_WINDOW` innovations whose squares sum beyond their ``chi^2`` bound (the
-    model did not follow a fast move), fails the axis. Given a prior noise level (the
+    :data:`BURST_WINDOW` innovations whose squares sum beyond :data:`BURST_FAIL` times
+    their ``chi^2`` bound (the model did not follow a fast move), fails the axis (beyond
+    the bound itself: a warning). Given a prior noise level (the
     tracker's sigma), a fitted noise above :data:`PRIOR_MAX` times it means motion was
     taken for noise (and on an axis without motion, a white one above
     :data:`PRIOR_WHITE_MAX` times it).
@@ -75,6 +76,7 @@ __all__ = [
     "RESIDUAL_BAND",
     "WHITE_P",
     "BURST_P",
+    "BURST_FAIL",
     "BURST_WINDOW",
     "AxisChecks",
     "axis_checks",
@@ -99,8 +101,12 @@ NIS_LOCAL_MAX = 0.25  # warn when more than this share of windows leave their 99
 PEAK_P = 1e-3  # a residual beyond the Bonferroni bound at this level: the model lost the motion
 PEAK_MIN_SIGMA = 7.0
 BURST_WINDOW = 5  # consecutive residuals summed by the burst check ...
-BURST_P = 1e-7  # ... against the chi^2 bound at this level (Bonferroni over the windows;
-# compressed video's heavy-tailed errors reach 0.9x the bound, under-sampled motion 1.4x)
+BURST_P = 1e-7  # ... against the chi^2 bound at this level (Bonferroni over the windows)
+BURST_FAIL = 1.2  # the axis fails above this many times the bound (a warning above 1):
+# compressed video's heavy-tailed errors reach 1.13x where the model follows the motion
+# (the table of mp4v scenes of 12 s: acceleration 2.2-3.4 % kept, 9.8 % RMS from the
+# fallback's central differences), motion that the frame rate does not resolve 1.29-2.2x
+# (the recorded building video at 20 frames/s)
 MIN_CHECK_SAMPLES = 32  # fewer innovations: whiteness and NIS are not tested (reported) ...
 MIN_RESIDUAL_SAMPLES = 8  # ... the residual and the prior noise level down to this many
 NIS_P = 1e-3  # two-sided band of the NIS: its 0.05 % and 99.95 % points
@@ -331,7 +337,7 @@ def axis_checks(
             bool(scale_fitted[d]),
             float(out["prior"][d] * np.sqrt(ws[d])) if not mv[d] else float("nan"),
         )
-        if not reason[d] and out["burst"][d] > 1.0:
+        if not reason[d] and out["burst"][d] > BURST_FAIL:
             k = int(ok[at])
             reason[d] = (
                 f"innovations {out['burst'][d]:.3g}x their bound over {BURST_WINDOW} "
@@ -351,6 +357,13 @@ def axis_checks(
         ],
         dtype=object,
     )
+    for d in range(D):
+        if not failed[d] and 1.0 < out["burst"][d] <= BURST_FAIL:
+            note = (
+                f"innovations {out['burst'][d]:.3g}x their bound over {BURST_WINDOW} samples: "
+                "a fast move or a heavy-tailed error; the stated uncertainty there may be low"
+            )
+            warning[d] = f"{warning[d]}; {note}" if warning[d] else note
     fallback = np.where(
         failed, np.where(resolved, "measured", "measured, no derivatives"), ""
     ).astype(object)
