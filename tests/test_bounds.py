@@ -419,6 +419,7 @@ def test_bad_options_are_usage_errors_naming_the_option(argv, option, capsys) ->
     assert f"argument {option}" in line and "must be" in line
 
 
+@pytest.mark.slow
 def test_run_level_option_errors(tmp_path, capsys) -> None:
     line = _usage_error(
         [
@@ -448,6 +449,7 @@ def _clip():
     return periodic_synthetic_clip(fps=240, cycle_frames=8, width=320, height=240, amplitude_mm=5)
 
 
+@pytest.mark.slow
 def test_duration_is_honoured_when_no_frame_arrives() -> None:
     """A source that stops delivering (a camera unplugged): the run ends at --duration, not
     when (if ever) the next frame comes; and a camera at 1e6 frames/s (the pacing loop

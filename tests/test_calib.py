@@ -212,6 +212,7 @@ def test_recovers_known_camera(detections):
     assert coverage_grid(cal).sum() == cal.n_points
 
 
+@pytest.mark.slow
 def test_rational_and_fisheye_models_run(detections):
     rat = calibrate(detections, CAM.size, "rational")
     assert rat.camera.dist.size == 8 and rat.rms_px < 0.1 and "k6" in rat.std

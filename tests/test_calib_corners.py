@@ -104,6 +104,7 @@ def test_corner_too_close_to_the_border_dropped():
     assert r.status.tolist() == [corners.DROPPED, corners.OK]
 
 
+@pytest.mark.slow
 def test_cli_corners_csv_and_overlay(truncated_views, tmp_path, capsys):
     for k, v in enumerate(truncated_views):
         cv2.imwrite(str(tmp_path / f"v{k}.png"), v.image)
@@ -148,6 +149,7 @@ def test_cli_corners_csv_and_overlay(truncated_views, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------ real views
+@pytest.mark.slow
 def test_opencv_sample_all_corners_used(shared_dir):
     """OpenCV's 13 sample views: >= 98 % of the 702 corners used, RMS <= 0.22 px."""
     folder = shared_dir / "datasets" / "real" / "opencv-chessboard-left"

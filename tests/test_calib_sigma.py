@@ -50,6 +50,7 @@ def test_formal_std_is_opencvs(detections):
     np.testing.assert_allclose(ours, std_cv, rtol=0.02)
 
 
+@pytest.mark.slow
 def test_std_honest_with_errors_correlated_within_views(detections):
     """Each view's corners shifted together by a random smooth field (~0.3 px, as from a board
     that is not flat): over 12 draws the truth's z-scores have RMS ~1 with the reported std,

@@ -185,6 +185,7 @@ def test_one_tag_gives_a_similarity_and_its_centre_only_a_shift():
     assert pts.n_points == 1
 
 
+@pytest.mark.slow
 def test_still_camera_is_not_compensated():
     """Noise alone is never significant: no compensation, no added noise."""
     motion = np.zeros((480, 6))
@@ -525,6 +526,7 @@ def test_shake_spectrum_rms_and_seed():
     assert not CameraShake(ShakeSpec(), 7).active
 
 
+@pytest.mark.slow
 def test_rendered_shake_moves_the_image_as_the_shaken_pose_says():
     """Independent check of the renderer: the detector sees the fixed tag where the shaken
     camera projects it, not where the rest camera would."""

@@ -146,6 +146,7 @@ def test_dask_local_cluster_gives_byte_identical_results(
     assert Manifest.load(remote).counts() == {"done": 2}
 
 
+@pytest.mark.slow
 def test_unreachable_cluster_is_a_clear_error(
     scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -85,6 +85,7 @@ def test_unstable_loop_is_stopped_long_before_the_stroke(motion):
     assert np.max(np.abs(free.out["d_mm"][:k] - motion.d_mm[:k])) < 0.2 * 75.0
 
 
+@pytest.mark.slow
 def test_well_behaved_runs_stay_far_from_the_limits(motion):
     """Even the weakest baseline on a record rich in 5-15 Hz stays below the floor of the
     growth test; the MRAC far below it."""

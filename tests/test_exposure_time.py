@@ -55,6 +55,7 @@ def scene(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_video_stamps_are_exposure_starts_and_the_shift_makes_them_mid_exposure(scene) -> None:
     """The renderer's video is stamped at i / fps (exposure start); its truth at mid-exposure
     (i / fps + exposure / (2 fps)): 2.083 ms later at 240 frames/s with a full-frame exposure."""

@@ -53,6 +53,7 @@ def test_skew_is_refused_clearly(tmp_path) -> None:
         CameraModel.load(p)
 
 
+@pytest.mark.slow
 def test_refusals_name_the_file(tmp_path) -> None:
     p = tmp_path / "c.xml"
     bomb = '<?xml version="1.0"?><!DOCTYPE a [<!ENTITY x "xx">]><opencv_storage/>'

@@ -436,6 +436,7 @@ def _blas_threads() -> list[int]:
     ]
 
 
+@pytest.mark.slow
 def test_smoothing_workers_run_one_blas_thread():
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor

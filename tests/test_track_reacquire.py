@@ -30,6 +30,7 @@ def _two_tags(size_mm=100.0, width=960, height=540):
     return cam, sc, cfg
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["ecc", "detect", "full"])
 def test_hidden_tag_comes_back_turned_and_darker(mode):
     """Hidden for 1 s while it turns 20 degrees and the light halves: re-acquired within 2
@@ -152,6 +153,7 @@ def _grid_truth(img):
     return Tg, spacing
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["ecc", "full"])
 def test_clipboard_recall_vs_plain_detector_no_false_sightings(shared_dir, mode):
     import apriltag
@@ -183,6 +185,7 @@ def test_clipboard_recall_vs_plain_detector_no_false_sightings(shared_dir, mode)
     assert false == 0 and ours >= ref, (false, ours)
 
 
+@pytest.mark.slow
 def test_extract_track_detect_on_the_clipboard(shared_dir, tmp_path, capsys):
     """`stvision extract --track detect` on the real frames: every tag the plain detector sees
     in a frame is valid in that frame's rows."""
