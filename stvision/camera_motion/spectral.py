@@ -23,6 +23,7 @@ References
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,8 +115,6 @@ def significance(y: np.ndarray, ok: np.ndarray, fs_hz: float) -> Significance:
     fs_hz : float
         Frame rate.
     """
-    from scipy.stats import chi2
-
     ok = np.asarray(ok, bool)
     n = len(y)
     if np.count_nonzero(ok) < 16:
@@ -140,13 +139,22 @@ def significance(y: np.ndarray, ok: np.ndarray, fs_hz: float) -> Significance:
     for b in bands:
         m = int(np.count_nonzero(b))
         ratio = float(np.mean(c[b] ** 2)) / noise if noise > 0 else float("nan")
-        thr = float(chi2.isf(P_FALSE / len(bands), m)) / m * widen
+        thr = _chi2_isf(P_FALSE / len(bands), m) / m * widen
         if np.isfinite(ratio) and ratio / thr > best[0]:
             best = (ratio / thr, ratio, thr)
     excess = np.clip(c[lo] ** 2 - noise, 0.0, None)
     signal_var = float(np.sum(excess)) / n
     peak = float(f[lo][np.argmax(_smooth(excess, 5))]) if excess.any() else float("nan")
     return Significance(noise_var, best[1], best[2], signal_var, peak)
+
+
+@functools.lru_cache(maxsize=4096)
+def _chi2_isf(p: float, dof: int) -> float:
+    """``scipy.stats.chi2.isf(p, dof)``, remembered: the live path asks for the same few
+    hundred thresholds at every update (~0.2 ms each through scipy.stats)."""
+    from scipy.stats import chi2
+
+    return float(chi2.isf(p, dof))
 
 
 def white_noise_var(y: np.ndarray, ok: np.ndarray) -> float:
