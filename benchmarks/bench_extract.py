@@ -366,18 +366,7 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
-def _fmt(v: Any) -> str:
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
 if __name__ == "__main__":
-    rows = run(quick="--quick" in sys.argv)
-    cols = ("benchmark", "metric", "ours", "anchor", "target", "pass")
-    w = [max(len(c), *(len(_fmt(r.get(c))) for r in rows)) for c in cols]
-    print("  ".join(c.ljust(n) for c, n in zip(cols, w, strict=True)))
-    for r in rows:
-        print("  ".join(_fmt(r.get(c)).ljust(n) for c, n in zip(cols, w, strict=True)))
+    from benchmarks.__main__ import print_table
+
+    print_table(run(quick="--quick" in sys.argv))

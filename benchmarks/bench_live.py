@@ -449,10 +449,6 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
-    quick = "--quick" in sys.argv
-    rows = run(quick=quick)
-    cols = ["benchmark", "metric", "ours", "anchor", "target", "pass"]
-    w = [max(len(str(r[c])) for r in rows + [dict(zip(cols, cols, strict=True))]) for c in cols]
-    print("  ".join(c.ljust(k) for c, k in zip(cols, w, strict=True)))
-    for r in rows:
-        print("  ".join(str(r[c]).ljust(k) for c, k in zip(cols, w, strict=True)))
+    from benchmarks.__main__ import print_table
+
+    print_table(run(quick="--quick" in sys.argv))
