@@ -312,6 +312,7 @@ def run_videos(
     processes: int = 1,
     client: Any = None,
     report: Callable[[str], None] = print,
+    fingerprints: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> int:
     """Run ``work(video, kwargs)`` for every job not done yet; record each in ``manifest``.
 
@@ -335,6 +336,9 @@ def run_videos(
     report : callable
         Receives one line (or block) per video: skipped, or its summary with its place
         in the campaign ``[k/n]``.
+    fingerprints : mapping, optional
+        :func:`fingerprint` of each video, when the caller has taken them already (the
+        skip decision and the manifest then rest on one look at each file).
 
     Returns
     -------
@@ -343,7 +347,8 @@ def run_videos(
     """
     todo = []
     skipped = 0
-    fps = {v: fingerprint(v) for v, _ in jobs}
+    fps = {v: dict(fingerprints[v]) if fingerprints and v in fingerprints else fingerprint(v)
+           for v, _ in jobs}  # fmt: skip
     for v, kw in jobs:
         if manifest.is_done(v, fps[v], options):
             skipped += 1

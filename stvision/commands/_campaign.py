@@ -37,10 +37,11 @@ def run_campaign(
         {k: v for k, v in kwargs.items() if k != "force"}, files=[args.targets, args.camera]
     )
     one = len(videos) == 1
+    fps = {v: fingerprint(v) for v in videos}
     jobs = []
     for v in videos:
         outs = _outputs(v, args, True)
-        if manifest.is_done(v, fingerprint(v), key):
+        if manifest.is_done(v, fps[v], key):
             jobs.append((v, {}))  # skipped by run_videos
             continue
         # outputs an earlier run of this campaign wrote (an interrupted video's partial
@@ -67,6 +68,7 @@ def run_campaign(
             processes=1 if one else args.jobs,
             client=client,
             report=lambda text: print(text, flush=True),
+            fingerprints=fps,
         )
     finally:
         if client is not None:
