@@ -539,14 +539,8 @@ def run(args: argparse.Namespace) -> int:
         dup = {s for s in stems if stems.count(s) > 1}
         if dup:
             raise UserError(f"videos with the same name would overwrite each other: {sorted(dup)}")
-    if args.jobs < 1:
-        raise UserError("--jobs must be >= 1")
-    if args.mcap_images < 0:
-        raise UserError(f"--mcap-images must be >= 0 (frames/s), got {args.mcap_images}")
     if args.mcap_images and args.mcap is None:
         raise UserError("--mcap-images needs --mcap")
-    if args.fps is not None and not args.fps > 0:
-        raise UserError(f"--fps must be > 0, got {args.fps}")
     kwargs = dict(
         targets=args.targets,
         camera=args.camera,
